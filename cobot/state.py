@@ -1,0 +1,80 @@
+"""Rigid-body state and motion references shared by every process."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cobot.so3 import quat_to_rot
+
+Array = NDArray[np.float64]
+
+
+def _vec(x: object, n: int, name: str) -> Array:
+    a = np.asarray(x, dtype=float).reshape(-1)
+    if a.shape != (n,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be {n} finite numbers, got {x!r}")
+    return a
+
+
+@dataclass(frozen=True)
+class RigidBodyState:
+    """Pose and twist of a body: world position and velocity, body-to-world
+    quaternion ``(w, x, y, z)``, body-frame angular velocity."""
+
+    position_m: Array
+    velocity_m_s: Array
+    quat_wxyz: Array
+    omega_rad_s: Array
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "position_m", _vec(self.position_m, 3, "position_m"))
+        object.__setattr__(self, "velocity_m_s", _vec(self.velocity_m_s, 3, "velocity_m_s"))
+        q = _vec(self.quat_wxyz, 4, "quat_wxyz")
+        if np.linalg.norm(q) < 1e-9:
+            raise ValueError("quat_wxyz must be non-zero")
+        object.__setattr__(self, "quat_wxyz", q / np.linalg.norm(q))
+        object.__setattr__(self, "omega_rad_s", _vec(self.omega_rad_s, 3, "omega_rad_s"))
+
+    @property
+    def rotation(self) -> Array:
+        """Body-to-world rotation matrix (3, 3)."""
+        return quat_to_rot(self.quat_wxyz)
+
+    @staticmethod
+    def at_rest(
+        position_m: object = (0.0, 0.0, 0.0), quat_wxyz: object = (1.0, 0.0, 0.0, 0.0)
+    ) -> RigidBodyState:
+        return RigidBodyState(
+            np.asarray(position_m, float), np.zeros(3), np.asarray(quat_wxyz, float), np.zeros(3)
+        )
+
+
+@dataclass(frozen=True)
+class Reference:
+    """Desired motion at one instant (world frame; ``omega`` in the desired body frame)."""
+
+    position_m: Array
+    velocity_m_s: Array = field(default_factory=lambda: np.zeros(3))
+    acceleration_m_s2: Array = field(default_factory=lambda: np.zeros(3))
+    rotation: Array = field(default_factory=lambda: np.eye(3))
+    omega_rad_s: Array = field(default_factory=lambda: np.zeros(3))
+    omega_dot_rad_s2: Array = field(default_factory=lambda: np.zeros(3))
+
+    def __post_init__(self) -> None:
+        for name in (
+            "position_m",
+            "velocity_m_s",
+            "acceleration_m_s2",
+            "omega_rad_s",
+            "omega_dot_rad_s2",
+        ):
+            object.__setattr__(self, name, _vec(getattr(self, name), 3, name))
+        r = np.asarray(self.rotation, dtype=float)
+        if r.shape != (3, 3) or not np.all(np.isfinite(r)):
+            raise ValueError("rotation must be a finite 3x3 matrix")
+        if not np.allclose(r.T @ r, np.eye(3), atol=1e-6) or np.linalg.det(r) < 0:
+            raise ValueError("rotation must be a proper rotation matrix")
+        object.__setattr__(self, "rotation", r)

@@ -1,0 +1,1 @@
+"""dock_station."""
