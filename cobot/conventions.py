@@ -2,9 +2,12 @@
 
 Frames
 ------
-World frame ``W`` (the station module): right-handed, origin at the module's
-centre, ``x`` along the module's long axis, ``z`` "up" by the crew's
-convention. There is no gravity; "up" only names an axis.
+World frame ``W`` (the station module): right-handed, ``x`` along the
+module's long axis, ``z`` "up" by the crew's convention. There is no
+gravity; "up" only names an axis. The module's interior is an axis-aligned
+box given by its world config; the default spans x in [-4, 4], y in [-3, 3],
+z in [-1, 5] m, big enough for the paper's manoeuvre from (0, 0, 1) to
+(1, 2, 4).
 
 Body frame ``B`` of a vehicle: origin at its centre of mass, ``z`` along the
 normal of the rotor plane (the axis of the two docking ports, ``+z`` = top

@@ -19,6 +19,7 @@ from cobot.errors import UsageError
 COMMANDS: dict[str, str] = {
     "design": "cobot.design.cli",
     "validate": "launch.validate",
+    "router": "cobot.router",
 }
 
 
