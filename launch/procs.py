@@ -1,0 +1,131 @@
+"""Child-process supervision for the launcher: no orphans, ever.
+
+Every child is started with ``PR_SET_PDEATHSIG = SIGTERM`` (Linux), so even a
+launcher killed with SIGKILL takes its children with it; on a normal exit,
+Ctrl-C, a crashed child or a timeout, :meth:`Supervisor.stop_all` sends
+SIGTERM, waits, then SIGKILLs what is left. Output goes to one log file per
+child (never a pipe that could fill and block the child).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO
+
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    # Runs in the child between fork and exec.
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    except OSError:
+        pass
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    process: subprocess.Popen[bytes]
+    log_path: Path
+    _log: IO[bytes]
+
+    @property
+    def pid(self) -> int:
+        return self.process.pid
+
+    def returncode(self) -> int | None:
+        return self.process.poll()
+
+    def log_tail(self, n_lines: int = 20) -> str:
+        try:
+            lines = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join(lines[-n_lines:])
+
+
+class Supervisor:
+    """Starts and stops the launcher's children.
+
+    Parameters
+    ----------
+    log_dir : folder for one ``<name>.log`` per child.
+    """
+
+    def __init__(self, log_dir: Path) -> None:
+        self.log_dir = Path(log_dir)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.children: list[Child] = []
+
+    def start(self, name: str, argv: Sequence[str], env: Mapping[str, str] | None = None) -> Child:
+        log_path = self.log_dir / f"{name}.log"
+        log = open(log_path, "wb")  # noqa: SIM115 - closed in stop_all
+        full_env = dict(os.environ)
+        full_env.setdefault("PYTHONUNBUFFERED", "1")
+        if env:
+            full_env.update(env)
+        proc = subprocess.Popen(
+            list(argv),
+            stdin=subprocess.DEVNULL,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=full_env,
+            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
+        )
+        child = Child(name, list(argv), proc, log_path, log)
+        self.children.append(child)
+        return child
+
+    def crashed(self) -> list[Child]:
+        """Children that have exited (any status) while they should be running."""
+        return [c for c in self.children if c.returncode() is not None]
+
+    def stop(self, child: Child, timeout_s: float = 5.0) -> int | None:
+        if child.returncode() is None:
+            try:
+                child.process.send_signal(signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+            try:
+                child.process.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                child.process.kill()
+                child.process.wait(5.0)
+        child._log.close()
+        return child.returncode()
+
+    def stop_all(self, timeout_s: float = 5.0) -> None:
+        """SIGTERM every child (in reverse start order), then SIGKILL stragglers."""
+        alive = [c for c in reversed(self.children) if c.returncode() is None]
+        for c in alive:
+            try:
+                c.process.send_signal(signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+        deadline = time.monotonic() + timeout_s
+        for c in alive:
+            try:
+                c.process.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                c.process.kill()
+                c.process.wait(5.0)
+        for c in self.children:
+            if not c._log.closed:
+                c._log.close()
+
+    def __enter__(self) -> Supervisor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop_all()
