@@ -1,0 +1,850 @@
+"""Rerun recorder for the fleet: plain numpy in, batched Rerun columns out.
+
+The observer (``cobot observe``) and the in-process validation runs feed a
+:class:`FleetRecorder` with ground-truth poses, rotor commands, control errors,
+goals and events; it buffers them and emits one ``send_columns`` call per
+entity per batch, on the timeline ``sim_time`` (a duration, seconds of
+simulation time). One ``rr.log`` per sample costs about 100 us, so 20 robots at
+100 Hz through single calls barely keep up; batching is what makes it cheap
+(see ``benchmarks/recorder.py``).
+
+Entities
+--------
+``world``                        view coordinates, right-handed z up (static)
+``world/module``                 the module's walls, a wireframe box (static)
+``world/<kind>s/<id>``           body pose: Transform3D (translation, quaternion)
+                                 and its body axes
+``world/<kind>s/<id>/envelope``  collision envelope (cylinder or box)
+``world/<kind>s/<id>/rotors``    one arrow per rotor from its hub along its axis,
+                                 length ``K1 u * thrust_arrow_m_per_n``
+``world/<kind>s/<id>/ports``     docking ports (points)
+``world/goals/<id>``             the body's goal pose
+``world/trails``                 one decimated line strip per body
+``plots/<id>/pos_err_m``         position error, series x, y, z
+``plots/<id>/att_err``           attitude error ``e_R``, series x, y, z
+``plots/<id>/rotor_u``           rotor commands, series u1..uN
+``plots/<id>/<name>``            any other series (:meth:`FleetRecorder.log_series`)
+``events``                       text log
+
+Body geometry is logged on ``sim_time`` at the time the body was added, so
+:meth:`FleetRecorder.remove_body` can clear it (a temporal clear does not hide
+static data).
+
+Quaternions are the project's ``(w, x, y, z)`` everywhere in this API;
+:func:`to_rerun_quat` is the one place they become Rerun's ``(x, y, z, w)``.
+"""
+
+from __future__ import annotations
+
+import re
+import threading
+import uuid
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import pyarrow as pa
+import rerun as rr
+from numpy.typing import ArrayLike, NDArray
+
+from cobot.vehicle import Vehicle
+
+Array = NDArray[np.float64]
+
+TIMELINE = "sim_time"
+#: body kind -> entity group under ``world/``
+BODY_KINDS: dict[str, str] = {
+    "robot": "robots",
+    "payload": "payloads",
+    "dock": "docks",
+    "stack": "stacks",
+}
+LEVELS = ("TRACE", "DEBUG", "INFO", "WARN", "ERROR", "CRITICAL")
+_ID_RE = re.compile(r"^[A-Za-z0-9_\-][A-Za-z0-9_.\-]*$")
+_NS_PER_S = 1_000_000_000
+
+# Distinct colours (RGBA) cycled over robots; other kinds have one colour each.
+_PALETTE = (
+    (31, 119, 180, 255),
+    (255, 127, 14, 255),
+    (44, 160, 44, 255),
+    (214, 39, 40, 255),
+    (148, 103, 189, 255),
+    (140, 86, 75, 255),
+    (227, 119, 194, 255),
+    (188, 189, 34, 255),
+    (23, 190, 207, 255),
+    (127, 127, 127, 255),
+)
+_KIND_COLOUR = {
+    "payload": (170, 140, 90, 255),
+    "dock": (60, 170, 90, 255),
+    "stack": (200, 200, 200, 255),
+}
+_SPIN_COLOUR = {1: (255, 140, 0, 255), -1: (0, 160, 255, 255)}
+
+
+def to_rerun_quat(quat_wxyz: ArrayLike) -> Array:
+    """Project quaternion(s) ``(..., 4)`` in ``(w, x, y, z)`` -> Rerun's ``(x, y, z, w)``."""
+    return np.asarray(quat_wxyz, dtype=float)[..., [1, 2, 3, 0]]
+
+
+# ---------------------------------------------------------------------------
+# Sinks and parameters
+# ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RerunSink:
+    """Where a recording goes; build with :meth:`save`, :meth:`spawn`, :meth:`serve`,
+    :meth:`connect`. A recorder may have several (e.g. save and serve)."""
+
+    kind: Literal["save", "spawn", "serve", "connect"]
+    path: str | None = None
+    url: str | None = None
+    port: int = 9876
+    bind_ip: str = "127.0.0.1"
+    server_memory_limit: str = "1GiB"
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("save", "spawn", "serve", "connect"):
+            raise ValueError(
+                f"RerunSink.kind must be save, spawn, serve or connect, got {self.kind!r}"
+            )
+        if self.kind == "save" and not self.path:
+            raise ValueError("RerunSink.save needs a file path")
+        if not (isinstance(self.port, int) and 0 < self.port < 65536):
+            raise ValueError(f"RerunSink.port must be an integer in 1..65535, got {self.port!r}")
+
+    @staticmethod
+    def save(path: str | Path) -> RerunSink:
+        """Write an ``.rrd`` file (overwritten)."""
+        return RerunSink("save", path=str(path))
+
+    @staticmethod
+    def spawn(port: int = 9876) -> RerunSink:
+        """Start a native viewer listening on ``port`` and stream to it."""
+        return RerunSink("spawn", port=port)
+
+    @staticmethod
+    def serve(port: int = 9876, bind_ip: str = "127.0.0.1") -> RerunSink:
+        """Host a gRPC server that viewers connect to (buffers for late viewers)."""
+        return RerunSink("serve", port=port, bind_ip=bind_ip)
+
+    @staticmethod
+    def connect(url: str | None = None) -> RerunSink:
+        """Stream to a running viewer or server, e.g. ``rerun+http://host:9876/proxy``."""
+        return RerunSink("connect", url=url)
+
+
+@dataclass(frozen=True)
+class RecorderParams:
+    """Batching and drawing parameters of a :class:`FleetRecorder`.
+
+    ``batch_period_s``: buffered samples are sent once this much simulation
+    time has passed since the last batch (or on :meth:`FleetRecorder.flush`).
+    ``max_buffered_rows``: a batch is sent early when this many samples wait
+    (bounds memory when simulation time stalls).
+    ``trail_period_s`` and ``trail_points``: one trail point per body per
+    period, the last ``trail_points`` of them drawn.
+    ``thrust_arrow_m_per_n``: rotor arrow length per newton of thrust.
+    """
+
+    batch_period_s: float = 0.1
+    max_buffered_rows: int = 50_000
+    trail_period_s: float = 0.1
+    trail_points: int = 100
+    thrust_arrow_m_per_n: float = 0.15
+    body_axis_length_m: float = 0.15
+    trail_radius_m: float = 0.01
+
+    def __post_init__(self) -> None:
+        for name in (
+            "batch_period_s",
+            "trail_period_s",
+            "thrust_arrow_m_per_n",
+            "body_axis_length_m",
+            "trail_radius_m",
+        ):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"RecorderParams.{name} must be finite and > 0, got {v!r}")
+        for name in ("max_buffered_rows", "trail_points"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"RecorderParams.{name} must be an integer >= 1, got {v!r}")
+
+
+# ---------------------------------------------------------------------------
+# Arrow columns built straight from numpy (Archetype.columns() converts
+# through Python and costs ~50-100 us a call; this is a few us).
+# ---------------------------------------------------------------------------
+
+
+def _sdk_type(columns: rr.ComponentColumnList) -> pa.DataType:
+    return next(iter(columns)).as_arrow_array().type.value_type
+
+
+_VEC3_TYPE = _sdk_type(rr.Transform3D.columns(translation=np.zeros((1, 3))))
+_QUAT_TYPE = _sdk_type(rr.Transform3D.columns(quaternion=np.array([[0.0, 0.0, 0.0, 1.0]])))
+_SCALAR_TYPE = _sdk_type(rr.Scalars.columns(scalars=np.zeros(1)))
+_D_TRANSLATION = rr.Transform3D.descriptor_translation()
+_D_QUATERNION = rr.Transform3D.descriptor_quaternion()
+_D_VECTORS = rr.Arrows3D.descriptor_vectors()
+_D_SCALARS = rr.Scalars.descriptor_scalars()
+
+
+class _Arrow:
+    """A ready arrow array in the shape ``rr.ComponentColumn`` expects of a batch."""
+
+    __slots__ = ("array",)
+
+    def __init__(self, array: pa.Array) -> None:
+        self.array = array
+
+    def as_arrow_array(self) -> pa.Array:
+        return self.array
+
+
+def _fixed_lists(values: NDArray, arrow_type: pa.DataType) -> pa.Array:
+    flat = np.ascontiguousarray(values, dtype=np.float32).reshape(-1)
+    return pa.FixedSizeListArray.from_arrays(pa.array(flat), type=arrow_type)
+
+
+def _column(
+    descriptor: rr.ComponentDescriptor, array: pa.Array, rows: int, per_row: int
+) -> rr.ComponentColumn:
+    offsets = np.arange(0, rows * per_row + 1, per_row, dtype=np.int32)
+    return rr.ComponentColumn(descriptor, _Arrow(array), offsets=offsets)
+
+
+def _time_column(t_ns: NDArray[np.int64]) -> rr.TimeColumn:
+    return rr.TimeColumn(TIMELINE, duration=np.asarray(t_ns, np.int64).astype("timedelta64[ns]"))
+
+
+def _to_ns(t_s: float, what: str) -> int:
+    t = float(t_s)
+    if not np.isfinite(t):
+        raise ValueError(f"{what}: t_s must be a finite number of seconds, got {t_s!r}")
+    return int(round(t * _NS_PER_S))
+
+
+def _finite(x: ArrayLike, shape: tuple[int, ...], what: str) -> Array:
+    try:
+        a = np.asarray(x, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} must be numbers of shape {shape}, got {x!r}") from None
+    if a.shape != shape:
+        raise ValueError(f"{what} must have shape {shape}, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{what} must be finite, got {a!r}")
+    return a
+
+
+def _unit_quats(q: Array, what: str) -> Array:
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    if np.any(n < 1e-9):
+        raise ValueError(f"{what} must be non-zero quaternions (w, x, y, z)")
+    return q / n
+
+
+# ---------------------------------------------------------------------------
+# The recorder
+# ---------------------------------------------------------------------------
+
+
+@dataclass
+class _Series:
+    path: str
+    width: int
+    t_ns: list[int] = field(default_factory=list)
+    values: list[Array] = field(default_factory=list)
+
+
+@dataclass
+class _Body:
+    body_id: str
+    kind: str
+    path: str
+    index: int
+    colour: tuple[int, int, int, int]
+    rotor_basis: Array  # (N, 3) arrow vector per unit command, metres
+    trail: deque[Array] | None
+    trail_last_k: int = -(2**62)
+    cmd_t_ns: list[int] = field(default_factory=list)
+    cmd_u: list[Array] = field(default_factory=list)
+
+
+class FleetRecorder:
+    """Batched Rerun logging of a fleet on the ``sim_time`` timeline.
+
+    Parameters
+    ----------
+    module_box_min_m, module_box_max_m : (3,) corners of the module's interior
+        (world frame, metres), drawn as the walls.
+    sinks : one :class:`RerunSink` or several.
+    application_id : Rerun application id (groups recordings in the viewer).
+    recording_id : join an existing recording (several processes, one
+        recording); default a fresh UUID, so recorders in one process never mix.
+    params : :class:`RecorderParams`.
+
+    All ``log_*`` methods only buffer (and check their input); data reaches
+    the sinks in batches, at :meth:`flush` and at :meth:`close`. The methods
+    are safe to call from several threads (e.g. Zenoh callbacks).
+    """
+
+    def __init__(
+        self,
+        module_box_min_m: ArrayLike,
+        module_box_max_m: ArrayLike,
+        sinks: RerunSink | Sequence[RerunSink],
+        *,
+        application_id: str = "cobot",
+        recording_id: str | None = None,
+        params: RecorderParams | None = None,
+    ) -> None:
+        lo = _finite(module_box_min_m, (3,), "module_box_min_m")
+        hi = _finite(module_box_max_m, (3,), "module_box_max_m")
+        if np.any(hi <= lo):
+            raise ValueError(
+                f"module_box_max_m {hi} must exceed module_box_min_m {lo} on every axis"
+            )
+        sink_list = [sinks] if isinstance(sinks, RerunSink) else list(sinks)
+        if not sink_list or not all(isinstance(s, RerunSink) for s in sink_list):
+            raise ValueError("sinks must be one or more RerunSink (save, spawn, serve, connect)")
+        self.params = params or RecorderParams()
+        self._lock = threading.RLock()
+        self._closed = False
+        self._rec = rr.RecordingStream(
+            application_id, recording_id=recording_id or str(uuid.uuid4())
+        )
+        # Only sim_time: wall-clock log_time and log_tick would only clutter.
+        self._rec.set_log_time_enabled(False)
+        self._rec.set_log_tick_enabled(False)
+        #: URI of the gRPC server when a ``serve`` sink is used, for viewers to open.
+        self.serve_uri: str | None = self._open_sinks(sink_list)
+
+        self._bodies: dict[str, _Body] = {}
+        self._by_index: list[_Body | None] = []
+        self._series: dict[tuple[str, str], _Series] = {}
+        self._truth_t_ns: list[int] = []
+        self._truth_idx: list[NDArray[np.intp]] = []
+        self._truth_pos: list[Array] = []
+        self._truth_quat: list[Array] = []
+        self._last_ids: tuple[str, ...] = ()
+        self._last_idx: NDArray[np.intp] = np.zeros(0, np.intp)
+        self._goals: dict[str, list[tuple[int, Array, Array]]] = {}
+        self._events: list[tuple[int, str, str]] = []
+        self._rows = 0
+        self._batch_ns = _to_ns(self.params.batch_period_s, "batch_period_s")
+        self._trail_ns = _to_ns(self.params.trail_period_s, "trail_period_s")
+        self._next_flush_ns: int | None = None
+        self._trail_t_ns = 0
+        self._trail_dirty = False
+        #: number of send_columns calls made (a measure of batching)
+        self.sends = 0
+
+        self._rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        self._rec.log(
+            "world/module",
+            rr.Boxes3D(
+                centers=[(lo + hi) / 2],
+                half_sizes=[(hi - lo) / 2],
+                colors=[(160, 160, 160, 255)],
+                fill_mode=rr.components.FillMode.MajorWireframe,
+                labels=["module"],
+            ),
+            static=True,
+        )
+
+    # -- sinks -------------------------------------------------------------
+
+    def _open_sinks(self, sinks: list[RerunSink]) -> str | None:
+        native: list[object] = []
+        uri = None
+        for s in sinks:
+            if s.kind == "save":
+                native.append(rr.FileSink(s.path))
+            elif s.kind == "connect":
+                native.append(rr.GrpcSink(s.url))
+            elif s.kind == "spawn":
+                self._rec.spawn(port=s.port, connect=False)
+                native.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{s.port}/proxy"))
+            else:
+                server = rr.GrpcServerSink(
+                    s.bind_ip, s.port, server_memory_limit=s.server_memory_limit
+                )
+                uri = server.uri
+                native.append(server)
+        self._rec.set_sinks(*native)
+        return uri
+
+    # -- bodies ------------------------------------------------------------
+
+    def add_body(
+        self,
+        body_id: str,
+        kind: str = "robot",
+        vehicle: Vehicle | None = None,
+        *,
+        radius_m: float | None = None,
+        height_m: float | None = None,
+        half_sizes_m: ArrayLike | None = None,
+        colour: Sequence[int] | None = None,
+        trail: bool | None = None,
+        t_s: float = 0.0,
+    ) -> None:
+        """Describe a body: its envelope, rotors (from ``vehicle``) and ports.
+
+        Parameters
+        ----------
+        body_id : entity-path-safe name (letters, digits, ``_ - .``).
+        kind : ``robot``, ``payload``, ``dock`` or ``stack``.
+        vehicle : rotor positions/axes/K1 and ports (body frame), and default
+            envelope; ``None`` for a body without rotors.
+        radius_m, height_m : cylinder envelope along body z (default: the
+            vehicle's).
+        half_sizes_m : (3,) box envelope instead of a cylinder.
+        colour : RGB(A) 0..255; default from the kind (robots cycle a palette).
+        trail : draw a trail (default: every kind but docks).
+        t_s : simulation time from which the body exists.
+        """
+        with self._lock:
+            self._check_open()
+            if not isinstance(body_id, str) or not _ID_RE.match(body_id):
+                raise ValueError(
+                    f"body_id must be letters, digits, '_', '-' or '.', got {body_id!r}"
+                )
+            if body_id in self._bodies:
+                raise ValueError(f"body {body_id!r} was already added")
+            if kind not in BODY_KINDS:
+                raise ValueError(f"kind must be one of {sorted(BODY_KINDS)}, got {kind!r}")
+            if vehicle is not None and not isinstance(vehicle, Vehicle):
+                raise ValueError(f"vehicle must be a cobot.vehicle.Vehicle, got {type(vehicle)}")
+            t_ns = _to_ns(t_s, "add_body")
+            n_robots = sum(b.kind == "robot" for b in self._bodies.values())
+            if colour is None:
+                rgba = _PALETTE[n_robots % len(_PALETTE)] if kind == "robot" else _KIND_COLOUR[kind]
+            else:
+                c = [int(v) for v in colour]
+                if len(c) not in (3, 4) or not all(0 <= v <= 255 for v in c):
+                    raise ValueError(f"colour must be 3 or 4 integers in 0..255, got {colour!r}")
+                rgba = tuple(c + [255] * (4 - len(c)))
+            path = f"world/{BODY_KINDS[kind]}/{body_id}"
+
+            rotors = vehicle.rotors if vehicle is not None else ()
+            if rotors:
+                axes = np.array([r.axis for r in rotors])
+                k1 = np.array([r.k1_n for r in rotors])
+                basis = axes * (k1 * self.params.thrust_arrow_m_per_n)[:, None]
+            else:
+                basis = np.zeros((0, 3))
+            do_trail = kind != "dock" if trail is None else bool(trail)
+            body = _Body(
+                body_id,
+                kind,
+                path,
+                len(self._by_index),
+                rgba,
+                basis,
+                deque(maxlen=self.params.trail_points) if do_trail else None,
+            )
+
+            self._rec.set_time(TIMELINE, duration=np.timedelta64(t_ns, "ns"))
+            try:
+                self._log_geometry(body, vehicle, radius_m, height_m, half_sizes_m)
+            finally:
+                self._rec.reset_time()
+            self._bodies[body_id] = body
+            self._by_index.append(body)
+            self._last_ids = ()  # id -> index cache is stale
+            if rotors:
+                self._series_for(
+                    body_id, "rotor_u", len(rotors), [f"u{i + 1}" for i in range(len(rotors))]
+                )
+
+    def _log_geometry(
+        self,
+        body: _Body,
+        vehicle: Vehicle | None,
+        radius_m: float | None,
+        height_m: float | None,
+        half_sizes_m: ArrayLike | None,
+    ) -> None:
+        rec, p = self._rec, body.path
+        rec.log(p, rr.TransformAxes3D(self.params.body_axis_length_m))
+        if half_sizes_m is not None:
+            hs = _finite(half_sizes_m, (3,), "half_sizes_m")
+            if np.any(hs <= 0):
+                raise ValueError(f"half_sizes_m must be > 0, got {hs}")
+            env: object = rr.Boxes3D(
+                half_sizes=[hs], colors=[body.colour], labels=[body.body_id], show_labels=False
+            )
+        else:
+            r = radius_m if radius_m is not None else (vehicle.radius_m if vehicle else None)
+            h = height_m if height_m is not None else (vehicle.height_m if vehicle else None)
+            if r is None or h is None:
+                raise ValueError(
+                    f"body {body.body_id!r}: give a vehicle, radius_m and height_m, or half_sizes_m"
+                )
+            if not (np.isfinite(r) and np.isfinite(h) and r > 0 and h > 0):
+                raise ValueError(f"radius_m and height_m must be finite and > 0, got {r}, {h}")
+            env = rr.Cylinders3D(
+                lengths=[h],
+                radii=[r],
+                colors=[body.colour],
+                labels=[body.body_id],
+                show_labels=False,
+                fill_mode=rr.components.FillMode.MajorWireframe,
+            )
+        rec.log(f"{p}/envelope", env)
+        if vehicle is not None and vehicle.rotors:
+            rec.log(
+                f"{p}/rotors",
+                # Vectors are temporal (the commands); only the rest is fixed.
+                rr.Arrows3D.from_fields(
+                    origins=[r.position_m for r in vehicle.rotors],
+                    colors=[_SPIN_COLOUR[r.spin] for r in vehicle.rotors],
+                    radii=0.006,
+                    labels=[str(i + 1) for i in range(vehicle.n_rotors)],
+                    show_labels=False,
+                ),
+            )
+        if vehicle is not None and vehicle.ports:
+            rec.log(
+                f"{p}/ports",
+                rr.Points3D(
+                    [q.position_m for q in vehicle.ports],
+                    radii=0.015,
+                    colors=[(255, 255, 255, 255)],
+                    labels=[q.name for q in vehicle.ports],
+                    show_labels=False,
+                ),
+            )
+
+    def remove_body(self, t_s: float, body_id: str) -> None:
+        """The body is gone from ``t_s`` on (its pose, geometry and goal are cleared)."""
+        with self._lock:
+            body = self._body(body_id, "remove_body")
+            t_ns = _to_ns(t_s, "remove_body")
+            self._flush_locked()
+            self._rec.set_time(TIMELINE, duration=np.timedelta64(t_ns, "ns"))
+            try:
+                self._rec.log(body.path, rr.Clear(recursive=True))
+                self._rec.log(f"world/goals/{body_id}", rr.Clear(recursive=True))
+            finally:
+                self._rec.reset_time()
+            del self._bodies[body_id]
+            self._by_index[body.index] = None
+            self._last_ids = ()
+            self._trail_dirty = True
+
+    def _body(self, body_id: str, what: str) -> _Body:
+        self._check_open()
+        try:
+            return self._bodies[body_id]
+        except (KeyError, TypeError):
+            raise ValueError(f"{what}: unknown body {body_id!r} (call add_body first)") from None
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise ValueError("FleetRecorder is closed")
+
+    # -- samples -----------------------------------------------------------
+
+    def log_truth(
+        self, t_s: float, ids: Sequence[str], positions_m: ArrayLike, quats_wxyz: ArrayLike
+    ) -> None:
+        """Ground-truth poses of K bodies at one instant.
+
+        Parameters
+        ----------
+        t_s : simulation time (s).
+        ids : K body ids, each added with :meth:`add_body`.
+        positions_m : (K, 3) world positions (m).
+        quats_wxyz : (K, 4) body-to-world quaternions ``(w, x, y, z)``
+            (normalised here).
+        """
+        with self._lock:
+            self._check_open()
+            t_ns = _to_ns(t_s, "log_truth")
+            ids_t = tuple(ids)
+            if ids_t != self._last_ids:
+                idx = np.empty(len(ids_t), np.intp)
+                for i, b in enumerate(ids_t):
+                    idx[i] = self._body(b, "log_truth").index
+                if len(set(ids_t)) != len(ids_t):
+                    raise ValueError(f"log_truth: ids repeat a body: {list(ids_t)}")
+                self._last_ids, self._last_idx = ids_t, idx
+            k = len(ids_t)
+            pos = _finite(positions_m, (k, 3), "log_truth: positions_m")
+            quat = _unit_quats(_finite(quats_wxyz, (k, 4), "log_truth: quats_wxyz"), "quats_wxyz")
+            self._truth_t_ns.append(t_ns)
+            self._truth_idx.append(self._last_idx)
+            self._truth_pos.append(pos)
+            self._truth_quat.append(quat)
+            self._rows += k
+            self._maybe_flush(t_ns)
+
+    def log_commands(self, t_s: float, robot_id: str, u: ArrayLike) -> None:
+        """Rotor commands ``u`` (N,) of one robot: the thrust arrows and the
+        ``rotor_u`` plot (``|u| <= 1`` is the robot's business, not checked)."""
+        with self._lock:
+            body = self._body(robot_id, "log_commands")
+            t_ns = _to_ns(t_s, "log_commands")
+            n = len(body.rotor_basis)
+            if n == 0:
+                raise ValueError(f"log_commands: body {robot_id!r} has no rotors")
+            cmd = _finite(u, (n,), f"log_commands: u of {robot_id!r}")
+            body.cmd_t_ns.append(t_ns)
+            body.cmd_u.append(cmd)
+            self._append_series(self._series[(robot_id, "rotor_u")], t_ns, cmd)
+            self._rows += 2
+            self._maybe_flush(t_ns)
+
+    def log_errors(
+        self, t_s: float, robot_id: str, pos_err_m: ArrayLike, att_err: ArrayLike
+    ) -> None:
+        """Position error (3,) in metres and attitude error ``e_R`` (3,) of one robot."""
+        with self._lock:
+            self._body(robot_id, "log_errors")
+            t_ns = _to_ns(t_s, "log_errors")
+            pe = _finite(pos_err_m, (3,), "log_errors: pos_err_m")
+            ae = _finite(att_err, (3,), "log_errors: att_err")
+            self._append_series(self._series_for(robot_id, "pos_err_m", 3), t_ns, pe)
+            self._append_series(self._series_for(robot_id, "att_err", 3), t_ns, ae)
+            self._rows += 2
+            self._maybe_flush(t_ns)
+
+    def log_series(
+        self,
+        t_s: float,
+        body_id: str,
+        name: str,
+        values: ArrayLike,
+        names: Sequence[str] | None = None,
+    ) -> None:
+        """Any other per-body plot, e.g. ``battery_soc``: ``values`` is a scalar
+        or (n,), always the same n for one ``name``; ``names`` labels the series."""
+        with self._lock:
+            self._body(body_id, "log_series")
+            if not isinstance(name, str) or not _ID_RE.match(name):
+                raise ValueError(f"log_series: name must be entity-path safe, got {name!r}")
+            t_ns = _to_ns(t_s, "log_series")
+            v = np.atleast_1d(np.asarray(values, dtype=float))
+            series = self._series_for(body_id, name, v.size, names)
+            v = _finite(v, (series.width,), f"log_series: {name} of {body_id!r}")
+            self._append_series(series, t_ns, v)
+            self._rows += 1
+            self._maybe_flush(t_ns)
+
+    def log_goal(
+        self,
+        t_s: float,
+        robot_id: str,
+        position_m: ArrayLike,
+        quat_wxyz: ArrayLike = (1.0, 0.0, 0.0, 0.0),
+    ) -> None:
+        """The body's goal pose from ``t_s`` on: a point with axes at ``world/goals/<id>``."""
+        with self._lock:
+            self._body(robot_id, "log_goal")
+            t_ns = _to_ns(t_s, "log_goal")
+            p = _finite(position_m, (3,), "log_goal: position_m")
+            q = _unit_quats(_finite(quat_wxyz, (4,), "log_goal: quat_wxyz"), "quat_wxyz")
+            self._goals.setdefault(robot_id, []).append((t_ns, p, q))
+            self._rows += 1
+            self._maybe_flush(t_ns)
+
+    def log_event(self, t_s: float, text: str, level: str = "INFO") -> None:
+        """A line in the ``events`` text log; ``level`` one of TRACE .. CRITICAL."""
+        with self._lock:
+            self._check_open()
+            t_ns = _to_ns(t_s, "log_event")
+            lvl = str(level).upper()
+            if lvl not in LEVELS:
+                raise ValueError(f"log_event: level must be one of {LEVELS}, got {level!r}")
+            self._events.append((t_ns, str(text), lvl))
+            self._rows += 1
+            self._maybe_flush(t_ns)
+
+    # -- series bookkeeping --------------------------------------------------
+
+    def _series_for(
+        self, body_id: str, name: str, width: int, names: Sequence[str] | None = None
+    ) -> _Series:
+        key = (body_id, name)
+        s = self._series.get(key)
+        if s is not None:
+            if s.width != width:
+                raise ValueError(
+                    f"series {name!r} of {body_id!r} has {s.width} values, got {width}"
+                )
+            return s
+        if width < 1:
+            raise ValueError(f"series {name!r} of {body_id!r} needs at least one value")
+        if names is None:
+            names = ["x", "y", "z"] if width == 3 else [f"{name}[{i}]" for i in range(width)]
+        names = [str(n) for n in names]
+        if len(names) != width:
+            raise ValueError(f"series {name!r}: {len(names)} names for {width} values")
+        s = _Series(f"plots/{body_id}/{name}", width)
+        self._rec.log(s.path, rr.SeriesLines(names=names), static=True)
+        self._series[key] = s
+        return s
+
+    @staticmethod
+    def _append_series(s: _Series, t_ns: int, values: Array) -> None:
+        s.t_ns.append(t_ns)
+        s.values.append(values)
+
+    # -- batching ------------------------------------------------------------
+
+    def _maybe_flush(self, t_ns: int) -> None:
+        if self._next_flush_ns is None:
+            self._next_flush_ns = t_ns + self._batch_ns
+        elif t_ns >= self._next_flush_ns or self._rows >= self.params.max_buffered_rows:
+            self._flush_locked()
+            self._next_flush_ns = t_ns + self._batch_ns
+        elif t_ns < self._next_flush_ns - 2 * self._batch_ns:
+            # Time went back (a new run on the same recorder): restart the clock.
+            self._next_flush_ns = t_ns + self._batch_ns
+
+    def flush(self) -> None:
+        """Send everything buffered now (does not wait for the sinks)."""
+        with self._lock:
+            if not self._closed:
+                self._flush_locked()
+
+    def _send(self, path: str, t_ns: NDArray[np.int64], columns: list[rr.ComponentColumn]) -> None:
+        self._rec.send_columns(path, [_time_column(t_ns)], columns)
+        self.sends += 1
+
+    def _flush_locked(self) -> None:
+        self._flush_truth()
+        for body in self._by_index:
+            if body is not None and body.cmd_t_ns:
+                u = np.array(body.cmd_u)
+                rows, n = u.shape
+                vec = (u[:, :, None] * body.rotor_basis[None]).reshape(-1, 3)
+                col = _column(_D_VECTORS, _fixed_lists(vec, _VEC3_TYPE), rows, n)
+                self._send(f"{body.path}/rotors", np.array(body.cmd_t_ns), [col])
+                body.cmd_t_ns, body.cmd_u = [], []
+        for s in self._series.values():
+            if s.t_ns:
+                v = np.array(s.values)
+                arr = pa.array(v.reshape(-1), type=_SCALAR_TYPE)
+                self._send(s.path, np.array(s.t_ns), [_column(_D_SCALARS, arr, len(v), s.width)])
+                s.t_ns, s.values = [], []
+        for body_id, goals in self._goals.items():
+            if goals and body_id in self._bodies:
+                t = np.array([g[0] for g in goals])
+                p = np.array([g[1] for g in goals])
+                q = to_rerun_quat(np.array([g[2] for g in goals]))
+                colour = self._bodies[body_id].colour
+                cols = [
+                    *rr.Transform3D.columns(translation=p, quaternion=q),
+                    *rr.TransformAxes3D.columns(axis_length=np.full(len(t), 0.2)),
+                    *rr.Points3D.columns(
+                        positions=np.zeros((len(t), 3)),
+                        radii=np.full(len(t), 0.03),
+                        colors=np.tile(colour, (len(t), 1)),
+                    ),
+                ]
+                self._send(f"world/goals/{body_id}", t, cols)
+        self._goals.clear()
+        if self._events:
+            t = np.array([e[0] for e in self._events])
+            cols = list(
+                rr.TextLog.columns(
+                    text=[e[1] for e in self._events], level=[e[2] for e in self._events]
+                )
+            )
+            self._send("events", t, cols)
+            self._events = []
+        if self._trail_dirty:
+            self._send_trails()
+        self._rows = 0
+
+    def _flush_truth(self) -> None:
+        if not self._truth_t_ns:
+            return
+        counts = [len(i) for i in self._truth_idx]
+        t_ns = np.repeat(np.array(self._truth_t_ns, np.int64), counts)
+        idx = np.concatenate(self._truth_idx)
+        pos = np.concatenate(self._truth_pos)
+        quat = np.concatenate(self._truth_quat)
+        self._truth_t_ns, self._truth_idx, self._truth_pos, self._truth_quat = [], [], [], []
+        # Group rows by body, keeping each body's samples in arrival order.
+        order = np.argsort(idx, kind="stable")
+        idx, t_ns, pos, quat = idx[order], t_ns[order], pos[order], quat[order]
+        starts = np.flatnonzero(np.r_[True, idx[1:] != idx[:-1]])
+        ends = np.r_[starts[1:], len(idx)]
+        for a, b in zip(starts, ends, strict=True):
+            body = self._by_index[idx[a]]
+            if body is None:  # removed after these samples were buffered
+                continue
+            rows = b - a
+            cols = [
+                _column(_D_TRANSLATION, _fixed_lists(pos[a:b], _VEC3_TYPE), rows, 1),
+                _column(_D_QUATERNION, _fixed_lists(to_rerun_quat(quat[a:b]), _QUAT_TYPE), rows, 1),
+            ]
+            self._send(body.path, t_ns[a:b], cols)
+            if body.trail is not None:
+                self._extend_trail(body, t_ns[a:b], pos[a:b])
+
+    def _extend_trail(self, body: _Body, t_ns: NDArray[np.int64], pos: Array) -> None:
+        # One point per trail period: the first sample in each new period.
+        k = t_ns // self._trail_ns
+        if k[0] < body.trail_last_k - 1:
+            body.trail.clear()  # time went back: a new run
+            body.trail_last_k = -(2**62)
+        first = np.r_[True, k[1:] != k[:-1]] & (k > body.trail_last_k)
+        if np.any(first):
+            body.trail.extend(pos[first])
+            body.trail_last_k = int(k[first][-1])
+            self._trail_t_ns = max(self._trail_t_ns, int(t_ns[first][-1]))
+            self._trail_dirty = True
+
+    def _send_trails(self) -> None:
+        bodies = [b for b in self._by_index if b is not None and b.trail]
+        self._trail_dirty = False
+        if not bodies:
+            return
+        strips = [np.array(b.trail) for b in bodies]
+        cols = rr.LineStrips3D.columns(
+            strips=strips,
+            colors=[b.colour for b in bodies],
+            radii=np.full(len(bodies), self.params.trail_radius_m),
+        ).partition([len(bodies)])
+        self._send("world/trails", np.array([self._trail_t_ns]), list(cols))
+
+    # -- lifetime ------------------------------------------------------------
+
+    def close(self, timeout_s: float = 30.0) -> None:
+        """Flush, wait for the sinks to take everything (the file is complete
+        afterwards), and disconnect. Calling it twice is harmless."""
+        with self._lock:
+            if self._closed:
+                return
+            self._flush_locked()
+            self._closed = True
+            self._rec.flush(timeout_sec=timeout_s)
+            self._rec.disconnect()
+
+    def __enter__(self) -> FleetRecorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def recording_id(self) -> str:
+        """The Rerun recording id (pass it to another recorder to join this recording)."""
+        return str(self._rec.get_recording_id())
+
+    @property
+    def body_ids(self) -> tuple[str, ...]:
+        return tuple(self._bodies)

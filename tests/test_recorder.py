@@ -1,0 +1,407 @@
+"""FleetRecorder: write real .rrd files, read them back with rerun.chunk.RrdReader."""
+
+from __future__ import annotations
+
+import socket
+from collections import defaultdict
+
+import numpy as np
+import pyarrow as pa
+import pytest
+import rerun as rr
+from rerun.chunk import RrdReader
+
+from cobot.so3 import axis_angle_to_rot, rot_to_quat
+from cobot.vehicle import space_cobot
+from fleet.recorder import FleetRecorder, RecorderParams, RerunSink, to_rerun_quat
+
+BOX_MIN = (-4.0, -3.0, -1.0)
+BOX_MAX = (4.0, 3.0, 5.0)
+DT_S = 0.01
+N_SAMPLES = 500
+ROBOTS = ("r0", "r1", "r2")
+# Rerun stores positions, quaternions and vectors as float32: rounding is at most
+# 2^-24 relative; allow 2^-23 for the float64 -> float32 cast of derived values.
+F32_RTOL = 2.0**-23
+
+
+@pytest.fixture(autouse=True)
+def strict() -> None:
+    before = rr.strict_mode()
+    rr.set_strict_mode(True)
+    yield
+    rr.set_strict_mode(before)
+
+
+def _read(path) -> tuple[dict[str, list[pa.RecordBatch]], dict[str, list[pa.RecordBatch]]]:
+    """Temporal and static record batches of a recording, by entity path."""
+    temporal: dict[str, list[pa.RecordBatch]] = defaultdict(list)
+    static: dict[str, list[pa.RecordBatch]] = defaultdict(list)
+    for chunk in RrdReader(path).stream().to_chunks():
+        (static if chunk.is_static else temporal)[chunk.entity_path].append(chunk.to_record_batch())
+    return temporal, static
+
+
+def _column(batches: list[pa.RecordBatch], component: str) -> tuple[np.ndarray, list]:
+    """(sim_time ns, row values) of every row that has ``component``, time-sorted."""
+    times, rows = [], []
+    for b in batches:
+        if component in b.schema.names:
+            times.extend(b.column("sim_time").cast(pa.int64()).to_pylist())
+            rows.extend(b.column(component).to_pylist())
+    order = np.argsort(times, kind="stable")
+    return np.asarray(times)[order], [rows[i] for i in order]
+
+
+def _trajectory(n: int, k: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    pos = rng.uniform(BOX_MIN, BOX_MAX, size=(n, k, 3))
+    quat = rng.normal(size=(n, k, 4))
+    quat /= np.linalg.norm(quat, axis=-1, keepdims=True)
+    return pos, quat
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    """3 robots, a payload and a dock, 500 samples at 100 Hz, as in the observer."""
+    rr.set_strict_mode(True)
+    path = tmp_path_factory.mktemp("rrd") / "fleet.rrd"
+    vehicle = space_cobot()
+    ids = (*ROBOTS, "box1", "dock1")
+    pos, quat = _trajectory(N_SAMPLES, len(ids))
+    rng = np.random.default_rng(1)
+    u = rng.uniform(-1, 1, size=(N_SAMPLES, len(ROBOTS), 6))
+    pos_err = rng.normal(size=(N_SAMPLES, len(ROBOTS), 3))
+    att_err = rng.normal(size=(N_SAMPLES, len(ROBOTS), 3))
+    params = RecorderParams(batch_period_s=0.1, trail_period_s=0.1, trail_points=30)
+    with FleetRecorder(
+        BOX_MIN, BOX_MAX, RerunSink.save(path), application_id="test_recorder", params=params
+    ) as rec:
+        for r in ROBOTS:
+            rec.add_body(r, "robot", vehicle)
+        rec.add_body("box1", "payload", half_sizes_m=(0.2, 0.15, 0.1))
+        rec.add_body("dock1", "dock", radius_m=0.3, height_m=0.1)
+        for k in range(N_SAMPLES):
+            t = k * DT_S
+            rec.log_truth(t, ids, pos[k], quat[k])
+            for j, r in enumerate(ROBOTS):
+                rec.log_commands(t, r, u[k, j])
+                rec.log_errors(t, r, pos_err[k, j], att_err[k, j])
+            if k % 100 == 0:
+                rec.log_event(t, f"tick {k}", "WARN" if k == 200 else "INFO")
+                rec.log_goal(t, "r1", (1.0, 2.0, 4.0), quat[k, 1])
+        sends = rec.sends
+    temporal, static = _read(path)
+    return dict(
+        path=path,
+        vehicle=vehicle,
+        ids=ids,
+        pos=pos,
+        quat=quat,
+        u=u,
+        pos_err=pos_err,
+        att_err=att_err,
+        temporal=temporal,
+        static=static,
+        sends=sends,
+        params=params,
+    )
+
+
+def _t_ns(n: int) -> np.ndarray:
+    return np.round(np.arange(n) * DT_S * 1e9).astype(np.int64)
+
+
+def test_expected_entities_exist(recording):
+    temporal, static = recording["temporal"], recording["static"]
+    expected_temporal = {"/events", "/world/trails", "/world/goals/r1"}
+    for r in ROBOTS:
+        expected_temporal |= {
+            f"/world/robots/{r}",
+            f"/world/robots/{r}/envelope",
+            f"/world/robots/{r}/rotors",
+            f"/world/robots/{r}/ports",
+            f"/plots/{r}/pos_err_m",
+            f"/plots/{r}/att_err",
+            f"/plots/{r}/rotor_u",
+        }
+    expected_temporal |= {
+        "/world/payloads/box1",
+        "/world/payloads/box1/envelope",
+        "/world/docks/dock1",
+        "/world/docks/dock1/envelope",
+    }
+    assert expected_temporal <= set(temporal)
+    assert {"/world", "/world/module"} <= set(static)
+    # Nothing is logged on any other timeline.
+    for batches in temporal.values():
+        for b in batches:
+            assert [
+                n
+                for n in b.schema.names
+                if b.schema.field(n).metadata.get(b"rerun:kind") == b"index"
+            ] == ["sim_time"]
+
+
+@pytest.mark.parametrize("body", ["r0", "r1", "r2", "box1", "dock1"])
+def test_pose_sample_counts_and_values_round_trip(recording, body):
+    kind = {"box1": "payloads", "dock1": "docks"}.get(body, "robots")
+    batches = recording["temporal"][f"/world/{kind}/{body}"]
+    j = recording["ids"].index(body)
+    t, trans = _column(batches, "Transform3D:translation")
+    t_q, quat = _column(batches, "Transform3D:quaternion")
+    assert len(trans) == len(quat) == N_SAMPLES
+    np.testing.assert_array_equal(t, _t_ns(N_SAMPLES))
+    np.testing.assert_array_equal(t_q, t)
+    np.testing.assert_allclose(np.array(trans)[:, 0], recording["pos"][:, j], rtol=F32_RTOL)
+    expected_q = to_rerun_quat(recording["quat"][:, j])
+    np.testing.assert_allclose(np.array(quat)[:, 0], expected_q, rtol=F32_RTOL, atol=1e-7)
+
+
+def test_known_rotation_is_stored_xyzw(tmp_path):
+    # 90 deg about world z: (w, x, y, z) = (c, 0, 0, s) must be stored as (0, 0, s, c).
+    q_wxyz = rot_to_quat(axis_angle_to_rot([0, 0, 1], np.pi / 2))
+    path = tmp_path / "one.rrd"
+    with FleetRecorder(BOX_MIN, BOX_MAX, RerunSink.save(path)) as rec:
+        rec.add_body("a", "payload", radius_m=0.1, height_m=0.1)
+        rec.log_truth(1.25, ["a"], [[1.0, 2.0, 3.0]], [q_wxyz])
+    temporal, _ = _read(path)
+    t, quat = _column(temporal["/world/payloads/a"], "Transform3D:quaternion")
+    _, trans = _column(temporal["/world/payloads/a"], "Transform3D:translation")
+    s = np.sqrt(0.5)
+    assert t.tolist() == [1_250_000_000]
+    np.testing.assert_allclose(quat[0][0], [0.0, 0.0, s, s], rtol=F32_RTOL, atol=1e-7)
+    np.testing.assert_allclose(trans[0][0], [1.0, 2.0, 3.0], rtol=F32_RTOL)
+
+
+@pytest.mark.parametrize("r", ROBOTS)
+@pytest.mark.parametrize("series", ["pos_err_m", "att_err", "rotor_u"])
+def test_plot_counts_and_values(recording, r, series):
+    j = ROBOTS.index(r)
+    expected = {
+        "pos_err_m": recording["pos_err"],
+        "att_err": recording["att_err"],
+        "rotor_u": recording["u"],
+    }[series][:, j]
+    t, rows = _column(recording["temporal"][f"/plots/{r}/{series}"], "Scalars:scalars")
+    assert len(rows) == N_SAMPLES
+    np.testing.assert_array_equal(t, _t_ns(N_SAMPLES))
+    np.testing.assert_array_equal(np.array(rows), expected)  # float64: exact
+    (names,) = _column_static(recording["static"][f"/plots/{r}/{series}"], "SeriesLines:names")
+    width = expected.shape[1]
+    assert names == (["x", "y", "z"] if series != "rotor_u" else [f"u{i}" for i in range(1, 7)])
+    assert len(names) == width
+
+
+def _column_static(batches: list[pa.RecordBatch], component: str) -> list:
+    return [
+        v for b in batches if component in b.schema.names for v in b.column(component).to_pylist()
+    ]
+
+
+@pytest.mark.parametrize("rotor", range(6))
+def test_thrust_arrow_is_axis_times_thrust(tmp_path, rotor):
+    # Command e_i: only rotor i's arrow is non-zero, K1 * scale long along its axis.
+    vehicle = space_cobot()
+    path = tmp_path / "arrow.rrd"
+    params = RecorderParams(thrust_arrow_m_per_n=0.15)
+    u = np.zeros(6)
+    u[rotor] = -0.5
+    with FleetRecorder(BOX_MIN, BOX_MAX, RerunSink.save(path), params=params) as rec:
+        rec.add_body("r", "robot", vehicle)
+        rec.log_commands(0.0, "r", u)
+    temporal, _ = _read(path)
+    _, vectors = _column(temporal["/world/robots/r/rotors"], "Arrows3D:vectors")
+    got = np.array(vectors[0])
+    expected = np.zeros((6, 3))
+    rot = vehicle.rotors[rotor]
+    expected[rotor] = np.asarray(rot.axis) * rot.k1_n * -0.5 * 0.15
+    np.testing.assert_allclose(got, expected, rtol=F32_RTOL, atol=1e-9)
+    _, origins = _column(temporal["/world/robots/r/rotors"], "Arrows3D:origins")
+    np.testing.assert_allclose(
+        origins[0], [r.position_m for r in vehicle.rotors], rtol=F32_RTOL, atol=1e-7
+    )
+
+
+def test_arrows_follow_every_command(recording):
+    v = recording["vehicle"]
+    basis = np.array([r.axis for r in v.rotors]) * np.array([r.k1_n for r in v.rotors])[:, None]
+    basis *= recording["params"].thrust_arrow_m_per_n
+    t, vectors = _column(recording["temporal"]["/world/robots/r2/rotors"], "Arrows3D:vectors")
+    assert len(vectors) == N_SAMPLES
+    np.testing.assert_array_equal(t, _t_ns(N_SAMPLES))
+    expected = recording["u"][:, 2, :, None] * basis[None]
+    np.testing.assert_allclose(np.array(vectors), expected, rtol=F32_RTOL, atol=1e-8)
+
+
+def test_static_geometry(recording):
+    temporal, static = recording["temporal"], recording["static"]
+    (half,) = _column_static(static["/world/module"], "Boxes3D:half_sizes")
+    (centre,) = _column_static(static["/world/module"], "Boxes3D:centers")
+    np.testing.assert_allclose(half, [[4.0, 3.0, 3.0]])
+    np.testing.assert_allclose(centre, [[0.0, 0.0, 2.0]])
+    v = recording["vehicle"]
+    _, radii = _column(temporal["/world/robots/r0/envelope"], "Cylinders3D:radii")
+    _, lengths = _column(temporal["/world/robots/r0/envelope"], "Cylinders3D:lengths")
+    np.testing.assert_allclose(radii, [[v.radius_m]], rtol=F32_RTOL)
+    np.testing.assert_allclose(lengths, [[v.height_m]], rtol=F32_RTOL)
+    _, hs = _column(temporal["/world/payloads/box1/envelope"], "Boxes3D:half_sizes")
+    np.testing.assert_allclose(hs, [[[0.2, 0.15, 0.1]]], rtol=F32_RTOL)
+    _, ports = _column(temporal["/world/robots/r0/ports"], "Points3D:positions")
+    np.testing.assert_allclose(ports[0], [p.position_m for p in v.ports], rtol=F32_RTOL)
+
+
+def test_trails_are_decimated_and_bounded(recording):
+    params = recording["params"]
+    t, rows = _column(recording["temporal"]["/world/trails"], "LineStrips3D:strips")
+    every = round(params.trail_period_s / DT_S)  # one trail point per 10 samples
+    # Docks draw no trail: strips are r0, r1, r2, box1 in that order.
+    last = rows[-1]
+    assert len(last) == 4
+    for j in range(4):
+        expected = recording["pos"][::every, j][-params.trail_points :]
+        np.testing.assert_allclose(last[j], expected, rtol=F32_RTOL)
+    # One trail row per batch that brought a new trail point, never one per sample.
+    assert 1 <= len(rows) <= N_SAMPLES // every
+    assert np.all(np.diff(t) > 0)
+
+
+def test_events_and_goals(recording):
+    t, text = _column(recording["temporal"]["/events"], "TextLog:text")
+    _, level = _column(recording["temporal"]["/events"], "TextLog:level")
+    assert [x[0] for x in text] == [f"tick {k}" for k in range(0, N_SAMPLES, 100)]
+    assert [x[0] for x in level] == ["INFO", "INFO", "WARN", "INFO", "INFO"]
+    np.testing.assert_array_equal(t, _t_ns(N_SAMPLES)[::100])
+    tg, goal = _column(recording["temporal"]["/world/goals/r1"], "Transform3D:translation")
+    np.testing.assert_array_equal(tg, _t_ns(N_SAMPLES)[::100])
+    np.testing.assert_allclose(np.array(goal)[:, 0], [[1.0, 2.0, 4.0]] * 5, rtol=F32_RTOL)
+
+
+def test_samples_are_batched(recording):
+    # 500 samples at 100 Hz with a 0.1 s batch: about 50 chunks per entity, not 500.
+    for r in ROBOTS:
+        chunks = [
+            b
+            for b in recording["temporal"][f"/world/robots/{r}"]
+            if "Transform3D:translation" in b.schema.names
+        ]
+        assert len(chunks) <= N_SAMPLES * DT_S / recording["params"].batch_period_s + 1
+    assert recording["sends"] < N_SAMPLES * 2
+
+
+def test_two_recorders_in_one_process_stay_apart(tmp_path):
+    a, b = tmp_path / "a.rrd", tmp_path / "b.rrd"
+    rec_a = FleetRecorder(BOX_MIN, BOX_MAX, RerunSink.save(a))
+    rec_b = FleetRecorder(BOX_MIN, BOX_MAX, RerunSink.save(b))
+    rec_a.add_body("x", "payload", radius_m=0.1, height_m=0.1)
+    rec_b.add_body("y", "payload", radius_m=0.1, height_m=0.1)
+    for k in range(7):
+        rec_a.log_truth(k * DT_S, ["x"], [[0.0, 0.0, k]], [[1.0, 0, 0, 0]])
+    for k in range(3):
+        rec_b.log_truth(k * DT_S, ["y"], [[0.0, k, 0.0]], [[1.0, 0, 0, 0]])
+    rec_a.close()
+    rec_b.close()
+    assert rec_a.recording_id != rec_b.recording_id
+    ta, _ = _read(a)
+    tb, _ = _read(b)
+    assert "/world/payloads/y" not in ta and "/world/payloads/x" not in tb
+    assert len(_column(ta["/world/payloads/x"], "Transform3D:translation")[1]) == 7
+    assert len(_column(tb["/world/payloads/y"], "Transform3D:translation")[1]) == 3
+
+
+def test_remove_body_clears_it(tmp_path):
+    path = tmp_path / "rm.rrd"
+    with FleetRecorder(BOX_MIN, BOX_MAX, RerunSink.save(path)) as rec:
+        rec.add_body("r", "robot", space_cobot())
+        rec.log_truth(0.0, ["r"], [[0.0, 0.0, 1.0]], [[1.0, 0, 0, 0]])
+        rec.remove_body(0.5, "r")
+        with pytest.raises(ValueError, match="unknown body 'r'"):
+            rec.log_truth(0.6, ["r"], [[0.0, 0.0, 1.0]], [[1.0, 0, 0, 0]])
+        rec.add_body("r", "robot", space_cobot(), t_s=1.0)  # it may come back
+    temporal, _ = _read(path)
+    t, clear = _column(temporal["/world/robots/r"], "Clear:is_recursive")
+    assert t.tolist() == [500_000_000] and clear == [[True]]
+
+
+def test_serve_sink_reports_its_uri():
+    with socket.socket() as s:  # a free port on loopback
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    rec = FleetRecorder(BOX_MIN, BOX_MAX, RerunSink.serve(port=port))
+    try:
+        assert rec.serve_uri is not None and f":{port}" in rec.serve_uri
+    finally:
+        rec.close()
+
+
+@pytest.fixture
+def rec(tmp_path):
+    r = FleetRecorder(BOX_MIN, BOX_MAX, RerunSink.save(tmp_path / "bad.rrd"))
+    r.add_body("r", "robot", space_cobot())
+    r.add_body("p", "payload", half_sizes_m=(0.1, 0.1, 0.1))
+    yield r
+    r.close()
+
+
+@pytest.mark.parametrize(
+    ("call", "message"),
+    [
+        (lambda r: r.log_truth(0.0, ["nope"], [[0, 0, 0]], [[1, 0, 0, 0]]), "unknown body 'nope'"),
+        (
+            lambda r: r.log_truth(0.0, ["r"], [[0, 0]], [[1, 0, 0, 0]]),
+            r"positions_m must have shape \(1, 3\)",
+        ),
+        (
+            lambda r: r.log_truth(0.0, ["r"], [[0, 0, np.nan]], [[1, 0, 0, 0]]),
+            "positions_m must be finite",
+        ),
+        (lambda r: r.log_truth(0.0, ["r"], [[0, 0, 0]], [[0, 0, 0, 0]]), "non-zero quaternions"),
+        (lambda r: r.log_truth(0.0, ["r", "r"], np.zeros((2, 3)), [[1, 0, 0, 0]] * 2), "repeat"),
+        (
+            lambda r: r.log_truth(float("nan"), ["r"], [[0, 0, 0]], [[1, 0, 0, 0]]),
+            "t_s must be a finite number",
+        ),
+        (lambda r: r.log_commands(0.0, "r", np.zeros(5)), r"u of 'r' must have shape \(6,\)"),
+        (lambda r: r.log_commands(0.0, "p", np.zeros(6)), "'p' has no rotors"),
+        (lambda r: r.log_errors(0.0, "r", [0, 0, 0], [0, np.inf, 0]), "att_err must be finite"),
+        (lambda r: r.log_event(0.0, "x", "LOUD"), "level must be one of"),
+        (lambda r: r.log_goal(0.0, "r", [0, 0]), r"position_m must have shape \(3,\)"),
+        (lambda r: r.add_body("r", "robot", space_cobot()), "already added"),
+        (lambda r: r.add_body("a/b", "robot", space_cobot()), "body_id must be"),
+        (lambda r: r.add_body("q", "rocket", space_cobot()), "kind must be one of"),
+        (lambda r: r.add_body("q", "payload"), "give a vehicle, radius_m and height_m"),
+        (lambda r: r.log_series(0.0, "r", "soc", [1, 2], names=["a"]), "1 names for 2 values"),
+    ],
+)
+def test_bad_input_names_what_was_wrong(rec, call, message):
+    with pytest.raises(ValueError, match=message):
+        call(rec)
+
+
+def test_series_width_is_fixed_and_closed_recorder_refuses(tmp_path):
+    rec = FleetRecorder(BOX_MIN, BOX_MAX, RerunSink.save(tmp_path / "s.rrd"))
+    rec.add_body("r", "robot", space_cobot())
+    rec.log_series(0.0, "r", "battery_soc", 0.9)
+    with pytest.raises(ValueError, match="has 1 values, got 2"):
+        rec.log_series(0.1, "r", "battery_soc", [0.9, 0.8])
+    rec.close()
+    rec.close()  # twice is fine
+    with pytest.raises(ValueError, match="closed"):
+        rec.log_event(0.0, "late")
+
+
+@pytest.mark.parametrize(
+    "kwargs", [dict(batch_period_s=0.0), dict(trail_points=0), dict(thrust_arrow_m_per_n=-1.0)]
+)
+def test_bad_params(kwargs):
+    with pytest.raises(ValueError, match=next(iter(kwargs))):
+        RecorderParams(**kwargs)
+
+
+def test_bad_sinks_and_box(tmp_path):
+    with pytest.raises(ValueError, match="must exceed"):
+        FleetRecorder((0, 0, 0), (1, 1, 0), RerunSink.save(tmp_path / "x.rrd"))
+    with pytest.raises(ValueError, match="one or more RerunSink"):
+        FleetRecorder(BOX_MIN, BOX_MAX, [])
+    with pytest.raises(ValueError, match="kind must be"):
+        RerunSink("print")
