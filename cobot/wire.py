@@ -1,0 +1,1457 @@
+"""The wire protocol: key expressions, message types and their msgpack codec.
+
+Every process meets the others only through what this module defines.
+
+Keys
+----
+All keys live under a configurable root (default
+:data:`cobot.conventions.DEFAULT_KEY_ROOT`, so several fleets can share one Zenoh
+network). :class:`Keys` builds them and parses ids back out of received keys;
+the table :data:`TOPICS` is the single source of both.
+
+Messages
+--------
+A message is a frozen dataclass registered under a type name with a schema
+version (:func:`message`). On the wire it is one msgpack map::
+
+    {"type": "sensors", "schema": 1, "robot_id": "r1", "tick": 12, ...}
+
+whose other keys are the dataclass's field names (units in the names). A field
+that holds ``None`` is left out; a field with a default may be left out by the
+sender. Unknown fields are rejected (a misspelt optional field would otherwise be
+ignored silently), and so is any schema version this code does not know.
+
+Arrays are msgpack arrays of numbers (ints or floats; floats are always packed
+as float64, so values round-trip exactly); a matrix is an array of rows. They
+are held in messages as tuples of floats (tuples of tuples for matrices), which
+keeps messages immutable and comparable; use ``np.asarray`` to compute with
+them. Lists and numpy arrays are accepted when constructing a message in Python.
+
+Validation
+----------
+Construction and decoding share one path: every field has a :class:`Spec` that
+checks type, shape, finiteness and range and returns the canonical value, so a
+message that exists is valid and :func:`encode` never sends garbage. Anything
+wrong raises :class:`WireError` whose text names the message, the field and the
+reason, e.g. ``sensors.quat_wxyz: norm 0.5 is not 1 (tolerance 0.001)``.
+Huge inputs are refused before any per-element work: the payload size is capped
+(:data:`MAX_PAYLOAD_BYTES`) and msgpack itself refuses arrays, maps, strings and
+binaries longer than the limits below.
+
+Ranges that are checked: ids match :data:`ID_PATTERN`; ticks are integers in
+``[0, 2**63)``; times are ``>= 0``; quaternions have unit norm within
+:data:`QUAT_NORM_TOL`; battery state of charge and saturation lie in ``[0, 1]``;
+speeds and durations are positive. Rotor commands only need to be finite: the
+simulator clips them to ``|u| <= 1`` as real motor drivers do, so an allocator's
+rounding (``1.0000001``) does not cost a whole command.
+
+Adding a type is one dataclass::
+
+    @message("dock_status")
+    @dataclass(frozen=True, kw_only=True)
+    class DockStatus(Message):
+        dock_id: str = ident()
+        power_on: bool = flag()
+        reserved_by: str | None = ident(default=None)
+
+Fields are declared with the helpers :func:`ident`, :func:`number`,
+:func:`vector`, :func:`quaternion`, :func:`matrix`, :func:`nested`, ...; a
+:class:`Struct` is a nested map; :meth:`Struct.validate` checks across fields.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+import re
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, ClassVar, NamedTuple, TypeVar
+
+import msgpack
+import numpy as np
+
+from cobot.conventions import DEFAULT_KEY_ROOT
+from cobot.vehicle import MassProperties, Port, Rotor, Vehicle
+
+# ---------------------------------------------------------------------------
+# Limits
+# ---------------------------------------------------------------------------
+
+#: Largest payload accepted; larger ones are refused before unpacking.
+MAX_PAYLOAD_BYTES = 1 << 20
+#: Longest msgpack array (a TruthFrame column has one row per body).
+MAX_ARRAY_LEN = 4096
+#: Most entries in one msgpack map (a message's fields, a detail map).
+MAX_MAP_LEN = 64
+#: Longest string (reasons, names); ids are shorter, see ID_PATTERN.
+MAX_STR_LEN = 1024
+#: Longest binary blob (no message uses one; refused cheaply).
+MAX_BIN_LEN = 0
+#: Most rotors on one vehicle or in one command.
+MAX_ROTORS = 64
+#: Most bodies in a TruthFrame or a describe reply.
+MAX_BODIES = MAX_ARRAY_LEN
+#: Most members of one stack (robots and payloads welded together).
+MAX_STACK_MEMBERS = 64
+#: Default largest payload of one message type (see ``message(max_bytes=...)``).
+DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024
+#: Allowed deviation of a quaternion's norm from 1.
+QUAT_NORM_TOL = 1e-3
+#: Robot, body, stack, dock and task ids: safe as one key-expression chunk.
+ID_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,64}")
+#: Short lower-case words (modes, kinds) that are not closed enumerations.
+TOKEN_PATTERN = re.compile(r"[a-z][a-z0-9_]{0,31}")
+_MAX_TICK = 2**63 - 1
+
+
+class WireError(ValueError):
+    """A message that is malformed or out of range; ``str()`` is the reason."""
+
+
+# ---------------------------------------------------------------------------
+# Key expressions
+# ---------------------------------------------------------------------------
+
+#: topic -> key pattern below the root; ``{id}`` is one id chunk.
+TOPICS: dict[str, str] = {
+    "clock": "sim/clock",
+    "truth_frame": "sim/truth",
+    "truth": "sim/truth/{id}",
+    "events": "sim/events",
+    "world": "sim/world",
+    "sensors": "robot/{id}/sensors",
+    "motors": "robot/{id}/motors",
+    "status": "robot/{id}/status",
+    "task": "robot/{id}/task",
+    "alive": "robot/{id}/alive",
+    "stack_allocation": "stack/{id}/allocation",
+    "dock_status": "dock/{id}/status",
+    "dock_reserve": "dock/{id}/reserve",
+    "dock_power": "dock/{id}/power",
+    "fleet_submit": "fleet/tasks/submit",
+    "fleet_get": "fleet/tasks/get",
+    "fleet_list": "fleet/tasks/list",
+    "fleet_cancel": "fleet/tasks/cancel",
+}
+
+
+def check_id(value: object, what: str = "id") -> str:
+    """Return ``value`` if it is a valid id (see :data:`ID_PATTERN`), else raise WireError."""
+    if type(value) is not str or not ID_PATTERN.fullmatch(value):
+        raise WireError(f"{what}: {value!r} is not an id (1-64 characters of A-Z a-z 0-9 _ -)")
+    return value
+
+
+class KeyMatch(NamedTuple):
+    """What a received key is: its topic (a :data:`TOPICS` name) and its id, if any."""
+
+    topic: str
+    id: str | None
+
+
+class Keys:
+    """Key expressions of one fleet under ``root``.
+
+    Parameters
+    ----------
+    root : one or more id chunks joined by ``/``, e.g. ``"cobot"`` or ``"lab2/cobot"``.
+
+    Every ``<topic>(id)`` method returns the concrete key; ``<topic>_all()``
+    returns the wildcard over every id. :meth:`parse` does the reverse.
+    """
+
+    def __init__(self, root: str = DEFAULT_KEY_ROOT) -> None:
+        if type(root) is not str or not root:
+            raise WireError(f"key root: expected a non-empty string, got {root!r}")
+        for chunk in root.split("/"):
+            check_id(chunk, f"key root {root!r}")
+        self._root = root
+        self._patterns = {t: tuple(p.split("/")) for t, p in TOPICS.items()}
+
+    @property
+    def root(self) -> str:
+        return self._root
+
+    def __repr__(self) -> str:
+        return f"Keys({self._root!r})"
+
+    def key(self, topic: str, id: str | None = None) -> str:
+        """The key of ``topic`` for ``id`` (``"*"`` gives the wildcard over ids)."""
+        try:
+            pattern = TOPICS[topic]
+        except KeyError:
+            raise WireError(f"unknown topic {topic!r} (known: {', '.join(TOPICS)})") from None
+        if "{id}" in pattern:
+            if id != "*":
+                check_id(id, f"{topic} id")
+            return f"{self._root}/{pattern.replace('{id}', id)}"
+        if id is not None:
+            raise WireError(f"topic {topic!r} takes no id, got {id!r}")
+        return f"{self._root}/{pattern}"
+
+    # Simulator
+    def clock(self) -> str:
+        return self.key("clock")
+
+    def truth(self, body_id: str) -> str:
+        return self.key("truth", body_id)
+
+    def truth_all(self) -> str:
+        return self.key("truth", "*")
+
+    def truth_frame(self) -> str:
+        """The batched ground truth of every body (:class:`TruthFrame`)."""
+        return self.key("truth_frame")
+
+    def events(self) -> str:
+        return self.key("events")
+
+    def world(self) -> str:
+        return self.key("world")
+
+    # Robots
+    def sensors(self, robot_id: str) -> str:
+        return self.key("sensors", robot_id)
+
+    def sensors_all(self) -> str:
+        return self.key("sensors", "*")
+
+    def motors(self, robot_id: str) -> str:
+        return self.key("motors", robot_id)
+
+    def motors_all(self) -> str:
+        return self.key("motors", "*")
+
+    def status(self, robot_id: str) -> str:
+        return self.key("status", robot_id)
+
+    def status_all(self) -> str:
+        return self.key("status", "*")
+
+    def task(self, robot_id: str) -> str:
+        return self.key("task", robot_id)
+
+    def task_all(self) -> str:
+        return self.key("task", "*")
+
+    def alive(self, robot_id: str) -> str:
+        return self.key("alive", robot_id)
+
+    def alive_all(self) -> str:
+        return self.key("alive", "*")
+
+    # Stacks
+    def stack_allocation(self, stack_id: str) -> str:
+        return self.key("stack_allocation", stack_id)
+
+    def stack_allocation_all(self) -> str:
+        return self.key("stack_allocation", "*")
+
+    # Docks
+    def dock_status(self, dock_id: str) -> str:
+        return self.key("dock_status", dock_id)
+
+    def dock_status_all(self) -> str:
+        return self.key("dock_status", "*")
+
+    def dock_reserve(self, dock_id: str) -> str:
+        return self.key("dock_reserve", dock_id)
+
+    def dock_power(self, dock_id: str) -> str:
+        return self.key("dock_power", dock_id)
+
+    # Fleet
+    def fleet_submit(self) -> str:
+        return self.key("fleet_submit")
+
+    def fleet_get(self) -> str:
+        return self.key("fleet_get")
+
+    def fleet_list(self) -> str:
+        return self.key("fleet_list")
+
+    def fleet_cancel(self) -> str:
+        return self.key("fleet_cancel")
+
+    def fleet_tasks_all(self) -> str:
+        """Wildcard over the four fleet task keys (one queryable can serve them all)."""
+        return f"{self._root}/fleet/tasks/*"
+
+    def parse(self, key: object) -> KeyMatch:
+        """Topic and id of a concrete key under this root.
+
+        Raises
+        ------
+        WireError
+            If the key is not under the root or matches no topic.
+        """
+        k = str(key)
+        prefix = self._root + "/"
+        if not k.startswith(prefix):
+            raise WireError(f"key {k!r} is not under root {self._root!r}")
+        chunks = tuple(k[len(prefix) :].split("/"))
+        for topic, pattern in self._patterns.items():
+            if len(pattern) != len(chunks):
+                continue
+            found: str | None = None
+            for p, c in zip(pattern, chunks, strict=True):
+                if p == "{id}":
+                    if not ID_PATTERN.fullmatch(c):
+                        break
+                    found = c
+                elif p != c:
+                    break
+            else:
+                return KeyMatch(topic, found)
+        raise WireError(f"key {k!r} matches no topic")
+
+    def id_of(self, key: object, topic: str) -> str:
+        """The id in ``key``, which must be a key of ``topic``."""
+        m = self.parse(key)
+        if m.topic != topic or m.id is None:
+            raise WireError(f"key {str(key)!r} is a {m.topic} key, expected {topic}")
+        return m.id
+
+
+# ---------------------------------------------------------------------------
+# Field specs: one check per field, shared by construction and decoding
+# ---------------------------------------------------------------------------
+
+_NO_DEFAULT: Any = dataclasses.MISSING
+
+
+def _tname(v: object) -> str:
+    return "nil" if v is None else type(v).__name__
+
+
+def _number(x: object, name: str) -> float:
+    t = type(x)
+    if t is float:
+        f = x
+    elif t is int or (isinstance(x, (int, np.integer)) and t is not bool and t is not np.bool_):
+        f = float(x)  # type: ignore[arg-type]
+    elif isinstance(x, (float, np.floating)):
+        f = float(x)
+    else:
+        raise WireError(f"{name}: expected a number, got {_tname(x)}")
+    if not math.isfinite(f):  # type: ignore[arg-type]
+        raise WireError(f"{name}: {f} is not finite")
+    return f  # type: ignore[return-value]
+
+
+def _as_seq(v: object, name: str) -> Sequence[Any]:
+    if type(v) is tuple or type(v) is list:
+        return v  # type: ignore[return-value]
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    raise WireError(f"{name}: expected an array, got {_tname(v)}")
+
+
+class Spec:
+    """How one field is checked and encoded.
+
+    ``check(value, name)`` returns the canonical Python value or raises
+    :class:`WireError` naming ``name``; ``encode(value)`` returns what msgpack packs.
+    """
+
+    __slots__ = ()
+
+    def check(self, value: object, name: str) -> Any:
+        raise NotImplementedError
+
+    def encode(self, value: Any) -> Any:
+        return value
+
+
+class Int(Spec):
+    __slots__ = ("lo", "hi")
+
+    def __init__(self, lo: int = 0, hi: int = _MAX_TICK) -> None:
+        self.lo, self.hi = lo, hi
+
+    def check(self, value: object, name: str) -> int:
+        if type(value) is not int:
+            if isinstance(value, np.integer):
+                value = int(value)
+            else:
+                raise WireError(f"{name}: expected an integer, got {_tname(value)}")
+        if not self.lo <= value <= self.hi:  # type: ignore[operator]
+            raise WireError(f"{name}: {value} is outside [{self.lo}, {self.hi}]")
+        return value  # type: ignore[return-value]
+
+
+class Float(Spec):
+    """A finite float in ``[lo, hi]`` (``lo`` excluded when ``positive``)."""
+
+    __slots__ = ("lo", "hi", "positive")
+
+    def __init__(self, lo: float = -math.inf, hi: float = math.inf, positive: bool = False) -> None:
+        self.lo, self.hi, self.positive = lo, hi, positive
+
+    def check(self, value: object, name: str) -> float:
+        f = _number(value, name)
+        if not self.lo <= f <= self.hi:
+            raise WireError(f"{name}: {f} is outside [{self.lo}, {self.hi}]")
+        if self.positive and f <= 0:
+            raise WireError(f"{name}: {f} is not > 0")
+        return f
+
+
+class Bool(Spec):
+    __slots__ = ()
+
+    def check(self, value: object, name: str) -> bool:
+        if type(value) is not bool:
+            raise WireError(f"{name}: expected a boolean, got {_tname(value)}")
+        return value
+
+
+class Str(Spec):
+    """A string, optionally matching a pattern or one of ``choices``."""
+
+    __slots__ = ("max_len", "pattern", "choices", "what")
+
+    def __init__(
+        self,
+        max_len: int = MAX_STR_LEN,
+        pattern: re.Pattern[str] | None = None,
+        choices: Sequence[str] | None = None,
+        what: str = "",
+    ) -> None:
+        self.max_len, self.pattern, self.what = max_len, pattern, what
+        self.choices = None if choices is None else tuple(choices)
+
+    def check(self, value: object, name: str) -> str:
+        if type(value) is not str:
+            raise WireError(f"{name}: expected a string, got {_tname(value)}")
+        if len(value) > self.max_len:
+            raise WireError(f"{name}: string of {len(value)} characters exceeds {self.max_len}")
+        if self.choices is not None and value not in self.choices:
+            raise WireError(f"{name}: {value!r} is not one of {', '.join(self.choices)}")
+        if self.pattern is not None and not self.pattern.fullmatch(value):
+            raise WireError(f"{name}: {value!r} is not {self.what or self.pattern.pattern}")
+        return value
+
+
+_ID = Str(64, ID_PATTERN, what="an id (1-64 characters of A-Z a-z 0-9 _ -)")
+_TOKEN = Str(32, TOKEN_PATTERN, what="a lower-case word ([a-z][a-z0-9_]{0,31})")
+
+
+class Floats(Spec):
+    """A vector of ``n_min..n_max`` finite floats, optionally of unit norm."""
+
+    __slots__ = ("n_min", "n_max", "lo", "hi", "unit")
+
+    def __init__(
+        self,
+        n_min: int,
+        n_max: int | None = None,
+        lo: float = -math.inf,
+        hi: float = math.inf,
+        unit: bool = False,
+    ) -> None:
+        self.n_min, self.n_max = n_min, n_min if n_max is None else n_max
+        self.lo, self.hi, self.unit = lo, hi, unit
+
+    def _shape(self) -> str:
+        if self.n_min == self.n_max:
+            return f"{self.n_min} numbers"
+        return f"{self.n_min} to {self.n_max} numbers"
+
+    def check(self, value: object, name: str) -> tuple[float, ...]:
+        v = _as_seq(value, name)
+        if not self.n_min <= len(v) <= self.n_max:
+            raise WireError(f"{name}: expected {self._shape()}, got {len(v)}")
+        out = tuple(
+            x if type(x) is float and math.isfinite(x) else _number(x, f"{name}[{i}]")
+            for i, x in enumerate(v)
+        )
+        if self.lo > -math.inf or self.hi < math.inf:
+            for i, x in enumerate(out):
+                if not self.lo <= x <= self.hi:
+                    raise WireError(f"{name}[{i}]: {x} is outside [{self.lo}, {self.hi}]")
+        if self.unit:
+            norm = math.sqrt(sum(x * x for x in out))
+            if abs(norm - 1.0) > QUAT_NORM_TOL:
+                raise WireError(f"{name}: norm {norm:.6g} is not 1 (tolerance {QUAT_NORM_TOL})")
+        return out
+
+
+class Matrix(Spec):
+    """An array of rows, each ``cols`` finite floats (unit norm rows if ``unit``)."""
+
+    __slots__ = ("row", "max_rows", "min_rows")
+
+    def __init__(
+        self, cols: int, max_rows: int = MAX_ARRAY_LEN, min_rows: int = 0, unit: bool = False
+    ) -> None:
+        self.row = Floats(cols, unit=unit)
+        self.max_rows, self.min_rows = max_rows, min_rows
+
+    def check(self, value: object, name: str) -> tuple[tuple[float, ...], ...]:
+        v = _as_seq(value, name)
+        if not self.min_rows <= len(v) <= self.max_rows:
+            raise WireError(
+                f"{name}: expected {self.min_rows} to {self.max_rows} rows, got {len(v)}"
+            )
+        if type(v) is tuple and self._fast_ok(v):
+            return v  # type: ignore[return-value]
+        # Slow path: converts ints and numpy values, and names the bad element.
+        row = self.row.check
+        return tuple(row(r, f"{name}[{i}]") for i, r in enumerate(v))
+
+    def _fast_ok(self, v: tuple[Any, ...]) -> bool:
+        """True when ``v`` is already canonical: tuples of ``cols`` finite floats."""
+        cols = self.row.n_min
+        if not v:
+            return True
+        # set(map(...)) iterates in C: a few microseconds for a hundred rows.
+        if set(map(type, v)) != {tuple} or set(map(len, v)) != {cols}:
+            return False
+        if set(map(type, itertools.chain.from_iterable(v))) != {float}:
+            return False
+        # A finite sum means no inf or nan (an overflow only sends us to the slow path).
+        if not math.isfinite(sum(itertools.chain.from_iterable(v))):
+            return False
+        if self.row.unit:
+            a = np.array(v)
+            norms = np.sqrt(np.einsum("ij,ij->i", a, a))
+            return bool(np.all(np.abs(norms - 1.0) <= QUAT_NORM_TOL))
+        return True
+
+
+class Seq(Spec):
+    """An array of up to ``max_len`` items, each checked by ``item``."""
+
+    __slots__ = ("item", "max_len", "min_len", "unique")
+
+    def __init__(
+        self, item: Spec, max_len: int = MAX_ARRAY_LEN, min_len: int = 0, unique: bool = False
+    ) -> None:
+        self.item, self.max_len, self.min_len, self.unique = item, max_len, min_len, unique
+
+    def check(self, value: object, name: str) -> tuple[Any, ...]:
+        v = _as_seq(value, name)
+        if not self.min_len <= len(v) <= self.max_len:
+            raise WireError(
+                f"{name}: expected {self.min_len} to {self.max_len} items, got {len(v)}"
+            )
+        if type(v) is tuple and self._fast_ok(v):
+            out = v
+        else:  # slow path: converts, and names the bad item
+            out = tuple(self.item.check(x, f"{name}[{i}]") for i, x in enumerate(v))
+        if self.unique and len(set(out)) != len(out):
+            dup = next(x for x in out if out.count(x) > 1)
+            raise WireError(f"{name}: {dup!r} appears more than once")
+        return out
+
+    def _fast_ok(self, v: tuple[Any, ...]) -> bool:
+        """True when ``v`` is tuple of strings the item spec accepts as they are."""
+        item = self.item
+        if not v or type(item) is not Str or item.choices is not None:
+            return False
+        if set(map(type, v)) != {str} or max(map(len, v)) > item.max_len:
+            return False
+        return item.pattern is None or all(map(item.pattern.fullmatch, v))
+
+    def encode(self, value: Any) -> Any:
+        enc = self.item.encode
+        return [enc(x) for x in value]
+
+
+def _detail_value(x: object, name: str) -> object:
+    if x is None or type(x) is bool or type(x) is int:
+        return x
+    if type(x) is str:
+        return Str().check(x, name)
+    if isinstance(x, (float, np.floating)):
+        return _number(x, name)
+    if type(x) in (list, tuple):
+        if len(x) > MAX_MAP_LEN:  # type: ignore[arg-type]
+            raise WireError(f"{name}: list of {len(x)} items exceeds {MAX_MAP_LEN}")  # type: ignore[arg-type]
+        return tuple(
+            _detail_value(y, f"{name}[{i}]")
+            if type(y) not in (list, tuple, dict)
+            else _fail(f"{name}[{i}]: nested lists or maps are not allowed")
+            for i, y in enumerate(x)  # type: ignore[arg-type]
+        )
+    raise WireError(f"{name}: expected nil, bool, int, float, string or list, got {_tname(x)}")
+
+
+def _fail(reason: str) -> Any:
+    raise WireError(reason)
+
+
+class Detail(Spec):
+    """A small map of string keys to scalars (or flat lists of scalars)."""
+
+    __slots__ = ()
+
+    def check(self, value: object, name: str) -> dict[str, object]:
+        if not isinstance(value, Mapping):
+            raise WireError(f"{name}: expected a map, got {_tname(value)}")
+        if len(value) > MAX_MAP_LEN:
+            raise WireError(f"{name}: map of {len(value)} entries exceeds {MAX_MAP_LEN}")
+        out: dict[str, object] = {}
+        for k, x in value.items():
+            if type(k) is not str or not 0 < len(k) <= 64:
+                raise WireError(f"{name}: key {k!r} is not a string of 1-64 characters")
+            out[k] = _detail_value(x, f"{name}.{k}")
+        return out
+
+    def encode(self, value: Any) -> Any:
+        return {k: list(x) if type(x) is tuple else x for k, x in value.items()}
+
+
+M = TypeVar("M", bound="Struct")
+
+
+class Nested(Spec):
+    """A nested :class:`Struct` (a map on the wire)."""
+
+    __slots__ = ("cls",)
+
+    def __init__(self, cls: type[Struct]) -> None:
+        self.cls = cls
+
+    def check(self, value: object, name: str) -> Struct:
+        if isinstance(value, self.cls):
+            return value
+        if not isinstance(value, dict):
+            raise WireError(f"{name}: expected a {self.cls.__name__} map, got {_tname(value)}")
+        try:
+            return self.cls._from_map(value)
+        except _StructError as exc:
+            raise WireError(f"{name}: {exc}") from None
+        except WireError as exc:
+            raise WireError(f"{name}.{exc}") from None
+
+    def encode(self, value: Any) -> Any:
+        return value._to_map()
+
+
+# ---------------------------------------------------------------------------
+# Vehicles on the wire
+# ---------------------------------------------------------------------------
+
+_V3 = Floats(3)
+_UNIT3 = Floats(3, unit=True)
+_POS = Float(positive=True)
+_VEHICLE_FIELDS = {
+    "name": Str(128),
+    "mass_kg": _POS,
+    "com_m": _V3,
+    "inertia_kg_m2": Matrix(3, 3, 3),
+    "rotor_position_m": Matrix(3, MAX_ROTORS),
+    "rotor_axis": Matrix(3, MAX_ROTORS),
+    "rotor_spin": Seq(Int(-1, 1), MAX_ROTORS),
+    "rotor_k1_n": Seq(_POS, MAX_ROTORS),
+    "rotor_k2_nm": Seq(Float(0.0), MAX_ROTORS),
+    "port_name": Seq(Str(64), 16, unique=True),
+    "port_position_m": Matrix(3, 16),
+    "port_axis": Matrix(3, 16),
+    "radius_m": _POS,
+    "height_m": _POS,
+    "screen_axis": _V3,
+    "camera_axis": _V3,
+    "extra": Detail(),
+}
+
+
+def vehicle_to_wire(v: Vehicle) -> dict[str, Any]:
+    """Compact msgpack-ready map of a :class:`cobot.vehicle.Vehicle`.
+
+    Rotors and ports are stored as columns (one array per attribute, one row
+    per rotor or port) rather than as a list of maps: about half the bytes.
+    """
+    return {
+        "name": v.name,
+        "mass_kg": float(v.mass.mass_kg),
+        "com_m": [float(x) for x in v.mass.com_m],
+        "inertia_kg_m2": [[float(x) for x in row] for row in v.mass.inertia_kg_m2],
+        "rotor_position_m": [[float(x) for x in r.position_m] for r in v.rotors],
+        "rotor_axis": [[float(x) for x in r.axis] for r in v.rotors],
+        "rotor_spin": [int(r.spin) for r in v.rotors],
+        "rotor_k1_n": [float(r.k1_n) for r in v.rotors],
+        "rotor_k2_nm": [float(r.k2_nm) for r in v.rotors],
+        "port_name": [p.name for p in v.ports],
+        "port_position_m": [[float(x) for x in p.position_m] for p in v.ports],
+        "port_axis": [[float(x) for x in p.axis] for p in v.ports],
+        "radius_m": float(v.radius_m),
+        "height_m": float(v.height_m),
+        "screen_axis": [float(x) for x in v.screen_axis],
+        "camera_axis": [float(x) for x in v.camera_axis],
+        "extra": {k: float(x) for k, x in v.extra.items()},
+    }
+
+
+def vehicle_from_wire(d: object, name: str = "vehicle") -> Vehicle:
+    """The :class:`~cobot.vehicle.Vehicle` of a map made by :func:`vehicle_to_wire`.
+
+    Raises
+    ------
+    WireError
+        Naming the field when the map is malformed or describes no valid vehicle.
+    """
+    if not isinstance(d, dict):
+        raise WireError(f"{name}: expected a vehicle map, got {_tname(d)}")
+    extra = set(d) - set(_VEHICLE_FIELDS)
+    if extra:
+        raise WireError(f"{name}: unknown field {sorted(map(str, extra))[0]!r}")
+    missing = [k for k in _VEHICLE_FIELDS if k not in d]
+    if missing:
+        raise WireError(f"{name}: missing field {missing[0]!r}")
+    f = {k: spec.check(d[k], f"{name}.{k}") for k, spec in _VEHICLE_FIELDS.items()}
+    n = len(f["rotor_position_m"])
+    for k in ("rotor_axis", "rotor_spin", "rotor_k1_n", "rotor_k2_nm"):
+        if len(f[k]) != n:
+            raise WireError(f"{name}.{k}: {len(f[k])} entries but {n} rotor positions")
+    n_ports = len(f["port_name"])
+    for k in ("port_position_m", "port_axis"):
+        if len(f[k]) != n_ports:
+            raise WireError(f"{name}.{k}: {len(f[k])} entries but {n_ports} port names")
+    for k, x in f["extra"].items():
+        if type(x) is not float and type(x) is not int:
+            raise WireError(f"{name}.extra.{k}: expected a number, got {_tname(x)}")
+    try:
+        mass = MassProperties(f["mass_kg"], f["com_m"], f["inertia_kg_m2"])
+        rotors = tuple(
+            Rotor(p, a, s, k1, k2)
+            for p, a, s, k1, k2 in zip(
+                f["rotor_position_m"],
+                f["rotor_axis"],
+                f["rotor_spin"],
+                f["rotor_k1_n"],
+                f["rotor_k2_nm"],
+                strict=True,
+            )
+        )
+        ports = tuple(
+            Port(nm, p, a)
+            for nm, p, a in zip(f["port_name"], f["port_position_m"], f["port_axis"], strict=True)
+        )
+        return Vehicle(
+            f["name"],
+            mass,
+            rotors,
+            ports,
+            f["radius_m"],
+            f["height_m"],
+            f["screen_axis"],
+            f["camera_axis"],
+            {k: float(x) for k, x in f["extra"].items()},
+        )
+    except (ValueError, TypeError) as exc:
+        raise WireError(f"{name}: {exc}") from None
+
+
+class VehicleSpec(Spec):
+    """A :class:`~cobot.vehicle.Vehicle`, as :func:`vehicle_to_wire` writes it."""
+
+    __slots__ = ()
+
+    def check(self, value: object, name: str) -> Vehicle:
+        if isinstance(value, Vehicle):
+            return value
+        return vehicle_from_wire(value, name)
+
+    def encode(self, value: Any) -> Any:
+        return vehicle_to_wire(value)
+
+
+# ---------------------------------------------------------------------------
+# Field helpers (use as dataclass field defaults)
+# ---------------------------------------------------------------------------
+
+
+def _field(spec: Spec, default: Any) -> Any:
+    meta = {"wire": spec}
+    if default is _NO_DEFAULT:
+        return dataclasses.field(metadata=meta)
+    if isinstance(default, (dict, list)):
+        return dataclasses.field(default_factory=lambda: type(default)(default), metadata=meta)
+    return dataclasses.field(default=default, metadata=meta)
+
+
+def ident(default: Any = _NO_DEFAULT) -> Any:
+    """An id (:data:`ID_PATTERN`)."""
+    return _field(_ID, default)
+
+
+def ident_list(max_len: int = MAX_ARRAY_LEN, min_len: int = 0, default: Any = ()) -> Any:
+    """Distinct ids."""
+    return _field(Seq(_ID, max_len, min_len, unique=True), default)
+
+
+def token(default: Any = _NO_DEFAULT) -> Any:
+    """A lower-case word (:data:`TOKEN_PATTERN`), for open-ended modes and kinds."""
+    return _field(_TOKEN, default)
+
+
+def choice(*choices: str, default: Any = _NO_DEFAULT) -> Any:
+    """One of the given strings."""
+    return _field(Str(64, choices=choices), default)
+
+
+def text(max_len: int = MAX_STR_LEN, default: Any = _NO_DEFAULT) -> Any:
+    """Free text (reasons, names)."""
+    return _field(Str(max_len), default)
+
+
+def text_list(max_len: int = MAX_MAP_LEN, default: Any = ()) -> Any:
+    return _field(Seq(Str(), max_len), default)
+
+
+def integer(lo: int = 0, hi: int = _MAX_TICK, default: Any = _NO_DEFAULT) -> Any:
+    """An integer in ``[lo, hi]`` (default: a tick, ``[0, 2**63)``)."""
+    return _field(Int(lo, hi), default)
+
+
+def integer_list(
+    lo: int = 0, hi: int = _MAX_TICK, max_len: int = MAX_ROTORS, default: Any = ()
+) -> Any:
+    return _field(Seq(Int(lo, hi), max_len), default)
+
+
+def number(
+    lo: float = -math.inf, hi: float = math.inf, positive: bool = False, default: Any = _NO_DEFAULT
+) -> Any:
+    """A finite float in ``[lo, hi]``; ``positive`` also excludes 0."""
+    return _field(Float(lo, hi, positive), default)
+
+
+def flag(default: Any = _NO_DEFAULT) -> Any:
+    return _field(Bool(), default)
+
+
+def vector(
+    n: int,
+    n_max: int | None = None,
+    lo: float = -math.inf,
+    hi: float = math.inf,
+    default: Any = _NO_DEFAULT,
+) -> Any:
+    """``n`` finite floats (``n..n_max`` if ``n_max`` is given), held as a tuple."""
+    return _field(Floats(n, n_max, lo, hi), default)
+
+
+def quaternion(default: Any = _NO_DEFAULT) -> Any:
+    """A unit quaternion ``(w, x, y, z)`` (norm within :data:`QUAT_NORM_TOL` of 1)."""
+    return _field(Floats(4, unit=True), default)
+
+
+def matrix(
+    cols: int, max_rows: int = MAX_ARRAY_LEN, unit: bool = False, default: Any = _NO_DEFAULT
+) -> Any:
+    """Rows of ``cols`` finite floats, held as a tuple of tuples."""
+    return _field(Matrix(cols, max_rows, unit=unit), default)
+
+
+def detail_map(default: Any = None) -> Any:
+    """A small map of string keys to scalars or flat lists (default: empty)."""
+    return _field(Detail(), {} if default is None else default)
+
+
+def nested(cls: type[Struct], default: Any = _NO_DEFAULT) -> Any:
+    """A nested :class:`Struct`."""
+    return _field(Nested(cls), default)
+
+
+def nested_list(cls: type[Struct], max_len: int = MAX_ARRAY_LEN, default: Any = ()) -> Any:
+    return _field(Seq(Nested(cls), max_len), default)
+
+
+def vehicle_field(default: Any = _NO_DEFAULT) -> Any:
+    """A :class:`~cobot.vehicle.Vehicle` (see :func:`vehicle_to_wire`)."""
+    return _field(VehicleSpec(), default)
+
+
+# ---------------------------------------------------------------------------
+# Structs and messages
+# ---------------------------------------------------------------------------
+
+_SPECS: dict[type, tuple[tuple[str, Spec, bool], ...]] = {}
+
+
+def _specs(cls: type) -> tuple[tuple[str, Spec, bool], ...]:
+    """(name, spec, required) of every field, cached per class."""
+    s = _SPECS.get(cls)
+    if s is None:
+        out = []
+        for f in dataclasses.fields(cls):
+            spec = f.metadata.get("wire")
+            if spec is None:
+                raise TypeError(f"{cls.__name__}.{f.name} has no wire spec")
+            required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+            out.append((f.name, spec, required))
+        s = _SPECS[cls] = tuple(out)
+    return s
+
+
+class _StructError(WireError):
+    """A reason about a nested struct as a whole (not about one of its fields)."""
+
+
+def _whole(cls: type, reason: str) -> WireError:
+    """An error about a struct as a whole: ``sensors: reason`` for a message."""
+    t = getattr(cls, "TYPE", "")
+    return WireError(f"{t}: {reason}") if t else _StructError(reason)
+
+
+def _within(cls: type, exc: WireError) -> WireError:
+    """A field's error seen from its struct: ``sensors.position_m: reason``."""
+    t = getattr(cls, "TYPE", "")
+    return WireError(f"{t}.{exc}") if t else exc
+
+
+class Struct:
+    """Base of the frozen dataclasses that travel in messages (maps on the wire).
+
+    Subclasses declare fields with the helpers above (:func:`ident`,
+    :func:`vector`, ...) and may override :meth:`validate` for checks that
+    involve several fields.
+    """
+
+    def __post_init__(self) -> None:
+        cls = type(self)
+        set_ = object.__setattr__
+        for name, spec, _required in _specs(cls):
+            v = getattr(self, name)
+            if v is None:
+                # None means "absent": allowed only for fields whose default is None.
+                if self.__dataclass_fields__[name].default is None:  # type: ignore[attr-defined]
+                    continue
+                raise _within(cls, WireError(f"{name}: missing (nil)"))
+            try:
+                set_(self, name, spec.check(v, name))
+            except WireError as exc:
+                raise _within(cls, exc) from None
+        try:
+            self.validate()
+        except WireError as exc:
+            raise _whole(cls, str(exc)) from None
+
+    def validate(self) -> None:
+        """Checks across fields; raise :class:`WireError` with the reason."""
+
+    def _to_map(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for name, spec, _ in _specs(type(self)):
+            v = getattr(self, name)
+            if v is not None:
+                out[name] = spec.encode(v)
+        return out
+
+    @classmethod
+    def _from_map(cls: type[M], d: Mapping[Any, Any], skip: tuple[str, ...] = ()) -> M:
+        specs = _specs(cls)
+        names = {n for n, _, _ in specs}
+        for k in d:
+            if k not in names and k not in skip:
+                raise _whole(cls, f"unknown field {k!r}")
+        for n, _, required in specs:
+            if required and d.get(n) is None:
+                raise _whole(cls, f"missing field {n!r}")
+        kwargs = {k: v for k, v in d.items() if k not in skip}
+        return cls(**kwargs)
+
+
+class Message(Struct):
+    """Base of the top-level message types; see :func:`message`."""
+
+    TYPE: ClassVar[str] = ""
+    SCHEMA: ClassVar[int] = 0
+    MAX_BYTES: ClassVar[int] = DEFAULT_MAX_MESSAGE_BYTES
+
+
+#: type name -> message class
+REGISTRY: dict[str, type[Message]] = {}
+
+T = TypeVar("T", bound=Message)
+
+
+def message(
+    type_name: str, schema: int = 1, max_bytes: int = DEFAULT_MAX_MESSAGE_BYTES
+) -> Callable[[type[T]], type[T]]:
+    """Register a frozen, keyword-only dataclass as the message ``type_name``.
+
+    ``max_bytes`` (at most :data:`MAX_PAYLOAD_BYTES`) is the largest payload
+    :func:`decode` unpacks for this type: a flood of big payloads costs nothing.
+    """
+    if not 0 < max_bytes <= MAX_PAYLOAD_BYTES:
+        raise ValueError(f"max_bytes must be in (0, {MAX_PAYLOAD_BYTES}], got {max_bytes}")
+    if not TOKEN_PATTERN.fullmatch(type_name):
+        raise ValueError(f"message type name {type_name!r} is not a lower-case word")
+
+    def register(cls: type[T]) -> type[T]:
+        if not dataclasses.is_dataclass(cls) or not cls.__dataclass_params__.frozen:  # type: ignore[attr-defined]
+            raise TypeError(f"{cls.__name__} must be a frozen dataclass")
+        if type_name in REGISTRY and REGISTRY[type_name] is not cls:
+            raise ValueError(f"message type {type_name!r} is already {REGISTRY[type_name]}")
+        cls.TYPE = type_name
+        cls.SCHEMA = schema
+        cls.MAX_BYTES = max_bytes
+        _specs(cls)  # fail at import time if a field lacks a spec
+        REGISTRY[type_name] = cls
+        return cls
+
+    return register
+
+
+def encode(msg: Message) -> bytes:
+    """The msgpack bytes of a message."""
+    if not isinstance(msg, Message) or not msg.TYPE:
+        raise TypeError(f"encode expects a registered Message, got {type(msg).__name__}")
+    d = {"type": msg.TYPE, "schema": msg.SCHEMA}
+    d.update(msg._to_map())
+    return msgpack.packb(d, use_bin_type=True)
+
+
+def _unpack(payload: object, max_bytes: int = MAX_PAYLOAD_BYTES, what: str = "") -> dict[Any, Any]:
+    if isinstance(payload, memoryview):
+        payload = payload.tobytes()
+    if not isinstance(payload, (bytes, bytearray)):
+        raise WireError(f"payload: expected bytes, got {_tname(payload)}")
+    if len(payload) > max_bytes:
+        raise WireError(f"payload of {len(payload)} bytes exceeds {max_bytes}{what}")
+    try:
+        d = msgpack.unpackb(
+            payload,
+            raw=False,
+            use_list=False,
+            strict_map_key=True,
+            max_str_len=MAX_STR_LEN,
+            max_bin_len=MAX_BIN_LEN,
+            max_array_len=MAX_ARRAY_LEN,
+            max_map_len=MAX_MAP_LEN,
+            max_ext_len=0,
+        )
+    except Exception as exc:  # msgpack raises several unrelated types for bad bytes
+        raise WireError(f"payload is not valid msgpack within limits: {exc}") from None
+    if not isinstance(d, dict):
+        raise WireError(f"payload: expected a map, got {_tname(d)}")
+    return d
+
+
+def _message_class(d: Mapping[Any, Any]) -> type[Message]:
+    name = d.get("type")
+    cls = REGISTRY.get(name) if type(name) is str else None
+    if cls is None:
+        raise WireError(f"unknown message type {name!r}")
+    return cls
+
+
+def _build(cls: type[T], d: Mapping[Any, Any]) -> T:
+    schema = d.get("schema")
+    if type(schema) is not int or schema != cls.SCHEMA:
+        raise WireError(f"{cls.TYPE}: unknown schema version {schema!r} (supported: {cls.SCHEMA})")
+    return cls._from_map(d, skip=("type", "schema"))
+
+
+def decode(kind: type[T] | str, payload: object) -> T:
+    """Decode and validate a message of the expected kind.
+
+    Parameters
+    ----------
+    kind : message class (or its type name) the payload must hold.
+    payload : msgpack bytes (bytes, bytearray or memoryview).
+
+    Raises
+    ------
+    WireError
+        For anything malformed, out of range, of another type or of an unknown
+        schema version; the text names the field and the reason.
+    """
+    cls = REGISTRY.get(kind) if isinstance(kind, str) else kind
+    if cls is None or not isinstance(cls, type) or not issubclass(cls, Message):
+        raise TypeError(f"decode: unknown message kind {kind!r}")
+    d = _unpack(payload, cls.MAX_BYTES, f" (the limit for {cls.TYPE})")
+    got = d.get("type")
+    if got != cls.TYPE:
+        raise WireError(f"expected a {cls.TYPE} message, got type {got!r}")
+    return _build(cls, d)  # type: ignore[return-value]
+
+
+def decode_any(payload: object) -> Message:
+    """Decode a message of whatever registered type its ``type`` field names."""
+    d = _unpack(payload)
+    return _build(_message_class(d), d)
+
+
+def decoder(kind: type[T]) -> Callable[[object], T]:
+    """``payload -> message`` for one kind (what :func:`cobot.net.guarded` takes)."""
+
+    def _decode(payload: object) -> T:
+        return decode(kind, payload)
+
+    _decode.__name__ = f"decode_{kind.TYPE}"
+    return _decode
+
+
+# ---------------------------------------------------------------------------
+# The messages
+# ---------------------------------------------------------------------------
+
+Vec = tuple[float, ...]
+Mat = tuple[tuple[float, ...], ...]
+
+CLOCK_MODES = ("lockstep", "realtime")
+#: Kinds of :class:`Event`. Add new ones here (receivers reject unknown kinds).
+EVENT_KINDS = (
+    "coupled",
+    "uncoupled",
+    "contact",
+    "battery_empty",
+    "battery_full",
+    "charging_started",
+    "charging_stopped",
+    "robot_timeout",
+    "rotor_failed",
+    "spawned",
+    "removed",
+)
+HEALTH = ("ok", "degraded", "fault")
+STACK_ROLES = ("none", "leader", "member")
+WORLD_OPS = ("spawn_robot", "spawn_payload", "spawn_dock", "remove", "describe")
+BODY_KINDS = ("robot", "payload", "dock")
+TASK_OPS = ("goto", "hold", "cancel", "bid", "assign")
+
+
+@message("clock")
+@dataclass(frozen=True, kw_only=True)
+class Clock(Message):
+    """``<root>/sim/clock``: the simulator's tick. In lockstep mode the sim waits
+    for every live robot's :class:`Motors` of this tick before stepping."""
+
+    tick: int = integer()
+    time_s: float = number(0.0)
+    mode: str = choice(*CLOCK_MODES)
+    dt_s: float | None = number(positive=True, default=None)  # physics step per tick
+
+
+@dataclass(frozen=True, kw_only=True)
+class Coupling(Struct):
+    """Which stack a robot is part of, and where each member sits in it.
+
+    ``member_position_m[i]``, ``member_quat_wxyz[i]``: the pose of member ``i``'s
+    body frame in the body frame of ``members[0]``.
+    """
+
+    stack_id: str = ident()
+    members: tuple[str, ...] = ident_list(MAX_STACK_MEMBERS, min_len=1, default=_NO_DEFAULT)
+    member_position_m: Mat = matrix(3, MAX_STACK_MEMBERS)
+    member_quat_wxyz: Mat = matrix(4, MAX_STACK_MEMBERS, unit=True)
+
+    def validate(self) -> None:
+        n = len(self.members)
+        if len(self.member_position_m) != n or len(self.member_quat_wxyz) != n:
+            raise WireError(
+                f"{n} members but {len(self.member_position_m)} positions and "
+                f"{len(self.member_quat_wxyz)} quaternions"
+            )
+
+
+@message("sensors")
+@dataclass(frozen=True, kw_only=True)
+class Sensors(Message):
+    """``<root>/robot/<id>/sensors``: what the robot measures at ``tick`` (noisy).
+
+    World-frame position and velocity, body-to-world quaternion, body-frame
+    angular velocity (see :mod:`cobot.conventions`).
+    """
+
+    robot_id: str = ident()
+    tick: int = integer()
+    time_s: float = number(0.0)
+    position_m: Vec = vector(3)
+    velocity_m_s: Vec = vector(3)
+    quat_wxyz: Vec = quaternion()
+    omega_rad_s: Vec = vector(3)
+    battery_soc: float | None = number(0.0, 1.0, default=None)
+    coupling: Coupling | None = nested(Coupling, default=None)
+
+    def validate(self) -> None:
+        if self.coupling is not None and self.robot_id not in self.coupling.members:
+            raise WireError(f"coupling.members does not include robot {self.robot_id!r}")
+
+
+@message("motors")
+@dataclass(frozen=True, kw_only=True)
+class Motors(Message):
+    """``<root>/robot/<id>/motors``: rotor commands ``u_i`` for ``tick`` (the sim clips
+    to ``|u| <= 1``)."""
+
+    robot_id: str = ident()
+    tick: int = integer()
+    commands: Vec = vector(1, MAX_ROTORS)
+
+
+@message("status")
+@dataclass(frozen=True, kw_only=True)
+class Status(Message):
+    """``<root>/robot/<id>/status``: what the agent is doing and how well."""
+
+    robot_id: str = ident()
+    time_s: float = number(0.0)
+    mode: str = token()  # e.g. idle, goto, hold, docking, charging, stacked, off
+    tick: int | None = integer(default=None)
+    task_id: str | None = ident(default=None)
+    goal_position_m: Vec | None = vector(3, default=None)
+    goal_quat_wxyz: Vec | None = quaternion(default=None)
+    position_error_m: float | None = number(0.0, default=None)
+    attitude_error_rad: float | None = number(0.0, math.pi + 1e-9, default=None)
+    saturation: float | None = number(0.0, 1.0, default=None)  # max |u_i| before clipping, capped
+    battery_soc: float | None = number(0.0, 1.0, default=None)
+    health: str = choice(*HEALTH, default="ok")
+    faults: tuple[str, ...] = text_list()
+    failed_rotors: tuple[int, ...] = integer_list(0, MAX_ROTORS - 1)
+    stack_role: str = choice(*STACK_ROLES, default="none")
+    stack_id: str | None = ident(default=None)
+    sensor_gap_s: float | None = number(0.0, default=None)  # age of the last sensor message
+
+    def validate(self) -> None:
+        if (self.stack_role == "none") != (self.stack_id is None):
+            raise WireError(f"stack_role {self.stack_role!r} with stack_id {self.stack_id!r}")
+
+
+@message("truth")
+@dataclass(frozen=True, kw_only=True)
+class Truth(Message):
+    """``<root>/sim/truth/<body>``: exact pose and twist of one body."""
+
+    body_id: str = ident()
+    tick: int = integer()
+    time_s: float = number(0.0)
+    position_m: Vec = vector(3)
+    quat_wxyz: Vec = quaternion()
+    velocity_m_s: Vec = vector(3)
+    omega_rad_s: Vec = vector(3)
+
+
+@message("truth_frame", max_bytes=MAX_PAYLOAD_BYTES)
+@dataclass(frozen=True, kw_only=True)
+class TruthFrame(Message):
+    """``<root>/sim/truth``: every body's :class:`Truth` at one tick, as columns
+    (row ``i`` of each belongs to ``body_ids[i]``)."""
+
+    tick: int = integer()
+    time_s: float = number(0.0)
+    body_ids: tuple[str, ...] = ident_list(MAX_BODIES, default=_NO_DEFAULT)
+    position_m: Mat = matrix(3, MAX_BODIES)
+    quat_wxyz: Mat = matrix(4, MAX_BODIES, unit=True)
+    velocity_m_s: Mat = matrix(3, MAX_BODIES)
+    omega_rad_s: Mat = matrix(3, MAX_BODIES)
+
+    def validate(self) -> None:
+        n = len(self.body_ids)
+        for name in ("position_m", "quat_wxyz", "velocity_m_s", "omega_rad_s"):
+            if len(getattr(self, name)) != n:
+                raise WireError(f"{name}: {len(getattr(self, name))} rows but {n} body_ids")
+
+    def __len__(self) -> int:
+        return len(self.body_ids)
+
+    def bodies(self) -> Iterator[Truth]:
+        """One :class:`Truth` per body."""
+        for i, b in enumerate(self.body_ids):
+            yield Truth(
+                body_id=b,
+                tick=self.tick,
+                time_s=self.time_s,
+                position_m=self.position_m[i],
+                quat_wxyz=self.quat_wxyz[i],
+                velocity_m_s=self.velocity_m_s[i],
+                omega_rad_s=self.omega_rad_s[i],
+            )
+
+    @staticmethod
+    def of(tick: int, time_s: float, truths: Sequence[Truth]) -> TruthFrame:
+        """Batch single-body truths (their own tick and time are ignored)."""
+        return TruthFrame(
+            tick=tick,
+            time_s=time_s,
+            body_ids=tuple(t.body_id for t in truths),
+            position_m=tuple(t.position_m for t in truths),
+            quat_wxyz=tuple(t.quat_wxyz for t in truths),
+            velocity_m_s=tuple(t.velocity_m_s for t in truths),
+            omega_rad_s=tuple(t.omega_rad_s for t in truths),
+        )
+
+
+@message("event")
+@dataclass(frozen=True, kw_only=True)
+class Event(Message):
+    """``<root>/sim/events``: something happened to ``bodies`` (see :data:`EVENT_KINDS`).
+
+    ``detail`` carries kind-specific facts, e.g. ``{"ports": ["top", "bottom"],
+    "stack_id": "s1"}`` for ``coupled``.
+    """
+
+    kind: str = choice(*EVENT_KINDS)
+    tick: int = integer()
+    time_s: float = number(0.0)
+    bodies: tuple[str, ...] = ident_list(MAX_BODIES)
+    detail: dict[str, object] = detail_map()
+
+
+@dataclass(frozen=True, kw_only=True)
+class BodyInfo(Struct):
+    """One body of the world, as ``describe`` reports it."""
+
+    body_id: str = ident()
+    kind: str = choice(*BODY_KINDS)
+    position_m: Vec = vector(3)
+    quat_wxyz: Vec = quaternion()
+    vehicle: Vehicle | None = vehicle_field(default=None)
+    stack_id: str | None = ident(default=None)
+
+
+@message("world_request")
+@dataclass(frozen=True, kw_only=True)
+class WorldRequest(Message):
+    """Query on ``<root>/sim/world``.
+
+    ``spawn_robot`` (a vehicle with rotors), ``spawn_payload`` (a vehicle without
+    rotors), ``spawn_dock`` (a body without rotors held fixed in the module) need
+    ``body_id``, ``vehicle`` and a pose; ``remove`` needs ``body_id``;
+    ``describe`` lists every body (or only ``body_id``).
+    """
+
+    op: str = choice(*WORLD_OPS)
+    body_id: str | None = ident(default=None)
+    vehicle: Vehicle | None = vehicle_field(default=None)
+    position_m: Vec = vector(3, default=(0.0, 0.0, 0.0))
+    quat_wxyz: Vec = quaternion(default=(1.0, 0.0, 0.0, 0.0))
+    velocity_m_s: Vec = vector(3, default=(0.0, 0.0, 0.0))
+    omega_rad_s: Vec = vector(3, default=(0.0, 0.0, 0.0))
+
+    def validate(self) -> None:
+        if self.op.startswith("spawn_") or self.op == "remove":
+            if self.body_id is None:
+                raise WireError(f"op {self.op} needs body_id")
+        if self.op.startswith("spawn_"):
+            if self.vehicle is None:
+                raise WireError(f"op {self.op} needs a vehicle")
+            has_rotors = self.vehicle.n_rotors > 0
+            if has_rotors != (self.op == "spawn_robot"):
+                raise WireError(
+                    f"op {self.op} with a vehicle of {self.vehicle.n_rotors} rotors "
+                    "(robots have rotors, payloads and docks none)"
+                )
+        elif self.vehicle is not None:
+            raise WireError(f"op {self.op} takes no vehicle")
+
+
+@message("world_reply", max_bytes=MAX_PAYLOAD_BYTES)
+@dataclass(frozen=True, kw_only=True)
+class WorldReply(Message):
+    """Reply to a :class:`WorldRequest`; ``reason`` says why when not ``ok``."""
+
+    ok: bool = flag()
+    reason: str = text(default="")
+    body_id: str | None = ident(default=None)
+    tick: int | None = integer(default=None)
+    time_s: float | None = number(0.0, default=None)
+    bodies: tuple[BodyInfo, ...] = nested_list(BodyInfo, MAX_BODIES)
+
+
+@dataclass(frozen=True, kw_only=True)
+class TaskSpec(Struct):
+    """A fleet task as robots bid on it and execute it.
+
+    ``kind`` is open-ended (e.g. ``telepresence``: be at ``position_m`` facing
+    ``quat_wxyz`` for ``duration_s``; ``transport``: take ``payload_id`` to
+    ``destination_m``); ``detail`` carries anything else.
+    """
+
+    task_id: str = ident()
+    kind: str = token()
+    position_m: Vec | None = vector(3, default=None)
+    quat_wxyz: Vec | None = quaternion(default=None)
+    payload_id: str | None = ident(default=None)
+    destination_m: Vec | None = vector(3, default=None)
+    destination_quat_wxyz: Vec | None = quaternion(default=None)
+    duration_s: float | None = number(0.0, default=None)
+    max_speed_m_s: float | None = number(positive=True, default=None)
+    priority: int = integer(-1000, 1000, default=0)
+    detail: dict[str, object] = detail_map()
+
+
+@message("task_request")
+@dataclass(frozen=True, kw_only=True)
+class TaskRequest(Message):
+    """Query on ``<root>/robot/<id>/task``.
+
+    ``goto`` needs ``position_m`` and ``quat_wxyz``; ``hold`` keeps the current
+    pose; ``cancel`` drops ``task_id`` (or whatever is running); ``bid`` asks
+    what ``task`` would cost this robot; ``assign`` hands it ``task``.
+    """
+
+    op: str = choice(*TASK_OPS)
+    task_id: str | None = ident(default=None)
+    position_m: Vec | None = vector(3, default=None)
+    quat_wxyz: Vec | None = quaternion(default=None)
+    max_speed_m_s: float | None = number(positive=True, default=None)
+    task: TaskSpec | None = nested(TaskSpec, default=None)
+
+    def validate(self) -> None:
+        if self.op == "goto" and (self.position_m is None or self.quat_wxyz is None):
+            raise WireError("op goto needs position_m and quat_wxyz")
+        if self.op in ("bid", "assign") and self.task is None:
+            raise WireError(f"op {self.op} needs a task")
+
+
+@message("task_reply")
+@dataclass(frozen=True, kw_only=True)
+class TaskReply(Message):
+    """Reply to a :class:`TaskRequest`; for a bid, ``cost`` (lower wins) and ``eta_s``."""
+
+    ok: bool = flag()
+    reason: str = text(default="")
+    robot_id: str | None = ident(default=None)
+    task_id: str | None = ident(default=None)
+    cost: float | None = number(0.0, default=None)
+    eta_s: float | None = number(0.0, default=None)
+    detail: dict[str, object] = detail_map()
+
+
+@dataclass(frozen=True, kw_only=True)
+class MemberCommands(Struct):
+    robot_id: str = ident()
+    commands: Vec = vector(1, MAX_ROTORS)
+
+
+@message("stack_allocation")
+@dataclass(frozen=True, kw_only=True)
+class StackAllocation(Message):
+    """``<root>/stack/<stack>/allocation``: the leader's share of rotor commands
+    for every member at ``tick``."""
+
+    stack_id: str = ident()
+    tick: int = integer()
+    leader: str = ident()
+    members: tuple[MemberCommands, ...] = nested_list(MemberCommands, MAX_STACK_MEMBERS)
+
+    def validate(self) -> None:
+        ids = [m.robot_id for m in self.members]
+        if len(set(ids)) != len(ids):
+            raise WireError("members: a robot appears more than once")
+        if self.leader not in ids:
+            raise WireError(f"leader {self.leader!r} is not among the members")
+
+    def commands_for(self, robot_id: str) -> Vec | None:
+        for m in self.members:
+            if m.robot_id == robot_id:
+                return m.commands
+        return None
+
+
+@message("error")
+@dataclass(frozen=True, kw_only=True)
+class ErrorReply(Message):
+    """The payload of a Zenoh ``reply_err``: why a query was refused."""
+
+    reason: str = text()
+    key: str | None = text(default=None)  # the refusing queryable's key
