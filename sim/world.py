@@ -37,19 +37,20 @@ origin) the two coincide and the state is the free joint's ``qpos`` / ``qvel``.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from cobot import so3
 from cobot.scenario import ID_RE
 from cobot.state import RigidBodyState
 from cobot.vehicle import MassProperties, Vehicle
 from sim import forces, mjcf
 from sim.config import WorldConfig
-from sim.sensors import SensorReading, add_noise, noise_generator
+from sim.sensors import NoiseDraws, SensorReading, StateBatch, apply_noise, robot_key
 
 Array = NDArray[np.float64]
 
@@ -116,6 +117,8 @@ class World:
             self._config.physics_dt_s, self._config.motor_time_constant_s
         )
         self._u_rotor = np.zeros((0, 0))  # rotor state after clip and lag, (B, N_max)
+        self._draws = NoiseDraws()
+        self._noise_keys: dict[str, int] = {}
         self._reindex()
 
     # ------------------------------------------------------------------ clock
@@ -339,33 +342,47 @@ class World:
 
     def truth(self, body_id: str) -> RigidBodyState:
         """The true state of any body (see the module docstring for conventions)."""
-        b = self._body(body_id)
-        q = self._data.qpos[b.qadr : b.qadr + 7]
-        v = self._data.qvel[b.dadr : b.dadr + 6]
-        state = RigidBodyState(q[0:3].copy(), v[0:3].copy(), q[3:7].copy(), v[3:6].copy())
-        if not b.com_m.any():
-            return state
-        # the model's frame is at the centre of mass c: p_o = p_c - R c, v_o = v_c - R (w x c)
-        r = state.rotation
-        return dataclasses.replace(
-            state,
-            position_m=state.position_m - r @ b.com_m,
-            velocity_m_s=state.velocity_m_s - r @ np.cross(state.omega_rad_s, b.com_m),
-        )
+        return self.truth_batch([body_id]).state(0)
 
     def sensors(self, robot_id: str) -> SensorReading:
         """A robot's sensor reading now: the true state plus the configured noise.
 
         The noise depends only on (seed, robot id, tick): reading twice in one
-        tick gives the same reading.
+        tick gives the same reading, and so does :meth:`sensors_batch`.
         """
-        self._robot(robot_id)
-        state = self.truth(robot_id)
+        batch = self.sensors_batch([robot_id])
+        return SensorReading(robot_id, batch.tick, batch.time_s, batch.state(0))
+
+    def truth_batch(self, body_ids: Sequence[str] | None = None) -> StateBatch:
+        """True states of several bodies (default: all, in the order they were added)."""
+        ids = tuple(self._bodies) if body_ids is None else tuple(body_ids)
+        rows = np.array([self._row[self._body(b).body_id] for b in ids], dtype=np.intp)
+        return StateBatch(ids, self._tick, self.time_s, *self._states(rows))
+
+    def sensors_batch(self, robot_ids: Sequence[str] | None = None) -> StateBatch:
+        """Sensor readings of several robots (default: all, in the order they were added)."""
+        ids = tuple(self._robots) if robot_ids is None else tuple(robot_ids)
+        rows = np.array([self._row[self._robot(r).body_id] for r in ids], dtype=np.intp)
+        p, v, q, w = self._states(rows)
         noise = self._config.noise
-        if not noise.is_zero:
-            rng = noise_generator(self._config.seed, robot_id, self._tick)
-            state = add_noise(state, noise, rng)
-        return SensorReading(robot_id, self._tick, self.time_s, state)
+        if not noise.is_zero and len(ids):
+            keys = [self._noise_keys[r] for r in ids]
+            z = self._draws.draw(self._config.seed, keys, self._tick)
+            p, v, q, w = apply_noise(p, v, q, w, z, noise)
+        return StateBatch(ids, self._tick, self.time_s, p, v, q, w)
+
+    def _states(self, rows: NDArray[np.intp]) -> tuple[Array, Array, Array, Array]:
+        """Positions, velocities, attitudes, angular velocities of body rows (copies)."""
+        q7, v6 = self._qpos7[rows], self._qvel6[rows]
+        p, q, v, w = q7[:, :3], q7[:, 3:], v6[:, :3], v6[:, 3:]
+        c = self._com[rows]
+        off = c.any(axis=1)
+        if off.any():
+            # the model's frame is at the centre of mass c: p_o = p_c - R c, v_o = v_c - R (w x c)
+            r = so3.quat_to_rot(q[off])
+            p[off] -= np.einsum("bij,bj->bi", r, c[off])
+            v[off] -= np.einsum("bij,bj->bi", r, np.cross(w[off], c[off]))
+        return p, v, q, w
 
     def rotor_commands(self, robot_id: str) -> Array:
         """The rotors' commands over the last physics step, after clipping and lag, (N,)."""
@@ -510,6 +527,10 @@ class World:
         }
         self._a_origin = forces.pad_effectiveness([b.vehicle for b in order])
         self._u_rotor = np.zeros((n, self._a_origin.shape[2]))
+        self._com = np.array([b.com_m for b in order], dtype=float).reshape(n, 3)
+        self._noise_keys = {b.body_id: robot_key(b.body_id) for b in order if b.kind == "robot"}
+        self._qpos7 = d.qpos.reshape(n, 7)
+        self._qvel6 = d.qvel.reshape(n, 6)
         self._xmat = d.xmat[1 : n + 1].reshape(n, 3, 3)
         self._qfrc = d.qfrc_applied.reshape(n, 6)
         self._xfrc = d.xfrc_applied[1 : n + 1]

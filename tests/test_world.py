@@ -14,7 +14,7 @@ from cobot.state import RigidBodyState
 from cobot.vehicle import MassProperties, space_cobot
 from sim import forces
 from sim.config import NOISE_PRESETS, CabinDrag, SensorNoise, WorldConfig
-from sim.sensors import add_noise, noise_generator
+from sim.sensors import NoiseDraws, add_noise, noise_generator, robot_key
 from sim.world import World
 
 COBOT = space_cobot()
@@ -245,6 +245,27 @@ def test_sensors_are_truth_plus_seeded_noise():
     s, t = quiet.sensors("a").state, quiet.truth("a")
     np.testing.assert_array_equal(s.position_m, t.position_m)
     np.testing.assert_array_equal(s.quat_wxyz, t.quat_wxyz)
+
+
+def test_batched_reads_match_single_reads():
+    w = World(WorldConfig(noise="paper", seed=4))
+    w.add_robot("a", SKEWED, [0, 0, 1], random_quat(np.random.default_rng(0)), [0.1, 0, 0])
+    w.add_payload("p", 1.0, 0.1, [1, 1, 1])
+    w.add_robot("b", COBOT, [-1, 0, 2], omega_rad_s=[0, 0, 1])
+    w.step({"a": np.full(6, 0.2)}, n_periods=3)
+    truth, sens = w.truth_batch(), w.sensors_batch()
+    assert truth.ids == ("a", "p", "b") and sens.ids == ("a", "b") and sens.tick == 3
+    for i, body in enumerate(truth.ids):
+        np.testing.assert_array_equal(truth.state(i).position_m, w.truth(body).position_m)
+        np.testing.assert_array_equal(truth.state(i).velocity_m_s, w.truth(body).velocity_m_s)
+    for i, rid in enumerate(sens.ids):
+        np.testing.assert_array_equal(sens.state(i).quat_wxyz, w.sensors(rid).state.quat_wxyz)
+        np.testing.assert_array_equal(sens.state(i).omega_rad_s, w.sensors(rid).state.omega_rad_s)
+    z = NoiseDraws().draw(4, [robot_key("a"), robot_key("b")], 3)
+    np.testing.assert_array_equal(z[1], noise_generator(4, "b", 3).standard_normal(12))
+    assert w.sensors_batch(["b"]).ids == ("b",)
+    with pytest.raises(ValueError, match="'p' is a payload"):
+        w.sensors_batch(["a", "p"])
 
 
 # ------------------------------------------------------------------------- contacts
