@@ -36,6 +36,8 @@ Quaternions are the project's ``(w, x, y, z)`` everywhere in this API;
 
 from __future__ import annotations
 
+import functools
+import math
 import re
 import threading
 import uuid
@@ -144,8 +146,12 @@ class RerunSink:
 class RecorderParams:
     """Batching and drawing parameters of a :class:`FleetRecorder`.
 
-    ``batch_period_s``: buffered samples are sent once this much simulation
-    time has passed since the last batch (or on :meth:`FleetRecorder.flush`).
+    ``batch_period_s``: the 3-D scene (poses, thrust arrows, trails, goals,
+    events) is sent once this much simulation time has passed since its last
+    batch; ``plot_batch_period_s`` likewise for the plots. Every batch costs
+    one chunk per entity (~35 us in the SDK and ~1 kB on disk, whatever its
+    length), so the plots, which nobody reads at 100 ms latency, go in
+    longer batches. :meth:`FleetRecorder.flush` sends everything at once.
     ``max_buffered_rows``: a batch is sent early when this many samples wait
     (bounds memory when simulation time stalls).
     ``trail_period_s`` and ``trail_points``: one trail point per body per
@@ -154,6 +160,7 @@ class RecorderParams:
     """
 
     batch_period_s: float = 0.1
+    plot_batch_period_s: float = 0.5
     max_buffered_rows: int = 50_000
     trail_period_s: float = 0.1
     trail_points: int = 100
@@ -164,6 +171,7 @@ class RecorderParams:
     def __post_init__(self) -> None:
         for name in (
             "batch_period_s",
+            "plot_batch_period_s",
             "trail_period_s",
             "thrust_arrow_m_per_n",
             "body_axis_length_m",
@@ -197,16 +205,41 @@ _D_VECTORS = rr.Arrows3D.descriptor_vectors()
 _D_SCALARS = rr.Scalars.descriptor_scalars()
 
 
-class _Arrow:
-    """A ready arrow array in the shape ``rr.ComponentColumn`` expects of a batch."""
+class _Column:
+    """A ready component column for ``send_columns``: the two methods it calls on
+    ``rr.ComponentColumn``, without rebuilding the list array on every call."""
 
-    __slots__ = ("array",)
+    __slots__ = ("descriptor", "array")
 
-    def __init__(self, array: pa.Array) -> None:
+    def __init__(self, descriptor: rr.ComponentDescriptor, array: pa.Array) -> None:
+        self.descriptor = descriptor
         self.array = array
+
+    def component_descriptor(self) -> rr.ComponentDescriptor:
+        return self.descriptor
 
     def as_arrow_array(self) -> pa.Array:
         return self.array
+
+
+class _Times:
+    """A ``rr.TimeColumnLike`` of ``sim_time`` from integer nanoseconds."""
+
+    __slots__ = ("array",)
+
+    def __init__(self, t_ns: NDArray[np.int64]) -> None:
+        self.array = pa.array(np.asarray(t_ns, np.int64), type=pa.duration("ns"))
+
+    def timeline_name(self) -> str:
+        return TIMELINE
+
+    def as_arrow_array(self) -> pa.Array:
+        return self.array
+
+
+@functools.lru_cache(maxsize=1024)
+def _offsets(rows: int, per_row: int) -> pa.Array:
+    return pa.array(np.arange(0, rows * per_row + 1, per_row, dtype=np.int32))
 
 
 def _fixed_lists(values: NDArray, arrow_type: pa.DataType) -> pa.Array:
@@ -215,31 +248,33 @@ def _fixed_lists(values: NDArray, arrow_type: pa.DataType) -> pa.Array:
 
 
 def _column(
-    descriptor: rr.ComponentDescriptor, array: pa.Array, rows: int, per_row: int
-) -> rr.ComponentColumn:
-    offsets = np.arange(0, rows * per_row + 1, per_row, dtype=np.int32)
-    return rr.ComponentColumn(descriptor, _Arrow(array), offsets=offsets)
-
-
-def _time_column(t_ns: NDArray[np.int64]) -> rr.TimeColumn:
-    return rr.TimeColumn(TIMELINE, duration=np.asarray(t_ns, np.int64).astype("timedelta64[ns]"))
+    descriptor: rr.ComponentDescriptor, values: pa.Array, rows: int, per_row: int
+) -> _Column:
+    """``rows`` rows of ``per_row`` instances each, from ``rows * per_row`` values."""
+    return _Column(descriptor, pa.ListArray.from_arrays(_offsets(rows, per_row), values))
 
 
 def _to_ns(t_s: float, what: str) -> int:
-    t = float(t_s)
-    if not np.isfinite(t):
+    try:
+        t = float(t_s)
+    except (TypeError, ValueError):
+        t = math.nan
+    if not math.isfinite(t):
         raise ValueError(f"{what}: t_s must be a finite number of seconds, got {t_s!r}")
-    return int(round(t * _NS_PER_S))
+    return round(t * _NS_PER_S)
 
 
 def _finite(x: ArrayLike, shape: tuple[int, ...], what: str) -> Array:
-    try:
-        a = np.asarray(x, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{what} must be numbers of shape {shape}, got {x!r}") from None
+    if type(x) is np.ndarray and x.dtype == np.float64:
+        a = x
+    else:
+        try:
+            a = np.asarray(x, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"{what} must be numbers of shape {shape}, got {x!r}") from None
     if a.shape != shape:
         raise ValueError(f"{what} must have shape {shape}, got {a.shape}")
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise ValueError(f"{what} must be finite, got {a!r}")
     return a
 
@@ -254,6 +289,15 @@ def _unit_quats(q: Array, what: str) -> Array:
 # ---------------------------------------------------------------------------
 # The recorder
 # ---------------------------------------------------------------------------
+
+
+@dataclass
+class _Lane:
+    """One batching schedule: due time of the next batch and samples waiting."""
+
+    period_ns: int
+    due_ns: int | None = None
+    rows: int = 0
 
 
 @dataclass
@@ -338,10 +382,10 @@ class FleetRecorder:
         self._last_idx: NDArray[np.intp] = np.zeros(0, np.intp)
         self._goals: dict[str, list[tuple[int, Array, Array]]] = {}
         self._events: list[tuple[int, str, str]] = []
-        self._rows = 0
-        self._batch_ns = _to_ns(self.params.batch_period_s, "batch_period_s")
+        self._scene = _Lane(_to_ns(self.params.batch_period_s, "batch_period_s"))
+        self._plots = _Lane(_to_ns(self.params.plot_batch_period_s, "plot_batch_period_s"))
         self._trail_ns = _to_ns(self.params.trail_period_s, "trail_period_s")
-        self._next_flush_ns: int | None = None
+        self._times_cache: dict[bytes, _Times] = {}
         self._trail_t_ns = 0
         self._trail_dirty = False
         #: number of send_columns calls made (a measure of batching)
@@ -410,7 +454,8 @@ class FleetRecorder:
         half_sizes_m : (3,) box envelope instead of a cylinder.
         colour : RGB(A) 0..255; default from the kind (robots cycle a palette).
         trail : draw a trail (default: every kind but docks).
-        t_s : simulation time from which the body exists.
+        t_s : simulation time from which the body exists (its geometry is
+            drawn from then on: pass the time of its first pose).
         """
         with self._lock:
             self._check_open()
@@ -586,7 +631,7 @@ class FleetRecorder:
             self._truth_idx.append(self._last_idx)
             self._truth_pos.append(pos)
             self._truth_quat.append(quat)
-            self._rows += k
+            self._scene.rows += k
             self._maybe_flush(t_ns)
 
     def log_commands(self, t_s: float, robot_id: str, u: ArrayLike) -> None:
@@ -602,7 +647,8 @@ class FleetRecorder:
             body.cmd_t_ns.append(t_ns)
             body.cmd_u.append(cmd)
             self._append_series(self._series[(robot_id, "rotor_u")], t_ns, cmd)
-            self._rows += 2
+            self._scene.rows += 1
+            self._plots.rows += 1
             self._maybe_flush(t_ns)
 
     def log_errors(
@@ -616,7 +662,7 @@ class FleetRecorder:
             ae = _finite(att_err, (3,), "log_errors: att_err")
             self._append_series(self._series_for(robot_id, "pos_err_m", 3), t_ns, pe)
             self._append_series(self._series_for(robot_id, "att_err", 3), t_ns, ae)
-            self._rows += 2
+            self._plots.rows += 2
             self._maybe_flush(t_ns)
 
     def log_series(
@@ -638,7 +684,7 @@ class FleetRecorder:
             series = self._series_for(body_id, name, v.size, names)
             v = _finite(v, (series.width,), f"log_series: {name} of {body_id!r}")
             self._append_series(series, t_ns, v)
-            self._rows += 1
+            self._plots.rows += 1
             self._maybe_flush(t_ns)
 
     def log_goal(
@@ -655,7 +701,7 @@ class FleetRecorder:
             p = _finite(position_m, (3,), "log_goal: position_m")
             q = _unit_quats(_finite(quat_wxyz, (4,), "log_goal: quat_wxyz"), "quat_wxyz")
             self._goals.setdefault(robot_id, []).append((t_ns, p, q))
-            self._rows += 1
+            self._scene.rows += 1
             self._maybe_flush(t_ns)
 
     def log_event(self, t_s: float, text: str, level: str = "INFO") -> None:
@@ -667,7 +713,7 @@ class FleetRecorder:
             if lvl not in LEVELS:
                 raise ValueError(f"log_event: level must be one of {LEVELS}, got {level!r}")
             self._events.append((t_ns, str(text), lvl))
-            self._rows += 1
+            self._scene.rows += 1
             self._maybe_flush(t_ns)
 
     # -- series bookkeeping --------------------------------------------------
@@ -703,14 +749,14 @@ class FleetRecorder:
     # -- batching ------------------------------------------------------------
 
     def _maybe_flush(self, t_ns: int) -> None:
-        if self._next_flush_ns is None:
-            self._next_flush_ns = t_ns + self._batch_ns
-        elif t_ns >= self._next_flush_ns or self._rows >= self.params.max_buffered_rows:
-            self._flush_locked()
-            self._next_flush_ns = t_ns + self._batch_ns
-        elif t_ns < self._next_flush_ns - 2 * self._batch_ns:
-            # Time went back (a new run on the same recorder): restart the clock.
-            self._next_flush_ns = t_ns + self._batch_ns
+        for lane, send in ((self._scene, self._flush_scene), (self._plots, self._flush_plots)):
+            if lane.due_ns is None or t_ns < lane.due_ns - 2 * lane.period_ns:
+                # First sample, or time went back (a new run): restart the clock.
+                lane.due_ns = t_ns + lane.period_ns
+            elif t_ns >= lane.due_ns or lane.rows >= self.params.max_buffered_rows:
+                self._times_cache = {}
+                send()
+                lane.due_ns = t_ns + lane.period_ns
 
     def flush(self) -> None:
         """Send everything buffered now (does not wait for the sinks)."""
@@ -718,11 +764,32 @@ class FleetRecorder:
             if not self._closed:
                 self._flush_locked()
 
-    def _send(self, path: str, t_ns: NDArray[np.int64], columns: list[rr.ComponentColumn]) -> None:
-        self._rec.send_columns(path, [_time_column(t_ns)], columns)
+    def _send(self, path: str, t_ns: NDArray[np.int64], columns: list[object]) -> None:
+        # Entities of one batch mostly share their times: build each column once.
+        key = t_ns.tobytes()
+        times = self._times_cache.get(key)
+        if times is None:
+            times = self._times_cache[key] = _Times(t_ns)
+        self._rec.send_columns(path, [times], columns)  # type: ignore[arg-type]
         self.sends += 1
 
     def _flush_locked(self) -> None:
+        self._times_cache = {}
+        self._flush_scene()
+        self._flush_plots()
+
+    def _flush_plots(self) -> None:
+        for s in self._series.values():
+            if s.t_ns:
+                v = np.array(s.values)
+                arr = pa.array(v.reshape(-1), type=_SCALAR_TYPE)
+                self._send(
+                    s.path, np.array(s.t_ns, np.int64), [_column(_D_SCALARS, arr, len(v), s.width)]
+                )
+                s.t_ns, s.values = [], []
+        self._plots.rows = 0
+
+    def _flush_scene(self) -> None:
         self._flush_truth()
         for body in self._by_index:
             if body is not None and body.cmd_t_ns:
@@ -730,17 +797,11 @@ class FleetRecorder:
                 rows, n = u.shape
                 vec = (u[:, :, None] * body.rotor_basis[None]).reshape(-1, 3)
                 col = _column(_D_VECTORS, _fixed_lists(vec, _VEC3_TYPE), rows, n)
-                self._send(f"{body.path}/rotors", np.array(body.cmd_t_ns), [col])
+                self._send(f"{body.path}/rotors", np.array(body.cmd_t_ns, np.int64), [col])
                 body.cmd_t_ns, body.cmd_u = [], []
-        for s in self._series.values():
-            if s.t_ns:
-                v = np.array(s.values)
-                arr = pa.array(v.reshape(-1), type=_SCALAR_TYPE)
-                self._send(s.path, np.array(s.t_ns), [_column(_D_SCALARS, arr, len(v), s.width)])
-                s.t_ns, s.values = [], []
         for body_id, goals in self._goals.items():
             if goals and body_id in self._bodies:
-                t = np.array([g[0] for g in goals])
+                t = np.array([g[0] for g in goals], np.int64)
                 p = np.array([g[1] for g in goals])
                 q = to_rerun_quat(np.array([g[2] for g in goals]))
                 colour = self._bodies[body_id].colour
@@ -756,7 +817,7 @@ class FleetRecorder:
                 self._send(f"world/goals/{body_id}", t, cols)
         self._goals.clear()
         if self._events:
-            t = np.array([e[0] for e in self._events])
+            t = np.array([e[0] for e in self._events], np.int64)
             cols = list(
                 rr.TextLog.columns(
                     text=[e[1] for e in self._events], level=[e[2] for e in self._events]
@@ -766,7 +827,7 @@ class FleetRecorder:
             self._events = []
         if self._trail_dirty:
             self._send_trails()
-        self._rows = 0
+        self._scene.rows = 0
 
     def _flush_truth(self) -> None:
         if not self._truth_t_ns:
@@ -778,6 +839,8 @@ class FleetRecorder:
         quat = np.concatenate(self._truth_quat)
         self._truth_t_ns, self._truth_idx, self._truth_pos, self._truth_quat = [], [], [], []
         # Group rows by body, keeping each body's samples in arrival order.
+        if len(idx) == 0:
+            return
         order = np.argsort(idx, kind="stable")
         idx, t_ns, pos, quat = idx[order], t_ns[order], pos[order], quat[order]
         starts = np.flatnonzero(np.r_[True, idx[1:] != idx[:-1]])
@@ -819,7 +882,7 @@ class FleetRecorder:
             colors=[b.colour for b in bodies],
             radii=np.full(len(bodies), self.params.trail_radius_m),
         ).partition([len(bodies)])
-        self._send("world/trails", np.array([self._trail_t_ns]), list(cols))
+        self._send("world/trails", np.array([self._trail_t_ns], np.int64), list(cols))
 
     # -- lifetime ------------------------------------------------------------
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import socket
+import threading
 from collections import defaultdict
 
 import numpy as np
@@ -277,16 +278,64 @@ def test_events_and_goals(recording):
     np.testing.assert_allclose(np.array(goal)[:, 0], [[1.0, 2.0, 4.0]] * 5, rtol=F32_RTOL)
 
 
+def _row_chunks(batches: list[pa.RecordBatch], component: str) -> list[int]:
+    return [b.num_rows for b in batches if component in b.schema.names]
+
+
 def test_samples_are_batched(recording):
-    # 500 samples at 100 Hz with a 0.1 s batch: about 50 chunks per entity, not 500.
+    # 500 samples at 100 Hz = 5 s: scene batches of 0.1 s and plot batches of 0.5 s
+    # give about 50 and 10 chunks per entity, not 500.
+    params = recording["params"]
+    duration_s = N_SAMPLES * DT_S
     for r in ROBOTS:
-        chunks = [
-            b
-            for b in recording["temporal"][f"/world/robots/{r}"]
-            if "Transform3D:translation" in b.schema.names
-        ]
-        assert len(chunks) <= N_SAMPLES * DT_S / recording["params"].batch_period_s + 1
+        scene = _row_chunks(recording["temporal"][f"/world/robots/{r}"], "Transform3D:translation")
+        plot = _row_chunks(recording["temporal"][f"/plots/{r}/pos_err_m"], "Scalars:scalars")
+        assert sum(scene) == sum(plot) == N_SAMPLES
+        assert len(scene) <= duration_s / params.batch_period_s + 1
+        assert len(plot) <= duration_s / params.plot_batch_period_s + 1
     assert recording["sends"] < N_SAMPLES * 2
+
+
+def test_stalled_time_is_bounded_by_max_buffered_rows(tmp_path):
+    path = tmp_path / "stall.rrd"
+    params = RecorderParams(max_buffered_rows=10)
+    with FleetRecorder(BOX_MIN, BOX_MAX, RerunSink.save(path), params=params) as rec:
+        rec.add_body("a", "payload", radius_m=0.1, height_m=0.1)
+        for k in range(25):  # simulation paused: the time does not move
+            rec.log_truth(3.0, ["a"], [[0.0, 0.0, k]], [[1.0, 0, 0, 0]])
+        rec.log_truth(3.0, [], np.zeros((0, 3)), np.zeros((0, 4)))  # no bodies: fine
+    temporal, _ = _read(path)
+    chunks = _row_chunks(temporal["/world/payloads/a"], "Transform3D:translation")
+    assert sum(chunks) == 25 and max(chunks) <= 10
+    _, z = _column(temporal["/world/payloads/a"], "Transform3D:translation")
+    assert [row[0][2] for row in z] == list(range(25))  # arrival order kept at equal times
+
+
+def test_logging_from_several_threads(tmp_path):
+    # Zenoh callbacks arrive on their own threads: nothing may be lost or mixed.
+    path = tmp_path / "threads.rrd"
+    n = 300
+    with FleetRecorder(BOX_MIN, BOX_MAX, RerunSink.save(path)) as rec:
+        for r in ROBOTS:
+            rec.add_body(r, "robot", space_cobot())
+
+        def worker(j: int, r: str) -> None:
+            for k in range(n):
+                rec.log_commands(k * DT_S, r, np.full(6, j / 10))
+                rec.log_errors(k * DT_S, r, [j, k, 0.0], [0.0, 0.0, j])
+
+        threads = [threading.Thread(target=worker, args=(j, r)) for j, r in enumerate(ROBOTS)]
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join()
+    temporal, _ = _read(path)
+    for j, r in enumerate(ROBOTS):
+        t, rows = _column(temporal[f"/plots/{r}/pos_err_m"], "Scalars:scalars")
+        np.testing.assert_array_equal(t, _t_ns(n))
+        np.testing.assert_array_equal(np.array(rows), [[j, k, 0.0] for k in range(n)])
+        _, u = _column(temporal[f"/plots/{r}/rotor_u"], "Scalars:scalars")
+        np.testing.assert_array_equal(np.array(u), np.full((n, 6), j / 10))
 
 
 def test_two_recorders_in_one_process_stay_apart(tmp_path):
