@@ -313,19 +313,19 @@ class World:
         u_cmd = self._command_array({} if commands is None else commands)
         m, d = self._model, self._data
         rot, gen, xfrc, cvel = self._xmat, self._qfrc, self._xfrc, self._cvel
-        a_origin = self._a_origin
+        a_com = self._a_com
         drag = self._config.cabin_drag
         lagged = self._lag_gain < 1.0
         if not lagged:
             self._u_rotor = u_cmd
-            wrench = forces.body_wrenches(a_origin, u_cmd)
+            wrench = forces.body_wrenches(a_com, u_cmd)
             gen[:, 3:] = wrench[:, 3:]  # body-frame moment: constant over the period
         warnings_before = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
         for _ in range(n_periods * self._config.substeps):
             mujoco.mj_step1(m, d)  # poses and velocities of this step
             if lagged:
                 self._u_rotor = self._u_rotor + self._lag_gain * (u_cmd - self._u_rotor)
-                wrench = forces.body_wrenches(a_origin, self._u_rotor)
+                wrench = forces.body_wrenches(a_com, self._u_rotor)
                 gen[:, 3:] = wrench[:, 3:]
             np.einsum("bij,bj->bi", rot, wrench[:, :3], out=gen[:, :3])
             if drag is not None:
@@ -525,8 +525,8 @@ class World:
         self._command_slots = {
             b.body_id: (k, int(self._n_rotors[k])) for k, b in enumerate(order) if b.kind == "robot"
         }
-        self._a_origin = forces.pad_effectiveness([b.vehicle for b in order])
-        self._u_rotor = np.zeros((n, self._a_origin.shape[2]))
+        self._a_com = forces.pad_effectiveness([b.vehicle for b in order])
+        self._u_rotor = np.zeros((n, self._a_com.shape[2]))
         self._com = np.array([b.com_m for b in order], dtype=float).reshape(n, 3)
         self._noise_keys = {b.body_id: robot_key(b.body_id) for b in order if b.kind == "robot"}
         self._qpos7 = d.qpos.reshape(n, 7)
