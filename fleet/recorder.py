@@ -386,7 +386,7 @@ class FleetRecorder:
         self._plots = _Lane(_to_ns(self.params.plot_batch_period_s, "plot_batch_period_s"))
         self._trail_ns = _to_ns(self.params.trail_period_s, "trail_period_s")
         self._times_cache: dict[bytes, _Times] = {}
-        self._trail_t_ns = 0
+        self._trail_t_ns = -(2**62)  # time of the newest trail point not yet sent
         self._trail_dirty = False
         #: number of send_columns calls made (a measure of batching)
         self.sends = 0
@@ -585,7 +585,9 @@ class FleetRecorder:
             del self._bodies[body_id]
             self._by_index[body.index] = None
             self._last_ids = ()
-            self._trail_dirty = True
+            if body.trail is not None:
+                self._trail_t_ns = t_ns
+                self._send_trails()
 
     def _body(self, body_id: str, what: str) -> _Body:
         self._check_open()
@@ -872,17 +874,17 @@ class FleetRecorder:
             self._trail_dirty = True
 
     def _send_trails(self) -> None:
+        # One row holds every body's strip (one chunk per batch, not per body);
+        # a row without strips hides the trails of bodies that are gone.
         bodies = [b for b in self._by_index if b is not None and b.trail]
-        self._trail_dirty = False
-        if not bodies:
-            return
-        strips = [np.array(b.trail) for b in bodies]
         cols = rr.LineStrips3D.columns(
-            strips=strips,
-            colors=[b.colour for b in bodies],
+            strips=[np.array(b.trail) for b in bodies],
+            colors=np.array([b.colour for b in bodies], np.uint8).reshape(-1, 4),
             radii=np.full(len(bodies), self.params.trail_radius_m),
         ).partition([len(bodies)])
         self._send("world/trails", np.array([self._trail_t_ns], np.int64), list(cols))
+        self._trail_dirty = False
+        self._trail_t_ns = -(2**62)
 
     # -- lifetime ------------------------------------------------------------
 

@@ -370,6 +370,9 @@ def test_remove_body_clears_it(tmp_path):
     temporal, _ = _read(path)
     t, clear = _column(temporal["/world/robots/r"], "Clear:is_recursive")
     assert t.tolist() == [500_000_000] and clear == [[True]]
+    t, strips = _column(temporal["/world/trails"], "LineStrips3D:strips")
+    assert t.tolist() == [0, 500_000_000]
+    assert len(strips[0]) == 1 and strips[1] == []  # its trail is gone too
 
 
 def test_serve_sink_reports_its_uri():
