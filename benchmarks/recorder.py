@@ -4,7 +4,8 @@ A fleet of R robots at F Hz for S seconds of simulation time: every tick each
 robot has a pose, six rotor commands, a position and an attitude error. Both
 sides write the same entities to an .rrd file; the time includes closing the
 file (everything on disk). The naive side is what a straightforward observer
-does: ``set_time`` then ``rr.log`` per entity per sample (trails at 10 Hz).
+does: ``set_time`` then ``rr.log`` per entity per sample (trails decimated as
+the recorder's).
 
     .venv/bin/python benchmarks/recorder.py [--robots 20] [--rate-hz 100] [--seconds 10]
 """
@@ -67,8 +68,9 @@ def run_naive(path: Path, data: dict, dt_s: float) -> None:
     ids = [f"r{i}" for i in range(robots)]
     vehicle = space_cobot()
     basis = np.array([r.axis for r in vehicle.rotors]) * vehicle.rotors[0].k1_n * 0.15
-    trail_every = max(1, round(0.1 / dt_s))
-    trails = {r: deque(maxlen=100) for r in ids}
+    defaults = RecorderParams()  # the same trail as the recorder's
+    trail_every = max(1, round(defaults.trail_period_s / dt_s))
+    trails = {r: deque(maxlen=defaults.trail_points) for r in ids}
     rec = rr.RecordingStream("bench_recorder_naive", recording_id=str(uuid.uuid4()))
     rec.save(path)
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)

@@ -162,8 +162,8 @@ class RecorderParams:
     batch_period_s: float = 0.1
     plot_batch_period_s: float = 0.5
     max_buffered_rows: int = 50_000
-    trail_period_s: float = 0.1
-    trail_points: int = 100
+    trail_period_s: float = 0.2
+    trail_points: int = 50
     thrust_arrow_m_per_n: float = 0.15
     body_axis_length_m: float = 0.15
     trail_radius_m: float = 0.01
