@@ -520,7 +520,6 @@ class FleetRecorder:
         half_sizes_m: ArrayLike | None,
     ) -> None:
         rec, p = self._rec, body.path
-        rec.log(p, rr.TransformAxes3D(self.params.body_axis_length_m))
         if half_sizes_m is not None:
             hs = _finite(half_sizes_m, (3,), "half_sizes_m")
             if np.any(hs <= 0):
@@ -535,8 +534,14 @@ class FleetRecorder:
                 raise ValueError(
                     f"body {body.body_id!r}: give a vehicle, radius_m and height_m, or half_sizes_m"
                 )
-            if not (np.isfinite(r) and np.isfinite(h) and r > 0 and h > 0):
-                raise ValueError(f"radius_m and height_m must be finite and > 0, got {r}, {h}")
+            try:
+                r, h = float(r), float(h)
+            except (TypeError, ValueError):
+                r = h = math.nan
+            if not (math.isfinite(r) and math.isfinite(h) and r > 0 and h > 0):
+                raise ValueError(
+                    f"radius_m and height_m must be finite and > 0, got {radius_m!r}, {height_m!r}"
+                )
             env = rr.Cylinders3D(
                 lengths=[h],
                 radii=[r],
@@ -545,6 +550,8 @@ class FleetRecorder:
                 show_labels=False,
                 fill_mode=rr.components.FillMode.MajorWireframe,
             )
+        # Everything checked: now log (nothing half-logged on bad input).
+        rec.log(p, rr.TransformAxes3D(self.params.body_axis_length_m))
         rec.log(f"{p}/envelope", env)
         if vehicle is not None and vehicle.rotors:
             rec.log(

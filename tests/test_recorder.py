@@ -422,6 +422,8 @@ def rec(tmp_path):
         (lambda r: r.add_body("a/b", "robot", space_cobot()), "body_id must be"),
         (lambda r: r.add_body("q", "rocket", space_cobot()), "kind must be one of"),
         (lambda r: r.add_body("q", "payload"), "give a vehicle, radius_m and height_m"),
+        (lambda r: r.add_body("q", "payload", radius_m=-1, height_m=1), "must be finite and > 0"),
+        (lambda r: r.add_body("q", "payload", half_sizes_m=(1, 0, 1)), "half_sizes_m must be > 0"),
         (lambda r: r.log_series(0.0, "r", "soc", [1, 2], names=["a"]), "1 names for 2 values"),
     ],
 )
