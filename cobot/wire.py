@@ -34,14 +34,17 @@ checks type, shape, finiteness and range and returns the canonical value, so a
 message that exists is valid and :func:`encode` never sends garbage. Anything
 wrong raises :class:`WireError` whose text names the message, the field and the
 reason, e.g. ``sensors.quat_wxyz: norm 0.5 is not 1 (tolerance 0.001)``.
-Huge inputs are refused before any per-element work: the payload size is capped
-(:data:`MAX_PAYLOAD_BYTES`) and msgpack itself refuses arrays, maps, strings and
-binaries longer than the limits below.
+Huge inputs are refused before any per-element work: a payload larger than its
+type's ``MAX_BYTES`` (64 KiB; 1 MiB for :class:`TruthFrame` and
+:class:`WorldReply`) is not unpacked, and msgpack itself refuses arrays, maps,
+strings and binaries longer than the limits below.
 
 Ranges that are checked: ids match :data:`ID_PATTERN`; ticks are integers in
-``[0, 2**63)``; times are ``>= 0``; quaternions have unit norm within
-:data:`QUAT_NORM_TOL`; battery state of charge and saturation lie in ``[0, 1]``;
-speeds and durations are positive. Rotor commands only need to be finite: the
+``[0, 2**63)``; times, durations, errors and costs are ``>= 0``; speeds and time
+steps are ``> 0``; quaternions have unit norm within :data:`QUAT_NORM_TOL`
+(they are not renormalised); battery state of charge and saturation lie in
+``[0, 1]``; closed sets (clock modes, event kinds, ...) are checked by name.
+Rotor commands only need to be finite: the
 simulator clips them to ``|u| <= 1`` as real motor drivers do, so an allocator's
 rounding (``1.0000001``) does not cost a whole command.
 
@@ -328,17 +331,15 @@ def _tname(v: object) -> str:
 
 def _number(x: object, name: str) -> float:
     t = type(x)
-    if t is float:
-        f = x
-    elif t is int or (isinstance(x, (int, np.integer)) and t is not bool and t is not np.bool_):
-        f = float(x)  # type: ignore[arg-type]
-    elif isinstance(x, (float, np.floating)):
-        f = float(x)
-    else:
+    if t is bool or t is np.bool_ or not isinstance(x, (int, float, np.integer, np.floating)):
         raise WireError(f"{name}: expected a number, got {_tname(x)}")
-    if not math.isfinite(f):  # type: ignore[arg-type]
+    try:
+        f = float(x)
+    except OverflowError:  # a Python int beyond float range
+        raise WireError(f"{name}: {x} is not finite as a float") from None
+    if not math.isfinite(f):
         raise WireError(f"{name}: {f} is not finite")
-    return f  # type: ignore[return-value]
+    return f
 
 
 def _as_seq(v: object, name: str) -> Sequence[Any]:
@@ -461,19 +462,28 @@ class Floats(Spec):
         return f"{self.n_min} to {self.n_max} numbers"
 
     def check(self, value: object, name: str) -> tuple[float, ...]:
-        v = _as_seq(value, name)
-        if not self.n_min <= len(v) <= self.n_max:
-            raise WireError(f"{name}: expected {self._shape()}, got {len(v)}")
-        out = tuple(
-            x if type(x) is float and math.isfinite(x) else _number(x, f"{name}[{i}]")
-            for i, x in enumerate(v)
-        )
-        if self.lo > -math.inf or self.hi < math.inf:
-            for i, x in enumerate(out):
-                if not self.lo <= x <= self.hi:
-                    raise WireError(f"{name}[{i}]: {x} is outside [{self.lo}, {self.hi}]")
+        if (
+            type(value) is tuple
+            and self.n_min <= len(value) <= self.n_max
+            and set(map(type, value)) == {float}
+            # A finite sum means no inf or nan (an overflow just takes the slow path).
+            and math.isfinite(sum(value))
+        ):
+            out: tuple[float, ...] = value
+        else:  # slow path: converts ints and numpy values, and names the bad element
+            v = _as_seq(value, name)
+            if not self.n_min <= len(v) <= self.n_max:
+                raise WireError(f"{name}: expected {self._shape()}, got {len(v)}")
+            out = tuple(
+                x if type(x) is float and math.isfinite(x) else _number(x, f"{name}[{i}]")
+                for i, x in enumerate(v)
+            )
+        if out and (self.lo > -math.inf or self.hi < math.inf):
+            if min(out) < self.lo or max(out) > self.hi:
+                i, x = next((i, x) for i, x in enumerate(out) if not self.lo <= x <= self.hi)
+                raise WireError(f"{name}[{i}]: {x} is outside [{self.lo}, {self.hi}]")
         if self.unit:
-            norm = math.sqrt(sum(x * x for x in out))
+            norm = math.hypot(*out)
             if abs(norm - 1.0) > QUAT_NORM_TOL:
                 raise WireError(f"{name}: norm {norm:.6g} is not 1 (tolerance {QUAT_NORM_TOL})")
         return out
@@ -561,27 +571,27 @@ class Seq(Spec):
         return [enc(x) for x in value]
 
 
-def _detail_value(x: object, name: str) -> object:
-    if x is None or type(x) is bool or type(x) is int:
+def _detail_value(x: object, name: str, in_list: bool = False) -> object:
+    t = type(x)
+    if x is None or t is bool:
         return x
-    if type(x) is str:
+    if t is int or isinstance(x, np.integer):
+        if not -(2**63) <= x < 2**64:  # type: ignore[operator]
+            raise WireError(f"{name}: {x} does not fit in 64 bits")
+        return int(x)  # type: ignore[call-overload]
+    if t is str:
         return Str().check(x, name)
     if isinstance(x, (float, np.floating)):
         return _number(x, name)
-    if type(x) in (list, tuple):
+    if t is list or t is tuple or isinstance(x, Mapping):
+        if in_list:
+            raise WireError(f"{name}: nested lists or maps are not allowed")
+        if isinstance(x, Mapping):
+            raise WireError(f"{name}: maps are not allowed in a detail map")
         if len(x) > MAX_MAP_LEN:  # type: ignore[arg-type]
             raise WireError(f"{name}: list of {len(x)} items exceeds {MAX_MAP_LEN}")  # type: ignore[arg-type]
-        return tuple(
-            _detail_value(y, f"{name}[{i}]")
-            if type(y) not in (list, tuple, dict)
-            else _fail(f"{name}[{i}]: nested lists or maps are not allowed")
-            for i, y in enumerate(x)  # type: ignore[arg-type]
-        )
+        return tuple(_detail_value(y, f"{name}[{i}]", True) for i, y in enumerate(x))  # type: ignore[arg-type]
     raise WireError(f"{name}: expected nil, bool, int, float, string or list, got {_tname(x)}")
-
-
-def _fail(reason: str) -> Any:
-    raise WireError(reason)
 
 
 class Detail(Spec):
@@ -600,9 +610,6 @@ class Detail(Spec):
                 raise WireError(f"{name}: key {k!r} is not a string of 1-64 characters")
             out[k] = _detail_value(x, f"{name}.{k}")
         return out
-
-    def encode(self, value: Any) -> Any:
-        return {k: list(x) if type(x) is tuple else x for k, x in value.items()}
 
 
 M = TypeVar("M", bound="Struct")
@@ -637,7 +644,6 @@ class Nested(Spec):
 # ---------------------------------------------------------------------------
 
 _V3 = Floats(3)
-_UNIT3 = Floats(3, unit=True)
 _POS = Float(positive=True)
 _VEHICLE_FIELDS = {
     "name": Str(128),
@@ -872,22 +878,39 @@ def vehicle_field(default: Any = _NO_DEFAULT) -> Any:
 # Structs and messages
 # ---------------------------------------------------------------------------
 
-_SPECS: dict[type, tuple[tuple[str, Spec, bool], ...]] = {}
+
+class _Layout(NamedTuple):
+    """A struct's fields as the codec needs them, computed once per class."""
+
+    fields: tuple[tuple[str, Spec], ...]
+    names: frozenset[str]
+    required: tuple[str, ...]
+    none_ok: frozenset[str]  # fields whose default is None: None means absent
 
 
-def _specs(cls: type) -> tuple[tuple[str, Spec, bool], ...]:
-    """(name, spec, required) of every field, cached per class."""
-    s = _SPECS.get(cls)
-    if s is None:
-        out = []
+_LAYOUTS: dict[type, _Layout] = {}
+
+
+def _layout(cls: type) -> _Layout:
+    lay = _LAYOUTS.get(cls)
+    if lay is None:
+        fields, required, none_ok = [], [], []
         for f in dataclasses.fields(cls):
             spec = f.metadata.get("wire")
             if spec is None:
                 raise TypeError(f"{cls.__name__}.{f.name} has no wire spec")
-            required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
-            out.append((f.name, spec, required))
-        s = _SPECS[cls] = tuple(out)
-    return s
+            fields.append((f.name, spec))
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                required.append(f.name)
+            if f.default is None:
+                none_ok.append(f.name)
+        lay = _LAYOUTS[cls] = _Layout(
+            tuple(fields),
+            frozenset(n for n, _ in fields),
+            tuple(required),
+            frozenset(none_ok),
+        )
+    return lay
 
 
 class _StructError(WireError):
@@ -916,12 +939,12 @@ class Struct:
 
     def __post_init__(self) -> None:
         cls = type(self)
+        lay = _layout(cls)
         set_ = object.__setattr__
-        for name, spec, _required in _specs(cls):
+        for name, spec in lay.fields:
             v = getattr(self, name)
             if v is None:
-                # None means "absent": allowed only for fields whose default is None.
-                if self.__dataclass_fields__[name].default is None:  # type: ignore[attr-defined]
+                if name in lay.none_ok:
                     continue
                 raise _within(cls, WireError(f"{name}: missing (nil)"))
             try:
@@ -938,24 +961,24 @@ class Struct:
 
     def _to_map(self) -> dict[str, Any]:
         out: dict[str, Any] = {}
-        for name, spec, _ in _specs(type(self)):
+        for name, spec in _layout(type(self)).fields:
             v = getattr(self, name)
             if v is not None:
                 out[name] = spec.encode(v)
         return out
 
     @classmethod
-    def _from_map(cls: type[M], d: Mapping[Any, Any], skip: tuple[str, ...] = ()) -> M:
-        specs = _specs(cls)
-        names = {n for n, _, _ in specs}
-        for k in d:
-            if k not in names and k not in skip:
-                raise _whole(cls, f"unknown field {k!r}")
-        for n, _, required in specs:
-            if required and d.get(n) is None:
+    def _from_map(cls: type[M], d: Mapping[Any, Any], skip: frozenset[str] = frozenset()) -> M:
+        lay = _layout(cls)
+        extra = d.keys() - lay.names - skip
+        if extra:
+            raise _whole(cls, f"unknown field {sorted(map(repr, extra))[0]}")
+        for n in lay.required:
+            if d.get(n) is None:
                 raise _whole(cls, f"missing field {n!r}")
-        kwargs = {k: v for k, v in d.items() if k not in skip}
-        return cls(**kwargs)
+        if skip:
+            d = {k: v for k, v in d.items() if k not in skip}
+        return cls(**d)
 
 
 class Message(Struct):
@@ -993,7 +1016,7 @@ def message(
         cls.TYPE = type_name
         cls.SCHEMA = schema
         cls.MAX_BYTES = max_bytes
-        _specs(cls)  # fail at import time if a field lacks a spec
+        _layout(cls)  # fail at import time if a field lacks a spec
         REGISTRY[type_name] = cls
         return cls
 
@@ -1007,6 +1030,9 @@ def encode(msg: Message) -> bytes:
     d = {"type": msg.TYPE, "schema": msg.SCHEMA}
     d.update(msg._to_map())
     return msgpack.packb(d, use_bin_type=True)
+
+
+_ENVELOPE = frozenset(("type", "schema"))
 
 
 def _unpack(payload: object, max_bytes: int = MAX_PAYLOAD_BYTES, what: str = "") -> dict[Any, Any]:
@@ -1029,7 +1055,10 @@ def _unpack(payload: object, max_bytes: int = MAX_PAYLOAD_BYTES, what: str = "")
             max_ext_len=0,
         )
     except Exception as exc:  # msgpack raises several unrelated types for bad bytes
-        raise WireError(f"payload is not valid msgpack within limits: {exc}") from None
+        why = str(exc) or {"FormatError": "reserved byte", "StackError": "nested too deep"}.get(
+            type(exc).__name__, type(exc).__name__
+        )
+        raise WireError(f"payload is not valid msgpack within limits: {why}") from None
     if not isinstance(d, dict):
         raise WireError(f"payload: expected a map, got {_tname(d)}")
     return d
@@ -1047,7 +1076,7 @@ def _build(cls: type[T], d: Mapping[Any, Any]) -> T:
     schema = d.get("schema")
     if type(schema) is not int or schema != cls.SCHEMA:
         raise WireError(f"{cls.TYPE}: unknown schema version {schema!r} (supported: {cls.SCHEMA})")
-    return cls._from_map(d, skip=("type", "schema"))
+    return cls._from_map(d, skip=_ENVELOPE)
 
 
 def decode(kind: type[T] | str, payload: object) -> T:

@@ -232,6 +232,24 @@ def test_python_inputs_are_canonicalised():
     assert f.quat_wxyz == ((1.0, 0.0, 0.0, 0.0),)
 
 
+def test_huge_finite_values_are_accepted():
+    # The fast path sums a vector to detect inf/nan; an overflowing sum of finite
+    # values must still be accepted (via the element-by-element path).
+    big = (1e308, 1e308, -1e308)
+    m = wire.Truth(
+        body_id="b",
+        tick=0,
+        time_s=0.0,
+        position_m=big,
+        quat_wxyz=(1.0, 0.0, 0.0, 0.0),
+        velocity_m_s=big,
+        omega_rad_s=(0.0, 0.0, 0.0),
+    )
+    assert wire.decode(wire.Truth, wire.encode(m)).position_m == big
+    f = wire.TruthFrame.of(0, 0.0, [m])
+    assert wire.decode(wire.TruthFrame, wire.encode(f)).velocity_m_s == (big,)
+
+
 def test_construction_validates_like_decoding():
     with pytest.raises(WireError, match=r"motors.commands\[1\]: nan is not finite"):
         wire.Motors(robot_id="r1", tick=0, commands=[0.0, float("nan")])
@@ -343,7 +361,7 @@ NAN, INF = float("nan"), float("inf")
 MALFORMED = [
     # (expected kind, payload, reason pattern)
     ("sensors", b"", r"not valid msgpack"),
-    ("sensors", b"\xc1", r"not valid msgpack"),  # reserved byte
+    ("sensors", b"\xc1", r"not valid msgpack within limits: reserved byte"),
     ("sensors", wire.encode(SAMPLES["sensors"])[:-3], r"not valid msgpack"),  # truncated
     ("sensors", wire.encode(SAMPLES["sensors"]) + b"\x00", r"not valid msgpack"),  # trailing
     ("sensors", msgpack.packb([1, 2, 3]), r"payload: expected a map, got tuple"),
@@ -440,7 +458,7 @@ MALFORMED = [
     ("clock", _mutated("clock", mode="fast"), r"clock.mode: 'fast' is not one of lockstep, real"),
     ("clock", _mutated("clock", dt_s=0.0), r"clock.dt_s: 0.0 is not > 0"),
     ("event", _mutated("event", kind="exploded"), r"event.kind: 'exploded' is not one of"),
-    ("event", _mutated("event", detail={"a": {"b": 1}}), r"event.detail.a: expected nil, bool"),
+    ("event", _mutated("event", detail={"a": {"b": 1}}), r"event.detail.a: maps are not allowed"),
     ("event", _mutated("event", detail={"a": [[1]]}), r"detail.a\[0\]: nested lists or maps"),
     ("event", _mutated("event", detail={"a": NAN}), r"event.detail.a: nan is not finite"),
     ("event", _mutated("event", detail=[1]), r"event.detail: expected a map, got tuple"),
@@ -556,13 +574,13 @@ def test_payload_types():
         # msgpack's own limits: an array, map, string or blob too long for any field.
         (
             msgpack.packb({"type": "motors", "commands": [0.0] * (wire.MAX_ARRAY_LEN + 1)}),
-            r"not valid msgpack within limits",
+            r"not valid msgpack within limits: 4097 exceeds max_array_len\(4096\)",
         ),
         (msgpack.packb({f"k{i}": 0 for i in range(wire.MAX_MAP_LEN + 1)}), r"within limits"),
         (msgpack.packb({"type": "x" * (wire.MAX_STR_LEN + 1)}), r"within limits"),
         (msgpack.packb({"type": b"motors"}, use_bin_type=True), r"within limits"),
         (msgpack.packb({"type": msgpack.ExtType(1, b"ab")}), r"within limits"),
-        (b"\x91" * 5000, r"within limits"),  # nested arrays 5000 deep
+        (b"\x91" * 5000, r"within limits: nested too deep"),
     ],
     ids=["size", "array", "map", "string", "bin", "ext", "deep"],
 )
