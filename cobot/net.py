@@ -103,8 +103,10 @@ class NetConfig:
     listen : endpoints to listen on; default none (client), ``tcp/127.0.0.1:0`` (peer),
         the router endpoint (router), or the config file's.
     config_file : a Zenoh JSON5 config file used as the base instead of the defaults.
-    lease_ms, keep_alive : transport lease (how soon a hung peer is declared gone) and
-        keep-alive messages per lease; set both sides alike (Zenoh default 10000 ms, 4).
+    lease_ms, keep_alive : the transport lease this process advertises (the others
+        declare it gone, e.g. drop its liveliness tokens, after this long without
+        hearing from it, so it bounds how soon a hung process is noticed) and
+        keep-alive messages per lease (Zenoh default 10000 ms, 4).
     connect_timeout_ms : how long opening a session waits for its ``connect`` endpoints;
         ``-1`` waits forever. Default 10 s for clients, 0 (retry in background) otherwise.
     """
@@ -275,8 +277,8 @@ def add_net_arguments(
         "--lease-ms",
         type=int,
         metavar="MS",
-        help="transport lease: a hung process is declared gone after this long "
-        "(Zenoh default 10000)",
+        help="transport lease: others declare this process gone this long after it "
+        "hangs (Zenoh default 10000)",
     )
     if modes:
         g.add_argument(

@@ -514,9 +514,11 @@ def test_liveliness_through_router(router):
         assert wait_until(lambda: (keys.alive("r1"), zenoh.SampleKind.DELETE) in events)
         # A session that closes takes its token with it.
         with open_session(client(router)) as other:
-            other.liveliness().declare_token(keys.alive("r2"))
+            kept = other.liveliness().declare_token(keys.alive("r2"))  # not undeclared
             assert wait_until(lambda: (keys.alive("r2"), zenoh.SampleKind.PUT) in events)
+            assert (keys.alive("r2"), zenoh.SampleKind.DELETE) not in events
         assert wait_until(lambda: (keys.alive("r2"), zenoh.SampleKind.DELETE) in events)
+        del kept
         sub.undeclare()
 
 
@@ -613,3 +615,49 @@ def test_client_without_router_fails_with_a_clear_error():
     n = NetConfig(connect=(net.tcp_endpoint(port),), connect_timeout_ms=0)
     with pytest.raises(NetError, match=rf"cannot open a Zenoh session \(client, connect .*{port}"):
         open_session(n)
+
+
+HUNG_ROBOT = """
+import sys, time
+from cobot import net, wire
+n = net.NetConfig(connect=(sys.argv[1],), lease_ms=1000, keep_alive=4)
+with net.open_session(n) as s:
+    token = s.liveliness().declare_token(wire.Keys().alive("hung"))  # kept: GC would undeclare
+    print("ready", flush=True)
+    time.sleep(60)
+"""
+
+
+def test_lease_setting_catches_a_hung_process():
+    # A stopped process keeps its socket open, so only the lease can notice it.
+    # The lease a process advertises is what the others wait for: the robot's 1 s
+    # lease makes its token go long before Zenoh's default 10 s lease would (with
+    # the robot at the default, this test fails).
+    port = net.free_tcp_port()
+    endpoint = net.tcp_endpoint(port)
+    r = Router("--listen", endpoint)
+    env = {k: v for k, v in os.environ.items() if k != net.CONFIG_ENV}
+    env["PYTHONPATH"] = str(REPO)
+    robot = subprocess.Popen(
+        [sys.executable, "-c", HUNG_ROBOT, endpoint],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    events: list[zenoh.SampleKind] = []
+    try:
+        assert robot.stdout.readline().strip() == "ready"
+        with open_session(client(endpoint)) as watcher:
+            sub = watcher.liveliness().declare_subscriber(
+                wire.Keys().alive("hung"), lambda s: events.append(s.kind), history=True
+            )
+            assert wait_until(lambda: zenoh.SampleKind.PUT in events)
+            robot.send_signal(signal.SIGSTOP)
+            assert wait_until(lambda: zenoh.SampleKind.DELETE in events, timeout_s=6.0)
+            sub.undeclare()
+    finally:
+        robot.kill()
+        robot.wait(timeout=10)
+        robot.stdout.close()
+        assert r.stop() == 0
