@@ -151,19 +151,20 @@ class NetConfig:
         except Exception as exc:  # zenoh.ZError; the text names the JSON5 problem
             raise NetError(f"--zenoh-config {self.config_file}: {_zerr(exc)}") from None
 
-    def effective_mode(self) -> str:
+    def _mode(self, cfg: zenoh.Config) -> str:
         if self.mode is not None:
             return self.mode
-        if self.config_file is not None:
-            file_mode = json.loads(self._base()[0].get_json("mode"))
-            if file_mode in MODES:
-                return str(file_mode)
-        return "client"
+        file_mode = json.loads(cfg.get_json("mode"))
+        return str(file_mode) if file_mode in MODES else "client"
+
+    def effective_mode(self) -> str:
+        """The mode the session will have: explicit, else the config file's, else client."""
+        return self._mode(self._base()[0])
 
     def to_zenoh(self) -> zenoh.Config:
         """The :class:`zenoh.Config` this describes."""
         cfg, from_file = self._base()
-        mode = self.effective_mode()
+        mode = self._mode(cfg)
 
         def put(key: str, value: Any) -> None:
             cfg.insert_json5(key, json.dumps(value))
@@ -204,10 +205,11 @@ class NetConfig:
     def describe(self) -> str:
         """One line for logs: mode and endpoints as Zenoh will use them."""
         cfg = self.to_zenoh()
-        eps = json.loads(cfg.get_json("connect/endpoints"))
-        lst = json.loads(cfg.get_json("listen/endpoints"))
+        mode, eps, lst = (
+            json.loads(cfg.get_json(k)) for k in ("mode", "connect/endpoints", "listen/endpoints")
+        )
         src = f", config {self.config_file}" if self.config_file else ""
-        return f"{self.effective_mode()}, connect {eps or '-'}, listen {lst or '-'}{src}"
+        return f"{mode}, connect {eps or '-'}, listen {lst or '-'}{src}"
 
 
 def _zerr(exc: BaseException) -> str:

@@ -661,3 +661,25 @@ def test_lease_setting_catches_a_hung_process():
         robot.wait(timeout=10)
         robot.stdout.close()
         assert r.stop() == 0
+
+
+def test_clients_reconnect_after_router_restart():
+    endpoint = net.tcp_endpoint(net.free_tcp_port())
+    r = Router("--listen", endpoint)
+    got: list[wire.Motors] = []
+    counter = DropCounter()
+    with open_session(client(endpoint)) as a, open_session(client(endpoint)) as b:
+        sub = b.declare_subscriber(
+            "cobot/robot/r1/motors", net.guarded(lambda k, m: got.append(m), wire.Motors, counter)
+        )
+        data = wire.encode(MOTORS)
+        assert wait_until(lambda: a.put("cobot/robot/r1/motors", data) or got)
+        assert r.stop() == 0
+        r = Router("--listen", endpoint)
+        try:
+            got.clear()
+            assert wait_until(lambda: a.put("cobot/robot/r1/motors", data) or got, 10.0)
+        finally:
+            sub.undeclare()
+            assert r.stop() == 0
+    assert got[0] == MOTORS
