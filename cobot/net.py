@@ -254,20 +254,33 @@ def add_net_arguments(
     key_root: bool = True,
 ) -> None:
     """Add ``--connect``, ``--listen``, ``--zenoh-config``, ``--lease-ms`` and, when
-    ``modes`` is not empty, ``--mode``; with ``key_root``, ``--key-root``."""
+    ``modes`` is not empty, ``--mode``; with ``key_root``, ``--key-root``.
+
+    ``modes=()`` is for ``cobot router``, whose mode is fixed.
+    """
     g = parser.add_argument_group("network (Zenoh)")
+    is_router = not modes
     g.add_argument(
         "--connect",
         action="append",
         metavar="ENDPOINT",
-        help=f"endpoint to connect to, repeatable or comma-separated "
-        f"(default {DEFAULT_ROUTER_ENDPOINT}, a `cobot router` or zenohd)",
+        help="endpoint to connect to, repeatable or comma-separated "
+        + (
+            "(default none; give other routers to form a mesh)"
+            if is_router
+            else f"(default {DEFAULT_ROUTER_ENDPOINT}, a `cobot router` or zenohd)"
+        ),
     )
     g.add_argument(
         "--listen",
         action="append",
         metavar="ENDPOINT",
-        help="endpoint to listen on, repeatable or comma-separated (e.g. tcp/0.0.0.0:7447)",
+        help="endpoint to listen on, repeatable or comma-separated "
+        + (
+            f"(default {DEFAULT_ROUTER_ENDPOINT}; tcp/0.0.0.0:7447 for other machines)"
+            if is_router
+            else "(default none for clients, tcp/127.0.0.1:0 for peers)"
+        ),
     )
     g.add_argument(
         "--zenoh-config",
