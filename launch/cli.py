@@ -15,11 +15,11 @@ from collections.abc import Sequence
 
 from cobot.errors import UsageError
 
-#: subcommand -> module implementing it
-COMMANDS: dict[str, str] = {
-    "design": "cobot.design.cli",
-    "validate": "launch.validate",
-    "router": "cobot.router",
+#: subcommand -> (module implementing it, one-line help for ``cobot --help``)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "design": ("cobot.design.cli", "rotor-layout design: evaluate a layout, the Pareto front"),
+    "validate": ("launch.validate", "the paper's validation runs, in-process"),
+    "router": ("cobot.router", "a Zenoh router for the fleet"),
 }
 
 
@@ -32,9 +32,9 @@ class _Parser(argparse.ArgumentParser):
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     parser = _Parser(prog="cobot", description="Space CoBot fleet framework")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    for name, module_name in COMMANDS.items():
-        if command is not None and name != command:
-            sub.add_parser(name)
+    for name, (module_name, help_text) in COMMANDS.items():
+        if name != command:  # only the chosen command's module is imported
+            sub.add_parser(name, help=help_text)
             continue
         module = importlib.import_module(module_name)
         p = sub.add_parser(
