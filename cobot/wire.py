@@ -129,6 +129,7 @@ TOPICS: dict[str, str] = {
     "status": "robot/{id}/status",
     "task": "robot/{id}/task",
     "alive": "robot/{id}/alive",
+    "state": "robot/{id}/state",
     "stack_allocation": "stack/{id}/allocation",
     "dock_status": "dock/{id}/status",
     "dock_reserve": "dock/{id}/reserve",
@@ -238,6 +239,12 @@ class Keys:
 
     def task_all(self) -> str:
         return self.key("task", "*")
+
+    def state(self, robot_id: str) -> str:
+        return self.key("state", robot_id)
+
+    def state_all(self) -> str:
+        return self.key("state", "*")
 
     def alive(self, robot_id: str) -> str:
         return self.key("alive", robot_id)
@@ -1146,6 +1153,9 @@ STACK_ROLES = ("none", "leader", "member")
 WORLD_OPS = ("spawn_robot", "spawn_payload", "spawn_dock", "remove", "describe")
 BODY_KINDS = ("robot", "payload", "dock")
 TASK_OPS = ("goto", "hold", "cancel", "bid", "assign")
+#: ``none``: no goal; ``active``: moving to it; ``reached``: inside its tolerance
+#: (and it keeps holding there); ``failed``: given up, ``faults`` says why.
+GOAL_STATES = ("none", "active", "reached", "failed")
 
 
 @message("clock")
@@ -1239,10 +1249,27 @@ class Status(Message):
     stack_role: str = choice(*STACK_ROLES, default="none")
     stack_id: str | None = ident(default=None)
     sensor_gap_s: float | None = number(0.0, default=None)  # age of the last sensor message
+    goal_state: str = choice(*GOAL_STATES, default="none")
+    goal_seq: int = integer(default=0)  # counts goals accepted, so a director can tell them apart
 
     def validate(self) -> None:
         if (self.stack_role == "none") != (self.stack_id is None):
             raise WireError(f"stack_role {self.stack_role!r} with stack_id {self.stack_id!r}")
+
+
+@message("robot_state")
+@dataclass(frozen=True, kw_only=True)
+class RobotState(Message):
+    """``<root>/robot/<id>/state``: the robot's own estimate at ``tick``, for its
+    neighbours' safety filters (published every tick, before its motors)."""
+
+    robot_id: str = ident()
+    tick: int = integer()
+    time_s: float = number(0.0)
+    position_m: Vec = vector(3)
+    velocity_m_s: Vec = vector(3)
+    radius_m: float = number(positive=True)
+    stack_id: str | None = ident(default=None)
 
 
 @message("truth")
@@ -1384,6 +1411,9 @@ class WorldReply(Message):
     tick: int | None = integer(default=None)
     time_s: float | None = number(0.0, default=None)
     bodies: tuple[BodyInfo, ...] = nested_list(BodyInfo, MAX_BODIES)
+    module_min_m: Vec | None = vector(3, default=None)  # the module's interior box
+    module_max_m: Vec | None = vector(3, default=None)
+    control_period_s: float | None = number(positive=True, default=None)
 
 
 @dataclass(frozen=True, kw_only=True)

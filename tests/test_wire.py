@@ -57,6 +57,14 @@ SAMPLES: dict[str, wire.Message] = {
         coupling=COUPLING,
     ),
     "motors": wire.Motors(robot_id="r1", tick=42, commands=(0.1, -0.2, 0.3, -0.4, 0.5, -1.0)),
+    "robot_state": wire.RobotState(
+        robot_id="r1",
+        tick=42,
+        time_s=0.42,
+        position_m=(0.1, -0.2, 1.3),
+        velocity_m_s=(0.0, 0.1, 0.0),
+        radius_m=0.25,
+    ),
     "status": wire.Status(
         robot_id="r1",
         time_s=3.5,
@@ -693,6 +701,7 @@ EXPECTED_KEYS = {
     "status": ("status", "r1", "cobot/robot/r1/status"),
     "task": ("task", "r1", "cobot/robot/r1/task"),
     "alive": ("alive", "r1", "cobot/robot/r1/alive"),
+    "state": ("state", "r1", "cobot/robot/r1/state"),
     "stack_allocation": ("stack_allocation", "s1", "cobot/stack/s1/allocation"),
     "dock_status": ("dock_status", "d1", "cobot/dock/d1/status"),
     "dock_reserve": ("dock_reserve", "d1", "cobot/dock/d1/reserve"),
