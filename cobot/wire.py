@@ -1454,6 +1454,12 @@ class TaskRequest(Message):
     quat_wxyz: Vec | None = quaternion(default=None)
     max_speed_m_s: float | None = number(positive=True, default=None)
     task: TaskSpec | None = nested(TaskSpec, default=None)
+    # goto only: when the goal counts as reached, and route scripting
+    tolerance_m: float | None = number(positive=True, default=None)
+    tolerance_rad: float | None = number(positive=True, default=None)
+    hold_s: float | None = number(0.0, default=None)  # inside tolerance this long
+    not_before_s: float | None = number(0.0, default=None)  # sim time it may start
+    queue: bool = flag(default=False)  # append after the current goals instead of replacing
 
     def validate(self) -> None:
         if self.op == "goto" and (self.position_m is None or self.quat_wxyz is None):
