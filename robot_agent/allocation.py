@@ -4,30 +4,45 @@ The rotors map commands to wrench through the effectiveness (actuation)
 matrix, ``[F; M] = A u`` (see :mod:`cobot.vehicle`), with ``|u_i| <= l_i``
 (``l_i = 1`` for the normalised commands of :mod:`cobot.conventions`). The set
 of wrenches the rotors can make is the zonotope ``Z = A [-l, l]^N``.
+"Effort" is ``sum (u_i / l_i)^2``, the squared norm of the normalised
+commands (``sum u_i^2`` when the limits are equal).
 
 Every strategy first tries the minimum-norm solution ``u = A^+ w`` (one cached
-matrix-vector product). It is returned unchanged whenever it is within bounds:
-for a square ``A`` it is the exact inverse, for redundant rotors the least
-effort allocation. Otherwise, with ``w`` outside ``Z`` or (redundant rotors
-only) inside ``Z`` but beyond the reach of ``A^+``:
+matrix-vector product, about 2 us). It is returned unchanged whenever it is
+within bounds: for a square ``A`` it is the exact inverse, for redundant rotors
+the least-effort allocation. Otherwise, with ``w`` outside ``Z`` or (redundant
+rotors only) inside ``Z`` but beyond the reach of ``A^+``:
 
 ``"preserve_direction"`` (default)
-    The largest ``s <= 1`` with ``s w`` in ``Z`` (exact, from the cached facets
-    of ``Z``: ``s = min_k h_k / |n_k . w|``), then the least-effort ``u`` for
-    ``s w``. The wrench keeps its direction and is scaled down.
+    The largest ``s <= 1`` with ``s w`` in ``Z``, then the least-effort ``u``
+    for ``s w``. The wrench keeps its direction and is scaled down. ``s`` is
+    exact and closed form from the cached facets ``|n_k . w| <= h_k`` of
+    ``Z``: ``s = min(1, min_k h_k / |n_k . w|)`` (for a square ``A`` simply
+    ``1 / max|A^-1 w|``); this is the linear programme
+    ``max s, A u = s w, |u| <= 1`` solved without iterating.
 ``"torque_priority"``
     The torque alone first: the largest ``t <= 1`` with ``[0; t M]`` in ``Z``;
-    then the largest ``f <= 1`` with ``[f F; t M]`` in ``Z``. Torque and force
-    each keep their direction; the torque is exact whenever ``[0; M]`` is
-    attainable, whatever the force asks.
+    then the largest ``f <= 1`` with ``[f F; t M]`` in ``Z`` (both closed form
+    from the facets). Torque and force each keep their direction; the torque
+    is exact whenever ``[0; M]`` is attainable, whatever the force asks.
 ``"least_squares"``
     The bounded optimum: ``min ||A u - w||`` over the box (bounded-variable
-    least squares, Stark & Parker 1995), then the least effort ``min ||u||``
-    among the minimisers. The achieved wrench is the Euclidean projection of
-    ``w`` onto ``Z`` (unique); the norm mixes N and N m as given.
+    least squares, Stark & Parker 1995), then the least effort among the
+    minimisers. The achieved wrench is the Euclidean projection of ``w`` onto
+    ``Z`` (unique); the norm mixes N and N m as given. This is what
+    ``scipy.optimize.lsq_linear(A, w, bounds=(-1, 1))`` computes (without the
+    least-effort step); ``benchmarks/allocation.py`` compares the two.
 ``"clip"``
     Naive per-rotor clipping of ``A^+ w``, kept only as the baseline the
     validation compares against. It changes the wrench's direction.
+
+Commands on the boundary of ``Z``: the facets the target lies on force every
+generator not in them to its bound (the sign that supports the facet); the
+generators in the facet are solved for on it. The stack's facets are
+degenerate (six to eight generators span a five-dimensional facet), so there
+the least-effort solution on the face is computed, as in the interior, by a
+semismooth Newton method on the dual of ``min ||u|| s.t. A u = b, |u| <= 1``
+(``u = clip(A^T lam)``), with an exact line search.
 
 Whatever the strategy, every call reports the achieved wrench ``A u``, the
 unallocated remainder ``w - A u`` and which rotors saturated
@@ -36,7 +51,10 @@ unallocated remainder ``w - A u`` and which rotors saturated
 Caching: :class:`Allocator` keeps the pseudo-inverse, the facets of ``Z`` and
 the reduced matrices for the current geometry (the matrix, i.e. rotor layout
 and centre of mass), the working-rotor set and the limits; they are recomputed
-only when one of these changes (``factorisations`` counts how often).
+only when one of these changes (``factorisations`` counts how often). The
+active-set solver also keeps ``pinv(A[:, F])`` for each free set ``F`` it
+meets (at most ``SUBSET_CACHE``), so a subproblem is one matrix-vector
+product once warm.
 
 Rank: a nominal matrix of rank < 6 is a design error and raises ``ValueError``
 (``require_full_rank=True``, the default). Failed rotors are a run-time event
@@ -45,6 +63,9 @@ below 6 (a hexarotor losing one rotor is 6 x 5, rank 5) every strategy works
 in the wrench subspace the rotors still span: the part of ``w`` outside it is
 reported in the remainder, and ``"preserve_direction"`` keeps the direction of
 the attainable part (the projection of ``w`` on that subspace).
+Above ``MAX_FACETS`` candidate facets (more than 24 rotors) the scale factors
+come from a HiGHS linear programme instead (correct, not fast), and least
+effort is enforced only for attainable targets.
 """
 
 from __future__ import annotations
@@ -76,6 +97,7 @@ SATURATION_TOL = 1e-9
 #: Cached minimum-norm operators, one per free set met by the solvers.
 SUBSET_CACHE = 8192
 _GRAD_TOL = 1e-12
+_EYE = [np.eye(m) for m in range(7)]
 _EQ_TOL = 1e-13
 
 
@@ -125,7 +147,7 @@ def _bvls(
     """
     k = a.shape[1]
     free = np.abs(x_start) < 1.0
-    x = np.clip(x_start, -1.0, 1.0)
+    x = np.minimum(np.maximum(x_start, -1.0), 1.0)
     gtol = _GRAD_TOL * _abs_max(a.ravel()) * (_abs_max(b) + float(np.abs(a).sum()))
     solves = 0
     tried = np.zeros(k, dtype=bool)  # freed but pushed straight back out: skip for now
@@ -186,26 +208,37 @@ def _exact_step(t: Array, ad: Array, bd: float) -> float | None:
     """Exact line search of the piecewise-quadratic dual along a descent direction.
 
     ``psi'(s) = ad . clip(t + s ad) - bd`` is piecewise linear and
-    non-decreasing; returns its first zero for ``s > 0`` (None when it stays
-    negative: the dual is unbounded, the target is not interior).
+    non-decreasing in ``s``; walk its breakpoints in order (plain Python: at
+    most 2k of them) and return its first zero for ``s >= 0``, or None when it
+    stays negative (the dual is unbounded below: the target is not interior).
     """
-    nz = ad != 0.0
-    tn, an = t[nz], ad[nz]
-    br = np.concatenate(((1.0 - tn) / an, (-1.0 - tn) / an))
-    br = np.sort(br[br > 0.0])
-    d0 = float(ad.dot(np.clip(t, -1.0, 1.0))) - bd
+    d0 = -bd
+    slope = 0.0
+    events: list[tuple[float, float]] = []
+    for ti, ai in zip(t.tolist(), ad.tolist(), strict=True):
+        d0 += ai * (1.0 if ti > 1.0 else -1.0 if ti < -1.0 else ti)
+        if ai == 0.0:
+            continue
+        lo, hi = (-1.0 - ti) / ai, (1.0 - ti) / ai  # where t + s ad crosses -1 and +1
+        s_in, s_out = (lo, hi) if ai > 0.0 else (hi, lo)
+        if s_out <= 0.0:
+            continue  # saturated for every s > 0
+        a2 = ai * ai
+        if s_in <= 0.0:
+            slope += a2
+        else:
+            events.append((s_in, a2))
+        events.append((s_out, -a2))
     if d0 >= 0.0:
         return 0.0
-    if br.size == 0:
-        return None
-    vals = np.clip(t[None, :] + br[:, None] * ad[None, :], -1.0, 1.0).dot(ad) - bd
-    i = int(np.argmax(vals >= 0.0))
-    v1 = float(vals[i])
-    if v1 < 0.0:
-        return None
-    s0, v0 = (0.0, d0) if i == 0 else (float(br[i - 1]), float(vals[i - 1]))
-    s1 = float(br[i])
-    return s0 + (s1 - s0) * (-v0) / (v1 - v0) if v1 > v0 else s1
+    events.sort()
+    s_prev, v = 0.0, d0
+    for s_e, ds in events:
+        v_e = v + slope * (s_e - s_prev)
+        if v_e >= 0.0:
+            return s_prev - v / slope
+        s_prev, v, slope = s_e, v_e, slope + ds
+    return s_prev - v / slope if slope > 0.0 else None
 
 
 def _least_norm_box(a: Array, b: Array, max_iter: int = 60) -> tuple[Array | None, int]:
@@ -227,22 +260,30 @@ def _least_norm_box(a: Array, b: Array, max_iter: int = 60) -> tuple[Array | Non
     dl = c.diagonal().tolist()
     if min(dl) ** 2 <= 1e-9 * max(dl) ** 2:
         return None, 0
-    reg = 1e-12 * float(np.trace(gram)) / m
-    eye = reg * np.eye(m)
+    reg = _EYE[m] * (1e-12 * float(gram.trace()) / m)  # when fewer than m are unsaturated
+    at = a.T
+    t = at.dot(lam)
     for it in range(max_iter):
-        t = a.T.dot(lam)
-        u = np.clip(t, -1.0, 1.0)
+        u = np.minimum(np.maximum(t, -1.0), 1.0)
         g = a.dot(u) - b
         if _abs_max(g) <= tol:
             return u, it
-        a_s = a[:, np.abs(t) <= 1.0]
-        c, d, info = lapack.dposv(a_s.dot(a_s.T) + eye, -g)
+        inside = np.abs(t) <= 1.0
+        a_s = a * inside
+        c, d, info = lapack.dposv(a_s.dot(a_s.T) + reg, -g)
         if info != 0:
             return None, it
-        step = _exact_step(t, a.T.dot(d), float(b.dot(d)))
+        ad = at.dot(d)
+        t_full = t + ad
+        # Each t_j moves linearly: if none changes region, the full step is exact.
+        if np.array_equal(np.abs(t_full) <= 1.0, inside) and np.array_equal(t_full > 1.0, t > 1.0):
+            lam, t = lam + d, t_full
+            continue
+        step = _exact_step(t, ad, float(b.dot(d)))
         if not step:
             return None, it
         lam = lam + step * d
+        t = at.dot(lam)
     return None, max_iter
 
 
@@ -337,44 +378,30 @@ class AllocationResult:
         commands are then feasible but not proven optimal).
     """
 
-    __slots__ = (
-        "commands",
-        "wrench",
-        "strategy",
-        "iterations",
-        "converged",
-        "_a",
-        "_limits",
-        "_working",
-        "_achieved",
-    )
+    __slots__ = ("commands", "wrench", "strategy", "iterations", "converged", "_ctx", "_achieved")
 
     def __init__(
         self,
         commands: Array,
         wrench: Array,
         strategy: str,
-        iterations: int,
-        converged: bool,
-        a: Array,
-        limits: Array,
-        working: Array | None,
+        ctx: tuple[Array, Array, Array | None],
+        iterations: int = 0,
+        converged: bool = True,
     ) -> None:
         self.commands = commands
         self.wrench = wrench
         self.strategy = strategy
         self.iterations = iterations
         self.converged = converged
-        self._a = a
-        self._limits = limits
-        self._working = working
+        self._ctx = ctx  # (A, limits, working mask or None) at the time of the call
         self._achieved: Array | None = None
 
     @property
     def achieved(self) -> Array:
         """Achieved wrench ``A @ commands`` (6,)."""
         if self._achieved is None:
-            self._achieved = self._a.dot(self.commands)
+            self._achieved = self._ctx[0].dot(self.commands)
         return self._achieved
 
     @property
@@ -385,9 +412,10 @@ class AllocationResult:
     @property
     def saturated(self) -> Array:
         """(N,) bool: working rotors at their limit (within ``SATURATION_TOL``)."""
-        sat = np.abs(self.commands) >= self._limits * (1.0 - SATURATION_TOL)
-        if self._working is not None:
-            sat &= self._working
+        _, limits, working = self._ctx
+        sat = np.abs(self.commands) >= limits * (1.0 - SATURATION_TOL)
+        if working is not None:
+            sat &= working
         return sat
 
     @property
@@ -596,6 +624,7 @@ class Allocator:
         aw = self._a[:, self._work] * lw  # scaled: commands in [-1, 1]
         self._lw = lw
         self._unit = bool(np.all(lw == 1.0)) and self._working_mask is None
+        self._ctx = (self._a, self._limits, self._working_mask)
         k = aw.shape[1]
         if k:
             u, s, vt = np.linalg.svd(aw, full_matrices=False)
@@ -669,8 +698,8 @@ class Allocator:
         ul = us.tolist()
         # A non-finite wrench makes the sum non-finite and takes the checked path.
         if ul and max(ul) <= 1.0 and min(ul) >= -1.0 and isfinite(sum(ul)):
-            if strategy in STRATEGIES:
-                return self._result(us, w, strategy, 0, True)
+            if self._unit and strategy in STRATEGIES:
+                return AllocationResult(us, w, strategy, self._ctx)
         return self._allocate_slow(w, us, strategy)
 
     def _result(
@@ -681,9 +710,7 @@ class Allocator:
         else:
             u = np.zeros(self.n_rotors)
             u[self._work] = us * self._lw
-        return AllocationResult(
-            u, w, strategy, iterations, converged, self._a, self._limits, self._working_mask
-        )
+        return AllocationResult(u, w, strategy, self._ctx, iterations, converged)
 
     def _allocate_slow(self, w: Array, us: Array, strategy: str) -> AllocationResult:
         w = _as_wrench(w)
@@ -703,7 +730,7 @@ class Allocator:
             x, n_it = self._scaled_square(w, us, strategy), 0
         else:
             x, n_it = self._scaled(w, wr, strategy)
-        np.clip(x, -1.0, 1.0, out=x)
+        x = np.minimum(np.maximum(x, -1.0), 1.0)
         return self._result(x, w, strategy, n_it, converged)
 
     def attainable(self, wrench: ArrayLike) -> bool:
@@ -717,13 +744,19 @@ class Allocator:
             if np.linalg.norm(w - self._q @ wr) > 1e-9 * (1.0 + np.linalg.norm(w)):
                 return False
         if self._nf is not None:
-            return _abs_max(np.abs(self._nf.dot(wr)) * self._inv_h) <= 1.0 + BIND_TOL
+            return float((np.abs(self._nf.dot(wr)) * self._inv_h).max()) <= 1.0 + BIND_TOL
         return self._ray_lp(np.zeros(self._r), wr) >= 1.0 - 1e-9
 
     # -- strategies --------------------------------------------------------
 
     def _least_squares(self, wr: Array, us: Array) -> tuple[Array, int, bool]:
         a = self._ar
+        if not self._square and self._nf is not None:
+            tw = self._nf.dot(wr)
+            if float((np.abs(tw) * self._inv_h).max()) <= 1.0 + BIND_TOL:
+                # Attainable: no residual to minimise, only the effort.
+                x, n_it = self._commands_for(wr, tw)
+                return x, n_it, True
         x, n_it, converged = _bvls(a, wr, us, self._max_iter, self._sub)
         if self._square:
             return x, n_it, converged  # full column rank: the minimiser is unique
@@ -766,7 +799,7 @@ class Allocator:
         if nf is None:
             return self._scaled_lp(w, wr, strategy)
         tw = nf.dot(wr)
-        m = _abs_max(np.abs(tw) * inv_h)
+        m = float((np.abs(tw) * inv_h).max())
         if m <= 1.0 + BIND_TOL:
             return self._commands_for(wr, tw)  # attainable, beyond the reach of A^+
         if strategy == "preserve_direction":
@@ -774,7 +807,7 @@ class Allocator:
             return self._commands_for(wr * s, tw * s)
         dm, df = self._torque_force(w)
         gm = nf.dot(dm)
-        t = min(1.0, 1.0 / max(_abs_max(np.abs(gm) * inv_h), 1e-300))
+        t = min(1.0, 1.0 / max(float((np.abs(gm) * inv_h).max()), 1e-300))
         gf = tw - gm  # wr = dm + df
         f = self._room(gm * t, gf, h)
         return self._commands_for(dm * t + df * f, gm * t + gf * f)
