@@ -251,25 +251,40 @@ def _acceleration_command(state: RigidBodyState, ref: Reference, g: PositionGain
     return ref.acceleration_m_s2 - g.kx_1_s2 * e_x - g.kv_1_s * e_v
 
 
+def _cross(a: Array, b: Array) -> Array:
+    # np.cross costs ~8 us on 3-vectors (axis handling); this is ~1 us.
+    return np.array(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
+
+
 def position_control(state: RigidBodyState, ref: Reference, gains: PositionGains) -> Array:
     """Body-frame force ``F = m R^T (a_d - k_x e_x - k_v e_v)`` (N), shape (3,)."""
-    return gains.mass_kg * (state.rotation.T @ _acceleration_command(state, ref, gains))
+    return _force(state.rotation, _acceleration_command(state, ref, gains), gains)
 
 
-def _feedforward(
-    r: Array, rd: Array, omega: Array, ref: Reference, j: Array, form: Form
-) -> tuple[Array, Array]:
-    """(e_omega, feed-forward torque) of the attitude law, body frame."""
+def _force(r: Array, p: Array, gains: PositionGains) -> Array:
+    return gains.mass_kg * (r.T @ p)
+
+
+def _torque(
+    r: Array, state: RigidBodyState, ref: Reference, gains: AttitudeGains, form: Form
+) -> Array:
+    """``-K_R e_R - K_omega e_omega + feed-forward`` for the body rotation ``r``."""
+    rd = ref.rotation
+    j = gains.inertia_kg_m2
+    omega = state.omega_rad_s
     transport = r.T @ rd
-    w_d = transport @ ref.omega_rad_s
+    w_d = transport @ ref.omega_rad_s  # desired rate in the body frame
     wdot_d = transport @ ref.omega_dot_rad_s2
     if form == "paper":
-        ff = np.cross(w_d, j @ w_d) + j @ wdot_d
+        ff = _cross(w_d, j @ w_d) + j @ wdot_d
     elif form == "lee2012":
-        ff = np.cross(omega, j @ omega) - j @ (np.cross(omega, w_d) - wdot_d)
+        ff = _cross(omega, j @ omega) - j @ (_cross(omega, w_d) - wdot_d)
     else:
         raise ValueError(f"form must be 'paper' or 'lee2012', got {form!r}")
-    return omega - w_d, ff
+    e_r = attitude_error(r, rd)
+    return -gains.k_R_nm @ e_r - gains.k_omega_nm_s @ (omega - w_d) + ff
 
 
 def attitude_control(
@@ -280,21 +295,17 @@ def attitude_control(
     ``M = -K_R e_R - K_omega e_omega + feed-forward``; ``form`` selects the
     paper's feed-forward (default) or Lee's original (module docstring).
     """
-    r = state.rotation
-    e_r = attitude_error(r, ref.rotation)
-    e_w, ff = _feedforward(r, ref.rotation, state.omega_rad_s, ref, gains.inertia_kg_m2, form)
-    return -gains.k_R_nm @ e_r - gains.k_omega_nm_s @ e_w + ff
+    return _torque(state.rotation, state, ref, gains, form)
 
 
 def controller(
     state: RigidBodyState, ref: Reference, params: ControllerParams, form: Form = "paper"
 ) -> Array:
     """The paper's controller: the body wrench ``[F; M]`` (N, N m), shape (6,)."""
+    r = state.rotation
+    p = _acceleration_command(state, ref, params.position)
     return np.concatenate(
-        (
-            position_control(state, ref, params.position),
-            attitude_control(state, ref, params.attitude, form),
-        )
+        (_force(r, p, params.position), _torque(r, state, ref, params.attitude, form))
     )
 
 
@@ -419,12 +430,12 @@ def robust_control(
     ``M = attitude_control(...) - K_I z_R``.
     """
     base = params.base
+    r = state.rotation
     p = _acceleration_command(state, ref, base.position)
     p = p - params.ki_position_1_s3 * integral.position_m_s
-    force = base.position.mass_kg * (state.rotation.T @ p)
-    torque = attitude_control(state, ref, base.attitude, form)
+    torque = _torque(r, state, ref, base.attitude, form)
     torque = torque - params.k_I_attitude_nm_s @ integral.attitude_s
-    return np.concatenate((force, torque))
+    return np.concatenate((_force(r, p, base.position), torque))
 
 
 def _wrench(name: str, w: ArrayLike) -> Array:
