@@ -1,0 +1,452 @@
+"""One robot's flight computer: goals -> reference -> controller -> safety -> allocator.
+
+The :class:`Autopilot` composes the pure pieces of this package (as rotorpy's
+environment composes vehicle, controller and trajectory) and keeps the little
+state they need between ticks: the goal queue, the planned reference, the
+robust controller's integrator and the allocator's cached factorisation. The
+same object runs in-process (``cobot validate``) and inside the agent process
+(``cobot agent``), so both give the same commands for the same sensor data.
+
+Each :meth:`Autopilot.update` (one control period):
+
+1. goal bookkeeping: the current goal counts as *reached* once the estimate
+   has stayed inside its tolerances for its hold time; then the next queued
+   goal starts (not before its ``not_before_s``), planned from the current
+   reference so the reference never jumps;
+2. the reference at ``t`` (a feasible trajectory, or the raw goal as a step
+   when ``reference="step"``, the paper's validation setting);
+3. the controller (the paper's, or the robust variant) gives a body wrench;
+4. its force is turned back into the commanded world acceleration
+   ``p = R F / m`` and passed through the decentralised safety filter
+   (neighbours and walls), then ``F = m R^T p_safe``;
+5. the allocator turns the wrench into rotor commands within ``|u| <= 1``;
+   the robust controller's anti-windup sees what was achieved.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from cobot import so3
+from cobot.attainable import analyse
+from cobot.scenario import ModuleBox
+from cobot.state import Reference, RigidBodyState
+from cobot.vehicle import Assembly, Vehicle
+from robot_agent.allocation import AllocationResult, Allocator
+from robot_agent.control import (
+    ControllerParams,
+    IntegralState,
+    RobustParams,
+    controller,
+    integral_update,
+    robust_control,
+)
+from robot_agent.safety import SafetyParams, safe_acceleration
+from robot_agent.trajectory import (
+    Trajectory,
+    limits_from_vehicle,
+    plan,
+    plan_hold,
+    reference_from_state,
+)
+
+Array = NDArray[np.float64]
+ControllerKind = Literal["paper", "robust"]
+
+
+@dataclass(frozen=True)
+class Goal:
+    """A pose to reach and hold (world frame)."""
+
+    position_m: tuple[float, float, float]
+    quat_wxyz: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+    max_speed_m_s: float | None = None
+    tolerance_m: float = 0.05
+    tolerance_rad: float = math.radians(5.0)
+    hold_s: float = 0.5
+    not_before_s: float = 0.0
+    task_id: str | None = None
+
+    def __post_init__(self) -> None:
+        p = np.asarray(self.position_m, dtype=float)
+        q = np.asarray(self.quat_wxyz, dtype=float)
+        if p.shape != (3,) or not np.all(np.isfinite(p)):
+            raise ValueError(f"goal position_m must be 3 finite numbers, got {self.position_m!r}")
+        if q.shape != (4,) or not np.all(np.isfinite(q)) or abs(np.linalg.norm(q) - 1) > 1e-3:
+            raise ValueError(f"goal quat_wxyz must be a unit quaternion, got {self.quat_wxyz!r}")
+        for name in ("tolerance_m", "tolerance_rad"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"goal {name} must be > 0, got {v!r}")
+        for name in ("hold_s", "not_before_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"goal {name} must be >= 0, got {v!r}")
+        if self.max_speed_m_s is not None and not (self.max_speed_m_s > 0):
+            raise ValueError(f"goal max_speed_m_s must be > 0, got {self.max_speed_m_s!r}")
+
+    @property
+    def rotation(self) -> Array:
+        return so3.quat_to_rot(np.asarray(self.quat_wxyz, dtype=float))
+
+
+@dataclass(frozen=True)
+class AutopilotParams:
+    """How the autopilot flies. Gains are natural frequencies and damping ratios;
+    the controllers derive their gains from them and the body's mass and inertia."""
+
+    controller: ControllerKind = "paper"
+    position_omega_n_rad_s: float = 0.8
+    position_damping_ratio: float = 1.0
+    attitude_omega_n_rad_s: float = 2.0
+    attitude_damping_ratio: float = 1.0
+    allocation: str = "preserve_direction"
+    reference: Literal["trajectory", "step"] = "trajectory"
+    trajectory_margin: float = 0.5  # share of the attainable force the reference may use
+    max_speed_m_s: float = 0.5  # cruise speed cap of the reference
+    max_angular_speed_rad_s: float = 1.0
+    clearance_m: float = 0.1  # kept between two robots' envelopes and to the walls
+    safety: bool = True  # the decentralised safety filter (neighbours, walls)
+    integral_pole_ratio: float = 0.5  # robust controller only
+
+    def __post_init__(self) -> None:
+        if self.controller not in ("paper", "robust"):
+            raise ValueError(f"controller must be 'paper' or 'robust', got {self.controller!r}")
+        if self.reference not in ("trajectory", "step"):
+            raise ValueError(f"reference must be 'trajectory' or 'step', got {self.reference!r}")
+        if self.allocation not in (
+            "preserve_direction",
+            "torque_priority",
+            "least_squares",
+            "clip",
+        ):
+            raise ValueError(f"allocation: unknown strategy {self.allocation!r}")
+
+
+@dataclass(frozen=True)
+class AutopilotOutput:
+    """What one update decided (commands for the motors plus telemetry)."""
+
+    commands: Array  # (N,) within |u| <= 1
+    wrench: Array  # (6,) requested of the allocator (after the safety filter)
+    allocation: AllocationResult
+    reference: Reference
+    position_error_m: float  # estimate vs the current goal (or the hold point)
+    attitude_error_rad: float
+    goal_state: str  # none | active | reached
+    goal_seq: int  # 1-based index of the current goal among all accepted; 0: none
+    goal: Goal | None
+    safety_active: bool
+    min_neighbour_distance_m: float
+
+    @property
+    def saturation(self) -> float:
+        """Largest |u_i| the allocator used (1 = some rotor at its limit)."""
+        return float(min(1.0, np.max(np.abs(self.commands)))) if self.commands.size else 0.0
+
+
+@dataclass
+class _GoalTracker:
+    goal: Goal | None = None
+    seq: int = 0
+    inside_since_s: float | None = None
+    reached: bool = False
+    queue: deque[Goal] = field(default_factory=deque)
+
+
+def envelope_radius_m(vehicle: Vehicle) -> float:
+    """Radius of the sphere around the body origin that holds the envelope cylinder."""
+    return math.hypot(vehicle.radius_m, vehicle.height_m / 2.0)
+
+
+class Autopilot:
+    """Flies one body (a robot, or a stack as one vehicle) to its goals.
+
+    Parameters
+    ----------
+    vehicle : the body it controls: a :class:`Vehicle`, or an :class:`Assembly`
+        with a ``radius_m`` given (stacks; the docking issue).
+    params : AutopilotParams
+    module : the module box (for the wall constraints), or None for no walls.
+    radius_m : envelope radius for the safety filter (default from ``vehicle``).
+    control_period_s : the period of :meth:`update` calls (integrator step).
+    """
+
+    def __init__(
+        self,
+        vehicle: Vehicle | Assembly,
+        params: AutopilotParams | None = None,
+        module: ModuleBox | None = None,
+        radius_m: float | None = None,
+        control_period_s: float = 0.01,
+    ) -> None:
+        self.params = params or AutopilotParams()
+        self.module = module
+        self.control_period_s = float(control_period_s)
+        if radius_m is None:
+            if not isinstance(vehicle, Vehicle):
+                raise ValueError("radius_m is needed for an assembly")
+            radius_m = envelope_radius_m(vehicle)
+        self.radius_m = float(radius_m)
+        self._tracker = _GoalTracker()
+        self._trajectory: Trajectory | None = None
+        self._hold_goal: Goal | None = None
+        self._integral = IntegralState.zero()
+        self.set_vehicle(vehicle)
+
+    # -- configuration ------------------------------------------------------
+    def set_vehicle(self, vehicle: Vehicle | Assembly) -> None:
+        """(Re)build gains, limits and the allocator for a body (e.g. after docking)."""
+        p = self.params
+        self.vehicle = vehicle
+        self.mass = vehicle.mass
+        self.effectiveness = vehicle.effectiveness()
+        self.allocator = Allocator(self.effectiveness)
+        self.gains = ControllerParams.from_mass_properties(
+            vehicle.mass,
+            p.position_omega_n_rad_s,
+            p.position_damping_ratio,
+            p.attitude_omega_n_rad_s,
+            p.attitude_damping_ratio,
+        )
+        self.robust = RobustParams.from_mass_properties(
+            vehicle.mass,
+            p.position_omega_n_rad_s,
+            p.position_damping_ratio,
+            p.attitude_omega_n_rad_s,
+            p.attitude_damping_ratio,
+            integral_pole_ratio=p.integral_pole_ratio,
+        )
+        self.limits = limits_from_vehicle(
+            vehicle, p.trajectory_margin, p.max_speed_m_s, p.max_angular_speed_rad_s
+        )
+        att = analyse(self.effectiveness)
+        self.max_acceleration_m_s2 = att.F_max / vehicle.mass.mass_kg
+        self.safety = SafetyParams(
+            safety_distance_m=2.0 * self.radius_m + p.clearance_m,
+            wall_margin_m=self.radius_m + p.clearance_m,
+            max_acceleration_m_s2=self.max_acceleration_m_s2,
+        )
+        self._box = (
+            None if self.module is None else np.array([self.module.min_m, self.module.max_m])
+        )
+
+    # -- goals -----------------------------------------------------------------
+    @property
+    def goal(self) -> Goal | None:
+        return self._tracker.goal
+
+    @property
+    def goal_seq(self) -> int:
+        return self._tracker.seq
+
+    @property
+    def queued(self) -> tuple[Goal, ...]:
+        return tuple(self._tracker.queue)
+
+    def goto(self, goal: Goal, queue: bool = False) -> int:
+        """Replace the goals by ``goal`` (or append it with ``queue=True``).
+
+        Returns the goal's sequence number (1-based, over all goals accepted).
+        """
+        tr = self._tracker
+        if queue and (tr.goal is not None or tr.queue):
+            tr.queue.append(goal)
+            return tr.seq + len(tr.queue)
+        tr.queue.clear()
+        tr.queue.append(goal)
+        tr.goal = None  # started at the next update (so it is planned at that time)
+        return tr.seq + 1
+
+    def hold(self) -> None:
+        """Drop every goal and hold: brake to rest where the reference is."""
+        tr = self._tracker
+        tr.queue.clear()
+        tr.goal = None
+        tr.reached = False
+        self._hold_goal = None
+        self._trajectory = None  # re-planned as a hold at the next update
+
+    def cancel(self, task_id: str | None = None) -> bool:
+        """Cancel the goal(s) of ``task_id`` (or everything) and hold. True if any went."""
+        tr = self._tracker
+        if task_id is None:
+            had = tr.goal is not None or bool(tr.queue)
+            self.hold()
+            return had
+        hit = tr.goal is not None and tr.goal.task_id == task_id
+        before = len(tr.queue)
+        tr.queue = deque(g for g in tr.queue if g.task_id != task_id)
+        if hit:
+            queue = tr.queue
+            self.hold()
+            tr.queue = queue
+        return hit or len(tr.queue) != before
+
+    # -- the control step ----------------------------------------------------
+    def update(
+        self,
+        t_s: float,
+        state: RigidBodyState,
+        neighbour_positions_m: ArrayLike | None = None,
+        neighbour_velocities_m_s: ArrayLike | None = None,
+    ) -> AutopilotOutput:
+        """One control period at simulation time ``t_s`` from the estimated ``state``.
+
+        Parameters
+        ----------
+        t_s : simulation time, s.
+        state : the robot's estimate (noisy sensors).
+        neighbour_positions_m, neighbour_velocities_m_s : (K, 3) other robots as
+            last heard (K may be 0).
+        """
+        if not math.isfinite(t_s):
+            raise ValueError(f"t_s must be finite, got {t_s!r}")
+        self._advance_goals(t_s, state)
+        ref = self._reference(t_s, state)
+        if self.params.controller == "robust":
+            wrench = robust_control(state, ref, self._integral, self.robust)
+        else:
+            wrench = controller(state, ref, self.gains)
+        wrench, active, dmin = self._filter(
+            state, wrench, neighbour_positions_m, neighbour_velocities_m_s
+        )
+        result = self.allocator.allocate(wrench, self.params.allocation)
+        if self.params.controller == "robust":
+            self._integral = integral_update(
+                self._integral,
+                state,
+                ref,
+                self.robust,
+                self.control_period_s,
+                wrench,
+                result.achieved,
+            )
+        goal = self._tracker.goal or self._hold_goal
+        pe, ae = self._errors(state, goal)
+        self._update_reached(t_s, pe, ae)
+        return AutopilotOutput(
+            commands=np.clip(result.commands, -1.0, 1.0),
+            wrench=wrench,
+            allocation=result,
+            reference=ref,
+            position_error_m=pe,
+            attitude_error_rad=ae,
+            goal_state=self.goal_state,
+            goal_seq=self._tracker.seq,
+            goal=self._tracker.goal,
+            safety_active=active,
+            min_neighbour_distance_m=dmin,
+        )
+
+    @property
+    def goal_state(self) -> str:
+        tr = self._tracker
+        if tr.goal is None:
+            return "none"
+        return "reached" if tr.reached else "active"
+
+    # -- internals -----------------------------------------------------------
+    def _advance_goals(self, t_s: float, state: RigidBodyState) -> None:
+        tr = self._tracker
+        if self._trajectory is None and tr.goal is None and not tr.queue:
+            # First update or after hold(): brake to rest from the estimate.
+            start = reference_from_state(state)
+            self._trajectory = plan_hold(start, self.limits, t_s)
+            self._hold_goal = Goal(
+                tuple(self._trajectory.goal_position_m), tuple(self._trajectory.goal_quat_wxyz)
+            )
+            return
+        ready = tr.goal is None or tr.reached
+        if ready and tr.queue and t_s >= tr.queue[0].not_before_s:
+            goal = tr.queue.popleft()
+            start = (
+                self._trajectory.at(t_s)
+                if self._trajectory is not None
+                else reference_from_state(state)
+            )
+            limits = self.limits.with_max_speed(goal.max_speed_m_s)
+            self._trajectory = plan(start, goal.position_m, goal.quat_wxyz, limits, t_s)
+            tr.goal, tr.seq, tr.reached, tr.inside_since_s = goal, tr.seq + 1, False, None
+            self._hold_goal = None
+
+    def _reference(self, t_s: float, state: RigidBodyState) -> Reference:
+        goal = self._tracker.goal
+        if self.params.reference == "step" and goal is not None:
+            return Reference(np.asarray(goal.position_m, float), rotation=goal.rotation)
+        if self._trajectory is None:  # no goal ever: hold the current estimate
+            self._trajectory = plan_hold(reference_from_state(state), self.limits, t_s)
+        return self._trajectory.at(t_s)
+
+    def _filter(
+        self,
+        state: RigidBodyState,
+        wrench: Array,
+        q: ArrayLike | None,
+        qv: ArrayLike | None,
+    ) -> tuple[Array, bool, float]:
+        if not self.params.safety or (self._box is None and q is None):
+            return wrench, False, math.inf
+        q = np.zeros((0, 3)) if q is None else np.asarray(q, dtype=float).reshape(-1, 3)
+        qv = np.zeros_like(q) if qv is None else np.asarray(qv, dtype=float).reshape(-1, 3)
+        r = state.rotation
+        m = self.mass.mass_kg
+        p_nom = r @ wrench[:3] / m
+        res = safe_acceleration(
+            state.position_m, state.velocity_m_s, p_nom, q, qv, self._box, self.safety
+        )
+        active = bool(len(res.active_neighbours) or len(res.active_walls) or res.relaxed)
+        if not active and np.allclose(res.acceleration_m_s2, p_nom, atol=1e-12):
+            return wrench, False, res.min_distance_m
+        out = wrench.copy()
+        out[:3] = m * (r.T @ res.acceleration_m_s2)
+        return out, active, res.min_distance_m
+
+    def _errors(self, state: RigidBodyState, goal: Goal | None) -> tuple[float, float]:
+        if goal is None:
+            return 0.0, 0.0
+        pe = float(np.linalg.norm(state.position_m - np.asarray(goal.position_m)))
+        ae = so3.rotation_angle(goal.rotation.T @ state.rotation)
+        return pe, ae
+
+    def _update_reached(self, t_s: float, pe: float, ae: float) -> None:
+        tr = self._tracker
+        g = tr.goal
+        if g is None or tr.reached:
+            return
+        # Only once the reference itself has arrived: passing through the goal
+        # region at speed is not reaching it.
+        arrived = self.params.reference == "step" or (
+            self._trajectory is not None and self._trajectory.done(t_s)
+        )
+        if arrived and pe <= g.tolerance_m and ae <= g.tolerance_rad:
+            if tr.inside_since_s is None:
+                tr.inside_since_s = t_s
+            if t_s - tr.inside_since_s >= g.hold_s - 1e-9:
+                tr.reached = True
+        else:
+            tr.inside_since_s = None
+
+
+def goal_from_euler(
+    position_m: ArrayLike, attitude_deg: ArrayLike = (0.0, 0.0, 0.0), **kw: object
+) -> Goal:
+    """A :class:`Goal` from a position and XYZ Euler angles in degrees."""
+    q = so3.rot_to_quat(so3.euler_xyz_to_rot(attitude_deg))
+    return Goal(tuple(map(float, np.asarray(position_m, float))), tuple(map(float, q)), **kw)
+
+
+__all__ = [
+    "Autopilot",
+    "AutopilotOutput",
+    "AutopilotParams",
+    "Goal",
+    "envelope_radius_m",
+    "goal_from_euler",
+]

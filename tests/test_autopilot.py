@@ -1,0 +1,80 @@
+"""The autopilot composed with the MuJoCo world, in-process."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from cobot.scenario import ModuleBox
+from cobot.vehicle import space_cobot
+from robot_agent.autopilot import Autopilot, AutopilotParams, Goal, goal_from_euler
+from sim.config import WorldConfig
+from sim.world import World
+
+
+def fly(ap: Autopilot, world: World, seconds: float, rid: str = "r1") -> list:
+    outs = []
+    for _ in range(int(round(seconds / world.config.control_period_s))):
+        s = world.sensors(rid)
+        out = ap.update(s.time_s, s.state)
+        outs.append(out)
+        world.step({rid: out.commands})
+    return outs
+
+
+def test_goto_reaches_goal_and_respects_trajectory_limits():
+    v = space_cobot("r1")
+    w = World(WorldConfig())
+    w.add_robot("r1", v, [0, 0, 1])
+    ap = Autopilot(v, AutopilotParams(), ModuleBox())
+    ap.goto(goal_from_euler([1, 0, 1], [0, 0, 90]))
+    outs = fly(ap, w, 12.0)
+    truth = w.truth("r1")
+    assert np.linalg.norm(truth.position_m - [1, 0, 1]) < 1e-3
+    assert outs[-1].goal_state == "reached" and outs[-1].goal_seq == 1
+    acc = [np.linalg.norm(o.reference.acceleration_m_s2) for o in outs]
+    assert max(acc) <= ap.limits.max_acceleration_m_s2 + 1e-12
+    # the reference is feasible with margin: rotors never saturate on this move
+    assert max(o.saturation for o in outs) < 1.0
+
+
+def test_queue_runs_in_order_and_not_before_is_honoured():
+    v = space_cobot("r1")
+    w = World(WorldConfig())
+    w.add_robot("r1", v, [0, 0, 1])
+    ap = Autopilot(v, AutopilotParams(), ModuleBox())
+    ap.goto(Goal((0.3, 0, 1), hold_s=0.2))
+    ap.goto(Goal((0.3, 0.3, 1), hold_s=0.2, not_before_s=8.0), queue=True)
+    outs = fly(ap, w, 14.0)
+    seq = np.array([o.goal_seq for o in outs])
+    t = np.arange(len(outs)) * w.config.control_period_s
+    first_two = t[np.argmax(seq == 2)]
+    assert 8.0 <= first_two < 8.0 + 0.011
+    assert outs[-1].goal_state == "reached"
+    assert np.linalg.norm(w.truth("r1").position_m - [0.3, 0.3, 1]) < 5e-3
+
+
+def test_cancel_holds_in_place():
+    v = space_cobot("r1")
+    w = World(WorldConfig())
+    w.add_robot("r1", v, [0, 0, 1])
+    ap = Autopilot(v, AutopilotParams(), ModuleBox())
+    ap.goto(Goal((2, 0, 1), task_id="t1"))
+    fly(ap, w, 3.0)
+    assert ap.cancel("t1")
+    fly(ap, w, 8.0)
+    p = w.truth("r1").position_m
+    assert 0.05 < p[0] < 2.0 - 0.05  # stopped on the way, not at the goal
+    assert np.linalg.norm(w.truth("r1").velocity_m_s) < 1e-3
+    assert ap.goal is None and not ap.cancel("t1")
+
+
+def test_bad_goal_is_named():
+    with pytest.raises(ValueError, match="position_m"):
+        Goal((0, 0, math.nan))
+    with pytest.raises(ValueError, match="quat_wxyz"):
+        Goal((0, 0, 0), (2, 0, 0, 0))
+    with pytest.raises(ValueError, match="controller"):
+        AutopilotParams(controller="fuzzy")
