@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "design": ("cobot.design.cli", "rotor-layout design: evaluate a layout, the Pareto front"),
     "validate": ("launch.validate", "the paper's validation runs, in-process"),
     "router": ("cobot.router", "a Zenoh router for the fleet"),
+    "sim": ("sim.server", "the simulator server: the shared MuJoCo world over Zenoh"),
     "run": ("launch.run", "run a fleet scenario end to end and print its summary"),
 }
 
