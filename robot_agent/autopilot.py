@@ -314,18 +314,21 @@ class Autopilot:
             wrench = robust_control(state, ref, self._integral, self.robust)
         else:
             wrench = controller(state, ref, self.gains)
+        requested = wrench
         wrench, active, dmin = self._filter(
             state, wrench, neighbour_positions_m, neighbour_velocities_m_s
         )
         result = self.allocator.allocate(wrench, self.params.allocation)
         if self.params.controller == "robust":
+            # Anti-windup compares the controller's own request with what the rotors
+            # deliver, so the filter's acceleration bound counts as saturation too.
             self._integral = integral_update(
                 self._integral,
                 state,
                 ref,
                 self.robust,
                 self.control_period_s,
-                wrench,
+                requested,
                 result.achieved,
             )
         goal = self._tracker.goal or self._hold_goal
