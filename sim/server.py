@@ -553,7 +553,7 @@ class SimServer:
             if payload is None:
                 raise wire.WireError("query has no payload")
             request = wire.decode(wire.WorldRequest, payload.to_bytes())
-        except Exception as exc:
+        except Exception as exc:  # malformed: refused here, so the querier learns why
             reason = str(exc) if isinstance(exc, wire.WireError) else f"bad query: {exc!r}"
             self.drops.drop(key, reason)
             _reply_err(query, reason, self.keys.world())
@@ -561,7 +561,7 @@ class SimServer:
         # Answered later by the main loop, which holds the query object until then.
         if not self.gate.push_query(_Query(query, request)):
             self.drops.drop(key, "too many queued requests")
-            _reply_err(query, "the simulator is busy: too many queued requests", key)
+            _reply_err(query, "the simulator is busy: too many queued requests", self.keys.world())
 
     # ----------------------------------------------------------- world requests
 

@@ -561,11 +561,14 @@ def test_lockstep_over_the_wire_equals_the_in_process_world(tmp_path, router, se
                     m = wire.Motors(robot_id="r1", tick=k, commands=(1.0,) * 6)
                     session.put(KEYS.motors("r1"), wire.encode(m))
 
+        # A liveliness token whose chunk is no robot id: counted, nobody waits for it.
+        bad_token = session.liveliness().declare_token("cobot/robot/bad.id/alive")
         agents = [FakeAgent(session, "r1", 0, before=inject), FakeAgent(session, "r2", 1)]
         assert sim.wait() == 0
     finally:
         sim.stop(signal.SIGKILL)
     stats = sim.final_stats()
+    bad_token.undeclare()
     for a in agents:
         a.close()
     listener.close()
@@ -574,6 +577,7 @@ def test_lockstep_over_the_wire_equals_the_in_process_world(tmp_path, router, se
         KEYS.motors("r1"): 7,
         KEYS.motors("ghost"): 1,
         KEYS.world(): len(world_garbage()),
+        "cobot/robot/bad.id/alive": 1,
     }
     assert stats["stale_motors"] >= 2  # ticks 4 and 99 (the final tick's answers may add)
     assert stats["timed_out_ticks"] == {} and stats["step_timeouts"] == 0
@@ -789,3 +793,14 @@ def test_realtime_holds_the_last_command_then_cuts_the_motors(tmp_path, router, 
     coast = [vx[k] for k in ticks if k >= off_tick + 1]
     assert len(coast) >= 5 and np.ptp(coast) <= 1e-12 and coast[0] > 0
     assert sim.final_stats()["dropped"] == 0
+
+
+def test_a_signal_during_the_start_wait_exits_0(tmp_path, router, session):
+    f = write(tmp_path, "one.toml", "[[robots]]\nid = 'r1'\nposition_m = [0.0, 0.0, 1.0]\n")
+    sim = Sim(session, f, router, "--start-timeout-s", "60")  # r1's agent never comes
+    try:
+        assert sim.stop(signal.SIGTERM) == 0
+    finally:
+        sim.stop(signal.SIGKILL)
+    assert sim.final_stats()["tick"] == 0
+    assert "Traceback" not in sim.stderr
