@@ -498,7 +498,9 @@ class World:
         self._reindex()
         for k, bid in enumerate(self._order):
             if bid in old_rotor:
-                self._u_rotor[k, : old_rotor[bid].shape[0]] = old_rotor[bid]
+                # The widest rotor count may have shrunk (the last robot left).
+                w = min(old_rotor[bid].shape[0], self._u_rotor.shape[1])
+                self._u_rotor[k, :w] = old_rotor[bid][:w]
 
     def _reindex(self) -> None:
         """Refresh MuJoCo addresses and the per-body arrays after a (re)compile.

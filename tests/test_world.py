@@ -568,3 +568,18 @@ def test_other_errors_name_the_body(world):
 def test_model_is_mujoco_not_a_mock():
     w = World()
     assert isinstance(w.mj_model, mujoco.MjModel) and w.mj_model.ngeom == 6
+
+
+def test_remove_last_robot_with_payload_left():
+    from cobot.vehicle import space_cobot as _cobot
+    from sim.config import WorldConfig as _Cfg
+    from sim.world import World as _World
+
+    w = _World(_Cfg())
+    w.add_robot("r1", _cobot("r1"), [0, 0, 1])
+    w.add_payload("p1", 1.0, 0.1, [1, 0, 1])
+    w.step({"r1": [0.5] * 6})
+    w.remove("r1")
+    assert w.robot_ids == () and w.body_ids == ("p1",)
+    w.step()
+    assert w.truth("p1").position_m[0] == 1.0
