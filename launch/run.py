@@ -25,7 +25,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -332,6 +332,33 @@ def _wait_for_line(child: object, text: str, timeout_s: float) -> None:
     raise RuntimeError(f"{child.name} did not say {text!r} within {timeout_s} s")
 
 
+def scenario_path(path: str | Path) -> Path:
+    """``examples/swap10``, ``examples/swap10.py`` and ``examples/swap10.toml`` all name
+    the scenario file ``examples/swap10.toml``."""
+    p = Path(path)
+    if p.suffix in ("", ".py") and p.with_suffix(".toml").exists():
+        return p.with_suffix(".toml")
+    return p
+
+
+def example(module_file: str) -> tuple[Callable[..., RunResult], Callable[[], None]]:
+    """``run(**options)`` and ``main()`` of an example beside its TOML scenario.
+
+    ``run`` takes :class:`RunOptions` fields as keywords and returns the
+    :class:`RunResult`; ``main`` runs it, prints the summary and exits with its status.
+    """
+
+    def run(**options: object) -> RunResult:
+        return run_scenario(module_file, RunOptions(**options))  # type: ignore[arg-type]
+
+    def main() -> None:
+        result = run()
+        print(result.table())
+        raise SystemExit(0 if result.ok else 1)
+
+    return run, main
+
+
 def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResult:
     """Run a scenario file end to end and return its judged result.
 
@@ -340,6 +367,7 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
     ScenarioError for a bad scenario file (nothing is started then).
     """
     opts = options or RunOptions()
+    path = scenario_path(path)
     scenario = load_scenario(path)
     duration = opts.duration_s if opts.duration_s is not None else scenario.duration_s
     stamp = time.strftime("%Y%m%d-%H%M%S")
