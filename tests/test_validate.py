@@ -1,0 +1,129 @@
+"""The paper's validation cases (Sec. VI), in-process: the figures the issue expects.
+
+Tolerances come from the physics of each case: noise-free runs must settle to
+numerical precision; equal gains give identical per-axis normalised curves
+(exactly for translation, within a few percent for attitude where the inertia
+is not isotropic and the gyroscopic term is uncompensated at omega_d = 0).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from launch.validate import build_cases, run_case, run_validation, simulate
+
+CASES = build_cases()
+
+
+@pytest.fixture(scope="module")
+def position_paper():
+    return run_case(CASES["position"], "paper", 0)[0]
+
+
+def test_position_converges_with_equal_axis_rates(position_paper):
+    m = position_paper
+    assert m["converged"]
+    assert m["final_position_error_m"] < 1e-6
+    conv = m["axis_convergence"]
+    # the three normalised curves e_i(t)/e_i(0) are the same curve
+    assert conv["max_curve_gap"] < 1e-9
+    assert conv["spread"] < 1e-9
+    assert m["overshoot"] < 0.01  # critically damped PD
+
+
+def test_attitude_converges_with_equal_axis_rates():
+    m, _ = run_case(CASES["attitude"], "paper", 0)
+    assert m["converged"]
+    assert m["final_attitude_error_deg"] < 0.01
+    conv = m["axis_convergence"]
+    assert conv["spread"] < 0.05  # "within a few percent"
+    assert conv["max_curve_gap"] < 0.05
+
+
+def test_robust_controller_also_converges_on_steps():
+    for name in ("position", "attitude"):
+        m, _ = run_case(CASES[name], "robust", 0)
+        assert m["converged"], name
+        assert m["overshoot"] < 0.25, name
+
+
+def test_saturation_direction_preserving_keeps_the_line():
+    m, traces = run_case(CASES["saturation"], "paper", 0)
+    assert m["converged"]
+    assert m["peak_abs_u"] == pytest.approx(1.0, abs=1e-9)  # it does saturate
+    # Direction-preserving allocation: the path stays on the straight line
+    # (mm; only the attitude loop's tiny coupling), clipping leaves it by dm.
+    assert m["max_path_deviation_m"] < 0.01
+    assert m["clip"]["max_path_deviation_m"] > 0.1
+    assert m["clip"]["max_path_deviation_m"] > 20 * m["max_path_deviation_m"]
+
+
+def test_simulation_is_deterministic_for_a_seed():
+    case = CASES["waypoints"]
+    short = type(case)(**{**case.__dict__, "duration_s": 3.0})
+    a = simulate(short, "paper", seed=5).arrays()
+    b = simulate(short, "paper", seed=5).arrays()
+    c = simulate(short, "paper", seed=6).arrays()
+    assert np.array_equal(a["position"], b["position"])
+    assert not np.array_equal(a["position"], c["position"])
+
+
+def test_cli_json_and_bad_arguments(tmp_path):
+    out = tmp_path / "v.json"
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "launch.cli",
+            "validate",
+            "--case",
+            "attitude",
+            "--controller",
+            "paper",
+            "--json",
+            str(out),
+            "--plots",
+            str(tmp_path / "plots"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr
+    data = json.loads(out.read_text())
+    assert data["attitude"]["paper"]["converged"] is True
+    assert all(w["reached"] is True for w in data["attitude"]["paper"]["waypoints"])
+    assert (tmp_path / "plots" / "attitude_errors.png").stat().st_size > 10_000
+    bad = subprocess.run(
+        [sys.executable, "-m", "launch.cli", "validate", "--target", "1,2"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert bad.returncode == 2 and "--target" in bad.stderr and "Traceback" not in bad.stderr
+    outside = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "launch.cli",
+            "validate",
+            "--case",
+            "position",
+            "--target",
+            "0,0,40",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert outside.returncode == 2 and "outside the module" in outside.stderr
+
+
+def test_run_validation_api_subset():
+    res = run_validation(["attitude"], ["paper"])
+    assert set(res) == {"attitude"} and res["attitude"]["paper"]["converged"]
