@@ -1,0 +1,899 @@
+"""``cobot observe``: watch the fleet in Rerun, live or saved to a recording.
+
+The observer is a Zenoh client that only listens. On start it asks the
+simulator to ``describe`` the world on ``<root>/sim/world`` (retrying, within
+a bound, until the simulator answers), draws the module and every body, then
+logs on the ``sim_time`` timeline (seconds of simulation time):
+
+=============================  ===============================================
+``<root>/sim/truth``           body poses and trails (:class:`~cobot.wire.TruthFrame`)
+``<root>/robot/*/motors``      thrust arrows and the ``rotor_u`` plot
+``<root>/robot/*/status``      goals, ``position_error_m``, ``attitude_error_rad``,
+                               ``saturation``, ``battery_soc`` plots; goal and
+                               health changes as events
+``<root>/sim/events``          the ``events`` text log; ``spawned`` and
+                               ``removed`` re-describe the world
+``<root>/sim/clock``           tick -> time (motor commands carry only a tick)
+=============================  ===============================================
+
+Poses, motor commands and status plots are decimated by simulation time to
+``--rate`` Hz (the first sample of every ``1/rate`` period is kept); goal
+changes, goal-state and health transitions and events are never dropped.
+
+Threads: Zenoh's callbacks decode and validate (:func:`cobot.net.guarded`) and
+only enqueue; one worker thread feeds the :class:`~fleet.recorder.FleetRecorder`
+(which batches into one ``send_columns`` per entity per batch). A full queue
+drops the newest message and counts it, so a slow sink never stalls Zenoh.
+Anything malformed is counted per key and logged once a second, never raised.
+
+The process prints ``cobot observe: ready ...`` once the world is described,
+runs until SIGINT/SIGTERM or ``--duration`` seconds of simulation time, then
+flushes and closes the recording (an ``.rrd`` file is complete) and exits 0.
+``--stats FILE`` writes its counters as JSON every half second and at exit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import queue
+import shutil
+import signal
+import sys
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+import numpy as np
+
+from cobot import wire
+from cobot.errors import UsageError
+from cobot.net import (
+    DropCounter,
+    NetConfig,
+    NoReplyError,
+    RemoteError,
+    add_net_arguments,
+    guarded,
+    keys_from_args,
+    net_config_from_args,
+    open_session,
+    request,
+)
+from fleet.recorder import FleetRecorder, RecorderParams, RerunSink
+
+log = logging.getLogger("cobot.observe")
+
+HELP = "watch the fleet in Rerun, live (--spawn, --serve, --connect-viewer) or saved (--save)"
+
+_NS_PER_S = 1_000_000_000
+#: event kinds logged as warnings (the rest are INFO)
+_WARN_EVENTS = frozenset(("battery_empty", "robot_timeout", "rotor_failed"))
+_HEALTH_LEVEL = {"ok": "INFO", "degraded": "WARN", "fault": "ERROR"}
+#: Status scalars plotted, wire field -> series label
+_STATUS_SERIES = (
+    ("position_error_m", "|e_p| (m)"),
+    ("attitude_error_rad", "|e_R| (rad)"),
+    ("saturation", "max |u_i|"),
+    ("battery_soc", "state of charge"),
+)
+
+
+# ---------------------------------------------------------------------------
+# Parameters
+# ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ObserverParams:
+    """How the observer samples and waits.
+
+    ``rate_hz``: poses, rotor commands and status plots are kept at most this
+    often per body, by simulation time. ``duration_s``: stop after this much
+    simulation time from the first sample (``None``: until a signal).
+    ``describe_timeout_s``: how long start-up waits for the simulator's
+    describe reply; ``describe_retry_s``: the pause between attempts and the
+    timeout of each. ``redescribe_interval_s``: at most one re-describe per
+    this much wall time when truth names bodies the observer does not know.
+    ``queue_max``: messages waiting for the worker before new ones are dropped.
+    ``reorder_window_s``: how far (simulation time) messages on different keys
+    may overtake each other; removals and the end wait this long on the truth.
+    """
+
+    rate_hz: float = 50.0
+    duration_s: float | None = None
+    reorder_window_s: float = 0.1
+    describe_timeout_s: float = 30.0
+    describe_retry_s: float = 0.5
+    redescribe_interval_s: float = 1.0
+    queue_max: int = 200_000
+
+    def __post_init__(self) -> None:
+        for name in ("rate_hz", "describe_timeout_s", "describe_retry_s", "redescribe_interval_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"ObserverParams.{name} must be finite and > 0, got {v!r}")
+        w = self.reorder_window_s
+        if not (isinstance(w, int | float) and math.isfinite(w) and w >= 0):
+            raise ValueError(f"ObserverParams.reorder_window_s must be finite and >= 0, got {w!r}")
+        d = self.duration_s
+        if d is not None and not (isinstance(d, int | float) and math.isfinite(d) and d > 0):
+            raise ValueError(f"ObserverParams.duration_s must be finite and > 0 or None, got {d!r}")
+        if not (isinstance(self.queue_max, int) and self.queue_max >= 1):
+            raise ValueError(
+                f"ObserverParams.queue_max must be an integer >= 1, got {self.queue_max}"
+            )
+
+
+# ---------------------------------------------------------------------------
+# Pure helpers: tick -> time, decimation
+# ---------------------------------------------------------------------------
+
+
+class TickClock:
+    """Simulation time of a tick, for messages that carry only a tick (Motors).
+
+    Remembers the exact ``(tick, time)`` of the last ``memory`` truth frames and
+    clock messages; other ticks are extrapolated from the newest one with the
+    tick period (the clock's ``dt_s``, else the world's control period, else
+    estimated from two observations). A restarted simulator (tick going back)
+    forgets the old run.
+    """
+
+    def __init__(self, memory: int = 4096) -> None:
+        self._memory = memory
+        self._times: OrderedDict[int, float] = OrderedDict()
+        self._latest: tuple[int, float] | None = None
+        self._dt_s: float | None = None  # given by the clock
+        self._default_dt_s: float | None = None  # the world's control period
+        self._est_dt_s: float | None = None
+
+    def observe(self, tick: int, time_s: float, dt_s: float | None = None) -> None:
+        """Record that ``tick`` happened at ``time_s`` (seconds); ``dt_s`` per tick if known."""
+        if dt_s is not None:
+            self._dt_s = float(dt_s)
+        latest = self._latest
+        if latest is not None:
+            if tick < latest[0]:  # a new run: its times are not the old run's
+                self._times.clear()
+                self._est_dt_s = None
+            elif tick > latest[0]:
+                self._est_dt_s = (time_s - latest[1]) / (tick - latest[0])
+        if latest is None or tick >= latest[0] or not self._times:
+            self._latest = (tick, time_s)
+        self._times[tick] = time_s
+        self._times.move_to_end(tick)
+        while len(self._times) > self._memory:
+            self._times.popitem(last=False)
+
+    def set_default_dt(self, dt_s: float | None) -> None:
+        """The period of one tick when nothing better is known (``WorldReply.control_period_s``)."""
+        self._default_dt_s = None if dt_s is None else float(dt_s)
+
+    @property
+    def dt_s(self) -> float | None:
+        return self._dt_s or self._default_dt_s or self._est_dt_s
+
+    def time_of(self, tick: int) -> float | None:
+        """Simulation time of ``tick`` (s), or ``None`` before anything is known."""
+        t = self._times.get(tick)
+        if t is not None:
+            return t
+        if self._latest is None:
+            return None
+        dt = self.dt_s
+        if dt is None:
+            return None
+        k0, t0 = self._latest
+        t = t0 + (tick - k0) * dt
+        return t if t >= 0.0 else None
+
+
+class Decimator:
+    """Keeps the first sample of every ``1/rate_hz`` period of simulation time, per key.
+
+    Periods are counted in integer nanoseconds, so 100 Hz samples at
+    ``k * 0.01`` s decimated to 50 Hz keep exactly the even ``k``. Time going
+    back (a restarted simulator) starts the key afresh.
+    """
+
+    def __init__(self, rate_hz: float) -> None:
+        if not (math.isfinite(rate_hz) and rate_hz > 0):
+            raise ValueError(f"rate_hz must be finite and > 0, got {rate_hz!r}")
+        self._period_ns = max(1, round(_NS_PER_S / rate_hz))
+        self._last: dict[object, int] = {}
+
+    def keep(self, key: object, t_s: float) -> bool:
+        """Whether the sample of ``key`` at ``t_s`` seconds opens a new period."""
+        k = round(t_s * _NS_PER_S) // self._period_ns
+        last = self._last.get(key)
+        if last is not None and last - 1 <= k <= last:
+            return False  # same period (or a sample one period late: out of order)
+        self._last[key] = k
+        return True
+
+
+# ---------------------------------------------------------------------------
+# The observer core: decoded messages in, recorder calls out (one thread)
+# ---------------------------------------------------------------------------
+
+
+@dataclass
+class Counts:
+    """Per message kind: received, logged, skipped by decimation, unusable."""
+
+    received: int = 0
+    logged: int = 0
+    decimated: int = 0
+    unknown: int = 0  # names a body the observer does not know, or has no time yet
+
+
+def _box_of(reply: wire.WorldReply) -> tuple[np.ndarray, np.ndarray]:
+    if reply.module_min_m is not None and reply.module_max_m is not None:
+        lo, hi = np.asarray(reply.module_min_m), np.asarray(reply.module_max_m)
+        if np.all(hi > lo):
+            return lo, hi
+    # No box in the reply: enclose the bodies, so the view has a sensible extent.
+    pos = np.array([b.position_m for b in reply.bodies]).reshape(-1, 3)
+    if len(pos) == 0:
+        return np.full(3, -1.0), np.full(3, 1.0)
+    log.warning("the world reply has no module box; drawing one around the bodies")
+    return pos.min(axis=0) - 1.0, pos.max(axis=0) + 1.0
+
+
+class Observer:
+    """Turns decoded wire messages into :class:`FleetRecorder` calls.
+
+    Not thread-safe by design: the worker thread is its only caller.
+
+    Messages on different keys may arrive out of order (an event can overtake
+    the truth frames published before it), so the truth frames are the
+    timeline: a body's removal takes effect, and ``duration_s`` ends the
+    observation, only once truth has moved ``reorder_window_s`` past them; a
+    body met in truth, motors or status before its ``spawned`` event is
+    described at once (then at most once per ``redescribe_interval_s``).
+
+    Parameters
+    ----------
+    recorder : where the data go (already showing the module).
+    params : :class:`ObserverParams`.
+    describe : returns a fresh ``describe`` reply (raises on failure); used when
+        bodies appear. ``None``: never re-describe.
+    clock : monotonic seconds, for rate-limiting re-describes.
+    """
+
+    KINDS = ("truth", "clock", "motors", "status", "event")
+
+    def __init__(
+        self,
+        recorder: FleetRecorder,
+        params: ObserverParams,
+        describe: Callable[[], wire.WorldReply] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.recorder = recorder
+        self.params = params
+        self._describe = describe
+        self._clock = clock
+        self._ticks = TickClock()
+        self._decimate = Decimator(params.rate_hz)
+        self.counts: dict[str, Counts] = {k: Counts() for k in self.KINDS}
+        self._kinds: dict[str, str] = {}  # body id -> kind
+        self._n_rotors: dict[str, int] = {}
+        self._removals: dict[str, float] = {}  # body id -> time it is gone from
+        self._frame_ids: tuple[str, ...] | None = None
+        self._frame_sel: tuple[np.ndarray, tuple[str, ...], bool] | None = None
+        self._described: dict[str, wire.BodyInfo] = {}  # the last describe's bodies
+        self._tried: dict[str, float] = {}  # body id -> wall time it was last described for
+        self._goal: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {}
+        self._goal_state: dict[str, str] = {}
+        self._health: dict[str, str] = {}
+        self.t_first_s: float | None = None
+        self.t_last_s: float | None = None  # newest truth or clock time
+        #: set once truth is past ``duration_s`` (and the reorder window)
+        self.done = False
+        self.describes = 0
+
+    # -- the world ---------------------------------------------------------
+
+    def apply_world(
+        self, reply: wire.WorldReply, t_s: float | None = None, add: Sequence[str] | None = None
+    ) -> None:
+        """Take in a describe reply.
+
+        Parameters
+        ----------
+        reply : the simulator's ``describe`` answer (the world as it is now).
+        t_s : the simulation time the answer is used at (default the reply's
+            time, else the newest time seen): bodies added now appear from it.
+        add : the bodies to draw now (default all). Others are remembered and
+            drawn when a message first names them, at that message's time: the
+            observer may lag the simulator, so "in the reply" is not "born now".
+
+        Known bodies missing from the reply are removed from the reply's time
+        (when the removal's own event has not said when).
+        """
+        self.describes += 1
+        if t_s is None:
+            t_s = reply.time_s if reply.time_s is not None else (self.t_last_s or 0.0)
+        if reply.control_period_s is not None:
+            self._ticks.set_default_dt(reply.control_period_s)
+        if reply.tick is not None and reply.time_s is not None:
+            self._ticks.observe(reply.tick, reply.time_s)
+        self._described = {b.body_id: b for b in reply.bodies}
+        gone_s = reply.time_s if reply.time_s is not None else t_s
+        for body_id in self._kinds:
+            if body_id not in self._described:
+                self._removals.setdefault(body_id, gone_s)
+        for body_id in self._described if add is None else add:
+            self._add(body_id, t_s)
+
+    def _add(self, body_id: str, t_s: float) -> bool:
+        """Draw a described body from ``t_s``; False if it is not described."""
+        b = self._described.get(body_id)
+        if b is None:
+            return False
+        if body_id in self._removals:  # gone and back again under the same id
+            self._remove(body_id)
+        if body_id in self._kinds:
+            return True
+        v = b.vehicle
+        if v is None:  # nothing to draw but a marker-sized cylinder
+            self.recorder.add_body(body_id, b.kind, radius_m=0.1, height_m=0.1, t_s=t_s)
+        else:
+            self.recorder.add_body(body_id, b.kind, v, t_s=t_s)
+        self._kinds[body_id] = b.kind
+        self._n_rotors[body_id] = v.n_rotors if v is not None else 0
+        self._frame_ids = None
+        return True
+
+    def _remove(self, body_id: str) -> None:
+        t_s = self._removals.pop(body_id)
+        self._described.pop(body_id, None)
+        if body_id in self._kinds:
+            self.recorder.remove_body(t_s, body_id)
+            del self._kinds[body_id]
+            self._n_rotors.pop(body_id, None)
+            for d in (self._goal, self._goal_state, self._health):
+                d.pop(body_id, None)
+            self._frame_ids = None
+
+    def _apply_removals(self, until_s: float) -> None:
+        for body_id, t_s in list(self._removals.items()):
+            if t_s <= until_s:
+                self._remove(body_id)
+
+    def finish(self) -> None:
+        """Apply what waits for the timeline (removals); call before closing the recorder."""
+        self._apply_removals(math.inf)
+
+    def _redescribe(self, t_s: float, add: Sequence[str]) -> None:
+        if self._describe is None:
+            return
+        try:
+            reply = self._describe()
+        except (NoReplyError, RemoteError, wire.WireError) as exc:
+            log.warning("re-describing the world failed: %s", exc)
+            return
+        if reply.ok:
+            self.apply_world(reply, t_s, add)
+        else:
+            log.warning("the simulator refused describe: %s", reply.reason)
+
+    def _ensure(self, ids: Sequence[str], t_s: float) -> None:
+        """Draw the bodies of ``ids`` met at ``t_s`` that are not drawn yet: from the
+        last describe if it has them, else describe again (at once for a body not
+        asked about yet, then once per interval at most)."""
+        missing = [b for b in ids if b not in self._kinds and not self._add(b, t_s)]
+        if not missing:
+            return
+        now = self._clock()
+        interval = self.params.redescribe_interval_s
+        if any(now - self._tried.get(b, -math.inf) >= interval for b in missing):
+            if len(self._tried) > 4 * wire.MAX_BODIES:  # bounded memory
+                self._tried.clear()
+            for b in missing:
+                self._tried[b] = now
+            self._redescribe(t_s, missing)
+
+    # -- time --------------------------------------------------------------
+
+    def _timeline(self, t_s: float) -> None:
+        """Truth or clock reached ``t_s``: apply what was waiting for it."""
+        if self.t_first_s is None:
+            self.t_first_s = t_s
+        if self.t_last_s is not None and t_s < self.t_last_s - 1.0:
+            self.t_last_s = t_s  # the simulator restarted
+        self.t_last_s = t_s if self.t_last_s is None else max(self.t_last_s, t_s)
+        window = self.params.reorder_window_s
+        if self._removals:
+            self._apply_removals(t_s - window)
+        d = self.params.duration_s
+        if d is not None and t_s > self.t_first_s + d + window:
+            self.done = True
+
+    def _in_window(self, t_s: float) -> bool:
+        """Whether a sample at ``t_s`` is inside the observed duration."""
+        if self.t_first_s is None:
+            self.t_first_s = t_s
+        d = self.params.duration_s
+        return d is None or t_s <= self.t_first_s + d + 1e-9
+
+    # -- messages ------------------------------------------------------------
+
+    def handle(self, kind: str, key: str, msg: wire.Message) -> None:
+        """Dispatch one decoded message of ``kind`` (one of :attr:`KINDS`)."""
+        self.counts[kind].received += 1
+        getattr(self, f"on_{kind}")(key, msg)
+
+    def on_clock(self, key: str, msg: wire.Clock) -> None:
+        self._ticks.observe(msg.tick, msg.time_s, msg.dt_s)
+        self._timeline(msg.time_s)
+
+    def _select(self, ids: tuple[str, ...]) -> tuple[np.ndarray, tuple[str, ...], bool]:
+        # Frames usually list the same bodies every tick: compute the subset once.
+        if ids != self._frame_ids or self._frame_sel is None:
+            rows = [i for i, b in enumerate(ids) if b in self._kinds]
+            self._frame_sel = (
+                np.array(rows, np.intp),
+                tuple(ids[i] for i in rows),
+                len(rows) == len(ids),
+            )
+            self._frame_ids = ids
+        return self._frame_sel
+
+    def on_truth(self, key: str, msg: wire.TruthFrame) -> None:
+        c = self.counts["truth"]
+        t = msg.time_s
+        self._ticks.observe(msg.tick, t)
+        self._timeline(t)
+        if not self._in_window(t):
+            return
+        rows, ids, complete = self._select(msg.body_ids)
+        if not complete:
+            c.unknown += 1
+            self._ensure(msg.body_ids, t)
+            rows, ids, _ = self._select(msg.body_ids)
+        if not self._decimate.keep("truth", t):
+            c.decimated += 1
+            return
+        if len(ids) == 0:
+            return
+        pos = np.asarray(msg.position_m, dtype=float)[rows]
+        quat = np.asarray(msg.quat_wxyz, dtype=float)[rows]
+        self.recorder.log_truth(t, ids, pos, quat)
+        c.logged += 1
+
+    def _robot(self, key: str, msg_robot: str, what: str) -> bool:
+        if key and not key.endswith(f"/{msg_robot}/{what}"):
+            raise ValueError(f"message for robot {msg_robot!r} arrived on {key!r}")
+        return msg_robot in self._kinds
+
+    def on_motors(self, key: str, msg: wire.Motors) -> None:
+        c = self.counts["motors"]
+        rid = msg.robot_id
+        known = self._robot(key, rid, "motors")
+        t = self._ticks.time_of(msg.tick)
+        if t is None:
+            c.unknown += 1
+            return
+        if not known:
+            self._ensure((rid,), t)
+            if rid not in self._kinds:
+                c.unknown += 1
+                return
+        n = self._n_rotors.get(rid, 0)
+        if len(msg.commands) != n:
+            raise ValueError(f"{len(msg.commands)} rotor commands for robot {rid!r} of {n} rotors")
+        if not self._in_window(t):
+            return
+        if not self._decimate.keep(("motors", rid), t):
+            c.decimated += 1
+            return
+        self.recorder.log_commands(t, rid, msg.commands)
+        c.logged += 1
+
+    def on_status(self, key: str, msg: wire.Status) -> None:
+        c = self.counts["status"]
+        rid, t = msg.robot_id, msg.time_s
+        if not self._robot(key, rid, "status"):
+            self._ensure((rid,), t)
+            if rid not in self._kinds:
+                c.unknown += 1
+                return
+        if not self._in_window(t):
+            return
+        rec = self.recorder
+        # Changes are never decimated: a goal or a failure must not be lost.
+        if msg.goal_position_m is not None:
+            goal = (msg.goal_position_m, msg.goal_quat_wxyz or (1.0, 0.0, 0.0, 0.0))
+            if self._goal.get(rid) != goal:
+                self._goal[rid] = goal
+                rec.log_goal(t, rid, goal[0], goal[1])
+        if msg.goal_state != self._goal_state.get(rid, "none"):
+            self._goal_state[rid] = msg.goal_state
+            why = f" ({'; '.join(msg.faults)})" if msg.faults and msg.goal_state == "failed" else ""
+            level = "WARN" if msg.goal_state == "failed" else "INFO"
+            rec.log_event(t, f"{rid}: goal {msg.goal_state}{why}", level)
+        if msg.health != self._health.get(rid, "ok"):
+            self._health[rid] = msg.health
+            faults = f": {'; '.join(msg.faults)}" if msg.faults else ""
+            rec.log_event(t, f"{rid}: health {msg.health}{faults}", _HEALTH_LEVEL[msg.health])
+        if not self._decimate.keep(("status", rid), t):
+            c.decimated += 1
+            return
+        for field, label in _STATUS_SERIES:
+            v = getattr(msg, field)
+            if v is not None:
+                rec.log_series(t, rid, field, v, names=[label])
+        c.logged += 1
+
+    def on_event(self, key: str, msg: wire.Event) -> None:
+        c = self.counts["event"]
+        t = msg.time_s
+        if not self._in_window(t):
+            return
+        detail = ", ".join(f"{k}={v}" for k, v in msg.detail.items())
+        text = msg.kind + (f" {', '.join(msg.bodies)}" if msg.bodies else "")
+        text += f" ({detail})" if detail else ""
+        level = "WARN" if msg.kind in _WARN_EVENTS else "INFO"
+        self.recorder.log_event(t, text, level)
+        c.logged += 1
+        if msg.kind == "removed":
+            for b in msg.bodies:
+                if b in self._kinds:
+                    self._removals[b] = t  # the event knows best when
+                else:
+                    self._described.pop(b, None)  # never drawn: nothing to clear
+        elif msg.kind == "spawned":
+            self._redescribe(t, msg.bodies)  # for the new body's vehicle
+
+    def stats(self) -> dict[str, Any]:
+        """Counters per kind, the simulation time span seen and the bodies known."""
+        return {
+            "counts": {k: vars(c).copy() for k, c in self.counts.items()},
+            "sim_time_first_s": self.t_first_s,
+            "sim_time_last_s": self.t_last_s,
+            "bodies": sorted(self._kinds),
+            "describes": self.describes,
+            "done": self.done,
+        }
+
+
+# ---------------------------------------------------------------------------
+# The process: Zenoh in, a worker thread, the recorder out
+# ---------------------------------------------------------------------------
+
+
+_STOP = object()
+
+
+class _Pipe:
+    """Zenoh callbacks -> bounded queue -> the worker thread -> :class:`Observer`."""
+
+    def __init__(self, queue_max: int, counter: DropCounter) -> None:
+        self.queue: queue.Queue[Any] = queue.Queue(maxsize=queue_max)
+        self.counter = counter
+        self.high_water = 0
+        self.worker_cpu_s = 0.0
+        self.overflow = 0
+
+    def handler(self, kind: str) -> Callable[[str, wire.Message], None]:
+        q = self.queue
+
+        def enqueue(key: str, msg: wire.Message) -> None:
+            try:
+                q.put_nowait((kind, key, msg))
+            except queue.Full:
+                self.overflow += 1
+                self.counter.drop(key, "observer queue full: the recorder is behind")
+
+        return enqueue
+
+    def work(self, observer: Observer, done: threading.Event) -> None:
+        q, counter = self.queue, self.counter
+        while True:
+            item = q.get()
+            if item is _STOP:
+                break
+            self.high_water = max(self.high_water, q.qsize() + 1)
+            kind, key, msg = item
+            try:
+                observer.handle(kind, key, msg)
+            except Exception as exc:  # a bad message must not end the recording
+                counter.drop(key, f"not recorded: {exc}")
+            if observer.done:
+                done.set()
+        self.worker_cpu_s = time.thread_time()
+
+
+def _sinks(args: argparse.Namespace) -> list[RerunSink]:
+    sinks: list[RerunSink] = []
+    if args.save:
+        parent = Path(args.save).resolve().parent
+        if not parent.is_dir():
+            raise UsageError(f"--save: no folder {str(parent)!r} for {args.save!r}")
+        sinks.append(RerunSink.save(args.save))
+    if args.serve is not None:
+        if not 0 < args.serve < 65536:
+            raise UsageError(f"--serve: port must be in 1..65535, got {args.serve}")
+        sinks.append(RerunSink.serve(args.serve))
+    if args.connect_viewer:
+        sinks.append(RerunSink.connect(args.connect_viewer))
+    if args.spawn or not sinks:
+        if shutil.which("rerun") is None:
+            raise UsageError(
+                "--spawn (the default without --save/--serve/--connect-viewer) needs the "
+                "`rerun` viewer on PATH (it comes with rerun-sdk); or use --save FILE.rrd"
+            )
+        sinks.append(RerunSink.spawn(args.spawn_port))
+    return sinks
+
+
+def params_from_args(args: argparse.Namespace) -> ObserverParams:
+    """The :class:`ObserverParams` of the parsed flags (bad values raise UsageError)."""
+    for flag, v, unit in (
+        ("--rate", args.rate, "Hz"),
+        ("--duration", args.duration, "seconds"),
+        ("--describe-timeout", args.describe_timeout, "seconds"),
+    ):
+        if v is None and flag == "--duration":
+            continue
+        if v is None or not (math.isfinite(v) and v > 0):
+            raise UsageError(f"{flag}: expected a positive number of {unit}, got {v}")
+    return ObserverParams(
+        rate_hz=args.rate,
+        duration_s=args.duration,
+        describe_timeout_s=args.describe_timeout,
+        describe_retry_s=min(0.5, args.describe_timeout),
+    )
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("where the recording goes (several may be given)")
+    g.add_argument("--save", metavar="FILE", help="write a Rerun recording (.rrd) to FILE")
+    g.add_argument(
+        "--spawn",
+        action="store_true",
+        help="start a Rerun viewer and stream to it (the default when no other sink is given)",
+    )
+    g.add_argument(
+        "--spawn-port", type=int, default=9876, metavar="PORT", help="the spawned viewer's port"
+    )
+    g.add_argument(
+        "--serve",
+        type=int,
+        nargs="?",
+        const=9876,
+        metavar="PORT",
+        help="host a gRPC server (default port 9876) that viewers connect to",
+    )
+    g.add_argument(
+        "--connect-viewer",
+        metavar="URL",
+        help="stream to a running viewer or server, e.g. rerun+http://127.0.0.1:9876/proxy",
+    )
+    o = parser.add_argument_group("what is recorded")
+    o.add_argument(
+        "--rate",
+        type=float,
+        default=ObserverParams.rate_hz,
+        metavar="HZ",
+        help="poses, rotor commands and status plots per body per second of simulation time "
+        f"(default {ObserverParams.rate_hz:g})",
+    )
+    o.add_argument(
+        "--duration",
+        type=float,
+        metavar="S",
+        help="stop after this many seconds of simulation time (default: until SIGINT/SIGTERM)",
+    )
+    o.add_argument(
+        "--describe-timeout",
+        type=float,
+        default=ObserverParams.describe_timeout_s,
+        metavar="S",
+        help="how long to wait at start for the simulator to describe the world "
+        f"(default {ObserverParams.describe_timeout_s:g} s)",
+    )
+    o.add_argument(
+        "--stats",
+        metavar="FILE",
+        help="write the counters as JSON to FILE (every 0.5 s and at exit)",
+    )
+    add_net_arguments(parser)
+
+
+def _describe_until(
+    session: Any, keys: wire.Keys, params: ObserverParams, stop: threading.Event
+) -> wire.WorldReply | None:
+    """Ask for ``describe`` until the simulator answers ``ok``, ``stop`` is set or time is up."""
+    deadline = time.monotonic() + params.describe_timeout_s
+    last = "nobody answered"
+    while not stop.is_set():
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise TimeoutError(
+                f"no describe reply on {keys.world()} within {params.describe_timeout_s:g} s "
+                f"({last}); is `cobot sim` running on the same network and key root?"
+            )
+        t0 = time.monotonic()
+        try:
+            reply = request(
+                session,
+                keys.world(),
+                wire.WorldRequest(op="describe"),
+                wire.WorldReply,
+                timeout_s=min(params.describe_retry_s, left),
+            )
+            if reply.ok:
+                return reply
+            last = f"refused: {reply.reason}"
+        except (NoReplyError, RemoteError, wire.WireError) as exc:
+            last = str(exc)
+        # No queryable yet answers at once: pause before the next attempt.
+        stop.wait(max(0.0, params.describe_retry_s - (time.monotonic() - t0)))
+    return None
+
+
+def _write_stats(path: str | None, stats: dict[str, Any]) -> None:
+    if not path:
+        return
+    tmp = f"{path}.tmp"
+    try:
+        with open(tmp, "w") as f:
+            json.dump(stats, f, indent=1, sort_keys=True)
+        os.replace(tmp, path)  # readers never see half a file
+    except OSError as exc:  # the counters are a courtesy: never end the recording for them
+        log.warning("cannot write --stats %s: %s", path, exc)
+
+
+def observe(
+    net: NetConfig,
+    keys: wire.Keys,
+    sinks: Sequence[RerunSink],
+    params: ObserverParams,
+    stop: threading.Event,
+    *,
+    recorder_params: RecorderParams | None = None,
+    on_ready: Callable[[str], None] = lambda _: None,
+    on_waiting: Callable[[str], None] = lambda _: None,
+    stats_path: str | None = None,
+) -> dict[str, Any]:
+    """Run the observer until ``stop`` is set or ``params.duration_s`` has passed.
+
+    ``on_waiting(key)`` is called once subscribed, before asking the simulator
+    to describe the world on ``key``; ``on_ready(description)`` once recording.
+    Returns the final counters (as written to ``stats_path``). Raises
+    ``TimeoutError`` when the simulator does not describe the world in time.
+    """
+    counter = DropCounter(log)
+    pipe = _Pipe(params.queue_max, counter)
+    with open_session(net) as session:
+        # Subscribe before describing, so nothing between the two is missed.
+        subs = [
+            session.declare_subscriber(key, guarded(pipe.handler(kind), cls, counter))
+            for kind, key, cls in (
+                ("truth", keys.truth_frame(), wire.TruthFrame),
+                ("clock", keys.clock(), wire.Clock),
+                ("motors", keys.motors_all(), wire.Motors),
+                ("status", keys.status_all(), wire.Status),
+                ("event", keys.events(), wire.Event),
+            )
+        ]
+        try:
+            on_waiting(keys.world())
+            reply = _describe_until(session, keys, params, stop)
+            if reply is None:  # stopped before the simulator answered
+                return {"counts": {}, "dropped": counter.counts(), "recorded": False}
+            lo, hi = _box_of(reply)
+            try:
+                recorder = FleetRecorder(lo, hi, sinks, params=recorder_params)
+            except (RuntimeError, OSError) as exc:  # e.g. a --serve port in use
+                raise UsageError(f"cannot open the Rerun recording: {exc}") from None
+
+            def describe() -> wire.WorldReply:
+                return request(
+                    session, keys.world(), wire.WorldRequest(op="describe"), wire.WorldReply, 1.0
+                )
+
+            observer = Observer(recorder, params, describe)
+            observer.apply_world(reply)
+            worker = threading.Thread(
+                target=pipe.work, args=(observer, stop), name="observer-worker", daemon=True
+            )
+            worker.start()
+            where = ", ".join(
+                s.path if s.kind == "save" else (recorder.serve_uri or s.url or s.kind)
+                for s in sinks
+            )
+            on_ready(f"{len(reply.bodies)} bodies, recording to {where}")
+
+            def stats() -> dict[str, Any]:
+                out = observer.stats()
+                out.update(
+                    dropped=counter.counts(),
+                    queue_high_water=pipe.high_water,
+                    queue_overflow=pipe.overflow,
+                    recorder_sends=recorder.sends,
+                    recorded=True,
+                )
+                return out
+
+            while not stop.wait(0.5):
+                _write_stats(stats_path, stats())
+        finally:
+            for s in subs:
+                s.undeclare()
+        # No more input: let the worker drain what is queued, then close the file.
+        if worker.is_alive():
+            pipe.queue.put(_STOP)
+            worker.join()
+        observer.finish()
+        recorder.close()
+        final = stats()
+        final["worker_cpu_s"] = pipe.worker_cpu_s
+        final["process_cpu_s"] = time.process_time()
+        _write_stats(stats_path, final)
+        return final
+
+
+def run(args: argparse.Namespace) -> int:
+    params = params_from_args(args)
+    sinks = _sinks(args)
+    net = net_config_from_args(args)
+    keys = keys_from_args(args)
+    logging.basicConfig(level=logging.WARNING, format="cobot observe: %(levelname)s %(message)s")
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
+        stop.set()
+
+    def ready(description: str) -> None:
+        sys.stdout.write(f"cobot observe: ready, {description}\n")
+        sys.stdout.flush()
+
+    def waiting(key: str) -> None:
+        sys.stdout.write(
+            f"cobot observe: waiting for the simulator to describe the world on {key}\n"
+        )
+        sys.stdout.flush()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        final = observe(
+            net,
+            keys,
+            sinks,
+            params,
+            stop,
+            on_ready=ready,
+            on_waiting=waiting,
+            stats_path=args.stats,
+        )
+    except TimeoutError as exc:
+        sys.stderr.write(f"cobot observe: error: {exc}\n")
+        return 1
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+    if not final.get("recorded"):
+        sys.stdout.write("cobot observe: stopped before the simulator answered; nothing recorded\n")
+        return 0
+    c = final["counts"]
+    summary = ", ".join(f"{k} {v['logged']}/{v['received']}" for k, v in c.items())
+    dropped = sum(final["dropped"].values())
+    sys.stdout.write(
+        f"cobot observe: stopped, logged/received {summary}; {dropped} dropped; "
+        f"sim time {final['sim_time_first_s']}..{final['sim_time_last_s']} s\n"
+    )
+    sys.stdout.flush()
+    return 0
