@@ -815,6 +815,7 @@ def observe(
                 s.path if s.kind == "save" else (recorder.serve_uri or s.url or s.kind)
                 for s in sinks
             )
+            cpu_at_ready_s = time.process_time()
             on_ready(f"{len(reply.bodies)} bodies, recording to {where}")
 
             def stats() -> dict[str, Any]:
@@ -841,7 +842,8 @@ def observe(
         recorder.close()
         final = stats()
         final["worker_cpu_s"] = pipe.worker_cpu_s
-        final["process_cpu_s"] = time.process_time()
+        # CPU of every thread (Zenoh's, the worker, Rerun's encoder) since ready.
+        final["process_cpu_s"] = time.process_time() - cpu_at_ready_s
         _write_stats(stats_path, final)
         return final
 

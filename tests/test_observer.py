@@ -712,3 +712,71 @@ def test_observer_core_in_process(tmp_path):
 def test_bad_params(kwargs):
     with pytest.raises(ValueError, match=next(iter(kwargs))):
         ObserverParams(**kwargs)
+
+
+def _frame(k: int, ids: tuple[str, ...]) -> wire.TruthFrame:
+    js = [ALL_IDS.index(b) for b in ids]
+    return wire.TruthFrame(
+        tick=k,
+        time_s=k * DT_S,
+        body_ids=ids,
+        position_m=[position(j, k) for j in js],
+        quat_wxyz=[quat(j, k) for j in js],
+        velocity_m_s=np.zeros((len(ids), 3)),
+        omega_rad_s=np.zeros((len(ids), 3)),
+    )
+
+
+def _info(body: str) -> wire.BodyInfo:
+    j = ALL_IDS.index(body)
+    v = PAYLOAD if body == "box1" else space_cobot()
+    kind = "payload" if body == "box1" else "robot"
+    return wire.BodyInfo(
+        body_id=body, kind=kind, position_m=position(j, 0), quat_wxyz=quat(j, 0), vehicle=v
+    )
+
+
+def test_a_removal_that_overtakes_the_truth_waits_for_it(tmp_path):
+    # The `removed` event at tick 50 arrives before the truth frames of ticks 40..49.
+    path = tmp_path / "reorder.rrd"
+    with FleetRecorder(BOX_MIN, BOX_MAX, RerunSink.save(path)) as rec:
+        obs = Observer(rec, ObserverParams(rate_hz=100.0, reorder_window_s=0.1))
+        obs.apply_world(wire.WorldReply(ok=True, bodies=(_info("r0"), _info("box1"))))
+        for k in range(40):
+            obs.handle("truth", "", _frame(k, ("r0", "box1")))
+        obs.handle("event", "", wire.Event(kind="removed", tick=50, time_s=0.5, bodies=("box1",)))
+        for k in range(40, 70):
+            obs.handle("truth", "", _frame(k, ("r0", "box1") if k < 50 else ("r0",)))
+        assert obs.stats()["bodies"] == ["r0"]  # applied once truth passed 0.5 + 0.1 s
+        obs.finish()
+    temporal, _ = _read(path)
+    t, _ = _column(temporal["/world/payloads/box1"], "Transform3D:translation")
+    assert t.tolist() == [t_ns(k) for k in range(50)]  # no pose lost
+    t_clear, _ = _column(temporal["/world/payloads/box1"], "Clear:is_recursive")
+    assert t_clear.tolist() == [t_ns(50)]
+
+
+def test_a_body_described_early_is_drawn_from_its_first_message(tmp_path):
+    # The observer lags: a describe made for another reason already lists r2,
+    # which the truth names only from tick 60 on.
+    path = tmp_path / "lag.rrd"
+    world = (_info("r0"), _info("r2"))
+    asked: list[int] = []
+
+    def describe() -> wire.WorldReply:
+        asked.append(1)
+        return wire.WorldReply(ok=True, bodies=world, control_period_s=DT_S)
+
+    with FleetRecorder(BOX_MIN, BOX_MAX, RerunSink.save(path)) as rec:
+        obs = Observer(rec, ObserverParams(rate_hz=100.0), describe)
+        obs.apply_world(wire.WorldReply(ok=True, bodies=(_info("r0"),)))
+        for k in range(100):
+            obs.handle("truth", "", _frame(k, ("r0", "r2") if k >= 60 else ("r0",)))
+            if k == 10:  # an unknown robot's motors make the observer describe
+                obs.handle("motors", "", wire.Motors(robot_id="ghost", tick=k, commands=[0.0]))
+        assert len(asked) == 1  # r2 came from that describe, no second one
+    temporal, _ = _read(path)
+    t_env, _ = _column(temporal["/world/robots/r2/envelope"], "Cylinders3D:radii")
+    assert t_env.tolist() == [t_ns(60)]
+    t, _ = _column(temporal["/world/robots/r2"], "Transform3D:translation")
+    assert t.tolist() == [t_ns(k) for k in range(60, 100)]
