@@ -11,14 +11,21 @@ logs on the ``sim_time`` timeline (seconds of simulation time):
 ``<root>/robot/*/status``      goals, ``position_error_m``, ``attitude_error_rad``,
                                ``saturation``, ``battery_soc`` plots; goal and
                                health changes as events
-``<root>/sim/events``          the ``events`` text log; ``spawned`` and
-                               ``removed`` re-describe the world
+``<root>/sim/events``          the ``events`` text log; ``spawned`` describes
+                               the world again, ``removed`` clears the body
 ``<root>/sim/clock``           tick -> time (motor commands carry only a tick)
 =============================  ===============================================
 
 Poses, motor commands and status plots are decimated by simulation time to
 ``--rate`` Hz (the first sample of every ``1/rate`` period is kept); goal
 changes, goal-state and health transitions and events are never dropped.
+
+Messages on different keys can overtake each other (an event may arrive before
+the truth frames published ahead of it), and the observer may lag the
+simulator (a describe answers with the world as it is *now*), so the truth
+frames are the timeline: a removal takes effect once truth has passed it by
+``reorder_window_s``, and a described body is drawn from the first message
+that names it (see :class:`Observer`).
 
 Threads: Zenoh's callbacks decode and validate (:func:`cobot.net.guarded`) and
 only enqueue; one worker thread feeds the :class:`~fleet.recorder.FleetRecorder`
@@ -27,8 +34,10 @@ drops the newest message and counts it, so a slow sink never stalls Zenoh.
 Anything malformed is counted per key and logged once a second, never raised.
 
 The process prints ``cobot observe: ready ...`` once the world is described,
-runs until SIGINT/SIGTERM or ``--duration`` seconds of simulation time, then
-flushes and closes the recording (an ``.rrd`` file is complete) and exits 0.
+runs until SIGINT/SIGTERM or ``--duration`` seconds of simulation time after
+the first sample it sees, then flushes and closes the recording (an ``.rrd``
+file is complete) and exits 0. Without a simulator answering ``describe``
+within ``--describe-timeout`` it exits 1, saying so.
 ``--stats FILE`` writes its counters as JSON every half second and at exit.
 """
 
@@ -629,6 +638,8 @@ def _sinks(args: argparse.Namespace) -> list[RerunSink]:
     if args.connect_viewer:
         sinks.append(RerunSink.connect(args.connect_viewer))
     if args.spawn or not sinks:
+        if not 0 < args.spawn_port < 65536:
+            raise UsageError(f"--spawn-port: must be in 1..65535, got {args.spawn_port}")
         if shutil.which("rerun") is None:
             raise UsageError(
                 "--spawn (the default without --save/--serve/--connect-viewer) needs the "
