@@ -508,7 +508,7 @@ def closest_feasible(
     n = np.asarray(normals, dtype=float).reshape(-1, 3)
     c = np.asarray(bounds, dtype=float).reshape(-1)
     tol = _TOL * max(1.0, radius)
-    nu0 = float(np.linalg.norm(u0))
+    nu0 = math.sqrt(float(u0 @ u0))
     clip = u0 if nu0 <= radius else u0 * (radius / nu0)
     if len(c) == 0 or (n @ clip <= c + tol).all():
         # The projection onto the ball is optimal when the planes allow it.
@@ -640,6 +640,15 @@ def _as_vec(x: ArrayLike, name: str) -> Array:
 _WALL_NORMALS = np.concatenate([-np.eye(3), np.eye(3)])
 
 
+@functools.lru_cache(maxsize=256)
+def _pair_and_wall_factors(k: int, n_walls: int, a_b: float) -> tuple[Array, Array]:
+    """Barrier deceleration ``A`` and own share per constraint (pairs, then walls)."""
+    decel = np.concatenate([np.full(k, 2.0 * a_b), np.full(n_walls, a_b)])
+    share = np.concatenate([np.full(k, 0.5), np.ones(n_walls)])
+    decel.flags.writeable = share.flags.writeable = False  # cached: shared by every call
+    return decel, share
+
+
 def safe_acceleration(
     position_m: ArrayLike,
     velocity_m_s: ArrayLike,
@@ -726,8 +735,7 @@ def safe_acceleration(
         drift.append(np.zeros(6))
     n_walls = 6 if box_m is not None else 0
     if normals:
-        decel = np.concatenate([np.full(k, 2.0 * a_b), np.full(n_walls, a_b)])
-        share = np.concatenate([np.full(k, 0.5), np.ones(n_walls)])
+        decel, share = _pair_and_wall_factors(k, n_walls, a_b)
         bounds = _barrier_bounds(
             np.concatenate(gap),
             np.concatenate(rate),
@@ -741,7 +749,7 @@ def safe_acceleration(
     else:
         keep, n_k, c_k = np.zeros(0, dtype=int), np.zeros((0, 3)), np.zeros(0)
 
-    speed_nom = float(np.linalg.norm(u_nom))
+    speed_nom = math.sqrt(float(u_nom @ u_nom))
     if speed_nom > a_max:
         u_nom = u_nom * (a_max / speed_nom)
         speed_nom = a_max
@@ -750,7 +758,7 @@ def safe_acceleration(
     tie = False
     if params.tie_break_deg > 0 and speed_nom > 1e-9 and (keep[active] < k).any():
         # A neighbour holds this robot: turn right, more the slower it goes.
-        stall = max(0.0, 1.0 - float(np.linalg.norm(v)) / params.tie_break_speed_m_s)
+        stall = max(0.0, 1.0 - math.sqrt(float(v @ v)) / params.tie_break_speed_m_s)
         if stall > 0.0:
             psi = math.radians(params.tie_break_deg * stall)
             ahead = u_nom / speed_nom
