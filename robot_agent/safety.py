@@ -53,10 +53,13 @@ usually none or a handful remain. The problem is strictly convex; in 3-D its
 optimum has at most three active planes, with or without the sphere, and for
 each such active set the candidate optimum is in closed form (projection onto
 an affine subspace, or the stationary points of its intersection with the
-sphere). :func:`closest_feasible` builds the candidates by number of planes,
-vectorised, and returns the feasible one nearest ``u_nom``, stopping early as
-soon as it meets the KKT conditions. No iterations, no convergence
-tolerance, no scipy call.
+sphere). :func:`closest_feasible` first runs a primal-dual active-set
+iteration in plain floats (add the most violated plane, drop one with a
+negative multiplier; each step a closed-form projection) and accepts its
+point only if the KKT conditions hold, which makes it the optimum; should it
+not settle, it builds the candidates by number of planes, vectorised, and
+returns the feasible one nearest ``u_nom``. No convergence tolerance, no
+scipy call: about 25x faster than SLSQP on the same QP (tests).
 
 If no point meets every constraint (a robot squeezed from opposite sides,
 or one already inside a margin), the filter *relaxes* all constraints by the
