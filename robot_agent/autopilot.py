@@ -113,6 +113,10 @@ class AutopilotParams:
     max_angular_speed_rad_s: float = 1.0
     clearance_m: float = 0.1  # kept between two robots' envelopes and to the walls
     safety: bool = True  # the decentralised safety filter (neighbours, walls)
+    # Share of the attainable force the filter may command: above the reference's
+    # share, so it can brake harder than any reference asks, and a quarter of the
+    # wrench budget stays with the attitude loop (see robot_agent.safety).
+    safety_margin: float = 0.75
     integral_pole_ratio: float = 0.5  # robust controller only
 
     def __post_init__(self) -> None:
@@ -231,7 +235,7 @@ class Autopilot:
         self.safety = SafetyParams(
             safety_distance_m=2.0 * self.radius_m + p.clearance_m,
             wall_margin_m=self.radius_m + p.clearance_m,
-            max_acceleration_m_s2=self.max_acceleration_m_s2,
+            max_acceleration_m_s2=p.safety_margin * self.max_acceleration_m_s2,
         )
         self._box = (
             None if self.module is None else np.array([self.module.min_m, self.module.max_m])
