@@ -23,11 +23,18 @@ typo: the constraints bind the largest ``p_i`` and ``q_i``).
 Ties. Where one of the two constraint blocks is slack at the optimum (the
 ends of the line, and wherever the line's normal misses the front, like the
 paper's lambda < 0.4 with its ``q0 = 15.01``), ``t`` does not determine the
-point. We break the tie lexicographically: among designs whose ``t`` is
-within :data:`TIE` of the best, take the one with the smallest slack block
-(a second local solve minimises that block with the other held at ``t``).
-This is what makes the result deterministic and the reported point Pareto
-optimal, and it reproduces the paper's table rows.
+point. We break the tie lexicographically among the distinct local optima
+found (every spin pattern, every start): of those whose ``t`` is within
+:data:`TIE` of the best, the one with the smallest slack block wins, then
+the first spin pattern. At the paper's parameters these minimisers are
+isolated points (the tests check it), so this is the exact lexicographic
+optimum; were they a continuum it would be the best point found on it. It
+makes the result deterministic, the reported point Pareto optimal and it
+reproduces the paper's table rows.
+
+Precision. At ``p*`` the objective ``p`` grows only quadratically along the
+symmetric tilt family ``+-alpha`` while ``q`` changes linearly, so ``q0`` is
+determined to about 1e-6 (relative): far below the printed digits.
 """
 
 from __future__ import annotations
@@ -53,8 +60,6 @@ Array = NDArray[np.float64]
 TIE = 1e-8
 #: Relative tolerance below which two shadow values are the same minimum.
 SHADOW_TIE = 1e-8
-#: Relaxation of the held block in the lexicographic second stage.
-HOLD = 1e-10
 #: Two local optima closer than this (radians, max norm) are the same.
 SAME_PHI_RAD = 1e-5
 #: Screened (unconverged) points closer than this are taken to share a basin.
@@ -306,6 +311,12 @@ def _distinct(cands: Sequence[_Candidate], k: int) -> list[_Candidate]:
     return out
 
 
+def _lexicographic(cands: Sequence[_Candidate], shadow: bool = False) -> _Candidate:
+    """The tie rule: best ``t``, then, among those within the tie tolerance, best ``second``."""
+    tie = SHADOW_TIE * abs(min(c.t for c in cands)) if shadow else TIE
+    return _rank(cands, tie)[0]
+
+
 def _rank(cands: Sequence[_Candidate], tie: float) -> list[_Candidate]:
     """Best first: smallest ``t``; within ``tie`` of the best, smallest ``second``.
 
@@ -437,66 +448,6 @@ def _front_task(task: _FrontTask) -> _FrontResult:
     return _FrontResult(tuple(tuple(c) for c in per_lambda), runs)
 
 
-def _second_stage(
-    layouts: Sequence[SpinLayout], tied: Sequence[_Candidate], spec_for: Callable, make: Callable
-) -> list[_Candidate]:
-    """Re-solve each tied candidate with its binding block held and its slack block lowered."""
-    out = []
-    for c in tied:
-        r = solve_local(layouts[c.pattern], spec_for(c), c.result.phi_rad)
-        if r.violation <= 1e-9:
-            out.append(make(c.pattern, r))
-    return out
-
-
-def _lexicographic_shadow(
-    layouts: Sequence[SpinLayout], which: str, cands: Sequence[_Candidate]
-) -> _Candidate:
-    """min p, then min q among the minimisers (``which="p"``), or the other way round."""
-    best = min(c.t for c in cands)
-    tie = SHADOW_TIE * abs(best)
-    tied = [c for c in _distinct(_rank(cands, tie), len(cands)) if c.t <= best + tie]
-
-    def spec_for(c: _Candidate) -> Minimax:
-        hold = c.t * (1 + HOLD)
-        if which == "p":
-            return Minimax.of_blocks(q_scale=1.0, p_upper=hold)
-        return Minimax.of_blocks(p_scale=1.0, q_upper=hold)
-
-    def make(pattern: int, r: LocalResult) -> _Candidate:
-        return _shadow_candidate(which, pattern, r)
-
-    return _rank([*tied, *_second_stage(layouts, tied, spec_for, make)], tie)[0]
-
-
-def _lexicographic_nbi(
-    layouts: Sequence[SpinLayout], line: NBILine, cands: Sequence[_Candidate]
-) -> _Candidate:
-    """Best ``t``; where a block is slack, lower it with the binding one held (ties rule)."""
-    ranked = _rank(cands, TIE)
-    if ranked[0].t - ranked[0].second <= TIE:  # both blocks bind: the point is determined
-        return ranked[0]
-    tied = [c for c in _distinct(ranked, len(ranked)) if c.t <= ranked[0].t + TIE]
-
-    def spec_for(c: _Candidate) -> Minimax:
-        s_p, s_q = line.slacks(float(c.result.p.max()), float(c.result.q.max()))
-        hold = c.t + HOLD
-        if s_p >= s_q:  # p binds: hold it, lower q
-            return Minimax.of_blocks(
-                q_scale=1 / line.a_q,
-                q_offset=line.q_target,
-                p_upper=line.p_target + line.a_p * hold,
-            )
-        return Minimax.of_blocks(
-            p_scale=1 / line.a_p, p_offset=line.p_target, q_upper=line.q_target + line.a_q * hold
-        )
-
-    def make(pattern: int, r: LocalResult) -> _Candidate:
-        return _nbi_candidate(line, pattern, r)
-
-    return _rank([*tied, *_second_stage(layouts, tied, spec_for, make)], TIE)[0]
-
-
 def _design(w: tuple[int, ...], r: LocalResult) -> Design:
     phi, rep = canonical(np.degrees(r.phi_rad), w)
     return Design(tuple(float(x) for x in phi), rep, float(r.p.max()), float(r.q.max()))
@@ -520,10 +471,9 @@ def pareto_front(settings: FrontSettings, progress: ProgressFn | None = None) ->
     """
     t0 = time.perf_counter()
     patterns = spin_patterns(settings.symmetry)
-    layouts = [SpinLayout.of(settings.problem, w) for w in patterns]
     n_pat = len(patterns)
     lams = tuple(float(x) for x in settings.lambdas)
-    total = 2 * n_pat + 2 * n_pat * len(lams) + len(lams) + 2
+    total = 2 * n_pat + 2 * n_pat * len(lams)
     done = 0
 
     def advance(n: int) -> None:
@@ -547,10 +497,8 @@ def pareto_front(settings: FrontSettings, progress: ProgressFn | None = None) ->
             for i, w in enumerate(patterns)
         ]
         shadows: list[_ShadowResult] = run(_shadow_task, shadow_tasks)
-        p_end = _lexicographic_shadow(layouts, "p", [c for s in shadows for c in s.p])
-        advance(1)
-        q_end = _lexicographic_shadow(layouts, "q", [c for s in shadows for c in s.q])
-        advance(1)
+        p_end = _lexicographic([c for s in shadows for c in s.p], shadow=True)
+        q_end = _lexicographic([c for s in shadows for c in s.q], shadow=True)
         computed = Shadow(
             "best",
             p_end.t,
@@ -580,11 +528,9 @@ def pareto_front(settings: FrontSettings, progress: ProgressFn | None = None) ->
         fronts: list[_FrontResult] = run(_front_task, front_tasks)
     points = []
     for k, lam in enumerate(lams):
-        line = NBILine.of(used, lam)
-        chosen = _lexicographic_nbi(layouts, line, [c for fr in fronts for c in fr.candidates[k]])
+        chosen = _lexicographic([c for fr in fronts for c in fr.candidates[k]])
         design = _design(patterns[chosen.pattern], chosen.result)
         points.append(FrontPoint(lam, chosen.t, design, chosen.pattern))
-        advance(1)
     runs = sum(s.runs for s in shadows) + sum(f.runs for f in fronts)
     return Front(settings, used, computed, tuple(points), patterns, runs, time.perf_counter() - t0)
 

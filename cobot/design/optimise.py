@@ -1,18 +1,18 @@
-"""Local minimax solver for the epigraph problems, and multistart around it.
+"""Local minimax solver for the epigraph problems, and a batched screening descent.
 
 Every problem of Sec. IV is a minimax over the twelve smooth functions
 ``f = (p_1..p_6, q_1..q_6)`` of ``phi`` in the box ``|phi_i| <= phi_max``:
 
 * shadow minimum of p (eq. minp): minimise ``max_i p_i``;
 * shadow minimum of q (eq. minq): minimise ``max_i q_i``;
-* NBI(lambda) (eq. nbi): minimise ``max(max_i (p_i - P)/a_p, max_i (q_i - Q)/a_q)``;
-* the lexicographic second stages: minimise one block subject to the other
-  block staying below a bound.
+* NBI(lambda) (eq. nbi): minimise ``max(max_i (p_i - P)/a_p, max_i (q_i - Q)/a_q)``.
 
 :class:`Minimax` states one such problem; :func:`solve_local` solves it in
-epigraph form, ``min s  s.t.  scale_k (f_k - offset_k) <= s,  f_k <= upper_k``,
+the paper's epigraph form, ``min s  s.t.  scale_k (f_k - offset_k) <= s``,
 with SciPy's SLSQP and the analytic Jacobians of
-:meth:`~cobot.design.problem.SpinLayout.objectives_and_jacobians`.
+:meth:`~cobot.design.problem.SpinLayout.objectives_and_jacobians`;
+:func:`screen` moves many starts at once by a cheap descent so that only the
+promising ones are handed to SLSQP.
 """
 
 from __future__ import annotations
@@ -36,39 +36,28 @@ FTOL = 1e-10
 
 @dataclass(frozen=True, eq=False)
 class Minimax:
-    """``min max_{k: scale_k > 0} scale_k (f_k - offset_k)  s.t.  f_k <= upper_k``.
+    """``min over phi of max_{k: scale_k > 0} scale_k (f_k - offset_k)``.
 
-    ``f = (p_1..p_6, q_1..q_6)``; each array has 12 entries. A zero scale
-    leaves ``f_k`` out of the objective; an infinite upper bound leaves it out
-    of the constraints.
+    ``f = (p_1..p_6, q_1..q_6)``; both arrays have 12 entries and a zero
+    scale leaves ``f_k`` out.
     """
 
     scale: Array
     offset: Array
-    upper: Array
 
     @staticmethod
     def of_blocks(
-        p_scale: float = 0.0,
-        p_offset: float = 0.0,
-        q_scale: float = 0.0,
-        q_offset: float = 0.0,
-        p_upper: float = np.inf,
-        q_upper: float = np.inf,
+        p_scale: float = 0.0, p_offset: float = 0.0, q_scale: float = 0.0, q_offset: float = 0.0
     ) -> Minimax:
-        """The usual case: one scale, offset and bound for each of the p and q blocks."""
+        """The usual case: one scale and offset for each of the p and q blocks."""
         six = np.ones(6)
-        return Minimax(
-            np.r_[p_scale * six, q_scale * six],
-            np.r_[p_offset * six, q_offset * six],
-            np.r_[p_upper * six, q_upper * six],
-        )
+        return Minimax(np.r_[p_scale * six, q_scale * six], np.r_[p_offset * six, q_offset * six])
 
     def __post_init__(self) -> None:
-        for name in ("scale", "offset", "upper"):
+        for name in ("scale", "offset"):
             arr = np.asarray(getattr(self, name), dtype=float)
-            if arr.shape != (12,):
-                raise ValueError(f"Minimax.{name} must have 12 entries, got shape {arr.shape}")
+            if arr.shape != (12,) or not np.all(np.isfinite(arr)):
+                raise ValueError(f"Minimax.{name} must be 12 finite numbers, got {arr!r}")
             object.__setattr__(self, name, arr)
         if np.any(self.scale < 0) or not np.any(self.scale > 0):
             raise ValueError("Minimax.scale must be >= 0 with at least one entry > 0")
@@ -78,13 +67,6 @@ class Minimax:
         obj = self.scale > 0
         return np.max(self.scale[obj] * (f[..., obj] - self.offset[obj]), axis=-1)
 
-    def violation(self, f: Array) -> Array:
-        """Largest constraint violation ``max(0, f_k - upper_k)`` of (..., 12) values."""
-        con = np.isfinite(self.upper)
-        if not np.any(con):
-            return np.zeros(f.shape[:-1])
-        return np.maximum(0.0, np.max(f[..., con] - self.upper[con], axis=-1))
-
 
 @dataclass(frozen=True)
 class LocalResult:
@@ -92,7 +74,6 @@ class LocalResult:
 
     phi_rad: Array  # (6,)
     value: float  # objective at phi_rad
-    violation: float  # largest constraint violation at phi_rad (0 if feasible)
     p: Array  # (6,) p_i at phi_rad
     q: Array  # (6,) q_i at phi_rad
     iterations: int
@@ -102,54 +83,49 @@ class LocalResult:
 def solve_local(layout: SpinLayout, spec: Minimax, phi0_rad: Array) -> LocalResult:
     """One SLSQP run of the epigraph form of ``spec`` from ``phi0_rad`` (shape (6,)).
 
-    Never raises on a bad start: a run that fails still returns its (clipped)
-    end point, evaluated exactly.
+    Variables ``z = (phi, s)``; minimise ``s`` subject to
+    ``s - scale_k (f_k(phi) - offset_k) >= 0`` and the box on ``phi``. Never
+    raises on a bad start: the better of the start and the (clipped) end
+    point is returned, evaluated exactly.
     """
     lim = layout.problem.phi_max_rad
     obj = np.flatnonzero(spec.scale > 0)
-    con = np.flatnonzero(np.isfinite(spec.upper))
-    scale, offset, upper = spec.scale[obj], spec.offset[obj], spec.upper[con]
-    n_obj = len(obj)
-    rows = np.r_[obj, con]
-    # Constraint vector c(z) = sign * f[rows] + base (+ s on the objective rows) >= 0.
-    sign = np.r_[-scale, -np.ones(len(con))]
-    base = np.r_[scale * offset, upper]
-    out_c = np.zeros(len(rows))
-    out_j = np.zeros((len(rows), 7))
-    out_j[:n_obj, 6] = 1.0
+    scale, offset = spec.scale[obj], spec.offset[obj]
+    out_c = np.zeros(len(obj))
+    out_j = np.zeros((len(obj), 7))
+    out_j[:, 6] = 1.0
     f = np.zeros(12)
     jf = np.zeros((12, 6))
     last = [b""]
 
-    def evaluate(z: Array) -> None:
-        key = z[:6].tobytes()
-        if last[0] != key:
-            p, q, dp, dq = layout.objectives_and_jacobians(z[:6])
+    def evaluate(phi: Array) -> None:
+        key = phi.tobytes()
+        if last[0] != key:  # SLSQP asks for values and Jacobian at the same point
+            p, q, dp, dq = layout.objectives_and_jacobians(phi)
             f[:6], f[6:] = p, q
             jf[:6], jf[6:] = dp, dq
             last[0] = key
 
     def fun(z: Array) -> Array:
-        evaluate(z)
-        np.multiply(sign, f[rows], out=out_c)
-        np.add(out_c, base, out=out_c)
-        out_c[:n_obj] += z[6]
+        evaluate(z[:6])
+        np.subtract(f[obj], offset, out=out_c)
+        np.multiply(out_c, -scale, out=out_c)
+        np.add(out_c, z[6], out=out_c)
         return out_c
 
     def jac(z: Array) -> Array:
-        evaluate(z)
-        out_j[:, :6] = sign[:, None] * jf[rows]
+        evaluate(z[:6])
+        out_j[:, :6] = -scale[:, None] * jf[obj]
         return out_j
 
     phi0 = np.clip(np.asarray(phi0_rad, dtype=float), -lim, lim)
-    evaluate(np.r_[phi0, 0.0])
+    evaluate(phi0)
     f0 = f.copy()
-    z0 = np.r_[phi0, float(spec.value(f0))]
     grad = np.zeros(7)
     grad[6] = 1.0
     res = minimize(
         lambda z: z[6],
-        z0,
+        np.r_[phi0, float(spec.value(f0))],
         jac=lambda z: grad,
         method="SLSQP",
         bounds=[(-lim, lim)] * 6 + [(None, None)],
@@ -157,20 +133,12 @@ def solve_local(layout: SpinLayout, spec: Minimax, phi0_rad: Array) -> LocalResu
         options={"maxiter": MAX_ITERATIONS, "ftol": FTOL},
     )
     phi = np.clip(res.x[:6], -lim, lim)
-    evaluate(np.r_[phi, 0.0])
+    evaluate(phi)
     f1 = f.copy()
-    # A failed run can end somewhere worse than it began: keep the better end.
-    v0, v1 = spec.violation(f0), spec.violation(f1)
-    if v1 > v0 or (v1 == v0 and spec.value(f1) > spec.value(f0)):
+    if spec.value(f1) > spec.value(f0):  # a failed run can end worse than it began
         phi, f1 = phi0, f0
     return LocalResult(
-        phi,
-        float(spec.value(f1)),
-        float(spec.violation(f1)),
-        f1[:6].copy(),
-        f1[6:].copy(),
-        int(res.nit),
-        int(res.status),
+        phi, float(spec.value(f1)), f1[:6].copy(), f1[6:].copy(), int(res.nit), int(res.status)
     )
 
 
