@@ -56,11 +56,14 @@ Neglected: the gyroscopic coupling of the error, ``dt |omega| (J_zz/J_xx - 1)``,
 about 0.3 % per step for the Space CoBot at 1 rad/s.
 
 With the paper's noise (2 cm, 2 cm/s, 5 deg, 1 deg/s) at 100 Hz and the
-default process noise the steady-state errors per axis are about 2.0 mm
-(10x below the sensor), 4.4 mm/s (4.6x), 0.22 deg (22x) and 0.66 deg/s (1.5x):
-the velocity and gyro readings, integrated, pin the position and attitude,
-whose own readings only remove the slow drift (time constants about 1 s and
-5 s). See :func:`steady_state`.
+default process noise the filter's steady-state stds per axis are 2.0 mm
+(10x below the sensor), 4.4 mm/s (4.6x), 0.22 deg (22x) and 0.66 deg/s (1.5x)
+(:func:`steady_state`). They budget for the unmodelled acceleration; when
+the model is exact (known wrench, no payload) the errors are those of the
+linear error dynamics ``e+ = (I - K) F e - K n``: 2.0 mm, 3.1 mm/s, 0.22 deg
+and 0.52 deg/s per axis, which is what the simulated world gives. The
+velocity and gyro readings, integrated, pin the position and attitude, whose
+own readings only remove the slow drift (time constants about 1 s and 5 s).
 
 Process noise defaults (why): the unmodelled motion worth following is an
 unknown payload. A payload as heavy as the robot (doubling its mass and
@@ -72,10 +75,16 @@ about one sensor std in the rate (2 cm/s, 0.75 deg/s) and 3 mm / 0.014 deg in
 position / attitude, and nothing once the robot holds still (no command, no
 error). Larger values follow faster and filter less.
 
-Surprises: a block whose normalised innovation squared (6 degrees of freedom)
-exceeds ``restart_nis`` (default 40: a false alarm about once per 6 hours at
-100 Hz) is restarted from the measurement and its covariance, so a collision
-or a docking jolt costs one noisy update instead of seconds of lag.
+Surprises: a block whose normalised innovation squared (chi-square with 6
+degrees of freedom while the model holds) exceeds ``restart_nis`` is restarted
+from the measurement and its covariance, so a collision or a docking jolt
+costs one noisy update instead of a lag (a 0.3 m/s bump otherwise leaves more
+than half of it in the velocity estimate 0.1 s later). Default 40: a false
+alarm has probability 4.6e-7 per block and update, about once in 3 hours of
+flight at 100 Hz, and costs only a few noisier updates. An unknown payload
+does not trigger it: a constant unmodelled acceleration of ``a_i`` per axis
+adds exactly ``sum (a_i / sigma)^2`` to the statistic (3 for one sigma on
+every axis) to a mean of at most 6.
 
 Pass-through: a quantity whose std is zero is trusted exactly; a block with a
 zero std follows its measurements unfiltered, and when every std is zero the

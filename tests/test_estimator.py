@@ -103,7 +103,7 @@ def test_covariance_recursion_converges_to_the_dare_solution():
     ss = steady_state(PAPER, DT)
     m = RigidBodyState.at_rest()
     x = EstimatorState.from_measurement(m, PAPER)
-    for _ in range(8000):  # the slowest mode (attitude) decays at 0.2 rad/s
+    for _ in range(6000):  # the slowest mode (attitude) decays at 0.2 rad/s
         x = estimator_update(x, m, None, MASS, PAPER, DT)
     for got, want in ((x.translation_cov, ss.translation_cov), (x.attitude_cov, ss.attitude_cov)):
         np.testing.assert_allclose(
@@ -167,7 +167,7 @@ ACC = np.array([0.12, -0.08, 0.05])  # m/s^2, below the vehicle's 0.43 m/s^2
 ALPHA = 0.8  # rad/s^2 about body z (a principal axis)
 
 
-def _translation_run(wrench_of: object, steps: int) -> tuple[RigidBodyState, RigidBodyState]:
+def _translation_run(wrench_of: object, steps: int) -> tuple[RigidBodyState, EstimatorState]:
     """Noise-free readings of a constant acceleration ACC from rest."""
     x = EstimatorState.from_measurement(RigidBodyState.at_rest(), PAPER)
     truth = RigidBodyState.at_rest()
@@ -175,7 +175,7 @@ def _translation_run(wrench_of: object, steps: int) -> tuple[RigidBodyState, Rig
         t = k * DT
         truth = RigidBodyState(0.5 * ACC * t * t, ACC * t, [1, 0, 0, 0], np.zeros(3))
         x = estimator_update(x, truth, wrench_of, MASS, PAPER, DT)
-    return truth, x.state
+    return truth, x
 
 
 def _attitude_run(wrench_of: object, steps: int) -> tuple[RigidBodyState, RigidBodyState]:
@@ -194,7 +194,8 @@ def _attitude_run(wrench_of: object, steps: int) -> tuple[RigidBodyState, RigidB
 @pytest.mark.parametrize("given", [True, False])
 def test_constant_acceleration_has_no_lag_with_the_input(given: bool):
     force = MASS.mass_kg * ACC  # body = world frame here
-    truth, est = _translation_run(np.r_[force, 0, 0, 0] if given else None, 2000)
+    truth, x = _translation_run(np.r_[force, 0, 0, 0] if given else None, 2000)
+    est = x.state
     if given:
         # the model is exact: no error beyond rounding, after 20 s and 24 m
         np.testing.assert_allclose(est.position_m, truth.position_m, atol=1e-9)
@@ -211,9 +212,11 @@ def test_constant_acceleration_has_no_lag_with_the_input(given: bool):
             np.testing.assert_allclose(err, bias, rtol=1e-4)
         # about one velocity-sensor std per sigma of unmodelled acceleration
         lag = truth.velocity_m_s[0] - est.velocity_m_s[0]
-        assert lag == pytest.approx(
-            PAPER.velocity_std_m_s * ACC[0] / PAPER.acceleration_noise_m_s2, rel=0.1
-        )
+        sigma = PAPER.acceleration_noise_m_s2
+        assert lag == pytest.approx(PAPER.velocity_std_m_s * ACC[0] / sigma, rel=0.1)
+        # the innovation statistic grows by sum (a_i / sigma)^2: far below the restart
+        assert x.nis[0] == pytest.approx(np.sum((ACC / sigma) ** 2), rel=1e-3)
+        assert x.restarts == 0
 
 
 def test_unknown_payload_lags_as_the_theory_says():
@@ -264,11 +267,11 @@ def test_centre_of_mass_offset_is_accounted_for():
     def run(mass: MassProperties) -> float:
         x = EstimatorState.from_measurement(truth(0.0), PAPER)
         errs = []
-        for k in range(1, 1500):
+        for k in range(1, 800):  # the velocity error settles at 5 rad/s
             s = truth(k * DT)
             x = estimator_update(x, s, np.zeros(6), mass, PAPER, DT)
             errs.append(np.linalg.norm(x.state.velocity_m_s - s.velocity_m_s))
-        return max(errs[-500:])
+        return max(errs[-300:])
 
     ignored = run(MASS)  # the centripetal 0.15 m/s^2 left unmodelled
     assert ignored > 0.5 * PAPER.velocity_std_m_s * 0.15 / PAPER.acceleration_noise_m_s2
@@ -289,6 +292,12 @@ def _noise_free_readings(steps: int) -> list[RigidBodyState]:
         out.append(world.sensors("r1").state)
         world.step({"r1": np.linalg.pinv(a) @ [0.2 * math.sin(k * DT), 0.1, 0, 0, 0.01, 0]})
     return out
+
+
+def test_params_take_a_worlds_sensor_noise():
+    noise = NOISE_PRESETS["paper"]
+    assert EstimatorParams(**dataclasses.asdict(noise)) == PAPER
+    assert EstimatorParams(**dataclasses.asdict(NOISE_PRESETS["none"])).passthrough
 
 
 def test_zero_noise_is_an_exact_pass_through():
