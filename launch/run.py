@@ -147,7 +147,7 @@ class Director:
         self.scenario = scenario
         self.session = session
         self.keys = keys
-        self.counter = DropCounter("director")
+        self.counter = DropCounter(log)  # a Logger: a str here raised inside the callback
         self.lock = threading.Lock()
         self.results = {
             r.id: RobotResult(
