@@ -439,9 +439,16 @@ class EstimatorState:
 MatT = tuple[tuple[float, ...], ...]
 
 
-@functools.lru_cache(maxsize=32)
 def _mass_terms(mass: MassProperties) -> tuple[float, MatT, MatT, V3 | None]:
     """Mass, inertia, its inverse and the centre of mass (None at the origin), as floats."""
+    try:
+        return _mass_terms_cached(mass)
+    except TypeError:  # unhashable fields (e.g. lists from a decoded message)
+        return _mass_terms_cached.__wrapped__(mass)
+
+
+@functools.lru_cache(maxsize=32)
+def _mass_terms_cached(mass: MassProperties) -> tuple[float, MatT, MatT, V3 | None]:
     j = mass.inertia
     j_inv = np.linalg.inv(j)
     c = mass.com.tolist()

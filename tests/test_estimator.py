@@ -274,6 +274,9 @@ def test_centre_of_mass_offset_is_accounted_for():
         return max(errs[-300:])
 
     ignored = run(MASS)  # the centripetal 0.15 m/s^2 left unmodelled
+    # the same body described with lists (as a decoded message gives it): not hashable
+    as_lists = MassProperties(MASS.mass_kg, list(c), [list(r) for r in MASS.inertia_kg_m2])
+    assert run(as_lists) == run(mass_off)
     assert ignored > 0.5 * PAPER.velocity_std_m_s * 0.15 / PAPER.acceleration_noise_m_s2
     assert run(mass_off) < 1e-3 * ignored
 
