@@ -37,7 +37,7 @@ from cobot.scenario import ModuleBox
 from cobot.vehicle import space_cobot
 from launch.cli import main as cli_main
 from robot_agent.agent import AgentOptions, Neighbours, goal_from_request
-from robot_agent.autopilot import Autopilot, AutopilotParams, Goal
+from robot_agent.autopilot import Autopilot, AutopilotParams, Goal, envelope_radius_m
 from sim.config import WorldConfig
 from sim.server import build_world, load_world_file
 from sim.world import World
@@ -882,3 +882,59 @@ def test_two_agents_swap_head_on_keeping_the_safety_distance(router, session, tm
     assert safety_m <= closest < 0.7, (closest, safety_m)  # they did come close
     for r, g in goals.items():
         assert np.linalg.norm(world.truth(r).position_m - g.position_m) < g.tolerance_m
+
+
+BLOCKED = """
+    name = "blocked"
+    seed = 2
+    [world]
+    noise = "none"
+    [[robots]]
+    id = "a"
+    position_m = [-0.9, 0.0, 1.0]
+    [[robots]]
+    id = "b"
+    position_m = [0.0, 0.0, 1.0]
+"""
+
+
+def test_a_killed_neighbour_stays_an_obstacle(router, session, tmp_path):
+    """b's agent is SIGKILLed while b holds in a's path: the sim flies b with its
+    motors off and says so; a still knows where b is (its last state, moved on at
+    its velocity), goes round it at the safety distance and reaches its goal."""
+    f = write(tmp_path, "blocked.toml", BLOCKED)
+    truth = TruthLog(session)
+    status = StatusLog(session, "a")
+    events: list[wire.Event] = []
+    drops = net.DropCounter()
+    ev_sub = session.declare_subscriber(
+        KEYS.events(), net.guarded(lambda k, m: events.append(m), wire.Event, drops)
+    )
+    goal = Goal((0.9, 0.0, 1.0), hold_s=0.2, task_id="ta")
+    sim = sim_proc(f, router, 16.0)
+    a = AgentProc(router, "a", "--await-task")
+    b = AgentProc(router, "b", "--await-task")
+    try:
+        assert task(session, "b", op="hold").ok
+        assert goto(session, "a", goal).ok
+        assert wait_until(lambda: len(truth.frames) > 100, 30)
+        b.stop(signal.SIGKILL)
+        st = status.wait_for(lambda s: s.goal_state == "reached", 40)
+        assert st.task_id == "ta"
+        assert sim.stop() == 0
+    finally:
+        stats = a.stop_ok()
+        sim.stop()
+        ev_sub.undeclare()
+        status.close()
+        truth.close()
+    gone = [e for e in events if e.kind == "robot_timeout" and e.bodies == ("b",)]
+    assert gone and gone[0].detail["reason"] == "agent_gone"
+    frames = [truth.frames[k] for k in sorted(truth.frames)]
+    p = np.array([fr.position_m for fr in frames])  # (T, 2, 3): a, b
+    d = np.linalg.norm(p[:, 0] - p[:, 1], axis=1)
+    safety_m = envelope_radius_m(space_cobot()) * 2 + AutopilotParams().clearance_m
+    assert d.min() >= safety_m - 1e-3, d.min()
+    assert np.linalg.norm(p[-1, 0] - goal.position_m) < goal.tolerance_m
+    assert np.linalg.norm(p[-1, 1] - p[0, 1]) < 0.05  # b floated where it was
+    assert stats["dropped"] == 0
