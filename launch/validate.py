@@ -25,6 +25,7 @@ controller, the robust one, or ``both`` side by side.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -42,6 +43,7 @@ from cobot.scenario import ModuleBox
 from cobot.vehicle import space_cobot
 from robot_agent.autopilot import Autopilot, AutopilotParams, Goal, goal_from_euler
 from robot_agent.control import angular_velocity_error, attitude_error
+from robot_agent.estimator import EstimatorParams
 from sim.config import WorldConfig
 from sim.world import World
 
@@ -87,7 +89,7 @@ def build_cases(
     att = tuple(float(x) for x in attitude_deg)
     # Under noise the agent judges "reached" on its estimate; the tolerances
     # cover the estimate's error (see docs).
-    noisy = {"tolerance_m": 0.10, "tolerance_rad": math.radians(10.0), "hold_s": 0.5}
+    noisy = {"tolerance_m": 0.05, "tolerance_rad": math.radians(5.0), "hold_s": 0.5}
     waypoints = (
         ((0.0, 0.0, 2.0), (0.0, 0.0, 0.0)),
         ((1.0, 0.0, 2.0), (0.0, 0.0, 90.0)),
@@ -109,8 +111,8 @@ def build_cases(
             120.0,
             noise="paper",
             reference="trajectory",
-            settle_tolerance_m=0.10,
-            settle_tolerance_deg=10.0,
+            settle_tolerance_m=0.05,
+            settle_tolerance_deg=5.0,
         ),
         "payload": Case(
             "payload",
@@ -125,8 +127,8 @@ def build_cases(
             noise="paper",
             reference="trajectory",
             payload_mass_kg=float(payload_mass_kg),
-            settle_tolerance_m=0.10,
-            settle_tolerance_deg=10.0,
+            settle_tolerance_m=0.05,
+            settle_tolerance_deg=5.0,
         ),
         "saturation": Case(
             "saturation", (-3.0, -2.0, 0.0), zero, (goal_from_euler((3.0, 2.0, 4.0), zero),), 40.0
@@ -189,7 +191,14 @@ def simulate(
         allocation=allocation or case.allocation,
         safety=case.safety,
     )
-    ap = Autopilot(vehicle, params, module, control_period_s=world.config.control_period_s)
+    noise = world.config.noise
+    ap = Autopilot(
+        vehicle,
+        params,
+        module,
+        control_period_s=world.config.control_period_s,
+        sensor_noise=EstimatorParams(**dataclasses.asdict(noise)),
+    )
     for i, g in enumerate(case.goals):
         ap.goto(g, queue=i > 0)
     if recorder is not None:

@@ -47,6 +47,7 @@ from robot_agent.control import (
     integral_update,
     robust_control,
 )
+from robot_agent.estimator import EstimatorParams, StateEstimator
 from robot_agent.safety import SafetyParams, safe_acceleration
 from robot_agent.trajectory import (
     Trajectory,
@@ -148,6 +149,7 @@ class AutopilotOutput:
     goal: Goal | None
     safety_active: bool
     min_neighbour_distance_m: float
+    estimate: RigidBodyState  # the state the autopilot used (filtered when noisy)
 
     @property
     def saturation(self) -> float:
@@ -180,6 +182,8 @@ class Autopilot:
     module : the module box (for the wall constraints), or None for no walls.
     radius_m : envelope radius for the safety filter (default from ``vehicle``).
     control_period_s : the period of :meth:`update` calls (integrator step).
+    sensor_noise : the sensors' noise figures; noisy sensors are filtered by a
+        :class:`robot_agent.estimator.StateEstimator` fed the achieved wrench.
     """
 
     def __init__(
@@ -189,6 +193,7 @@ class Autopilot:
         module: ModuleBox | None = None,
         radius_m: float | None = None,
         control_period_s: float = 0.01,
+        sensor_noise: EstimatorParams | None = None,
     ) -> None:
         self.params = params or AutopilotParams()
         self.module = module
@@ -202,6 +207,11 @@ class Autopilot:
         self._trajectory: Trajectory | None = None
         self._hold_goal: Goal | None = None
         self._integral = IntegralState.zero()
+        # The estimator filters noisy sensors; with noise-free sensors (or none
+        # given) the measurement is used as it is.
+        self._noise = sensor_noise
+        self.estimator: StateEstimator | None = None
+        self._last_achieved: Array | None = None
         self.set_vehicle(vehicle)
 
     # -- configuration ------------------------------------------------------
@@ -211,6 +221,11 @@ class Autopilot:
         self.vehicle = vehicle
         self.mass = vehicle.mass
         self.effectiveness = vehicle.effectiveness()
+        if self._noise is not None and not self._noise.passthrough:
+            if self.estimator is None:
+                self.estimator = StateEstimator(vehicle.mass, self._noise)
+            else:
+                self.estimator.set_mass(vehicle.mass)
         self.allocator = Allocator(self.effectiveness)
         self.gains = ControllerParams.from_mass_properties(
             vehicle.mass,
@@ -306,12 +321,15 @@ class Autopilot:
         Parameters
         ----------
         t_s : simulation time, s.
-        state : the robot's estimate (noisy sensors).
+        state : the robot's measured state (its sensors); filtered by the estimator
+            when the autopilot was given noisy ``sensor_noise``.
         neighbour_positions_m, neighbour_velocities_m_s : (K, 3) other robots as
             last heard (K may be 0).
         """
         if not math.isfinite(t_s):
             raise ValueError(f"t_s must be finite, got {t_s!r}")
+        if self.estimator is not None:
+            state = self.estimator.update(t_s, state, self._last_achieved)
         self._advance_goals(t_s, state)
         ref = self._reference(t_s, state)
         if self.params.controller == "robust":
@@ -335,6 +353,7 @@ class Autopilot:
                 requested,
                 result.achieved,
             )
+        self._last_achieved = result.achieved
         goal = self._tracker.goal or self._hold_goal
         pe, ae = self._errors(state, goal)
         self._update_reached(t_s, pe, ae)
@@ -350,6 +369,7 @@ class Autopilot:
             goal=self._tracker.goal,
             safety_active=active,
             min_neighbour_distance_m=dmin,
+            estimate=state,
         )
 
     @property
