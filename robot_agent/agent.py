@@ -81,6 +81,8 @@ DEFAULT_SENSOR_TIMEOUT_S = 0.5
 DEFAULT_DESCRIBE_TIMEOUT_S = 60.0
 #: Newest RobotState ticks kept per neighbour (the wait needs k-1; a few spare).
 STATE_HISTORY = 8
+#: Most goals waiting in the queue: a flood of queued gotos cannot grow memory.
+MAX_QUEUED_GOALS = 1024
 #: Wall seconds between two progress lines on stderr.
 PROGRESS_INTERVAL_S = 10.0
 #: The worker looks at the stop flag at least this often (signals only set it).
@@ -653,6 +655,8 @@ class Agent:
                 return reply(False, str(exc))
         with self._lock:
             ap = self.autopilot
+            if goal is not None and req.queue and len(ap.queued) >= MAX_QUEUED_GOALS:
+                return reply(False, f"queue: {len(ap.queued)} goals are queued already")
             detail: dict[str, object] = {}
             if goal is not None:
                 detail["goal_seq"] = ap.goto(goal, queue=req.queue) + self._seq_offset

@@ -36,7 +36,7 @@ from cobot.net import NetConfig, open_session
 from cobot.scenario import ModuleBox
 from cobot.vehicle import space_cobot
 from launch.cli import main as cli_main
-from robot_agent.agent import AgentOptions, Neighbours, goal_from_request
+from robot_agent.agent import MAX_QUEUED_GOALS, Agent, AgentOptions, Neighbours, goal_from_request
 from robot_agent.autopilot import Autopilot, AutopilotParams, Goal, envelope_radius_m
 from sim.config import WorldConfig
 from sim.server import build_world, load_world_file
@@ -938,3 +938,22 @@ def test_a_killed_neighbour_stays_an_obstacle(router, session, tmp_path):
     assert np.linalg.norm(p[-1, 0] - goal.position_m) < goal.tolerance_m
     assert np.linalg.norm(p[-1, 1] - p[0, 1]) < 0.05  # b floated where it was
     assert stats["dropped"] == 0
+
+
+def test_the_goal_queue_is_bounded(session):
+    """An in-process Agent on a live session: queued gotos beyond MAX_QUEUED_GOALS
+    are refused (memory stays bounded), a replacing goto still goes through."""
+    opts = AgentOptions(robot_id="q1", await_task=True)
+    agent = Agent(session, KEYS, opts, space_cobot("q1"), ModuleBox(), PERIOD_S)
+    try:
+        g = {"op": "goto", "position_m": (0.0, 0.0, 1.0), "quat_wxyz": (1, 0, 0, 0)}
+        for i in range(MAX_QUEUED_GOALS):  # no update yet: all wait in the queue
+            r = task(session, "q1", task_id=f"g{i}", queue=True, **g)
+            assert r.ok and r.detail["goal_seq"] == i + 1
+        assert agent.token_declared is False  # --await-task: the worker declares it
+        r = task(session, "q1", task_id="more", queue=True, **g)
+        assert not r.ok and r.reason == f"queue: {MAX_QUEUED_GOALS} goals are queued already"
+        r = task(session, "q1", task_id="fresh", **g)
+        assert r.ok and r.detail["goal_seq"] == 1 and len(agent.autopilot.queued) == 1
+    finally:
+        agent.close()
