@@ -1414,6 +1414,8 @@ class WorldReply(Message):
     module_min_m: Vec | None = vector(3, default=None)  # the module's interior box
     module_max_m: Vec | None = vector(3, default=None)
     control_period_s: float | None = number(positive=True, default=None)
+    # the robots' sensor noise std: position m, velocity m/s, attitude deg, omega deg/s
+    sensor_noise_std: Vec | None = vector(4, default=None)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -61,7 +61,7 @@ from numpy.typing import NDArray
 from cobot import net, wire
 from cobot.errors import UsageError
 from cobot.scenario import PayloadSpec, RobotSpec, Scenario, ScenarioError, load_scenario
-from sim.config import WorldConfig
+from sim.config import SensorNoise, WorldConfig
 from sim.world import World
 
 HELP = "the simulator server: the shared MuJoCo world over Zenoh"
@@ -608,6 +608,7 @@ class SimServer:
             module_min_m=module.min_m,
             module_max_m=module.max_m,
             control_period_s=self.world.config.control_period_s,
+            sensor_noise_std=_noise_std(self.world.config.noise),
             **kw,
         )
 
@@ -1059,3 +1060,13 @@ def run(args: argparse.Namespace) -> int:
             signal.signal(s, h)
     _say(f"stopped at tick {world.tick} (t = {world.time_s:.3f} s), {server.stats_json()}")
     return code
+
+
+def _noise_std(noise: SensorNoise) -> tuple[float, float, float, float]:
+    """The sensor noise figures robots need for their estimators (describe replies)."""
+    return (
+        noise.position_std_m,
+        noise.velocity_std_m_s,
+        noise.attitude_std_deg,
+        noise.omega_std_deg_s,
+    )
