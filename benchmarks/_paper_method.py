@@ -101,7 +101,7 @@ def main() -> int:
 
     problems: list[tuple[str, float | None]] = [("shadow_p", None), ("shadow_q", None)]
     problems += [("nbi", lam) for lam in lams]
-    runs, hit_max, run_seconds = 0, 0, 0.0
+    runs, hit_max, run_seconds, run_cpu = 0, 0, 0.0, 0.0
     results = []
     for kind, lam in problems:
         t_of, epi = epigraph(kind, lam, shadow)
@@ -116,7 +116,7 @@ def main() -> int:
             for _ in range(a.starts):
                 phi0 = rng.uniform(-lim, lim, 6)
                 t0 = t_of(*pq(phi0, w, a.d, a.ratio))
-                start = time.perf_counter()
+                start, start_cpu = time.perf_counter(), time.process_time()
                 res = minimize(
                     lambda z: z[0],
                     np.r_[t0, phi0],
@@ -124,6 +124,7 @@ def main() -> int:
                     constraints=[{"type": "ineq", "fun": cons}],
                 )
                 run_seconds += time.perf_counter() - start
+                run_cpu += time.process_time() - start_cpu
                 runs += 1
                 hit_max += int(res.nfev >= 1000)
                 phi = res.x[1:]
@@ -155,6 +156,7 @@ def main() -> int:
             "runs": runs,
             "run_seconds": run_seconds,
             "seconds_per_run": run_seconds / max(runs, 1),
+            "cpu_seconds_per_run": run_cpu / max(runs, 1),
             "fraction_at_maxiter": hit_max / max(runs, 1),
             "results": results,
         },

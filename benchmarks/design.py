@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import shutil
 import subprocess
 import sys
@@ -70,6 +71,20 @@ def ensure_baseline_env() -> Path:
     return py
 
 
+def cpu_seconds() -> float:
+    """CPU time of this process and its reaped children (the pool's workers)."""
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def timed_front(settings: FrontSettings):
+    """The front and the CPU seconds it took (all processes)."""
+    cpu0 = cpu_seconds()
+    front = pareto_front(settings)
+    return front, cpu_seconds() - cpu0
+
+
 def table_rows_matched(points: list) -> int:
     """How many of the paper's table rows our points reproduce to the printed digits.
 
@@ -110,13 +125,13 @@ def main() -> int:
     base = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
     base_wall = time.perf_counter() - t0
 
-    ours_settings = FrontSettings(seed=a.seed)
-    front = pareto_front(ours_settings)
-    single = None if a.skip_single else pareto_front(FrontSettings(seed=a.seed, workers=1))
+    front, front_cpu = timed_front(FrontSettings(seed=a.seed))
+    single = None if a.skip_single else timed_front(FrontSettings(seed=a.seed, workers=1))[0]
     paper_front = pareto_front(FrontSettings(seed=a.seed, shadow="paper", n_lambdas=5))
 
     paper_runs = PAPER_STARTS * PAPER_ORBITS * (PAPER_LAMBDAS + 2)
     paper_seconds = base["seconds_per_run"] * paper_runs
+    paper_cpu = base["cpu_seconds_per_run"] * paper_runs
     base_nbi = [r for r in base["results"] if r and r["kind"] == "nbi"]
     hv = {
         "ours, full front (101 lambdas, shadow best)": hypervolume(
@@ -142,7 +157,8 @@ def main() -> int:
         f"({base_wall:.1f} s wall with start-up)"
     )
     print(
-        f"  {base['seconds_per_run'] * 1e3:.1f} ms per COBYLA run, "
+        f"  {base['seconds_per_run'] * 1e3:.1f} ms per COBYLA run "
+        f"({base['cpu_seconds_per_run'] * 1e3:.1f} ms CPU), "
         f"{100 * base['fraction_at_maxiter']:.0f} % stopped at 1000 evaluations"
     )
     print(
@@ -157,6 +173,10 @@ def main() -> int:
     )
     ratio = paper_seconds / front.elapsed_s
     print(f"  speed ratio (paper's method on one core / ours): {ratio:,.0f}x (target >= 1000x)")
+    print(
+        f"  CPU time, all processes: {front_cpu:.1f} s; CPU ratio (paper's / ours): "
+        f"{paper_cpu / front_cpu:,.0f}x (insensitive to other load on the machine)"
+    )
     if single is not None:
         print(
             f"  one process: {single.elapsed_s:.1f} s, ratio "
