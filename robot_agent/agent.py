@@ -5,18 +5,21 @@ messages of :mod:`cobot.wire`, protocol in docs/ARCHITECTURE.md, "The lockstep
 clock"):
 
 - at start it asks the simulator (``sim/world`` describe, retried until it
-  answers) for the module box, the control period and, without ``--vehicle``,
-  its own vehicle; then it declares its subscriptions, publishers, the task
+  answers) for the module box, the control period, the sensors' noise figures
+  (for the autopilot's state estimator) and, without ``--vehicle``, its own
+  vehicle; then it declares its subscriptions, publishers, the task
   queryable and, last, its liveliness token ``robot/<id>/alive`` (the lockstep
   sim waits for it before tick 0; with ``--await-task`` only once the first
   task is accepted, so that a scripted route starts at tick 0 exactly as an
   in-process run does);
-- per ``Sensors(k)``: publish ``RobotState(k)`` at once, wait (bounded by
-  ``--neighbour-wait-ms``) for every live neighbour's ``RobotState(k-1)``, run
-  the autopilot (reference -> controller -> safety filter -> allocator) and
-  publish ``Motors(k)``. The neighbours' previous tick makes every agent's input
-  independent of message timing, so a lockstep run is deterministic and equal,
-  tick for tick, to an in-process run of the same autopilots;
+- per ``Sensors(k)``: wait (bounded by ``--neighbour-wait-ms``) for every live
+  neighbour's ``RobotState(k-1)``, run the autopilot (estimator -> reference ->
+  controller -> safety filter -> allocator), publish ``RobotState(k)`` (its
+  estimate) and then ``Motors(k)``. The sim's tick ``k+1`` comes only after
+  every ``Motors(k)``, so the states a neighbour waits for are already out; and
+  the neighbours' previous tick makes every agent's input independent of message
+  timing, so a lockstep run is deterministic and equal, tick for tick, to an
+  in-process run of the same autopilots;
 - ``Status`` at ``--status-hz`` of wall time and at once when the goal state or
   sequence number changes; no sensors for ``--sensor-timeout-s`` -> mode
   ``no_sensors``, health ``degraded``, the gap in ``sensor_gap_s``; the goals
@@ -68,6 +71,7 @@ from cobot.scenario import ModuleBox, ScenarioError, load_vehicle
 from cobot.state import RigidBodyState
 from cobot.vehicle import Vehicle
 from robot_agent.autopilot import Autopilot, AutopilotOutput, AutopilotParams, Goal
+from robot_agent.estimator import EstimatorParams
 
 HELP = "one robot's agent process: sensors -> autopilot -> motors; status; task queries"
 
@@ -386,6 +390,7 @@ class WorldInfo:
     module: ModuleBox
     control_period_s: float
     vehicle: Vehicle | None  # the robot's own, None if the world does not hold it
+    sensor_noise: EstimatorParams | None = None  # None: the sim did not say
 
 
 def describe_world(
@@ -423,7 +428,12 @@ def describe_world(
                     if reply.module_min_m is None or reply.module_max_m is None
                     else ModuleBox(reply.module_min_m, reply.module_max_m)  # type: ignore[arg-type]
                 )
-                return WorldInfo(module, reply.control_period_s or 0.01, vehicle)
+                noise = (
+                    None
+                    if reply.sensor_noise_std is None
+                    else EstimatorParams.from_noise(*reply.sensor_noise_std)
+                )
+                return WorldInfo(module, reply.control_period_s or 0.01, vehicle, noise)
             last = f"the world holds no robot {robot_id!r} ({reply.reason[:200]})"
         if time.monotonic() >= deadline:
             raise net.NoReplyError(f"describe on {keys.world()} for {timeout_s:g} s: {last}")
@@ -465,6 +475,8 @@ class Agent:
     vehicle : the robot's vehicle.
     module : the module box (walls for the safety filter, goal checks).
     control_period_s : the simulator's control period, s.
+    sensor_noise : the sensors' noise figures (from the describe reply): noisy
+        sensors are filtered by the autopilot's state estimator.
     stop : set it to end :meth:`run` (checked at least every 0.1 s).
     """
 
@@ -476,6 +488,7 @@ class Agent:
         vehicle: Vehicle,
         module: ModuleBox,
         control_period_s: float,
+        sensor_noise: EstimatorParams | None = None,
         stop: threading.Event | None = None,
     ) -> None:
         self.session = session
@@ -485,6 +498,7 @@ class Agent:
         self.vehicle = vehicle
         self.module = module
         self.control_period_s = float(control_period_s)
+        self.sensor_noise = sensor_noise
         self.stop = stop or threading.Event()
         self.params = AutopilotParams(controller=options.controller)  # type: ignore[arg-type]
         self._lock = threading.Lock()  # the autopilot, the snapshot, the goal numbering
@@ -544,7 +558,11 @@ class Agent:
 
     def _new_autopilot(self) -> Autopilot:
         return Autopilot(
-            self.vehicle, self.params, self.module, control_period_s=self.control_period_s
+            self.vehicle,
+            self.params,
+            self.module,
+            control_period_s=self.control_period_s,
+            sensor_noise=self.sensor_noise,
         )
 
     def _declare_token(self) -> None:
@@ -684,15 +702,6 @@ class Agent:
             self._restarted(msg.tick)
         self._last_tick = msg.tick
         state = state_from_sensors(msg)
-        rs = wire.RobotState(
-            robot_id=self.robot_id,
-            tick=msg.tick,
-            time_s=msg.time_s,
-            position_m=msg.position_m,
-            velocity_m_s=msg.velocity_m_s,
-            radius_m=self.autopilot.radius_m,
-        )
-        self._pub_state.put(wire.encode(rs))
         nb = self.neighbours.gather(msg.tick, msg.time_s, deadline)
         if nb.late:
             self.late_ticks += 1
@@ -705,6 +714,18 @@ class Agent:
             self.update_errors += 1
             self.drops.drop(self.keys.sensors(self.robot_id), f"update failed: {exc!r}", exc)
             return
+        # The estimate (filtered when the sensors are noisy), before the motors: the
+        # sim's next tick, and so every neighbour's wait for it, comes after those.
+        est = out.estimate
+        rs = wire.RobotState(
+            robot_id=self.robot_id,
+            tick=msg.tick,
+            time_s=msg.time_s,
+            position_m=tuple(est.position_m.tolist()),
+            velocity_m_s=tuple(est.velocity_m_s.tolist()),
+            radius_m=self.autopilot.radius_m,
+        )
+        self._pub_state.put(wire.encode(rs))
         motors = wire.Motors(
             robot_id=self.robot_id, tick=msg.tick, commands=tuple(out.commands.tolist())
         )
@@ -915,6 +936,7 @@ def run(args: argparse.Namespace) -> int:
                 vehicle or info.vehicle,  # type: ignore[arg-type]
                 info.module,
                 info.control_period_s,
+                info.sensor_noise,
                 stop,
             )
             try:

@@ -13,6 +13,7 @@ stopped (SIGTERM, exit 0 expected) and reaped.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -34,10 +35,12 @@ import zenoh
 from cobot import net, so3, wire
 from cobot.net import NetConfig, open_session
 from cobot.scenario import ModuleBox
+from cobot.state import RigidBodyState
 from cobot.vehicle import space_cobot
 from launch.cli import main as cli_main
 from robot_agent.agent import MAX_QUEUED_GOALS, Agent, AgentOptions, Neighbours, goal_from_request
 from robot_agent.autopilot import Autopilot, AutopilotParams, Goal, envelope_radius_m
+from robot_agent.estimator import EstimatorParams
 from sim.config import WorldConfig
 from sim.server import build_world, load_world_file
 from sim.world import World
@@ -207,6 +210,7 @@ class FakeSim:
                 module_min_m=w.config.module.min_m,
                 module_max_m=w.config.module.max_m,
                 control_period_s=w.config.control_period_s,
+                sensor_noise_std=noise_std(w),
             )
             query.reply(KEYS.world(), wire.encode(reply))
         finally:
@@ -319,13 +323,20 @@ def one_robot_world(noise: str = "none", seed: int = 1) -> World:
     return w
 
 
+def noise_std(world: World) -> tuple[float, float, float, float]:
+    n = world.config.noise
+    return (n.position_std_m, n.velocity_std_m_s, n.attitude_std_deg, n.omega_std_deg_s)
+
+
 def autopilot_for(world: World, robot_id: str) -> Autopilot:
-    """The autopilot the agent builds from the describe reply."""
+    """The autopilot the agent builds from the describe reply (the in-process
+    validation builds the same from the world's noise)."""
     return Autopilot(
         world.vehicle(robot_id),
         AutopilotParams(controller="paper"),
         world.config.module,
         control_period_s=world.config.control_period_s,
+        sensor_noise=EstimatorParams(**dataclasses.asdict(world.config.noise)),
     )
 
 
@@ -762,64 +773,11 @@ def sim_proc(world_file: Path, router: str, duration_s: float) -> Proc:
     )
 
 
-ONE_ROBOT = """
-    name = "one"
-    seed = 11
-    [world]
-    noise = "paper"
-    [[robots]]
-    id = "r1"
-    position_m = [0.0, 0.0, 1.0]
-    attitude_deg = [0.0, 0.0, 20.0]
-"""
-
-
-def test_real_sim_goto_is_the_in_process_run_tick_for_tick(router, session, tmp_path):
-    """``cobot sim`` + ``cobot agent --await-task``, paper noise: the goal is reached
-    and every tick's ground truth equals an in-process World + Autopilot run of the
-    same file and seed, bit for bit."""
-    f = write(tmp_path, "one.toml", ONE_ROBOT)
-    truth = TruthLog(session)
-    status = StatusLog(session, "r1")
-    q = tuple(so3.rot_to_quat(so3.euler_xyz_to_rot((0.0, 0.0, -30.0))).tolist())
-    goal = Goal((0.5, 0.3, 1.4), q, tolerance_m=0.15, tolerance_rad=0.6, hold_s=0.3, task_id="w1")
-    sim = sim_proc(f, router, 6.0)
-    agent = AgentProc(router, "r1", "--await-task")
-    try:
-        reply = goto(session, "r1", goal)
-        assert reply.ok and "tick" not in reply.detail  # taken before tick 0
-        assert sim.proc.wait(timeout=50) == 0
-        st = status.wait_for(lambda s: s.goal_state == "reached" and s.goal_seq == 1)
-    finally:
-        stats = agent.stop_ok()
-        sim.stop()
-        status.close()
-        truth.close()
-    assert stats["late_neighbour_ticks"] == 0 and stats["dropped"] == 0
-    world = build_world(load_world_file(f))
-    ap = autopilot_for(world, "r1")
-    ap.goto(goal)
-    reached_at = None
-    for k in range(600):
-        assert_frame_is(truth.frames[k], world)
-        s = world.sensors_batch(["r1"])
-        out = ap.update(s.time_s, s.state(0))
-        if reached_at is None and out.goal_state == "reached":
-            reached_at = k
-        world.step({"r1": out.commands})
-    assert_frame_is(truth.frames[600], world)
-    assert np.linalg.norm(world.truth("r1").position_m - goal.position_m) < 0.05
-    # the agent said "reached" at the same tick (the status published at once)
-    assert st.goal_state == "reached"
-    first = min(s.tick for s in status.items if s.goal_state == "reached")
-    assert reached_at is not None and first == reached_at
-
-
 TWO_ROBOTS = """
     name = "two"
     seed = 4
     [world]
-    noise = "none"
+    noise = "paper"
     [[robots]]
     id = "a"
     position_m = [-0.6, 0.0, 1.0]
@@ -833,20 +791,25 @@ def test_two_agents_swap_head_on_keeping_the_safety_distance(router, session, tm
     """Two agents cross through each other's start: each hears the other's
     RobotState and its safety filter keeps them apart; ground truth never closer
     than the safety distance, both reach their goals, and the run equals an
-    in-process run of two autopilots that see each other's previous-tick estimate."""
+    in-process run of two autopilots (paper noise, so with their state estimators)
+    that see each other's previous-tick estimate."""
     f = write(tmp_path, "two.toml", TWO_ROBOTS)
     truth = TruthLog(session)
     status = {r: StatusLog(session, r) for r in ("a", "b")}
+    yaw = {
+        r: so3.rot_to_quat(so3.euler_xyz_to_rot((0.0, 0.0, d))) for r, d in (("a", 30), ("b", -45))
+    }
     goals = {
-        "a": Goal((0.6, 0.0, 1.0), hold_s=0.2, task_id="ta"),
-        "b": Goal((-0.6, 0.0, 1.0), hold_s=0.2, task_id="tb"),
+        "a": Goal((0.6, 0.0, 1.0), tuple(yaw["a"].tolist()), hold_s=0.2, task_id="ta"),
+        "b": Goal((-0.6, 0.0, 1.0), tuple(yaw["b"].tolist()), hold_s=0.2, task_id="tb"),
     }
     sim = sim_proc(f, router, 9.0)
     agents = [AgentProc(router, r, "--await-task", "--neighbour-wait-ms", "5000") for r in "ab"]
     stats = []
     try:
         for r, g in goals.items():
-            assert goto(session, r, g).ok
+            reply = goto(session, r, g)
+            assert reply.ok and "tick" not in reply.detail  # taken before tick 0
         assert sim.proc.wait(timeout=50) == 0
         for r in "ab":
             status[r].wait_for(lambda s: s.goal_state == "reached" and s.goal_seq == 1)
@@ -862,7 +825,8 @@ def test_two_agents_swap_head_on_keeping_the_safety_distance(router, session, tm
     for r, g in goals.items():
         aps[r].goto(g)
     safety_m = aps["a"].safety.safety_distance_m
-    prev = None
+    prev: dict[str, RigidBodyState] = {}  # each one's estimate at the previous tick
+    reached_at: dict[str, int] = {}
     closest = math.inf
     for k in range(900):
         frame = truth.frames[k]
@@ -870,18 +834,24 @@ def test_two_agents_swap_head_on_keeping_the_safety_distance(router, session, tm
         p = np.array(frame.position_m)
         closest = min(closest, float(np.linalg.norm(p[0] - p[1])))
         s = world.sensors_batch()
-        cmds = {}
+        cmds, est = {}, {}
         for i, r in enumerate(s.ids):
-            j = 1 - i
-            q = None if prev is None else prev.position_m[j : j + 1]
-            qv = None if prev is None else prev.velocity_m_s[j : j + 1]
-            cmds[r] = aps[r].update(s.time_s, s.state(i), q, qv).commands
+            other = prev.get(s.ids[1 - i])
+            q = None if other is None else other.position_m[None]
+            qv = None if other is None else other.velocity_m_s[None]
+            out = aps[r].update(s.time_s, s.state(i), q, qv)
+            cmds[r], est[r] = out.commands, out.estimate
+            if out.goal_state == "reached":
+                reached_at.setdefault(r, k)
         world.step(cmds)
-        prev = s
+        prev = est
     assert_frame_is(truth.frames[900], world)
     assert safety_m <= closest < 0.7, (closest, safety_m)  # they did come close
     for r, g in goals.items():
         assert np.linalg.norm(world.truth(r).position_m - g.position_m) < g.tolerance_m
+        # the agent said "reached" at the same tick (published at once, stamped with it)
+        first = min(st.tick for st in status[r].items if st.goal_state == "reached")
+        assert first == reached_at[r]
 
 
 BLOCKED = """
