@@ -475,9 +475,9 @@ class Agent:
     vehicle : the robot's vehicle.
     module : the module box (walls for the safety filter, goal checks).
     control_period_s : the simulator's control period, s.
-    sensor_noise : the sensors' noise figures (from the describe reply): noisy
-        sensors are filtered by the autopilot's state estimator.
     stop : set it to end :meth:`run` (checked at least every 0.1 s).
+    sensor_noise : the sensors' noise figures (from the describe reply): noisy
+        sensors are filtered by the autopilot's state estimator; None: as measured.
     """
 
     def __init__(
@@ -488,8 +488,9 @@ class Agent:
         vehicle: Vehicle,
         module: ModuleBox,
         control_period_s: float,
-        sensor_noise: EstimatorParams | None = None,
         stop: threading.Event | None = None,
+        *,
+        sensor_noise: EstimatorParams | None = None,
     ) -> None:
         self.session = session
         self.keys = keys
@@ -936,8 +937,8 @@ def run(args: argparse.Namespace) -> int:
                 vehicle or info.vehicle,  # type: ignore[arg-type]
                 info.module,
                 info.control_period_s,
-                info.sensor_noise,
                 stop,
+                sensor_noise=info.sensor_noise,
             )
             try:
                 token = "token declared" if agent.token_declared else "token after the first task"
