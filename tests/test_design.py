@@ -310,6 +310,14 @@ def test_paper_shadow_reproduces_the_table(paper_front, row):
     assert round(d.M_max, 4) == m_max
 
 
+def test_tie_rule_does_not_slide_along_the_flat_valley(paper_front):
+    # For lambda < 0.4 (paper shadow) p binds at p*; the point must be the exact
+    # minimiser (+-54.7356 deg), not a nearby point that trades p ~ 1e-8 for q.
+    for pt in paper_front.points[:2]:
+        np.testing.assert_allclose(np.abs(pt.design.phi_deg), MAGIC_DEG, atol=2e-3)
+        assert pt.design.q == pytest.approx(12.7734525, abs=2e-4)
+
+
 def test_selected_design_of_the_paper():
     r = evaluate_layout([55, -55, 55, -55, 55, -55], ALT, D, RATIO)
     assert round(r.attainability.F_max, 3) == 2.000

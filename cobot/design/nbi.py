@@ -33,8 +33,10 @@ makes the result deterministic, the reported point Pareto optimal and it
 reproduces the paper's table rows.
 
 Precision. At ``p*`` the objective ``p`` grows only quadratically along the
-symmetric tilt family ``+-alpha`` while ``q`` changes linearly, so ``q0`` is
-determined to about 1e-6 (relative): far below the printed digits.
+symmetric tilt family ``+-alpha`` while ``q`` changes linearly, so the angles
+there are known to about ``sqrt`` of the solver tolerance: the shadow
+minimisers get a final polish at ``FTOL_FINE`` (``q0`` to about 1e-7,
+relative), and the tie rule compares basins, not points along that valley.
 """
 
 from __future__ import annotations
@@ -50,7 +52,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from cobot.design.optimise import LocalResult, Minimax, screen, solve_local
+from cobot.design.optimise import FTOL_FINE, LocalResult, Minimax, screen, solve_local
 from cobot.design.orbits import canonical, rotation_orbits, spin_classes
 from cobot.design.problem import DesignProblem, SpinLayout
 
@@ -320,15 +322,28 @@ def _lexicographic(cands: Sequence[_Candidate], shadow: bool = False) -> _Candid
 def _rank(cands: Sequence[_Candidate], tie: float) -> list[_Candidate]:
     """Best first: smallest ``t``; within ``tie`` of the best, smallest ``second``.
 
-    Sorting is stable, so equal keys keep their input order (which is
-    deterministic: spin patterns in order, warm starts before random ones).
+    Among the tied candidates only one per basin (the most accurate: the
+    smallest ``t``) competes on ``second``, so the tie-break chooses between
+    genuinely different designs and never slides along a flat valley (at
+    ``p*`` the objective ``p`` is flat to second order along the tilt family
+    while ``q`` is not). Sorting is stable, so equal keys keep their input
+    order (which is deterministic: spin patterns in order, warm starts first).
     """
     if not cands:
         return []
     ordered = sorted(cands, key=lambda c: c.t)
     t_best = ordered[0].t
     tied = [c for c in ordered if c.t <= t_best + tie]
-    return sorted(tied, key=lambda c: c.second) + ordered[len(tied) :]
+    heads: list[_Candidate] = []
+    tails: list[_Candidate] = []
+    for c in tied:  # ascending t: the first of each basin is its most accurate point
+        same = any(
+            h.pattern == c.pattern
+            and np.max(np.abs(h.result.phi_rad - c.result.phi_rad)) <= SAME_BASIN_RAD
+            for h in heads
+        )
+        (tails if same else heads).append(c)
+    return sorted(heads, key=lambda c: c.second) + tails + ordered[len(tied) :]
 
 
 def _best_distinct(phi: Array, value: Array, k: int) -> Array:
@@ -381,9 +396,17 @@ def _shadow_task(task: _ShadowTask) -> _ShadowResult:
             for x0 in _best_distinct(*screen(layout, spec, x), task.polish)
         ]
         best = min(c.t for c in cands)
-        out.append(tuple(_distinct(_rank(cands, SHADOW_TIE * abs(best)), task.keep)))
+        top = _distinct(_rank(cands, SHADOW_TIE * abs(best)), task.keep)
+        fine = [
+            _shadow_candidate(
+                which, task.pattern, solve_local(layout, spec, c.result.phi_rad, FTOL_FINE)
+            )
+            for c in top
+        ]
+        best = min(c.t for c in fine)
+        out.append(tuple(_distinct(_rank(fine, SHADOW_TIE * abs(best)), task.keep)))
         _tick()
-    return _ShadowResult(out[0], out[1], 2 * task.polish)
+    return _ShadowResult(out[0], out[1], 2 * (task.polish + task.keep))
 
 
 @dataclass(frozen=True)

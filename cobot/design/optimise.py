@@ -32,6 +32,9 @@ Array = NDArray[np.float64]
 MAX_ITERATIONS = 150
 #: SLSQP's tolerance on the epigraph variable (scaled units of the problem).
 FTOL = 1e-10
+#: Tighter tolerance for the final polish of the shadow minimisers: p is flat to
+#: second order there, so the angles are only known to ~sqrt(ftol).
+FTOL_FINE = 1e-14
 
 
 @dataclass(frozen=True, eq=False)
@@ -80,7 +83,9 @@ class LocalResult:
     status: int  # SLSQP exit mode (0: converged)
 
 
-def solve_local(layout: SpinLayout, spec: Minimax, phi0_rad: Array) -> LocalResult:
+def solve_local(
+    layout: SpinLayout, spec: Minimax, phi0_rad: Array, ftol: float = FTOL
+) -> LocalResult:
     """One SLSQP run of the epigraph form of ``spec`` from ``phi0_rad`` (shape (6,)).
 
     Variables ``z = (phi, s)``; minimise ``s`` subject to
@@ -130,7 +135,7 @@ def solve_local(layout: SpinLayout, spec: Minimax, phi0_rad: Array) -> LocalResu
         method="SLSQP",
         bounds=[(-lim, lim)] * 6 + [(None, None)],
         constraints=[{"type": "ineq", "fun": fun, "jac": jac}],
-        options={"maxiter": MAX_ITERATIONS, "ftol": FTOL},
+        options={"maxiter": MAX_ITERATIONS, "ftol": ftol},
     )
     phi = np.clip(res.x[:6], -lim, lim)
     evaluate(phi)
