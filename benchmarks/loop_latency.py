@@ -16,14 +16,19 @@ One run, real processes on loopback, every one a client of one ``cobot router``:
   decodes the Sensors (:func:`cobot.net.guarded`), hands it to a worker thread
   through the agent's :class:`robot_agent.agent.SensorInbox`, and the worker
   encodes and publishes ``Motors(k)`` of zeros. It splits the agent's extra
-  time into "wire and thread hand-off" and "control".
+  time into "wire and thread hand-off" and "control";
+* ``timed``: the :class:`robot_agent.agent.Agent` class that ``cobot agent``
+  runs, in an echo process of this script, with timers wrapped around its
+  control step, its autopilot update, its neighbour gather and its two puts
+  (RobotState, Motors): where the step's time goes, measured inside a process
+  under the same load (its round trip should match the real agent's).
 
 The time of one sample runs from just before ``put`` of the encoded ping to
-the first line of the reply's Zenoh callback in this process. The three are
+the first line of the reply's Zenoh callback in this process. The four are
 measured in interleaved rounds (the order rotates), after a warm-up. It then
-times, in this process, the agent's pieces on the same kind of data (decode
-Sensors, RobotState, autopilot update, encode Motors) to say where the time
-goes.
+times, in this process without Zenoh, the agent's pieces on the same kind of
+data (decode Sensors, RobotState, autopilot update, encode Motors);
+``--profile`` adds a cProfile of the autopilot update.
 
 The issue's target: the agent loop's p99 below 2x the bare ping-pong's p99.
 
