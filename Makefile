@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(VENV)/bin/cobot design pareto --json $(OUT)/pareto.json --plot $(OUT)/pareto.png
+	$(VENV)/bin/cobot run examples/paper_waypoints --rerun save:$(OUT)/main.rrd --json $(OUT)/main.json
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
