@@ -8,8 +8,17 @@ the agent itself switches goals on its own criterion and a lockstep run is
 deterministic), watches the ground truth, and judges every goal on it: a goal
 counts as reached when the agent says so *and* the ground truth at that tick is
 within the goal's tolerances. It stops when every goal is reached and held,
-when the scenario's duration of simulated time is over, when a child crashes,
-or on Ctrl-C; in every case every child is stopped (see :mod:`launch.procs`).
+when the scenario's duration of simulated time is over, when the router, the
+simulator or the observer exits, or on Ctrl-C; in every case every child is
+stopped (see :mod:`launch.procs`). An agent that exits does not stop the run:
+the simulator flies its robot with motors off (after its bounded wait, with a
+``robot_timeout`` event) and the others carry on to their goals; the run then
+counts as failed.
+
+Agents run with ``--await-task``: the lockstep simulator's tick 0 waits for the
+routes, so a run is deterministic and equals an in-process run of the same
+World and Autopilots (``RunOptions.keep_truth`` keeps every truth frame to
+compare).
 
 Exit status: 0 when every goal was reached, 1 when one was missed or a child
 failed, 2 for a bad scenario or argument, 130 on Ctrl-C.
@@ -25,8 +34,8 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -42,8 +51,8 @@ from cobot.net import (
     request,
     tcp_endpoint,
 )
-from cobot.scenario import Scenario, ScenarioError, load_scenario
-from launch.procs import Supervisor
+from cobot.scenario import RobotSpec, Scenario, ScenarioError, load_scenario
+from launch.procs import Child, Supervisor
 
 HELP = "run a fleet scenario: router, simulator, agents, observer; print a summary"
 log = logging.getLogger("cobot.run")
@@ -93,9 +102,12 @@ class RunResult:
     min_separation_m: float | None  # closest approach of two robot centres (truth)
     events: list[dict[str, object]] = field(default_factory=list)
     log_dir: str | None = None
+    dropped: dict[str, int] = field(default_factory=dict)  # director: malformed, per key
+    truth: list[wire.TruthFrame] | None = None  # every frame, with RunOptions.keep_truth
 
     def to_json(self) -> dict[str, object]:
-        d = asdict(self)
+        d = asdict(replace(self, truth=None))
+        d.pop("truth")
         for r, rr in zip(d["robots"], self.robots, strict=True):
             r["goals_reached"] = rr.reached
             r["goals_total"] = len(rr.goals)
@@ -143,7 +155,9 @@ def _attitude_error_deg(q_wxyz: Sequence[float], goal_q: Sequence[float]) -> flo
 class Director:
     """Hands out the scripted routes and judges them on the ground truth."""
 
-    def __init__(self, scenario: Scenario, session: object, keys: wire.Keys) -> None:
+    def __init__(
+        self, scenario: Scenario, session: object, keys: wire.Keys, keep_truth: bool = False
+    ) -> None:
         self.scenario = scenario
         self.session = session
         self.keys = keys
@@ -161,6 +175,8 @@ class Director:
         }
         self.robot_ids = [r.id for r in scenario.robots]
         self.truth: deque[wire.TruthFrame] = deque(maxlen=4096)
+        # Every frame, in arrival order (one publisher, reliable: tick order).
+        self.trajectory: list[wire.TruthFrame] | None = [] if keep_truth else None
         self.latest_truth: wire.TruthFrame | None = None
         self.status: dict[str, wire.Status] = {}
         self.events: list[dict[str, object]] = []
@@ -191,6 +207,8 @@ class Director:
     def _on_truth(self, key: str, frame: wire.TruthFrame) -> None:
         with self.lock:
             self.truth.append(frame)
+            if self.trajectory is not None:
+                self.trajectory.append(frame)
             self.latest_truth = frame
             self.tick, self.time_s = frame.tick, frame.time_s
             pos = [frame.position_m[i] for i, b in enumerate(frame.body_ids) if b in self._radius]
@@ -242,30 +260,20 @@ class Director:
 
     # -- script --------------------------------------------------------------
     def send_routes(self, timeout_s: float = 10.0) -> None:
-        """Give every robot its whole route (the first goal replaces, the rest queue)."""
+        """Give every robot its whole route (:func:`route_requests`)."""
         for r in self.scenario.robots:
-            for i, g in enumerate(r.goals):
-                req = wire.TaskRequest(
-                    op="goto",
-                    task_id=f"{r.id}-goal{i}",
-                    position_m=g.position_m,
-                    quat_wxyz=g.quat_wxyz,
-                    max_speed_m_s=g.max_speed_m_s,
-                    tolerance_m=g.tolerance_m,
-                    tolerance_rad=math.radians(g.tolerance_deg),
-                    hold_s=g.hold_s,
-                    not_before_s=g.at_s if g.after == "time" else None,
-                    queue=i > 0,
-                )
+            for i, req in enumerate(route_requests(r)):
                 reply = _retry_request(
                     self.session, self.keys.task(r.id), req, wire.TaskReply, timeout_s
                 )
                 if not reply.ok:
-                    raise RuntimeError(f"robot {r.id} refused goal {i}: {reply.reason}")
+                    raise RuntimeError(f"robot {r.id} refused {req.op} {i}: {reply.reason}")
 
-    def all_reached(self) -> bool:
+    def all_reached(self, robot_ids: Iterable[str] | None = None) -> bool:
+        """Every goal of ``robot_ids`` (default: every robot) reached."""
         with self.lock:
-            return all(g.reached for r in self.results.values() for g in r.goals)
+            ids = self.results.keys() if robot_ids is None else robot_ids
+            return all(g.reached for r in ids for g in self.results[r].goals)
 
     def finish(self) -> None:
         """Final errors against each robot's last goal, from the latest truth."""
@@ -285,6 +293,33 @@ class Director:
                 res.final_attitude_error_deg = _attitude_error_deg(
                     frame.quat_wxyz[i], last.quat_wxyz
                 )
+
+
+def route_requests(robot: RobotSpec) -> list[wire.TaskRequest]:
+    """A robot's scripted route as task requests, in the order they are sent.
+
+    The first goal replaces, the rest queue, so the agent switches goals on its
+    own criterion. A robot without goals gets one ``hold``: the agents run with
+    ``--await-task`` (their token, which the lockstep sim waits for before tick 0,
+    comes with the first task), so every route starts at tick 0 as in-process.
+    """
+    if not robot.goals:
+        return [wire.TaskRequest(op="hold", task_id=f"{robot.id}-hold")]
+    return [
+        wire.TaskRequest(
+            op="goto",
+            task_id=f"{robot.id}-goal{i}",
+            position_m=g.position_m,
+            quat_wxyz=g.quat_wxyz,
+            max_speed_m_s=g.max_speed_m_s,
+            tolerance_m=g.tolerance_m,
+            tolerance_rad=math.radians(g.tolerance_deg),
+            hold_s=g.hold_s,
+            not_before_s=g.at_s if g.after == "time" else None,
+            queue=i > 0,
+        )
+        for i, g in enumerate(robot.goals)
+    ]
 
 
 def _retry_request(
@@ -317,6 +352,9 @@ class RunOptions:
     log_dir: Path | None = None
     wall_timeout_s: float | None = None  # default: generous, from the duration
     start_timeout_s: float = 60.0
+    port: int | None = None  # the router's loopback TCP port; default a free one
+    keep_truth: bool = False  # keep every truth frame in RunResult.truth
+    step_timeout_ms: float | None = None  # the sim's lockstep wait; default the sim's
 
 
 def _wait_for_line(child: object, text: str, timeout_s: float) -> None:
@@ -372,7 +410,7 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
     duration = opts.duration_s if opts.duration_s is not None else scenario.duration_s
     stamp = time.strftime("%Y%m%d-%H%M%S")
     log_dir = opts.log_dir or Path("out") / "runs" / f"{scenario.name}-{stamp}"
-    port = free_tcp_port()
+    port = opts.port if opts.port is not None else free_tcp_port()
     ep = tcp_endpoint(port)
     net = ["--connect", ep]
     t0 = time.monotonic()
@@ -396,12 +434,16 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
         ]
         if opts.realtime:
             sim_cmd.append("--realtime")
+        if opts.step_timeout_ms is not None:
+            sim_cmd += ["--step-timeout-ms", f"{opts.step_timeout_ms}"]
         sup.start("sim", sim_cmd)
+        agents: dict[str, Child] = {}
         for r in scenario.robots:
             cmd = [*PY, "agent", "--id", r.id, *net, "--controller", opts.controller]
+            cmd.append("--await-task")  # tick 0 waits for the routes: deterministic start
             if r.vehicle_path:
                 cmd += ["--vehicle", r.vehicle_path]
-            sup.start(f"agent-{r.id}", cmd)
+            agents[r.id] = sup.start(f"agent-{r.id}", cmd)
         if opts.rerun:
             cmd = [*PY, "observe", *net]
             if opts.rerun.startswith("save:"):
@@ -414,14 +456,23 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
         client = NetConfig(mode="client", connect=(ep,))
         reason = "all goals reached"
         ok = True
+        lost: list[str] = []  # robots whose agent exited: the rest fly on without them
         with open_session(client) as session:
-            director = Director(scenario, session, keys)
+            director = Director(scenario, session, keys, keep_truth=opts.keep_truth)
             try:
                 director.send_routes(timeout_s=opts.start_timeout_s)
                 while True:
-                    if director.all_reached():
+                    for rid, child in agents.items():
+                        if rid not in lost and child.returncode() is not None:
+                            lost.append(rid)
+                            log.warning("%s exited with %s", child.name, child.returncode())
+                    if director.all_reached(r for r in agents if r not in lost):
+                        if lost:
+                            reason = "the robots still flying reached their goals"
                         break
-                    crashed = [c for c in sup.crashed() if c.name != "sim"]
+                    crashed = [
+                        c for c in sup.crashed() if c.name != "sim" and c not in agents.values()
+                    ]
                     sim = next(c for c in sup.children if c.name == "sim")
                     if crashed:
                         c = crashed[0]
@@ -444,7 +495,11 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
             finally:
                 director.close()
         robots = list(director.results.values())
-        if ok and not all(g.reached for r in robots for g in r.goals):
+        for rid in lost:
+            director.results[rid].alive_at_end = False
+            c = agents[rid]
+            ok, reason = False, f"{reason}; {c.name} exited with {c.returncode()}"
+        if not all(g.reached for r in robots for g in r.goals):
             missed = [f"{r.robot_id}#{g.index}" for r in robots for g in r.goals if not g.reached]
             ok, reason = False, f"{reason}; goals missed: {', '.join(missed)}"
         result = RunResult(
@@ -458,6 +513,8 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
             None if math.isinf(director.min_sep) else director.min_sep,
             director.events,
             str(log_dir),
+            director.counter.counts(),
+            director.trajectory,
         )
     return result
 
