@@ -429,8 +429,11 @@ class Autopilot:
             state.position_m, state.velocity_m_s, p_nom, q, qv, self._box, self.safety
         )
         active = bool(len(res.active_neighbours) or len(res.active_walls) or res.relaxed)
-        if not active and np.allclose(res.acceleration_m_s2, p_nom, atol=1e-12):
-            return wrench, False, res.min_distance_m
+        if not active and not res.tie_break:
+            # nothing binds: the filter only bounded |a| (keep the controller's wrench
+            # unless that bound changed it)
+            if float(np.abs(res.acceleration_m_s2 - p_nom).max()) <= 1e-12:
+                return wrench, False, res.min_distance_m
         out = wrench.copy()
         out[:3] = m * (r.T @ res.acceleration_m_s2)
         return out, active, res.min_distance_m
