@@ -32,7 +32,7 @@ data (decode Sensors, RobotState, autopilot update, encode Motors);
 
 The issue's target: the agent loop's p99 below 2x the bare ping-pong's p99.
 
-    .venv/bin/python benchmarks/loop_latency.py [--samples 3000] [--rounds 6]
+    .venv/bin/python benchmarks/loop_latency.py [--samples 3000] [--rounds 60]
 """
 
 from __future__ import annotations
@@ -68,6 +68,8 @@ REPLY_PUB = {"congestion_control": BLOCK, "express": True}
 #: The simulator's sensors publisher (sim.server): BLOCK, not express.
 PING_PUB = {"congestion_control": BLOCK}
 SEQ = struct.Struct("<Q")
+#: A bare p99 above this multiple of its p50 means the tails measure other load.
+NOISY_TAIL = 3.0
 
 
 # ---------------------------------------------------------------------------
@@ -528,6 +530,7 @@ def measure(a: argparse.Namespace) -> tuple[dict[str, Pinger], dict[str, object]
                             else:
                                 p.samples_s.append(rtt)
                 info["timed_s"] = time.monotonic() - t_timed
+                info["load"] = os.getloadavg()[0]
             finally:
                 for p in pingers.values():
                     p.close()
@@ -549,7 +552,7 @@ def measure(a: argparse.Namespace) -> tuple[dict[str, Pinger], dict[str, object]
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=3000, help="timed round trips per variant")
-    ap.add_argument("--rounds", type=int, default=6, help="interleaved rounds")
+    ap.add_argument("--rounds", type=int, default=60, help="interleaved rounds")
     ap.add_argument("--warmup", type=int, default=200, help="untimed round trips per variant")
     ap.add_argument("--timeout-s", type=float, default=1.0, help="a reply later than this is lost")
     ap.add_argument("--pieces", type=int, default=3000, help="in-process timings of each piece")
@@ -574,7 +577,8 @@ def main() -> None:
         f"Sensors -> Motors round trip over Zenoh through a router on loopback: "
         f"{len(pa.samples_s)} samples per variant in {a.rounds} interleaved rounds; "
         f"ping {pa.ping_bytes} B, reply {pa.reply_bytes} B; {os.cpu_count()} cores; "
-        f"start-up {info['startup_s']:.1f} s, timed part {info['timed_s']:.1f} s"
+        f"start-up {info['startup_s']:.1f} s, timed part {info['timed_s']:.1f} s, "
+        f"1-min load average after it {info['load']:.1f}"
     )
     print(f"{'variant':38} {'p50 us':>7} {'p90 us':>7} {'p99 us':>7} {'max us':>8} {'lost':>5}")
     for n in VARIANTS:
@@ -590,6 +594,13 @@ def main() -> None:
         )
     met = agent["p99"] < 2.0 * bare["p99"]
     print(f"target, agent p99 < 2 x bare p99: {'met' if met else 'NOT met'}")
+    if bare["p99"] > NOISY_TAIL * bare["p50"]:
+        # On a quiet machine the bare p99 is about twice its p50; far more means the
+        # tails are other processes' scheduling, and the verdict says little.
+        print(
+            f"  caution: the bare p99 is {bare['p99'] / bare['p50']:.1f}x its p50: the tails "
+            f"are dominated by other load on the shared cores; rerun when the machine is quiet"
+        )
 
     inside = info["inside"]
     step, update = inside["step"], inside["update"]  # type: ignore[index]
