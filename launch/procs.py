@@ -39,6 +39,7 @@ class Child:
     process: subprocess.Popen[bytes]
     log_path: Path
     _log: IO[bytes]
+    stop_last: bool = False
 
     @property
     def pid(self) -> int:
@@ -68,7 +69,19 @@ class Supervisor:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.children: list[Child] = []
 
-    def start(self, name: str, argv: Sequence[str], env: Mapping[str, str] | None = None) -> Child:
+    def start(
+        self,
+        name: str,
+        argv: Sequence[str],
+        env: Mapping[str, str] | None = None,
+        stop_last: bool = False,
+    ) -> Child:
+        """Start ``argv`` with its output in ``<log_dir>/<name>.log``.
+
+        ``stop_last``: :meth:`stop_all` stops this child only once the others have
+        exited (the router: stopped with everyone else, its clients would see every
+        liveliness token vanish, and count or report that, while shutting down).
+        """
         log_path = self.log_dir / f"{name}.log"
         log = open(log_path, "wb")  # noqa: SIM115 - closed in stop_all
         full_env = dict(os.environ)
@@ -83,7 +96,7 @@ class Supervisor:
             env=full_env,
             preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
         )
-        child = Child(name, list(argv), proc, log_path, log)
+        child = Child(name, list(argv), proc, log_path, log, stop_last)
         self.children.append(child)
         return child
 
@@ -106,20 +119,24 @@ class Supervisor:
         return child.returncode()
 
     def stop_all(self, timeout_s: float = 5.0) -> None:
-        """SIGTERM every child (in reverse start order), then SIGKILL stragglers."""
-        alive = [c for c in reversed(self.children) if c.returncode() is None]
-        for c in alive:
-            try:
-                c.process.send_signal(signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-        deadline = time.monotonic() + timeout_s
-        for c in alive:
-            try:
-                c.process.wait(max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                c.process.kill()
-                c.process.wait(5.0)
+        """SIGTERM every child (in reverse start order), then SIGKILL stragglers;
+        children started with ``stop_last`` only after the others have exited."""
+        for last in (False, True):
+            alive = [
+                c for c in reversed(self.children) if c.stop_last == last and c.returncode() is None
+            ]
+            for c in alive:
+                try:
+                    c.process.send_signal(signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+            deadline = time.monotonic() + timeout_s
+            for c in alive:
+                try:
+                    c.process.wait(max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    c.process.kill()
+                    c.process.wait(5.0)
         for c in self.children:
             if not c._log.closed:
                 c._log.close()

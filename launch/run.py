@@ -419,7 +419,7 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
         60.0 + (4.0 if not opts.realtime else 1.5) * duration + 2.0 * len(scenario.robots)
     )
     with Supervisor(log_dir) as sup:
-        router = sup.start("router", [*PY, "router", "--listen", ep])
+        router = sup.start("router", [*PY, "router", "--listen", ep], stop_last=True)
         _wait_for_line(router, "ready", 20.0)
         sim_cmd = [
             *PY,
