@@ -499,13 +499,13 @@ def test_garbage_on_every_key_is_counted_and_changes_nothing(tmp_path, no_orphan
 
     sim = stopped_stats(log_dir / "sim.log", "cobot sim: stopped")
     bad_alive = f"{KEYS.root}/robot/{bad_token}/alive"
-    # The bad token is counted when it appears, and again if its DELETE comes in
-    # at shutdown (the router is stopped at the same time as everyone else).
-    assert sim["dropped_by_key"].pop(bad_alive) in (1, 2)
+    # The bad token is counted once, when it appears (the router is stopped last,
+    # so no process sees it vanish while shutting down).
+    assert sim["dropped_by_key"].pop(bad_alive) == 1
     assert sim["dropped_by_key"] == expect(KEYS.motors(rid), KEYS.motors("ghost"), KEYS.world())
     assert sim["timed_out_ticks"] == {} and sim["stale_motors"] == 0
     agent = stopped_stats(log_dir / f"agent-{rid}.log", f"cobot agent {rid}: stopped")
-    assert agent["dropped_by_key"].pop(bad_alive) in (1, 2)
+    assert agent["dropped_by_key"].pop(bad_alive) == 1
     assert agent["dropped_by_key"] == expect(
         KEYS.sensors(rid), KEYS.state(rid), KEYS.state("ghost"), KEYS.events(), KEYS.task(rid)
     )
@@ -635,7 +635,7 @@ def test_restarted_simulator_agents_reconnect_and_reach_their_goals(
     )
     path = write_scenario(tmp_path / "restart.toml", sc)
     ep = free_endpoint
-    router = supervisor.start("router", [*PY, "router", "--listen", ep])
+    router = supervisor.start("router", [*PY, "router", "--listen", ep], stop_last=True)
     wait_ready(router)
     sim_argv = [*PY, "sim", "--world", str(path), "--connect", ep, "--duration", "30"]
     sim_argv += ["--step-timeout-ms", f"{STEP_TIMEOUT_MS}"]
