@@ -325,6 +325,10 @@ def format_front(front: Front) -> str:
         f"  (p0, q*) = ({sh.p0:.4f}, {sh.q_star:.4f})   F^max {1 / math.sqrt(sh.p0):.3f}  "
         f"M^max {1 / math.sqrt(sh.q_star):.4f}\n"
     )
+    if sh.degenerate:
+        lines.append(
+            "  the shadow minima coincide: one design minimises both p and q (one point)\n"
+        )
     if sh.mode == "paper":
         lines.append(
             f"  (computed lexicographic extremes: ({cs.p_star:.4f}, {cs.q0:.4f}) and "

@@ -52,7 +52,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from cobot.design.optimise import FTOL_FINE, LocalResult, Minimax, screen, solve_local
+from cobot.design.optimise import FTOL, FTOL_FINE, LocalResult, Minimax, screen, solve_local
 from cobot.design.orbits import canonical, rotation_orbits, spin_classes
 from cobot.design.problem import DesignProblem, SpinLayout
 
@@ -108,9 +108,18 @@ class Shadow:
     p_design: Design | None = None  # a design attaining (p*, q0), when computed
     q_design: Design | None = None  # a design attaining (p0, q*), when computed
 
+    @property
+    def degenerate(self) -> bool:
+        """True when one design attains both minima (the front is a single point)."""
+        return not (
+            self.q0 - self.q_star > SHADOW_TIE * abs(self.q0)
+            and self.p0 - self.p_star > SHADOW_TIE * abs(self.p0)
+        )
+
     def as_dict(self) -> dict[str, object]:
         return {
             "mode": self.mode,
+            "degenerate": self.degenerate,
             "p_star": self.p_star,
             "q0": self.q0,
             "p0": self.p0,
@@ -385,28 +394,41 @@ class _ShadowResult:
 
 
 def _shadow_task(task: _ShadowTask) -> _ShadowResult:
+    """Both shadow minima for one spin pattern.
+
+    Each side polishes its best screened starts, and also starts from the
+    other side's best designs (so ``q* <= q0`` and ``p* <= p0`` hold by
+    construction); the survivors get a final polish at :data:`FTOL_FINE`.
+    """
     layout = SpinLayout.of(task.problem, task.w)
     lim = task.problem.phi_max_rad
     starts = _rng(task.seed, task.pattern, 0).uniform(-lim, lim, size=(2, task.starts, 6))
-    out = []
-    for which, x in zip("pq", starts, strict=True):
-        spec = _shadow_spec(which)
-        cands = [
-            _shadow_candidate(which, task.pattern, solve_local(layout, spec, x0))
-            for x0 in _best_distinct(*screen(layout, spec, x), task.polish)
+    specs = {"p": _shadow_spec("p"), "q": _shadow_spec("q")}
+    runs = 0
+
+    def solve(which: str, x: Sequence[Array], ftol: float = FTOL) -> list[_Candidate]:
+        nonlocal runs
+        runs += len(x)
+        return [
+            _shadow_candidate(which, task.pattern, solve_local(layout, specs[which], x0, ftol))
+            for x0 in x
         ]
+
+    def top(cands: Sequence[_Candidate]) -> list[_Candidate]:
         best = min(c.t for c in cands)
-        top = _distinct(_rank(cands, SHADOW_TIE * abs(best)), task.keep)
-        fine = [
-            _shadow_candidate(
-                which, task.pattern, solve_local(layout, spec, c.result.phi_rad, FTOL_FINE)
-            )
-            for c in top
-        ]
-        best = min(c.t for c in fine)
-        out.append(tuple(_distinct(_rank(fine, SHADOW_TIE * abs(best)), task.keep)))
+        return _distinct(_rank(cands, SHADOW_TIE * abs(best)), task.keep)
+
+    first = {
+        which: solve(which, _best_distinct(*screen(layout, specs[which], x), task.polish))
+        for which, x in zip("pq", starts, strict=True)
+    }
+    out = {}
+    for which, other in (("p", "q"), ("q", "p")):
+        crossed = solve(which, [c.result.phi_rad for c in top(first[other])])
+        chosen = top([*first[which], *crossed])
+        out[which] = tuple(top(solve(which, [c.result.phi_rad for c in chosen], FTOL_FINE)))
         _tick()
-    return _ShadowResult(out[0], out[1], 2 * (task.polish + task.keep))
+    return _ShadowResult(out["p"], out["q"], runs)
 
 
 @dataclass(frozen=True)
@@ -532,6 +554,12 @@ def pareto_front(settings: FrontSettings, progress: ProgressFn | None = None) ->
             _design(patterns[q_end.pattern], q_end.result),
         )
         used = computed if settings.shadow == "best" else PAPER_SHADOW
+        if used.degenerate:
+            # One design minimises both p and q (e.g. a small phi_max): the front is a point.
+            advance(n_pat * len(lams) * 2)
+            points = tuple(FrontPoint(lam, 0.0, computed.p_design, p_end.pattern) for lam in lams)
+            runs = sum(s.runs for s in shadows)
+            return Front(settings, used, computed, points, patterns, runs, time.perf_counter() - t0)
         front_tasks = [
             _FrontTask(
                 settings.problem,
