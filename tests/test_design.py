@@ -363,6 +363,22 @@ def test_fourteen_orbit_search_finds_the_same_ends():
     assert fr.shadow.q_star == pytest.approx(9.7276, abs=1e-4)
 
 
+def test_small_tilt_box_has_a_one_point_front():
+    # With |phi| <= 20 deg one design minimises both p and q: no NBI line, one point.
+    fr = pareto_front(
+        FrontSettings(
+            problem=DesignProblem(phi_max_deg=20.0),
+            n_lambdas=3,
+            starts=2,
+            shadow_starts=32,
+            workers=1,
+        )
+    )
+    assert fr.shadow.degenerate
+    assert len({pt.design for pt in fr.points}) == 1
+    np.testing.assert_allclose(np.abs(fr.points[0].design.phi_deg), 20.0, atol=1e-6)
+
+
 def test_hypervolume_is_the_area_of_the_staircase():
     assert hypervolume([2.0], [0.3]) == pytest.approx(0.6)
     # (2, 0.28) and (1.75, 0.32): 2 * 0.28 + 1.75 * 0.04
