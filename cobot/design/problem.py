@@ -104,30 +104,31 @@ class SpinLayout:
         inv, bad = _inverse(self.matrix(phi_rad))
         p = np.sum(inv[..., :3] ** 2, axis=-1)
         q = np.sum(inv[..., 3:] ** 2, axis=-1)
-        p[bad] = SINGULAR_VALUE
-        q[bad] = SINGULAR_VALUE
+        if bad is not None:
+            p[bad] = SINGULAR_VALUE
+            q[bad] = SINGULAR_VALUE
         return p, q
 
     def objectives_and_jacobians(self, phi_rad: ArrayLike) -> tuple[Array, Array, Array, Array]:
         """``p``, ``q`` (..., 6) and ``dp/dphi``, ``dq/dphi`` (..., 6, 6), row i = d(p_i).
 
         Gradients are per radian. Where ``A`` is singular the values are
-        :data:`SINGULAR_VALUE` and the gradients zero.
+        :data:`SINGULAR_VALUE` and the gradients zero. (This is the inner loop
+        of every solver here: kept to a dozen numpy calls.)
         """
         phi = np.asarray(phi_rad, dtype=float)[..., None, :]
         cph, sph = np.cos(phi), np.sin(phi)
-        a = self.cos_part * cph + self.sin_part * sph
-        da = self.sin_part * cph - self.cos_part * sph
-        inv, bad = _inverse(a)
-        g = inv @ da
+        inv, bad = _inverse(self.cos_part * cph + self.sin_part * sph)
+        g = inv @ (self.sin_part * cph - self.cos_part * sph)
         b, c = inv[..., :3], inv[..., 3:]
         gram_b = b @ np.swapaxes(b, -1, -2)
         gram_c = c @ np.swapaxes(c, -1, -2)
         p = np.diagonal(gram_b, axis1=-2, axis2=-1).copy()
         q = np.diagonal(gram_c, axis1=-2, axis2=-1).copy()
-        dp = -2.0 * g * gram_b
-        dq = -2.0 * g * gram_c
-        if np.any(bad):
+        g *= -2.0
+        dp = g * gram_b
+        dq = g * gram_c
+        if bad is not None:
             p[bad] = SINGULAR_VALUE
             q[bad] = SINGULAR_VALUE
             dp[bad] = 0.0
@@ -135,14 +136,12 @@ class SpinLayout:
         return p, q, dp, dq
 
 
-def _inverse(a: Array) -> tuple[Array, NDArray[np.bool_]]:
-    """Batched inverse and a mask of the (numerically) singular matrices."""
+def _inverse(a: Array) -> tuple[Array, NDArray[np.bool_] | None]:
+    """Batched inverse, and a mask of the singular matrices (None when there are none)."""
     try:
-        inv = np.linalg.inv(a)
+        return np.linalg.inv(a), None
     except np.linalg.LinAlgError:
-        inv = None
-    if inv is not None and np.all(np.isfinite(inv)):
-        return inv, np.zeros(a.shape[:-2], dtype=bool)
+        pass
     # Rare: invert the regular ones only (rank-deficient layouts, e.g. all phi = 0).
     flat = a.reshape(-1, 6, 6)
     out = np.zeros_like(flat)
@@ -150,10 +149,8 @@ def _inverse(a: Array) -> tuple[Array, NDArray[np.bool_]]:
     for k, m in enumerate(flat):
         try:
             out[k] = np.linalg.inv(m)
-            bad[k] = not np.all(np.isfinite(out[k]))
         except np.linalg.LinAlgError:
             bad[k] = True
-    out[bad] = 0.0
     return out.reshape(a.shape), bad.reshape(a.shape[:-2])
 
 
