@@ -106,6 +106,8 @@ def start_router(sup: Supervisor) -> str:
 
 def percentiles_us(samples_s: list[float]) -> dict[str, float]:
     """p50, p90, p99, max and mean of durations in seconds, in microseconds."""
+    if not samples_s:  # every reply lost
+        return dict.fromkeys(("p50", "p90", "p99", "max", "mean"), float("nan"))
     a = np.asarray(samples_s) * 1e6
     p50, p90, p99 = np.percentile(a, [50, 90, 99])
     return {"p50": p50, "p90": p90, "p99": p99, "max": a.max(), "mean": a.mean()}
