@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -10,11 +11,13 @@ from numpy.typing import NDArray
 from cobot.so3 import quat_to_rot
 
 Array = NDArray[np.float64]
+_EYE3 = np.eye(3)
 
 
 def _vec(x: object, n: int, name: str) -> Array:
     a = np.asarray(x, dtype=float).reshape(-1)
-    if a.shape != (n,) or not np.all(np.isfinite(a)):
+    # a.dot(a) is finite iff every entry is: one cheap call on the 100 Hz path
+    if a.shape != (n,) or not math.isfinite(float(a.dot(a))):
         raise ValueError(f"{name} must be {n} finite numbers, got {x!r}")
     return a
 
@@ -73,8 +76,8 @@ class Reference:
         ):
             object.__setattr__(self, name, _vec(getattr(self, name), 3, name))
         r = np.asarray(self.rotation, dtype=float)
-        if r.shape != (3, 3) or not np.all(np.isfinite(r)):
+        if r.shape != (3, 3) or not math.isfinite(float(np.sum(r * r))):
             raise ValueError("rotation must be a finite 3x3 matrix")
-        if not np.allclose(r.T @ r, np.eye(3), atol=1e-6) or np.linalg.det(r) < 0:
+        if float(np.abs(r.T @ r - _EYE3).max()) > 1e-6 or np.linalg.det(r) < 0:
             raise ValueError("rotation must be a proper rotation matrix")
         object.__setattr__(self, "rotation", r)

@@ -535,11 +535,21 @@ class Agent:
             keys.status(self.robot_id), congestion_control=block
         )
         g = net.guarded
+        own_state = keys.state(self.robot_id)
+        on_state = g(self._on_state, wire.RobotState, self.drops)
+
+        self._own_state = b""
+
+        def on_state_of_others(sample: zenoh.Sample) -> None:
+            # Our own RobotState comes back on the wildcard: skip it before decoding
+            # (decoding it would hold the GIL while we publish our motors). Anything
+            # else on our key is decoded, and counted if malformed.
+            if str(sample.key_expr) != own_state or sample.payload.to_bytes() != self._own_state:
+                on_state(sample)
+
         self._subs = [
             session.liveliness().declare_subscriber(keys.alive_all(), self._on_token, history=True),
-            session.declare_subscriber(
-                keys.state_all(), g(self._on_state, wire.RobotState, self.drops)
-            ),
+            session.declare_subscriber(keys.state_all(), on_state_of_others),
             session.declare_subscriber(keys.events(), g(self._on_event, wire.Event, self.drops)),
             session.declare_subscriber(
                 keys.sensors(self.robot_id), g(self._on_sensors, wire.Sensors, self.drops)
@@ -726,7 +736,9 @@ class Agent:
             velocity_m_s=tuple(est.velocity_m_s.tolist()),
             radius_m=self.autopilot.radius_m,
         )
-        self._pub_state.put(wire.encode(rs))
+        data = wire.encode(rs)
+        self._own_state = data
+        self._pub_state.put(data)
         motors = wire.Motors(
             robot_id=self.robot_id, tick=msg.tick, commands=tuple(out.commands.tolist())
         )

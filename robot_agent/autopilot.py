@@ -45,6 +45,7 @@ from robot_agent.control import (
     RobustParams,
     controller,
     integral_update,
+    nominal_equivalent_wrench,
     robust_control,
 )
 from robot_agent.estimator import EstimatorParams, StateEstimator
@@ -94,7 +95,16 @@ class Goal:
 
     @property
     def rotation(self) -> Array:
-        return so3.quat_to_rot(np.asarray(self.quat_wxyz, dtype=float))
+        return self._rotation.copy()
+
+    @property
+    def _rotation(self) -> Array:
+        # computed once per goal: the autopilot reads it every tick
+        r = self.__dict__.get("_rot")
+        if r is None:
+            r = so3.quat_to_rot(np.asarray(self.quat_wxyz, dtype=float))
+            object.__setattr__(self, "_rot", r)
+        return r
 
 
 @dataclass(frozen=True)
@@ -354,6 +364,12 @@ class Autopilot:
                 result.achieved,
             )
         self._last_achieved = result.achieved
+        if self.params.controller == "robust":
+            # The estimator models the nominal body: give it the wrench under which
+            # that body moves as the adapted model (m_hat, c_hat) predicts.
+            self._last_achieved = nominal_equivalent_wrench(
+                result.achieved, self._integral, self.robust
+            )
         goal = self._tracker.goal or self._hold_goal
         pe, ae = self._errors(state, goal)
         self._update_reached(t_s, pe, ae)
@@ -442,7 +458,7 @@ class Autopilot:
         if goal is None:
             return 0.0, 0.0
         pe = float(np.linalg.norm(state.position_m - np.asarray(goal.position_m)))
-        ae = so3.rotation_angle(goal.rotation.T @ state.rotation)
+        ae = so3.rotation_angle(goal._rotation.T @ state.rotation)
         return pe, ae
 
     def _update_reached(self, t_s: float, pe: float, ae: float) -> None:
