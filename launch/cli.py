@@ -3,7 +3,8 @@
 Each subcommand module defines ``HELP: str``,
 ``add_arguments(parser: argparse.ArgumentParser) -> None`` and
 ``run(args: argparse.Namespace) -> int``. A :class:`cobot.errors.UsageError`
-(or ``ValueError`` raised while reading arguments) prints one line and exits 2.
+raised by ``run`` (the one error type for bad arguments and input files)
+prints one line and exits 2.
 """
 
 from __future__ import annotations
