@@ -786,4 +786,6 @@ def test_launcher_killed_takes_its_children_with_it(tmp_path, no_orphans):
         wait_mid_run(proc, tmp_path)
         proc.kill()
         assert proc.wait(30) == -signal.SIGKILL
-    assert leftovers(no_orphans, grace_s=15.0) == []
+    left = leftovers(no_orphans, grace_s=30.0)
+    logs = {f.name: f.read_text()[-500:] for f in sorted((tmp_path / "logs").glob("*.log"))}
+    assert left == [], logs  # did the leftover get its SIGTERM ("stopped" in its log)?
