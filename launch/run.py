@@ -45,6 +45,8 @@ from cobot.errors import UsageError
 from cobot.net import (
     DropCounter,
     NetConfig,
+    NoReplyError,
+    RemoteError,
     free_tcp_port,
     guarded,
     open_session,
@@ -326,8 +328,6 @@ def _retry_request(
     session: object, key: str, msg: wire.Message, kind: type, timeout_s: float
 ) -> wire.Message:
     """``request`` until a queryable answers (agents may still be starting)."""
-    from cobot.net import NoReplyError
-
     deadline = time.monotonic() + timeout_s
     while True:
         try:
@@ -354,7 +354,12 @@ class RunOptions:
     start_timeout_s: float = 60.0
     port: int | None = None  # the router's loopback TCP port; default a free one
     keep_truth: bool = False  # keep every truth frame in RunResult.truth
-    step_timeout_ms: float | None = None  # the sim's lockstep wait; default the sim's
+    # The sim's lockstep wait for a live agent's motors, and an agent's wait for its
+    # neighbours' states. Wall time enters a lockstep run only through these two, so
+    # they are generous by default (a machine under load must not change the result);
+    # a dead agent is noticed at once through its liveliness token anyway.
+    step_timeout_ms: float | None = 2000.0
+    neighbour_wait_ms: float = 500.0
 
 
 def _wait_for_line(child: object, text: str, timeout_s: float) -> None:
@@ -434,13 +439,15 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
         ]
         if opts.realtime:
             sim_cmd.append("--realtime")
-        if opts.step_timeout_ms is not None:
+        if opts.step_timeout_ms is not None and not opts.realtime:
             sim_cmd += ["--step-timeout-ms", f"{opts.step_timeout_ms}"]
         sup.start("sim", sim_cmd)
         agents: dict[str, Child] = {}
         for r in scenario.robots:
             cmd = [*PY, "agent", "--id", r.id, *net, "--controller", opts.controller]
             cmd.append("--await-task")  # tick 0 waits for the routes: deterministic start
+            if not opts.realtime:
+                cmd += ["--neighbour-wait-ms", f"{opts.neighbour_wait_ms}"]
             if r.vehicle_path:
                 cmd += ["--vehicle", r.vehicle_path]
             agents[r.id] = sup.start(f"agent-{r.id}", cmd)
@@ -460,8 +467,12 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
         with open_session(client) as session:
             director = Director(scenario, session, keys, keep_truth=opts.keep_truth)
             try:
-                director.send_routes(timeout_s=opts.start_timeout_s)
-                while True:
+                try:
+                    director.send_routes(timeout_s=opts.start_timeout_s)
+                    started = True
+                except (RuntimeError, NoReplyError, RemoteError, wire.WireError) as exc:
+                    ok, reason, started = False, f"could not hand out the routes: {exc}", False
+                while started:
                     for rid, child in agents.items():
                         if rid not in lost and child.returncode() is not None:
                             lost.append(rid)
@@ -537,11 +548,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", metavar="FILE", help="write the summary as JSON")
     p.add_argument("--controller", choices=("paper", "robust"), default="paper")
     p.add_argument("--log-dir", metavar="DIR", help="where the children's logs go")
+    p.add_argument(
+        "--step-timeout-ms",
+        type=float,
+        default=2000.0,
+        metavar="MS",
+        help="lockstep: how long the sim waits for a live agent's motors (default 2000)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise UsageError(f"--duration: must be > 0, got {args.duration}")
+    if not (math.isfinite(args.step_timeout_ms) and args.step_timeout_ms > 0):
+        raise UsageError(f"--step-timeout-ms: must be > 0, got {args.step_timeout_ms}")
     try:
         result = run_scenario(
             args.scenario,
@@ -551,6 +571,7 @@ def run(args: argparse.Namespace) -> int:
                 rerun=args.rerun,
                 controller=args.controller,
                 log_dir=Path(args.log_dir) if args.log_dir else None,
+                step_timeout_ms=args.step_timeout_ms,
             ),
         )
     except ScenarioError as exc:
