@@ -13,6 +13,7 @@ closes its session before exiting 0.
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import threading
@@ -26,6 +27,9 @@ from cobot.net import (
     net_config_from_args,
     open_session,
 )
+
+#: seconds the router may take to close after SIGINT/SIGTERM before it exits anyway
+CLOSE_TIMEOUT_S = 5.0
 
 HELP = f"run a Zenoh router (default listen {DEFAULT_ROUTER_ENDPOINT}) until SIGINT/SIGTERM"
 
@@ -48,6 +52,11 @@ def run(args: argparse.Namespace) -> int:
 
     def on_signal(signum: int, _frame: FrameType | None) -> None:
         stop.set()
+        # Closing the session normally takes milliseconds; if it ever hangs (seen
+        # once under heavy load), do not outlive the launcher that asked us to stop.
+        watchdog = threading.Timer(CLOSE_TIMEOUT_S, lambda: os._exit(0))
+        watchdog.daemon = True
+        watchdog.start()
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
