@@ -244,6 +244,9 @@ class Autopilot:
             p.attitude_omega_n_rad_s,
             p.attitude_damping_ratio,
         )
+        self.limits = limits_from_vehicle(
+            vehicle, p.trajectory_margin, p.max_speed_m_s, p.max_angular_speed_rad_s
+        )
         self.robust = RobustParams.from_mass_properties(
             vehicle.mass,
             p.position_omega_n_rad_s,
@@ -251,10 +254,10 @@ class Autopilot:
             p.attitude_omega_n_rad_s,
             p.attitude_damping_ratio,
             integral_pole_ratio=p.integral_pole_ratio,
+            excitation_acceleration_m_s2=self.limits.max_acceleration_m_s2,
         )
-        self.limits = limits_from_vehicle(
-            vehicle, p.trajectory_margin, p.max_speed_m_s, p.max_angular_speed_rad_s
-        )
+        # A known change of body (docking) replaces what was identified about the old one.
+        self._integral = IntegralState(self._integral.position_m_s, self._integral.attitude_s)
         att = analyse(self.effectiveness)
         self.max_acceleration_m_s2 = att.F_max / vehicle.mass.mass_kg
         self.safety = SafetyParams(
@@ -347,8 +350,14 @@ class Autopilot:
         else:
             wrench = controller(state, ref, self.gains)
         requested = wrench
+        # The mass that turned the commanded acceleration into force (identified or nominal).
+        mass_kg = (
+            self._integral.mass_kg(self.robust)
+            if self.params.controller == "robust"
+            else self.mass.mass_kg
+        )
         wrench, active, dmin = self._filter(
-            state, wrench, neighbour_positions_m, neighbour_velocities_m_s
+            state, wrench, neighbour_positions_m, neighbour_velocities_m_s, mass_kg
         )
         result = self.allocator.allocate(wrench, self.params.allocation)
         if self.params.controller == "robust":
@@ -433,13 +442,13 @@ class Autopilot:
         wrench: Array,
         q: ArrayLike | None,
         qv: ArrayLike | None,
+        m: float,
     ) -> tuple[Array, bool, float]:
         if not self.params.safety or (self._box is None and q is None):
             return wrench, False, math.inf
         q = np.zeros((0, 3)) if q is None else np.asarray(q, dtype=float).reshape(-1, 3)
         qv = np.zeros_like(q) if qv is None else np.asarray(qv, dtype=float).reshape(-1, 3)
         r = state.rotation
-        m = self.mass.mass_kg
         p_nom = r @ wrench[:3] / m
         res = safe_acceleration(
             state.position_m, state.velocity_m_s, p_nom, q, qv, self._box, self.safety

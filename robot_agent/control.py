@@ -50,18 +50,108 @@ conversion (Shepperd's method) picks the one whose largest component is
 positive, so the torque is full size and deterministic and the vehicle turns
 one way rather than stalling at the cusp of the error function.
 
-Robust variant (beyond the paper, its future work (3)): integral action on
-``e_x`` (world frame) and ``e_R`` (body frame) with back-calculation
-anti-windup driven by the allocator's report of the wrench it could not
-deliver. See :class:`RobustParams` for why integral action rather than online
-mass and inertia estimation.
+Robust variant (beyond the paper, its future work (3): "unmodeled dynamics,
+such as heavy loads"): :func:`robust_control` is the paper's controller with
+integral action on ``e_x`` (world frame) and ``e_R`` (body frame), and with the
+mass, centre of mass and inertia of an unknown rigidly attached load
+identified online; see "Robust variant" below.
+
+Robust variant
+--------------
+What an unknown load does in microgravity. It causes no steady-state offset
+at rest (nothing to hold up), but (a) ``F = m R^T p`` with the nominal ``m``
+gives too little force while the reference accelerates, so the robot lags and
+then overshoots; (b) the centre of mass moves by ``c`` from the point the
+allocator's wrench refers to (the nominal centre of mass), so the body turns
+under ``M - c x F``: a torque proportional to the force, which flips sign
+between accelerating and braking, so integral action (which removes constant
+disturbances) always lags it; (c) the inertia about the new centre grows
+(fourfold about x and y for the validation's 6 kg sphere 0.3 m below a 6 kg
+robot). Integral action stays, for the constant disturbances it is right for
+(airflow, a cable, a thrust offset); the load is identified:
+
+    F = m_hat R^T (a_d - kx e_x - kv e_v - ki z_x)
+    M = -K_R(J_hat) e_R - K_omega(J_hat) e_omega + ff(J_hat) - K_I(J_hat) z_R + c_hat x F
+
+with the gains ``K(J_hat)`` of :class:`RobustParams` shaped by ``J_hat``, so
+each loop keeps its designed ``omega_n`` and ``zeta`` with the load.
+
+Identification (least squares on filtered dynamics). Over one control period
+the wrench ``[F; M]`` (the allocator's *achieved* one, so saturation does
+not bias anything) gives ``m dv = R F dt`` and ``J domega = (M - c x F -
+omega x J omega) dt``. Both sides go through the same first-order filter
+(time constant ``identification_time_s``), which keeps the equality (linear
+filters commute with a constant parameter) and averages the differentiated
+velocities: ``a_f = b f_f`` with ``b = 1 / m`` and ``r_f = c x F_f`` with the
+rotational residual ``r = M - J_hat domega/dt - omega x J_hat omega``. The
+noisy side (``a_f``, ``r_f``) is regressed on the known one (``f_f``,
+``F_f``), so sensor noise does not bias the estimate (errors in the regressor
+would shrink ``m_hat``). Weighted least squares with exponential memory
+``memory_s``, started from the nominal body with the weight of
+``prior_time_s`` of excitation at ``force_floor_n``::
+
+    b_hat = (int g f_f . a_f + w_0 / m) / (int g |f_f|^2 + w_0),   m_hat = 1 / b_hat
+    (int g (|F_f|^2 I - F_f F_f^T) + w_0 I) c_hat = int g F_f x r_f
+
+The weight ``g = |a_d|^2 / (a_0^2 + |a_d|^2)`` counts only what happens while
+the reference accelerates: at rest the force is feedback on noise (the classic
+bias of closed-loop identification) or holds a disturbance that is not the
+load, and neither may move the estimates; they change only on excitation and
+are kept in between. ``m_hat`` is projected onto ``mass_scale_bounds`` times
+the nominal mass, ``c_hat`` onto a ball; the component of ``c`` along the
+forces seen so far is not observable and has no effect (``c x F = 0``), so it
+stays at the prior 0.
+
+Inertia: the load as a point mass ``m_l = m_hat - m`` at ``r_l`` with
+``m_hat c_hat = m_l r_l``; about the new centre of mass the parallel-axis
+theorem gives ``J_hat = J + m m_hat / m_l (|c_hat|^2 I - c_hat c_hat^T)``
+(``m_hat / m_l`` capped at ``max_load_ratio``). The load's own inertia is
+unknown and left out (for the validation's sphere ``J_hat`` is 87 % of the
+true 0.43 kg m^2 about x, against 25 % for the nominal ``J``).
+
+Why not Slotine-Li's gradient law. Written with the composite error ``sigma
+= e_v + lambda_1 e_x + lambda_0 z`` (``lambda_1 = 2 zeta omega_n``,
+``lambda_0 = omega_n^2``, pole ``k = rho omega_n``: the same PID),
+``m sigma' = (m_hat - m) a_r - m_hat k sigma`` with ``a_r = a_d - lambda_1 e_v
+- lambda_0 e_x``; ``V = m |sigma|^2 / 2 + (m_hat - m)^2 / (2 gamma)`` and
+``m_hat' = -gamma sigma . a_r`` give ``V' = -m_hat k |sigma|^2 <= 0``
+(projection keeps it), so ``sigma``, hence ``e_x``, tends to zero. But the
+parameter converges through the closed loop: linearised, ``(sigma, m_hat)`` is
+``s^2 + (m_hat k / m) s + gamma |a_d|^2 / m``, and with ``k = 0.4`` 1/s and a
+load that doubles the mass a damping ratio of 0.7 means a time constant of
+about 10 s, more than a whole 4-s move; faster gains oscillate (a prototype
+overshot the centre-of-mass offset by 2.5x). Under noise ``sigma . a_r``
+also holds ``-lambda_1 |n_v|^2``, a drift. Least squares converges within the
+first acceleration whatever the loop's bandwidth.
+
+Stability with the estimates frozen at any value within their bounds: per
+axis ``(m / m_hat) s^3 + kv s^2 + kx s + ki`` is Hurwitz iff ``m / m_hat <
+(2 zeta + rho)(1 + 2 zeta rho) / rho`` (10 with the defaults), and likewise
+``J / J_hat`` per attitude axis; ``(c_hat - c) x F`` is a bounded
+disturbance. The estimates move only while the reference accelerates and then
+stay, so the loop is a stable linear loop between moves.
+
+Anti-windup (``anti_windup="auto"``): back-calculation ``z' = e - K_I^-1
+(achieved - commanded) / T_t`` (``T_t = 1 / omega_n``) while the reference is
+at rest, conditional integration (integrators held while the allocator falls
+short) while it moves. On a setpoint step, back-calculation pre-charges the
+integrator against the PID's overshoot (3 m step: 1.9 % against 11 %
+holding); while tracking, a shortfall is lag the robot has to make up, and a
+back-calculated integrator fights the catch-up (payload case with the load
+known exactly: waypoint 3 in 6.2 s against 4.8 s). The share of a shortfall
+that the scaled-down feed-forward (``m_hat a_d``, ``c_hat x F``) explains is
+never charged to the integrator.
+
+The state estimator models the nominal body; :func:`nominal_equivalent_wrench`
+is the wrench under which that body moves as the identified model predicts,
+which the autopilot feeds it instead of the achieved wrench.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
 import numpy as np
@@ -310,43 +400,61 @@ def controller(
 
 
 # ---------------------------------------------------------------------------
-# Robust variant: integral action with anti-windup
+# Robust variant: PID, anti-windup, identification of an unknown load
 # ---------------------------------------------------------------------------
+
+AntiWindup = Literal["auto", "back_calculation", "conditional"]
+_I3 = np.eye(3)
+_I3.setflags(write=False)
 
 
 @dataclass(frozen=True, eq=False)
 class RobustParams:
-    """PID gains placed around the paper's PD poles, and the anti-windup.
-
-    Why integral action and not online estimation of mass and inertia: what
-    leaves a steady-state error in microgravity is a *constant* disturbance
-    (cabin airflow, a tether or cable, a crew member leaning on the robot, a
-    rotor's thrust offset, an attached load's centre of mass while thrusting),
-    which integral action removes whatever its cause, with no model. An
-    estimator of ``m`` and ``J`` needs persistent excitation that
-    station-keeping (zero wrench) does not provide, and it does not remove a
-    constant disturbance; a wrong ``m`` or ``J`` alone only slows the loops
-    (the paper's observation with a 6 kg payload) and never biases the final
-    position. Known changes (docking into a stack) are better handled by
-    rebuilding the gains from the combined :class:`~cobot.vehicle.MassProperties`.
+    """PID gains placed around the paper's PD poles, the anti-windup, the identification.
 
     Placement: each axis gets ``(s + rho omega_n)(s^2 + 2 zeta omega_n s +
     omega_n^2)``, i.e. the PD poles of :class:`ControllerParams` plus an
     integrator pole at ``-rho omega_n``; so ``kv = (2 zeta + rho) omega_n``,
-    ``kx = (1 + 2 zeta rho) omega_n^2``, ``ki = rho omega_n^3`` (attitude: the
-    same, times ``2 J`` because ``e_R ~ theta / 2``).
+    ``kx = (1 + 2 zeta rho) omega_n^2``, ``ki = rho omega_n^3``. Attitude: the
+    same, times ``2 J`` because ``e_R ~ theta / 2``; ``attitude_gain_factors``
+    keeps the three factors, ``(K_R, K_omega, K_I) = factors * shape`` with
+    ``shape = J_hat`` (or ``mean(diag J_hat) I`` with ``scalar_attitude_gains``),
+    so the gains follow the identified inertia. ``base`` holds the gains for
+    the nominal body.
 
-    Anti-windup by back-calculation: ``z' = e - K_I^-1 (achieved - commanded)
-    / T_t`` with ``T_t = 1 / omega_n`` (the loop's own time scale), so while
-    the allocator cannot deliver the wrench the integrator tracks the value
-    consistent with what was delivered instead of winding up.
+    ``anti_windup``: ``"auto"`` (back-calculation with ``T_t = 1 / omega_n``
+    while the reference is at rest, conditional integration while it moves),
+    ``"back_calculation"`` or ``"conditional"`` always (module docstring). A
+    shortfall counts when it exceeds ``freeze_tolerance`` of the largest
+    requested component.
+
+    Identification (module docstring; ``identify=False`` gives the plain PID):
+    filter time constant ``identification_time_s``, least-squares memory
+    ``memory_s`` (s of excitation), excitation floor ``a_0``
+    (``excitation_floor_m_s2``), prior weight ``prior_time_s * force_floor_n^2``
+    (N^2 s), ``m_hat`` within ``mass_scale_bounds`` times the nominal mass,
+    ``|c_hat| <= max_com_offset_m``, ``m_hat / m_load <= max_load_ratio`` in
+    the inertia model.
     """
 
     base: ControllerParams  # PD part (already shifted for the integrator pole)
     ki_position_1_s3: float  # acceleration per (m s) of integrated position error
-    k_I_attitude_nm_s: Array  # (3, 3) torque per (s) of integrated e_R
+    k_I_attitude_nm_s: Array  # (3, 3) torque per (s) of integrated e_R, nominal body
     tracking_time_position_s: float
     tracking_time_attitude_s: float
+    attitude_gain_factors: tuple[float, float, float]  # K_R, K_omega, K_I: 1/s^2, 1/s, 1/s^3
+    scalar_attitude_gains: bool = False
+    anti_windup: AntiWindup = "auto"
+    identify: bool = True
+    identification_time_s: float = 0.2
+    memory_s: float = 2.0
+    excitation_floor_m_s2: float = 0.05
+    force_floor_n: float = 0.3
+    prior_time_s: float = 0.2
+    mass_scale_bounds: tuple[float, float] = (0.5, 10.0)
+    max_com_offset_m: float = 0.5
+    max_load_ratio: float = 4.0
+    freeze_tolerance: float = 1e-3
 
     def __post_init__(self) -> None:
         object.__setattr__(
@@ -355,8 +463,39 @@ class RobustParams:
         object.__setattr__(
             self, "k_I_attitude_nm_s", _spd("k_I_attitude_nm_s", self.k_I_attitude_nm_s)
         )
-        for name in ("tracking_time_position_s", "tracking_time_attitude_s"):
+        for name in (
+            "tracking_time_position_s",
+            "tracking_time_attitude_s",
+            "identification_time_s",
+            "memory_s",
+            "excitation_floor_m_s2",
+            "force_floor_n",
+            "prior_time_s",
+            "max_com_offset_m",
+            "freeze_tolerance",
+        ):
             object.__setattr__(self, name, _positive(name, getattr(self, name)))
+        if self.anti_windup not in ("auto", "back_calculation", "conditional"):
+            raise ValueError(
+                "anti_windup must be 'auto', 'back_calculation' or 'conditional', "
+                f"got {self.anti_windup!r}"
+            )
+        try:
+            factors = tuple(float(f) for f in self.attitude_gain_factors)
+            lo, hi = (float(b) for b in self.mass_scale_bounds)
+        except (TypeError, ValueError):
+            raise ValueError(
+                "attitude_gain_factors must be 3 numbers and mass_scale_bounds 2, got "
+                f"{self.attitude_gain_factors!r} and {self.mass_scale_bounds!r}"
+            ) from None
+        if len(factors) != 3 or not all(math.isfinite(f) and f > 0 for f in factors):
+            raise ValueError(f"attitude_gain_factors must be 3 numbers > 0, got {factors!r}")
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= 1.0 <= hi):
+            raise ValueError(f"mass_scale_bounds must satisfy 0 < low <= 1 <= high, got {lo, hi}")
+        if not (math.isfinite(self.max_load_ratio) and self.max_load_ratio >= 1):
+            raise ValueError(f"max_load_ratio must be >= 1, got {self.max_load_ratio!r}")
+        object.__setattr__(self, "attitude_gain_factors", factors)
+        object.__setattr__(self, "mass_scale_bounds", (lo, hi))
 
     @classmethod
     def from_mass_properties(
@@ -369,52 +508,185 @@ class RobustParams:
         *,
         integral_pole_ratio: float = 0.5,
         scalar_attitude_gains: bool = False,
+        anti_windup: AntiWindup = "auto",
+        identify: bool = True,
+        excitation_acceleration_m_s2: float = 0.2,
     ) -> RobustParams:
         """Gains with the same ``omega_n`` and ``zeta`` as the plain controller
         plus an integrator pole at ``-integral_pole_ratio * omega_n``.
 
-        The default 0.5 puts the integrator an octave below the PD pair: the
-        step response keeps its shape and a constant disturbance is removed
+        The default ratio 0.5 puts the integrator an octave below the PD pair:
+        the step response keeps its shape and a constant disturbance is removed
         with time constant ``2 / omega_n``.
+
+        ``excitation_acceleration_m_s2`` is the largest acceleration the
+        references ask for (the trajectory limit); the identification's
+        floors are a quarter of it (``a_0``) and a quarter of the nominal mass
+        times it (``force_floor_n``).
         """
         rho = _positive("integral_pole_ratio", integral_pole_ratio)
         wp = _positive("position_omega_n_rad_s", position_omega_n_rad_s)
         zp = _positive("position_damping_ratio", position_damping_ratio)
         wa = _positive("attitude_omega_n_rad_s", attitude_omega_n_rad_s)
         za = _positive("attitude_damping_ratio", attitude_damping_ratio)
-        pos = PositionGains(mass.mass_kg, (1 + 2 * zp * rho) * wp**2, (2 * zp + rho) * wp)
+        acc = _positive("excitation_acceleration_m_s2", excitation_acceleration_m_s2)
+        m = mass.mass_kg
+        pos = PositionGains(m, (1 + 2 * zp * rho) * wp**2, (2 * zp + rho) * wp)
         j = _spd("inertia_kg_m2", mass.inertia)
         shape = np.trace(j) / 3.0 * np.eye(3) if scalar_attitude_gains else j
-        att = AttitudeGains(
-            j, 2.0 * (1 + 2 * za * rho) * wa**2 * shape, (2 * za + rho) * wa * shape
-        )
+        factors = (2.0 * (1 + 2 * za * rho) * wa**2, (2 * za + rho) * wa, 2.0 * rho * wa**3)
         return cls(
-            ControllerParams(pos, att),
+            ControllerParams(pos, AttitudeGains(j, factors[0] * shape, factors[1] * shape)),
             rho * wp**3,
-            2.0 * rho * wa**3 * shape,
+            factors[2] * shape,
             1.0 / wp,
             1.0 / wa,
+            factors,
+            scalar_attitude_gains=scalar_attitude_gains,
+            anti_windup=anti_windup,
+            identify=identify,
+            excitation_floor_m_s2=0.25 * acc,
+            force_floor_n=0.25 * m * acc,
         )
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
+class IdentificationState:
+    """What the load identification carries from one update to the next.
+
+    ``previous`` (15,): the previous update's velocity (m/s, world), angular
+    velocity (rad/s, body), and the wrench applied since, as world force
+    ``R F`` (N) and body wrench ``[F; M]`` (N, N m). ``filtered`` (12,): the
+    filtered velocity increments ``dv / dt`` (m/s^2, world), world force (N),
+    rotational residual (N m, body) and body force (N). The least-squares
+    sums of the module docstring: ``mass_num = int g f_f . a_f`` (N m/s),
+    ``mass_den = int g |f_f|^2`` (N^2 s), ``com_info`` (3, 3) (N^2 s),
+    ``com_vec`` (3,) (N^2 m s). ``inertia_kg_m2``: the inertia model of the
+    current estimates (3, 3), and the attitude gains and ``K_I`` for it.
+    """
+
+    previous: Array
+    filtered: Array
+    mass_num: float
+    mass_den: float
+    com_info: Array
+    com_vec: Array
+    inertia_kg_m2: Array
+    gains: tuple[AttitudeGains, Array]
+
+
+@dataclass(frozen=True, eq=False)
 class IntegralState:
-    """The robust controller's state: ``int e_x dt`` (m s, world frame) and
-    ``int e_R dt`` (s, body frame)."""
+    """The robust controller's state (explicit and immutable).
+
+    ``position_m_s = int e_x dt`` (m s, world frame), ``attitude_s = int e_R dt``
+    (s, body frame), ``mass_scale = m_hat / m`` (the mass estimate as a multiple
+    of the nominal mass), ``com_m = c_hat`` (the estimated shift of the centre
+    of mass from the nominal one, which the wrench refers to; m, body frame),
+    ``identification`` (None before the first update).
+    """
 
     position_m_s: Array
     attitude_s: Array
+    mass_scale: float = 1.0
+    com_m: Array = field(default_factory=lambda: np.zeros(3))
+    identification: IdentificationState | None = None
 
     def __post_init__(self) -> None:
-        for name in ("position_m_s", "attitude_s"):
+        for name in ("position_m_s", "attitude_s", "com_m"):
             v = np.asarray(getattr(self, name), dtype=float).reshape(-1)
             if v.shape != (3,) or not np.all(np.isfinite(v)):
                 raise ValueError(f"IntegralState.{name} must be 3 finite numbers")
             object.__setattr__(self, name, v)
+        s = float(self.mass_scale)
+        if not (math.isfinite(s) and s > 0):
+            raise ValueError(f"IntegralState.mass_scale must be finite and > 0, got {s!r}")
+        object.__setattr__(self, "mass_scale", s)
 
     @staticmethod
     def zero() -> IntegralState:
+        """No integral, the nominal mass, no centre-of-mass shift."""
         return IntegralState(np.zeros(3), np.zeros(3))
+
+    def mass_kg(self, params: RobustParams) -> float:
+        """The mass the controller uses, ``m_hat`` (kg)."""
+        return params.base.position.mass_kg * self.mass_scale
+
+    def inertia_kg_m2(self, params: RobustParams) -> Array:
+        """The inertia the controller uses, ``J_hat`` (kg m^2, (3, 3), body frame)."""
+        if self.identification is not None:
+            return self.identification.inertia_kg_m2
+        return _inertia(params, self.mass_scale, self.com_m)
+
+
+def _state(
+    zx: Array, zr: Array, scale: float, com: Array, idn: IdentificationState | None
+) -> IntegralState:
+    # Values computed here are finite by construction: skip the validation (~10 us).
+    s = object.__new__(IntegralState)
+    for name, v in (
+        ("position_m_s", zx),
+        ("attitude_s", zr),
+        ("mass_scale", scale),
+        ("com_m", com),
+        ("identification", idn),
+    ):
+        object.__setattr__(s, name, v)
+    return s
+
+
+def _inertia(params: RobustParams, scale: float, com: Array) -> Array:
+    """Nominal inertia plus the load's as a point mass (module docstring)."""
+    j = params.base.attitude.inertia_kg_m2
+    cc = float(com @ com)
+    if cc == 0.0:
+        return j
+    ratio = min(params.max_load_ratio, scale / max(scale - 1.0, 1e-12))
+    k = params.base.position.mass_kg * scale * ratio
+    return j + k * (cc * _I3 - com[:, None] * com[None, :])
+
+
+def _solve3(a: Array, b: Array) -> Array:
+    """``a^-1 b`` for a non-singular 3x3 ``a`` by the adjugate (~4x cheaper than LAPACK)."""
+    c0, c1, c2 = a[:, 0], a[:, 1], a[:, 2]
+    r0, r1, r2 = _cross(c1, c2), _cross(c2, c0), _cross(c0, c1)
+    return np.array([r0 @ b, r1 @ b, r2 @ b]) / float(c0 @ r0)
+
+
+def _attitude_gains(params: RobustParams, j_hat: Array) -> tuple[AttitudeGains, Array]:
+    """The attitude gains and ``K_I`` shaped by ``j_hat``."""
+    if j_hat is params.base.attitude.inertia_kg_m2:
+        return params.base.attitude, params.k_I_attitude_nm_s
+    shape = np.trace(j_hat) / 3.0 * _I3 if params.scalar_attitude_gains else j_hat
+    f_r, f_w, f_i = params.attitude_gain_factors
+    g = object.__new__(AttitudeGains)  # SPD by construction: skip the eigenvalue checks
+    object.__setattr__(g, "inertia_kg_m2", j_hat)
+    object.__setattr__(g, "k_R_nm", f_r * shape)
+    object.__setattr__(g, "k_omega_nm_s", f_w * shape)
+    return g, f_i * shape
+
+
+def _gains_of(integral: IntegralState, params: RobustParams) -> tuple[AttitudeGains, Array]:
+    if integral.identification is not None:
+        return integral.identification.gains
+    return _attitude_gains(params, integral.inertia_kg_m2(params))
+
+
+def _robust_wrench(
+    r: Array,
+    state: RigidBodyState,
+    ref: Reference,
+    integral: IntegralState,
+    params: RobustParams,
+    form: Form,
+) -> Array:
+    p = _acceleration_command(state, ref, params.base.position)
+    p = p - params.ki_position_1_s3 * integral.position_m_s
+    force = (params.base.position.mass_kg * integral.mass_scale) * (r.T @ p)
+    gains, k_i = _gains_of(integral, params)
+    torque = _torque(r, state, ref, gains, form) - k_i @ integral.attitude_s
+    torque = torque + _cross(integral.com_m, force)
+    return np.concatenate((force, torque))
 
 
 def robust_control(
@@ -424,18 +696,15 @@ def robust_control(
     params: RobustParams,
     form: Form = "paper",
 ) -> Array:
-    """The robust controller's output: the body wrench ``[F; M]`` (6,).
+    """The robust controller's output: the body wrench ``[F; M]`` (N, N m), shape (6,).
 
-    ``F = m R^T (a_d - kx e_x - kv e_v - ki z_x)``,
-    ``M = attitude_control(...) - K_I z_R``.
+    ``F = m_hat R^T (a_d - kx e_x - kv e_v - ki z_x)``,
+    ``M = -K_R e_R - K_omega e_omega + ff - K_I z_R + c_hat x F`` with the
+    attitude gains and the feed-forward ``ff`` of :func:`attitude_control`
+    for the inertia ``J_hat`` (module docstring). With
+    :meth:`IntegralState.zero` this is the plain PID for the nominal body.
     """
-    base = params.base
-    r = state.rotation
-    p = _acceleration_command(state, ref, base.position)
-    p = p - params.ki_position_1_s3 * integral.position_m_s
-    torque = _torque(r, state, ref, base.attitude, form)
-    torque = torque - params.k_I_attitude_nm_s @ integral.attitude_s
-    return np.concatenate((_force(r, p, base.position), torque))
+    return _robust_wrench(state.rotation, state, ref, integral, params, form)
 
 
 def _wrench(name: str, w: ArrayLike) -> Array:
@@ -443,6 +712,75 @@ def _wrench(name: str, w: ArrayLike) -> Array:
     if a.shape != (6,) or not np.all(np.isfinite(a)):
         raise ValueError(f"{name} must be 6 finite numbers [F; M], got {w!r}")
     return a
+
+
+def _along(got: Array, want: Array) -> float:
+    """Share of ``want`` that ``got`` delivers along it, in [0, 1] (1 for nothing asked)."""
+    ww = float(want @ want)
+    return 1.0 if ww == 0.0 else min(1.0, max(0.0, float(got @ want) / ww))
+
+
+def _identify(
+    zx: Array,
+    zr: Array,
+    integral: IntegralState,
+    state: RigidBodyState,
+    r: Array,
+    ref: Reference,
+    applied: Array,
+    params: RobustParams,
+    dt: float,
+) -> IntegralState:
+    """One identification step (module docstring): the next state with new estimates."""
+    idn = integral.identification
+    v, w = state.velocity_m_s, state.omega_rad_s
+    now = np.concatenate((v, w, r @ applied[:3], applied))
+    if idn is None:  # the first update: nothing to difference yet
+        j = _inertia(params, integral.mass_scale, integral.com_m)
+        idn = IdentificationState(
+            now,
+            np.zeros(12),
+            0.0,
+            0.0,
+            np.zeros((3, 3)),
+            np.zeros(3),
+            j,
+            _attitude_gains(params, j),
+        )
+        return _state(zx, zr, integral.mass_scale, integral.com_m, idn)
+    prev = idn.previous
+    j = idn.inertia_kg_m2
+    w0 = prev[3:6]
+    residual = prev[12:15] - j @ ((w - w0) / dt) - _cross(w0, j @ w0)
+    sample = np.concatenate(((v - prev[0:3]) / dt, prev[6:9], residual, prev[9:12]))
+    # backward Euler of the first-order filter: stable for any dt
+    filt = idn.filtered + (dt / (params.identification_time_s + dt)) * (sample - idn.filtered)
+    ad = ref.acceleration_m_s2
+    ad2 = float(ad @ ad)
+    if ad2 == 0.0:  # no excitation: estimates and sums kept
+        idn = IdentificationState(
+            now, filt, idn.mass_num, idn.mass_den, idn.com_info, idn.com_vec, j, idn.gains
+        )
+        return _state(zx, zr, integral.mass_scale, integral.com_m, idn)
+    acc_f, fw_f, res_f, fb_f = filt[0:3], filt[3:6], filt[6:9], filt[9:12]
+    g = dt * ad2 / (params.excitation_floor_m_s2**2 + ad2)
+    keep = 1.0 - g / params.memory_s
+    num = keep * idn.mass_num + g * float(fw_f @ acc_f)
+    den = keep * idn.mass_den + g * float(fw_f @ fw_f)
+    info = keep * idn.com_info + g * (float(fb_f @ fb_f) * _I3 - fb_f[:, None] * fb_f[None, :])
+    vec = keep * idn.com_vec + g * _cross(fb_f, res_f)
+    w_0 = params.prior_time_s * params.force_floor_n**2
+    m_nom = params.base.position.mass_kg
+    b = (num + w_0 / m_nom) / (den + w_0)  # 1 / m_hat
+    lo, hi = params.mass_scale_bounds
+    scale = hi if b * m_nom * hi <= 1.0 else max(lo, 1.0 / (b * m_nom))
+    com = _solve3(info + w_0 * _I3, vec)
+    n = math.sqrt(float(com @ com))
+    if n > params.max_com_offset_m:
+        com = com * (params.max_com_offset_m / n)
+    j = _inertia(params, scale, com)
+    idn = IdentificationState(now, filt, num, den, info, vec, j, _attitude_gains(params, j))
+    return _state(zx, zr, scale, com, idn)
 
 
 def integral_update(
@@ -454,37 +792,96 @@ def integral_update(
     commanded_wrench: ArrayLike | None = None,
     achieved_wrench: ArrayLike | None = None,
 ) -> IntegralState:
-    """The robust controller's state update over one step (forward Euler).
+    """The robust controller's state update over one control period (forward Euler).
 
     Parameters
     ----------
-    integral : the state used to compute ``commanded_wrench``.
-    dt_s : step, s (> 0).
+    integral : the state :func:`robust_control` used at this update.
+    state, ref : the state estimate and the reference it used.
+    params : RobustParams
+    dt_s : the control period, s (> 0).
     commanded_wrench, achieved_wrench : (6,) what :func:`robust_control`
         asked for and what the allocator delivered
-        (:attr:`~robot_agent.allocation.AllocationResult.achieved`). Their
-        difference drives the back-calculation anti-windup; omit both for a
-        plain integrator.
+        (:attr:`~robot_agent.allocation.AllocationResult.achieved`), N and
+        N m. A shortfall drives the anti-windup; the identification uses
+        what was achieved. Omit both when every request is delivered (the
+        update then recomputes the commanded wrench).
+
+    Returns
+    -------
+    IntegralState : integrals, estimates and identification filters for the
+    next update.
     """
     dt = _positive("dt_s", dt_s)
-    e_x, _ = position_error(state, ref)
-    r = state.rotation
-    e_r = attitude_error(r, ref.rotation)
-    zx = integral.position_m_s + dt * e_x
-    zr = integral.attitude_s + dt * e_r
     if (commanded_wrench is None) != (achieved_wrench is None):
         raise ValueError("give both commanded_wrench and achieved_wrench, or neither")
-    if commanded_wrench is not None:
-        short = _wrench("achieved_wrench", achieved_wrench) - _wrench(
-            "commanded_wrench", commanded_wrench
-        )
-        # The integrator value that would have produced what was achieved.
-        dp_world = r @ short[:3] / params.base.position.mass_kg
-        zx = zx - dt * dp_world / (params.ki_position_1_s3 * params.tracking_time_position_s)
-        zr = zr - dt * np.linalg.solve(params.k_I_attitude_nm_s, short[3:]) / (
-            params.tracking_time_attitude_s
-        )
-    return IntegralState(zx, zr)
+    e_x, _ = position_error(state, ref)
+    r = state.rotation
+    zx0, zr0 = integral.position_m_s, integral.attitude_s
+    zx, zr = zx0 + dt * e_x, zr0 + dt * attitude_error(r, ref.rotation)
+    applied: Array | None = None
+    if commanded_wrench is None:
+        if params.identify:
+            applied = _robust_wrench(r, state, ref, integral, params, "paper")
+    else:
+        cmd = _wrench("commanded_wrench", commanded_wrench)
+        applied = _wrench("achieved_wrench", achieved_wrench)
+        gap = applied - cmd
+        mode = params.anti_windup
+        if mode == "auto":
+            moving = (
+                ref.velocity_m_s.any()
+                or ref.acceleration_m_s2.any()
+                or ref.omega_rad_s.any()
+                or ref.omega_dot_rad_s2.any()
+            )
+            mode = "conditional" if moving else "back_calculation"
+        if mode == "back_calculation":
+            m_hat = integral.mass_kg(params)
+            # The share of the shortfall the scaled-down feed-forward explains is not
+            # the integrator's to make up (charged to it, it winds the other way).
+            ff_f = m_hat * (r.T @ ref.acceleration_m_s2)
+            ff_m = _cross(integral.com_m, cmd[:3])
+            gap[:3] -= (_along(applied[:3], cmd[:3]) - 1.0) * ff_f
+            gap[3:] -= (_along(applied[3:], cmd[3:]) - 1.0) * ff_m
+            # The integrator value that would have produced what was achieved.
+            _, k_i = _gains_of(integral, params)
+            zx = zx - dt * (r @ gap[:3]) / (
+                m_hat * params.ki_position_1_s3 * params.tracking_time_position_s
+            )
+            zr = zr - dt * _solve3(k_i, gap[3:]) / params.tracking_time_attitude_s
+        elif float(np.abs(gap).max()) > params.freeze_tolerance * float(np.abs(cmd).max()):
+            zx, zr = zx0, zr0
+    if applied is None or not params.identify:
+        return _state(zx, zr, integral.mass_scale, integral.com_m, integral.identification)
+    return _identify(zx, zr, integral, state, r, ref, applied, params, dt)
+
+
+def nominal_equivalent_wrench(
+    achieved_wrench: ArrayLike, integral: IntegralState, params: RobustParams
+) -> Array:
+    """The wrench under which the nominal body moves as the identified model predicts.
+
+    Parameters
+    ----------
+    achieved_wrench : (6,) body wrench ``[F; M]`` the rotors deliver (N, N m).
+    integral, params : the robust controller's state and parameters.
+
+    Returns
+    -------
+    (6,) ``[F / s; J J_hat^-1 (M - c_hat x F)]`` with ``s = m_hat / m``: fed
+    to a state estimator that models the nominal body (mass ``m``, inertia
+    ``J``) instead of the achieved wrench, it predicts the accelerations of
+    the identified model (gyroscopic terms aside).
+    """
+    w = _wrench("achieved_wrench", achieved_wrench)
+    f = w[:3]
+    tau = w[3:] - _cross(integral.com_m, f)
+    j_hat = integral.inertia_kg_m2(params)
+    j = params.base.attitude.inertia_kg_m2
+    if j_hat is not j:
+        tau = j @ _solve3(j_hat, tau)
+    return np.concatenate((f / integral.mass_scale, tau))
 
 
 class _HasAchieved(Protocol):
@@ -501,10 +898,10 @@ def robust_step(
     allocate: Callable[[Array], _HasAchieved],
     form: Form = "paper",
 ) -> tuple[Array, _HasAchieved, IntegralState]:
-    """One control step: wrench, allocation, integrator update with anti-windup.
+    """One control step: wrench, allocation, state update with anti-windup.
 
     ``allocate`` is e.g. ``allocator.allocate``; returns (commanded wrench,
-    its allocation result, next integral state).
+    its allocation result, next state).
     """
     wrench = robust_control(state, ref, integral, params, form)
     result = allocate(wrench)
