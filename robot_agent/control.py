@@ -642,7 +642,7 @@ def _inertia(params: RobustParams, scale: float, com: Array) -> Array:
     if cc == 0.0:
         return j
     ratio = min(params.max_load_ratio, scale / max(scale - 1.0, 1e-12))
-    k = params.base.position.mass_kg * scale * ratio
+    k = params.base.position.mass_kg * ratio
     return j + k * (cc * _I3 - com[:, None] * com[None, :])
 
 

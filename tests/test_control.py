@@ -1,7 +1,9 @@
 """Controllers: analytic checks, linearised rates, nonlinear eigen-axis convergence,
-180-degree guard, and the robust variant against constant disturbances."""
+180-degree guard, and the robust variant against constant disturbances and an unknown load."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
@@ -11,7 +13,7 @@ from scipy.linalg import expm
 from cobot.metrics import overshoot, settling_time
 from cobot.so3 import axis_angle_to_rot, euler_xyz_to_rot, hat, quat_to_rot, rot_to_quat
 from cobot.state import Reference, RigidBodyState
-from cobot.vehicle import MassProperties, space_cobot
+from cobot.vehicle import MassProperties, combine_mass, space_cobot
 from robot_agent.allocation import Allocator
 from robot_agent.control import (
     SINGULARITY_GUARD,
@@ -25,6 +27,7 @@ from robot_agent.control import (
     attitude_error,
     controller,
     integral_update,
+    nominal_equivalent_wrench,
     position_control,
     robust_control,
     robust_step,
@@ -438,6 +441,227 @@ def test_plain_and_robust_agree_without_disturbance_at_start() -> None:
 
 
 # ---------------------------------------------------------------------------
+# Robust variant: an unknown load (identification)
+# ---------------------------------------------------------------------------
+
+
+def bang_coast_bang(t: float, dist: float = 1.5, a: float = 0.2, v: float = 0.3):
+    """1-D minimum-time profile: accelerate at a to v, coast, brake (s, m/s, m/s^2)."""
+    ta = v / a
+    da = 0.5 * a * ta**2
+    tc = (dist - 2 * da) / v
+    end = 2 * ta + tc
+    if t < ta:
+        return 0.5 * a * t**2, a * t, a
+    if t < ta + tc:
+        return da + v * (t - ta), v, 0.0
+    if t < end:
+        return dist - 0.5 * a * (end - t) ** 2, a * (end - t), -a
+    return dist, 0.0, 0.0
+
+
+BCB_END_S = 2 * 1.5 + 3.5  # the profile above: 1.5 s up to speed, 3.5 s coasting
+
+
+def point_load_inertia(mass_ratio: float, com: np.ndarray) -> np.ndarray:
+    """Inertia about the new centre of mass of the robot plus a point load that makes
+    its mass ``mass_ratio * M`` and moves its centre of mass by ``com``."""
+    m_load = (mass_ratio - 1.0) * M
+    r_load = mass_ratio * M * com / m_load
+    d = r_load - com
+    return (
+        J
+        + M * (com @ com * np.eye(3) - np.outer(com, com))
+        + m_load * (d @ d * np.eye(3) - np.outer(d, d))
+    )
+
+
+def fly_with_load(
+    kind: str,
+    mass_ratio: float = 2.0,
+    com=(0.0, 0.0, 0.0),
+    direction=(1.0, 2.0, -1.0),
+    r0: np.ndarray | None = None,
+    t_end: float = 12.0,
+    dt: float = 0.01,
+    n_sub: int = 5,
+):
+    """A rigid body carrying an unknown point load (mass ``mass_ratio * M`` in all,
+    centre of mass moved by ``com`` from the point the wrench refers to) tracks a
+    bang-coast-bang reference along ``direction`` holding the attitude ``r0``.
+    The controller sees the exact state of the body's reference point.
+    Returns (reference-tracking error (n, 3), attitude error deg (n,), last state)."""
+    d = np.asarray(direction, float) / np.linalg.norm(direction)
+    c = np.asarray(com, float)
+    m = mass_ratio * M
+    jc = point_load_inertia(mass_ratio, c) if c.any() else J * mass_ratio
+    jinv = np.linalg.inv(jc)
+    r0 = np.eye(3) if r0 is None else r0
+    rp = RobustParams.from_mass_properties(
+        COBOT.mass, 0.8, 1.0, 2.0, 1.0, excitation_acceleration_m_s2=0.2
+    )
+    pp = ControllerParams.from_mass_properties(COBOT.mass, 0.8, 1.0, 2.0, 1.0)
+    xc, vc, r, w = r0 @ c, np.zeros(3), r0.copy(), np.zeros(3)
+    z = IntegralState.zero()
+    err, att = [], []
+    for k in range(int(round(t_end / dt))):
+        s_, v_, a_ = bang_coast_bang(k * dt)
+        ref = Reference(s_ * d, v_ * d, a_ * d, r0)
+        s = state_of(xc - r @ c, vc - r @ np.cross(w, c), r, w)
+        if kind == "paper":
+            wrench = controller(s, ref, pp)
+        else:
+            wrench = robust_control(s, ref, z, rp)
+            z = integral_update(z, s, ref, rp, dt, wrench, wrench)
+        f, tq = wrench[:3], wrench[3:] - np.cross(c, wrench[:3])  # moment about the true CoM
+        h = dt / n_sub
+        for _ in range(n_sub):  # semi-implicit Euler: dv = h R F / m exactly per substep
+            vc = vc + h * (r @ f) / m
+            xc = xc + h * vc
+            w = w + h * jinv @ (tq - np.cross(w, jc @ w))
+            if np.linalg.norm(w) > 0:
+                r = r @ axis_angle_to_rot(w, np.linalg.norm(w) * h)
+        err.append(xc - r @ c - ref.position_m)
+        att.append(np.degrees(np.arccos(np.clip((np.trace(r0.T @ r) - 1) / 2, -1, 1))))
+    return np.array(err), np.array(att), z, rp
+
+
+def test_adaptive_identifies_the_mass_and_settles_faster_than_the_paper() -> None:
+    """Twice the nominal mass, unknown to the controller, on a 1.5 m bang-coast-bang move."""
+    r0 = euler_xyz_to_rot([20, -35, 60])
+    err_p, _, _, _ = fly_with_load("paper", 2.0, r0=r0)
+    err_a, _, z, rp = fly_with_load("adaptive", 2.0, r0=r0)
+    t = np.arange(1, len(err_p) + 1) * 0.01
+    # The paper's controller gets half the acceleration it asks for: along the move
+    # e'' + (kv/2) e' + (kx/2) e = -a_d / 2 (its lag, up to 0.11 m here), then settles slowly.
+    g = PositionGains.from_natural_frequency(0.8, 1.0, M)
+    lin = solve_ivp(
+        lambda tt, y: [
+            y[1],
+            -bang_coast_bang(tt)[2] / 2 - g.kv_1_s / 2 * y[1] - g.kx_1_s2 / 2 * y[0],
+        ],
+        (0.0, t[-1]),
+        [0.0, 0.0],
+        t_eval=t,
+        max_step=0.01,
+        rtol=1e-9,
+        atol=1e-12,
+    )
+    d = np.array([1.0, 2.0, -1.0]) / np.sqrt(6.0)
+    # sampled at 100 Hz with a zero-order hold: within a few per cent of the continuous loop
+    np.testing.assert_allclose(err_p @ d, lin.y[0], atol=0.03 * np.abs(lin.y[0]).max())
+    np.testing.assert_allclose(err_p - np.outer(err_p @ d, d), 0.0, atol=1e-9)
+    # The estimate: noise-free, the filtered regression a_f = f_f / m is exact, so m_hat
+    # is the least-squares value with only the prior's pull towards the nominal mass.
+    idn = z.identification
+    w_0 = rp.prior_time_s * rp.force_floor_n**2
+    b = (idn.mass_den / (2 * M) + w_0 / M) / (idn.mass_den + w_0)
+    assert z.mass_kg(rp) == pytest.approx(1.0 / b, rel=1e-9)
+    assert z.mass_kg(rp) == pytest.approx(2 * M, rel=0.01)
+    # With the mass learnt in the first acceleration the lag stays within centimetres...
+    assert np.linalg.norm(err_a, axis=1).max() < 0.1 * np.linalg.norm(err_p, axis=1).max()
+    # ...and the move settles (3 cm) before the reference even ends; the paper's long after.
+    ts_a = settling_time(t, err_a, 0.02, 1.5)
+    ts_p = settling_time(t, err_p, 0.02, 1.5)
+    assert ts_a < BCB_END_S < ts_p - 3.0
+    assert np.linalg.norm(err_a[-1]) < 1e-3
+
+
+def test_adaptive_identifies_the_centre_of_mass_shift_and_inertia() -> None:
+    """The validation's payload as a point load: mass x2, centre of mass 0.15 m below."""
+    c = np.array([0.0, 0.0, -0.15])
+    err_p, att_p, _, _ = fly_with_load("paper", 2.0, com=c, direction=(0, 1, 0))
+    err_a, att_a, z, rp = fly_with_load("adaptive", 2.0, com=c, direction=(0, 1, 0))
+    # Forcing along y identifies c_x and c_z (c x F); c_y has no effect and stays near 0.
+    # Not exact: (J - J_hat) domega/dt enters the rotational residual while J_hat converges,
+    # and the tracked point is not the centre of mass.
+    np.testing.assert_allclose(z.com_m, c, atol=0.05 * 0.15 + 0.01)
+    assert z.com_m[2] == pytest.approx(-0.15, rel=0.05)
+    assert z.mass_kg(rp) == pytest.approx(2 * M, rel=0.03)
+    # With a point load the parallel-axis model is the true inertia (fourfold about x).
+    j_true = point_load_inertia(2.0, c)
+    np.testing.assert_allclose(z.inertia_kg_m2(rp), j_true, atol=0.03 * j_true.max())
+    # 0.3 N m of uncompensated c x F tips the paper's controller by tens of degrees.
+    assert att_p.max() > 20.0 and att_a.max() < 3.0
+    t = np.arange(1, len(err_p) + 1) * 0.01
+    assert settling_time(t, err_a, 0.02, 1.5) < settling_time(t, err_p, 0.02, 1.5) - 3.0
+
+
+def test_identification_needs_excitation() -> None:
+    """With the reference at rest nothing moves the estimates, whatever the forces."""
+    rp = RobustParams.from_mass_properties(COBOT.mass, 0.8, 1.0, 2.0, 1.0)
+    rng = np.random.default_rng(3)
+    z = IntegralState(np.zeros(3), np.zeros(3), 1.7, np.array([0.01, 0.0, -0.1]))
+    ref = Reference(np.zeros(3))
+    for _ in range(200):
+        s = state_of(
+            rng.normal(0, 0.02, 3), rng.normal(0, 0.02, 3), np.eye(3), rng.normal(0, 0.02, 3)
+        )
+        w = robust_control(s, ref, z, rp)
+        z = integral_update(z, s, ref, rp, 0.01, w, w + rng.normal(0, 0.5, 6))
+    assert z.mass_scale == 1.7
+    np.testing.assert_array_equal(z.com_m, [0.01, 0.0, -0.1])
+
+
+def test_inertia_model_is_the_parallel_axis_theorem() -> None:
+    """J_hat for (m_hat, c_hat) equals the robot plus a point load that explains them."""
+    rp = RobustParams.from_mass_properties(COBOT.mass, 0.8, 1.0, 2.0, 1.0)
+    load = MassProperties(5.0, (0, 0, 0), tuple(map(tuple, 1e-9 * np.eye(3))))
+    at = np.array([0.1, -0.2, -0.3])
+    q0 = (1.0, 0.0, 0.0, 0.0)
+    both = combine_mass([(COBOT.mass, np.zeros(3), q0), (load, at, q0)])
+    z = IntegralState(np.zeros(3), np.zeros(3), both.mass_kg / M, both.com)
+    np.testing.assert_allclose(z.inertia_kg_m2(rp), both.inertia, atol=1e-8)
+    np.testing.assert_array_equal(IntegralState.zero().inertia_kg_m2(rp), J)
+
+
+def test_robust_gains_follow_the_identified_inertia() -> None:
+    """Linearised attitude loop of the identified body: the designed poles on every axis."""
+    rp = RobustParams.from_mass_properties(COBOT.mass, 1.0, 1.0, 2.0, 1.0)
+    z = IntegralState(np.zeros(3), np.zeros(3), 2.0, np.array([0.0, 0.05, -0.15]))
+    j_hat = z.inertia_kg_m2(rp)
+    ref = Reference(np.zeros(3))
+    s = state_of(np.zeros(3), np.zeros(3), axis_angle_to_rot([1, 0, 0], 1e-4), np.zeros(3))
+    tq = robust_control(s, ref, z, rp)[3:]
+    # zero force: c_hat x F = 0; the torque is -K_R(J_hat) e_R with e_R = sin(theta/2) x
+    np.testing.assert_allclose(tq, -16.0 * j_hat @ [np.sin(0.5e-4), 0, 0], rtol=1e-9)
+
+
+def test_nominal_equivalent_wrench() -> None:
+    """Fed to a nominal-body model it reproduces the identified model's accelerations."""
+    rp = RobustParams.from_mass_properties(COBOT.mass, 0.8, 1.0, 2.0, 1.0)
+    c = np.array([0.0, 0.02, -0.15])
+    z = IntegralState(np.zeros(3), np.zeros(3), 2.0, c)
+    w = np.array([0.3, -1.2, 0.5, 0.05, -0.02, 0.01])
+    eq = nominal_equivalent_wrench(w, z, rp)
+    np.testing.assert_allclose(eq[:3] / M, w[:3] / (2 * M))  # a = F / m_hat
+    j_hat = z.inertia_kg_m2(rp)
+    alpha = np.linalg.solve(j_hat, w[3:] - np.cross(c, w[:3]))  # about the estimated CoM
+    np.testing.assert_allclose(np.linalg.solve(J, eq[3:]), alpha, rtol=1e-12)
+    np.testing.assert_allclose(nominal_equivalent_wrench(w, IntegralState.zero(), rp), w)
+
+
+def test_auto_anti_windup_holds_the_integrators_while_tracking() -> None:
+    """A shortfall while the reference moves holds the integrators (conditional);
+    at rest it is back-calculated (test_anti_windup_uses_the_allocators_report)."""
+    rp = RobustParams.from_mass_properties(COBOT.mass, 1.0, 1.0, 3.0, 1.0)
+    s = RigidBodyState.at_rest((0.0, 0.0, 1.0), rot_to_quat(euler_xyz_to_rot([5, 0, 0])))
+    z = IntegralState(np.array([0.1, 0.0, 0.0]), np.array([0.0, 0.01, 0.0]))
+    moving = Reference(np.array([0.0, 1.0, 1.0]), np.array([0.0, 0.3, 0.0]))
+    w = robust_control(s, moving, z, rp)
+    held = integral_update(z, s, moving, rp, 0.01, w, 0.5 * w)
+    np.testing.assert_array_equal(held.position_m_s, z.position_m_s)
+    np.testing.assert_array_equal(held.attitude_s, z.attitude_s)
+    delivered = integral_update(z, s, moving, rp, 0.01, w, w)
+    np.testing.assert_allclose(delivered.position_m_s, z.position_m_s + 0.01 * np.array([0, -1, 0]))
+    # at rest: back-calculation moves the integrator against the shortfall
+    still = Reference(np.array([0.0, 1.0, 1.0]))
+    w = robust_control(s, still, z, rp)
+    bc = integral_update(z, s, still, rp, 0.01, w, 0.5 * w)
+    assert not np.allclose(bc.position_m_s, z.position_m_s + 0.01 * np.array([0, -1, 0]))
+
+
+# ---------------------------------------------------------------------------
 # Bad input
 # ---------------------------------------------------------------------------
 
@@ -471,6 +695,20 @@ def test_bad_integral_update_arguments() -> None:
         integral_update(z, s, ref, rp, 0.01, np.zeros(6), [np.nan] * 6)
     with pytest.raises(ValueError, match="IntegralState"):
         IntegralState(np.zeros(2), np.zeros(3))
+    with pytest.raises(ValueError, match="mass_scale"):
+        IntegralState(np.zeros(3), np.zeros(3), -1.0)
+    with pytest.raises(ValueError, match="com_m"):
+        IntegralState(np.zeros(3), np.zeros(3), 1.0, [np.nan, 0, 0])
+    with pytest.raises(ValueError, match="anti_windup"):
+        RobustParams.from_mass_properties(COBOT.mass, 1, 1, 1, 1, anti_windup="clamp")
+    with pytest.raises(ValueError, match="excitation_acceleration_m_s2"):
+        RobustParams.from_mass_properties(COBOT.mass, 1, 1, 1, 1, excitation_acceleration_m_s2=0)
+    with pytest.raises(ValueError, match="mass_scale_bounds"):
+        dataclasses.replace(rp, mass_scale_bounds=(2.0, 3.0))
+    with pytest.raises(ValueError, match="memory_s"):
+        dataclasses.replace(rp, memory_s=float("inf") * 0)
+    with pytest.raises(ValueError, match="achieved_wrench"):
+        nominal_equivalent_wrench([1.0, 2.0], z, rp)
 
 
 def test_mass_properties_of_a_stack() -> None:
