@@ -554,23 +554,25 @@ class RobustParams:
 class IdentificationState:
     """What the load identification carries from one update to the next.
 
-    ``previous`` (15,): the previous update's velocity (m/s, world), angular
-    velocity (rad/s, body), and the wrench applied since, as world force
-    ``R F`` (N) and body wrench ``[F; M]`` (N, N m). ``filtered`` (12,): the
-    filtered velocity increments ``dv / dt`` (m/s^2, world), world force (N),
-    rotational residual (N m, body) and body force (N). The least-squares
-    sums of the module docstring: ``mass_num = int g f_f . a_f`` (N m/s),
-    ``mass_den = int g |f_f|^2`` (N^2 s), ``com_info`` (3, 3) (N^2 s),
-    ``com_vec`` (3,) (N^2 m s). ``inertia_kg_m2``: the inertia model of the
-    current estimates (3, 3), and the attitude gains and ``K_I`` for it.
+    Small vectors are tuples of floats (scalar arithmetic is several times
+    cheaper than numpy at this size). ``previous`` (15): the previous
+    update's velocity (m/s, world), angular velocity (rad/s, body) and the
+    wrench applied since, as world force ``R F`` (N) and body wrench ``[F; M]``
+    (N, N m). ``filtered`` (12): the filtered velocity increments ``dv / dt``
+    (m/s^2, world), world force (N), rotational residual (N m, body) and body
+    force (N). The least-squares sums of the module docstring: ``mass_num =
+    int g f_f . a_f`` (N m/s), ``mass_den = int g |f_f|^2`` (N^2 s), ``com_info``
+    (the symmetric 3x3 ``xx, xy, xz, yy, yz, zz``, N^2 s) and ``com_vec`` (3,
+    N^2 m s). ``inertia_kg_m2``: the inertia model of the current estimates
+    (3, 3), and ``gains``: the attitude gains and ``K_I`` shaped by it.
     """
 
-    previous: Array
-    filtered: Array
+    previous: tuple[float, ...]
+    filtered: tuple[float, ...]
     mass_num: float
     mass_den: float
-    com_info: Array
-    com_vec: Array
+    com_info: tuple[float, ...]
+    com_vec: tuple[float, ...]
     inertia_kg_m2: Array
     gains: tuple[AttitudeGains, Array]
 
@@ -720,6 +722,14 @@ def _along(got: Array, want: Array) -> float:
     return 1.0 if ww == 0.0 else min(1.0, max(0.0, float(got @ want) / ww))
 
 
+def _mv(j: list[float], x: tuple[float, ...] | list[float]) -> tuple[float, float, float]:
+    return (
+        j[0] * x[0] + j[1] * x[1] + j[2] * x[2],
+        j[3] * x[0] + j[4] * x[1] + j[5] * x[2],
+        j[6] * x[0] + j[7] * x[1] + j[8] * x[2],
+    )
+
+
 def _identify(
     zx: Array,
     zr: Array,
@@ -733,53 +743,100 @@ def _identify(
 ) -> IntegralState:
     """One identification step (module docstring): the next state with new estimates."""
     idn = integral.identification
-    v, w = state.velocity_m_s, state.omega_rad_s
-    now = np.concatenate((v, w, r @ applied[:3], applied))
+    v = state.velocity_m_s.tolist()
+    w = state.omega_rad_s.tolist()
+    now = (*v, *w, *(r @ applied[:3]).tolist(), *applied.tolist())
     if idn is None:  # the first update: nothing to difference yet
-        j = _inertia(params, integral.mass_scale, integral.com_m)
+        j_hat = _inertia(params, integral.mass_scale, integral.com_m)
         idn = IdentificationState(
             now,
-            np.zeros(12),
+            (0.0,) * 12,
             0.0,
             0.0,
-            np.zeros((3, 3)),
-            np.zeros(3),
-            j,
-            _attitude_gains(params, j),
+            (0.0,) * 6,
+            (0.0,) * 3,
+            j_hat,
+            _attitude_gains(params, j_hat),
         )
         return _state(zx, zr, integral.mass_scale, integral.com_m, idn)
-    prev = idn.previous
-    j = idn.inertia_kg_m2
-    w0 = prev[3:6]
-    residual = prev[12:15] - j @ ((w - w0) / dt) - _cross(w0, j @ w0)
-    sample = np.concatenate(((v - prev[0:3]) / dt, prev[6:9], residual, prev[9:12]))
-    # backward Euler of the first-order filter: stable for any dt
-    filt = idn.filtered + (dt / (params.identification_time_s + dt)) * (sample - idn.filtered)
+    p = idn.previous
+    jf = idn.inertia_kg_m2.ravel().tolist()
+    w0 = p[3:6]
+    jdw = _mv(jf, [(w[0] - w0[0]) / dt, (w[1] - w0[1]) / dt, (w[2] - w0[2]) / dt])
+    jw0 = _mv(jf, w0)
+    gyro = (
+        w0[1] * jw0[2] - w0[2] * jw0[1],
+        w0[2] * jw0[0] - w0[0] * jw0[2],
+        w0[0] * jw0[1] - w0[1] * jw0[0],
+    )
+    sample = (
+        (v[0] - p[0]) / dt,
+        (v[1] - p[1]) / dt,
+        (v[2] - p[2]) / dt,
+        *p[6:9],
+        p[12] - jdw[0] - gyro[0],
+        p[13] - jdw[1] - gyro[1],
+        p[14] - jdw[2] - gyro[2],
+        *p[9:12],
+    )
+    al = dt / (params.identification_time_s + dt)  # backward Euler: stable for any dt
+    filt = tuple(f + al * (x - f) for f, x in zip(idn.filtered, sample, strict=True))
     ad = ref.acceleration_m_s2
     ad2 = float(ad @ ad)
-    if ad2 == 0.0:  # no excitation: estimates and sums kept
+    if ad2 == 0.0:  # no excitation: sums and estimates kept
         idn = IdentificationState(
-            now, filt, idn.mass_num, idn.mass_den, idn.com_info, idn.com_vec, j, idn.gains
+            now,
+            filt,
+            idn.mass_num,
+            idn.mass_den,
+            idn.com_info,
+            idn.com_vec,
+            idn.inertia_kg_m2,
+            idn.gains,
         )
         return _state(zx, zr, integral.mass_scale, integral.com_m, idn)
-    acc_f, fw_f, res_f, fb_f = filt[0:3], filt[3:6], filt[6:9], filt[9:12]
+    ax, ay, az, fx, fy, fz, rx, ry, rz, bx, by, bz = filt
     g = dt * ad2 / (params.excitation_floor_m_s2**2 + ad2)
     keep = 1.0 - g / params.memory_s
-    num = keep * idn.mass_num + g * float(fw_f @ acc_f)
-    den = keep * idn.mass_den + g * float(fw_f @ fw_f)
-    info = keep * idn.com_info + g * (float(fb_f @ fb_f) * _I3 - fb_f[:, None] * fb_f[None, :])
-    vec = keep * idn.com_vec + g * _cross(fb_f, res_f)
+    num = keep * idn.mass_num + g * (fx * ax + fy * ay + fz * az)
+    den = keep * idn.mass_den + g * (fx * fx + fy * fy + fz * fz)
+    bb = bx * bx + by * by + bz * bz
+    hi_ = idn.com_info
+    info = (
+        keep * hi_[0] + g * (bb - bx * bx),
+        keep * hi_[1] - g * bx * by,
+        keep * hi_[2] - g * bx * bz,
+        keep * hi_[3] + g * (bb - by * by),
+        keep * hi_[4] - g * by * bz,
+        keep * hi_[5] + g * (bb - bz * bz),
+    )
+    cv = idn.com_vec
+    vec = (  # keep * vec + g F_f x r_f
+        keep * cv[0] + g * (by * rz - bz * ry),
+        keep * cv[1] + g * (bz * rx - bx * rz),
+        keep * cv[2] + g * (bx * ry - by * rx),
+    )
     w_0 = params.prior_time_s * params.force_floor_n**2
     m_nom = params.base.position.mass_kg
     b = (num + w_0 / m_nom) / (den + w_0)  # 1 / m_hat
     lo, hi = params.mass_scale_bounds
     scale = hi if b * m_nom * hi <= 1.0 else max(lo, 1.0 / (b * m_nom))
-    com = _solve3(info + w_0 * _I3, vec)
-    n = math.sqrt(float(com @ com))
+    # (info + w_0 I) c = vec: symmetric positive definite, by the adjugate
+    a11, a12, a13 = info[0] + w_0, info[1], info[2]
+    a22, a23, a33 = info[3] + w_0, info[4], info[5] + w_0
+    c11, c12, c13 = a22 * a33 - a23 * a23, a13 * a23 - a12 * a33, a12 * a23 - a13 * a22
+    c22, c23, c33 = a11 * a33 - a13 * a13, a12 * a13 - a11 * a23, a11 * a22 - a12 * a12
+    det = a11 * c11 + a12 * c12 + a13 * c13
+    cx = (c11 * vec[0] + c12 * vec[1] + c13 * vec[2]) / det
+    cy = (c12 * vec[0] + c22 * vec[1] + c23 * vec[2]) / det
+    cz = (c13 * vec[0] + c23 * vec[1] + c33 * vec[2]) / det
+    n = math.sqrt(cx * cx + cy * cy + cz * cz)
     if n > params.max_com_offset_m:
-        com = com * (params.max_com_offset_m / n)
-    j = _inertia(params, scale, com)
-    idn = IdentificationState(now, filt, num, den, info, vec, j, _attitude_gains(params, j))
+        k = params.max_com_offset_m / n
+        cx, cy, cz = cx * k, cy * k, cz * k
+    com = np.array([cx, cy, cz])
+    j_hat = _inertia(params, scale, com)
+    idn = IdentificationState(now, filt, num, den, info, vec, j_hat, _attitude_gains(params, j_hat))
     return _state(zx, zr, scale, com, idn)
 
 
