@@ -83,7 +83,10 @@ omega x J omega) dt``. Both sides go through the same first-order filter
 (time constant ``identification_time_s``), which keeps the equality (linear
 filters commute with a constant parameter) and averages the differentiated
 velocities: ``a_f = b f_f`` with ``b = 1 / m`` and ``r_f = c x F_f`` with the
-rotational residual ``r = M - J_hat domega/dt - omega x J_hat omega``. The
+rotational residual ``r = M - J_hat domega/dt - omega x J_hat omega`` (the
+velocity is the reference point's, whose acceleration differs from the centre
+of mass's by ``alpha x c + omega x (omega x c)``: neglected, small while the
+attitude is held). The
 noisy side (``a_f``, ``r_f``) is regressed on the known one (``f_f``,
 ``F_f``), so sensor noise does not bias the estimate (errors in the regressor
 would shrink ``m_hat``). Weighted least squares with exponential memory
@@ -116,18 +119,19 @@ Why not Slotine-Li's gradient law. Written with the composite error ``sigma
 - lambda_0 e_x``; ``V = m |sigma|^2 / 2 + (m_hat - m)^2 / (2 gamma)`` and
 ``m_hat' = -gamma sigma . a_r`` give ``V' = -m_hat k |sigma|^2 <= 0``
 (projection keeps it), so ``sigma``, hence ``e_x``, tends to zero. But the
-parameter converges through the closed loop: linearised, ``(sigma, m_hat)`` is
-``s^2 + (m_hat k / m) s + gamma |a_d|^2 / m``, and with ``k = 0.4`` 1/s and a
-load that doubles the mass a damping ratio of 0.7 means a time constant of
-about 10 s, more than a whole 4-s move; faster gains oscillate (a prototype
-overshot the centre-of-mass offset by 2.5x). Under noise ``sigma . a_r``
-also holds ``-lambda_1 |n_v|^2``, a drift. Least squares converges within the
-first acceleration whatever the loop's bandwidth.
+parameter converges through the closed loop: linearised, ``(sigma, m_hat)`` has
+the characteristic polynomial ``s^2 + (m_hat k / m) s + gamma |a_d|^2 / m``,
+whose roots never have a real part below ``-m_hat k / (2 m)``: with ``k = 0.4``
+1/s and a load that doubles the mass, a time constant of at least 10 s,
+whatever ``gamma``, more than a whole 4-s move (larger gains only make it
+oscillate: a prototype overshot the centre-of-mass offset by 2.5x). Under
+noise ``sigma . a_r`` also holds ``-lambda_1 |n_v|^2``, a drift. Least squares
+converges within the first acceleration whatever the loop's bandwidth.
 
 Stability with the estimates frozen at any value within their bounds: per
 axis ``(m / m_hat) s^3 + kv s^2 + kx s + ki`` is Hurwitz iff ``m / m_hat <
-(2 zeta + rho)(1 + 2 zeta rho) / rho`` (10 with the defaults), and likewise
-``J / J_hat`` per attitude axis; ``(c_hat - c) x F`` is a bounded
+(2 zeta + rho)(1 + 2 zeta rho) / rho`` (Routh; 10 with the defaults), and
+likewise ``J / J_hat`` per principal axis; ``(c_hat - c) x F`` is a bounded
 disturbance. The estimates move only while the reference accelerates and then
 stay, so the loop is a stable linear loop between moves.
 
@@ -137,8 +141,8 @@ at rest, conditional integration (integrators held while the allocator falls
 short) while it moves. On a setpoint step, back-calculation pre-charges the
 integrator against the PID's overshoot (3 m step: 1.9 % against 11 %
 holding); while tracking, a shortfall is lag the robot has to make up, and a
-back-calculated integrator fights the catch-up (payload case with the load
-known exactly: waypoint 3 in 6.2 s against 4.8 s). The share of a shortfall
+back-calculated integrator fights the catch-up (payload case, 6 kg: waypoint
+3 in 5.3 s against 4.8 s). The share of a shortfall
 that the scaled-down feed-forward (``m_hat a_d``, ``c_hat x F``) explains is
 never charged to the integrator.
 
