@@ -127,3 +127,29 @@ def test_cli_json_and_bad_arguments(tmp_path):
 def test_run_validation_api_subset():
     res = run_validation(["attitude"], ["paper"])
     assert set(res) == {"attitude"} and res["attitude"]["paper"]["converged"]
+
+
+def test_waypoints_under_paper_noise_all_reached():
+    m, _ = run_case(CASES["waypoints"], "paper", 0)
+    assert m["converged"]
+    assert m["waypoints_reached"] == 6
+    for w in m["waypoints"]:
+        # judged on the truth at the tick the autopilot (on its filtered estimate)
+        # said "reached": within the stated 5 cm / 5 deg
+        assert w["reached"] and w["position_error_m"] <= 0.05 and w["attitude_error_deg"] <= 5
+
+
+def test_payload_robust_has_no_steady_error_and_settles_faster():
+    paper, _ = run_case(CASES["payload"], "paper", 0)
+    robust, _ = run_case(CASES["payload"], "robust", 0)
+    for m in (paper, robust):
+        assert m["converged"] and m["waypoints_reached"] == 3
+        # no steady-state error: what is left at the end is the estimate's noise
+        assert m["final_position_error_m"] < 0.01 and m["final_attitude_error_deg"] < 1.0
+    tp = [w["time_to_reach_s"] for w in paper["waypoints"]]
+    tr = [w["time_to_reach_s"] for w in robust["waypoints"]]
+    # 1 m moves: the reference takes 4.33 s plus the 0.5 s hold, a floor nobody beats;
+    # the robust controller identifies the load and meets it where the paper's lags
+    floor = 4.83
+    assert tr[1] <= tp[1] + 1e-9 and tr[1] < floor + 0.05
+    assert tr[2] < 0.6 * tp[2] and tr[2] < floor + 0.5
