@@ -14,13 +14,8 @@ stopped (SIGTERM, exit 0 expected) and reaped.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import os
-import queue
 import signal
-import subprocess
-import sys
 import textwrap
 import threading
 import time
@@ -31,6 +26,8 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from cobot_procs import Proc as _Proc
+from cobot_procs import cobot_argv, wait_until
 
 from cobot import net, so3, wire
 from cobot.net import NetConfig, open_session
@@ -45,7 +42,6 @@ from sim.config import WorldConfig
 from sim.server import build_world, load_world_file
 from sim.world import World
 
-REPO = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.timeout(60)
 KEYS = wire.Keys()
 PERIOD_S = 0.01
@@ -58,82 +54,11 @@ BLOCK = zenoh.CongestionControl.BLOCK
 # ---------------------------------------------------------------------------
 
 
-def wait_until(pred: Callable[[], object], timeout_s: float = 10.0) -> object:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        v = pred()
-        if v or time.monotonic() > deadline:
-            return v
-        time.sleep(0.005)
-
-
-def child_env() -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if k != net.CONFIG_ENV}
-    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
-    return env
-
-
-class Proc:
-    """A ``cobot`` subprocess; stdout lines are collected by a thread, ``stop`` reaps it."""
+class Proc(_Proc):
+    """A ``cobot`` subprocess: ``argv`` is the subcommand and its flags."""
 
     def __init__(self, argv: list[str], ready: str | None = None) -> None:
-        self.argv = argv
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "launch.cli", *argv],
-            cwd=REPO,
-            env=child_env(),
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        self.lines: queue.Queue[str] = queue.Queue()
-        self.seen: list[str] = []
-        self.stderr = ""
-        self._out = threading.Thread(target=self._read, daemon=True)
-        self._out.start()
-        self._err = threading.Thread(target=self._read_err, daemon=True)
-        self._err.start()
-        if ready is not None:
-            line = self.next_line(30.0)
-            if ready not in line:
-                self.stop(signal.SIGKILL)
-                pytest.fail(f"{argv[:3]} did not start: {line!r}\n{self.stderr}")
-
-    def _read(self) -> None:
-        for line in self.proc.stdout:
-            self.lines.put(line.rstrip("\n"))
-
-    def _read_err(self) -> None:
-        self.stderr = self.proc.stderr.read()
-
-    def next_line(self, timeout_s: float) -> str:
-        try:
-            line = self.lines.get(timeout=timeout_s)
-        except queue.Empty:
-            return ""
-        self.seen.append(line)
-        return line
-
-    def stop(self, sig: int = signal.SIGTERM, timeout_s: float = 20.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-        try:
-            code = self.proc.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
-            raise
-        self._out.join(5)
-        self._err.join(5)
-        return code
-
-    def stats(self) -> dict:
-        """The counters of the agent's ``stopped`` line (call after :meth:`stop`)."""
-        while self.next_line(0.0):
-            pass
-        stopped = [ln for ln in self.seen if ": stopped, " in ln]
-        assert stopped, (self.seen, self.stderr)
-        return json.loads(stopped[-1].split(": stopped, ", 1)[1])
+        super().__init__(cobot_argv(*argv), ready)
 
 
 def token_present(session: zenoh.Session, key: str) -> bool:

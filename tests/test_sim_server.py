@@ -12,10 +12,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
-import queue
 import signal
-import subprocess
 import sys
 import textwrap
 import threading
@@ -27,6 +24,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from cobot_procs import Proc, wait_until
 
 from cobot import net, so3, wire
 from cobot.errors import UsageError
@@ -42,87 +40,14 @@ from sim.server import (
 )
 from sim.world import World
 
-REPO = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.timeout(60)
 KEYS = wire.Keys()
 N_ROTORS = 6
 
 
-def wait_until(pred: Callable[[], object], timeout_s: float = 10.0) -> object:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        v = pred()
-        if v or time.monotonic() > deadline:
-            return v
-        time.sleep(0.005)
-
-
 def command(robot_index: int, tick: int) -> tuple[float, ...]:
     """A smooth, tick-dependent command, the same in the sim run and the replay."""
     return tuple(0.3 * math.sin(0.2 * tick + robot_index + 0.7 * j) for j in range(N_ROTORS))
-
-
-def child_env() -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if k != net.CONFIG_ENV}
-    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
-    return env
-
-
-class Proc:
-    """A subprocess whose stdout lines are collected by a thread; ``stop`` reaps it."""
-
-    def __init__(self, argv: list[str], ready: str | None = None) -> None:
-        self.proc = subprocess.Popen(
-            argv,
-            cwd=REPO,
-            env=child_env(),
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        self.lines: queue.Queue[str] = queue.Queue()
-        self.seen: list[str] = []
-        self.stderr = ""
-        self._out = threading.Thread(target=self._read, daemon=True)
-        self._out.start()
-        self._err = threading.Thread(target=self._read_err, daemon=True)
-        self._err.start()
-        if ready is not None:
-            line = self.next_line(30.0)
-            if ready not in line:
-                self.stop(signal.SIGKILL)
-                pytest.fail(f"{argv[3:5]} did not start: {line!r}\n{self.stderr}")
-
-    def _read(self) -> None:
-        for line in self.proc.stdout:
-            self.lines.put(line.rstrip("\n"))
-
-    def _read_err(self) -> None:
-        self.stderr = self.proc.stderr.read()
-
-    def next_line(self, timeout_s: float) -> str:
-        try:
-            line = self.lines.get(timeout=timeout_s)
-        except queue.Empty:
-            return ""
-        self.seen.append(line)
-        return line
-
-    def wait(self, timeout_s: float = 20.0) -> int:
-        try:
-            return self.proc.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
-            raise
-
-    def stop(self, sig: int = signal.SIGTERM) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-        code = self.wait()
-        self._out.join(5)
-        self._err.join(5)
-        return code
 
 
 def sim_argv(world: Path, router: str, *flags: str) -> list[str]:
