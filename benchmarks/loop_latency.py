@@ -83,17 +83,8 @@ def child_env() -> dict[str, str]:
 
 
 def wait_for_line(child: Child, text: str, timeout_s: float) -> None:
-    """Wait until ``text`` appears in the child's log; raise if it exits or times out."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if text in child.log_tail(50):
-            return
-        if child.returncode() is not None:
-            raise RuntimeError(
-                f"{child.name} exited with {child.returncode()}:\n{child.log_tail()}"
-            )
-        time.sleep(0.05)
-    raise RuntimeError(f"{child.name} did not say {text!r} within {timeout_s:g} s")
+    """Wait until ``text`` appears in the child's log (see :meth:`Child.wait_for_line`)."""
+    child.wait_for_line(text, timeout_s)
 
 
 def start_router(sup: Supervisor) -> str:

@@ -48,6 +48,19 @@ class Child:
     def returncode(self) -> int | None:
         return self.process.poll()
 
+    def wait_for_line(self, text: str, timeout_s: float) -> None:
+        """Wait until ``text`` appears in the log; raise if the child exits or time is up."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if text in self.log_tail(50):
+                return
+            if self.returncode() is not None:
+                raise RuntimeError(
+                    f"{self.name} exited with {self.returncode()}:\n{self.log_tail()}"
+                )
+            time.sleep(0.05)
+        raise RuntimeError(f"{self.name} did not say {text!r} within {timeout_s:g} s")
+
     def log_tail(self, n_lines: int = 20) -> str:
         try:
             lines = self.log_path.read_text(errors="replace").splitlines()

@@ -362,19 +362,6 @@ class RunOptions:
     neighbour_wait_ms: float = 500.0
 
 
-def _wait_for_line(child: object, text: str, timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if text in child.log_tail(50):
-            return
-        if child.returncode() is not None:
-            raise RuntimeError(
-                f"{child.name} exited with {child.returncode()}:\n{child.log_tail()}"
-            )
-        time.sleep(0.05)
-    raise RuntimeError(f"{child.name} did not say {text!r} within {timeout_s} s")
-
-
 def scenario_path(path: str | Path) -> Path:
     """``examples/swap10``, ``examples/swap10.py`` and ``examples/swap10.toml`` all name
     the scenario file ``examples/swap10.toml``."""
@@ -425,7 +412,7 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
     )
     with Supervisor(log_dir) as sup:
         router = sup.start("router", [*PY, "router", "--listen", ep], stop_last=True)
-        _wait_for_line(router, "ready", 20.0)
+        router.wait_for_line("ready", 20.0)
         sim_cmd = [
             *PY,
             "sim",

@@ -66,7 +66,7 @@ import zenoh
 from numpy.typing import NDArray
 
 from cobot import net, wire
-from cobot.errors import UsageError
+from cobot.errors import UsageError, check_number_flag
 from cobot.scenario import ModuleBox, ScenarioError, load_vehicle
 from cobot.state import RigidBodyState
 from cobot.vehicle import Vehicle
@@ -130,16 +130,7 @@ class AgentOptions:
             raise UsageError(f"--controller: expected paper or robust, got {self.controller!r}")
 
         def check(name: str, flag: str, allow_zero: bool) -> None:
-            v = getattr(self, name)
-            ok = (
-                isinstance(v, (int, float))
-                and not isinstance(v, bool)
-                and math.isfinite(v)
-                and (v >= 0 if allow_zero else v > 0)
-            )
-            if not ok:
-                bound = ">= 0" if allow_zero else "> 0"
-                raise UsageError(f"{flag}: expected a finite number {bound}, got {v!r}")
+            check_number_flag(getattr(self, name), flag, allow_zero)
 
         check("neighbour_wait_ms", "--neighbour-wait-ms", True)
         check("status_hz", "--status-hz", False)

@@ -59,7 +59,7 @@ import zenoh
 from numpy.typing import NDArray
 
 from cobot import net, wire
-from cobot.errors import UsageError
+from cobot.errors import UsageError, check_number_flag
 from cobot.scenario import PayloadSpec, RobotSpec, Scenario, ScenarioError, load_scenario
 from sim.config import SensorNoise, WorldConfig
 from sim.world import World
@@ -107,16 +107,7 @@ class SimOptions:
 
     def __post_init__(self) -> None:
         def positive(name: str, flag: str, allow_zero: bool = False) -> None:
-            v = getattr(self, name)
-            ok = (
-                isinstance(v, (int, float))
-                and not isinstance(v, bool)
-                and math.isfinite(v)
-                and (v >= 0 if allow_zero else v > 0)
-            )
-            if not ok:
-                bound = ">= 0" if allow_zero else "> 0"
-                raise UsageError(f"{flag}: expected a finite number {bound}, got {v!r}")
+            check_number_flag(getattr(self, name), flag, allow_zero)
 
         if self.duration_s is not None:
             positive("duration_s", "--duration")
