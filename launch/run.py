@@ -185,6 +185,7 @@ class Director:
         self.tick = -1
         self.time_s = 0.0
         self.min_sep = math.inf
+        self._pending: list[tuple[str, GoalResult, int]] = []  # statuses ahead of truth
         self._subs = [
             session.declare_subscriber(
                 keys.truth_frame(), guarded(self._on_truth, wire.TruthFrame, self.counter)
@@ -213,6 +214,11 @@ class Director:
                 self.trajectory.append(frame)
             self.latest_truth = frame
             self.tick, self.time_s = frame.tick, frame.time_s
+            if self._pending:
+                due = [p for p in self._pending if p[2] <= frame.tick]
+                self._pending = [p for p in self._pending if p[2] > frame.tick]
+                for robot_id, g, tick in due:
+                    self._judge(robot_id, g, self._truth_at(tick))
             pos = [frame.position_m[i] for i, b in enumerate(frame.body_ids) if b in self._radius]
             if len(pos) >= 2:
                 p = np.asarray(pos)
@@ -229,16 +235,25 @@ class Director:
             g = res.goals[st.goal_seq - 1]
             if g.reached:
                 return
-            frame = self._truth_at(st.tick)
-            if frame is None or st.robot_id not in frame.body_ids:
+            if st.tick is not None and (
+                self.latest_truth is None or self.latest_truth.tick < st.tick
+            ):
+                # The status overtook the truth frame of its tick: judge it on arrival.
+                self._pending.append((st.robot_id, g, st.tick))
                 return
-            i = frame.body_ids.index(st.robot_id)
-            spec = self.scenario.robot(st.robot_id).goals[g.index]
-            pe = float(np.linalg.norm(np.asarray(frame.position_m[i]) - spec.position_m))
-            ae = _attitude_error_deg(frame.quat_wxyz[i], spec.quat_wxyz)
-            g.position_error_m, g.attitude_error_deg = pe, ae
-            if pe <= spec.tolerance_m and ae <= spec.tolerance_deg:
-                g.reached, g.reached_at_s = True, frame.time_s
+            self._judge(st.robot_id, g, self._truth_at(st.tick))
+
+    def _judge(self, robot_id: str, g: GoalResult, frame: wire.TruthFrame | None) -> None:
+        """A goal the agent says it reached, checked on the ground truth of that tick."""
+        if g.reached or frame is None or robot_id not in frame.body_ids:
+            return
+        i = frame.body_ids.index(robot_id)
+        spec = self.scenario.robot(robot_id).goals[g.index]
+        pe = float(np.linalg.norm(np.asarray(frame.position_m[i]) - spec.position_m))
+        ae = _attitude_error_deg(frame.quat_wxyz[i], spec.quat_wxyz)
+        g.position_error_m, g.attitude_error_deg = pe, ae
+        if pe <= spec.tolerance_m and ae <= spec.tolerance_deg:
+            g.reached, g.reached_at_s = True, frame.time_s
 
     def _on_event(self, key: str, ev: wire.Event) -> None:
         with self.lock:
