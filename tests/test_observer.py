@@ -16,15 +16,14 @@ import subprocess
 import sys
 import threading
 import time
-from collections import defaultdict
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
 import pytest
 import zenoh
-from rerun.chunk import RrdReader
+from rrd_read import column as _column
+from rrd_read import read_rrd as _read
 
 from cobot import net, wire
 from cobot.so3 import axis_angle_to_rot, rot_to_quat
@@ -351,25 +350,6 @@ def play(
         "event": 4,
     }
     return sorted(events, key=lambda e: e[0]), expected_received
-
-
-def _read(path: Path) -> tuple[dict[str, list[pa.RecordBatch]], dict[str, list[pa.RecordBatch]]]:
-    temporal: dict[str, list[pa.RecordBatch]] = defaultdict(list)
-    static: dict[str, list[pa.RecordBatch]] = defaultdict(list)
-    for chunk in RrdReader(path).stream().to_chunks():
-        (static if chunk.is_static else temporal)[chunk.entity_path].append(chunk.to_record_batch())
-    return temporal, static
-
-
-def _column(batches: list[pa.RecordBatch], component: str) -> tuple[np.ndarray, list]:
-    """(sim_time ns, row values) of every row that has ``component``, time-sorted."""
-    times, rows = [], []
-    for b in batches:
-        if component in b.schema.names:
-            times.extend(b.column("sim_time").cast(pa.int64()).to_pylist())
-            rows.extend(b.column(component).to_pylist())
-    order = np.argsort(times, kind="stable")
-    return np.asarray(times, dtype=np.int64)[order], [rows[i] for i in order]
 
 
 @pytest.fixture(scope="module")

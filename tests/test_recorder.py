@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import socket
 import threading
-from collections import defaultdict
 
 import numpy as np
 import pyarrow as pa
 import pytest
 import rerun as rr
-from rerun.chunk import RrdReader
+from rrd_read import column as _column
+from rrd_read import read_rrd as _read
 
 from cobot.so3 import axis_angle_to_rot, rot_to_quat
 from cobot.vehicle import space_cobot
@@ -32,26 +32,6 @@ def strict() -> None:
     rr.set_strict_mode(True)
     yield
     rr.set_strict_mode(before)
-
-
-def _read(path) -> tuple[dict[str, list[pa.RecordBatch]], dict[str, list[pa.RecordBatch]]]:
-    """Temporal and static record batches of a recording, by entity path."""
-    temporal: dict[str, list[pa.RecordBatch]] = defaultdict(list)
-    static: dict[str, list[pa.RecordBatch]] = defaultdict(list)
-    for chunk in RrdReader(path).stream().to_chunks():
-        (static if chunk.is_static else temporal)[chunk.entity_path].append(chunk.to_record_batch())
-    return temporal, static
-
-
-def _column(batches: list[pa.RecordBatch], component: str) -> tuple[np.ndarray, list]:
-    """(sim_time ns, row values) of every row that has ``component``, time-sorted."""
-    times, rows = [], []
-    for b in batches:
-        if component in b.schema.names:
-            times.extend(b.column("sim_time").cast(pa.int64()).to_pylist())
-            rows.extend(b.column(component).to_pylist())
-    order = np.argsort(times, kind="stable")
-    return np.asarray(times)[order], [rows[i] for i in order]
 
 
 def _trajectory(n: int, k: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
