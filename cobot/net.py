@@ -470,6 +470,18 @@ def guarded(
     return callback
 
 
+def token_id(sample: zenoh.Sample, keys: wire.Keys, topic: str, counter: DropCounter) -> str | None:
+    """The id in a liveliness token's key (e.g. the robot of ``robot/<id>/alive``),
+    or None, counted, for a key that is not one (never raises: for callbacks)."""
+    key = "?"
+    try:
+        key = str(sample.key_expr)
+        return keys.id_of(key, topic)
+    except Exception as exc:
+        counter.drop(key, f"liveliness token: {exc}")
+        return None
+
+
 def guarded_queryable(
     handler: Callable[[str, M], wire.Message],
     decode: type[M] | Decode[M],

@@ -643,14 +643,8 @@ class Agent:
                 self.neighbours.forget(b)
 
     def _on_token(self, sample: zenoh.Sample) -> None:
-        key = "?"
-        try:
-            key = str(sample.key_expr)
-            robot_id = self.keys.id_of(key, "alive")
-        except Exception as exc:  # a callback must never raise into Zenoh
-            self.drops.drop(key, f"liveliness token: {exc}")
-            return
-        if robot_id != self.robot_id:
+        robot_id = net.token_id(sample, self.keys, "alive", self.drops)
+        if robot_id is not None and robot_id != self.robot_id:
             self.neighbours.set_alive(robot_id, sample.kind == zenoh.SampleKind.PUT)
 
     def _on_task(self, key: str, req: wire.TaskRequest) -> wire.TaskReply:

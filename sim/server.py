@@ -527,14 +527,9 @@ class SimServer:
             (self.drops if category == "malformed" else self.stale).drop(key, reason)
 
     def _on_token(self, sample: zenoh.Sample) -> None:
-        key = "?"
-        try:
-            key = str(sample.key_expr)
-            robot_id = self.keys.id_of(key, "alive")
-        except Exception as exc:  # a callback must never raise into Zenoh
-            self.drops.drop(key, f"liveliness token: {exc}")
-            return
-        self.gate.token(robot_id, sample.kind == zenoh.SampleKind.PUT)
+        robot_id = net.token_id(sample, self.keys, "alive", self.drops)
+        if robot_id is not None:
+            self.gate.token(robot_id, sample.kind == zenoh.SampleKind.PUT)
 
     def _on_query(self, query: zenoh.Query) -> None:
         key = "?"

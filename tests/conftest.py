@@ -18,8 +18,11 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import zenoh
+from cobot_procs import Proc, cobot_argv
 
 from cobot import net
+from cobot.net import NetConfig, open_session
 from launch.procs import Supervisor
 
 #: Environment variable that marks every process started during one test.
@@ -143,3 +146,20 @@ def supervisor(
         yield sup
     finally:
         sup.stop_all()
+
+
+@pytest.fixture(scope="module")
+def router() -> Iterator[str]:
+    """A ``cobot router`` on a free loopback port for a test module; yields its endpoint
+    (process tests of the sim and the agent share it)."""
+    endpoint = net.tcp_endpoint(net.free_tcp_port())
+    r = Proc(cobot_argv("router", "--listen", endpoint), "ready")
+    yield endpoint
+    assert r.stop() == 0
+
+
+@pytest.fixture
+def session(router: str) -> Iterator[zenoh.Session]:
+    """A client session of :func:`router`, closed after the test."""
+    with open_session(NetConfig(connect=(router,))) as s:
+        yield s

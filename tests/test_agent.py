@@ -19,7 +19,7 @@ import signal
 import textwrap
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import msgpack
@@ -30,7 +30,6 @@ from cobot_procs import Proc as _Proc
 from cobot_procs import cobot_argv, wait_until
 
 from cobot import net, so3, wire
-from cobot.net import NetConfig, open_session
 from cobot.scenario import ModuleBox
 from cobot.state import RigidBodyState
 from cobot.vehicle import space_cobot
@@ -80,20 +79,6 @@ class AgentProc(Proc):
         code = self.stop()
         assert code == 0, self.stderr
         return self.stats()
-
-
-@pytest.fixture(scope="module")
-def router() -> Iterator[str]:
-    endpoint = net.tcp_endpoint(net.free_tcp_port())
-    r = Proc(["router", "--listen", endpoint], "ready")
-    yield endpoint
-    assert r.stop() == 0
-
-
-@pytest.fixture
-def session(router: str) -> Iterator[zenoh.Session]:
-    with open_session(NetConfig(connect=(router,))) as s:
-        yield s
 
 
 class FakeSim:

@@ -229,8 +229,10 @@ def test_unknown_payload_lags_as_the_theory_says():
         x = estimator_update(x, truth, np.r_[MASS.mass_kg * ACC, 0, 0, 0], MASS, PAPER, DT)
     ss = steady_state(PAPER, DT)
     bias = _steady_bias(ss.translation_gain, a_true[0] - ACC[0])
-    err = [truth.position_m[0] - x.state.position_m[0],
-           truth.velocity_m_s[0] - x.state.velocity_m_s[0]]
+    err = [
+        truth.position_m[0] - x.state.position_m[0],
+        truth.velocity_m_s[0] - x.state.velocity_m_s[0],
+    ]
     np.testing.assert_allclose(err, bias, rtol=1e-4)
     assert abs(err[1]) < PAPER.velocity_std_m_s  # within one sensor std
     assert x.restarts == 0
@@ -377,8 +379,9 @@ def test_deterministic_bit_for_bit():
 def test_an_impact_is_followed_at_once_only_with_the_innovation_test(restart_nis: float):
     params = dataclasses.replace(PAPER, restart_nis=restart_nis)
     v0, v1 = np.array([0.1, 0.0, 0.0]), np.array([-0.2, 0.1, 0.0])  # bounced off a wall
-    x = EstimatorState.from_measurement(RigidBodyState(np.zeros(3), v0, [1, 0, 0, 0], np.zeros(3)),
-                                        params)
+    x = EstimatorState.from_measurement(
+        RigidBodyState(np.zeros(3), v0, [1, 0, 0, 0], np.zeros(3)), params
+    )
     p = np.zeros(3)
     errs = []
     for k in range(1, 1000):

@@ -17,7 +17,7 @@ import sys
 import textwrap
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import msgpack
@@ -28,7 +28,6 @@ from cobot_procs import Proc, wait_until
 
 from cobot import net, so3, wire
 from cobot.errors import UsageError
-from cobot.net import NetConfig, open_session
 from cobot.vehicle import space_cobot
 from launch.cli import main as cli_main
 from sim.config import WorldConfig
@@ -75,20 +74,6 @@ class Sim(Proc):
         stopped = [ln for ln in self.seen if ln.startswith("cobot sim: stopped")]
         assert stopped, self.seen
         return json.loads(stopped[-1].split(", ", 1)[1])
-
-
-@pytest.fixture(scope="module")
-def router() -> Iterator[str]:
-    endpoint = net.tcp_endpoint(net.free_tcp_port())
-    r = Proc([sys.executable, "-m", "launch.cli", "router", "--listen", endpoint], "ready")
-    yield endpoint
-    assert r.stop() == 0
-
-
-@pytest.fixture
-def session(router: str) -> Iterator[zenoh.Session]:
-    with open_session(NetConfig(connect=(router,))) as s:
-        yield s
 
 
 class Listener:
