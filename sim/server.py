@@ -237,6 +237,12 @@ class _GateState:
     stopped: bool = False
 
 
+#: Longest single condition wait. A signal handler runs on the main thread and may
+#: set ``stopped`` between the check and the wait (its notify is then lost), so
+#: every wait re-checks at least this often.
+_STOP_POLL_S = 0.1
+
+
 class CommandGate:
     """Thread-safe meeting point of the Zenoh callbacks and the main loop.
 
@@ -369,7 +375,7 @@ class CommandGate:
                 remaining = deadline_s - time.monotonic()
                 if remaining <= 0:
                     return False
-                self._cond.wait(remaining)
+                self._cond.wait(min(remaining, _STOP_POLL_S))
 
     def wait_tick(self, deadline_s: float) -> TickResult | None:
         """Wait for the open tick's commands.
@@ -388,7 +394,7 @@ class CommandGate:
                     return TickResult(dict(s.received), tuple(sorted(pending)), tuple(sorted(gone)))
                 if s.queries:
                     return None
-                self._cond.wait(deadline_s - time.monotonic())
+                self._cond.wait(min(deadline_s - time.monotonic(), _STOP_POLL_S))
 
     def wait_until(self, deadline_s: float) -> bool:
         """Sleep until the deadline or a stop, returning early (False) for a query;
@@ -402,7 +408,7 @@ class CommandGate:
                 remaining = deadline_s - time.monotonic()
                 if remaining <= 0:
                     return True
-                self._cond.wait(remaining)
+                self._cond.wait(min(remaining, _STOP_POLL_S))
 
     def held_commands(self, max_age_s: float) -> tuple[dict[str, Array], tuple[str, ...]]:
         """Real time: each robot's last command if younger than ``max_age_s``.
