@@ -231,16 +231,24 @@ def vehicle_from_table(t: Mapping[str, Any], where: str = "") -> Vehicle:
     return v
 
 
+def read_toml(path: str | Path, what: str) -> dict[str, Any]:
+    """The table of a TOML file; a :class:`ScenarioError` naming ``what`` and the
+    file if it is missing, unreadable or not TOML."""
+    p = Path(path)
+    try:
+        return tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ScenarioError(f"{what} {p}: not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"{what} {p}: cannot read it ({exc})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{what} {p}: not valid TOML ({exc})") from None
+
+
 def load_vehicle(path: str | Path) -> Vehicle:
     """Read a vehicle TOML file."""
     p = Path(path)
-    try:
-        t = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise ScenarioError(f"vehicle file {p}: not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"vehicle file {p}: not valid TOML ({exc})") from None
-    return vehicle_from_table(t, f"{p.name}: ")
+    return vehicle_from_table(read_toml(p, "vehicle file"), f"{p.name}: ")
 
 
 # ---------------------------------------------------------------------------
@@ -482,10 +490,4 @@ def scenario_from_table(
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario TOML file."""
     p = Path(path)
-    try:
-        t = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise ScenarioError(f"scenario file {p}: not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"scenario file {p}: not valid TOML ({exc})") from None
-    return scenario_from_table(t, p.parent, str(p))
+    return scenario_from_table(read_toml(p, "scenario file"), p.parent, str(p))

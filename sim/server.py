@@ -46,7 +46,6 @@ import signal
 import sys
 import threading
 import time
-import tomllib
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
@@ -60,7 +59,14 @@ from numpy.typing import NDArray
 
 from cobot import net, wire
 from cobot.errors import UsageError, check_number_flag
-from cobot.scenario import PayloadSpec, RobotSpec, Scenario, ScenarioError, load_scenario
+from cobot.scenario import (
+    PayloadSpec,
+    RobotSpec,
+    Scenario,
+    ScenarioError,
+    read_toml,
+    scenario_from_table,
+)
 from sim.config import SensorNoise, WorldConfig
 from sim.world import World
 
@@ -159,14 +165,7 @@ def load_world_file(path: str | Path, seed: int | None = None) -> WorldSetup:
     """
     p = Path(path)
     try:
-        table = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise UsageError(f"--world {p}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UsageError(f"--world {p}: cannot read it ({exc})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise UsageError(f"--world {p}: not valid TOML ({exc})") from None
-    try:
+        table = read_toml(p, "world file")
         if set(table) == {"world"}:
             world_table = dict(table["world"]) if isinstance(table["world"], Mapping) else None
             if world_table is None:
@@ -174,7 +173,7 @@ def load_world_file(path: str | Path, seed: int | None = None) -> WorldSetup:
             if seed is not None:
                 world_table["seed"] = seed
             return WorldSetup(p.stem, WorldConfig.from_dict(world_table))
-        scenario = load_scenario(p)
+        scenario = scenario_from_table(table, p.parent, str(p))  # the file is read once
         return WorldSetup(
             scenario.name, world_config_of(scenario, seed), scenario.robots, scenario.payloads
         )
