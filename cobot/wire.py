@@ -133,11 +133,18 @@ TOPICS: dict[str, str] = {
     "stack_allocation": "stack/{id}/allocation",
     "dock_status": "dock/{id}/status",
     "dock_reserve": "dock/{id}/reserve",
+    "dock_release": "dock/{id}/release",
     "dock_power": "dock/{id}/power",
+    "dock_flow": "dock/{id}/flow",
+    "dock_alive": "dock/{id}/alive",
+    # fleet: "submit" is listed before the task-id pattern, so it wins in parse()
     "fleet_submit": "fleet/tasks/submit",
-    "fleet_get": "fleet/tasks/get",
-    "fleet_list": "fleet/tasks/list",
-    "fleet_cancel": "fleet/tasks/cancel",
+    "fleet_list": "fleet/tasks",
+    "fleet_task": "fleet/tasks/{id}",
+    "fleet_cancel": "fleet/tasks/{id}/cancel",
+    "fleet_robots": "fleet/robots",
+    "fleet_events": "fleet/events",
+    "fleet_alive": "fleet/alive",
 }
 
 
@@ -269,25 +276,51 @@ class Keys:
     def dock_reserve(self, dock_id: str) -> str:
         return self.key("dock_reserve", dock_id)
 
+    def dock_release(self, dock_id: str) -> str:
+        return self.key("dock_release", dock_id)
+
     def dock_power(self, dock_id: str) -> str:
+        """Query: switch the dock's power on or off (:class:`DockRequest` op ``power``)."""
         return self.key("dock_power", dock_id)
+
+    def dock_flow(self, dock_id: str) -> str:
+        """Sim -> dock: the power flowing from the dock through its chain (:class:`DockFlow`)."""
+        return self.key("dock_flow", dock_id)
+
+    def dock_flow_all(self) -> str:
+        return self.key("dock_flow", "*")
+
+    def dock_alive(self, dock_id: str) -> str:
+        return self.key("dock_alive", dock_id)
+
+    def dock_alive_all(self) -> str:
+        return self.key("dock_alive", "*")
 
     # Fleet
     def fleet_submit(self) -> str:
         return self.key("fleet_submit")
 
-    def fleet_get(self) -> str:
-        return self.key("fleet_get")
-
     def fleet_list(self) -> str:
         return self.key("fleet_list")
 
-    def fleet_cancel(self) -> str:
-        return self.key("fleet_cancel")
+    def fleet_task(self, task_id: str) -> str:
+        return self.key("fleet_task", task_id)
 
-    def fleet_tasks_all(self) -> str:
-        """Wildcard over the four fleet task keys (one queryable can serve them all)."""
-        return f"{self._root}/fleet/tasks/*"
+    def fleet_cancel(self, task_id: str) -> str:
+        return self.key("fleet_cancel", task_id)
+
+    def fleet_robots(self) -> str:
+        return self.key("fleet_robots")
+
+    def fleet_events(self) -> str:
+        return self.key("fleet_events")
+
+    def fleet_alive(self) -> str:
+        return self.key("fleet_alive")
+
+    def fleet_all(self) -> str:
+        """Wildcard over every fleet key (one queryable can serve them all)."""
+        return f"{self._root}/fleet/**"
 
     def parse(self, key: object) -> KeyMatch:
         """Topic and id of a concrete key under this root.
@@ -1149,10 +1182,15 @@ EVENT_KINDS = (
     "removed",
 )
 HEALTH = ("ok", "degraded", "fault")
+#: What a body is; docks are held fixed in the module.
+MEMBER_KINDS = ("robot", "payload", "dock")
 STACK_ROLES = ("none", "leader", "member")
-WORLD_OPS = ("spawn_robot", "spawn_payload", "spawn_dock", "remove", "describe")
+WORLD_OPS = ("spawn_robot", "spawn_payload", "spawn_dock", "remove", "describe", "uncouple")
 BODY_KINDS = ("robot", "payload", "dock")
-TASK_OPS = ("goto", "hold", "cancel", "bid", "assign")
+TASK_OPS = ("goto", "hold", "cancel", "bid", "assign", "dock", "undock", "arm")
+#: Dock station states (see :class:`DockStatus`).
+DOCK_STATES = ("free", "reserved", "occupied", "charging")
+DOCK_OPS = ("reserve", "release", "power", "status")
 #: ``none``: no goal; ``active``: moving to it; ``reached``: inside its tolerance
 #: (and it keeps holding there); ``failed``: given up, ``faults`` says why.
 GOAL_STATES = ("none", "active", "reached", "failed")
@@ -1171,17 +1209,31 @@ class Clock(Message):
 
 
 @dataclass(frozen=True, kw_only=True)
+class CouplingLink(Struct):
+    """One coupled pair of ports: ``body_a``'s ``port_a`` to ``body_b``'s ``port_b``."""
+
+    body_a: str = ident()
+    port_a: str = ident()
+    body_b: str = ident()
+    port_b: str = ident()
+
+
+@dataclass(frozen=True, kw_only=True)
 class Coupling(Struct):
     """Which stack a robot is part of, and where each member sits in it.
 
-    ``member_position_m[i]``, ``member_quat_wxyz[i]``: the pose of member ``i``'s
-    body frame in the body frame of ``members[0]``.
+    ``members`` are sorted by id; ``member_kinds[i]`` is ``robot``, ``payload`` or
+    ``dock``; ``member_position_m[i]``, ``member_quat_wxyz[i]``: the pose of member
+    ``i``'s body frame in the body frame of ``members[0]`` (the sim's welds hold
+    it fixed); ``links``: the coupled port pairs (a tree over the members).
     """
 
     stack_id: str = ident()
     members: tuple[str, ...] = ident_list(MAX_STACK_MEMBERS, min_len=1, default=_NO_DEFAULT)
+    member_kinds: tuple[str, ...] = text_list(MAX_STACK_MEMBERS)
     member_position_m: Mat = matrix(3, MAX_STACK_MEMBERS)
     member_quat_wxyz: Mat = matrix(4, MAX_STACK_MEMBERS, unit=True)
+    links: tuple[CouplingLink, ...] = nested_list(CouplingLink, MAX_STACK_MEMBERS)
 
     def validate(self) -> None:
         n = len(self.members)
@@ -1190,6 +1242,26 @@ class Coupling(Struct):
                 f"{n} members but {len(self.member_position_m)} positions and "
                 f"{len(self.member_quat_wxyz)} quaternions"
             )
+        if self.member_kinds and len(self.member_kinds) != n:
+            raise WireError(f"{n} members but {len(self.member_kinds)} member_kinds")
+        for k in self.member_kinds:
+            if k not in MEMBER_KINDS:
+                raise WireError(f"member_kinds: {k!r} is not one of {', '.join(MEMBER_KINDS)}")
+        ids = set(self.members)
+        for link in self.links:
+            for b in (link.body_a, link.body_b):
+                if b not in ids:
+                    raise WireError(f"links: {b!r} is not among the members")
+
+    def kind_of(self, body_id: str) -> str:
+        """The kind of member ``body_id`` (``robot`` when kinds were not sent)."""
+        if not self.member_kinds:
+            return "robot"
+        return self.member_kinds[self.members.index(body_id)]
+
+    def robots(self) -> tuple[str, ...]:
+        """The members that are robots, sorted by id."""
+        return tuple(m for m in self.members if self.kind_of(m) == "robot")
 
 
 @message("sensors")
@@ -1209,6 +1281,8 @@ class Sensors(Message):
     quat_wxyz: Vec = quaternion()
     omega_rad_s: Vec = vector(3)
     battery_soc: float | None = number(0.0, 1.0, default=None)
+    # power into the battery from a dock (through a chain), W; None: not charging
+    charge_power_w: float | None = number(0.0, default=None)
     coupling: Coupling | None = nested(Coupling, default=None)
 
     def validate(self) -> None:
@@ -1225,6 +1299,8 @@ class Motors(Message):
     robot_id: str = ident()
     tick: int = integer()
     commands: Vec = vector(1, MAX_ROTORS)
+    # the robot's ports that are armed (latch when they meet an armed port) from this tick
+    armed_ports: tuple[str, ...] = ident_list(8)
 
 
 @message("status")
@@ -1362,6 +1438,10 @@ class BodyInfo(Struct):
     quat_wxyz: Vec = quaternion()
     vehicle: Vehicle | None = vehicle_field(default=None)
     stack_id: str | None = ident(default=None)
+    # robots: battery state of charge; payloads: False when the mass is not declared
+    battery_soc: float | None = number(0.0, 1.0, default=None)
+    mass_declared: bool = flag(default=True)
+    armed_ports: tuple[str, ...] = ident_list(8)
 
 
 @message("world_request")
@@ -1372,7 +1452,9 @@ class WorldRequest(Message):
     ``spawn_robot`` (a vehicle with rotors), ``spawn_payload`` (a vehicle without
     rotors), ``spawn_dock`` (a body without rotors held fixed in the module) need
     ``body_id``, ``vehicle`` and a pose; ``remove`` needs ``body_id``;
-    ``describe`` lists every body (or only ``body_id``).
+    ``describe`` lists every body (or only ``body_id``); ``uncouple`` separates
+    ``body_id`` from ``other_id`` (from every body coupled to it when None),
+    pushing the two apart at ``separation_m_s`` along the port axis.
     """
 
     op: str = choice(*WORLD_OPS)
@@ -1382,9 +1464,13 @@ class WorldRequest(Message):
     quat_wxyz: Vec = quaternion(default=(1.0, 0.0, 0.0, 0.0))
     velocity_m_s: Vec = vector(3, default=(0.0, 0.0, 0.0))
     omega_rad_s: Vec = vector(3, default=(0.0, 0.0, 0.0))
+    other_id: str | None = ident(default=None)  # uncouple: the other body
+    separation_m_s: float = number(0.0, 1.0, default=0.0)  # uncouple: relative speed apart
+    mass_declared: bool = flag(default=True)  # spawn_payload: controllers may know its mass
+    requester: str | None = ident(default=None)  # who asks (logged, named in events)
 
     def validate(self) -> None:
-        if self.op.startswith("spawn_") or self.op == "remove":
+        if self.op.startswith("spawn_") or self.op in ("remove", "uncouple"):
             if self.body_id is None:
                 raise WireError(f"op {self.op} needs body_id")
         if self.op.startswith("spawn_"):
@@ -1416,6 +1502,7 @@ class WorldReply(Message):
     control_period_s: float | None = number(positive=True, default=None)
     # the robots' sensor noise std: position m, velocity m/s, attitude deg, omega deg/s
     sensor_noise_std: Vec | None = vector(4, default=None)
+    links: tuple[CouplingLink, ...] = nested_list(CouplingLink, MAX_BODIES)  # coupling graph
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -1462,10 +1549,23 @@ class TaskRequest(Message):
     hold_s: float | None = number(0.0, default=None)  # inside tolerance this long
     not_before_s: float | None = number(0.0, default=None)  # sim time it may start
     queue: bool = flag(default=False)  # append after the current goals instead of replacing
+    # dock / undock / arm: the target body's port, this robot's port
+    target_id: str | None = ident(default=None)
+    target_port: str | None = ident(default=None)
+    port: str | None = ident(default=None)
+    armed: bool | None = flag(default=None)  # arm: True arms ``port``, False disarms it
+    standoff_m: float | None = number(positive=True, default=None)  # dock: approach point
+    approach_speed_m_s: float | None = number(positive=True, default=None)  # dock: last leg
+    retries: int | None = integer(0, 20, default=None)  # dock: attempts after the first
+    separation_m_s: float | None = number(0.0, 1.0, default=None)  # undock: push apart
 
     def validate(self) -> None:
         if self.op == "goto" and (self.position_m is None or self.quat_wxyz is None):
             raise WireError("op goto needs position_m and quat_wxyz")
+        if self.op == "dock" and self.target_id is None:
+            raise WireError("op dock needs target_id")
+        if self.op == "arm" and (self.port is None or self.armed is None):
+            raise WireError("op arm needs port and armed")
         if self.op in ("bid", "assign") and self.task is None:
             raise WireError(f"op {self.op} needs a task")
 
@@ -1490,6 +1590,21 @@ class MemberCommands(Struct):
     commands: Vec = vector(1, MAX_ROTORS)
 
 
+@dataclass(frozen=True, kw_only=True)
+class StackGoal(Struct):
+    """A stack's goal, in the world, for the pose of the body frame of ``frame_id``
+    (the leader that planned it; a successor re-expresses it for its own frame)."""
+
+    frame_id: str = ident()
+    position_m: Vec = vector(3)
+    quat_wxyz: Vec = quaternion()
+    tolerance_m: float = number(positive=True)
+    tolerance_rad: float = number(positive=True)
+    hold_s: float = number(0.0)
+    max_speed_m_s: float | None = number(positive=True, default=None)
+    task_id: str | None = ident(default=None)
+
+
 @message("stack_allocation")
 @dataclass(frozen=True, kw_only=True)
 class StackAllocation(Message):
@@ -1500,6 +1615,11 @@ class StackAllocation(Message):
     tick: int = integer()
     leader: str = ident()
     members: tuple[MemberCommands, ...] = nested_list(MemberCommands, MAX_STACK_MEMBERS)
+    # robots the leader left out (no liveliness): their rotors are not used
+    dropped: tuple[str, ...] = ident_list(MAX_STACK_MEMBERS)
+    # the current goal then the queued ones, so a successor carries on with them
+    goals: tuple[StackGoal, ...] = nested_list(StackGoal, 64)
+    goal_seq: int = integer(default=0)
 
     def validate(self) -> None:
         ids = [m.robot_id for m in self.members]
@@ -1513,6 +1633,100 @@ class StackAllocation(Message):
             if m.robot_id == robot_id:
                 return m.commands
         return None
+
+
+# ---------------------------------------------------------------------------
+# Dock stations
+# ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class ChargeShare(Struct):
+    """One robot charging through a dock: ``depth`` links from the dock (1: coupled
+    to the dock itself), the power reaching its battery, its state of charge."""
+
+    robot_id: str = ident()
+    depth: int = integer(1, MAX_STACK_MEMBERS)
+    power_w: float = number(0.0)
+    battery_soc: float = number(0.0, 1.0)
+
+
+@message("dock_flow")
+@dataclass(frozen=True, kw_only=True)
+class DockFlow(Message):
+    """``<root>/dock/<id>/flow``, sim -> dock station: what flows out of the dock.
+
+    ``supplied_w`` leaves the dock; ``shares`` reach the batteries; the rest
+    (``loss_w``) is lost in the links. Energies are totals since the sim started.
+    """
+
+    dock_id: str = ident()
+    tick: int = integer()
+    time_s: float = number(0.0)
+    power_on: bool = flag()
+    occupants: tuple[str, ...] = ident_list(MAX_STACK_MEMBERS)  # bodies coupled in its chain
+    supplied_w: float = number(0.0)
+    loss_w: float = number(0.0)
+    shares: tuple[ChargeShare, ...] = nested_list(ChargeShare, MAX_STACK_MEMBERS)
+    energy_supplied_j: float = number(0.0)
+    energy_stored_j: float = number(0.0)
+    energy_lost_j: float = number(0.0)
+
+
+@message("dock_status")
+@dataclass(frozen=True, kw_only=True)
+class DockStatus(Message):
+    """``<root>/dock/<id>/status``: a dock station's state, port and power."""
+
+    dock_id: str = ident()
+    time_s: float = number(0.0)  # sim time of the last clock seen
+    state: str = choice(*DOCK_STATES)
+    power_on: bool = flag()
+    rated_power_w: float = number(0.0)
+    link_efficiency: float = number(0.0, 1.0)
+    port_position_m: Vec = vector(3)  # world frame
+    port_axis: Vec = vector(3)  # outward unit axis, world frame
+    reserved_by: str | None = ident(default=None)
+    reservation_expires_s: float | None = number(0.0, default=None)  # sim time
+    occupants: tuple[str, ...] = ident_list(MAX_STACK_MEMBERS)
+    power_w: float = number(0.0, default=0.0)  # leaving the dock now
+    loss_w: float = number(0.0, default=0.0)
+    shares: tuple[ChargeShare, ...] = nested_list(ChargeShare, MAX_STACK_MEMBERS)
+    energy_supplied_j: float = number(0.0, default=0.0)
+    energy_stored_j: float = number(0.0, default=0.0)
+    energy_lost_j: float = number(0.0, default=0.0)
+
+
+@message("dock_request")
+@dataclass(frozen=True, kw_only=True)
+class DockRequest(Message):
+    """Query on ``dock/<id>/reserve`` (op ``reserve``), ``release``, ``power``
+    (``power_on``) or ``status``.
+
+    A reservation holds for ``duration_s`` of sim time (default: the station's)
+    and is renewed by reserving again with the same ``owner``.
+    """
+
+    op: str = choice(*DOCK_OPS)
+    owner: str | None = ident(default=None)
+    duration_s: float | None = number(positive=True, default=None)
+    power_on: bool | None = flag(default=None)
+
+    def validate(self) -> None:
+        if self.op in ("reserve", "release") and self.owner is None:
+            raise WireError(f"op {self.op} needs owner")
+        if self.op == "power" and self.power_on is None:
+            raise WireError("op power needs power_on")
+
+
+@message("dock_reply")
+@dataclass(frozen=True, kw_only=True)
+class DockReply(Message):
+    """Reply to a :class:`DockRequest`: ``ok`` or the ``reason``, and the status after it."""
+
+    ok: bool = flag()
+    reason: str = text(default="")
+    status: DockStatus | None = nested(DockStatus, default=None)
 
 
 @message("error")

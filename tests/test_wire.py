@@ -43,6 +43,19 @@ TASK = wire.TaskSpec(
     detail={"note": "fragile", "weight_kg": 2.0, "tags": ["a", "b"], "rush": True, "n": None},
 )
 
+_DOCK_STATUS = wire.DockStatus(
+    dock_id="d1",
+    time_s=3.0,
+    state="reserved",
+    power_on=True,
+    rated_power_w=100.0,
+    link_efficiency=0.95,
+    port_position_m=(0.0, 0.0, -0.75),
+    port_axis=(0.0, 0.0, 1.0),
+    reserved_by="r1",
+    reservation_expires_s=63.0,
+)
+
 SAMPLES: dict[str, wire.Message] = {
     "clock": wire.Clock(tick=42, time_s=0.084, mode="lockstep", dt_s=0.002),
     "sensors": wire.Sensors(
@@ -150,6 +163,25 @@ SAMPLES: dict[str, wire.Message] = {
         ),
     ),
     "error": wire.ErrorReply(reason="sensors.tick: expected an integer, got str", key="a/b"),
+    "dock_flow": wire.DockFlow(
+        dock_id="d1",
+        tick=42,
+        time_s=0.42,
+        power_on=True,
+        occupants=("r1", "r2"),
+        supplied_w=100.0,
+        loss_w=7.5,
+        shares=(
+            wire.ChargeShare(robot_id="r1", depth=1, power_w=60.0, battery_soc=0.5),
+            wire.ChargeShare(robot_id="r2", depth=2, power_w=32.5, battery_soc=0.25),
+        ),
+        energy_supplied_j=1000.0,
+        energy_stored_j=925.0,
+        energy_lost_j=75.0,
+    ),
+    "dock_status": _DOCK_STATUS,
+    "dock_request": wire.DockRequest(op="reserve", owner="r1", duration_s=60.0),
+    "dock_reply": wire.DockReply(ok=True, status=_DOCK_STATUS),
 }
 
 
@@ -705,11 +737,17 @@ EXPECTED_KEYS = {
     "stack_allocation": ("stack_allocation", "s1", "cobot/stack/s1/allocation"),
     "dock_status": ("dock_status", "d1", "cobot/dock/d1/status"),
     "dock_reserve": ("dock_reserve", "d1", "cobot/dock/d1/reserve"),
+    "dock_release": ("dock_release", "d1", "cobot/dock/d1/release"),
     "dock_power": ("dock_power", "d1", "cobot/dock/d1/power"),
+    "dock_flow": ("dock_flow", "d1", "cobot/dock/d1/flow"),
+    "dock_alive": ("dock_alive", "d1", "cobot/dock/d1/alive"),
     "fleet_submit": ("fleet_submit", None, "cobot/fleet/tasks/submit"),
-    "fleet_get": ("fleet_get", None, "cobot/fleet/tasks/get"),
-    "fleet_list": ("fleet_list", None, "cobot/fleet/tasks/list"),
-    "fleet_cancel": ("fleet_cancel", None, "cobot/fleet/tasks/cancel"),
+    "fleet_list": ("fleet_list", None, "cobot/fleet/tasks"),
+    "fleet_task": ("fleet_task", "t1", "cobot/fleet/tasks/t1"),
+    "fleet_cancel": ("fleet_cancel", "t1", "cobot/fleet/tasks/t1/cancel"),
+    "fleet_robots": ("fleet_robots", None, "cobot/fleet/robots"),
+    "fleet_events": ("fleet_events", None, "cobot/fleet/events"),
+    "fleet_alive": ("fleet_alive", None, "cobot/fleet/alive"),
 }
 
 
@@ -735,11 +773,13 @@ def test_wildcards():
     keys = Keys("lab2/cobot")
     assert keys.sensors_all() == "lab2/cobot/robot/*/sensors"
     assert keys.alive_all() == "lab2/cobot/robot/*/alive"
-    assert keys.fleet_tasks_all() == "lab2/cobot/fleet/tasks/*"
+    assert keys.fleet_all() == "lab2/cobot/fleet/**"
     truth_all = zenoh.KeyExpr(keys.truth_all())
     assert truth_all.intersects(zenoh.KeyExpr(keys.truth("r1")))
     assert not truth_all.intersects(zenoh.KeyExpr(keys.truth_frame()))  # * needs a chunk
-    assert zenoh.KeyExpr(keys.fleet_tasks_all()).intersects(zenoh.KeyExpr(keys.fleet_cancel()))
+    fleet_all = zenoh.KeyExpr(keys.fleet_all())
+    for k in (keys.fleet_submit(), keys.fleet_list(), keys.fleet_cancel("t1"), keys.fleet_robots()):
+        assert fleet_all.intersects(zenoh.KeyExpr(k))
     for m in ("motors_all", "status_all", "task_all", "stack_allocation_all", "dock_status_all"):
         zenoh.KeyExpr(getattr(keys, m)())  # valid key expressions
 
