@@ -14,7 +14,12 @@ the same :class:`robot_agent.autopilot.Autopilot` the agent process runs:
   along Z, then 1 m along Y), with noise;
 * ``saturation``: a step far beyond the attainable force, flown once with
   direction-preserving allocation and once with naive clipping; the metric is
-  the largest distance from the straight line between start and goal.
+  the largest distance from the straight line between start and goal;
+* ``heavy``: a 12 kg payload (declared: its mass is known) on the payload
+  case's path, carried once by one robot and once by a stack of two (the second
+  robot coupled on the first one's top port, the payload on its bottom port),
+  each flown as one body: combined mass, centre of mass and inertia, allocation
+  over all rotors (6 or 12). The figure is the time to reach the last waypoint.
 
 Every case reports settling time (2 %), overshoot, final and RMS position and
 attitude errors, per-axis normalised convergence, peak ``|u|``, waypoints
@@ -40,15 +45,21 @@ from cobot import so3
 from cobot.errors import UsageError
 from cobot.metrics import axis_convergence, overshoot, rms, settling_time
 from cobot.scenario import ModuleBox
-from cobot.vehicle import space_cobot
-from robot_agent.autopilot import Autopilot, AutopilotParams, Goal, goal_from_euler
+from cobot.vehicle import Assembly, MassProperties, Vehicle, combine, space_cobot
+from robot_agent.autopilot import (
+    Autopilot,
+    AutopilotParams,
+    Goal,
+    envelope_radius_m,
+    goal_from_euler,
+)
 from robot_agent.control import angular_velocity_error, attitude_error
 from robot_agent.estimator import EstimatorParams
 from sim.config import WorldConfig
 from sim.world import World
 
 HELP = "run the paper's validation cases in-process and report their metrics"
-CASES = ("position", "attitude", "waypoints", "payload", "saturation")
+CASES = ("position", "attitude", "waypoints", "payload", "saturation", "heavy")
 Array = NDArray[np.float64]
 
 
@@ -73,6 +84,8 @@ class Case:
     payload_offset_m: tuple[float, float, float] = (0.0, 0.0, -0.30)
     payload_radius_m: float = 0.15
     safety: bool = False  # the fleet's safety filter; the paper's runs have none
+    payload_declared: bool = False  # the controller knows the payload (flies the assembly)
+    stack_size: int = 1  # robots coupled top-to-bottom, flown as one body by the first
     settle_tolerance_m: float = 0.02  # "converged" thresholds on the truth at the end
     settle_tolerance_deg: float = 1.0
 
@@ -81,8 +94,9 @@ def build_cases(
     target_m: Sequence[float] = (1.0, 2.0, 4.0),
     attitude_deg: Sequence[float] = (70.0, -50.0, 30.0),
     payload_mass_kg: float = 6.0,
+    heavy_mass_kg: float = 12.0,
 ) -> dict[str, Case]:
-    """The five cases, with the user's target, attitude and payload mass."""
+    """The cases, with the user's target, attitude and payload masses."""
     start = (0.0, 0.0, 1.0)
     zero = (0.0, 0.0, 0.0)
     tgt = tuple(float(x) for x in target_m)
@@ -133,7 +147,55 @@ def build_cases(
         "saturation": Case(
             "saturation", (-3.0, -2.0, 0.0), zero, (goal_from_euler((3.0, 2.0, 4.0), zero),), 40.0
         ),
+        "heavy": Case(
+            "heavy",
+            start,
+            zero,
+            (
+                goal_from_euler(start, zero, **noisy),
+                goal_from_euler((0.0, 0.0, 2.0), zero, **noisy),
+                goal_from_euler((0.0, 1.0, 2.0), zero, **noisy),
+            ),
+            80.0,
+            noise="paper",
+            reference="trajectory",
+            payload_mass_kg=float(heavy_mass_kg),
+            payload_declared=True,
+            settle_tolerance_m=0.05,
+            settle_tolerance_deg=5.0,
+        ),
     }
+
+
+#: Where the n-th robot of a stack sits in the first one's body frame (top port
+#: of robot k on the bottom port of robot k + 1: one envelope height apart).
+def _stack_offset_m(vehicle: Vehicle, k: int) -> tuple[float, float, float]:
+    return (0.0, 0.0, k * vehicle.height_m)
+
+
+def carried_body(case: Case, rid: str) -> tuple[Vehicle | Assembly, float | None]:
+    """What the controller flies in ``case``: the robot alone, or the assembly of its
+    stack and declared payload (in the first robot's body frame), with the radius
+    of the sphere around that frame's origin holding every member."""
+    vehicle = space_cobot(rid)
+    if case.stack_size == 1 and not (case.payload_declared and case.payload_mass_kg > 0):
+        return vehicle, None
+    ident = (1.0, 0.0, 0.0, 0.0)
+    members: list[tuple[Vehicle, object, object]] = [
+        (space_cobot(f"{rid}-{k}" if k else rid), _stack_offset_m(vehicle, k), ident)
+        for k in range(case.stack_size)
+    ]
+    if case.payload_declared and case.payload_mass_kg > 0:
+        sphere = MassProperties.solid_sphere(case.payload_mass_kg, case.payload_radius_m)
+        members.append((Vehicle("payload", sphere), case.payload_offset_m, ident))
+    asm = combine(members)  # type: ignore[arg-type]
+    reach = [
+        float(np.linalg.norm(_stack_offset_m(vehicle, k))) + envelope_radius_m(vehicle)
+        for k in range(case.stack_size)
+    ]
+    if case.payload_mass_kg > 0:
+        reach.append(float(np.linalg.norm(case.payload_offset_m)) + case.payload_radius_m)
+    return asm, max(reach)
 
 
 # ---------------------------------------------------------------------------
@@ -175,8 +237,13 @@ def simulate(
     world = World(WorldConfig(module=module, noise=case.noise, seed=seed))
     q0 = so3.rot_to_quat(so3.euler_xyz_to_rot(case.start_attitude_deg))
     world.add_robot(rid, vehicle, case.start_m, q0)
+    r0 = so3.quat_to_rot(q0)
+    helpers = [f"{rid}-{k}" for k in range(1, case.stack_size)]
+    for k, hid in enumerate(helpers, start=1):
+        p = np.asarray(case.start_m) + r0 @ np.asarray(_stack_offset_m(vehicle, k))
+        world.add_robot(hid, space_cobot(hid), p, q0)
+        world.attach(rid if k == 1 else helpers[k - 2], hid)
     if case.payload_mass_kg > 0:
-        r0 = so3.quat_to_rot(q0)
         world.add_payload(
             "payload",
             case.payload_mass_kg,
@@ -192,13 +259,16 @@ def simulate(
         safety=case.safety,
     )
     noise = world.config.noise
+    body, radius = carried_body(case, rid)
     ap = Autopilot(
-        vehicle,
+        body,
         params,
         module,
+        radius_m=radius,
         control_period_s=world.config.control_period_s,
         sensor_noise=EstimatorParams(**dataclasses.asdict(noise)),
     )
+    owners = body.rotor_owner if isinstance(body, Assembly) else (rid,) * vehicle.n_rotors
     for i, g in enumerate(case.goals):
         ap.goto(g, queue=i > 0)
     if recorder is not None:
@@ -242,7 +312,9 @@ def simulate(
             recorder.log_errors(s.time_s, rid, tr.e_x[-1], tr.e_R[-1])
             if len(tr.goal_seq) == 1 or tr.goal_seq[-1] != tr.goal_seq[-2]:
                 recorder.log_goal(s.time_s, rid, goal.position_m, goal.quat_wxyz)
-        world.step({rid: out.commands})
+        world.step(
+            {r: out.commands[[j for j, o in enumerate(owners) if o == r]] for r in [rid, *helpers]}
+        )
     return tr
 
 
@@ -323,6 +395,16 @@ def run_case(
     case: Case, controller: str, seed: int, recorder: object | None = None
 ) -> tuple[dict[str, object], dict[str, Trace]]:
     """Metrics and traces of one case (the saturation case flies twice)."""
+    if case.name == "heavy":
+        traces = {
+            "single": simulate(case, controller, seed, recorder=recorder),
+            "stack": simulate(dataclasses.replace(case, stack_size=2), controller, seed),
+        }
+        m = {k: case_metrics(case, v) for k, v in traces.items()}
+        res = dict(m["single"])
+        res["stack"] = m["stack"]
+        res["converged"] = bool(m["single"]["converged"] and m["stack"]["converged"])
+        return res, traces
     if case.name == "saturation":
         traces = {
             "preserve_direction": simulate(case, controller, seed, "preserve_direction", recorder),
@@ -372,7 +454,7 @@ def write_plots(case: Case, traces: dict[str, dict[str, Trace]], out_dir: Path) 
         fig.savefig(p, dpi=110)
         plt.close(fig)
         paths.append(p)
-    if case.name in ("waypoints", "payload", "saturation"):
+    if case.name in ("waypoints", "payload", "saturation", "heavy"):
         fig = plt.figure(figsize=(7, 6))
         ax = fig.add_subplot(projection="3d")
         for ctrl, trs in traces.items():
@@ -501,6 +583,13 @@ def summary_table(results: dict[str, dict[str, dict[str, object]]]) -> str:
                 v = m.get(c, "-")
                 row += f"{v!s:>15}" if not isinstance(v, float) else f"{v:>15.4g}"
             lines.append(row)
+            if name == "heavy":
+                t1 = m["waypoints"][-1].get("reached_at_s")
+                t2 = m["stack"]["waypoints"][-1].get("reached_at_s")
+                lines.append(
+                    f"{'':<19}last waypoint reached at: one robot {_fmt_s(t1)}, "
+                    f"stack of two {_fmt_s(t2)} (stack converged: {m['stack']['converged']})"
+                )
             if name == "saturation":
                 lines.append(
                     f"{'':<19}max path deviation: preserve_direction "
@@ -508,6 +597,10 @@ def summary_table(results: dict[str, dict[str, dict[str, object]]]) -> str:
                     f"{m['clip']['max_path_deviation_m']:.4f} m"
                 )
     return "\n".join(lines)
+
+
+def _fmt_s(t: object) -> str:
+    return "never" if t is None else f"{float(t):.2f} s"  # type: ignore[arg-type]
 
 
 def run(args: argparse.Namespace) -> int:

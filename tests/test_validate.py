@@ -8,6 +8,7 @@ is not isotropic and the gyroscopic term is uncompensated at omega_d = 0).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -153,3 +154,32 @@ def test_payload_robust_has_no_steady_error_and_settles_faster():
     floor = 4.83
     assert tr[1] <= tp[1] + 1e-9 and tr[1] < floor + 0.05
     assert tr[2] < 0.6 * tp[2] and tr[2] < floor + 0.5
+
+
+def test_heavy_payload_stack_of_two_is_faster_and_both_arrive():
+    """12 kg declared payload on the payload path: one robot vs a stack of two.
+
+    The reference may use half the attainable force: with the payload below, one
+    robot's pure force (zero torque about the combined centre of mass) is what the
+    model says, and two robots have the 12 columns of both. The stack must reach
+    the last waypoint sooner, by at least the square root of the ratio of their
+    reference accelerations (the time of a rest-to-rest leg scales as a^-1/2),
+    less the half-second holds which both spend alike.
+    """
+    from cobot.attainable import analyse
+    from launch.validate import carried_body
+
+    case = CASES["heavy"]
+    m, _ = run_case(case, "paper", 0)
+    assert m["converged"] and m["stack"]["converged"]
+    t_single = m["waypoints"][-1]["reached_at_s"]
+    t_stack = m["stack"]["waypoints"][-1]["reached_at_s"]
+
+    single, _ = carried_body(case, "cobot")
+    stack, _ = carried_body(dataclasses.replace(case, stack_size=2), "cobot")
+    a1 = analyse(single.effectiveness()).F_max / single.mass.mass_kg
+    a2 = analyse(stack.effectiveness()).F_max / stack.mass.mass_kg
+    assert a2 > a1
+    holds = sum(g.hold_s for g in case.goals)
+    assert t_stack - holds < (t_single - holds) / (a2 / a1) ** 0.5 * 1.05
+    assert t_stack < t_single
