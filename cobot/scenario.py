@@ -15,12 +15,16 @@ A scenario file::
     noise = "paper"            # or "none"
     physics_dt_s = 0.002
     control_period_s = 0.01
+    # optional, passed on to the simulator (its defaults otherwise):
+    # couple_distance_m, couple_angle_deg, couple_speed_m_s, couple_omega_rad_s,
+    # battery_capacity_wh, avionics_w, max_charge_w, motor_efficiency
 
     [[robots]]
     id = "cobot1"
     position_m = [0.0, 0.0, 1.0]
     attitude_deg = [0.0, 0.0, 0.0]  # XYZ Euler, optional
     vehicle = "vehicles/heavy.toml"  # optional, relative to the scenario file
+    initial_soc = 1.0          # optional: battery state of charge at start, [0, 1]
 
     [[robots.goals]]
     position_m = [1.0, 2.0, 4.0]
@@ -31,12 +35,48 @@ A scenario file::
     tolerance_deg = 5.0        # optional
     hold_s = 1.0               # settle this long inside tolerance to count as reached
 
+    [[robots.goals]]
+    kind = "dock"              # goto (default) | dock | undock | hold
+    target = "dock1"           # a dock, payload or robot id
+    target_port = "dock"       # optional: the target's port (dock: "dock", payload: "grip")
+    port = "bottom"            # optional: this robot's port
+    standoff_m = 0.5           # optional: approach point on the port axis
+    approach_speed_m_s = 0.05  # optional: speed of the last leg
+    retries = 2                # optional: attempts after the first
+
+    [[robots.goals]]
+    kind = "hold"              # stay where it is for hold_s (e.g. to charge)
+    hold_s = 30.0
+
+    [[robots.goals]]
+    kind = "undock"
+    separation_m_s = 0.05      # optional: push apart at this speed
+    target = "dock1"           # optional: separate only from this body
+
     [[payloads]]
     id = "box1"
     mass_kg = 6.0
     radius_m = 0.15
     position_m = [0.0, 0.0, 0.6]
     attach_to = "cobot1"       # optional: rigidly attached at start (unknown to the controller)
+    port_position_m = [0.0, 0.0, 0.15]  # optional, body frame; default (0, 0, radius)
+    port_axis = [0.0, 0.0, 1.0]         # optional, body frame, outward unit axis
+    mass_declared = true       # false: controllers are not told its mass
+
+    [[docks]]
+    id = "dock1"
+    port_position_m = [0.0, 0.0, -0.85]  # world frame; a coupled robot must fit
+    port_axis = [0.0, 0.0, 1.0]          # unit, pointing into the module (away from the wall)
+    rated_power_w = 100.0      # optional: most power it delivers
+    link_efficiency = 0.95     # optional: share of the power that crosses each link, (0, 1]
+    power_on = true            # optional
+    station = true             # optional: a `cobot dock` process runs it (cobot run starts it)
+
+    [[crew]]
+    id = "astronaut1"
+    radius_m = 0.25            # optional: a sphere robots keep clear of
+    path = [[0.0, 2.0, 0.0, 2.0], [20.0, -2.0, 0.0, 2.0]]  # [t_s, x, y, z], times increasing
+    loop = false               # optional: true starts the path again after its last point
 
 A vehicle file::
 
@@ -68,7 +108,7 @@ from typing import Any
 import numpy as np
 
 from cobot import so3
-from cobot.vehicle import PROPELLER_4IN, MassProperties, Vehicle, space_cobot
+from cobot.vehicle import PROPELLER_4IN, MassProperties, Port, Vehicle, space_cobot
 
 ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
@@ -255,10 +295,30 @@ def load_vehicle(path: str | Path) -> Vehicle:
 # scenario
 # ---------------------------------------------------------------------------
 
+#: What a route's goal asks of a robot.
+GOAL_KINDS = ("goto", "dock", "undock", "hold")
+#: Tolerance on the norm of a unit axis given in a file.
+AXIS_NORM_TOL = 1e-3
+#: The port every dock has (its name in the simulator's describe).
+DOCK_PORT = "dock"
+#: The port every payload has.
+PAYLOAD_PORT = "grip"
+
 
 @dataclass(frozen=True)
 class GoalSpec:
-    position_m: tuple[float, float, float]
+    """One goal of a robot's route.
+
+    ``kind`` ``goto`` flies to ``position_m`` / ``attitude_deg``; ``dock`` couples
+    ``port`` (None: the agent chooses) to ``target``'s ``target_port`` (None: the
+    target's default), approaching from ``standoff_m`` at ``approach_speed_m_s``
+    and trying ``retries`` more times; ``undock`` separates from ``target`` (None:
+    from everything) at ``separation_m_s``; ``hold`` stays put for ``hold_s``.
+    None for the optional numbers means the agent's default. ``after`` / ``at_s``
+    say when a goal may start (after the previous one, or at a sim time).
+    """
+
+    position_m: tuple[float, float, float] | None = None  # goto only
     attitude_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
     after: str = "previous"  # "previous" or "time"
     at_s: float = 0.0
@@ -266,6 +326,14 @@ class GoalSpec:
     tolerance_m: float = 0.05
     tolerance_deg: float = 5.0
     hold_s: float = 0.5
+    kind: str = "goto"
+    target: str | None = None  # dock: required; undock: optional
+    target_port: str | None = None
+    port: str | None = None
+    standoff_m: float | None = None
+    approach_speed_m_s: float | None = None
+    retries: int | None = None
+    separation_m_s: float | None = None
 
     @property
     def quat_wxyz(self) -> tuple[float, float, float, float]:
@@ -280,27 +348,142 @@ class RobotSpec:
     vehicle: Vehicle = field(default_factory=space_cobot)
     vehicle_path: str | None = None
     goals: tuple[GoalSpec, ...] = ()
+    initial_soc: float = 1.0  # battery state of charge at start, [0, 1]
 
     @property
     def quat_wxyz(self) -> tuple[float, float, float, float]:
         return tuple(map(float, so3.rot_to_quat(so3.euler_xyz_to_rot(self.attitude_deg))))
 
+    @property
+    def envelope_m(self) -> float:
+        """Radius of the sphere around the robot's envelope cylinder (m)."""
+        return envelope_radius_m(self.vehicle)
+
 
 @dataclass(frozen=True)
 class PayloadSpec:
+    """A solid sphere with one port (``grip``), in its body frame (origin at its centre)."""
+
     id: str
     mass_kg: float
     radius_m: float
     position_m: tuple[float, float, float]
     attach_to: str | None = None
+    port_position_m: tuple[float, float, float] | None = None  # None: (0, 0, radius_m)
+    port_axis: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    mass_declared: bool = True  # False: describe gives controllers no mass for it
+
+    @property
+    def port(self) -> Port:
+        """The payload's port (body frame)."""
+        pos = (0.0, 0.0, self.radius_m) if self.port_position_m is None else self.port_position_m
+        return Port(PAYLOAD_PORT, pos, self.port_axis)
+
+
+@dataclass(frozen=True)
+class DockSpec:
+    """A charging dock fixed in the module: its port's world pose and its power.
+
+    ``port_axis`` is a unit vector pointing into the module (away from the wall the
+    dock sits on); a robot coupled to the port has its centre on that axis.
+    Each link of a charging chain passes ``link_efficiency`` of what enters it.
+    ``station``: a ``cobot dock`` process runs it (``cobot run`` starts one).
+    """
+
+    id: str
+    port_position_m: tuple[float, float, float]
+    port_axis: tuple[float, float, float]
+    rated_power_w: float = 100.0
+    link_efficiency: float = 0.95
+    power_on: bool = True
+    station: bool = True
+
+    @property
+    def port(self) -> Port:
+        """The dock's port (world frame: the dock's frame is the world's)."""
+        return Port(DOCK_PORT, self.port_position_m, self.port_axis)
+
+
+@dataclass(frozen=True)
+class CrewSpec:
+    """A crew member: a sphere of ``radius_m`` moving along a piecewise-linear path.
+
+    ``path`` holds ``(t_s, x, y, z)`` points in the world frame with increasing
+    times; before the first time the crew member is at the first point, after the
+    last at the last one, or, with ``loop``, the path starts again from its first
+    point (period ``path[-1][0] - path[0][0]``).
+    """
+
+    id: str
+    path: tuple[tuple[float, float, float, float], ...]
+    radius_m: float = 0.25
+    loop: bool = False
+
+    def position_at(self, t_s: float) -> tuple[float, float, float]:
+        """Position (m, world frame) at sim time ``t_s`` (s)."""
+        pts = self.path
+        t0, tn = pts[0][0], pts[-1][0]
+        if self.loop and tn > t0 and t_s > tn:
+            t_s = t0 + (t_s - t0) % (tn - t0)
+        if t_s <= t0:
+            return pts[0][1:]
+        if t_s >= tn:
+            return pts[-1][1:]
+        for a, b in zip(pts, pts[1:], strict=False):
+            if t_s <= b[0]:
+                f = (t_s - a[0]) / (b[0] - a[0])
+                return tuple(a[i] + f * (b[i] - a[i]) for i in (1, 2, 3))
+        return pts[-1][1:]  # pragma: no cover - the loop always returns
+
+    def velocity_at(self, t_s: float) -> tuple[float, float, float]:
+        """Velocity (m/s, world frame) at ``t_s``: the slope of the segment it is on."""
+        pts = self.path
+        t0, tn = pts[0][0], pts[-1][0]
+        if self.loop and tn > t0 and t_s >= tn:
+            t_s = t0 + (t_s - t0) % (tn - t0)
+        if t_s < t0 or t_s >= tn:
+            return (0.0, 0.0, 0.0)
+        for a, b in zip(pts, pts[1:], strict=False):
+            if t_s < b[0]:
+                return tuple((b[i] - a[i]) / (b[0] - a[0]) for i in (1, 2, 3))
+        return (0.0, 0.0, 0.0)  # pragma: no cover
 
 
 @dataclass(frozen=True)
 class WorldSpec:
+    """The ``[world]`` table. The optional simulator parameters (None: the
+    simulator's default) are carried unchanged; see :meth:`sim_options`."""
+
     module: ModuleBox = field(default_factory=ModuleBox)
     noise: str = "none"
     physics_dt_s: float = 0.002
     control_period_s: float = 0.01
+    couple_distance_m: float | None = None
+    couple_angle_deg: float | None = None
+    couple_speed_m_s: float | None = None
+    couple_omega_rad_s: float | None = None
+    battery_capacity_wh: float | None = None
+    avionics_w: float | None = None
+    max_charge_w: float | None = None
+    motor_efficiency: float | None = None
+
+    def sim_options(self) -> dict[str, float]:
+        """The optional simulator parameters the file gives: ``{name: value}``."""
+        return {k: getattr(self, k) for k in WORLD_SIM_OPTIONS if getattr(self, k) is not None}
+
+
+#: Optional ``[world]`` numbers passed to the simulator: name -> (lower bound, strict, upper).
+_WORLD_SIM_BOUNDS: dict[str, tuple[float, bool, float]] = {
+    "couple_distance_m": (0.0, True, math.inf),
+    "couple_angle_deg": (0.0, True, 90.0),
+    "couple_speed_m_s": (0.0, True, math.inf),
+    "couple_omega_rad_s": (0.0, True, math.inf),
+    "battery_capacity_wh": (0.0, True, math.inf),
+    "avionics_w": (0.0, False, math.inf),
+    "max_charge_w": (0.0, False, math.inf),
+    "motor_efficiency": (0.0, True, 1.0),
+}
+WORLD_SIM_OPTIONS = tuple(_WORLD_SIM_BOUNDS)
 
 
 @dataclass(frozen=True)
@@ -312,6 +495,8 @@ class Scenario:
     robots: tuple[RobotSpec, ...]
     payloads: tuple[PayloadSpec, ...] = ()
     source: str | None = None
+    docks: tuple[DockSpec, ...] = ()
+    crew: tuple[CrewSpec, ...] = ()
 
     def robot(self, robot_id: str) -> RobotSpec:
         for r in self.robots:
@@ -319,44 +504,142 @@ class Scenario:
                 return r
         raise KeyError(robot_id)
 
+    def dock(self, dock_id: str) -> DockSpec:
+        for d in self.docks:
+            if d.id == dock_id:
+                return d
+        raise KeyError(dock_id)
+
+    def payload(self, payload_id: str) -> PayloadSpec:
+        for p in self.payloads:
+            if p.id == payload_id:
+                return p
+        raise KeyError(payload_id)
+
+    def body_kind(self, body_id: str) -> str | None:
+        """``robot``, ``payload``, ``dock``, ``crew`` or None for an unknown id."""
+        for kind, bodies in (
+            ("robot", self.robots),
+            ("payload", self.payloads),
+            ("dock", self.docks),
+            ("crew", self.crew),
+        ):
+            if any(b.id == body_id for b in bodies):
+                return kind
+        return None
+
 
 NOISE_PRESETS = ("none", "paper")
+
+
+def envelope_radius_m(vehicle: Vehicle) -> float:
+    """Radius of the sphere around a vehicle's envelope cylinder (m): the margin
+    its centre keeps from every wall."""
+    return 0.5 * math.hypot(2 * vehicle.radius_m, vehicle.height_m)
+
+
+def _flag(x: Any, where: str) -> bool:
+    if not isinstance(x, bool):
+        raise ScenarioError(f"{where}: expected true or false, got {x!r}")
+    return x
+
+
+def _unit(x: Any, where: str) -> tuple[float, float, float]:
+    v = _vec(x, 3, where)
+    n = math.sqrt(sum(c * c for c in v))
+    if abs(n - 1.0) > AXIS_NORM_TOL:
+        raise ScenarioError(f"{where}: must be a unit vector, got {v} (norm {n:.4g})")
+    return (v[0] / n, v[1] / n, v[2] / n)
+
+
+def _opt_ident(t: Mapping[str, Any], key: str, where: str) -> str | None:
+    return None if key not in t else _ident(t[key], f"{where}.{key}")
+
+
+_GOAL_COMMON = {"kind", "after", "at_s"}
+_GOAL_KEYS: dict[str, set[str]] = {
+    "goto": _GOAL_COMMON
+    | {
+        "position_m",
+        "attitude_deg",
+        "max_speed_m_s",
+        "tolerance_m",
+        "tolerance_deg",
+        "hold_s",
+    },
+    "dock": _GOAL_COMMON
+    | {"target", "target_port", "port", "standoff_m", "approach_speed_m_s", "retries"},
+    "undock": _GOAL_COMMON | {"target", "separation_m_s"},
+    "hold": _GOAL_COMMON | {"hold_s"},
+}
 
 
 def _goal(t: Any, where: str, module: ModuleBox, margin: float) -> GoalSpec:
     if not isinstance(t, Mapping):
         raise ScenarioError(f"{where}: expected a table")
-    _check_keys(
-        t,
-        {
-            "position_m",
-            "attitude_deg",
-            "after",
-            "at_s",
-            "max_speed_m_s",
-            "tolerance_m",
-            "tolerance_deg",
-            "hold_s",
-        },
-        f"{where}.",
-    )
+    kind = t.get("kind", "goto")
+    if kind not in GOAL_KINDS:
+        raise ScenarioError(f"{where}.kind: must be one of {GOAL_KINDS}, got {kind!r}")
+    allowed = _GOAL_KEYS[kind]
+    for key in t:
+        if key not in allowed and any(key in keys for keys in _GOAL_KEYS.values()):
+            raise ScenarioError(f"{where}.{key}: not a field of a {kind} goal")
+    _check_keys(t, allowed, f"{where}.")
+    if "at_s" in t and "after" in t and t["after"] != "time":
+        raise ScenarioError(f'{where}.at_s: give either at_s or after = "previous", not both')
+    after = "time" if "at_s" in t else str(t.get("after", "previous"))
+    if after not in ("previous", "time"):
+        raise ScenarioError(f'{where}.after: must be "previous" (or give at_s), got {after!r}')
+    at_s = _num(t.get("at_s", 0.0), f"{where}.at_s", 0.0)
+
+    def opt_pos(key: str, lo: float = 0.0, hi: float = math.inf) -> float | None:
+        return None if key not in t else _num(t[key], f"{where}.{key}", lo, hi, strict_lo=True)
+
+    if kind == "dock":
+        retries = t.get("retries")
+        if retries is not None and (
+            isinstance(retries, bool) or not isinstance(retries, int) or not 0 <= retries <= 20
+        ):
+            raise ScenarioError(f"{where}.retries: expected an integer 0..20, got {retries!r}")
+        return GoalSpec(
+            after=after,
+            at_s=at_s,
+            kind=kind,
+            target=_ident(_get(t, "target", f"{where}."), f"{where}.target"),
+            target_port=_opt_ident(t, "target_port", where),
+            port=_opt_ident(t, "port", where),
+            standoff_m=opt_pos("standoff_m"),
+            approach_speed_m_s=opt_pos("approach_speed_m_s"),
+            retries=retries,
+        )
+    if kind == "undock":
+        sep = t.get("separation_m_s")
+        return GoalSpec(
+            after=after,
+            at_s=at_s,
+            kind=kind,
+            target=_opt_ident(t, "target", where),
+            separation_m_s=None if sep is None else _num(sep, f"{where}.separation_m_s", 0.0, 1.0),
+        )
+    if kind == "hold":
+        return GoalSpec(
+            after=after,
+            at_s=at_s,
+            kind=kind,
+            hold_s=_num(_get(t, "hold_s", f"{where}."), f"{where}.hold_s", 0.0),
+        )
     pos = _vec(_get(t, "position_m", f"{where}."), 3, f"{where}.position_m")
     if not module.contains(pos, margin):
         raise ScenarioError(
             f"{where}.position_m: {pos} is outside the module (with the robot's "
             f"{margin:.2f} m envelope) {module.min_m}..{module.max_m}"
         )
-    if "at_s" in t and "after" in t and t["after"] != "time":
-        raise ScenarioError(f'{where}.at_s: give either at_s or after = "previous", not both')
-    after = "time" if "at_s" in t else str(t.get("after", "previous"))
-    if after not in ("previous", "time"):
-        raise ScenarioError(f'{where}.after: must be "previous" (or give at_s), got {after!r}')
     ms = t.get("max_speed_m_s")
     return GoalSpec(
         position_m=pos,
         attitude_deg=_vec(t.get("attitude_deg", [0, 0, 0]), 3, f"{where}.attitude_deg"),
         after=after,
-        at_s=_num(t.get("at_s", 0.0), f"{where}.at_s", 0.0),
+        at_s=at_s,
         max_speed_m_s=None
         if ms is None
         else _num(ms, f"{where}.max_speed_m_s", 0.0, strict_lo=True),
@@ -368,20 +651,24 @@ def _goal(t: Any, where: str, module: ModuleBox, margin: float) -> GoalSpec:
     )
 
 
-def scenario_from_table(
-    t: Mapping[str, Any], base_dir: Path | None = None, source: str | None = None
-) -> Scenario:
-    """A :class:`Scenario` from a parsed TOML table."""
-    _check_keys(
-        t,
-        {"name", "duration_s", "seed", "world", "robots", "payloads", "docks", "tasks", "fleet"},
-        "",
-    )
-    w = t.get("world", {})
+def _array_of_tables(t: Mapping[str, Any], key: str) -> list[Any]:
+    raw = t.get(key, [])
+    if not isinstance(raw, list):
+        raise ScenarioError(f"{key}: expected an array of tables")
+    for i, x in enumerate(raw):
+        if not isinstance(x, Mapping):
+            raise ScenarioError(f"{key}[{i}]: expected a table")
+    return raw
+
+
+def _world(w: Any) -> WorldSpec:
     if not isinstance(w, Mapping):
         raise ScenarioError("world: expected a table")
     _check_keys(
-        w, {"module_min_m", "module_max_m", "noise", "physics_dt_s", "control_period_s"}, "world."
+        w,
+        {"module_min_m", "module_max_m", "noise", "physics_dt_s", "control_period_s"}
+        | set(WORLD_SIM_OPTIONS),
+        "world.",
     )
     module = ModuleBox(
         _vec(w.get("module_min_m", [-4, -3, -1]), 3, "world.module_min_m"),
@@ -396,85 +683,266 @@ def scenario_from_table(
         raise ScenarioError(
             f"world.control_period_s: {cp} must be a whole multiple of physics_dt_s {dt}"
         )
-    world = WorldSpec(module, noise, dt, cp)
+    options = {
+        k: _num(w[k], f"world.{k}", lo, hi, strict_lo=strict)
+        for k, (lo, strict, hi) in _WORLD_SIM_BOUNDS.items()
+        if k in w
+    }
+    return WorldSpec(module, noise, dt, cp, **options)
 
-    raw_robots = t.get("robots", [])
-    if not isinstance(raw_robots, list):
-        raise ScenarioError("robots: expected an array of tables")
-    robots: list[RobotSpec] = []
-    seen: set[str] = set()
-    for i, r in enumerate(raw_robots):
-        where = f"robots[{i}]"
-        if not isinstance(r, Mapping):
-            raise ScenarioError(f"{where}: expected a table")
-        _check_keys(r, {"id", "position_m", "attitude_deg", "vehicle", "goals"}, f"{where}.")
-        rid = _ident(_get(r, "id", f"{where}."), f"{where}.id")
-        if rid in seen:
-            raise ScenarioError(f"{where}.id: duplicate id {rid!r}")
-        seen.add(rid)
-        vehicle = space_cobot(rid)
-        vpath = None
-        if "vehicle" in r:
-            vp = r["vehicle"]
-            if isinstance(vp, Mapping):
-                vehicle = vehicle_from_table(vp, f"{where}.vehicle.")
-            elif isinstance(vp, str):
-                path = Path(vp) if base_dir is None else (base_dir / vp)
-                vehicle = load_vehicle(path)
-                vpath = str(path)
-            else:
-                raise ScenarioError(f"{where}.vehicle: expected a file path or a table")
-            vehicle = replace(vehicle, name=rid)
-        margin = 0.5 * math.hypot(2 * vehicle.radius_m, vehicle.height_m)
-        pos = _vec(_get(r, "position_m", f"{where}."), 3, f"{where}.position_m")
-        if not module.contains(pos, margin):
+
+def _robot(r: Mapping[str, Any], where: str, module: ModuleBox, base_dir: Path | None) -> RobotSpec:
+    _check_keys(
+        r, {"id", "position_m", "attitude_deg", "vehicle", "goals", "initial_soc"}, f"{where}."
+    )
+    rid = _ident(_get(r, "id", f"{where}."), f"{where}.id")
+    vehicle = space_cobot(rid)
+    vpath = None
+    if "vehicle" in r:
+        vp = r["vehicle"]
+        if isinstance(vp, Mapping):
+            vehicle = vehicle_from_table(vp, f"{where}.vehicle.")
+        elif isinstance(vp, str):
+            path = Path(vp) if base_dir is None else (base_dir / vp)
+            vehicle = load_vehicle(path)
+            vpath = str(path)
+        else:
+            raise ScenarioError(f"{where}.vehicle: expected a file path or a table")
+        vehicle = replace(vehicle, name=rid)
+    margin = envelope_radius_m(vehicle)
+    pos = _vec(_get(r, "position_m", f"{where}."), 3, f"{where}.position_m")
+    if not module.contains(pos, margin):
+        raise ScenarioError(
+            f"{where}.position_m: robot {rid!r} at {pos} is outside the module "
+            f"(with its {margin:.2f} m envelope) {module.min_m}..{module.max_m}"
+        )
+    goals_raw = r.get("goals", [])
+    if not isinstance(goals_raw, list):
+        raise ScenarioError(f"{where}.goals: expected an array of tables")
+    goals = tuple(_goal(g, f"{where}.goals[{j}]", module, margin) for j, g in enumerate(goals_raw))
+    return RobotSpec(
+        rid,
+        pos,
+        _vec(r.get("attitude_deg", [0, 0, 0]), 3, f"{where}.attitude_deg"),
+        vehicle,
+        vpath,
+        goals,
+        _num(r.get("initial_soc", 1.0), f"{where}.initial_soc", 0.0, 1.0),
+    )
+
+
+def _payload(p: Mapping[str, Any], where: str, module: ModuleBox, robots: set[str]) -> PayloadSpec:
+    _check_keys(
+        p,
+        {
+            "id",
+            "mass_kg",
+            "radius_m",
+            "position_m",
+            "attach_to",
+            "port_position_m",
+            "port_axis",
+            "mass_declared",
+        },
+        f"{where}.",
+    )
+    pid = _ident(_get(p, "id", f"{where}."), f"{where}.id")
+    attach = p.get("attach_to")
+    if attach is not None and attach not in robots:
+        raise ScenarioError(f"{where}.attach_to: unknown robot {attach!r}")
+    radius = _num(_get(p, "radius_m", f"{where}."), f"{where}.radius_m", 0.0, strict_lo=True)
+    pos = _vec(_get(p, "position_m", f"{where}."), 3, f"{where}.position_m")
+    if not module.contains(pos, radius):
+        raise ScenarioError(f"{where}.position_m: payload {pid!r} is outside the module")
+    port_pos = None
+    if "port_position_m" in p:
+        port_pos = _vec(p["port_position_m"], 3, f"{where}.port_position_m")
+        if math.sqrt(sum(c * c for c in port_pos)) > 2.0 * radius:
             raise ScenarioError(
-                f"{where}.position_m: robot {rid!r} at {pos} is outside the module "
-                f"(with its {margin:.2f} m envelope) {module.min_m}..{module.max_m}"
+                f"{where}.port_position_m: {port_pos} is farther than twice the radius "
+                f"({2 * radius:.3g} m) from the payload's centre"
             )
-        goals_raw = r.get("goals", [])
-        if not isinstance(goals_raw, list):
-            raise ScenarioError(f"{where}.goals: expected an array of tables")
-        goals = tuple(
-            _goal(g, f"{where}.goals[{j}]", module, margin) for j, g in enumerate(goals_raw)
+    return PayloadSpec(
+        pid,
+        _num(_get(p, "mass_kg", f"{where}."), f"{where}.mass_kg", 0.0, strict_lo=True),
+        radius,
+        pos,
+        attach,
+        port_pos,
+        _unit(p["port_axis"], f"{where}.port_axis") if "port_axis" in p else (0.0, 0.0, 1.0),
+        _flag(p.get("mass_declared", True), f"{where}.mass_declared"),
+    )
+
+
+def _dock(
+    d: Mapping[str, Any], where: str, module: ModuleBox, envelopes: list[tuple[str, float, float]]
+) -> DockSpec:
+    """``envelopes``: (robot's name, envelope radius, height) of every robot that may couple."""
+    _check_keys(
+        d,
+        {
+            "id",
+            "port_position_m",
+            "port_axis",
+            "rated_power_w",
+            "link_efficiency",
+            "power_on",
+            "station",
+        },
+        f"{where}.",
+    )
+    did = _ident(_get(d, "id", f"{where}."), f"{where}.id")
+    port = _vec(_get(d, "port_position_m", f"{where}."), 3, f"{where}.port_position_m")
+    axis = _unit(_get(d, "port_axis", f"{where}."), f"{where}.port_axis")
+    if not module.contains(port):
+        raise ScenarioError(
+            f"{where}.port_position_m: dock {did!r} port {port} is outside the module "
+            f"{module.min_m}..{module.max_m}"
         )
-        robots.append(
-            RobotSpec(
-                rid,
-                pos,
-                _vec(r.get("attitude_deg", [0, 0, 0]), 3, f"{where}.attitude_deg"),
-                vehicle,
-                vpath,
-                goals,
+    for rid, margin, height in envelopes:
+        centre = tuple(p + a * height / 2 for p, a in zip(port, axis, strict=True))
+        if not module.contains(centre, margin):
+            c = ", ".join(f"{x:.3f}" for x in centre)
+            raise ScenarioError(
+                f"{where}.port_position_m: {rid} coupled to dock {did!r} would have its "
+                f"centre at ({c}), closer than its {margin:.2f} m envelope to a wall of the "
+                f"module {module.min_m}..{module.max_m} (move the port away from the wall or "
+                "check that port_axis points into the module)"
             )
-        )
+    return DockSpec(
+        did,
+        port,
+        axis,
+        _num(d.get("rated_power_w", 100.0), f"{where}.rated_power_w", 0.0),
+        _num(d.get("link_efficiency", 0.95), f"{where}.link_efficiency", 0.0, 1.0, strict_lo=True),
+        _flag(d.get("power_on", True), f"{where}.power_on"),
+        _flag(d.get("station", True), f"{where}.station"),
+    )
+
+
+def _crew(c: Mapping[str, Any], where: str, module: ModuleBox) -> CrewSpec:
+    _check_keys(c, {"id", "radius_m", "path", "loop"}, f"{where}.")
+    cid = _ident(_get(c, "id", f"{where}."), f"{where}.id")
+    radius = _num(c.get("radius_m", 0.25), f"{where}.radius_m", 0.0, strict_lo=True)
+    raw = _get(c, "path", f"{where}.")
+    if not isinstance(raw, list) or not raw:
+        raise ScenarioError(f"{where}.path: expected a non-empty array of [t_s, x, y, z]")
+    path: list[tuple[float, float, float, float]] = []
+    for k, pt in enumerate(raw):
+        w = f"{where}.path[{k}]"
+        t, x, y, z = _vec(pt, 4, w)
+        if t < 0:
+            raise ScenarioError(f"{w}: time must be >= 0, got {t}")
+        if path and t <= path[-1][0]:
+            raise ScenarioError(f"{w}: times must increase, got {t} after {path[-1][0]}")
+        if not module.contains((x, y, z), radius):
+            raise ScenarioError(
+                f"{w}: ({x}, {y}, {z}) is outside the module (with the {radius:.2f} m radius) "
+                f"{module.min_m}..{module.max_m}"
+            )
+        path.append((t, x, y, z))
+    return CrewSpec(cid, tuple(path), radius, _flag(c.get("loop", False), f"{where}.loop"))
+
+
+def _check_goal_refs(
+    robots: list[RobotSpec], payloads: list[PayloadSpec], docks: list[DockSpec]
+) -> None:
+    """Every dock/undock goal names a body that exists and ports it has."""
+    ports: dict[str, tuple[str, tuple[str, ...]]] = {}
+    for r in robots:
+        ports[r.id] = ("robot", tuple(p.name for p in r.vehicle.ports))
+    for p in payloads:
+        ports[p.id] = ("payload", (PAYLOAD_PORT,))
+    for d in docks:
+        ports[d.id] = ("dock", (DOCK_PORT,))
+    for i, r in enumerate(robots):
+        own = ports[r.id][1]
+        for j, g in enumerate(r.goals):
+            where = f"robots[{i}].goals[{j}]"
+            if g.kind not in ("dock", "undock"):
+                continue
+            if g.target is not None:
+                if g.target == r.id:
+                    raise ScenarioError(f"{where}.target: robot {r.id!r} cannot {g.kind} itself")
+                if g.target not in ports:
+                    raise ScenarioError(
+                        f"{where}.target: unknown body {g.target!r} (docks, payloads and "
+                        f"robots: {sorted(ports)})"
+                    )
+            if g.kind != "dock":
+                continue
+            kind, theirs = ports[g.target]
+            if g.target_port is not None and g.target_port not in theirs:
+                raise ScenarioError(
+                    f"{where}.target_port: {kind} {g.target!r} has no port {g.target_port!r} "
+                    f"(has {list(theirs)})"
+                )
+            if g.port is not None and g.port not in own:
+                raise ScenarioError(
+                    f"{where}.port: robot {r.id!r} has no port {g.port!r} (has {list(own)})"
+                )
+
+
+def scenario_from_table(
+    t: Mapping[str, Any], base_dir: Path | None = None, source: str | None = None
+) -> Scenario:
+    """A :class:`Scenario` from a parsed TOML table."""
+    _check_keys(
+        t,
+        {
+            "name",
+            "duration_s",
+            "seed",
+            "world",
+            "robots",
+            "payloads",
+            "docks",
+            "crew",
+            "tasks",
+            "fleet",
+        },
+        "",
+    )
+    world = _world(t.get("world", {}))
+    module = world.module
+    seen: set[str] = set()
+
+    def unique(body_id: str, where: str) -> None:
+        if body_id in seen:
+            raise ScenarioError(f"{where}.id: duplicate id {body_id!r}")
+        seen.add(body_id)
+
+    robots: list[RobotSpec] = []
+    for i, r in enumerate(_array_of_tables(t, "robots")):
+        spec = _robot(r, f"robots[{i}]", module, base_dir)
+        unique(spec.id, f"robots[{i}]")
+        robots.append(spec)
 
     payloads: list[PayloadSpec] = []
-    for i, p in enumerate(t.get("payloads", [])):
-        where = f"payloads[{i}]"
-        if not isinstance(p, Mapping):
-            raise ScenarioError(f"{where}: expected a table")
-        _check_keys(p, {"id", "mass_kg", "radius_m", "position_m", "attach_to"}, f"{where}.")
-        pid = _ident(_get(p, "id", f"{where}."), f"{where}.id")
-        if pid in seen:
-            raise ScenarioError(f"{where}.id: duplicate id {pid!r}")
-        seen.add(pid)
-        attach = p.get("attach_to")
-        if attach is not None and attach not in {r.id for r in robots}:
-            raise ScenarioError(f"{where}.attach_to: unknown robot {attach!r}")
-        radius = _num(_get(p, "radius_m", f"{where}."), f"{where}.radius_m", 0.0, strict_lo=True)
-        pos = _vec(_get(p, "position_m", f"{where}."), 3, f"{where}.position_m")
-        if not module.contains(pos, radius):
-            raise ScenarioError(f"{where}.position_m: payload {pid!r} is outside the module")
-        payloads.append(
-            PayloadSpec(
-                pid,
-                _num(_get(p, "mass_kg", f"{where}."), f"{where}.mass_kg", 0.0, strict_lo=True),
-                radius,
-                pos,
-                attach,
-            )
-        )
+    for i, p in enumerate(_array_of_tables(t, "payloads")):
+        spec = _payload(p, f"payloads[{i}]", module, {r.id for r in robots})
+        unique(spec.id, f"payloads[{i}]")
+        payloads.append(spec)
+
+    # A dock must leave room for any robot of the scenario (the paper's robot if none).
+    vehicles = [r.vehicle for r in robots] or [space_cobot()]
+    names = [f"robot {r.id!r}" for r in robots] or ["the default robot"]
+    envelopes = [
+        (n, envelope_radius_m(v), v.height_m) for n, v in zip(names, vehicles, strict=True)
+    ]
+    docks: list[DockSpec] = []
+    for i, d in enumerate(_array_of_tables(t, "docks")):
+        spec = _dock(d, f"docks[{i}]", module, envelopes)
+        unique(spec.id, f"docks[{i}]")
+        docks.append(spec)
+
+    crew: list[CrewSpec] = []
+    for i, c in enumerate(_array_of_tables(t, "crew")):
+        spec = _crew(c, f"crew[{i}]", module)
+        unique(spec.id, f"crew[{i}]")
+        crew.append(spec)
+
+    _check_goal_refs(robots, payloads, docks)
 
     return Scenario(
         name=str(t.get("name", "scenario")),
@@ -484,6 +952,8 @@ def scenario_from_table(
         robots=tuple(robots),
         payloads=tuple(payloads),
         source=source,
+        docks=tuple(docks),
+        crew=tuple(crew),
     )
 
 
