@@ -279,7 +279,7 @@ class Observer:
     clock : monotonic seconds, for rate-limiting re-describes.
     """
 
-    KINDS = ("truth", "clock", "motors", "status", "event")
+    KINDS = ("truth", "clock", "motors", "status", "event", "dock")
 
     def __init__(
         self,
@@ -305,6 +305,8 @@ class Observer:
         self._goal: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {}
         self._goal_state: dict[str, str] = {}
         self._health: dict[str, str] = {}
+        self._stack: dict[str, tuple[str, str | None]] = {}
+        self._dock_state: dict[str, tuple[str, bool, str | None]] = {}
         self.t_first_s: float | None = None
         self.t_last_s: float | None = None  # newest truth or clock time
         #: set once truth is past ``duration_s`` (and the reorder window)
@@ -532,6 +534,11 @@ class Observer:
             why = f" ({'; '.join(msg.faults)})" if msg.faults and msg.goal_state == "failed" else ""
             level = "WARN" if msg.goal_state == "failed" else "INFO"
             rec.log_event(t, f"{rid}: goal {msg.goal_state}{why}", level)
+        stack = (msg.stack_role, msg.stack_id)
+        if stack != self._stack.get(rid, ("none", None)):
+            self._stack[rid] = stack
+            what = "solo" if msg.stack_role == "none" else f"{msg.stack_role} of {msg.stack_id}"
+            rec.log_event(t, f"{rid}: {what}")
         if msg.health != self._health.get(rid, "ok"):
             self._health[rid] = msg.health
             faults = f": {'; '.join(msg.faults)}" if msg.faults else ""
@@ -543,6 +550,37 @@ class Observer:
             v = getattr(msg, field)
             if v is not None:
                 rec.log_series(t, rid, field, v, names=[label])
+        c.logged += 1
+
+    def on_dock(self, key: str, msg: wire.DockStatus) -> None:
+        """A dock station's status: its state changes as events, power and energy as plots."""
+        c = self.counts["dock"]
+        did, t = msg.dock_id, msg.time_s
+        if did not in self._kinds:
+            self._ensure((did,), t)
+            if did not in self._kinds:
+                c.unknown += 1
+                return
+        if not self._in_window(t):
+            return
+        state = (msg.state, msg.power_on, msg.reserved_by)
+        if state != self._dock_state.get(did):
+            self._dock_state[did] = state
+            who = f", reserved by {msg.reserved_by}" if msg.reserved_by else ""
+            power = "on" if msg.power_on else "off"
+            self.recorder.log_event(t, f"dock {did}: {msg.state}, power {power}{who}")
+        if not self._decimate.keep(("dock", did), t):
+            c.decimated += 1
+            return
+        rec = self.recorder
+        rec.log_series(t, did, "power_w", (msg.power_w, msg.loss_w), names=["out (W)", "lost (W)"])
+        rec.log_series(
+            t,
+            did,
+            "energy_j",
+            (msg.energy_supplied_j, msg.energy_stored_j, msg.energy_lost_j),
+            names=["supplied (J)", "stored (J)", "lost (J)"],
+        )
         c.logged += 1
 
     def on_event(self, key: str, msg: wire.Event) -> None:
@@ -798,6 +836,7 @@ def observe(
                 ("motors", keys.motors_all(), wire.Motors),
                 ("status", keys.status_all(), wire.Status),
                 ("event", keys.events(), wire.Event),
+                ("dock", keys.dock_status_all(), wire.DockStatus),
             )
         ]
         try:

@@ -7,6 +7,7 @@ Every subprocess is stopped and reaped; every session is closed by a ``with``.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -348,6 +349,7 @@ def play(
         "motors": 2 * N_TICKS + (REMOVE_TICK - SPAWN_TICK) + extra_motors,
         "status": 2 * N_TICKS // STATUS_EVERY,
         "event": 4,
+        "dock": 0,
     }
     return sorted(events, key=lambda e: e[0]), expected_received
 
@@ -760,3 +762,58 @@ def test_a_body_described_early_is_drawn_from_its_first_message(tmp_path):
     assert t_env.tolist() == [t_ns(60)]
     t, _ = _column(temporal["/world/robots/r2"], "Transform3D:translation")
     assert t.tolist() == [t_ns(k) for k in range(60, 100)]
+
+
+def test_dock_status_becomes_plots_and_state_events(tmp_path):
+    from cobot.vehicle import Port
+
+    path = tmp_path / "dock.rrd"
+    dock = Vehicle(
+        "d1",
+        MassProperties.solid_sphere(1.0, 0.1),
+        ports=(Port("dock", (0.0, 0.0, 0.1), (0.0, 0.0, 1.0)),),
+        radius_m=0.1,
+        height_m=0.2,
+    )
+    info = wire.BodyInfo(
+        body_id="d1", kind="dock", position_m=(0.0, 0.0, -0.8), quat_wxyz=(1, 0, 0, 0), vehicle=dock
+    )
+
+    def status(k: int, state: str, reserved_by: str | None, power_w: float) -> wire.DockStatus:
+        return wire.DockStatus(
+            dock_id="d1",
+            time_s=k * 0.1,
+            state=state,
+            power_on=True,
+            rated_power_w=100.0,
+            link_efficiency=0.95,
+            port_position_m=(0.0, 0.0, -0.7),
+            port_axis=(0.0, 0.0, 1.0),
+            reserved_by=reserved_by,
+            power_w=power_w,
+            loss_w=0.05 * power_w,
+            energy_supplied_j=10.0 * k,
+            energy_stored_j=9.0 * k,
+            energy_lost_j=0.5 * k,
+        )
+
+    seq = [("free", None, 0.0)] * 3 + [("reserved", "r1", 0.0)] * 3 + [("charging", "r1", 80.0)] * 4
+    with FleetRecorder(BOX_MIN, BOX_MAX, RerunSink.save(path)) as rec:
+        obs = Observer(rec, ObserverParams(rate_hz=100.0))
+        obs.apply_world(wire.WorldReply(ok=True, bodies=(info,)))
+        for k, (state, who, p) in enumerate(seq):
+            obs.handle("dock", "", status(k, state, who, p))
+        ghost = dataclasses.replace(status(20, "free", None, 0.0), dock_id="ghost")
+        obs.handle("dock", "", ghost)
+        assert obs.counts["dock"].unknown == 1
+        assert obs.counts["dock"].logged == len(seq)
+    temporal, _ = _read(path)
+    t, text = _column(temporal["/events"], "TextLog:text")
+    texts = [x[0] for x in text]
+    assert texts == [
+        "dock d1: free, power on",
+        "dock d1: reserved, power on, reserved by r1",
+        "dock d1: charging, power on, reserved by r1",
+    ]
+    t_p, _ = _column(temporal["/plots/d1/power_w"], "Scalars:scalars")
+    assert len(t_p) == len(seq)
