@@ -98,6 +98,8 @@ MAX_ROTORS = 64
 MAX_BODIES = MAX_ARRAY_LEN
 #: Most members of one stack (robots and payloads welded together).
 MAX_STACK_MEMBERS = 64
+#: Most waypoints of a fleet task's route (:class:`TaskSpec`).
+MAX_ROUTE_LEGS = 32
 #: Default largest payload of one message type (see ``message(max_bytes=...)``).
 DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024
 #: Allowed deviation of a quaternion's norm from 1.
@@ -1525,6 +1527,24 @@ class TaskSpec(Struct):
     max_speed_m_s: float | None = number(positive=True, default=None)
     priority: int = integer(-1000, 1000, default=0)
     detail: dict[str, object] = detail_map()
+    # The route the fleet planned for it (what a robot bids on): waypoints in order;
+    # per leg (the leg that ends at route_m[i]) a speed cap (0: the robot's own), the
+    # mass carried besides the robot's own, and the time spent at its end (docking,
+    # confirming); then ``duration_s`` at the last waypoint.
+    route_m: Mat | None = matrix(3, MAX_ROUTE_LEGS, default=None)
+    leg_max_speed_m_s: Vec | None = vector(0, MAX_ROUTE_LEGS, lo=0.0, default=None)
+    leg_load_kg: Vec | None = vector(0, MAX_ROUTE_LEGS, lo=0.0, default=None)
+    leg_hold_s: Vec | None = vector(0, MAX_ROUTE_LEGS, lo=0.0, default=None)
+    # where the robot could charge once done (dock approach points): the nearest counts
+    docks_m: Mat | None = matrix(3, MAX_STACK_MEMBERS, default=None)
+    target_id: str | None = ident(default=None)  # telepresence: the body to face
+
+    def validate(self) -> None:
+        n = 0 if self.route_m is None else len(self.route_m)
+        for name in ("leg_max_speed_m_s", "leg_load_kg", "leg_hold_s"):
+            col = getattr(self, name)
+            if col is not None and len(col) != n:
+                raise WireError(f"{name}: {len(col)} legs but {n} route_m waypoints")
 
 
 @message("task_request")
@@ -1727,6 +1747,204 @@ class DockReply(Message):
     ok: bool = flag()
     reason: str = text(default="")
     status: DockStatus | None = nested(DockStatus, default=None)
+
+
+# ---------------------------------------------------------------------------
+# Fleet manager (fleet/tasks/..., fleet/robots, fleet/events)
+# ---------------------------------------------------------------------------
+
+#: What a fleet task can be. The wire carries any lower-case word as the kind so
+#: that :func:`fleet.tasks.validate` can name an unknown one with the others.
+FLEET_TASK_KINDS = ("telepresence", "transport", "goto", "dock", "undock", "hold")
+#: A fleet task's life: queued -> assigned -> active -> done | failed | cancelled
+#: (assigned or active go back to queued when their robot vanishes).
+FLEET_TASK_STATES = ("queued", "assigned", "active", "done", "failed", "cancelled")
+#: Most history entries one :class:`FleetTask` carries (the newest; the ledger keeps all).
+MAX_FLEET_HISTORY = 256
+#: Most tasks in one :class:`FleetList` reply.
+MAX_FLEET_LIST = 2048
+
+
+def _fleet_states(default: Any = ()) -> Any:
+    return _field(Seq(Str(16, choices=FLEET_TASK_STATES), 6, unique=True), default)
+
+
+@dataclass(frozen=True, kw_only=True)
+class FleetTaskBody(Struct):
+    """A task as a client asks for it (``fleet/tasks/submit``).
+
+    The wire checks only types (and unit quaternions); ranges, the kind, known
+    bodies and the module box are checked by :func:`fleet.tasks.validate`,
+    which names every invalid field at once.
+
+    ``telepresence``: ``target_m`` (a point) or ``target_id`` (a body, which may
+    move), ``standoff_m``, ``duration_s``. ``transport``: ``payload_id``,
+    ``destination_m`` (and ``destination_quat_wxyz``) for the payload.
+    ``goto``: ``position_m`` (and ``quat_wxyz``). ``dock``: ``dock_id`` (a
+    station or ``"nearest"``), optionally ``charge_to_soc`` (stay until charged,
+    then undock). ``undock``. ``hold``: optionally ``duration_s``. Any kind may
+    name its robot (``robot_id``); otherwise robots bid for it.
+    """
+
+    kind: str = token()
+    robot_id: str | None = ident(default=None)
+    position_m: Vec | None = vector(3, default=None)
+    quat_wxyz: Vec | None = quaternion(default=None)
+    target_m: Vec | None = vector(3, default=None)
+    target_id: str | None = ident(default=None)
+    standoff_m: float | None = number(default=None)
+    duration_s: float | None = number(default=None)
+    payload_id: str | None = ident(default=None)
+    destination_m: Vec | None = vector(3, default=None)
+    destination_quat_wxyz: Vec | None = quaternion(default=None)
+    dock_id: str | None = ident(default=None)
+    charge_to_soc: float | None = number(default=None)
+    max_speed_m_s: float | None = number(default=None)
+    priority: int = integer(-1000, 1000, default=0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class FleetHistoryEntry(Struct):
+    """One state change of a task: wall time (Unix s), sim time if known, the new
+    state, its robot and why."""
+
+    time_s: float = number(0.0)
+    state: str = choice(*FLEET_TASK_STATES)
+    sim_time_s: float | None = number(0.0, default=None)
+    robot_id: str | None = ident(default=None)
+    reason: str = text(default="")
+
+
+@dataclass(frozen=True, kw_only=True)
+class FleetTask(Struct):
+    """A task as the fleet manager's ledger holds it.
+
+    Times are wall-clock Unix seconds: ``created_s`` (submitted), ``assigned_s``,
+    ``started_s`` (first primitive accepted), ``ended_s`` (done, failed or
+    cancelled); the latest of each when a task was put back. ``step`` names the
+    primitive being flown (e.g. ``"goto 2/3"``). ``history`` holds the newest
+    :data:`MAX_FLEET_HISTORY` changes (``history_total`` counts all; a list
+    reply leaves it empty).
+    """
+
+    task_id: str = ident()
+    kind: str = token()
+    state: str = choice(*FLEET_TASK_STATES)
+    body: FleetTaskBody = nested(FleetTaskBody)
+    robot_id: str | None = ident(default=None)
+    request_id: str | None = ident(default=None)
+    source: str = token(default="client")  # client | battery (the fleet's own charge task)
+    reason: str = text(default="")
+    step: str = text(128, default="")
+    created_s: float = number(0.0)
+    updated_s: float = number(0.0)
+    assigned_s: float | None = number(0.0, default=None)
+    started_s: float | None = number(0.0, default=None)
+    ended_s: float | None = number(0.0, default=None)
+    attempts: int = integer(default=0)  # times it was assigned
+    history: tuple[FleetHistoryEntry, ...] = nested_list(FleetHistoryEntry, MAX_FLEET_HISTORY)
+    history_total: int = integer(default=0)
+
+
+@message("fleet_submit")
+@dataclass(frozen=True, kw_only=True)
+class FleetSubmit(Message):
+    """Query on ``fleet/tasks/submit``. A retried submit with the same
+    ``request_id`` gets the same task id (never a second task)."""
+
+    request_id: str | None = ident(default=None)
+    task: FleetTaskBody = nested(FleetTaskBody)
+
+
+@message("fleet_query")
+@dataclass(frozen=True, kw_only=True)
+class FleetQuery(Message):
+    """Query on ``fleet/tasks`` (list: filters ``states``, ``robot_id``, ``kind``,
+    newest ``limit``), ``fleet/tasks/<id>`` (get), ``fleet/tasks/<id>/cancel``
+    (``reason``) or ``fleet/robots`` (the roster)."""
+
+    states: tuple[str, ...] = _fleet_states()
+    robot_id: str | None = ident(default=None)
+    kind: str | None = token(default=None)
+    limit: int = integer(1, MAX_FLEET_LIST, default=1000)
+    reason: str = text(default="")
+
+
+@message("fleet_reply", max_bytes=MAX_PAYLOAD_BYTES)
+@dataclass(frozen=True, kw_only=True)
+class FleetReply(Message):
+    """Reply to submit, get and cancel: ``ok`` and the task, or ``reason`` and, for
+    an invalid task, one entry per invalid field in ``errors``
+    (``"duration_s: -1 is negative"``). ``created`` is False when a submit's
+    request id was already known (the same task is returned)."""
+
+    ok: bool = flag()
+    reason: str = text(default="")
+    errors: tuple[str, ...] = text_list()
+    task_id: str | None = ident(default=None)
+    created: bool = flag(default=False)
+    task: FleetTask | None = nested(FleetTask, default=None)
+
+
+@message("fleet_list", max_bytes=MAX_PAYLOAD_BYTES)
+@dataclass(frozen=True, kw_only=True)
+class FleetList(Message):
+    """Reply to a list query: the matching tasks (oldest first, without history);
+    ``total`` counts every match (more than listed when over the limit)."""
+
+    tasks: tuple[FleetTask, ...] = nested_list(FleetTask, MAX_FLEET_LIST)
+    total: int = integer(default=0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class RobotEntry(Struct):
+    """One robot in the fleet's roster.
+
+    ``present``: its liveliness token is there; ``mode``, ``battery_soc``,
+    ``goal_state`` from its last :class:`Status` (``status_age_s`` wall seconds
+    ago); ``task_id``: the fleet task it is on; ``available``: it could be bid on
+    now, else ``why`` not (busy, charging, battery low, gone, ...).
+    """
+
+    robot_id: str = ident()
+    present: bool = flag()
+    mode: str | None = token(default=None)
+    battery_soc: float | None = number(0.0, 1.0, default=None)
+    goal_state: str | None = choice(*GOAL_STATES, default=None)
+    task_id: str | None = ident(default=None)
+    charging: bool = flag(default=False)
+    status_age_s: float | None = number(0.0, default=None)
+    available: bool = flag(default=False)
+    why: str = text(default="")
+
+
+@message("fleet_robots", max_bytes=MAX_PAYLOAD_BYTES)
+@dataclass(frozen=True, kw_only=True)
+class FleetRobots(Message):
+    """Reply to a ``fleet/robots`` query: every robot the fleet knows of, by id."""
+
+    robots: tuple[RobotEntry, ...] = nested_list(RobotEntry, MAX_BODIES)
+    time_s: float = number(0.0)  # wall clock, Unix s
+
+
+@message("fleet_event")
+@dataclass(frozen=True, kw_only=True)
+class FleetEvent(Message):
+    """``fleet/events``: a task changed state (published after the ledger committed it).
+
+    ``seq`` increases by one per change across all tasks (the ledger's history
+    row), so a watcher can tell whether it missed one.
+    """
+
+    seq: int = integer()
+    task_id: str = ident()
+    kind: str = token()
+    state: str = choice(*FLEET_TASK_STATES)
+    previous: str | None = choice(*FLEET_TASK_STATES, default=None)
+    robot_id: str | None = ident(default=None)
+    time_s: float = number(0.0)
+    sim_time_s: float | None = number(0.0, default=None)
+    reason: str = text(default="")
 
 
 @message("error")

@@ -41,6 +41,34 @@ TASK = wire.TaskSpec(
     max_speed_m_s=0.3,
     priority=2,
     detail={"note": "fragile", "weight_kg": 2.0, "tags": ["a", "b"], "rush": True, "n": None},
+    route_m=((1.0, 1.0, 1.5), (1.0, 1.0, 1.2), (1.0, 2.0, 4.0)),
+    leg_max_speed_m_s=(0.0, 0.05, 0.0),
+    leg_load_kg=(0.0, 0.0, 2.0),
+    leg_hold_s=(0.0, 2.0, 0.5),
+    docks_m=((0.0, 0.0, -0.5),),
+)
+
+_FLEET_BODY = wire.FleetTaskBody(
+    kind="telepresence", target_id="crew1", standoff_m=1.0, duration_s=30.0, priority=1
+)
+_FLEET_TASK = wire.FleetTask(
+    task_id="t-000001",
+    kind="telepresence",
+    state="active",
+    body=_FLEET_BODY,
+    robot_id="r1",
+    request_id="req-1",
+    step="track 2/2",
+    created_s=1.7e9,
+    updated_s=1.7e9 + 2.0,
+    assigned_s=1.7e9 + 0.1,
+    started_s=1.7e9 + 0.2,
+    attempts=1,
+    history=(
+        wire.FleetHistoryEntry(time_s=1.7e9, state="queued", reason="submitted"),
+        wire.FleetHistoryEntry(time_s=1.7e9 + 0.1, state="assigned", robot_id="r1"),
+    ),
+    history_total=2,
 )
 
 _DOCK_STATUS = wire.DockStatus(
@@ -182,6 +210,35 @@ SAMPLES: dict[str, wire.Message] = {
     "dock_status": _DOCK_STATUS,
     "dock_request": wire.DockRequest(op="reserve", owner="r1", duration_s=60.0),
     "dock_reply": wire.DockReply(ok=True, status=_DOCK_STATUS),
+    "fleet_submit": wire.FleetSubmit(request_id="req-1", task=_FLEET_BODY),
+    "fleet_query": wire.FleetQuery(states=("queued", "active"), robot_id="r1", limit=10),
+    "fleet_reply": wire.FleetReply(ok=True, task_id="t-000001", created=True, task=_FLEET_TASK),
+    "fleet_list": wire.FleetList(tasks=(_FLEET_TASK,), total=1),
+    "fleet_robots": wire.FleetRobots(
+        robots=(
+            wire.RobotEntry(
+                robot_id="r1",
+                present=True,
+                mode="goto",
+                battery_soc=0.8,
+                goal_state="active",
+                task_id="t-000001",
+                status_age_s=0.1,
+                why="busy",
+            ),
+        ),
+        time_s=1.7e9,
+    ),
+    "fleet_event": wire.FleetEvent(
+        seq=3,
+        task_id="t-000001",
+        kind="telepresence",
+        state="active",
+        previous="assigned",
+        robot_id="r1",
+        time_s=1.7e9,
+        sim_time_s=12.5,
+    ),
 }
 
 
@@ -814,3 +871,36 @@ def test_parse_rejects_unknown_keys():
         keys.key("teleport")
     with pytest.raises(WireError, match="takes no id"):
         keys.key("clock", "r1")
+
+
+# ---------------------------------------------------------------------------
+# Fleet messages and a task's route
+# ---------------------------------------------------------------------------
+
+
+def test_task_spec_route_round_trips_in_a_bid():
+    req = wire.TaskRequest(op="bid", task=TASK)
+    back = wire.decode(wire.TaskRequest, wire.encode(req))
+    assert back == req and back.task.route_m[1] == (1.0, 1.0, 1.2)
+
+
+def test_task_spec_route_columns_must_match_the_waypoints():
+    with pytest.raises(WireError, match="leg_hold_s: 1 legs but 3 route_m waypoints"):
+        wire.TaskSpec(
+            task_id="t", kind="goto", route_m=((0, 0, 1), (1, 0, 1), (2, 0, 1)), leg_hold_s=(1.0,)
+        )
+
+
+@pytest.mark.parametrize(
+    ("task", "match"),
+    [
+        ({"kind": "goto", "duration_s": "10"}, r"fleet_submit.task.duration_s: expected a number"),
+        ({"kind": "goto", "position_m": [1, 2]}, r"fleet_submit.task.position_m: expected 3"),
+        ({"kind": "Goto"}, r"fleet_submit.task.kind: 'Goto' is not a lower-case word"),
+        ({"kind": "goto", "speed": 1.0}, r"fleet_submit.task: unknown field 'speed'"),
+    ],
+)
+def test_fleet_submit_names_the_wrong_field(task, match):
+    d = {"type": "fleet_submit", "schema": 1, "request_id": "r", "task": task}
+    with pytest.raises(WireError, match=match):
+        wire.decode(wire.FleetSubmit, msgpack.packb(d))
