@@ -1,1 +1,1 @@
-"""dock_station."""
+"""dock_station: charging docks on the wire (`cobot dock`, see station.py)."""

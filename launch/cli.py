@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "router": ("cobot.router", "a Zenoh router for the fleet"),
     "sim": ("sim.server", "the simulator server: the shared MuJoCo world over Zenoh"),
     "agent": ("robot_agent.agent", "one robot's agent process"),
+    "dock": ("dock_station.station", "a charging dock's station: reservations, power, status"),
     "observe": ("fleet.observer", "watch the fleet in Rerun, live or saved to a recording"),
     "run": ("launch.run", "run a fleet scenario end to end and print its summary"),
 }
