@@ -1,0 +1,359 @@
+"""A robot's bid for a fleet task (pure): when it could finish, and whether its
+battery can cover it.
+
+The fleet manager asks every candidate robot ``TaskRequest(op="bid",
+task=TaskSpec)`` with the route it planned for that robot (``route_m``, per leg
+a speed cap, a carried load and a hold at its end; ``duration_s`` at the last
+waypoint; ``docks_m``: where the robot could charge afterwards). The agent
+answers :func:`bid_reply` of :func:`bid`:
+
+- **Time.** Each leg is a rest-to-rest move along the straight line, flown as
+  the autopilot's reference flies it (robot_agent.trajectory): bang-coast-bang
+  under ``a = margin F_max / (m + load)`` (``F_max``: the force the vehicle has
+  in every direction, :func:`cobot.attainable.analyse`; ``margin`` 0.5 as the
+  autopilot's reference) and the speed cap ``v`` (the autopilot's 0.5 m/s or the
+  leg's lower one)::
+
+      D <= v^2 / a:  T = 2 sqrt(D / a)               (triangle)
+      D >  v^2 / a:  T = D / v + v / a               (trapezoid)
+
+  plus ``settle_s`` per waypoint (the autopilot's reach criterion holds the goal
+  0.5 s) and the leg's hold. The time the robot has already committed to
+  (:class:`QueueState`) comes first, and the route starts where that ends.
+  Attitude changes run alongside the translation and are not counted.
+- **Energy** (the simulator's battery model, docs/ARCHITECTURE.md): avionics
+  ``P_avionics`` (12 W) all the time, plus rotor power while accelerating or
+  braking: ``P = sum_i P_rated |u_i|^1.5 / eta`` with ``u = A^+ [F; 0]`` for the
+  force ``F = (m + load) a`` along the worst of the body axes (conservative);
+  coasting and holding need no thrust in free fall without drag.
+- **Decline** when ``soc - margin_E (E_queue + E_task + E_dock) / E_capacity <
+  reserve_soc``, where ``E_dock`` is the trip from the end of the task to the
+  nearest of ``docks_m``. A ``dock`` task is the trip to the dock itself: it is
+  declined only when the battery cannot reach it at all.
+
+The cost is the estimated completion time from now (``eta_s``): lower wins.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from cobot import wire
+from cobot.attainable import analyse
+from cobot.vehicle import PROPELLER_4IN, Vehicle
+
+#: Leg speed cap meaning "the robot's own".
+NO_CAP = 0.0
+
+
+@dataclass(frozen=True)
+class EnergyModel:
+    """The battery and power draw a bid assumes (defaults: the simulator's).
+
+    Parameters
+    ----------
+    capacity_wh : usable battery energy (a 4S 4 Ah Li-ion pack, 14.8 V: ~60 Wh), Wh.
+    avionics_w : flight computer, sensors and screen, always on, W.
+    rotor_rated_power_w : one rotor's electric-side shaft power at full command
+        (4-inch propeller: ``C_P rho n^3 D^5`` = 24.4 W), W.
+    motor_efficiency : motor and ESC efficiency (electric = mechanical / eta).
+    """
+
+    capacity_wh: float = 60.0
+    avionics_w: float = 12.0
+    rotor_rated_power_w: float = PROPELLER_4IN.rated_power_w
+    motor_efficiency: float = 0.8
+
+    def __post_init__(self) -> None:
+        for name in ("capacity_wh", "avionics_w", "rotor_rated_power_w", "motor_efficiency"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0) or (name != "avionics_w" and v == 0):
+                raise ValueError(f"EnergyModel.{name}: {v!r} must be a positive number")
+        if self.motor_efficiency > 1:
+            raise ValueError(f"EnergyModel.motor_efficiency: {self.motor_efficiency} > 1")
+
+    @property
+    def capacity_j(self) -> float:
+        return self.capacity_wh * 3600.0
+
+    @staticmethod
+    def from_vehicle(vehicle: Vehicle) -> EnergyModel:
+        """The defaults, overridden by the vehicle's ``extra`` keys ``battery_capacity_wh``,
+        ``avionics_w``, ``rotor_rated_power_w``, ``motor_efficiency`` when present."""
+        e = vehicle.extra
+        base = EnergyModel()
+        return EnergyModel(
+            capacity_wh=float(e.get("battery_capacity_wh", base.capacity_wh)),
+            avionics_w=float(e.get("avionics_w", base.avionics_w)),
+            rotor_rated_power_w=float(e.get("rotor_rated_power_w", base.rotor_rated_power_w)),
+            motor_efficiency=float(e.get("motor_efficiency", base.motor_efficiency)),
+        )
+
+
+@dataclass(frozen=True)
+class BidParams:
+    """How a bid is estimated.
+
+    Parameters
+    ----------
+    trajectory_margin : share of ``F_max`` the reference uses (the autopilot's 0.5).
+    max_speed_m_s : the reference's cruise speed cap (the autopilot's 0.5 m/s).
+    settle_s : time inside tolerance before a goal counts as reached (0.5 s).
+    reserve_soc : state of charge that must be left after the task and the trip
+        to the nearest dock.
+    energy_margin : factor on the estimated energy (model error, feedback effort).
+    """
+
+    trajectory_margin: float = 0.5
+    max_speed_m_s: float = 0.5
+    settle_s: float = 0.5
+    reserve_soc: float = 0.15
+    energy_margin: float = 1.25
+
+    def __post_init__(self) -> None:
+        if not 0 < self.trajectory_margin <= 1:
+            raise ValueError(f"trajectory_margin: {self.trajectory_margin} is not in (0, 1]")
+        if not self.max_speed_m_s > 0:
+            raise ValueError(f"max_speed_m_s: {self.max_speed_m_s} is not > 0")
+        if not (self.settle_s >= 0 and 0 <= self.reserve_soc < 1 and self.energy_margin >= 1):
+            raise ValueError("settle_s >= 0, reserve_soc in [0, 1), energy_margin >= 1 required")
+
+
+@dataclass(frozen=True)
+class Capability:
+    """What one vehicle can do, computed once from its model.
+
+    ``force_max_n``: force available in every direction at zero torque (N);
+    ``power_coeff_w``: rotor electric power for 1 N along the worst body axis is
+    ``power_coeff_w * 1**1.5``; for ``F`` newtons ``power_coeff_w * F**1.5`` (W).
+    """
+
+    mass_kg: float
+    force_max_n: float
+    power_coeff_w: float
+
+    @staticmethod
+    def of(vehicle: Vehicle, energy: EnergyModel | None = None) -> Capability:
+        """From the vehicle's actuation matrix (raises ValueError if not holonomic)."""
+        energy = energy or EnergyModel.from_vehicle(vehicle)
+        a = vehicle.effectiveness()
+        att = analyse(a)
+        if not att.holonomic:
+            raise ValueError(f"vehicle {vehicle.name!r}: {att.message}")
+        pinv = np.linalg.pinv(a)
+        axes = np.vstack([np.eye(3), -np.eye(3)])
+        worst = max(
+            float(np.sum(np.abs(pinv @ np.concatenate([e, np.zeros(3)])) ** 1.5)) for e in axes
+        )
+        return Capability(
+            mass_kg=float(vehicle.mass.mass_kg),
+            force_max_n=float(att.F_max),
+            power_coeff_w=worst * energy.rotor_rated_power_w / energy.motor_efficiency,
+        )
+
+    def acceleration_m_s2(self, load_kg: float = 0.0, margin: float = 0.5) -> float:
+        """The reference's acceleration carrying ``load_kg``: ``margin F_max / (m + load)``."""
+        return margin * self.force_max_n / (self.mass_kg + load_kg)
+
+    def rotor_power_w(self, force_n: float) -> float:
+        """Rotor electric power to push ``force_n`` (worst axis), W."""
+        return self.power_coeff_w * abs(force_n) ** 1.5
+
+
+def move_time_s(distance_m: float, accel_m_s2: float, max_speed_m_s: float) -> tuple[float, float]:
+    """Rest-to-rest minimum time over ``distance_m`` under ``|a| <= accel``, ``|v| <= vmax``.
+
+    Returns
+    -------
+    (total_s, thrusting_s) : the move's duration and the part spent accelerating
+        or braking (s).
+    """
+    d = abs(float(distance_m))
+    if d == 0.0:
+        return 0.0, 0.0
+    if d <= max_speed_m_s**2 / accel_m_s2:  # triangle: never reaches the cap
+        t = 2.0 * math.sqrt(d / accel_m_s2)
+        return t, t
+    ramp = max_speed_m_s / accel_m_s2
+    return d / max_speed_m_s + ramp, 2.0 * ramp
+
+
+@dataclass(frozen=True)
+class Leg:
+    """One leg of a route: to ``end_m``, capped at ``max_speed_m_s`` (None: the
+    robot's own), carrying ``load_kg``, then ``hold_s`` at its end."""
+
+    end_m: tuple[float, float, float]
+    max_speed_m_s: float | None = None
+    load_kg: float = 0.0
+    hold_s: float = 0.0
+
+
+def legs_of(task: wire.TaskSpec) -> list[Leg]:
+    """The legs of a :class:`cobot.wire.TaskSpec`'s route (empty without one)."""
+    route = task.route_m or ()
+    n = len(route)
+    speed = task.leg_max_speed_m_s or (NO_CAP,) * n
+    load = task.leg_load_kg or (0.0,) * n
+    hold = task.leg_hold_s or (0.0,) * n
+    return [
+        Leg(
+            tuple(route[i]),  # type: ignore[arg-type]
+            None if speed[i] <= NO_CAP else speed[i],
+            load[i],
+            hold[i],
+        )
+        for i in range(n)
+    ]
+
+
+@dataclass(frozen=True)
+class RouteEstimate:
+    """Time (s) and energy (J) of a route, where it ends, and each leg's time."""
+
+    time_s: float
+    energy_j: float
+    end_m: tuple[float, float, float]
+    leg_times_s: tuple[float, ...] = ()
+
+
+def estimate_route(
+    cap: Capability,
+    energy: EnergyModel,
+    start_m: ArrayLike,
+    legs: Sequence[Leg],
+    dwell_s: float = 0.0,
+    params: BidParams | None = None,
+    speed_cap_m_s: float | None = None,
+) -> RouteEstimate:
+    """Time and energy to fly ``legs`` from ``start_m`` at rest, then stay ``dwell_s``.
+
+    Parameters
+    ----------
+    cap, energy : the vehicle's capability and energy model.
+    start_m : (3,) where the route starts, m.
+    legs : the route.
+    dwell_s : time spent at the end (telepresence, hold), s.
+    params : estimation parameters (default :class:`BidParams`).
+    speed_cap_m_s : the task's own speed cap on every leg, m/s.
+    """
+    p = params or BidParams()
+    pos = np.asarray(start_m, dtype=float).reshape(3)
+    t_total = 0.0
+    e_total = 0.0
+    times = []
+    for leg in legs:
+        end = np.asarray(leg.end_m, dtype=float)
+        a = cap.acceleration_m_s2(leg.load_kg, p.trajectory_margin)
+        v = p.max_speed_m_s
+        for c in (leg.max_speed_m_s, speed_cap_m_s):
+            if c is not None:
+                v = min(v, c)
+        move, thrust = move_time_s(float(np.linalg.norm(end - pos)), a, v)
+        t = move + p.settle_s + leg.hold_s
+        force = (cap.mass_kg + leg.load_kg) * a
+        e_total += energy.avionics_w * t + cap.rotor_power_w(force) * thrust
+        t_total += t
+        times.append(t)
+        pos = end
+    t_total += dwell_s
+    e_total += energy.avionics_w * dwell_s
+    return RouteEstimate(t_total, e_total, tuple(map(float, pos)), tuple(times))  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class QueueState:
+    """What the robot has committed to already: ``time_s`` until free, ``energy_j``
+    it will use, ``end_m`` where it will be (None: where it is now)."""
+
+    time_s: float = 0.0
+    energy_j: float = 0.0
+    end_m: tuple[float, float, float] | None = None
+
+
+@dataclass(frozen=True)
+class Bid:
+    """A bid: ``ok`` with ``cost_s`` (= ``eta_s``, completion time from now), or a
+    decline with its ``reason``; the energy (J, with the margin) and the state
+    of charge expected after the task and the trip to the nearest dock."""
+
+    ok: bool
+    cost_s: float
+    eta_s: float
+    energy_j: float
+    soc_after: float | None
+    reason: str = ""
+    detail: dict[str, object] = field(default_factory=dict)
+
+
+def bid(
+    cap: Capability,
+    energy: EnergyModel,
+    task: wire.TaskSpec,
+    position_m: ArrayLike,
+    battery_soc: float | None,
+    queue: QueueState | None = None,
+    params: BidParams | None = None,
+) -> Bid:
+    """This robot's bid for ``task`` from ``position_m`` with ``battery_soc``.
+
+    A robot that does not know its state of charge (None) bids on time alone.
+    """
+    p = params or BidParams()
+    q = queue or QueueState()
+    start = np.asarray(position_m if q.end_m is None else q.end_m, dtype=float)
+    route = estimate_route(
+        cap, energy, start, legs_of(task), task.duration_s or 0.0, p, task.max_speed_m_s
+    )
+    eta = q.time_s + route.time_s
+    # The trip to the nearest dock afterwards (a dock task ends at one).
+    e_dock, t_dock = 0.0, 0.0
+    docks = () if task.kind == "dock" else (task.docks_m or ())
+    if docks:
+        trips = [
+            estimate_route(cap, energy, route.end_m, [Leg(tuple(d))], 0.0, p)  # type: ignore[arg-type]
+            for d in docks
+        ]
+        nearest = min(trips, key=lambda r: r.energy_j)
+        e_dock, t_dock = nearest.energy_j, nearest.time_s
+    need = p.energy_margin * (q.energy_j + route.energy_j + e_dock)
+    detail: dict[str, object] = {
+        "route_s": route.time_s,
+        "queue_s": q.time_s,
+        "dock_trip_s": t_dock,
+        "energy_j": need,
+    }
+    if battery_soc is None:
+        return Bid(True, eta, eta, need, None, "battery unknown: bid on time only", detail)
+    after = battery_soc - need / energy.capacity_j
+    floor = 0.0 if task.kind == "dock" else p.reserve_soc
+    if after < floor:
+        what = "reach the dock" if task.kind == "dock" else "the task, the trip to a dock"
+        reason = (
+            f"battery: soc {battery_soc:.3f} cannot cover {what} ({need:.0f} J with margin) "
+            f"and keep {floor:.2f} in reserve (would be left with {after:.3f})"
+        )
+        return Bid(False, eta, eta, need, after, reason, detail)
+    return Bid(True, eta, eta, need, after, "", detail)
+
+
+def bid_reply(robot_id: str, task_id: str | None, b: Bid) -> wire.TaskReply:
+    """The :class:`cobot.wire.TaskReply` of a bid (``cost`` = ``eta_s``; a decline
+    is ``ok = false`` with the reason)."""
+    detail = {k: v for k, v in b.detail.items() if isinstance(v, (int, float, str, bool))}
+    if b.soc_after is not None:
+        detail["soc_after"] = b.soc_after
+    return wire.TaskReply(
+        ok=b.ok,
+        reason=b.reason[: wire.MAX_STR_LEN],
+        robot_id=robot_id,
+        task_id=task_id,
+        cost=b.cost_s,
+        eta_s=b.eta_s,
+        detail=detail,
+    )
