@@ -21,6 +21,17 @@ Each :meth:`Autopilot.update` (one control period):
    (neighbours and walls), then ``F = m R^T p_safe``;
 5. the allocator turns the wrench into rotor commands within ``|u| <= 1``;
    the robust controller's anti-windup sees what was achieved.
+
+Stacks (:meth:`Autopilot.set_vehicle` with an :class:`cobot.vehicle.Assembly`):
+the state in, the goals and the estimate out are those of the body frame's
+origin (the leader's own frame); when the body's centre of mass ``c`` is not at
+that origin, the controller, the reference and the safety filter work on the
+centre of mass (``p_c = p + R c``, ``v_c = v + R (omega x c)``; a goal's
+``p + R_goal c``). A change of body in flight re-plans the current goal (or
+the hold) from the current reference moved to the new centre of mass, so the
+reference stays continuous. :meth:`Autopilot.observe` runs only the estimator
+(a stack member that does not fly), :meth:`Autopilot.retarget` changes the
+current goal's target without counting a new goal (the docking phases).
 """
 
 from __future__ import annotations
@@ -59,6 +70,8 @@ from robot_agent.trajectory import (
 )
 
 Array = NDArray[np.float64]
+#: A hold's plan starts this long before the tick that plans it (see Autopilot._plan_hold).
+_HOLD_LEAD_S = 1e-9
 ControllerKind = Literal["paper", "robust"]
 
 
@@ -174,6 +187,7 @@ class _GoalTracker:
     inside_since_s: float | None = None
     reached: bool = False
     queue: deque[Goal] = field(default_factory=deque)
+    retarget: bool = False  # the next goal replaces the current one under its number
 
 
 def envelope_radius_m(vehicle: Vehicle) -> float:
@@ -222,11 +236,39 @@ class Autopilot:
         self._noise = sensor_noise
         self.estimator: StateEstimator | None = None
         self._last_achieved: Array | None = None
-        self.set_vehicle(vehicle)
+        self._com: Array | None = None  # the body's centre of mass when not at the origin
+        self._replan: Array | None = None  # vehicle changed in flight: move by this, re-plan
+        self._t_last: float | None = None
+        self.set_vehicle(vehicle, self.radius_m)
 
     # -- configuration ------------------------------------------------------
-    def set_vehicle(self, vehicle: Vehicle | Assembly) -> None:
-        """(Re)build gains, limits and the allocator for a body (e.g. after docking)."""
+    def set_vehicle(self, vehicle: Vehicle | Assembly, radius_m: float | None = None) -> None:
+        """(Re)build gains, limits and the allocator for a body (e.g. after docking).
+
+        Parameters
+        ----------
+        vehicle : the body now flown: a robot's :class:`Vehicle` or a stack's
+            :class:`Assembly` (in the frame of the robot whose state is given).
+        radius_m : the body's envelope radius about its centre of mass for the
+            safety filter (needed for an assembly; default: a vehicle's envelope).
+
+        In flight (after an update) the current goal, or the hold, is re-planned at
+        the next update from the current reference moved to the new centre of
+        mass, within the new body's limits: the reference does not jump.
+        """
+        if radius_m is None:
+            if not isinstance(vehicle, Vehicle):
+                raise ValueError("radius_m is needed for an assembly")
+            radius_m = envelope_radius_m(vehicle)
+        if not (math.isfinite(radius_m) and radius_m > 0):
+            raise ValueError(f"radius_m must be finite and > 0, got {radius_m!r}")
+        old = np.zeros(3) if self._com is None else self._com
+        com = vehicle.mass.com
+        self._com = None if not np.any(com) else com.copy()
+        if self._t_last is not None:
+            shift = (np.zeros(3) if self._com is None else self._com) - old
+            self._replan = shift if self._replan is None else self._replan + shift
+        self.radius_m = float(radius_m)
         p = self.params
         self.vehicle = vehicle
         self.mass = vehicle.mass
@@ -302,8 +344,40 @@ class Autopilot:
         tr.queue.clear()
         tr.goal = None
         tr.reached = False
+        tr.retarget = False
         self._hold_goal = None
         self._trajectory = None  # re-planned as a hold at the next update
+        self._replan = None
+
+    def retarget(self, goal: Goal) -> int:
+        """Fly to ``goal`` instead of the current goal, under the current goal's number
+        (one task in several legs, e.g. docking); the queue is dropped. Without a
+        current goal this is :meth:`goto`. Returns the goal's sequence number."""
+        tr = self._tracker
+        if tr.goal is None and not tr.queue:
+            return self.goto(goal)
+        same = tr.goal is not None
+        tr.queue.clear()
+        tr.queue.append(goal)
+        tr.goal = None
+        tr.retarget = same
+        return tr.seq if same else tr.seq + 1
+
+    def observe(self, t_s: float, state: RigidBodyState) -> RigidBodyState:
+        """Only estimate (no goals, no commands): for a stack member whose motors the
+        leader commands. Returns the estimate of the body frame's origin; tell the
+        estimator what the rotors then do with :meth:`applied`."""
+        if not math.isfinite(t_s):
+            raise ValueError(f"t_s must be finite, got {t_s!r}")
+        if self.estimator is not None:
+            state = self.estimator.update(t_s, state, self._last_achieved)
+        self._t_last = float(t_s)
+        return state
+
+    def applied(self, wrench: ArrayLike | None) -> None:
+        """The (6,) body wrench about the centre of mass held until the next
+        :meth:`observe` or :meth:`update` (None: unknown)."""
+        self._last_achieved = None if wrench is None else np.asarray(wrench, dtype=float)
 
     def cancel(self, task_id: str | None = None) -> bool:
         """Cancel the goal(s) of ``task_id`` (or everything) and hold. True if any went."""
@@ -328,21 +402,27 @@ class Autopilot:
         state: RigidBodyState,
         neighbour_positions_m: ArrayLike | None = None,
         neighbour_velocities_m_s: ArrayLike | None = None,
+        walls: bool = True,
     ) -> AutopilotOutput:
         """One control period at simulation time ``t_s`` from the estimated ``state``.
 
         Parameters
         ----------
         t_s : simulation time, s.
-        state : the robot's measured state (its sensors); filtered by the estimator
-            when the autopilot was given noisy ``sensor_noise``.
+        state : the robot's measured state (its sensors; of the body frame's origin);
+            filtered by the estimator when the autopilot was given noisy ``sensor_noise``.
         neighbour_positions_m, neighbour_velocities_m_s : (K, 3) other robots as
             last heard (K may be 0).
+        walls : keep the module's walls in the safety filter (off for the last leg
+            of a docking manoeuvre, whose target may sit near a wall).
         """
         if not math.isfinite(t_s):
             raise ValueError(f"t_s must be finite, got {t_s!r}")
         if self.estimator is not None:
             state = self.estimator.update(t_s, state, self._last_achieved)
+        self._t_last = float(t_s)
+        est = state
+        state = self._at_com(est)  # what the controller flies: the centre of mass
         self._advance_goals(t_s, state)
         ref = self._reference(t_s, state)
         if self.params.controller == "robust":
@@ -357,7 +437,7 @@ class Autopilot:
             else self.mass.mass_kg
         )
         wrench, active, dmin = self._filter(
-            state, wrench, neighbour_positions_m, neighbour_velocities_m_s, mass_kg
+            state, wrench, neighbour_positions_m, neighbour_velocities_m_s, mass_kg, walls
         )
         result = self.allocator.allocate(wrench, self.params.allocation)
         if self.params.controller == "robust":
@@ -379,8 +459,10 @@ class Autopilot:
             self._last_achieved = nominal_equivalent_wrench(
                 result.achieved, self._integral, self.robust
             )
-        goal = self._tracker.goal or self._hold_goal
-        pe, ae = self._errors(state, goal)
+        if self._tracker.goal is not None:
+            pe, ae = self._errors(est, self._tracker.goal)
+        else:
+            pe, ae = self._errors(state, self._hold_goal)  # the hold is of the centre of mass
         self._update_reached(t_s, pe, ae)
         return AutopilotOutput(
             commands=np.clip(result.commands, -1.0, 1.0),
@@ -394,8 +476,27 @@ class Autopilot:
             goal=self._tracker.goal,
             safety_active=active,
             min_neighbour_distance_m=dmin,
-            estimate=state,
+            estimate=est,
         )
+
+    def _at_com(self, state: RigidBodyState) -> RigidBodyState:
+        """The state of the centre of mass from that of the body frame's origin."""
+        c = self._com
+        if c is None:
+            return state
+        r = state.rotation
+        return RigidBodyState(
+            state.position_m + r @ c,
+            state.velocity_m_s + r @ np.cross(state.omega_rad_s, c),
+            state.quat_wxyz,
+            state.omega_rad_s,
+        )
+
+    def _goal_point(self, goal: Goal) -> tuple[float, float, float] | Array:
+        """Where the centre of mass is when the body frame is at ``goal``."""
+        if self._com is None:
+            return goal.position_m
+        return np.asarray(goal.position_m, dtype=float) + goal._rotation @ self._com
 
     @property
     def goal_state(self) -> str:
@@ -407,14 +508,23 @@ class Autopilot:
     # -- internals -----------------------------------------------------------
     def _advance_goals(self, t_s: float, state: RigidBodyState) -> None:
         tr = self._tracker
+        if self._trajectory is None:
+            self._replan = None  # nothing planned yet: planned from the state anyway
         if self._trajectory is None and tr.goal is None and not tr.queue:
             # First update or after hold(): brake to rest from the estimate.
-            start = reference_from_state(state)
-            self._trajectory = plan_hold(start, self.limits, t_s)
-            self._hold_goal = Goal(
-                tuple(self._trajectory.goal_position_m), tuple(self._trajectory.goal_quat_wxyz)
-            )
+            self._plan_hold(reference_from_state(state), t_s)
             return
+        if self._replan is not None and self._trajectory is not None:
+            # The body changed in flight: carry on from the current reference, moved
+            # to the new centre of mass, within the new limits.
+            start = _shift_reference(self._trajectory.at(t_s), self._replan)
+            self._replan = None
+            self._plan_hold(start, t_s)
+            g = tr.goal
+            if g is not None:
+                limits = self.limits.with_max_speed(g.max_speed_m_s)
+                self._trajectory = plan(start, self._goal_point(g), g.quat_wxyz, limits, t_s)
+                self._hold_goal = None
         ready = tr.goal is None or tr.reached
         if ready and tr.queue and t_s >= tr.queue[0].not_before_s:
             goal = tr.queue.popleft()
@@ -424,16 +534,28 @@ class Autopilot:
                 else reference_from_state(state)
             )
             limits = self.limits.with_max_speed(goal.max_speed_m_s)
-            self._trajectory = plan(start, goal.position_m, goal.quat_wxyz, limits, t_s)
-            tr.goal, tr.seq, tr.reached, tr.inside_since_s = goal, tr.seq + 1, False, None
+            self._trajectory = plan(start, self._goal_point(goal), goal.quat_wxyz, limits, t_s)
+            seq = tr.seq if tr.retarget else tr.seq + 1
+            tr.goal, tr.seq, tr.reached, tr.inside_since_s = goal, seq, False, None
+            tr.retarget = False
             self._hold_goal = None
+
+    def _plan_hold(self, start: Reference, t_s: float) -> None:
+        # Planned as if started a nanosecond ago: braking from a speed v aims at
+        # exactly v|v| / 2a, and rounding may leave a first "accelerate" segment of
+        # ~1e-16 s, whose +a_max the reference would show at the start instant (one
+        # tick of full acceleration the wrong way). 1 ns moves the start by v * 1e-9.
+        self._trajectory = plan_hold(start, self.limits, t_s - _HOLD_LEAD_S)
+        self._hold_goal = Goal(
+            tuple(self._trajectory.goal_position_m), tuple(self._trajectory.goal_quat_wxyz)
+        )
 
     def _reference(self, t_s: float, state: RigidBodyState) -> Reference:
         goal = self._tracker.goal
         if self.params.reference == "step" and goal is not None:
-            return Reference(np.asarray(goal.position_m, float), rotation=goal.rotation)
+            return Reference(np.asarray(self._goal_point(goal), float), rotation=goal.rotation)
         if self._trajectory is None:  # no goal ever: hold the current estimate
-            self._trajectory = plan_hold(reference_from_state(state), self.limits, t_s)
+            self._plan_hold(reference_from_state(state), t_s)
         return self._trajectory.at(t_s)
 
     def _filter(
@@ -443,15 +565,17 @@ class Autopilot:
         q: ArrayLike | None,
         qv: ArrayLike | None,
         m: float,
+        walls: bool = True,
     ) -> tuple[Array, bool, float]:
-        if not self.params.safety or (self._box is None and q is None):
+        box = self._box if walls else None
+        if not self.params.safety or (box is None and q is None):
             return wrench, False, math.inf
         q = np.zeros((0, 3)) if q is None else np.asarray(q, dtype=float).reshape(-1, 3)
         qv = np.zeros_like(q) if qv is None else np.asarray(qv, dtype=float).reshape(-1, 3)
         r = state.rotation
         p_nom = r @ wrench[:3] / m
         res = safe_acceleration(
-            state.position_m, state.velocity_m_s, p_nom, q, qv, self._box, self.safety
+            state.position_m, state.velocity_m_s, p_nom, q, qv, box, self.safety
         )
         active = bool(len(res.active_neighbours) or len(res.active_walls) or res.relaxed)
         if not active and not res.tie_break:
@@ -487,6 +611,23 @@ class Autopilot:
                 tr.reached = True
         else:
             tr.inside_since_s = None
+
+
+def _shift_reference(ref: Reference, offset_m: Array) -> Reference:
+    """The reference of the point at body offset ``offset_m`` (3,) from ``ref``'s point."""
+    if not np.any(offset_m):
+        return ref
+    r = ref.rotation
+    w = ref.omega_rad_s
+    return Reference(
+        ref.position_m + r @ offset_m,
+        ref.velocity_m_s + r @ np.cross(w, offset_m),
+        ref.acceleration_m_s2
+        + r @ (np.cross(ref.omega_dot_rad_s2, offset_m) + np.cross(w, np.cross(w, offset_m))),
+        r,
+        w,
+        ref.omega_dot_rad_s2,
+    )
 
 
 def goal_from_euler(
