@@ -232,7 +232,8 @@ class _Route:
 
     Goals go out in order from ``next_i``; a goal waits (is sent only once the one
     before is done) after a ``hold`` (the director times those itself), after a
-    goal that is still waiting, or when the agent refused to queue it.
+    goal that is still waiting, or when the agent refused to queue it. A goal
+    refused when it is not queued has failed, and the rest of the route with it.
     """
 
     robot: RobotSpec
@@ -315,6 +316,9 @@ class Director:
             ),
         ]
         self._radius = {r.id: r.vehicle.radius_m for r in scenario.robots}
+        #: Checked while a request waits for its agent: a reason to give up (e.g. the
+        #: sim crashed), or None.
+        self.abort: Callable[[], str | None] | None = None
 
     def close(self) -> None:
         for s in self._subs:
@@ -579,8 +583,9 @@ class Director:
                 self._accepted(rid, i, reply)
                 route.next_i = i + 1
                 continue
-            if queue and g.kind != "goto":
-                # The agent cannot queue it: send it once the goal before is done.
+            if queue:
+                # The agent cannot queue it (a dock it cannot queue, a goto while it is
+                # docked, ...): send it once the goal before is done.
                 log.info("%s: %s %d not queued (%s); sent later", rid, g.kind, i, reply.reason)
                 route.waiting = True
                 return
@@ -595,7 +600,9 @@ class Director:
             return
 
     def _send(self, rid: str, req: wire.TaskRequest, timeout_s: float) -> wire.TaskReply:
-        reply = _retry_request(self.session, self.keys.task(rid), req, wire.TaskReply, timeout_s)
+        reply = _retry_request(
+            self.session, self.keys.task(rid), req, wire.TaskReply, timeout_s, self.abort
+        )
         assert isinstance(reply, wire.TaskReply)
         return reply
 
@@ -709,13 +716,20 @@ def route_requests(robot: RobotSpec) -> list[wire.TaskRequest]:
     ]
 
 
-def _wait_for_tokens(session: Any, keys: Sequence[str], timeout_s: float) -> None:
+def _wait_for_tokens(
+    session: Any,
+    keys: Sequence[str],
+    timeout_s: float,
+    abort: Callable[[], str | None] | None = None,
+) -> None:
     """Wait until every liveliness token of ``keys`` is present.
 
     Raises
     ------
     NoReplyError
         Naming the tokens still missing after ``timeout_s``.
+    RuntimeError
+        ``abort()`` gave a reason to stop waiting.
     """
     deadline = time.monotonic() + timeout_s
     missing = list(keys)
@@ -725,20 +739,39 @@ def _wait_for_tokens(session: Any, keys: Sequence[str], timeout_s: float) -> Non
         ]
         if not missing:
             return
+        why = abort() if abort is not None else None
+        if why:
+            raise RuntimeError(why)
         if time.monotonic() > deadline:
             raise NoReplyError(f"no {', '.join(missing)} within {timeout_s:g} s")
         time.sleep(0.1)
 
 
 def _retry_request(
-    session: object, key: str, msg: wire.Message, kind: type, timeout_s: float
+    session: object,
+    key: str,
+    msg: wire.Message,
+    kind: type,
+    timeout_s: float,
+    abort: Callable[[], str | None] | None = None,
 ) -> wire.Message:
-    """``request`` until a queryable answers (agents may still be starting)."""
+    """``request`` until a queryable answers (agents may still be starting).
+
+    Raises
+    ------
+    NoReplyError
+        Nobody answered within ``timeout_s``.
+    RuntimeError
+        ``abort()`` gave a reason to stop waiting.
+    """
     deadline = time.monotonic() + timeout_s
     while True:
         try:
             return request(session, key, msg, kind, timeout_s=1.0)
         except NoReplyError:
+            why = abort() if abort is not None else None
+            if why:
+                raise RuntimeError(why) from None
             if time.monotonic() > deadline:
                 raise
             time.sleep(0.1)
@@ -863,12 +896,21 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
         lost: list[str] = []  # robots whose agent exited: the rest fly on without them
         with open_session(client) as session:
             director = Director(scenario, session, keys, keep_truth=opts.keep_truth)
+
+            def crashed_child() -> str | None:
+                dead = [c for c in sup.crashed() if c not in agents.values()]
+                return f"{dead[0].name} exited with {dead[0].returncode()}" if dead else None
+
+            director.abort = crashed_child
             try:
                 try:
                     # The sim arms a dock's port while its station's token is there:
                     # have them all before tick 0 (which waits for the routes).
                     _wait_for_tokens(
-                        session, [keys.dock_alive(d) for d in stations], opts.start_timeout_s
+                        session,
+                        [keys.dock_alive(d) for d in stations],
+                        opts.start_timeout_s,
+                        crashed_child,
                     )
                     director.send_routes(timeout_s=opts.start_timeout_s)
                     started = True

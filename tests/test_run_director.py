@@ -60,13 +60,15 @@ SCENARIO = textwrap.dedent(
 
 
 class FakeAgent:
-    """Answers ``robot/r1/task``: gotos (queued or not) with a goal number; docks and
-    undocks only when not queued (``queue_docks``: queued too)."""
+    """Answers ``robot/r1/task``: gotos (queued or not) with a goal number, but no
+    goto while ``docked``; docks and undocks only when not queued (``queue_docks``:
+    queued too)."""
 
     def __init__(self, session: zenoh.Session, queue_docks: bool = False) -> None:
         self.requests: list[wire.TaskRequest] = []
         self.queue_docks = queue_docks
         self.seq = 0
+        self.docked = False
         self.lock = threading.Lock()
         self.drops = net.DropCounter()
         self.q = session.declare_queryable(
@@ -79,6 +81,10 @@ class FakeAgent:
             self.requests.append(req)
             if req.op in ("dock", "undock") and req.queue and not self.queue_docks:
                 return wire.TaskReply(ok=False, reason=f"{req.op}: cannot be queued")
+            if req.op == "goto" and self.docked:
+                return wire.TaskReply(ok=False, reason="docked: undock first")
+            if req.op == "dock":
+                self.docked = True  # as good as, for what it accepts next
             detail: dict[str, object] = {"time_s": 0.0}
             if req.op in ("goto", "dock", "undock"):
                 self.seq += 1
@@ -204,10 +210,15 @@ def test_dock_hold_undock_route_judged_on_events_and_truth(session, other, tmp_p
         _until(lambda: res.goals[2].reached, "the hold")
         assert res.goals[2].reached_at_s == pytest.approx(5.0)
         director.pump()
+        # the goto after the undock is refused while the robot is still docked ...
         assert agent.ops()[-2:] == [("undock", False), ("goto", True)]
         sim.event("uncoupled", 510, ports=["bottom", "dock"], separation_m_s=0.05)
+        agent.docked = False
         _until(lambda: res.goals[3].reached, "the undock")
         assert res.goals[3].reached_at_s == pytest.approx(5.1)
+        # ... so it goes once the undock is done
+        director.pump()
+        assert agent.ops()[-1] == ("goto", False)
         sim.frame(800, (0.0, 0.0, 1.0))
         sim.report(800, "r1-goal4", battery_soc=0.8)
         _until(director.all_reached, "every goal")
@@ -293,3 +304,25 @@ def test_cobot_run_starts_the_dock_station(tmp_path, no_orphans):
     assert not (logs / "dock-d2.log").exists()  # station = false: none started
     json.dumps(result.to_json())  # the summary serialises
     assert np.isfinite(result.sim_time_s)
+
+
+def test_a_sim_that_cannot_start_fails_the_run_at_once(tmp_path, no_orphans):
+    """Two robots overlap: the sim refuses the world and exits; the launcher stops
+    waiting for the agents' task queryables and names it (not a start timeout)."""
+    f = tmp_path / "overlap.toml"
+    f.write_text(
+        textwrap.dedent(
+            """
+            name = "overlap"
+            [[robots]]
+            id = "a"
+            position_m = [0, 0, 1]
+            [[robots]]
+            id = "b"
+            position_m = [0, 0, 1.05]
+            """
+        )
+    )
+    result = run_scenario(f, RunOptions(log_dir=tmp_path / "logs", start_timeout_s=60.0))
+    assert not result.ok and "could not hand out the routes: sim exited with" in result.reason
+    assert result.ticks == 0
