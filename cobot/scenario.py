@@ -17,7 +17,8 @@ A scenario file::
     control_period_s = 0.01
     # optional, passed on to the simulator (its defaults otherwise):
     # couple_distance_m, couple_angle_deg, couple_speed_m_s, couple_omega_rad_s,
-    # battery_capacity_wh, avionics_w, max_charge_w, motor_efficiency
+    # contact_gap_s, battery_capacity_wh, avionics_w, max_charge_w, motor_efficiency,
+    # charge_efficiency, rotor_rated_power_w
 
     [[robots]]
     id = "cobot1"
@@ -462,10 +463,13 @@ class WorldSpec:
     couple_angle_deg: float | None = None
     couple_speed_m_s: float | None = None
     couple_omega_rad_s: float | None = None
+    contact_gap_s: float | None = None
     battery_capacity_wh: float | None = None
     avionics_w: float | None = None
     max_charge_w: float | None = None
     motor_efficiency: float | None = None
+    charge_efficiency: float | None = None
+    rotor_rated_power_w: float | None = None
 
     def sim_options(self) -> dict[str, float]:
         """The optional simulator parameters the file gives: ``{name: value}``."""
@@ -478,10 +482,13 @@ _WORLD_SIM_BOUNDS: dict[str, tuple[float, bool, float]] = {
     "couple_angle_deg": (0.0, True, 90.0),
     "couple_speed_m_s": (0.0, True, math.inf),
     "couple_omega_rad_s": (0.0, True, math.inf),
+    "contact_gap_s": (0.0, False, math.inf),
     "battery_capacity_wh": (0.0, True, math.inf),
     "avionics_w": (0.0, False, math.inf),
     "max_charge_w": (0.0, False, math.inf),
     "motor_efficiency": (0.0, True, 1.0),
+    "charge_efficiency": (0.0, True, 1.0),
+    "rotor_rated_power_w": (0.0, True, math.inf),
 }
 WORLD_SIM_OPTIONS = tuple(_WORLD_SIM_BOUNDS)
 

@@ -356,6 +356,8 @@ def _robot_goals(*goals, **extra):
         ({"crew": [{"id": "c", "path": [[0, 0, 0, 1]], "loop": 1}]}, "crew[0].loop"),
         ({"world": {"couple_angle_deg": 0}}, "world.couple_angle_deg"),
         ({"world": {"motor_efficiency": 1.5}}, "world.motor_efficiency"),
+        ({"world": {"charge_efficiency": 0}}, "world.charge_efficiency"),
+        ({"world": {"contact_gap_s": -1}}, "world.contact_gap_s"),
         ({"docks": {"id": "d"}}, "docks"),
     ],
 )
