@@ -1,0 +1,215 @@
+"""A small Python client of the fleet manager, for scripts: only Zenoh queries and
+subscriptions (the same a user's own code would make).
+
+Example::
+
+    from cobot import net, wire
+    from fleet.client import FleetClient
+
+    with net.open_session(net.NetConfig()) as session:
+        fleet = FleetClient(session, wire.Keys())
+        tid = fleet.submit({"kind": "goto", "position_m": [1.0, 0.0, 1.0]})
+        task = fleet.wait(tid, timeout_s=120)
+        print(task.state, [h.state for h in task.history])
+
+``submit`` makes a request id when none is given and retries an unanswered
+submit with it, so a lost reply never makes two tasks.
+"""
+
+from __future__ import annotations
+
+import queue
+import time
+import uuid
+from collections.abc import Iterable, Iterator, Mapping
+from typing import Any
+
+import zenoh
+
+from cobot import net, wire
+
+TERMINAL = ("done", "failed", "cancelled")
+
+
+class FleetError(RuntimeError):
+    """The fleet refused a request; ``str()`` is its reason."""
+
+
+class TaskRejected(FleetError, ValueError):
+    """An invalid task: ``errors`` has one ``"field: why"`` entry per invalid field."""
+
+    def __init__(self, reason: str, errors: Iterable[str] = ()) -> None:
+        self.errors = tuple(errors)
+        super().__init__(reason + ("".join(f"\n  - {e}" for e in self.errors)))
+
+
+class TaskNotFound(FleetError, LookupError):
+    """No task with that id."""
+
+
+def body_of(task: wire.FleetTaskBody | Mapping[str, Any]) -> wire.FleetTaskBody:
+    """A task body from a mapping (e.g. parsed JSON); WireError names a bad field."""
+    if isinstance(task, wire.FleetTaskBody):
+        return task
+    if not isinstance(task, Mapping):
+        raise wire.WireError(f"task: expected a map of fields, got {type(task).__name__}")
+    unknown = set(task) - set(wire.FleetTaskBody.__dataclass_fields__)
+    if unknown:
+        raise wire.WireError(f"task: unknown field {sorted(unknown)[0]!r}")
+    return wire.FleetTaskBody(**task)
+
+
+class FleetClient:
+    """Talks to the fleet manager on ``session`` under ``keys``.
+
+    Parameters
+    ----------
+    session : an open Zenoh session.
+    keys : the fleet's key expressions (its ``--key-root``).
+    timeout_s : how long one query waits for the manager, s.
+    """
+
+    def __init__(self, session: zenoh.Session, keys: wire.Keys, timeout_s: float = 3.0) -> None:
+        self.session = session
+        self.keys = keys
+        self.timeout_s = timeout_s
+
+    def _reply(self, key: str, msg: wire.Message) -> wire.FleetReply:
+        return net.request(self.session, key, msg, wire.FleetReply, self.timeout_s)
+
+    def submit(
+        self,
+        task: wire.FleetTaskBody | Mapping[str, Any],
+        request_id: str | None = None,
+        retries: int = 2,
+    ) -> str:
+        """Submit a task; returns its id (the same one for a repeated request id).
+
+        Raises
+        ------
+        TaskRejected
+            The task is invalid (``errors`` names each field) or the request id was
+            used for a different task.
+        cobot.wire.WireError
+            A field of the wrong type (caught before sending).
+        cobot.net.NoReplyError
+            No manager answered, after ``retries`` retries with the same request id.
+        """
+        req = wire.FleetSubmit(request_id=request_id or uuid.uuid4().hex, task=body_of(task))
+        for attempt in range(retries + 1):
+            try:
+                rep = self._reply(self.keys.fleet_submit(), req)
+                break
+            except net.NoReplyError:
+                if attempt == retries:
+                    raise
+        if not rep.ok or rep.task_id is None:
+            raise TaskRejected(rep.reason or "refused", rep.errors)
+        return rep.task_id
+
+    def get(self, task_id: str) -> wire.FleetTask:
+        """The task with its state and history (:class:`TaskNotFound` if unknown)."""
+        rep = self._reply(self.keys.fleet_task(task_id), wire.FleetQuery())
+        if not rep.ok or rep.task is None:
+            raise TaskNotFound(rep.reason or f"unknown task {task_id!r}")
+        return rep.task
+
+    def list(
+        self,
+        state: str | Iterable[str] | None = None,
+        robot: str | None = None,
+        kind: str | None = None,
+        limit: int = 1000,
+    ) -> list[wire.FleetTask]:
+        """Tasks (oldest first, without history) matching every filter given."""
+        states = () if state is None else ((state,) if isinstance(state, str) else tuple(state))
+        q = wire.FleetQuery(states=states, robot_id=robot, kind=kind, limit=limit)
+        rep = net.request(self.session, self.keys.fleet_list(), q, wire.FleetList, self.timeout_s)
+        return list(rep.tasks)
+
+    def cancel(self, task_id: str, reason: str = "") -> wire.FleetTask:
+        """Cancel a task; :class:`FleetError` if it already ended (or is unknown)."""
+        rep = self._reply(self.keys.fleet_cancel(task_id), wire.FleetQuery(reason=reason))
+        if not rep.ok or rep.task is None:
+            if rep.task is None and "unknown task" in rep.reason:
+                raise TaskNotFound(rep.reason)
+            raise FleetError(rep.reason)
+        return rep.task
+
+    def robots(self) -> list[wire.RobotEntry]:
+        """The fleet's roster."""
+        rep = net.request(
+            self.session,
+            self.keys.fleet_robots(),
+            wire.FleetQuery(),
+            wire.FleetRobots,
+            self.timeout_s,
+        )
+        return list(rep.robots)
+
+    def watch(
+        self, task_id: str | None = None, timeout_s: float | None = None
+    ) -> Iterator[wire.FleetEvent]:
+        """State changes as they happen (a subscription to ``fleet/events``), of one
+        task or all; ends after ``timeout_s`` without one (None: never)."""
+        inbox: queue.Queue[wire.FleetEvent] = queue.Queue()
+        drops = net.DropCounter()
+
+        def on_event(_key: str, ev: wire.FleetEvent) -> None:
+            if task_id is None or ev.task_id == task_id:
+                inbox.put(ev)
+
+        sub = self.session.declare_subscriber(
+            self.keys.fleet_events(), net.guarded(on_event, wire.FleetEvent, drops)
+        )
+        try:
+            while True:
+                try:
+                    yield inbox.get(timeout=timeout_s)
+                except queue.Empty:
+                    return
+        finally:
+            sub.undeclare()
+
+    def wait(
+        self, task_id: str, states: Iterable[str] = TERMINAL, timeout_s: float = 60.0
+    ) -> wire.FleetTask:
+        """Wait until the task is in one of ``states``; return it.
+
+        Listens to the events and also asks every second (an event missed before
+        the subscription took hold is caught that way).
+
+        Raises
+        ------
+        TimeoutError
+            Not in ``states`` within ``timeout_s``.
+        """
+        want = frozenset(states)
+        deadline = time.monotonic() + timeout_s
+        inbox: queue.Queue[wire.FleetEvent] = queue.Queue()
+        drops = net.DropCounter()
+
+        def on_event(_key: str, ev: wire.FleetEvent) -> None:
+            if ev.task_id == task_id:
+                inbox.put(ev)
+
+        sub = self.session.declare_subscriber(
+            self.keys.fleet_events(), net.guarded(on_event, wire.FleetEvent, drops)
+        )
+        try:
+            while True:
+                task = self.get(task_id)
+                if task.state in want:
+                    return task
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError(
+                        f"task {task_id} is {task.state} after {timeout_s:g} s "
+                        f"(waited for {', '.join(sorted(want))})"
+                    )
+                try:
+                    inbox.get(timeout=min(1.0, left))  # a change: ask again at once
+                except queue.Empty:
+                    pass
+        finally:
+            sub.undeclare()
