@@ -49,15 +49,18 @@ removed.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import logging
 import math
+import queue
 import signal
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import FrameType
 from typing import Any
 
@@ -65,13 +68,36 @@ import numpy as np
 import zenoh
 from numpy.typing import NDArray
 
-from cobot import net, wire
+from cobot import net, so3, wire
 from cobot.errors import UsageError, check_number_flag
 from cobot.scenario import ModuleBox, ScenarioError, load_vehicle
 from cobot.state import RigidBodyState
 from cobot.vehicle import Vehicle
-from robot_agent.autopilot import Autopilot, AutopilotOutput, AutopilotParams, Goal
+from robot_agent.autopilot import (
+    Autopilot,
+    AutopilotOutput,
+    AutopilotParams,
+    Goal,
+    envelope_radius_m,
+)
+from robot_agent.docking import (
+    Docking,
+    DockingParams,
+    PortPose,
+    choose_own_port,
+    default_target_port,
+    port_pose,
+)
 from robot_agent.estimator import EstimatorParams
+from robot_agent.stack import (
+    StackModel,
+    build_stack,
+    elect_leader,
+    is_anchored,
+    join_commands,
+    reexpress_pose,
+    split_commands,
+)
 
 HELP = "one robot's agent process: sensors -> autopilot -> motors; status; task queries"
 
@@ -91,6 +117,14 @@ MAX_QUEUED_GOALS = 1024
 PROGRESS_INTERVAL_S = 10.0
 #: The worker looks at the stop flag at least this often (signals only set it).
 _POLL_S = 0.1
+#: StackAllocation messages kept (by stack and tick) for members that are behind.
+ALLOCATION_HISTORY = 32
+#: Goals a leader hands on in its StackAllocation (the wire's limit).
+MAX_STACK_GOALS = 64
+#: Default separation speed of an undock, m/s.
+DEFAULT_SEPARATION_M_S = 0.05
+#: Seconds between two tries of the world thread's first full describe.
+_DESCRIBE_RETRY_S = 0.5
 
 
 # ---------------------------------------------------------------------------
@@ -273,6 +307,11 @@ class Neighbours:
         with self._cond:
             return frozenset(self._alive)
 
+    def seen(self) -> frozenset[str]:
+        """Robots whose token has been seen at some time (and not removed since)."""
+        with self._cond:
+            return frozenset(self._seen)
+
     def _behind(self, want: int) -> list[str]:
         """Live neighbours whose ``RobotState(want)`` is still to come: those whose
         latest state is of tick ``want - 1`` (and, at a run's first tick, live ones
@@ -369,6 +408,160 @@ class SensorInbox:
             return self._last_arrival_s
 
 
+class StackInbox:
+    """Thread-safe store of other leaders' :class:`cobot.wire.StackAllocation`, by stack
+    and tick (the newest :data:`ALLOCATION_HISTORY`), for a stack member's wait.
+
+    An allocation may arrive before the member's own ``Sensors`` of that tick, or
+    before the member knows it is in that stack: all are kept for a while.
+    """
+
+    def __init__(self, own_id: str, history: int = ALLOCATION_HISTORY) -> None:
+        self._own = own_id
+        self._history = history
+        self._cond = threading.Condition()
+        self._by_tick: dict[tuple[str, int], wire.StackAllocation] = {}
+        self._latest: dict[str, wire.StackAllocation] = {}
+
+    def offer(self, msg: wire.StackAllocation) -> None:
+        if msg.leader == self._own:
+            return  # our own, back on the wildcard
+        with self._cond:
+            key = (msg.stack_id, msg.tick)
+            self._by_tick.pop(key, None)
+            self._by_tick[key] = msg
+            if len(self._by_tick) > self._history:
+                del self._by_tick[next(iter(self._by_tick))]
+            self._latest[msg.stack_id] = msg
+            if len(self._latest) > self._history:
+                del self._latest[next(iter(self._latest))]
+            self._cond.notify_all()
+
+    def wake(self) -> None:
+        """Make a waiting :meth:`wait` look again (e.g. a liveliness token changed)."""
+        with self._cond:
+            self._cond.notify_all()
+
+    def latest(self, stack_id: str) -> wire.StackAllocation | None:
+        """The newest allocation heard for ``stack_id`` (the goals a successor takes over)."""
+        with self._cond:
+            return self._latest.get(stack_id)
+
+    def restart(self) -> None:
+        """A new simulator: its ticks start again."""
+        with self._cond:
+            self._by_tick.clear()
+
+    def wait(
+        self, stack_id: str, tick: int, deadline_s: float, give_up: Callable[[], bool]
+    ) -> wire.StackAllocation | None:
+        """The allocation of ``stack_id`` for ``tick``, waiting until ``deadline_s``
+        (monotonic) or until ``give_up()`` (checked on every wake-up); None if none came."""
+        with self._cond:
+            while True:
+                msg = self._by_tick.get((stack_id, tick))
+                if msg is not None:
+                    return msg
+                remaining = deadline_s - time.monotonic()
+                if remaining <= 0 or give_up():
+                    return None
+                self._cond.wait(min(remaining, _POLL_S))
+
+
+class EventInbox:
+    """The simulator's events that concern this robot, for the control loop (thread-safe)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._items: deque[wire.Event] = deque(maxlen=256)
+
+    def put(self, ev: wire.Event) -> None:
+        with self._lock:
+            self._items.append(ev)
+
+    def take(self) -> list[wire.Event]:
+        with self._lock:
+            out = list(self._items)
+            self._items.clear()
+            return out
+
+
+@dataclass
+class WorldCache:
+    """The world as the last full ``describe`` said (bodies by id, the coupling links)."""
+
+    bodies: dict[str, wire.BodyInfo] = field(default_factory=dict)
+    links: tuple[wire.CouplingLink, ...] = ()
+    loaded: bool = False
+
+    def busy_ports(self, body_id: str) -> tuple[str, ...]:
+        """Ports of ``body_id`` that are in a coupling link."""
+        out = [ln.port_a for ln in self.links if ln.body_a == body_id]
+        return tuple(out + [ln.port_b for ln in self.links if ln.body_b == body_id])
+
+
+@dataclass
+class _Job:
+    """A dock or undock task in progress (or its outcome, until the next task)."""
+
+    kind: str  # dock | undock
+    ident: int
+    task_id: str | None
+    seq: int  # the goal number it was given (Status.goal_seq)
+    state: str = "active"  # active | reached | failed
+    fault: str | None = None
+    # dock
+    docking: Docking | None = None
+    ready: bool = False  # the fresh target pose (and, for a robot, its arming) came in
+    target_id: str | None = None
+    target_port: str | None = None
+    target_kind: str = "robot"
+    own_port: str | None = None
+    params: DockingParams | None = None
+    # undock
+    other_id: str | None = None
+    separation_m_s: float = DEFAULT_SEPARATION_M_S
+    sent: bool = False  # the uncouple request is out
+
+
+@dataclass
+class _StackView:
+    """The stack this robot is in, as the control loop sees it."""
+
+    comp: tuple[Any, ...]  # composition: stack id, members, kinds, links
+    coupling: wire.Coupling  # as first seen with this composition (the welds fix the poses)
+    model: StackModel
+    live: frozenset[str]
+    known: frozenset[str]
+    leader: str
+    role: str  # leader | member
+    anchored: bool
+
+
+def _composition(c: wire.Coupling) -> tuple[Any, ...]:
+    links = frozenset((ln.body_a, ln.port_a, ln.body_b, ln.port_b) for ln in c.links)
+    return (c.stack_id, c.members, c.member_kinds, links)
+
+
+def _without(nb: Gathered, ignore: set[str]) -> tuple[Array | None, Array | None]:
+    """The gathered neighbours' positions and velocities less the ``ignore`` ones."""
+    if nb.positions_m is None or not ignore or not ignore.intersection(nb.ids):
+        return nb.positions_m, nb.velocities_m_s
+    keep = [i for i, r in enumerate(nb.ids) if r not in ignore]
+    if not keep:
+        return None, None
+    assert nb.velocities_m_s is not None
+    return nb.positions_m[keep], nb.velocities_m_s[keep]
+
+
+def _own_ports_in(c: wire.Coupling | None, robot_id: str) -> tuple[str, ...]:
+    """This robot's ports in the coupling's links."""
+    if c is None:
+        return ()
+    out = [ln.port_a for ln in c.links if ln.body_a == robot_id]
+    return tuple(out + [ln.port_b for ln in c.links if ln.body_b == robot_id])
+
+
 # ---------------------------------------------------------------------------
 # Learning the world
 # ---------------------------------------------------------------------------
@@ -446,6 +639,10 @@ class _Snapshot:
     out: AutopilotOutput | None = None
     battery_soc: float | None = None
     late: tuple[str, ...] = ()
+    stack_role: str = "none"
+    stack_id: str | None = None
+    mode: str | None = None  # docked | charging | stacked: the stack decides, not the goals
+    estimate: RigidBodyState | None = None
 
 
 def _undeclare(entity: Any) -> None:
@@ -513,6 +710,27 @@ class Agent:
         self._closed = threading.Event()
         self._last_progress = time.monotonic()
         self._ticks_since_progress = 0
+        # Docking and stacks (under self._lock unless said otherwise).
+        self.own_radius_m = envelope_radius_m(vehicle)
+        self._armed: set[str] = set()  # ports armed by arm tasks
+        self._arm_for: dict[str, str | None] = {}  # armed port -> the robot docking onto it
+        self._job: _Job | None = None
+        self._job_ids = itertools.count(1)
+        self._view: _StackView | None = None
+        self._coupling: wire.Coupling | None = None  # of the last sensors
+        self._walls = True  # the docking leg's safety-filter settings, for the next tick
+        self._ignore: frozenset[str] = frozenset()
+        self._prep_results: list[tuple[int, PortPose | None, str | None]] = []
+        self._uncouple_results: list[tuple[int, str | None]] = []
+        self.world = WorldCache()  # under self._world_lock
+        self._world_lock = threading.Lock()
+        self._work: queue.Queue[tuple[Any, ...]] = queue.Queue()
+        self.events = EventInbox()
+        self.allocations = StackInbox(self.robot_id)
+        self._pub_alloc: dict[str, Any] = {}
+        self.allocation_timeouts = 0
+        self.takeovers = 0
+        self.stack_changes = 0
 
         block = zenoh.CongestionControl.BLOCK
         # Lockstep must lose nothing; express: out at once, not batched.
@@ -545,6 +763,10 @@ class Agent:
             session.declare_subscriber(
                 keys.sensors(self.robot_id), g(self._on_sensors, wire.Sensors, self.drops)
             ),
+            session.declare_subscriber(
+                keys.stack_allocation_all(),
+                g(self._on_allocation, wire.StackAllocation, self.drops),
+            ),
         ]
         self._queryable = session.declare_queryable(
             keys.task(self.robot_id),
@@ -554,6 +776,12 @@ class Agent:
         )
         self._status_thread = threading.Thread(
             target=self._status_loop, name=f"status-{self.robot_id}", daemon=True
+        )
+        # World queries (describe, uncouple, arming another robot's port) block for a
+        # reply: never in a Zenoh callback (it would hold the receive path the reply
+        # comes in on), never in the control loop.
+        self._world_thread = threading.Thread(
+            target=self._world_loop, name=f"world-{self.robot_id}", daemon=True
         )
         if self._token_wanted:
             self._declare_token()
@@ -580,6 +808,7 @@ class Agent:
     def run(self) -> int:
         """The control loop, until :attr:`stop` is set. Returns 0."""
         self._status_thread.start()
+        self._world_thread.start()
         while not self.stop.is_set():
             if self._token_wanted and self._token is None:
                 self._declare_token()
@@ -597,6 +826,8 @@ class Agent:
         self._closed.set()
         if self._status_thread.is_alive():
             self._status_thread.join(2.0)
+        if self._world_thread.is_alive():
+            self._world_thread.join(5.0)
         try:
             self._pub_status.put(wire.encode(self.status(mode="off")))
         except Exception as exc:
@@ -604,7 +835,7 @@ class Agent:
         for d in [self._token, self._queryable, *self._subs]:
             if d is not None:
                 _undeclare(d)
-        for p in (self._pub_state, self._pub_motors, self._pub_status):
+        for p in (self._pub_state, self._pub_motors, self._pub_status, *self._pub_alloc.values()):
             _undeclare(p)
         self._token, self._subs = None, []
 
@@ -618,6 +849,9 @@ class Agent:
             "late_neighbour_ticks": self.late_ticks,
             "restarts": self.restarts,
             "update_errors": self.update_errors,
+            "stack_changes": self.stack_changes,
+            "takeovers": self.takeovers,
+            "allocation_timeouts": self.allocation_timeouts,
             "dropped": self.drops.total,
             "dropped_by_key": self.drops.counts(),
         }
@@ -641,11 +875,23 @@ class Agent:
         if ev.kind == "removed":
             for b in ev.bodies:
                 self.neighbours.forget(b)
+        if ev.kind in ("spawned", "removed", "coupled", "uncoupled"):
+            self._work.put(("refresh", time.monotonic()))  # the cache follows the world
+        if self.robot_id in ev.bodies and ev.kind in ("coupled", "contact"):
+            self.events.put(ev)
 
     def _on_token(self, sample: zenoh.Sample) -> None:
         robot_id = net.token_id(sample, self.keys, "alive", self.drops)
         if robot_id is not None and robot_id != self.robot_id:
             self.neighbours.set_alive(robot_id, sample.kind == zenoh.SampleKind.PUT)
+            self.allocations.wake()  # a member waiting for its leader looks again
+
+    def _on_allocation(self, key: str, msg: wire.StackAllocation) -> None:
+        stack_id = self.keys.id_of(key, "stack_allocation")  # WireError: counted by guarded
+        if msg.stack_id != stack_id:
+            self.drops.drop(key, f"stack_id {msg.stack_id!r} on the key of {stack_id!r}")
+            return
+        self.allocations.offer(msg)
 
     def _on_task(self, key: str, req: wire.TaskRequest) -> wire.TaskReply:
         def reply(
@@ -661,13 +907,21 @@ class Agent:
 
         if req.op in ("bid", "assign"):
             return reply(False, f"{req.op}: not supported yet")
+        if req.op in ("dock", "undock", "arm"):
+            out = self._on_port_task(req, reply)
+            if out.ok:
+                self._accepted(req)
+            return out
         goal = None
         if req.op == "goto":
             try:
-                goal = goal_from_request(req, self.module, self.autopilot.radius_m)
+                goal = goal_from_request(req, self.module, self._goal_radius_m())
             except ValueError as exc:
                 return reply(False, str(exc))
         with self._lock:
+            refused = self._refusal(req.op)
+            if refused is not None:
+                return reply(False, refused)
             ap = self.autopilot
             if goal is not None and req.queue and len(ap.queued) >= MAX_QUEUED_GOALS:
                 return reply(False, f"queue: {len(ap.queued)} goals are queued already")
@@ -678,15 +932,191 @@ class Agent:
                 ap.hold()
             else:  # cancel
                 detail["cancelled"] = ap.cancel(req.task_id)
+            if req.op != "cancel" or detail["cancelled"]:
+                self._end_job()  # a new goal (or hold) ends a dock task
             self._commanded = True
             # When it was taken, in simulation time (the last control step's).
             detail["time_s"] = self._snap.time_s
             if self._snap.tick is not None:
                 detail["tick"] = self._snap.tick
+        self._accepted(req)
+        return reply(True, detail=detail)
+
+    def _accepted(self, req: wire.TaskRequest) -> None:
         if not self._token_wanted:
             self._token_wanted = True  # --await-task: the worker declares it now
             self.inbox.wake()
         log.info("task %s %s accepted", req.op, req.task_id or "")
+
+    def _goal_radius_m(self) -> float:
+        """How far a goal's body origin must stay inside the walls: the robot's own
+        envelope, a stack's whole extent about the leader's origin."""
+        v = self._view
+        return self.autopilot.radius_m if v is None else v.model.origin_radius_m
+
+    def _refusal(self, op: str) -> str | None:
+        """Why a goal (goto, hold, dock) is refused while stacked; None if it is not."""
+        v = self._view
+        if v is None or op not in ("goto", "hold", "dock"):
+            return None
+        if v.anchored:
+            return "docked: undock first"
+        if v.role == "member":
+            return f"stacked: send goals to leader {v.leader}"
+        return None
+
+    def _end_job(self) -> None:
+        job = self._job
+        if job is not None and job.kind == "dock" and job.target_kind == "robot":
+            if job.state != "reached" and job.ready and job.target_id and job.target_port:
+                # it armed its port for us: tell it we are not coming
+                self._work.put(("arm_remote", job.target_id, job.target_port, False))
+        self._job = None
+
+    def _snap_tuple(self) -> dict[str, object]:
+        detail: dict[str, object] = {"time_s": self._snap.time_s}
+        if self._snap.tick is not None:
+            detail["tick"] = self._snap.tick
+        return detail
+
+    def _on_port_task(
+        self, req: wire.TaskRequest, reply: Callable[..., wire.TaskReply]
+    ) -> wire.TaskReply:
+        """``arm``, ``undock`` and ``dock`` (validated here, at once; whatever needs
+        the simulator's answer is done by the world thread)."""
+        if req.op == "arm":
+            port = str(req.port)
+            try:
+                self.vehicle.port(port)
+            except KeyError as exc:
+                return reply(False, f"port: {exc.args[0]}")
+            with self._lock:
+                if req.armed:
+                    self._armed.add(port)
+                    self._arm_for[port] = req.target_id
+                else:
+                    self._armed.discard(port)
+                    self._arm_for.pop(port, None)
+                detail = {"armed_ports": sorted(self._armed), **self._snap_tuple()}
+            return reply(True, detail=detail)
+        if req.op == "undock":
+            with self._lock:
+                c = self._coupling
+                if c is None:
+                    return reply(False, "undock: not coupled")
+                other = req.target_id
+                if other is not None and not any(
+                    {ln.body_a, ln.body_b} == {self.robot_id, other} for ln in c.links
+                ):
+                    return reply(False, f"undock: not coupled to {other!r}")
+                self._end_job()
+                self._seq_offset += 1  # the undock counts as a goal
+                sep = DEFAULT_SEPARATION_M_S if req.separation_m_s is None else req.separation_m_s
+                self._job = _Job(
+                    "undock",
+                    next(self._job_ids),
+                    req.task_id,
+                    self.autopilot.goal_seq + self._seq_offset,
+                    other_id=other,
+                    separation_m_s=float(sep),
+                )
+                # Disarm first (the next Motors), so that nothing couples again at once.
+                self._armed.clear()
+                self._arm_for.clear()
+                self._commanded = True
+                detail = {"goal_seq": self._job.seq, **self._snap_tuple()}
+            return reply(True, detail=detail)
+        return self._on_dock(req, reply)
+
+    def _on_dock(
+        self, req: wire.TaskRequest, reply: Callable[..., wire.TaskReply]
+    ) -> wire.TaskReply:
+        tid = str(req.target_id)
+        with self._world_lock:
+            loaded = self.world.loaded
+            body = self.world.bodies.get(tid)
+            own_body = self.world.bodies.get(self.robot_id)
+            busy_t = self.world.busy_ports(tid)
+        if tid == self.robot_id:
+            return reply(False, "target_id: a robot cannot dock to itself")
+        if not loaded:
+            return reply(False, "dock: the world is not described yet, try again")
+        if body is None:
+            return reply(False, f"target_id: unknown body {tid!r}")
+        tv = body.vehicle
+        if tv is None or not tv.ports:
+            return reply(False, f"target_id: the ports of {tid!r} are not described")
+        try:
+            params = DockingParams(
+                **{
+                    k: v
+                    for k, v in (
+                        ("standoff_m", req.standoff_m),
+                        ("approach_speed_m_s", req.approach_speed_m_s),
+                        ("retries", req.retries),
+                    )
+                    if v is not None
+                }
+            )
+        except ValueError as exc:
+            return reply(False, str(exc))
+        with self._lock:
+            refused = self._refusal("dock")
+            if refused is not None:
+                return reply(False, refused)
+            c = self._coupling
+            if c is not None and tid in c.members:
+                return reply(False, f"target_id: already coupled to {tid!r}")
+            est = self._snap.estimate
+            if est is not None:
+                own_p, own_q = est.position_m, est.quat_wxyz
+            elif own_body is not None:
+                own_p, own_q = np.array(own_body.position_m), np.array(own_body.quat_wxyz)
+            else:
+                return reply(False, "dock: the robot's own pose is not known yet, try again")
+            try:
+                tport = req.target_port or default_target_port(
+                    body.kind, tv, body.position_m, body.quat_wxyz, own_p, busy_t
+                )
+                if tport in busy_t:
+                    raise ValueError(f"target_port: {tid}/{tport} is coupled already")
+                try:
+                    target = port_pose(body.position_m, body.quat_wxyz, tv.port(tport))
+                except KeyError as exc:
+                    raise ValueError(f"target_port: {exc.args[0]}") from None
+                busy_own = _own_ports_in(c, self.robot_id)
+                oport = req.port or choose_own_port(
+                    self.vehicle, target, own_q, body.kind, busy_own
+                )
+                if oport in busy_own:
+                    raise ValueError(f"port: {oport!r} is coupled already")
+                try:
+                    own_port = self.vehicle.port(oport)
+                except KeyError as exc:
+                    raise ValueError(f"port: {exc.args[0]}") from None
+            except ValueError as exc:
+                return reply(False, str(exc))
+            docking = Docking(
+                tid, tport, target, own_port, own_q, self._snap.time_s, params, req.task_id
+            )
+            self._end_job()
+            seq = self.autopilot.goto(docking.first_goal) + self._seq_offset
+            job = _Job(
+                "dock",
+                next(self._job_ids),
+                req.task_id,
+                seq,
+                docking=docking,
+                target_id=tid,
+                target_port=tport,
+                target_kind=body.kind,
+                own_port=oport,
+                params=params,
+            )
+            self._job = job
+            self._commanded = True
+            detail = {"goal_seq": seq, "port": oport, "target_port": tport, **self._snap_tuple()}
+        self._work.put(("prep", job.ident, tid, tport, body.kind))
         return reply(True, detail=detail)
 
     # ----------------------------------------------------------- the control step
@@ -698,41 +1128,542 @@ class Agent:
             self._restarted(msg.tick)
         self._last_tick = msg.tick
         state = state_from_sensors(msg)
+        events = self.events.take()
+        try:
+            with self._lock:
+                self._take_world_results()
+                view = self._follow_stack(msg)
+            if view is not None and view.anchored:
+                self._step_anchored(msg, state, view)
+                return
+            if view is not None and view.role == "member":
+                alloc = self._wait_allocation(msg.tick, view, deadline)
+                if alloc is None:
+                    with self._lock:  # the leader may be gone: elect again (take over)
+                        view = self._follow_stack(msg)
+                if view is not None and view.role == "member":
+                    self._step_member(msg, state, view, alloc)
+                    return
+        except Exception as exc:  # no motors this tick (the sim then flies it with motors off)
+            self.update_errors += 1
+            self.drops.drop(self.keys.sensors(self.robot_id), f"stack step failed: {exc!r}", exc)
+            return
+        self._step_flying(msg, state, view, events, deadline)
+
+    def _step_flying(
+        self,
+        msg: wire.Sensors,
+        state: RigidBodyState,
+        view: _StackView | None,
+        events: list[wire.Event],
+        deadline: float,
+    ) -> None:
+        """A solo robot, or a stack's leader: the autopilot flies (the stack)."""
         nb = self.neighbours.gather(msg.tick, msg.time_s, deadline)
         if nb.late:
             self.late_ticks += 1
+        shares: dict[str, tuple[float, ...]] | None = None
         try:
             with self._lock:
-                out = self.autopilot.update(msg.time_s, state, nb.positions_m, nb.velocities_m_s)
-                self._snap = _Snapshot(msg.tick, msg.time_s, out, msg.battery_soc, nb.late)
+                ignore = set(self._ignore) | {r for r in self._arm_for.values() if r}
+                if view is not None:
+                    ignore |= set(view.coupling.members)  # one body with us
+                q, qv = _without(nb, ignore)
+                out = self.autopilot.update(msg.time_s, state, q, qv, walls=self._walls)
+                self._dock_step(msg, out, events)
                 seq = out.goal_seq + self._seq_offset
+                if view is not None:
+                    shares = split_commands(view.model, out.commands)
+                    alloc = self._allocation(msg.tick, view, shares, seq)
+                self._snap = _Snapshot(
+                    msg.tick,
+                    msg.time_s,
+                    out,
+                    msg.battery_soc,
+                    nb.late,
+                    "none" if view is None else "leader",
+                    None if view is None else view.coupling.stack_id,
+                    estimate=out.estimate,
+                )
+                reported = self._reported(out.goal_state, seq)
+                armed = self._armed_now()
         except Exception as exc:  # no motors this tick (the sim then flies it with motors off)
             self.update_errors += 1
             self.drops.drop(self.keys.sensors(self.robot_id), f"update failed: {exc!r}", exc)
             return
+        if view is not None:
+            # Before our own motors: the members wait for it to send theirs.
+            self._publish_allocation(view.coupling.stack_id, alloc)
+            commands = shares.get(self.robot_id, ()) if shares is not None else ()
+            if len(commands) != self.vehicle.n_rotors:
+                commands = (0.0,) * self.vehicle.n_rotors
+        else:
+            commands = tuple(out.commands.tolist())
+        self._publish(msg, out.estimate, commands, armed, view)
+        if reported != self._last_reported:
+            self._last_reported = reported
+            self._publish_status()  # the launcher reacts to "reached"
+        self._after_publish()
+        self._progress()
+
+    def _step_member(
+        self,
+        msg: wire.Sensors,
+        state: RigidBodyState,
+        view: _StackView,
+        alloc: wire.StackAllocation | None,
+    ) -> None:
+        """A stack member: its share of the leader's allocation on its own motors; the
+        estimator follows the whole stack's wrench (so it could take over at once)."""
+        n = self.vehicle.n_rotors
+        with self._lock:
+            ap = self.autopilot
+            est = ap.observe(msg.time_s, state)
+            commands: tuple[float, ...] = (0.0,) * n
+            if alloc is None:
+                self.allocation_timeouts += 1
+                ap.applied(None)
+            else:
+                shares = {m.robot_id: m.commands for m in alloc.members}
+                try:
+                    u = join_commands(view.model, shares)
+                    ap.applied(view.model.assembly.effectiveness() @ np.clip(u, -1.0, 1.0))
+                except ValueError:  # a share of the wrong size: not this stack's model
+                    ap.applied(None)
+                own = alloc.commands_for(self.robot_id)
+                if own is not None and len(own) == n:
+                    commands = own
+            self._snap = _Snapshot(
+                msg.tick,
+                msg.time_s,
+                None,
+                msg.battery_soc,
+                (),
+                "member",
+                view.coupling.stack_id,
+                "stacked",
+                est,
+            )
+            reported = self._reported("none", ap.goal_seq + self._seq_offset)
+            armed = self._armed_now()
+        self._publish(msg, est, commands, armed, view)
+        if reported != self._last_reported:
+            self._last_reported = reported
+            self._publish_status()
+        self._after_publish()
+        self._progress()
+
+    def _step_anchored(self, msg: wire.Sensors, state: RigidBodyState, view: _StackView) -> None:
+        """Docked (a dock is in the stack): motors off; only undock is accepted."""
+        n = self.vehicle.n_rotors
+        with self._lock:
+            ap = self.autopilot
+            est = ap.observe(msg.time_s, state)
+            ap.applied(np.zeros(6))  # the stack is held fixed
+            charging = msg.charge_power_w is not None and msg.charge_power_w > 0
+            self._snap = _Snapshot(
+                msg.tick,
+                msg.time_s,
+                None,
+                msg.battery_soc,
+                (),
+                view.role,
+                view.coupling.stack_id,
+                "charging" if charging else "docked",
+                est,
+            )
+            reported = self._reported("none", ap.goal_seq + self._seq_offset)
+            armed = self._armed_now()
+        self._publish(msg, est, (0.0,) * n, armed, view)
+        if reported != self._last_reported:
+            self._last_reported = reported
+            self._publish_status()
+        self._after_publish()
+        self._progress()
+
+    def _publish(
+        self,
+        msg: wire.Sensors,
+        est: RigidBodyState,
+        commands: tuple[float, ...],
+        armed: tuple[str, ...],
+        view: _StackView | None,
+    ) -> None:
         # The estimate (filtered when the sensors are noisy), before the motors: the
         # sim's next tick, and so every neighbour's wait for it, comes after those.
-        est = out.estimate
         rs = wire.RobotState(
             robot_id=self.robot_id,
             tick=msg.tick,
             time_s=msg.time_s,
             position_m=tuple(est.position_m.tolist()),
             velocity_m_s=tuple(est.velocity_m_s.tolist()),
-            radius_m=self.autopilot.radius_m,
+            radius_m=self.own_radius_m,
+            stack_id=None if view is None else view.coupling.stack_id,
         )
         data = wire.encode(rs)
         self._own_state = data
         self._pub_state.put(data)
         motors = wire.Motors(
-            robot_id=self.robot_id, tick=msg.tick, commands=tuple(out.commands.tolist())
+            robot_id=self.robot_id, tick=msg.tick, commands=commands, armed_ports=armed
         )
         self._pub_motors.put(wire.encode(motors))
         self.ticks += 1
-        if (out.goal_state, seq) != self._last_reported:
-            self._last_reported = (out.goal_state, seq)
-            self._publish_status()  # the launcher reacts to "reached"
-        self._progress()
+
+    def _allocation(
+        self,
+        tick: int,
+        view: _StackView,
+        shares: dict[str, tuple[float, ...]],
+        seq: int,
+    ) -> wire.StackAllocation:
+        """The leader's StackAllocation: every live robot's share, the goals (ours first)."""
+        ap = self.autopilot
+        goals = ([ap.goal] if ap.goal is not None else []) + list(ap.queued)
+        return wire.StackAllocation(
+            stack_id=view.coupling.stack_id,
+            tick=tick,
+            leader=self.robot_id,
+            members=tuple(
+                wire.MemberCommands(robot_id=r, commands=u) for r, u in shares.items() if u
+            ),
+            dropped=view.model.dropped,
+            goals=tuple(
+                wire.StackGoal(
+                    frame_id=self.robot_id,
+                    position_m=g.position_m,
+                    quat_wxyz=g.quat_wxyz,
+                    tolerance_m=g.tolerance_m,
+                    tolerance_rad=g.tolerance_rad,
+                    hold_s=g.hold_s,
+                    max_speed_m_s=g.max_speed_m_s,
+                    task_id=g.task_id,
+                )
+                for g in goals[:MAX_STACK_GOALS]
+            ),
+            goal_seq=seq,
+        )
+
+    def _publish_allocation(self, stack_id: str, alloc: wire.StackAllocation) -> None:
+        pub = self._pub_alloc.get(stack_id)
+        if pub is None:
+            pub = self.session.declare_publisher(
+                self.keys.stack_allocation(stack_id),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                express=True,
+            )
+            self._pub_alloc[stack_id] = pub
+        pub.put(wire.encode(alloc))
+
+    def _wait_allocation(
+        self, tick: int, view: _StackView, deadline: float
+    ) -> wire.StackAllocation | None:
+        """A member waits (bounded) for the leader's allocation of this tick; it stops
+        waiting at once when the leader's token goes (a robot it has seen before)."""
+        leader = view.leader
+        seen_before = leader in self.neighbours.seen()
+
+        def gone() -> bool:
+            return seen_before and leader not in self.neighbours.alive()
+
+        return self.allocations.wait(view.coupling.stack_id, tick, deadline, gone)
+
+    def _armed_now(self) -> tuple[str, ...]:
+        """Ports armed this tick: by arm tasks, by the docking leg, and those coupled."""
+        ports = set(self._armed) | set(_own_ports_in(self._coupling, self.robot_id))
+        job = self._job
+        if job is not None and job.kind == "dock" and job.docking is not None:
+            if job.docking.phase in ("final", "confirm", "docked") and job.own_port:
+                ports.add(job.own_port)
+        return tuple(sorted(ports))[:8]
+
+    def _reported(self, goal_state: str, seq: int) -> tuple[str, int]:
+        job = self._job
+        if job is not None:
+            return job.state, job.seq
+        return goal_state, seq
+
+    def _after_publish(self) -> None:
+        """After this tick's motors are out: an undock's uncouple request may go (its
+        disarmed ports are on the wire now)."""
+        with self._lock:
+            job = self._job
+            if job is not None and job.kind == "undock" and not job.sent:
+                job.sent = True
+                self._work.put(("uncouple", job.ident, job.other_id, job.separation_m_s))
+
+    # ----------------------------------------------------------- docking and stacks
+
+    def _dock_step(self, msg: wire.Sensors, out: AutopilotOutput, events: list[wire.Event]) -> None:
+        """One tick of a dock task's phase machine (under the lock, after the update)."""
+        job = self._job
+        if job is None or job.kind != "dock" or job.docking is None or not job.ready:
+            if job is None or job.kind != "dock":
+                self._walls, self._ignore = True, frozenset()
+            return
+        d = job.docking
+        if d.phase == "docked":
+            return
+        tid = job.target_id
+        c = msg.coupling
+        coupled = (c is not None and tid in c.members) or any(
+            ev.kind == "coupled" and tid in ev.bodies for ev in events
+        )
+        contact = next(
+            (
+                str(ev.detail.get("reason", "contact"))
+                for ev in events
+                if ev.kind == "contact" and tid in ev.bodies
+            ),
+            None,
+        )
+        was = d.phase
+        st = d.step(
+            msg.time_s,
+            out.estimate.position_m,
+            out.estimate.quat_wxyz,
+            out.goal_state,
+            coupled=coupled,
+            contact=contact,
+        )
+        if st.new_goal:
+            self.autopilot.retarget(st.goal)
+        self._walls = st.walls
+        self._ignore = frozenset({tid}) if st.ignore_target and tid else frozenset()
+        job.state, job.fault = st.state, st.fault
+        if st.phase != was:
+            log.info(
+                "dock %s/%s: %s -> %s (attempt %d)", tid, job.target_port, was, st.phase, st.attempt
+            )
+            if st.phase == "failed":
+                log.warning("%s", st.fault)
+                if job.target_kind == "robot" and tid and job.target_port:
+                    self._work.put(("arm_remote", tid, job.target_port, False))
+
+    def _take_world_results(self) -> None:
+        """What the world thread learnt for the jobs (under the lock)."""
+        for ident, target, fault in self._prep_results:
+            job = self._job
+            if job is None or job.ident != ident or job.docking is None:
+                continue
+            if target is None:
+                job.state, job.fault = "failed", fault
+                self.autopilot.hold()
+                log.warning("%s", fault)
+                continue
+            d = job.docking
+            job.docking = Docking(
+                d.target_id,
+                d.target_port,
+                target,
+                d.own_port,
+                so3.rot_to_quat(d.rotation),
+                self._snap.time_s,
+                job.params,
+                job.task_id,
+            )
+            job.ready = True
+            self.autopilot.retarget(job.docking.first_goal)
+        self._prep_results.clear()
+        for ident, fault in self._uncouple_results:
+            job = self._job
+            if job is not None and job.ident == ident and fault is not None:
+                job.state, job.fault = "failed", fault
+                log.warning("%s", fault)
+        self._uncouple_results.clear()
+
+    def _vehicles(self) -> dict[str, Vehicle | None]:
+        """Member vehicles as described: robots; payloads only if their mass is declared."""
+        with self._world_lock:
+            bodies = list(self.world.bodies.values())
+        out: dict[str, Vehicle | None] = {}
+        for b in bodies:
+            if b.kind == "robot" or (b.kind == "payload" and b.mass_declared):
+                out[b.body_id] = b.vehicle
+        out[self.robot_id] = self.vehicle
+        return out
+
+    def _follow_stack(self, msg: wire.Sensors) -> _StackView | None:
+        """Follow the composition in ``msg.coupling`` (under the lock): a new or changed
+        stack is flown as one body from where it is (hold); a lost member's rotors are
+        dropped (goals kept); a lost leader is replaced by the next robot id, which
+        carries on with the goals of the last allocation. Returns the current view."""
+        c = msg.coupling
+        self._coupling = c
+        job = self._job
+        ap = self.autopilot
+        if c is None:
+            if self._view is not None:
+                # Uncoupled: back to our own body, brake to rest from where we are.
+                self.stack_changes += 1
+                ap.set_vehicle(self.vehicle)
+                ap.hold()
+                self._armed.clear()
+                self._arm_for.clear()
+                self._walls, self._ignore = True, frozenset()
+                self._view = None
+                log.info("uncoupled: flying solo")
+                if job is not None and job.kind == "undock" and job.state == "active":
+                    job.state = "reached"
+            return None
+        if job is not None and job.kind == "dock" and job.state == "active":
+            if job.target_id in c.members:
+                job.state, job.fault = "reached", None
+        alive = self.neighbours.alive() | {self.robot_id}
+        seen = self.neighbours.seen()
+        # A robot never seen (its token not heard yet) is given the benefit of the doubt.
+        live = frozenset(r for r in c.robots() if r in alive or r not in seen)
+        vehicles = self._vehicles()
+        known = frozenset(m for m in c.members if vehicles.get(m) is not None)
+        comp = _composition(c)
+        v = self._view
+        leader = elect_leader(c, live) or self.robot_id
+        role = "leader" if leader == self.robot_id else "member"
+        if v is None or v.comp != comp:
+            model = build_stack(c, self.robot_id, vehicles, live)
+            self.stack_changes += 1
+            ap.set_vehicle(model.assembly, model.radius_m)
+            ap.hold()  # a new body: brake to rest from where it is
+            if job is not None and job.kind == "dock" and job.state != "active":
+                self._walls, self._ignore = True, frozenset()
+            log.info("stack %s: %s, %s (leader %s)", c.stack_id, ", ".join(c.members), role, leader)
+            self._view = _StackView(comp, c, model, live, known, leader, role, is_anchored(c))
+        elif v.live != live or v.known != known:
+            model = build_stack(v.coupling, self.robot_id, vehicles, live)
+            ap.set_vehicle(model.assembly, model.radius_m)  # goals kept, re-planned
+            if v.role == "member" and role == "leader":
+                self._take_over(v.coupling, v.leader)
+            elif model.dropped != v.model.dropped:
+                log.warning("stack %s: dropped %s", c.stack_id, ", ".join(model.dropped))
+            self._view = _StackView(comp, v.coupling, model, live, known, leader, role, v.anchored)
+        return self._view
+
+    def _take_over(self, coupling: wire.Coupling, old: str) -> None:
+        """Lead the stack: carry on with the last allocation's goals in our own frame."""
+        self.takeovers += 1
+        ap = self.autopilot
+        last = self.allocations.latest(coupling.stack_id)
+        ap.hold()
+        goals: list[Goal] = []
+        for g in () if last is None else last.goals:
+            try:
+                p, q = reexpress_pose(
+                    coupling, g.frame_id, self.robot_id, g.position_m, g.quat_wxyz
+                )
+                goals.append(
+                    Goal(
+                        tuple(p.tolist()),  # type: ignore[arg-type]
+                        tuple(q.tolist()),  # type: ignore[arg-type]
+                        max_speed_m_s=g.max_speed_m_s,
+                        tolerance_m=g.tolerance_m,
+                        tolerance_rad=g.tolerance_rad,
+                        hold_s=g.hold_s,
+                        task_id=g.task_id,
+                    )
+                )
+            except ValueError as exc:  # a frame that is not a member: skip that goal
+                log.warning("stack goal of %s not taken over: %s", g.frame_id, exc)
+        for i, goal in enumerate(goals):
+            ap.goto(goal, queue=i > 0)
+        if last is not None:
+            # Goal numbers carry on from the old leader's.
+            self._seq_offset = last.goal_seq - ap.goal_seq - (1 if goals else 0)
+        log.warning(
+            "leader %s gone: taking over stack %s with %d goals", old, coupling.stack_id, len(goals)
+        )
+
+    # ----------------------------------------------------------- the world thread
+
+    def _world_loop(self) -> None:
+        """Blocking world queries, one at a time: the full describe (at start and after
+        spawned/removed/coupled/uncoupled events), a dock task's fresh target pose and
+        the target robot's arming, an undock's uncouple, a remote disarm."""
+        last_try = -math.inf
+        done_at = -math.inf  # when the last full describe started
+        while not self._closed.is_set() and not self.stop.is_set():
+            try:
+                item = self._work.get(timeout=_POLL_S)
+            except queue.Empty:
+                with self._world_lock:
+                    loaded = self.world.loaded
+                if loaded or time.monotonic() - last_try < _DESCRIBE_RETRY_S:
+                    continue
+                item = ("refresh",)
+            try:
+                if item[0] == "refresh":
+                    queued = item[1] if len(item) > 1 else math.inf
+                    if queued < done_at:
+                        continue  # a later describe has it already
+                    last_try = done_at = time.monotonic()
+                    self._refresh_world()
+                elif item[0] == "prep":
+                    self._prepare_dock(*item[1:])
+                elif item[0] == "uncouple":
+                    self._uncouple(*item[1:])
+                elif item[0] == "arm_remote":
+                    self._arm_remote(*item[1:])
+            except Exception as exc:  # never take the thread down
+                log.warning("world request %s failed: %r", item[0], exc)
+
+    def _refresh_world(self) -> None:
+        req = wire.WorldRequest(op="describe", requester=self.robot_id)
+        try:
+            reply = net.request(self.session, self.keys.world(), req, wire.WorldReply, 2.0)
+        except (net.NoReplyError, net.RemoteError, wire.WireError) as exc:
+            log.debug("describe failed: %r", exc)
+            return
+        if not reply.ok:
+            return
+        with self._world_lock:
+            self.world = WorldCache({b.body_id: b for b in reply.bodies}, reply.links, True)
+
+    def _prepare_dock(self, ident: int, target_id: str, target_port: str, kind: str) -> None:
+        """The target port's pose now (describe), and a robot target arms its port."""
+        target: PortPose | None = None
+        fault: str | None = None
+        try:
+            req = wire.WorldRequest(op="describe", body_id=target_id, requester=self.robot_id)
+            reply = net.request(self.session, self.keys.world(), req, wire.WorldReply, 2.0)
+            body = next((b for b in reply.bodies if b.body_id == target_id), None)
+            if not reply.ok or body is None or body.vehicle is None:
+                raise ValueError(reply.reason or f"{target_id!r} is not described")
+            target = port_pose(body.position_m, body.quat_wxyz, body.vehicle.port(target_port))
+            if kind == "robot":
+                arm = wire.TaskRequest(
+                    op="arm", port=target_port, armed=True, target_id=self.robot_id
+                )
+                r = net.request(self.session, self.keys.task(target_id), arm, wire.TaskReply, 2.0)
+                if not r.ok:
+                    raise ValueError(f"{target_id} refused to arm {target_port}: {r.reason}")
+        except (net.NoReplyError, net.RemoteError, wire.WireError, KeyError, ValueError) as exc:
+            target = None
+            fault = f"dock {target_id}/{target_port}: {exc}"
+        with self._lock:
+            self._prep_results.append((ident, target, fault))
+
+    def _uncouple(self, ident: int, other_id: str | None, separation_m_s: float) -> None:
+        req = wire.WorldRequest(
+            op="uncouple",
+            body_id=self.robot_id,
+            other_id=other_id,
+            separation_m_s=separation_m_s,
+            requester=self.robot_id,
+        )
+        fault: str | None = None
+        try:
+            reply = net.request(self.session, self.keys.world(), req, wire.WorldReply, 2.0)
+            if not reply.ok:
+                fault = f"undock: {reply.reason}"
+        except (net.NoReplyError, net.RemoteError, wire.WireError) as exc:
+            fault = f"undock: {exc}"
+        with self._lock:
+            self._uncouple_results.append((ident, fault))
+
+    def _arm_remote(self, target_id: str, port: str, armed: bool) -> None:
+        req = wire.TaskRequest(op="arm", port=port, armed=armed, target_id=self.robot_id)
+        try:
+            net.request(self.session, self.keys.task(target_id), req, wire.TaskReply, 2.0)
+        except (net.NoReplyError, net.RemoteError, wire.WireError) as exc:
+            log.info("arm %s of %s (%s) not sent: %r", port, target_id, armed, exc)
 
     def _restarted(self, tick: int) -> None:
         """A new simulator: fly the current goal again, then the queued ones."""
@@ -745,6 +1676,14 @@ class Agent:
                 self.autopilot.goto(g, queue=i > 0)
             self._seq_offset = first - 1
             self._last_reported = ("none", 0)
+            # The new world's couplings come with its sensors; a dock task starts over
+            # only if asked again.
+            self._view, self._coupling, self._job = None, None, None
+            self._armed.clear()
+            self._arm_for.clear()
+            self._walls, self._ignore = True, frozenset()
+        self.allocations.restart()
+        self._work.put(("refresh", time.monotonic()))
         self.neighbours.restart(tick)
         self.restarts += 1
         log.warning(
@@ -778,9 +1717,22 @@ class Agent:
             offset = self._seq_offset
             busy = ap.goal is not None or bool(ap.queued)
             commanded = self._commanded
+            job = self._job
+            job_view = None if job is None else (job.kind, job.state, job.fault, job.seq)
+            job_task = None if job is None else job.task_id
+            job_goal = None
+            if job is not None and job.docking is not None and job.docking.phase != "docked":
+                job_goal = job.docking.standoff_goal
+                if job.docking.phase in ("final", "confirm"):
+                    job_goal = job.docking.contact_goal
+            seq_now = ap.goal_seq + offset
         faults: list[str] = []
         if mode is None:
             mode = "goto" if busy else ("hold" if commanded else "idle")
+            if snap.mode is not None:
+                mode = snap.mode  # docked, charging, stacked
+            elif job_view is not None and job_view[1] == "active":
+                mode = "docking" if job_view[0] == "dock" else "undocking"
             if gap > self.options.sensor_timeout_s:
                 mode = "no_sensors"
                 faults.append(f"no sensors for {gap:.1f} s")
@@ -788,12 +1740,23 @@ class Agent:
             faults.append(f"late neighbour states: {', '.join(snap.late)}")
         out = snap.out
         goal = None if out is None else out.goal
+        goal_state = "none" if out is None else out.goal_state
+        goal_seq = 0 if out is None else out.goal_seq + offset
+        if snap.stack_role != "none" and out is None:
+            goal_seq = seq_now
+        task_id = None if goal is None else goal.task_id
+        if job_view is not None:
+            _, goal_state, fault, goal_seq = job_view
+            task_id = job_task
+            goal = job_goal
+            if fault is not None:
+                faults.append(fault)
         return wire.Status(
             robot_id=self.robot_id,
             time_s=snap.time_s,
             mode=mode,
             tick=snap.tick,
-            task_id=None if goal is None else goal.task_id,
+            task_id=task_id,
             goal_position_m=None if goal is None else goal.position_m,
             goal_quat_wxyz=None if goal is None else goal.quat_wxyz,
             position_error_m=None if out is None else out.position_error_m,
@@ -801,10 +1764,12 @@ class Agent:
             saturation=None if out is None else out.saturation,
             battery_soc=snap.battery_soc,
             health="degraded" if faults else "ok",
-            faults=tuple(faults),
+            faults=tuple(f[: wire.MAX_STR_LEN] for f in faults),
+            stack_role=snap.stack_role,
+            stack_id=snap.stack_id,
             sensor_gap_s=gap,
-            goal_state="none" if out is None else out.goal_state,
-            goal_seq=0 if out is None else out.goal_seq + offset,
+            goal_state=goal_state,
+            goal_seq=goal_seq,
         )
 
     def _publish_status(self) -> None:

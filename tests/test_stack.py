@@ -5,11 +5,15 @@ change, a member loss and the uncoupling."""
 from __future__ import annotations
 
 import math
+import signal
 
 import numpy as np
 import pytest
+import zenoh
+from cobot_procs import wait_until
+from test_agent import BLOCK, KEYS, AgentProc, FakeSim, StatusLog, goto, task, token_present
 
-from cobot import so3, wire
+from cobot import net, so3, wire
 from cobot.attainable import analyse
 from cobot.scenario import ModuleBox
 from cobot.vehicle import MassProperties, Port, Vehicle, space_cobot
@@ -293,3 +297,180 @@ def test_uncoupling_returns_both_to_solo_without_a_jolt():
     # they stopped about v^2 / (2 a_max) further on, still apart
     d = np.linalg.norm(world.truth("a").position_m - world.truth("b").position_m)
     assert d > H - 0.01
+
+
+# ---------------------------------------------------------------------------
+# Real agent processes over Zenoh; the simulator played by the test (a welded World,
+# the coupling in every Sensors as the sim sends it)
+# ---------------------------------------------------------------------------
+
+
+class StackSim(FakeSim):
+    """:class:`FakeSim` whose robots ``a`` and ``b`` are welded top to bottom: their
+    ``Sensors`` carry the coupling (poses relative to ``a`` from the truth)."""
+
+    def __init__(self, session: zenoh.Session, world: World) -> None:
+        super().__init__(session, world)
+        self.kinds = ("robot", "robot")
+
+    def coupling(self) -> wire.Coupling:
+        ta, tb = self.world.truth("a"), self.world.truth("b")
+        ra = ta.rotation
+        return wire.Coupling(
+            stack_id="stack-a",
+            members=("a", "b"),
+            member_kinds=self.kinds,
+            member_position_m=((0.0, 0.0, 0.0), tuple(ra.T @ (tb.position_m - ta.position_m))),
+            member_quat_wxyz=(
+                (1.0, 0.0, 0.0, 0.0),
+                tuple(so3.rot_to_quat(ra.T @ tb.rotation).tolist()),
+            ),
+            links=(wire.CouplingLink(body_a="a", port_a="top", body_b="b", port_b="bottom"),),
+        )
+
+    def publish_all(self) -> int:
+        c = self.coupling()
+        b = self.world.sensors_batch()
+        for i, r in enumerate(b.ids):
+            msg = wire.Sensors(
+                robot_id=r,
+                tick=b.tick,
+                time_s=b.time_s,
+                position_m=tuple(b.position_m[i].tolist()),
+                velocity_m_s=tuple(b.velocity_m_s[i].tolist()),
+                quat_wxyz=tuple(b.quat_wxyz[i].tolist()),
+                omega_rad_s=tuple(b.omega_rad_s[i].tolist()),
+                coupling=c,
+            )
+            self.session.put(KEYS.sensors(r), wire.encode(msg), congestion_control=BLOCK)
+        return b.tick
+
+    def fly(self, ticks: int, live: tuple[str, ...]) -> None:
+        """Lockstep: sensors out, every live robot's motors in, step (the dead fly
+        with their motors off)."""
+        for _ in range(ticks):
+            k = self.publish_all()
+            cmds = {r: self.wait_motors(r, k, 30.0) for r in live}
+            self.world.step(cmds)
+
+
+class Allocations:
+    """Every StackAllocation of one stack."""
+
+    def __init__(self, session: zenoh.Session, stack_id: str) -> None:
+        self.items: list[wire.StackAllocation] = []
+        self.drops = net.DropCounter()
+        self.sub = session.declare_subscriber(
+            KEYS.stack_allocation(stack_id),
+            net.guarded(lambda k, m: self.items.append(m), wire.StackAllocation, self.drops),
+        )
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        assert self.drops.total == 0
+
+
+STACK_GOAL = Goal((0.6, 0.4, 1.2), quat_deg((0, 0, 30)), hold_s=0.3, task_id="g1")
+
+
+def start_stack(router: str, session: zenoh.Session):
+    world, _ = stacked_world()
+    sim = StackSim(session, world)
+    status = {r: StatusLog(session, r) for r in "ab"}
+    allocs = Allocations(session, "stack-a")
+    agents = {r: AgentProc(router, r, "--neighbour-wait-ms", "20000") for r in "ab"}
+    assert wait_until(lambda: all(token_present(session, KEYS.alive(r)) for r in "ab"), 20)
+    sim.fly(5, ("a", "b"))  # both see the stack
+    return world, sim, status, allocs, agents
+
+
+def stop_stack(sim, status, allocs, agents) -> dict[str, dict]:
+    stats = {}
+    for r, a in agents.items():
+        if a.proc.poll() is None:
+            stats[r] = a.stop_ok()
+        else:
+            a.stop()
+    for s in status.values():
+        s.close()
+    allocs.close()
+    sim.close()
+    return stats
+
+
+def test_a_stack_of_two_agents_flies_as_one_and_members_refuse_goals(router, session):
+    """a (lowest id) leads: it allocates over all 12 rotors and publishes each share on
+    stack/stack-a/allocation before its own motors; b commands only its own share;
+    a goal to b is refused naming the leader; the stack reaches a's goal."""
+    world, sim, status, allocs, agents = start_stack(router, session)
+    try:
+        r = task(session, "b", op="goto", position_m=(0.0, 0.0, 1.0), quat_wxyz=(1, 0, 0, 0))
+        assert not r.ok and r.reason == "stacked: send goals to leader a"
+        assert not task(session, "b", op="hold").ok
+        assert goto(session, "a", STACK_GOAL).ok
+        sim.fly(1200, ("a", "b"))
+        st = status["a"].wait_for(lambda s: s.goal_state == "reached" and s.goal_seq == 1)
+        assert (st.stack_role, st.stack_id, st.task_id) == ("leader", "stack-a", "g1")
+        sb = status["b"].wait_for(lambda s: s.tick is not None and s.tick > 1000)
+        assert (sb.stack_role, sb.stack_id, sb.mode) == ("member", "stack-a", "stacked")
+    finally:
+        stats = stop_stack(sim, status, allocs, agents)
+    ta = world.truth("a")
+    assert np.linalg.norm(ta.position_m - STACK_GOAL.position_m) < STACK_GOAL.tolerance_m
+    assert so3.rotation_angle(STACK_GOAL.rotation.T @ ta.rotation) < STACK_GOAL.tolerance_rad
+    last = allocs.items[-1]
+    assert last.leader == "a" and last.dropped == () and last.goal_seq == 1
+    assert [m.robot_id for m in last.members] == ["a", "b"]
+    assert [len(m.commands) for m in last.members] == [6, 6]
+    # b sent exactly its share of every tick (the sim's record of b's motors)
+    for al in allocs.items[-50:]:
+        np.testing.assert_array_equal(sim.motors[("b", al.tick)], al.commands_for("b"))
+        np.testing.assert_array_equal(sim.motors[("a", al.tick)], al.commands_for("a"))
+    assert stats["b"]["allocation_timeouts"] == 0 and stats["a"]["takeovers"] == 0
+
+
+def test_the_member_takes_over_when_the_leader_is_killed(router, session):
+    """a is SIGKILLed on the way: b leads from the next tick, with a's goal re-expressed
+    for its own frame (and its goal number), allocates over its own rotors only
+    (dropped: a) and the stack reaches a's goal."""
+    world, sim, status, allocs, agents = start_stack(router, session)
+    try:
+        assert goto(session, "a", STACK_GOAL).ok
+        sim.fly(300, ("a", "b"))
+        agents["a"].stop(signal.SIGKILL)
+        assert wait_until(lambda: not token_present(session, KEYS.alive("a")), 20)
+        sim.fly(2500, ("b",))
+        st = status["b"].wait_for(lambda s: s.goal_state == "reached", 20)
+        assert (st.stack_role, st.goal_seq, st.task_id) == ("leader", 1, "g1")
+    finally:
+        stats = stop_stack(sim, status, allocs, agents)
+    ta = world.truth("a")
+    assert np.linalg.norm(ta.position_m - STACK_GOAL.position_m) < STACK_GOAL.tolerance_m
+    assert so3.rotation_angle(STACK_GOAL.rotation.T @ ta.rotation) < STACK_GOAL.tolerance_rad
+    by_b = [al for al in allocs.items if al.leader == "b"]
+    assert by_b and by_b[-1].dropped == ("a",) and [m.robot_id for m in by_b[-1].members] == ["b"]
+    assert stats["b"]["takeovers"] == 1
+    # b took over in the first tick a's allocation did not come
+    first_b = by_b[0].tick
+    assert max(al.tick for al in allocs.items if al.leader == "a") == first_b - 1
+
+
+def test_the_leader_drops_a_killed_member(router, session):
+    """b is SIGKILLed on the way: a re-allocates without b's rotors (StackAllocation
+    .dropped names b; b flies motors-off as mass) and the stack still reaches the goal."""
+    world, sim, status, allocs, agents = start_stack(router, session)
+    try:
+        assert goto(session, "a", STACK_GOAL).ok
+        sim.fly(300, ("a", "b"))
+        agents["b"].stop(signal.SIGKILL)
+        assert wait_until(lambda: not token_present(session, KEYS.alive("b")), 20)
+        sim.fly(2500, ("a",))
+        st = status["a"].wait_for(lambda s: s.goal_state == "reached", 20)
+        assert (st.stack_role, st.goal_seq) == ("leader", 1)
+    finally:
+        stop_stack(sim, status, allocs, agents)
+    ta = world.truth("a")
+    assert np.linalg.norm(ta.position_m - STACK_GOAL.position_m) < STACK_GOAL.tolerance_m
+    last = allocs.items[-1]
+    assert last.leader == "a" and last.dropped == ("b",)
+    assert [m.robot_id for m in last.members] == ["a"]
