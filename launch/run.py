@@ -316,9 +316,9 @@ class Director:
             ),
         ]
         self._radius = {r.id: r.vehicle.radius_m for r in scenario.robots}
-        #: Checked while a request waits for its agent: a reason to give up (e.g. the
-        #: sim crashed), or None.
-        self.abort: Callable[[], str | None] | None = None
+        #: ``abort(robot_id)`` is checked while a request waits for that robot's agent:
+        #: a reason to give up (the sim or the agent exited), or None.
+        self.abort: Callable[[str], str | None] | None = None
 
     def close(self) -> None:
         for s in self._subs:
@@ -548,9 +548,14 @@ class Director:
                 continue
             self._send_from(r.id, timeout_s, first=True)
 
-    def pump(self, timeout_s: float = 10.0) -> None:
-        """Send the goals that waited for the one before them, now that it is done."""
+    def pump(self, timeout_s: float = 10.0, skip: Iterable[str] = ()) -> None:
+        """Send the goals that waited for the one before them, now that it is done
+        (not to the robots in ``skip``, e.g. those whose agent exited). A goal that
+        cannot be sent has failed."""
+        skipped = set(skip)
         for rid, route in self.routes.items():
+            if rid in skipped:
+                continue
             goals = route.robot.goals
             with self.lock:
                 if route.next_i >= len(goals) or not route.waiting:
@@ -562,7 +567,12 @@ class Director:
                 if prev.failed or not done:
                     continue
                 route.waiting = False
-            self._send_from(rid, timeout_s)
+            try:
+                self._send_from(rid, timeout_s)
+            except (RuntimeError, NoReplyError, RemoteError, wire.WireError) as exc:
+                with self.lock:
+                    self.results[rid].goals[route.next_i].failed = f"not sent: {exc}"
+                route.next_i = len(goals)
 
     def _send_from(self, rid: str, timeout_s: float, first: bool = False) -> None:
         """Send goals from ``next_i`` until one must wait. The goal right after a done one
@@ -600,8 +610,14 @@ class Director:
             return
 
     def _send(self, rid: str, req: wire.TaskRequest, timeout_s: float) -> wire.TaskReply:
+        abort = self.abort
         reply = _retry_request(
-            self.session, self.keys.task(rid), req, wire.TaskReply, timeout_s, self.abort
+            self.session,
+            self.keys.task(rid),
+            req,
+            wire.TaskReply,
+            timeout_s,
+            None if abort is None else (lambda: abort(rid)),
         )
         assert isinstance(reply, wire.TaskReply)
         return reply
@@ -897,8 +913,10 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
         with open_session(client) as session:
             director = Director(scenario, session, keys, keep_truth=opts.keep_truth)
 
-            def crashed_child() -> str | None:
-                dead = [c for c in sup.crashed() if c not in agents.values()]
+            def crashed_child(robot_id: str | None = None) -> str | None:
+                """A child whose exit ends a wait: any but the other robots' agents."""
+                mine = agents.get(robot_id) if robot_id is not None else None
+                dead = [c for c in sup.crashed() if c not in agents.values() or c is mine]
                 return f"{dead[0].name} exited with {dead[0].returncode()}" if dead else None
 
             director.abort = crashed_child
@@ -929,7 +947,7 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
                     if director.all_done(flying):
                         reason = "a goal failed"
                         break
-                    director.pump(timeout_s=opts.start_timeout_s)
+                    director.pump(timeout_s=opts.start_timeout_s, skip=lost)
                     crashed = [
                         c for c in sup.crashed() if c.name != "sim" and c not in agents.values()
                     ]

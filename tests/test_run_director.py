@@ -326,3 +326,24 @@ def test_a_sim_that_cannot_start_fails_the_run_at_once(tmp_path, no_orphans):
     result = run_scenario(f, RunOptions(log_dir=tmp_path / "logs", start_timeout_s=60.0))
     assert not result.ok and "could not hand out the routes: sim exited with" in result.reason
     assert result.ticks == 0
+
+
+def test_a_goal_for_an_agent_that_exited_fails_without_waiting(session, other, tmp_path):
+    f = tmp_path / "s.toml"
+    f.write_text(SCENARIO)
+    agent, sim = FakeAgent(other), FakeSim(other)
+    director = Director(load_scenario(f), session, KEYS)
+    res = director.results["r1"]
+    try:
+        director.send_routes(timeout_s=10.0)
+        sim.frame(100, (0.0, 0.0, 0.5))
+        sim.report(100, "r1-goal0")
+        _until(lambda: res.goals[0].reached, "goal 0")
+        agent.q.undeclare()  # the agent is gone: the dock that waited cannot go out
+        director.abort = lambda rid: f"agent-{rid} exited with -9"
+        director.pump(timeout_s=60.0)  # gives up at the first unanswered try, not after 60 s
+        assert res.goals[1].failed == "not sent: agent-r1 exited with -9"
+        assert director.all_done() and not director.all_reached()
+        director.pump(timeout_s=60.0, skip=["r1"])  # nothing left to send
+    finally:
+        director.close()
