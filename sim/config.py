@@ -11,7 +11,13 @@ module box is given, as in scenario files, by ``module_min_m`` / ``module_max_m`
      "motor_time_constant_s": 0.05,          # optional first-order motor lag
      "cabin_drag": {"linear_n_s_m": 0.0, "quadratic_n_s2_m2": 0.07,
                     "angular_linear_nm_s_rad": 0.0,
-                    "angular_quadratic_nm_s2_rad2": 0.0}}
+                    "angular_quadratic_nm_s2_rad2": 0.0},
+     # the coupling rule (sim.coupling) and contact episodes
+     "couple_distance_m": 0.03, "couple_angle_deg": 6.0,
+     "couple_speed_m_s": 0.15, "couple_omega_rad_s": 0.3, "contact_gap_s": 0.1,
+     # every robot's battery (sim.battery.BatteryParams)
+     "battery_capacity_wh": 60.0, "avionics_w": 12.0, "max_charge_w": 60.0,
+     "motor_efficiency": 0.8, "charge_efficiency": 1.0, "rotor_rated_power_w": 24.4}
 """
 
 from __future__ import annotations
@@ -22,6 +28,8 @@ from dataclasses import dataclass, field, fields
 from typing import Any
 
 from cobot.scenario import ModuleBox
+from sim.battery import BatteryParams
+from sim.coupling import CouplingRule
 
 #: Seeds are Philox keys (see :mod:`sim.sensors`): unsigned 64-bit integers.
 MAX_SEED = 2**64 - 1
@@ -128,6 +136,16 @@ class WorldConfig:
     motor_time_constant_s : first-order motor lag (None: rotors follow commands at once).
     cabin_drag : still-air drag on every free body (None: no drag).
     wall_thickness_m : thickness of the module's wall boxes.
+    couple_distance_m, couple_angle_deg, couple_speed_m_s, couple_omega_rad_s :
+        the coupling rule's thresholds (:mod:`sim.coupling`): port points at most
+        3 cm apart, axes opposed within 6 deg, port points' relative speed at most
+        0.15 m/s, relative angular speed at most 0.3 rad/s. A latch of a few
+        centimetres' capture range, engaged at a walking-pace approach.
+    contact_gap_s : two bodies apart for longer than this end a contact episode
+        (one ``contact`` event per episode; a pair in a failed episode does not
+        couple until it ends).
+    battery : every robot's battery (a vehicle's ``extra`` may override a field,
+        see :class:`sim.world.World`).
     """
 
     module: ModuleBox = field(default_factory=ModuleBox)
@@ -138,6 +156,12 @@ class WorldConfig:
     motor_time_constant_s: float | None = None
     cabin_drag: CabinDrag | None = None
     wall_thickness_m: float = 0.2
+    couple_distance_m: float = 0.03
+    couple_angle_deg: float = 6.0
+    couple_speed_m_s: float = 0.15
+    couple_omega_rad_s: float = 0.3
+    contact_gap_s: float = 0.1
+    battery: BatteryParams = field(default_factory=BatteryParams)
 
     def __post_init__(self) -> None:
         dt = _finite(self.physics_dt_s, "physics_dt_s", strict=True)
@@ -162,6 +186,23 @@ class WorldConfig:
             raise ValueError(f"noise: expected a SensorNoise or a preset name, got {self.noise!r}")
         if self.cabin_drag is not None and not isinstance(self.cabin_drag, CabinDrag):
             raise ValueError(f"cabin_drag: expected a CabinDrag or None, got {self.cabin_drag!r}")
+        for name in ("couple_distance_m", "couple_speed_m_s", "couple_omega_rad_s"):
+            _finite(getattr(self, name), name, strict=True)
+        if not 0 < _finite(self.couple_angle_deg, "couple_angle_deg", strict=True) <= 90:
+            raise ValueError(f"couple_angle_deg: must be in (0, 90], got {self.couple_angle_deg}")
+        _finite(self.contact_gap_s, "contact_gap_s")
+        if not isinstance(self.battery, BatteryParams):
+            raise ValueError(f"battery: expected a BatteryParams, got {self.battery!r}")
+
+    @property
+    def coupling_rule(self) -> CouplingRule:
+        """The coupling rule's thresholds."""
+        return CouplingRule(
+            self.couple_distance_m,
+            self.couple_angle_deg,
+            self.couple_speed_m_s,
+            self.couple_omega_rad_s,
+        )
 
     @property
     def substeps(self) -> int:
@@ -183,6 +224,8 @@ class WorldConfig:
             "motor_time_constant_s",
             "cabin_drag",
             "wall_thickness_m",
+            *_COUPLING_KEYS,
+            *_BATTERY_KEYS,
         }
         unknown = sorted(set(table) - allowed)
         if unknown:
@@ -208,10 +251,41 @@ class WorldConfig:
             )
         if table.get("cabin_drag") is not None:
             kw["cabin_drag"] = _table_of(CabinDrag, table["cabin_drag"], "world.cabin_drag")
+        for key in _COUPLING_KEYS:
+            if key in table:
+                kw[key] = _finite(table[key], f"world.{key}")
+        battery = {
+            field_name: _finite(table[key], f"world.{key}")
+            for key, field_name in _BATTERY_KEYS.items()
+            if key in table
+        }
+        if battery:
+            try:
+                kw["battery"] = BatteryParams(**battery)
+            except ValueError as exc:
+                raise ValueError(f"world: {exc}") from None
         try:
             return WorldConfig(**kw)
         except ValueError as exc:
             raise ValueError(f"world.{exc}") from None
+
+
+_COUPLING_KEYS = (
+    "couple_distance_m",
+    "couple_angle_deg",
+    "couple_speed_m_s",
+    "couple_omega_rad_s",
+    "contact_gap_s",
+)
+#: ``[world]`` keys of the battery -> :class:`BatteryParams` fields.
+_BATTERY_KEYS = {
+    "battery_capacity_wh": "capacity_wh",
+    "avionics_w": "avionics_w",
+    "max_charge_w": "max_charge_w",
+    "motor_efficiency": "motor_efficiency",
+    "charge_efficiency": "charge_efficiency",
+    "rotor_rated_power_w": "rotor_rated_power_w",
+}
 
 
 def _vec3(x: Any, where: str) -> tuple[float, float, float]:

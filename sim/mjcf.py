@@ -2,9 +2,11 @@
 
 The model is edited at run time (bodies join and leave, welds come and go)
 through the spec and ``spec.recompile(model, data)``, which keeps the state of
-everything that stays. Names in the model: a free body is named by its id (ids
+everything that stays. Names in the model: a body is named by its id (ids
 are ``[A-Za-z0-9_-]``), walls ``wall:<face>``, welds and contact exclusions
-``weld:<a>:<b>``.
+``weld:<a>:<b>``. Robots and payloads are free bodies; docks are static bodies
+(no joint: fixed in the module), crew members mocap bodies (moved by the world
+along their path, pushed by nothing); all are children of the world body.
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ Array = NDArray[np.float64]
 WALL_RGBA = (0.75, 0.78, 0.8, 0.15)
 ROBOT_RGBA = (0.2, 0.45, 0.9, 1.0)
 PAYLOAD_RGBA = (0.9, 0.55, 0.1, 1.0)
+DOCK_RGBA = (0.2, 0.7, 0.3, 1.0)
+CREW_RGBA = (0.85, 0.3, 0.3, 0.6)
 
 
 def module_spec(config: WorldConfig) -> mujoco.MjSpec:
@@ -108,6 +112,56 @@ def add_free_body(
     return body
 
 
+def add_static_box(
+    spec: mujoco.MjSpec,
+    name: str,
+    position_m: ArrayLike,
+    quat_wxyz: ArrayLike,
+    half_size_m: ArrayLike,
+    box_offset_m: ArrayLike,
+) -> mujoco.MjsBody:
+    """A body fixed in the module (no joint) with one box geom.
+
+    The body's frame is at ``position_m`` / ``quat_wxyz``; the box of half-sizes
+    ``half_size_m`` is centred at ``box_offset_m`` in that frame. It collides with
+    free and mocap bodies, not with the walls (both are fixed: MuJoCo skips the
+    pair). Its mass plays no part (it never moves).
+    """
+    body = spec.worldbody.add_body(
+        name=name, pos=list(map(float, position_m)), quat=list(map(float, quat_wxyz))
+    )
+    body.add_geom(
+        name=name,
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=list(map(float, half_size_m)),
+        pos=list(map(float, box_offset_m)),
+        rgba=list(DOCK_RGBA),
+        mass=0.0,
+        density=0.0,
+    )
+    return body
+
+
+def add_mocap_sphere(
+    spec: mujoco.MjSpec, name: str, radius_m: float, position_m: ArrayLike
+) -> mujoco.MjsBody:
+    """A kinematic sphere: a mocap body the world moves along a path.
+
+    Free bodies bounce off it; nothing moves it (infinite mass, as far as the
+    contacts are concerned).
+    """
+    body = spec.worldbody.add_body(name=name, pos=list(map(float, position_m)), mocap=True)
+    body.add_geom(
+        name=name,
+        type=mujoco.mjtGeom.mjGEOM_SPHERE,
+        size=[float(radius_m), 0.0, 0.0],
+        rgba=list(CREW_RGBA),
+        mass=0.0,
+        density=0.0,
+    )
+    return body
+
+
 def envelope_half_extents(
     shape: str, radius_m: float, height_m: float, rotation: ArrayLike
 ) -> Array:
@@ -126,6 +180,9 @@ def weld_data(
     position_a_m: ArrayLike, quat_a: ArrayLike, position_b_m: ArrayLike, quat_b: ArrayLike
 ) -> Array:
     """``eq_data`` of a weld holding body b at its current pose relative to body a.
+
+    Poses are the bodies' MuJoCo frames (a free body's is at its centre of mass;
+    a dock's is its port).
 
     Layout (MuJoCo): anchor (3, in b's frame; zero: b's origin), b's origin in
     a's frame (3), b's orientation relative to a (4), torque scale (1), and
