@@ -30,7 +30,7 @@ A scenario file::
     [[robots.goals]]
     position_m = [1.0, 2.0, 4.0]
     attitude_deg = [0.0, 0.0, 90.0]
-    after = "previous"         # or at_s = 5.0
+    after = "previous"         # or at_s = 5.0, or "cobot2:1": also once cobot2's goal 1 is done
     max_speed_m_s = 0.5        # optional
     tolerance_m = 0.05         # optional
     tolerance_deg = 5.0        # optional
@@ -112,6 +112,7 @@ from cobot import so3
 from cobot.vehicle import PROPELLER_4IN, MassProperties, Port, Vehicle, space_cobot
 
 ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+_AFTER_GOAL = re.compile(r"([A-Za-z0-9_-]{1,64}):([1-9][0-9]*)")
 
 
 class ScenarioError(ValueError):
@@ -316,13 +317,16 @@ class GoalSpec:
     and trying ``retries`` more times; ``undock`` separates from ``target`` (None:
     from everything) at ``separation_m_s``; ``hold`` stays put for ``hold_s``.
     None for the optional numbers means the agent's default. ``after`` / ``at_s``
-    say when a goal may start (after the previous one, or at a sim time).
+    say when a goal may start (after the previous one, or at a sim time);
+    ``after = "<robot>:<n>"`` also waits until that robot's ``n``-th goal
+    (1-based) is done (``wait_for``), e.g. to stack only once the other robot docked.
     """
 
     position_m: tuple[float, float, float] | None = None  # goto only
     attitude_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
     after: str = "previous"  # "previous" or "time"
     at_s: float = 0.0
+    wait_for: tuple[str, int] | None = None  # (robot id, 1-based goal number) done first
     max_speed_m_s: float | None = None
     tolerance_m: float = 0.05
     tolerance_deg: float = 5.0
@@ -595,8 +599,15 @@ def _goal(t: Any, where: str, module: ModuleBox, margin: float) -> GoalSpec:
     if "at_s" in t and "after" in t and t["after"] != "time":
         raise ScenarioError(f'{where}.at_s: give either at_s or after = "previous", not both')
     after = "time" if "at_s" in t else str(t.get("after", "previous"))
+    wait_for: tuple[str, int] | None = None
+    m = _AFTER_GOAL.fullmatch(after)
+    if m is not None:
+        after, wait_for = "previous", (m.group(1), int(m.group(2)))
     if after not in ("previous", "time"):
-        raise ScenarioError(f'{where}.after: must be "previous" (or give at_s), got {after!r}')
+        raise ScenarioError(
+            f'{where}.after: must be "previous", "<robot id>:<goal number>" (or give at_s), '
+            f"got {after!r}"
+        )
     at_s = _num(t.get("at_s", 0.0), f"{where}.at_s", 0.0)
 
     def opt_pos(key: str, lo: float = 0.0, hi: float = math.inf) -> float | None:
@@ -610,6 +621,7 @@ def _goal(t: Any, where: str, module: ModuleBox, margin: float) -> GoalSpec:
             raise ScenarioError(f"{where}.retries: expected an integer 0..20, got {retries!r}")
         return GoalSpec(
             after=after,
+            wait_for=wait_for,
             at_s=at_s,
             kind=kind,
             target=_ident(_get(t, "target", f"{where}."), f"{where}.target"),
@@ -623,6 +635,7 @@ def _goal(t: Any, where: str, module: ModuleBox, margin: float) -> GoalSpec:
         sep = t.get("separation_m_s")
         return GoalSpec(
             after=after,
+            wait_for=wait_for,
             at_s=at_s,
             kind=kind,
             target=_opt_ident(t, "target", where),
@@ -631,6 +644,7 @@ def _goal(t: Any, where: str, module: ModuleBox, margin: float) -> GoalSpec:
     if kind == "hold":
         return GoalSpec(
             after=after,
+            wait_for=wait_for,
             at_s=at_s,
             kind=kind,
             hold_s=_num(_get(t, "hold_s", f"{where}."), f"{where}.hold_s", 0.0),
@@ -646,6 +660,7 @@ def _goal(t: Any, where: str, module: ModuleBox, margin: float) -> GoalSpec:
         position_m=pos,
         attitude_deg=_vec(t.get("attitude_deg", [0, 0, 0]), 3, f"{where}.attitude_deg"),
         after=after,
+        wait_for=wait_for,
         at_s=at_s,
         max_speed_m_s=None
         if ms is None
@@ -854,7 +869,8 @@ def _crew(c: Mapping[str, Any], where: str, module: ModuleBox) -> CrewSpec:
 def _check_goal_refs(
     robots: list[RobotSpec], payloads: list[PayloadSpec], docks: list[DockSpec]
 ) -> None:
-    """Every dock/undock goal names a body that exists and ports it has."""
+    """Every dock/undock goal names a body that exists and ports it has; every
+    ``after = "<robot>:<n>"`` names another robot's existing goal."""
     ports: dict[str, tuple[str, tuple[str, ...]]] = {}
     for r in robots:
         ports[r.id] = ("robot", tuple(p.name for p in r.vehicle.ports))
@@ -862,10 +878,21 @@ def _check_goal_refs(
         ports[p.id] = ("payload", (PAYLOAD_PORT,))
     for d in docks:
         ports[d.id] = ("dock", (DOCK_PORT,))
+    routes = {r.id: len(r.goals) for r in robots}
     for i, r in enumerate(robots):
         own = ports[r.id][1]
         for j, g in enumerate(r.goals):
             where = f"robots[{i}].goals[{j}]"
+            if g.wait_for is not None:
+                other, n = g.wait_for
+                if other == r.id:
+                    raise ScenarioError(f"{where}.after: {other!r} is this robot (use previous)")
+                if other not in routes:
+                    raise ScenarioError(f"{where}.after: unknown robot {other!r}")
+                if n > routes[other]:
+                    raise ScenarioError(
+                        f"{where}.after: robot {other!r} has {routes[other]} goals, not {n}"
+                    )
             if g.kind not in ("dock", "undock"):
                 continue
             if g.target is not None:

@@ -536,6 +536,14 @@ class Director:
         up to the first that must wait for the one before (see :meth:`pump`)."""
         for r in self.scenario.robots:
             route = self.routes[r.id]
+            if r.goals and r.goals[0].wait_for is not None:
+                # Waits for another robot's goal; a hold meanwhile, so its token comes.
+                req = wire.TaskRequest(op="hold", task_id=f"{r.id}-hold")
+                reply = self._send(r.id, req, timeout_s)
+                if not reply.ok:
+                    raise RuntimeError(f"robot {r.id} refused hold: {reply.reason}")
+                route.next_i, route.waiting = 0, True
+                continue
             if not r.goals or r.goals[0].kind == "hold":
                 # The agent's token (and the lockstep sim's tick 0) waits for a first task.
                 req = wire.TaskRequest(op="hold", task_id=f"{r.id}-hold")
@@ -560,11 +568,16 @@ class Director:
             with self.lock:
                 if route.next_i >= len(goals) or not route.waiting:
                     continue
-                prev = self.results[rid].goals[route.next_i - 1]
-                # a goto the agent reports reached is done (the truth check may lag);
-                # a dock only once judged: the agent may report a phase of it reached
-                done = prev.reached or (prev.kind == "goto" and route.next_i - 1 in route.reported)
-                if prev.failed or not done:
+                if route.next_i > 0:
+                    prev = self.results[rid].goals[route.next_i - 1]
+                    # a goto the agent reports reached is done (the truth check may lag);
+                    # a dock only once judged: the agent may report a phase of it reached
+                    done = prev.reached or (
+                        prev.kind == "goto" and route.next_i - 1 in route.reported
+                    )
+                    if prev.failed or not done:
+                        continue
+                if not self._waited_for(goals[route.next_i]):
                     continue
                 route.waiting = False
             try:
@@ -583,6 +596,9 @@ class Director:
         while route.next_i < len(goals):
             i = route.next_i
             g = goals[i]
+            if i > start and not self._waited_for(g):  # another robot's goal first
+                route.waiting = True
+                return
             if g.kind == "hold":  # timed here; what comes after waits for it
                 route.next_i, route.waiting = i + 1, True
                 return
@@ -608,6 +624,13 @@ class Director:
                 # Nothing accepted: a hold, so the agent's token (and tick 0) still comes.
                 self._send(rid, wire.TaskRequest(op="hold", task_id=f"{rid}-hold"), timeout_s)
             return
+
+    def _waited_for(self, spec: GoalSpec) -> bool:
+        """Whether the other robot's goal that ``spec`` waits for (if any) is done."""
+        if spec.wait_for is None:
+            return True
+        other, n = spec.wait_for
+        return self.results[other].goals[n - 1].reached
 
     def _send(self, rid: str, req: wire.TaskRequest, timeout_s: float) -> wire.TaskReply:
         abort = self.abort

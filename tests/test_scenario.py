@@ -383,3 +383,34 @@ def test_dock_leaves_room_for_the_largest_robot():
                 **_dock_table(port_position_m=[0, 0, -0.85]),
             }
         )
+
+
+def test_after_another_robots_goal(tmp_path):
+    base = """
+[[robots]]
+id = "a"
+position_m = [0.0, 0.0, 1.0]
+[[robots.goals]]
+position_m = [0.0, 0.0, 2.0]
+[[robots]]
+id = "b"
+position_m = [2.0, 0.0, 1.0]
+[[robots.goals]]
+position_m = [2.0, 0.0, 2.0]
+after = "{after}"
+"""
+    p = tmp_path / "s.toml"
+    p.write_text(base.replace("{after}", "a:1"))
+    s = load_scenario(p)
+    assert s.robot("b").goals[0].wait_for == ("a", 1)
+    assert s.robot("b").goals[0].after == "previous"
+    for bad, msg in (
+        ("a:2", "robot 'a' has 1 goals, not 2"),
+        ("c:1", "unknown robot 'c'"),
+        ("b:1", "is this robot"),
+        ("a:0", "must be"),
+        ("later", "must be"),
+    ):
+        p.write_text(base.replace("{after}", bad))
+        with pytest.raises(ScenarioError, match=r"robots\[1\]\.goals\[0\]\.after: .*" + msg):
+            load_scenario(p)
