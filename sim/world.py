@@ -996,13 +996,16 @@ class World:
             new = np.clip(old + gain_j / self._capacity_j, 0.0, 1.0)
             full = (charging > 0.0) & (new >= 1.0 - _FULL_TOL)
             new[full] = 1.0
+            charging_now = charging > 0.0
+            was = rs["charging"]
+            for k in np.flatnonzero(charging_now & ~was):
+                detail = {"power_w": float(charging[k]), "battery_soc": float(new[k])}
+                events.append(self._event("charging_started", (self._order[k],), detail))
             for k in np.flatnonzero(full & (old < 1.0)):
                 events.append(self._event("battery_full", (self._order[k],), {"battery_soc": 1.0}))
-            charging_now = charging > 0.0
-            for k in np.flatnonzero(charging_now != rs["charging"]):
-                kind = "charging_started" if charging_now[k] else "charging_stopped"
-                detail = {"power_w": float(charging[k]), "battery_soc": float(new[k])}
-                events.append(self._event(kind, (self._order[k],), detail))
+            for k in np.flatnonzero(~charging_now & was):
+                detail = {"power_w": 0.0, "battery_soc": float(new[k])}
+                events.append(self._event("charging_stopped", (self._order[k],), detail))
             rs["charging"] = charging_now
             rs["charge_w"] = charging
             for d in self._docks.values():  # report the state of charge after the period
