@@ -908,6 +908,11 @@ class Agent:
         if req.op in ("bid", "assign"):
             return reply(False, f"{req.op}: not supported yet")
         if req.op in ("dock", "undock", "arm"):
+            if req.op != "arm" and req.queue and self._busy():
+                # Nothing waits behind a goal for it: the director sends it once done.
+                return reply(
+                    False, f"{req.op}: cannot be queued; send it once the goal before is done"
+                )
             out = self._on_port_task(req, reply)
             if out.ok:
                 self._accepted(req)
@@ -923,6 +928,10 @@ class Agent:
             if refused is not None:
                 return reply(False, refused)
             ap = self.autopilot
+            job = self._job
+            if goal is not None and req.queue and job is not None and job.state == "active":
+                # The autopilot's queue would start it at the first leg's end.
+                return reply(False, f"queue: a {job.kind} task is running; send it once done")
             if goal is not None and req.queue and len(ap.queued) >= MAX_QUEUED_GOALS:
                 return reply(False, f"queue: {len(ap.queued)} goals are queued already")
             detail: dict[str, object] = {}
@@ -947,6 +956,16 @@ class Agent:
             self._token_wanted = True  # --await-task: the worker declares it now
             self.inbox.wake()
         log.info("task %s %s accepted", req.op, req.task_id or "")
+
+    def _busy(self) -> bool:
+        """A goal or a dock/undock task is under way (or waiting in the queue)."""
+        with self._lock:
+            ap, job = self.autopilot, self._job
+            return (
+                ap.goal is not None
+                or bool(ap.queued)
+                or (job is not None and job.state == "active")
+            )
 
     def _goal_radius_m(self) -> float:
         """How far a goal's body origin must stay inside the walls: the robot's own

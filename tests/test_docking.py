@@ -1,5 +1,5 @@
-"""The docking manoeuvre's pure parts: port geometry and the phase machine, plus one
-manoeuvre flown in-process (World + Autopilot + Docking) to the coupling rule."""
+"""The docking manoeuvre's pure parts (port geometry, the phase machine) and the
+manoeuvre flown in-process against the simulator's World (its coupling rule)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from cobot import so3
+from cobot import so3, wire
 from cobot.scenario import ModuleBox
 from cobot.vehicle import Port, space_cobot
 from robot_agent.autopilot import Autopilot, AutopilotParams
@@ -203,61 +203,123 @@ def test_coupling_seen_in_any_phase_is_docked():
 
 
 # ---------------------------------------------------------------------------
-# Flown in-process: a robot grasps a payload by its port
+# Flown in-process against the simulator's World (its coupling rule, welds, events)
 # ---------------------------------------------------------------------------
 
 
-def coupling_rule(world: World, rid: str, port: Port, target: PortPose, pid: str) -> bool:
-    """The plan's coupling rule (distance 3 cm, axes within 6 deg, relative speed of the
-    port points 0.15 m/s; the payload is at rest) on the truth."""
-    s = world.truth(rid)
-    own = port_pose(s.position_m, s.quat_wxyz, port)
-    dist = float(np.linalg.norm(own.point - target.point))
-    angle = math.degrees(math.acos(float(np.clip(-(own.normal @ target.normal), -1, 1))))
-    r = s.rotation
-    v_port = s.velocity_m_s + r @ np.cross(s.omega_rad_s, port.position_m)
-    v_pay = world.truth(pid).velocity_m_s
-    return dist <= 0.03 and angle <= 6.0 and float(np.linalg.norm(v_port - v_pay)) <= 0.15
+def world_coupling(world: World, rid: str) -> wire.Coupling | None:
+    """``Sensors.coupling`` as the simulator builds it from :meth:`World.stack`."""
+    st = world.stack(rid)
+    if st is None:
+        return None
+    return wire.Coupling(
+        stack_id=st.stack_id,
+        members=st.members,
+        member_kinds=st.kinds,
+        member_position_m=tuple(map(tuple, np.asarray(st.position_m).tolist())),
+        member_quat_wxyz=tuple(map(tuple, np.asarray(st.quat_wxyz).tolist())),
+        links=tuple(
+            wire.CouplingLink(body_a=x.body_a, port_a=x.port_a, body_b=x.body_b, port_b=x.port_b)
+            for x in st.links
+        ),
+    )
 
 
-def test_a_robot_flies_the_manoeuvre_to_the_coupling_rule():
-    """From 1.2 m away and turned 60 deg, the robot reaches the standoff, aligns and
-    closes in at 5 cm/s until the plan's coupling rule holds on the ground truth; the
-    payload (not an obstacle to the filter) is never touched before that."""
-    world = World(WorldConfig())
-    v = space_cobot("r1")
-    world.add_robot("r1", v, [-0.8, 0.3, 1.0], quat_deg((0, 0, 60)))
-    world.add_payload("p1", 2.0, 0.15, [0.6, 0.0, 1.0])
-    grip = Port("grip", (0.0, 0.0, 0.15), (0.0, 0.0, 1.0))
-    # the payload lies on its side: its grip faces -x
-    q_pay = quat_deg((0, -90, 0))
-    target = port_pose((0.6, 0.0, 1.0), q_pay, grip)
-    np.testing.assert_allclose(target.normal, [-1, 0, 0], atol=1e-12)
-    ap = Autopilot(v, AutopilotParams(), ModuleBox())
-    s0 = world.sensors("r1")
-    port_name = choose_own_port(v, target, s0.state.quat_wxyz, "payload")
-    port = v.port(port_name)
-    d = Docking("p1", "grip", target, port, s0.state.quat_wxyz, 0.0, DockingParams(), "t1")
-    ap.goto(d.first_goal)
-    phases, coupled = [], False
-    for _ in range(int(60 / world.config.control_period_s)):
-        s = world.sensors("r1")
-        out = ap.update(s.time_s, s.state, walls=True)
-        coupled = coupling_rule(world, "r1", port, target, "p1")
+def fly_docking(
+    world: World, rid: str, ap: Autopilot, d: Docking, seconds: float, arm: bool = True
+):
+    """The agent's loop around the machine: update, step the machine on the world's
+    events, arm the port for the final leg (unless not ``arm``), fly its goals."""
+    phases: list[str] = []
+    events: list = []
+    step = None
+    for _ in range(int(seconds / world.config.control_period_s)):
+        s = world.sensors(rid)
+        walls = True if step is None else step.walls
+        out = ap.update(s.time_s, s.state, walls=walls)
+        coupled = any(e.kind == "coupled" and d.target_id in e.bodies for e in events)
+        contact = next((str(e.detail.get("reason")) for e in events if e.kind == "contact"), None)
         step = d.step(
             s.time_s,
             out.estimate.position_m,
             out.estimate.quat_wxyz,
             out.goal_state,
             coupled=coupled,
+            contact=contact,
         )
         if step.new_goal:
             ap.retarget(step.goal)
         if not phases or phases[-1] != step.phase:
             phases.append(step.phase)
-        if step.phase == "docked":
+        if d.done:
             break
-        assert np.linalg.norm(world.truth("p1").velocity_m_s) < 1e-9, "touched too early"
-        world.step({"r1": out.commands})
+        world.set_armed(rid, (d.own_port.name,) if step.armed and arm else ())
+        events = list(world.step({rid: out.commands}))
+    return phases, step
+
+
+def test_a_robot_grasps_a_payload_on_its_side_and_the_world_couples_them():
+    """From 1.4 m away and turned 60 deg, the robot reaches the standoff off a payload
+    lying on its side, aligns and closes in at 5 cm/s; the simulator's coupling rule
+    joins them (its ``coupled`` event) and the payload was not touched before that."""
+    world = World(WorldConfig())
+    v = space_cobot("r1")
+    world.add_robot("r1", v, [-0.8, 0.3, 1.0], quat_deg((0, 0, 60)))
+    world.add_payload("p1", 2.0, 0.15, [0.6, 0.0, 1.0], quat_deg((0, -90, 0)))
+    p, n = world.port_pose("p1", "grip")
+    target = PortPose(tuple(p), tuple(n))
+    np.testing.assert_allclose(target.normal, [-1, 0, 0], atol=1e-12)
+    ap = Autopilot(v, AutopilotParams(), ModuleBox())
+    q0 = world.sensors("r1").state.quat_wxyz
+    port = v.port(choose_own_port(v, target, q0, "payload"))
+    d = Docking("p1", "grip", target, port, q0, 0.0, DockingParams(), "t1")
+    ap.goto(d.first_goal)
+    phases, step = fly_docking(world, "r1", ap, d, 60.0)
     assert phases == ["approach", "align", "final", "docked"], phases
-    assert coupled and ap.goal_seq == 1  # one goal number for the whole task
+    assert step.state == "reached" and ap.goal_seq == 1  # one goal number for the task
+    st = world.stack("r1")
+    assert st is not None and st.members == ("p1", "r1") and not st.anchored
+
+
+def test_a_robot_docks_to_a_dock_from_a_turned_start():
+    """A dock on the floor (port axis up): the robot turns its bottom port down, aligns
+    on the axis and docks; the stack is anchored."""
+    world = World(WorldConfig())
+    v = space_cobot("r1")
+    world.add_dock("d1", (1.0, 0.5, -0.85), (0.0, 0.0, 1.0))
+    world.add_robot("r1", v, [0.0, 0.0, 0.5], quat_deg((20, 0, -40)))
+    p, n = world.port_pose("d1", "dock")
+    target = PortPose(tuple(p), tuple(n))
+    ap = Autopilot(v, AutopilotParams(), ModuleBox())
+    q0 = world.sensors("r1").state.quat_wxyz
+    port = v.port(choose_own_port(v, target, q0, "dock"))
+    assert port.name == "bottom"
+    d = Docking("d1", "dock", target, port, q0, 0.0, DockingParams(), "t1")
+    ap.goto(d.first_goal)
+    phases, step = fly_docking(world, "r1", ap, d, 60.0)
+    assert phases[-1] == "docked", phases
+    assert world.stack("r1").anchored
+
+
+def test_an_unarmed_port_never_couples_the_machine_retries_then_fails_naming_it():
+    """The own port is never armed: at the contact pose nothing couples, so after the
+    confirm wait the machine backs off, retries once, then gives up naming why (the
+    touching geoms of the contact pose make no contact event: they only meet)."""
+    world = World(WorldConfig())
+    v = space_cobot("r1")
+    world.add_payload("p1", 2.0, 0.15, [0.6, 0.0, 1.0], quat_deg((0, -90, 0)))
+    world.add_robot("r1", v, [-0.3, 0.0, 1.0])
+    p, n = world.port_pose("p1", "grip")
+    target = PortPose(tuple(p), tuple(n))
+    ap = Autopilot(v, AutopilotParams(), ModuleBox())
+    q0 = world.sensors("r1").state.quat_wxyz
+    params = DockingParams(retries=1)
+    d = Docking("p1", "grip", target, v.port("top"), q0, 0.0, params, "t1")
+    ap.goto(d.first_goal)
+    phases, step = fly_docking(world, "r1", ap, d, 120.0, arm=False)
+    assert step.state == "failed", phases
+    assert step.fault == (
+        "dock p1/grip: failed after 2 attempts, last: no coupling within 3 s at the contact pose"
+    )
+    assert "backoff" in phases and "retry" in phases
+    assert world.stack("r1") is None
