@@ -583,3 +583,139 @@ def test_remove_last_robot_with_payload_left():
     assert w.robot_ids == () and w.body_ids == ("p1",)
     w.step()
     assert w.truth("p1").position_m[0] == 1.0
+
+
+# ---------------------------------------------------------------- docks and crew
+
+
+def test_config_takes_coupling_and_battery_keys():
+    c = WorldConfig.from_dict(
+        {
+            "couple_distance_m": 0.05,
+            "couple_angle_deg": 10,
+            "couple_speed_m_s": 0.2,
+            "couple_omega_rad_s": 0.5,
+            "contact_gap_s": 0.3,
+            "battery_capacity_wh": 30.0,
+            "avionics_w": 8.0,
+            "max_charge_w": 45.0,
+            "motor_efficiency": 0.7,
+            "charge_efficiency": 0.9,
+            "rotor_rated_power_w": 20.0,
+        }
+    )
+    r = c.coupling_rule
+    assert (r.distance_m, r.angle_deg, r.speed_m_s, r.omega_rad_s) == (0.05, 10, 0.2, 0.5)
+    assert c.contact_gap_s == 0.3
+    b = c.battery
+    assert (b.capacity_wh, b.avionics_w, b.max_charge_w) == (30.0, 8.0, 45.0)
+    assert (b.motor_efficiency, b.charge_efficiency, b.rotor_rated_power_w) == (0.7, 0.9, 20.0)
+    for table, message in [
+        ({"couple_angle_deg": 120}, "couple_angle_deg"),
+        ({"couple_distance_m": 0}, "couple_distance_m"),
+        ({"motor_efficiency": 1.2}, "motor_efficiency"),
+        ({"avionics_w": "x"}, "world.avionics_w"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            WorldConfig.from_dict(table)
+
+
+def test_a_dock_is_a_fixed_box_behind_its_port():
+    w = World()
+    w.add_dock("d1", [0, 0, -0.9], [0, 0, 1], rated_power_w=80.0, link_efficiency=0.9)
+    w.add_dock("wall", [3.9, 0, 2], [-1, 0, 0])  # on the +x wall, facing -x
+    assert w.dock_ids == ("d1", "wall") and w.robot_ids == ()
+    s = w.truth("wall")
+    np.testing.assert_allclose(s.position_m, [3.9, 0, 2])
+    np.testing.assert_allclose(s.rotation[:, 2], [-1, 0, 0], atol=1e-15)
+    np.testing.assert_array_equal(s.velocity_m_s, 0.0)
+    info = {b.body_id: b for b in w.bodies()}["d1"]
+    assert (info.kind, info.shape, info.ports, info.n_rotors) == ("dock", "box", ("dock",), 0)
+    v = w.body_vehicle("d1")
+    assert v is not None and v.port("dock").position_m == (0.0, 0.0, 0.0)
+    assert v.port("dock").axis == (0.0, 0.0, 1.0)
+    pos, axis = w.port_pose("wall", "dock")
+    np.testing.assert_allclose(pos, [3.9, 0, 2])
+    np.testing.assert_allclose(axis, [-1, 0, 0], atol=1e-15)
+    st = w.dock("d1")
+    assert (st.rated_power_w, st.link_efficiency, st.power_on, st.armed) == (80.0, 0.9, True, True)
+    assert st.occupants == () and st.supplied_w == 0.0
+    # a robot flying into it stops there: it is as solid as a wall
+    w.add_robot("r1", COBOT, [0, 0, -0.5], velocity_m_s=[0, 0, -0.3])
+    w.step(n_periods=200)
+    assert w.truth("r1").position_m[2] > -0.9 + COBOT.height_m / 2 - 0.01
+    np.testing.assert_allclose(w.truth("d1").position_m, [0, 0, -0.9])
+    w.remove("d1")
+    assert w.dock_ids == ("wall",) and "d1" not in w.body_ids
+    w.step()
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"port_position_m": [0, 0, -0.95], "port_axis": [0, 0, 1]}, "dock 'd2'.*outside"),
+        ({"port_position_m": [0, 0, 0], "port_axis": [0, 0, 2]}, "dock 'd2'.*port_axis.*unit"),
+        ({"port_position_m": [0, 0], "port_axis": [0, 0, 1]}, "dock 'd2'.*port_position_m"),
+        (
+            {"port_position_m": [0, 0, 1.1], "port_axis": [0, 0, -1]},
+            "dock 'd2'.*overlaps body 'r1'",
+        ),
+        (
+            {"port_position_m": [0, 2, 0], "port_axis": [0, 0, 1], "link_efficiency": 1.5},
+            "dock 'd2'.*link_efficiency",
+        ),
+        ({"dock_id": "r1", "port_position_m": [0, 2, 0], "port_axis": [0, 0, 1]}, "exists"),
+    ],
+)
+def test_bad_docks_name_the_problem(world, kwargs, message):
+    kwargs = {"dock_id": "d2", **kwargs}
+    with pytest.raises(ValueError, match=message):
+        world.add_dock(**kwargs)
+    assert world.body_ids == ("r1", "ball") and world.mj_model.nbody == 3
+
+
+def test_crew_follows_its_path_and_pushes_robots():
+    w = World()
+    path = [(0.0, -2.0, 0.0, 1.0), (4.0, 2.0, 0.0, 1.0)]  # 1 m/s along +x
+    w.add_crew("astro", 0.25, path)
+    w.add_robot("r1", COBOT, [0.5, 0.0, 1.0])
+    w.step(n_periods=100)
+    s = w.truth("astro")
+    np.testing.assert_allclose(s.position_m, [-1.0, 0, 1], atol=1e-12)
+    np.testing.assert_allclose(s.velocity_m_s, [1.0, 0, 0], atol=1e-12)
+    events = []
+    for _ in range(200):
+        events += w.step()
+    # it walked into the robot and pushed it on (a kinematic body: it is not slowed)
+    assert [(e.kind, e.bodies, e.detail["reason"]) for e in events] == [
+        ("contact", ("astro", "r1"), "no_port")
+    ]
+    assert w.truth("r1").velocity_m_s[0] > 0.5
+    np.testing.assert_allclose(w.truth("astro").position_m, [1.0, 0, 1], atol=1e-12)
+    assert w.truth_batch().ids == ("astro", "r1")
+    assert {b.body_id: b.kind for b in w.bodies()} == {"astro": "crew", "r1": "robot"}
+    assert w.body_vehicle("astro") is None
+
+
+def test_crew_path_loops_and_errors_name_the_field():
+    w = World()
+    w.add_crew("c", 0.2, [(0.0, (0, 0, 1)), (1.0, (1, 0, 1)), (2.0, (0, 0, 1))], loop=True)
+    w.step(n_periods=250)  # 2.5 s: half-way along the first leg again
+    np.testing.assert_allclose(w.truth("c").position_m, [0.5, 0, 1], atol=1e-12)
+    for kwargs, message in [
+        ({"path": []}, "path must be"),
+        ({"path": [(0, 0, 0)]}, r"path\[0\]: expected"),
+        ({"path": [(1, 0, 0, 0), (0, 1, 0, 0)]}, r"path\[1\] t_s: times must increase"),
+        ({"path": [(0, 3.9, 0, 0)]}, r"path\[0\].*outside the module"),
+        ({"path": [(0, 0, 0, 0)], "loop": True}, "loop needs"),
+        ({"path": [(0, 2, 2, 2)], "radius_m": 0}, "radius_m"),
+    ]:
+        kwargs = {"radius_m": 0.2, **kwargs}
+        with pytest.raises(ValueError, match=f"crew 'x': {message}"):
+            w.add_crew("x", **kwargs)
+    w.add_robot("r1", COBOT, [2, 2, 2])
+    with pytest.raises(ValueError, match="crew 'x'.*overlaps body 'r1'"):
+        w.add_crew("x", 0.2, [(0, 2, 2, 2.3)])
+    assert w.body_ids == ("c", "r1")
+    with pytest.raises(ValueError, match="cannot attach crew 'c'"):
+        w.attach("r1", "c")
