@@ -12,6 +12,7 @@ import pytest
 import zenoh
 from cobot_procs import wait_until
 from test_agent import BLOCK, KEYS, AgentProc, FakeSim, StatusLog, goto, task, token_present
+from test_docking import world_coupling
 
 from cobot import net, so3, wire
 from cobot.attainable import analyse
@@ -158,13 +159,18 @@ def test_a_goal_for_the_old_leader_is_re_expressed_for_the_new_one(rpy):
 
 
 def stacked_world() -> tuple[World, wire.Coupling]:
+    """a's top port against b's bottom port, both armed: the world's coupling rule joins
+    them at the first step (a stack of the simulator's own, with its link)."""
     w = World(WorldConfig())
-    v = space_cobot()
     w.add_robot("a", space_cobot("a"), [0.0, 0.0, 1.0])
     w.add_robot("b", space_cobot("b"), [0.0, 0.0, 1.0 + H + 1e-4])
-    w.attach("a", "b")
-    c = coupling(("a", "b"), ("robot", "robot"), [(0, 0, 0), (0, 0, H + 1e-4)])
-    assert v.n_rotors == 6
+    w.set_armed("a", ("top",))
+    w.set_armed("b", ("bottom",))
+    events = w.step()
+    assert [e.kind for e in events] == ["coupled"], events
+    c = world_coupling(w, "a")
+    assert c is not None and c.members == ("a", "b")
+    np.testing.assert_allclose(c.member_position_m[1], (0, 0, H + 1e-4), atol=1e-9)
     return w, c
 
 
@@ -262,11 +268,12 @@ def test_member_loss_re_allocates_without_its_rotors():
 
 
 def test_uncoupling_returns_both_to_solo_without_a_jolt():
-    """The stack cruises, the weld goes: each robot flies its own vehicle again and
-    holds from its current estimate. The commanded acceleration (R F / m) stays within
-    the solo robot's trajectory limit a_max = 0.5 F_max / m: at the hand-over the
-    reference starts at the estimate (no error) and brakes at a_max, and with the exact
-    model the feedback adds only the discretisation error."""
+    """The stack cruises, the simulator uncouples it with a 5 cm/s push: each robot
+    flies its own vehicle again and holds from its current estimate. The commanded
+    acceleration (R F / m) stays within the solo robot's trajectory limit
+    a_max = 0.5 F_max / m: at the hand-over the reference starts at the estimate (no
+    error) and brakes at a_max, and with the exact model the feedback adds only the
+    discretisation error."""
     world, c = stacked_world()
     vs = {"a": space_cobot("a"), "b": space_cobot("b")}
     m = build_stack(c, "a", vs)
@@ -275,7 +282,11 @@ def test_uncoupling_returns_both_to_solo_without_a_jolt():
     fly_stack(world, ap, m, "a", 4.0)
     speed = float(np.linalg.norm(world.truth("a").velocity_m_s))
     assert speed > 0.3  # cruising
-    world.detach("a", "b")
+    events = world.uncouple("a", separation_m_s=0.05, requester="a")
+    assert [e.kind for e in events] == ["uncoupled"]
+    # the push: a and b's port points part at 5 cm/s along a's z, half each
+    va, vb = world.truth("a").velocity_m_s, world.truth("b").velocity_m_s
+    np.testing.assert_allclose((vb - va) @ world.truth("a").rotation[:, 2], 0.05, atol=1e-9)
     aps = {"a": ap, "b": Autopilot(vs["b"], AutopilotParams(), ModuleBox())}
     ap.set_vehicle(vs["a"])
     for p in aps.values():
@@ -312,6 +323,8 @@ class StackSim(FakeSim):
     def __init__(self, session: zenoh.Session, world: World) -> None:
         super().__init__(session, world)
         self.kinds = ("robot", "robot")
+        # The world coupled them in its first step: the run's ticks count from there.
+        self.first_tick = world.tick
 
     def coupling(self) -> wire.Coupling:
         ta, tb = self.world.truth("a"), self.world.truth("b")
@@ -334,7 +347,7 @@ class StackSim(FakeSim):
         for i, r in enumerate(b.ids):
             msg = wire.Sensors(
                 robot_id=r,
-                tick=b.tick,
+                tick=b.tick - self.first_tick,
                 time_s=b.time_s,
                 position_m=tuple(b.position_m[i].tolist()),
                 velocity_m_s=tuple(b.velocity_m_s[i].tolist()),
@@ -343,7 +356,7 @@ class StackSim(FakeSim):
                 coupling=c,
             )
             self.session.put(KEYS.sensors(r), wire.encode(msg), congestion_control=BLOCK)
-        return b.tick
+        return b.tick - self.first_tick
 
     def fly(self, ticks: int, live: tuple[str, ...]) -> None:
         """Lockstep: sensors out, every live robot's motors in, step (the dead fly
