@@ -1387,9 +1387,12 @@ class Agent:
         return self.allocations.wait(view.coupling.stack_id, tick, deadline, gone)
 
     def _armed_now(self) -> tuple[str, ...]:
-        """Ports armed this tick: by arm tasks, by the docking leg, and those coupled."""
-        ports = set(self._armed) | set(_own_ports_in(self._coupling, self.robot_id))
+        """Ports armed this tick: by arm tasks, by the docking leg, and those coupled
+        (none while an undock is under way)."""
         job = self._job
+        if job is not None and job.kind == "undock" and job.state == "active":
+            return ()
+        ports = set(self._armed) | set(_own_ports_in(self._coupling, self.robot_id))
         if job is not None and job.kind == "dock" and job.docking is not None:
             if job.docking.phase in ("final", "confirm", "docked") and job.own_port:
                 ports.add(job.own_port)
@@ -1421,6 +1424,7 @@ class Agent:
             return
         d = job.docking
         if d.phase == "docked":
+            self._walls, self._ignore = True, frozenset()
             return
         tid = job.target_id
         c = msg.coupling
@@ -1446,8 +1450,10 @@ class Agent:
         )
         if st.new_goal:
             self.autopilot.retarget(st.goal)
-        self._walls = st.walls
-        self._ignore = frozenset({tid}) if st.ignore_target and tid else frozenset()
+        near = st.ignore_target and not (st.phase == "failed" and out.goal_state == "reached")
+        # Near the target (last leg, back-off): it is no obstacle, nor are the walls.
+        self._walls = st.walls or not near
+        self._ignore = frozenset({tid}) if near and tid else frozenset()
         job.state, job.fault = st.state, st.fault
         if st.phase != was:
             log.info(
@@ -1523,6 +1529,8 @@ class Agent:
                 log.info("uncoupled: flying solo")
                 if job is not None and job.kind == "undock" and job.state == "active":
                     job.state = "reached"
+                elif job is not None and job.kind == "dock":
+                    self._job = None  # done with: its port is not kept armed
             return None
         if job is not None and job.kind == "dock" and job.state == "active":
             if job.target_id in c.members:

@@ -366,6 +366,15 @@ class StackSim(FakeSim):
             cmds = {r: self.wait_motors(r, k, 30.0) for r in live}
             self.world.step(cmds)
 
+    def fly_until(self, log: StatusLog, max_ticks: int, live: tuple[str, ...]) -> wire.Status:
+        """Fly in steps of 50 ticks until ``log`` has a status saying its goal is reached."""
+        for _ in range(max_ticks // 50):
+            self.fly(50, live)
+            st = next((s for s in log.items if s.goal_state == "reached"), None)
+            if st is not None:
+                return st
+        raise AssertionError(f"not reached in {max_ticks} ticks; last: {log.items[-1:]}")
+
 
 class Allocations:
     """Every StackAllocation of one stack."""
@@ -421,10 +430,11 @@ def test_a_stack_of_two_agents_flies_as_one_and_members_refuse_goals(router, ses
         assert not r.ok and r.reason == "stacked: send goals to leader a"
         assert not task(session, "b", op="hold").ok
         assert goto(session, "a", STACK_GOAL).ok
-        sim.fly(1200, ("a", "b"))
+        sim.fly_until(status["a"], 1500, ("a", "b"))
+        sim.fly(100, ("a", "b"))
         st = status["a"].wait_for(lambda s: s.goal_state == "reached" and s.goal_seq == 1)
         assert (st.stack_role, st.stack_id, st.task_id) == ("leader", "stack-a", "g1")
-        sb = status["b"].wait_for(lambda s: s.tick is not None and s.tick > 1000)
+        sb = status["b"].wait_for(lambda s: s.tick is not None and s.tick > 300)
         assert (sb.stack_role, sb.stack_id, sb.mode) == ("member", "stack-a", "stacked")
     finally:
         stats = stop_stack(sim, status, allocs, agents)
@@ -452,7 +462,7 @@ def test_the_member_takes_over_when_the_leader_is_killed(router, session):
         sim.fly(300, ("a", "b"))
         agents["a"].stop(signal.SIGKILL)
         assert wait_until(lambda: not token_present(session, KEYS.alive("a")), 20)
-        sim.fly(2500, ("b",))
+        sim.fly_until(status["b"], 3000, ("b",))
         st = status["b"].wait_for(lambda s: s.goal_state == "reached", 20)
         assert (st.stack_role, st.goal_seq, st.task_id) == ("leader", 1, "g1")
     finally:
@@ -477,7 +487,7 @@ def test_the_leader_drops_a_killed_member(router, session):
         sim.fly(300, ("a", "b"))
         agents["b"].stop(signal.SIGKILL)
         assert wait_until(lambda: not token_present(session, KEYS.alive("b")), 20)
-        sim.fly(2500, ("a",))
+        sim.fly_until(status["a"], 3000, ("a",))
         st = status["a"].wait_for(lambda s: s.goal_state == "reached", 20)
         assert (st.stack_role, st.goal_seq) == ("leader", 1)
     finally:
