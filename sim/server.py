@@ -39,6 +39,7 @@ input is counted per key (:class:`cobot.net.DropCounter`), never raised.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import math
@@ -47,7 +48,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
@@ -57,7 +58,7 @@ import numpy as np
 import zenoh
 from numpy.typing import NDArray
 
-from cobot import net, wire
+from cobot import net, so3, wire
 from cobot.errors import UsageError, check_number_flag
 from cobot.scenario import (
     PayloadSpec,
@@ -67,8 +68,9 @@ from cobot.scenario import (
     read_toml,
     scenario_from_table,
 )
+from cobot.vehicle import MassProperties, Vehicle
 from sim.config import SensorNoise, WorldConfig
-from sim.world import World
+from sim.world import DOCK_PORT, PAYLOAD_PORT, Link, World, WorldEvent
 
 HELP = "the simulator server: the shared MuJoCo world over Zenoh"
 
@@ -81,6 +83,8 @@ DEFAULT_COMMAND_TIMEOUT_MS = 100.0
 PROGRESS_INTERVAL_S = 10.0
 #: Most ``sim/world`` requests queued at once; more are refused at once.
 MAX_PENDING_QUERIES = 256
+#: Sim seconds between two ``DockFlow`` of a dock through which nothing flows.
+DOCK_FLOW_EVERY_S = 1.0
 
 Array = NDArray[np.float64]
 
@@ -129,26 +133,35 @@ class SimOptions:
 class WorldSetup:
     """What the server builds its world from: the configuration and the bodies at start.
 
-    Robots are added in file order, then payloads (the order fixes MuJoCo's body
-    order, so an in-process run that builds the same setup is bit-identical).
+    Robots are added in file order, then payloads, docks and crew (the order fixes
+    MuJoCo's body order, so an in-process run that builds the same setup is
+    bit-identical).
     """
 
     name: str
     config: WorldConfig
     robots: tuple[RobotSpec, ...] = ()
     payloads: tuple[PayloadSpec, ...] = ()
+    docks: tuple[Any, ...] = ()  # cobot.scenario.DockSpec
+    crew: tuple[Any, ...] = ()  # cobot.scenario.CrewSpec
 
 
 def world_config_of(scenario: Scenario, seed: int | None = None) -> WorldConfig:
-    """The :class:`WorldConfig` of a scenario's world section (seed: the scenario's or ``seed``)."""
+    """The :class:`WorldConfig` of a scenario's world section (seed: the scenario's or
+    ``seed``), with its optional simulator parameters (coupling rule, batteries)."""
     w = scenario.world
-    return WorldConfig(
-        module=w.module,
-        physics_dt_s=w.physics_dt_s,
-        control_period_s=w.control_period_s,
-        seed=scenario.seed if seed is None else seed,
-        noise=w.noise,
-    )
+    table: dict[str, Any] = {
+        "module_min_m": list(w.module.min_m),
+        "module_max_m": list(w.module.max_m),
+        "physics_dt_s": w.physics_dt_s,
+        "control_period_s": w.control_period_s,
+        "seed": scenario.seed if seed is None else seed,
+        "noise": w.noise,
+    }
+    options = getattr(w, "sim_options", None)
+    if options is not None:
+        table.update(options())
+    return WorldConfig.from_dict(table)
 
 
 def load_world_file(path: str | Path, seed: int | None = None) -> WorldSetup:
@@ -175,14 +188,20 @@ def load_world_file(path: str | Path, seed: int | None = None) -> WorldSetup:
             return WorldSetup(p.stem, WorldConfig.from_dict(world_table))
         scenario = scenario_from_table(table, p.parent, str(p))  # the file is read once
         return WorldSetup(
-            scenario.name, world_config_of(scenario, seed), scenario.robots, scenario.payloads
+            scenario.name,
+            world_config_of(scenario, seed),
+            scenario.robots,
+            scenario.payloads,
+            tuple(getattr(scenario, "docks", ())),
+            tuple(getattr(scenario, "crew", ())),
         )
     except (ScenarioError, ValueError) as exc:
         raise UsageError(f"--world {p}: {exc}") from None
 
 
 def build_world(setup: WorldSetup) -> World:
-    """A :class:`World` with the setup's robots and payloads (``attach_to`` welded).
+    """A :class:`World` with the setup's robots (their initial state of charge),
+    payloads (port, declared mass; ``attach_to`` welded), docks and crew.
 
     Raises
     ------
@@ -191,11 +210,26 @@ def build_world(setup: WorldSetup) -> World:
     """
     world = World(setup.config)
     for r in setup.robots:
-        world.add_robot(r.id, r.vehicle, r.position_m, r.quat_wxyz)
+        soc = getattr(r, "initial_soc", 1.0)
+        world.add_robot(r.id, r.vehicle, r.position_m, r.quat_wxyz, battery_soc=soc)
     for p in setup.payloads:
-        world.add_payload(p.id, p.mass_kg, p.radius_m, p.position_m)
+        world.add_payload(
+            p.id,
+            p.mass_kg,
+            p.radius_m,
+            p.position_m,
+            port_position_m=getattr(p, "port_position_m", None),
+            port_axis=getattr(p, "port_axis", (0.0, 0.0, 1.0)),
+            mass_declared=getattr(p, "mass_declared", True),
+        )
         if p.attach_to is not None:
             world.attach(p.attach_to, p.id)
+    for d in setup.docks:
+        world.add_dock(
+            d.id, d.port_position_m, d.port_axis, d.rated_power_w, d.link_efficiency, d.power_on
+        )
+    for c in setup.crew:
+        world.add_crew(c.id, c.radius_m, c.path, c.loop)
     return world
 
 
@@ -210,29 +244,48 @@ class TickResult:
 
     ``commands``: robot id -> (N,) commands received for the tick; ``missed``:
     robots waited for that sent nothing in time (token still present);
-    ``gone``: robots waited for whose token went away during the wait.
+    ``gone``: robots waited for whose token went away during the wait; ``armed``:
+    robot id -> the ports its motors message armed (for the robots in ``commands``).
     """
 
     commands: dict[str, Array]
     missed: tuple[str, ...] = ()
     gone: tuple[str, ...] = ()
+    armed: dict[str, tuple[str, ...]] = field(default_factory=dict)
 
 
 @dataclass
 class _Held:
     commands: Array
     received_s: float
+    armed: tuple[str, ...] = ()
+
+
+@dataclass
+class DockInputs:
+    """What the dock stations said since the last look: the newest ``power_on`` per
+    dock, the docks whose station token is present now, and every dock whose station
+    has ever been seen."""
+
+    power_on: dict[str, bool]
+    alive: frozenset[str]
+    seen: frozenset[str]
 
 
 @dataclass
 class _GateState:
     rotor_counts: dict[str, int] = field(default_factory=dict)
+    ports: dict[str, frozenset[str]] = field(default_factory=dict)
     alive: set[str] = field(default_factory=set)
     tick: int = -1
     waited: frozenset[str] = frozenset()
     received: dict[str, Array] = field(default_factory=dict)
+    received_armed: dict[str, tuple[str, ...]] = field(default_factory=dict)
     held: dict[str, _Held] = field(default_factory=dict)
     queries: deque[Any] = field(default_factory=deque)
+    dock_power: dict[str, bool] = field(default_factory=dict)
+    dock_alive: set[str] = field(default_factory=set)
+    dock_seen: set[str] = field(default_factory=set)
     stopped: bool = False
 
 
@@ -264,12 +317,14 @@ class CommandGate:
 
     # ----------------------------------------------------------- callbacks
 
-    def offer_motors(self, robot_id: str, tick: int, commands: Array) -> tuple[str, str] | None:
-        """Take one robot's commands; return None, or why they were refused.
+    def offer_motors(
+        self, robot_id: str, tick: int, commands: Array, armed_ports: tuple[str, ...] = ()
+    ) -> tuple[str, str] | None:
+        """Take one robot's commands and armed ports; return None, or why they were refused.
 
         The refusal is ``(category, reason)``: category ``"malformed"`` (unknown
-        robot, wrong number of commands) or ``"stale"`` (not the current tick,
-        or a second message for it; lockstep only).
+        robot, wrong number of commands, a port the robot does not have) or
+        ``"stale"`` (not the current tick, or a second message for it; lockstep only).
         """
         with self._cond:
             s = self._s
@@ -280,17 +335,47 @@ class CommandGate:
                 return "malformed", (
                     f"robot {robot_id!r} has {n} rotors, got {commands.shape[0]} commands"
                 )
+            ports = s.ports.get(robot_id)
+            if ports is not None:
+                bad = sorted(set(armed_ports) - ports)
+                if bad:
+                    return "malformed", (
+                        f"robot {robot_id!r} has no port {bad[0]!r} (ports: {sorted(ports)})"
+                    )
             if self._realtime:
-                s.held[robot_id] = _Held(commands, self._clock())
+                s.held[robot_id] = _Held(commands, self._clock(), tuple(armed_ports))
                 return None
             if tick != s.tick:
                 return "stale", f"motors for tick {tick} at tick {s.tick}"
             if robot_id in s.received:
                 return "stale", f"second motors message for tick {tick}"
             s.received[robot_id] = commands
+            s.received_armed[robot_id] = tuple(armed_ports)
             if robot_id in s.waited:
                 self._cond.notify_all()
             return None
+
+    def dock_status(self, dock_id: str, power_on: bool) -> None:
+        """A dock station reported its power state."""
+        with self._cond:
+            self._s.dock_power[dock_id] = power_on
+
+    def dock_token(self, dock_id: str, present: bool) -> None:
+        """A dock station's liveliness token appeared (``present``) or went away."""
+        with self._cond:
+            if present:
+                self._s.dock_alive.add(dock_id)
+                self._s.dock_seen.add(dock_id)
+            else:
+                self._s.dock_alive.discard(dock_id)
+
+    def dock_inputs(self) -> DockInputs:
+        """The dock stations' news since the last call (power states are taken once)."""
+        with self._cond:
+            s = self._s
+            out = DockInputs(dict(s.dock_power), frozenset(s.dock_alive), frozenset(s.dock_seen))
+            s.dock_power.clear()
+            return out
 
     def token(self, robot_id: str, present: bool) -> None:
         """A liveliness token appeared (``present``) or went away."""
@@ -323,15 +408,20 @@ class CommandGate:
         with self._cond:
             return self._s.stopped
 
-    def set_robots(self, rotor_counts: Mapping[str, int]) -> None:
-        """The robots in the world and their rotor counts (after every spawn or remove)."""
+    def set_robots(
+        self, rotor_counts: Mapping[str, int], ports: Mapping[str, Iterable[str]] | None = None
+    ) -> None:
+        """The robots in the world, their rotor counts and port names (after every
+        spawn or remove; without ``ports`` any port name is taken)."""
         with self._cond:
             s = self._s
             s.rotor_counts = dict(rotor_counts)
+            s.ports = {} if ports is None else {r: frozenset(p) for r, p in ports.items()}
             for gone in set(s.held) - set(rotor_counts):
                 del s.held[gone]
             for gone in set(s.received) - set(rotor_counts):
                 del s.received[gone]
+                s.received_armed.pop(gone, None)
             s.waited = frozenset(r for r in s.waited if r in rotor_counts)
             self._cond.notify_all()
 
@@ -351,6 +441,7 @@ class CommandGate:
             s = self._s
             s.tick = tick
             s.received = {}
+            s.received_armed = {}
             s.waited = frozenset(r for r in s.rotor_counts if r in s.alive)
             return s.waited
 
@@ -390,7 +481,12 @@ class CommandGate:
                 timed_out = time.monotonic() >= deadline_s
                 if not pending or timed_out or s.stopped:
                     gone = [r for r in s.waited if r not in s.received and r not in s.alive]
-                    return TickResult(dict(s.received), tuple(sorted(pending)), tuple(sorted(gone)))
+                    return TickResult(
+                        dict(s.received),
+                        tuple(sorted(pending)),
+                        tuple(sorted(gone)),
+                        dict(s.received_armed),
+                    )
                 if s.queries:
                     return None
                 self._cond.wait(min(deadline_s - time.monotonic(), _STOP_POLL_S))
@@ -424,6 +520,11 @@ class CommandGate:
                 else:
                     old.append(r)
             return fresh, tuple(sorted(old))
+
+    def held_armed(self) -> dict[str, tuple[str, ...]]:
+        """Real time: the ports each robot's last motors message armed (however old)."""
+        with self._cond:
+            return {r: h.armed for r, h in self._s.held.items()}
 
 
 # ---------------------------------------------------------------------------
@@ -479,6 +580,9 @@ class SimServer:
         self._deferred: list[_Query] = []
         self._last_progress = time.monotonic()
         self._ticks_since_progress = 0
+        self._links_seen: tuple[Link, ...] | None = None
+        self._coupling_of: dict[str, wire.Coupling] = {}
+        self._flow_tick: dict[str, int] = {}  # tick of each dock's last DockFlow
 
         # Lockstep must not lose a message (a lost Sensors is a timeout); real time
         # must not be slowed by a slow observer of the ground truth.
@@ -488,12 +592,20 @@ class SimServer:
         self._pub_events = session.declare_publisher(keys.events(), congestion_control=block)
         self._pub_truth = session.declare_publisher(keys.truth_frame(), congestion_control=truth_cc)
         self._pub_sensors: dict[str, zenoh.Publisher] = {}
+        self._pub_flow: dict[str, zenoh.Publisher] = {}
         self._sync_robots()
         self._subs = [
             session.declare_subscriber(
                 keys.motors_all(), net.guarded(self._on_motors, wire.Motors, self.drops)
             ),
             session.liveliness().declare_subscriber(keys.alive_all(), self._on_token, history=True),
+            session.declare_subscriber(
+                keys.dock_status_all(),
+                net.guarded(self._on_dock_status, wire.DockStatus, self.drops),
+            ),
+            session.liveliness().declare_subscriber(
+                keys.dock_alive_all(), self._on_dock_token, history=True
+            ),
         ]
         self._queryable = session.declare_queryable(keys.world(), self._on_query)
         # Presence, declared last: declarations reach the router in order, so whoever
@@ -505,11 +617,17 @@ class SimServer:
         for q in self._deferred + self.gate.pop_queries():
             self._reply_refused(q, "the simulator is stopping")
         self._deferred = []
-        for d in [self._token, *self._subs, self._queryable, *self._pub_sensors.values()]:
+        for d in [
+            self._token,
+            *self._subs,
+            self._queryable,
+            *self._pub_sensors.values(),
+            *self._pub_flow.values(),
+        ]:
             _undeclare(d)
         for p in (self._pub_clock, self._pub_events, self._pub_truth):
             _undeclare(p)
-        self._subs, self._pub_sensors = [], {}
+        self._subs, self._pub_sensors, self._pub_flow = [], {}, {}
 
     def wake(self) -> None:
         """Make a waiting :meth:`run` look at :attr:`stop` (safe from a signal handler)."""
@@ -526,7 +644,9 @@ class SimServer:
         if msg.robot_id != robot_id:
             self.drops.drop(key, f"robot_id {msg.robot_id!r} on the key of robot {robot_id!r}")
             return
-        refused = self.gate.offer_motors(robot_id, msg.tick, np.asarray(msg.commands))
+        refused = self.gate.offer_motors(
+            robot_id, msg.tick, np.asarray(msg.commands), msg.armed_ports
+        )
         if refused is not None:
             category, reason = refused
             (self.drops if category == "malformed" else self.stale).drop(key, reason)
@@ -535,6 +655,22 @@ class SimServer:
         robot_id = net.token_id(sample, self.keys, "alive", self.drops)
         if robot_id is not None:
             self.gate.token(robot_id, sample.kind == zenoh.SampleKind.PUT)
+
+    def _on_dock_status(self, key: str, msg: wire.DockStatus) -> None:
+        try:
+            dock_id = self.keys.id_of(key, "dock_status")
+        except wire.WireError as exc:
+            self.drops.drop(key, str(exc))
+            return
+        if msg.dock_id != dock_id:
+            self.drops.drop(key, f"dock_id {msg.dock_id!r} on the key of dock {dock_id!r}")
+            return
+        self.gate.dock_status(dock_id, msg.power_on)
+
+    def _on_dock_token(self, sample: zenoh.Sample) -> None:
+        dock_id = net.token_id(sample, self.keys, "dock_alive", self.drops)
+        if dock_id is not None:
+            self.gate.dock_token(dock_id, sample.kind == zenoh.SampleKind.PUT)
 
     def _on_query(self, query: zenoh.Query) -> None:
         key = "?"
@@ -603,19 +739,37 @@ class SimServer:
             **kw,
         )
 
+    def _links(self) -> tuple[wire.CouplingLink, ...]:
+        return tuple(_wire_link(x) for x in self.world.links())
+
     def _apply(self, req: wire.WorldRequest) -> wire.WorldReply:
         w = self.world
         if req.op == "describe":
             if req.body_id is not None and req.body_id not in w.body_ids:
                 return self._reply(False, f"describe: unknown body {req.body_id!r}")
+            if req.body_id is not None and w.kind(req.body_id) == "crew":
+                return self._reply(
+                    False,
+                    f"describe: {req.body_id!r} is a crew member (not described: its pose "
+                    "is in the truth frames)",
+                )
             ids = w.body_ids if req.body_id is None else (req.body_id,)
             return self._reply(
-                True, self.stats_json(), body_id=req.body_id, bodies=self._infos(ids)
+                True,
+                self.stats_json(),
+                body_id=req.body_id,
+                bodies=self._infos(ids),
+                links=self._links(),
             )
         body_id = req.body_id
-        assert body_id is not None  # WorldRequest.validate: spawn_* and remove need one
-        if req.op == "spawn_dock":
-            return self._reply(False, "spawn_dock: docks are not simulated yet", body_id=body_id)
+        assert body_id is not None  # WorldRequest.validate: spawn_*, remove, uncouple need one
+        if req.op == "uncouple":
+            try:
+                events = w.uncouple(body_id, req.other_id, req.separation_m_s, req.requester)
+            except ValueError as exc:  # the world is unchanged
+                return self._reply(False, f"uncouple: {exc}", body_id=body_id)
+            self._publish_world_events(events)
+            return self._reply(True, body_id=body_id, links=self._links())
         try:
             if req.op == "spawn_robot":
                 assert req.vehicle is not None
@@ -623,7 +777,10 @@ class SimServer:
                 w.add_robot(body_id, req.vehicle, *pose)
             elif req.op == "spawn_payload":
                 assert req.vehicle is not None
-                # A payload is a sphere of the vehicle's mass and envelope radius.
+                # A payload is a sphere of the vehicle's mass and envelope radius; its
+                # port the vehicle's "grip" if it has one, else on top.
+                grips = [x for x in req.vehicle.ports if x.name == PAYLOAD_PORT]
+                port = grips[0] if grips else None
                 w.add_payload(
                     body_id,
                     req.vehicle.mass.mass_kg,
@@ -632,6 +789,19 @@ class SimServer:
                     req.quat_wxyz,
                     req.velocity_m_s,
                     req.omega_rad_s,
+                    port_position_m=None if port is None else port.position_m,
+                    port_axis=(0.0, 0.0, 1.0) if port is None else port.axis,
+                    mass_declared=req.mass_declared,
+                )
+            elif req.op == "spawn_dock":
+                assert req.vehicle is not None
+                pos, axis = _dock_port_of(req.vehicle, req.position_m, req.quat_wxyz)
+                w.add_dock(
+                    body_id,
+                    pos,
+                    axis,
+                    half_width_m=req.vehicle.radius_m,
+                    depth_m=req.vehicle.height_m,
                 )
             else:  # remove
                 w.remove(body_id)
@@ -643,29 +813,45 @@ class SimServer:
         if req.op == "remove":
             self._publish_event("removed", (body_id,))
             return self._reply(True, body_id=body_id)
-        kind = "robot" if req.op == "spawn_robot" else "payload"
-        self._publish_event("spawned", (body_id,), {"kind": kind})
+        self._publish_event("spawned", (body_id,), {"kind": w.kind(body_id)})
         return self._reply(True, body_id=body_id, bodies=self._infos((body_id,)))
 
     def _infos(self, ids: tuple[str, ...]) -> tuple[wire.BodyInfo, ...]:
+        """``BodyInfo`` of the bodies (crew members are left out: the wire has no kind
+        for them). A payload whose mass is not declared gets a geometry-only vehicle
+        (its port and envelope, a placeholder mass of 1 kg): agents need its port,
+        and ``mass_declared = false`` tells them the mass is not its own."""
+        w = self.world
+        ids = tuple(b for b in ids if w.kind(b) != "crew")
         if not ids:
             return ()
-        kinds = {b.body_id: b.kind for b in self.world.bodies()}
-        batch = self.world.truth_batch(ids)
+        kinds = {b.body_id: b for b in w.bodies()}
+        batch = w.truth_batch(ids)
         p, q = batch.position_m.tolist(), batch.quat_wxyz.tolist()
-        return tuple(
-            wire.BodyInfo(
-                body_id=b,
-                kind=kinds[b],
-                position_m=tuple(p[i]),
-                quat_wxyz=tuple(q[i]),
-                vehicle=self.world.vehicle(b) if kinds[b] == "robot" else None,
+        out = []
+        for i, b in enumerate(ids):
+            info = kinds[b]
+            vehicle = w.body_vehicle(b)
+            if info.kind == "payload" and not info.mass_declared and vehicle is not None:
+                vehicle = _geometry_only(vehicle)
+            st = w.stack(b)
+            out.append(
+                wire.BodyInfo(
+                    body_id=b,
+                    kind=info.kind,
+                    position_m=tuple(p[i]),
+                    quat_wxyz=tuple(q[i]),
+                    vehicle=vehicle,
+                    stack_id=None if st is None else st.stack_id,
+                    battery_soc=w.battery_soc(b) if info.kind == "robot" else None,
+                    mass_declared=info.mass_declared,
+                    armed_ports=w.armed_ports(b),
+                )
             )
-            for i, b in enumerate(ids)
-        )
+        return tuple(out)
 
     def _sync_robots(self) -> None:
-        """Match sensors publishers, the gate and the bookkeeping to the world's robots."""
+        """Match sensors and flow publishers, the gate and the bookkeeping to the world."""
         robots = self.world.robot_ids
         for r in robots:
             if r not in self._pub_sensors:
@@ -677,7 +863,36 @@ class SimServer:
             self._outage.discard(r)
             self._had_agent.discard(r)
             self._no_agent_at_start.discard(r)
-        self.gate.set_robots({r: self.world.vehicle(r).n_rotors for r in robots})
+        docks = self.world.dock_ids
+        for d in docks:
+            if d not in self._pub_flow:
+                self._pub_flow[d] = self.session.declare_publisher(
+                    self.keys.dock_flow(d), congestion_control=zenoh.CongestionControl.BLOCK
+                )
+        for d in set(self._pub_flow) - set(docks):
+            _undeclare(self._pub_flow.pop(d))
+            self._flow_tick.pop(d, None)
+        self.gate.set_robots(
+            {r: self.world.vehicle(r).n_rotors for r in robots},
+            {r: [p.name for p in self.world.ports(r)] for r in robots},
+        )
+
+    def _apply_armed(self, armed: Mapping[str, tuple[str, ...]]) -> None:
+        """The ports each robot's motors armed, from this tick on."""
+        for r, ports in armed.items():
+            try:
+                self.world.set_armed(r, ports)
+            except ValueError as exc:  # removed meanwhile; the gate checked the names
+                self.drops.drop(self.keys.motors(r), str(exc))
+
+    def _apply_dock_inputs(self) -> None:
+        """Dock power from the stations' status; a dock's port is armed unless its
+        station has been seen and its token is gone now."""
+        inputs = self.gate.dock_inputs()
+        for d in self.world.dock_ids:
+            if d in inputs.power_on:
+                self.world.set_dock_power(d, inputs.power_on[d])
+            self.world.set_dock_armed(d, d not in inputs.seen or d in inputs.alive)
 
     # ----------------------------------------------------------- publishing
 
@@ -695,14 +910,47 @@ class SimServer:
         self.events_published += 1
         log.info("event %s %s %s", kind, ",".join(bodies), detail or "")
 
+    def _publish_world_events(self, events: Iterable[WorldEvent]) -> None:
+        for e in events:
+            msg = wire.Event(
+                kind=e.kind, tick=e.tick, time_s=e.time_s, bodies=e.bodies, detail=e.detail
+            )
+            self._pub_events.put(wire.encode(msg))
+            self.events_published += 1
+            log.info("event %s %s %s", e.kind, ",".join(e.bodies), e.detail)
+
+    def _couplings(self) -> dict[str, wire.Coupling]:
+        """Robot id -> its stack's ``Coupling`` (rebuilt only when the links change)."""
+        links = self.world.links()
+        if links != self._links_seen:
+            self._links_seen = links
+            out: dict[str, wire.Coupling] = {}
+            for st in self.world.stacks():
+                msg = wire.Coupling(
+                    stack_id=st.stack_id,
+                    members=st.members,
+                    member_kinds=st.kinds,
+                    member_position_m=_rows(st.position_m),
+                    member_quat_wxyz=_rows(st.quat_wxyz),
+                    links=tuple(_wire_link(x) for x in st.links),
+                )
+                for m, kind in zip(st.members, st.kinds, strict=True):
+                    if kind == "robot":
+                        out[m] = msg
+            self._coupling_of = out
+        return self._coupling_of
+
     def _publish_tick(self) -> None:
-        """Sensors of every robot, the truth (every ``truth_every`` ticks), the clock."""
+        """Sensors of every robot, the truth (every ``truth_every`` ticks), dock flows,
+        the clock."""
         w = self.world
         tick, t = w.tick, w.time_s
         if w.robot_ids:
             b = w.sensors_batch()
             p, v = b.position_m.tolist(), b.velocity_m_s.tolist()
             q, om = b.quat_wxyz.tolist(), b.omega_rad_s.tolist()
+            soc, charge = (x.tolist() for x in w.battery_batch(b.ids))
+            coupling = self._couplings()
             for i, r in enumerate(b.ids):
                 msg = wire.Sensors(
                     robot_id=r,
@@ -712,15 +960,54 @@ class SimServer:
                     velocity_m_s=tuple(v[i]),
                     quat_wxyz=tuple(q[i]),
                     omega_rad_s=tuple(om[i]),
+                    battery_soc=soc[i],
+                    charge_power_w=charge[i] if charge[i] > 0.0 else None,
+                    coupling=coupling.get(r),
                 )
                 self._pub_sensors[r].put(wire.encode(msg))
         if tick % self.options.truth_every == 0:
             self._publish_truth()
+        if w.dock_ids:
+            self._publish_flows()
         self._pub_clock.put(
             wire.encode(
                 wire.Clock(tick=tick, time_s=t, mode=self.mode, dt_s=w.config.control_period_s)
             )
         )
+
+    def _publish_flows(self) -> None:
+        """``DockFlow`` of every dock that supplied power in the last period, and of
+        every dock at least once per second of sim time."""
+        w = self.world
+        every = max(1, round(DOCK_FLOW_EVERY_S / w.config.control_period_s))
+        for d in w.dock_ids:
+            st = w.dock(d)
+            last = self._flow_tick.get(d)
+            if st.supplied_w <= 0.0 and last is not None and w.tick - last < every:
+                continue
+            msg = wire.DockFlow(
+                dock_id=d,
+                tick=w.tick,
+                time_s=w.time_s,
+                power_on=st.power_on,
+                occupants=st.occupants,
+                supplied_w=st.supplied_w,
+                loss_w=st.loss_w,
+                shares=tuple(
+                    wire.ChargeShare(
+                        robot_id=x.robot_id,
+                        depth=x.depth,
+                        power_w=x.power_w,
+                        battery_soc=x.battery_soc,
+                    )
+                    for x in st.shares
+                ),
+                energy_supplied_j=st.energy_supplied_j,
+                energy_stored_j=st.energy_stored_j,
+                energy_lost_j=st.energy_lost_j,
+            )
+            self._pub_flow[d].put(wire.encode(msg))
+            self._flow_tick[d] = w.tick
 
     def _publish_truth(self) -> None:
         tb = self.world.truth_batch()
@@ -813,7 +1100,7 @@ class SimServer:
             self._publish_event("spawned", (r,), {"kind": "robot"})
         for b in self.world.body_ids:
             if b not in self.world.robot_ids:
-                self._publish_event("spawned", (b,), {"kind": "payload"})
+                self._publish_event("spawned", (b,), {"kind": self.world.kind(b)})
         if not self.options.realtime:
             self._wait_for_agents()
         end = self._end_tick()
@@ -872,7 +1159,9 @@ class SimServer:
                     elif r in self._had_agent and r not in waited:
                         off[r] = "agent_gone"
             self._account(result.commands, off)
-            self.world.step(result.commands)
+            self._apply_armed(result.armed)
+            self._apply_dock_inputs()  # just before the step: the next flow shows its effect
+            self._publish_world_events(self.world.step(result.commands))
             self._progress()
 
     def _run_realtime(self, end: int | None) -> None:
@@ -894,7 +1183,9 @@ class SimServer:
             had_command &= set(self.world.robot_ids)
             off = {r: "command_timeout" for r in old if r in had_command}
             self._account(commands, off)
-            self.world.step(commands)
+            self._apply_armed(self.gate.held_armed())
+            self._apply_dock_inputs()
+            self._publish_world_events(self.world.step(commands))
             self._progress()
             now = time.monotonic()
             if now - next_t > period:  # behind: say so, start afresh from now
@@ -906,6 +1197,32 @@ class SimServer:
                     )
                     last_behind_log = now
                 next_t = now
+
+
+def _wire_link(x: Link) -> wire.CouplingLink:
+    return wire.CouplingLink(body_a=x.body_a, port_a=x.port_a, body_b=x.body_b, port_b=x.port_b)
+
+
+def _geometry_only(v: Vehicle) -> Vehicle:
+    """A payload's vehicle without its mass: ports and envelope, a placeholder 1 kg."""
+    return dataclasses.replace(
+        v, name="undeclared", mass=MassProperties.solid_sphere(1.0, v.radius_m)
+    )
+
+
+def _dock_port_of(
+    vehicle: Vehicle, position_m: Sequence[float], quat_wxyz: Sequence[float]
+) -> tuple[Array, Array]:
+    """A spawned dock's port in the world: the vehicle's port ``dock`` at the pose (none:
+    the pose's origin and body +z)."""
+    r = so3.quat_to_rot(quat_wxyz)
+    ports = [x for x in vehicle.ports if x.name == DOCK_PORT]
+    if ports:
+        local, axis = np.asarray(ports[0].position_m, float), np.asarray(ports[0].axis, float)
+    else:
+        local, axis = np.zeros(3), np.array([0.0, 0.0, 1.0])
+    a = r @ axis
+    return np.asarray(position_m, float) + r @ local, a / np.linalg.norm(a)
 
 
 def _undeclare(entity: Any) -> None:

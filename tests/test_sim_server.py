@@ -123,7 +123,8 @@ class FakeAgent:
     """Plays a robot agent: a liveliness token, and Motors(k) for every Sensors(k).
 
     ``skip`` ticks get no answer, nor does anything after ``max_answers``;
-    ``before(k)`` runs before answering tick ``k``.
+    ``before(k)`` runs before answering tick ``k``; ``still``: motors off (zeros);
+    ``armed``: the ports its motors arm; ``sensors``: every Sensors heard, by tick.
     """
 
     def __init__(
@@ -135,9 +136,13 @@ class FakeAgent:
         before: Callable[[int], None] | None = None,
         token: bool = True,
         max_answers: int | None = None,
+        still: bool = False,
+        armed: tuple[str, ...] = (),
     ) -> None:
         self.session, self.robot_id, self.index = session, robot_id, index
         self.skip, self.before, self.max_answers = skip, before, max_answers
+        self.still, self.armed = still, armed
+        self.sensors: dict[int, wire.Sensors] = {}
         self.answered: list[int] = []
         self.errors: list[BaseException] = []
         self.sub = session.declare_subscriber(KEYS.sensors(robot_id), self._on_sensors)
@@ -147,12 +152,14 @@ class FakeAgent:
     def _on_sensors(self, sample: zenoh.Sample) -> None:
         try:
             msg = wire.decode(wire.Sensors, sample.payload.to_bytes())
+            self.sensors[msg.tick] = msg
             if self.skip(msg.tick) or len(self.answered) == self.max_answers:
                 return
             if self.before is not None:
                 self.before(msg.tick)
+            u = (0.0,) * N_ROTORS if self.still else command(self.index, msg.tick)
             m = wire.Motors(
-                robot_id=self.robot_id, tick=msg.tick, commands=command(self.index, msg.tick)
+                robot_id=self.robot_id, tick=msg.tick, commands=u, armed_ports=self.armed
             )
             self.session.put(KEYS.motors(self.robot_id), wire.encode(m))
             self.answered.append(msg.tick)
@@ -615,14 +622,37 @@ def test_world_queries_and_a_robot_joining(tmp_path, router, session):
                 op="spawn_payload", body_id="p1", vehicle=parcel, position_m=(2, 2, 2)
             ),
         )
-        assert p.ok and p.bodies[0].kind == "payload" and p.bodies[0].vehicle is None
-        assert "not simulated" in refused(
-            wire.WorldRequest(op="spawn_dock", body_id="d1", vehicle=parcel, position_m=(1, 1, 1))
+        assert p.ok and p.bodies[0].kind == "payload" and p.bodies[0].mass_declared
+        pv = p.bodies[0].vehicle  # rotor-less: its mass, its grip on top, its sphere
+        assert pv is not None and pv.n_rotors == 0 and pv.mass.mass_kg == 2.0
+        assert [(x.name, x.position_m) for x in pv.ports] == [("grip", (0.0, 0.0, 0.1))]
+        # a dock: without a "dock" port its port is the pose's origin, along its +z; its
+        # box (the vehicle's radius across, its height deep) lies behind the port
+        dock = wire.WorldRequest(
+            op="spawn_dock", body_id="d1", vehicle=parcel, position_m=(1.0, 1.0, 0.28)
         )
+        assert "d1" in refused(dataclasses.replace(dock, position_m=(1.0, 1.0, 0.2)))
+        r = query(session, dock)
+        assert r.ok and r.bodies[0].kind == "dock"
+        assert r.bodies[0].position_m == (1.0, 1.0, 0.28)
+        dv = r.bodies[0].vehicle
+        assert dv is not None and [(x.name, x.position_m, x.axis) for x in dv.ports] == [
+            ("dock", (0.0, 0.0, 0.0), (0.0, 0.0, 1.0))
+        ]
+        assert r.bodies[0].armed_ports == ("dock",)
         assert "unknown body 'ghost'" in refused(wire.WorldRequest(op="remove", body_id="ghost"))
         assert "unknown body 'ghost'" in refused(wire.WorldRequest(op="describe", body_id="ghost"))
         d = query(session, wire.WorldRequest(op="describe"))
-        assert [(b.body_id, b.kind) for b in d.bodies] == [("r1", "robot"), ("p1", "payload")]
+        assert [(b.body_id, b.kind) for b in d.bodies] == [
+            ("r1", "robot"),
+            ("p1", "payload"),
+            ("d1", "dock"),
+        ]
+        assert [e.detail["kind"] for e in listener.of_kind("spawned")] == [
+            "robot",
+            "payload",
+            "dock",
+        ]
         assert d.bodies[0].vehicle == cobot
 
         # Its agent joins: r1 is waited for from then on. It answers three ticks,
@@ -636,7 +666,7 @@ def test_world_queries_and_a_robot_joining(tmp_path, router, session):
 
         # Removing the payload first: sim.world's remove of the last robot while a
         # payload remains fails in World._recompile (reported, not ours to fix).
-        for body, left in (("p1", ["r1"]), ("r1", [])):
+        for body, left in (("d1", ["r1", "p1"]), ("p1", ["r1"]), ("r1", [])):
             r = query(session, wire.WorldRequest(op="remove", body_id=body))
             assert r.ok and r.body_id == body
             assert wait_until(
@@ -714,3 +744,188 @@ def test_a_signal_during_the_start_wait_exits_0(tmp_path, router, session):
         sim.stop(signal.SIGKILL)
     assert sim.final_stats()["tick"] == 0
     assert "Traceback" not in sim.stderr
+
+
+# ---------------------------------------------------------------------------
+# Docks, coupling, batteries over the wire
+# ---------------------------------------------------------------------------
+
+DOCKING = """
+    name = "docking"
+    seed = 1
+    [world]
+    battery_capacity_wh = 30.0
+    [[robots]]
+    id = "r1"
+    position_m = [0.0, 0.0, -0.69]  # its bottom port 2 cm above the dock's
+    initial_soc = 0.5
+    [[robots]]
+    id = "r2"
+    position_m = [2.0, 0.0, 1.0]
+    [[payloads]]
+    id = "p1"
+    mass_kg = 3.0
+    radius_m = 0.15
+    position_m = [-2.0, 0.0, 1.0]
+    mass_declared = false
+    [[docks]]
+    id = "d1"
+    port_position_m = [0.0, 0.0, -0.85]
+    port_axis = [0.0, 0.0, 1.0]
+    rated_power_w = 100.0
+"""
+
+
+class FlowListener:
+    def __init__(self, session: zenoh.Session) -> None:
+        self.flows: list[wire.DockFlow] = []
+        self.drops = net.DropCounter()
+        self.sub = session.declare_subscriber(
+            KEYS.dock_flow("d1"),
+            net.guarded(lambda k, m: self.flows.append(m), wire.DockFlow, self.drops),
+        )
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        assert self.drops.total == 0
+
+
+def test_docking_charging_and_uncoupling_over_the_wire(tmp_path, router, session):
+    """The scenario's dock and robots: r1, armed, couples to the dock at the first tick
+    and charges; its sensors, describe, the events and the dock's flow say so; the
+    station's status switches the power, its token the port; uncouple errors change
+    nothing, an uncouple pushes r1 off."""
+    f = write(tmp_path, "docking.toml", DOCKING)
+    listener = Listener(session)
+    flows = FlowListener(session)
+    sim = Sim(session, f, router, "--step-timeout-ms", "2000")
+    r1 = FakeAgent(session, "r1", 0, still=True, armed=("bottom",))
+    r2 = FakeAgent(session, "r2", 1, still=True)
+    station = None
+    try:
+        assert wait_until(lambda: listener.of_kind("charging_started"))
+        coupled = listener.of_kind("coupled")
+        assert [(e.bodies, e.detail["ports"], e.detail["stack_id"]) for e in coupled] == [
+            (("d1", "r1"), ("dock", "bottom"), "stack-d1")
+        ]
+        assert coupled[0].tick == 1
+        assert wait_until(lambda: len(r1.sensors) > 5 and len(flows.flows) > 3)
+        s1 = r1.sensors[max(r1.sensors)]
+        assert s1.coupling is not None and s1.coupling.stack_id == "stack-d1"
+        assert s1.coupling.members == ("d1", "r1")
+        assert s1.coupling.member_kinds == ("dock", "robot")
+        assert s1.coupling.links == (
+            wire.CouplingLink(body_a="d1", port_a="dock", body_b="r1", port_b="bottom"),
+        )
+        assert s1.coupling.member_position_m[1] == pytest.approx((0, 0, 0.16), abs=1e-9)
+        assert s1.charge_power_w == 60.0 and 0.5 < s1.battery_soc < 0.51
+        s2 = r2.sensors[max(r2.sensors)]
+        assert s2.coupling is None and s2.charge_power_w is None and s2.battery_soc < 1.0
+
+        d = query(session, wire.WorldRequest(op="describe"))
+        by = {b.body_id: b for b in d.bodies}
+        assert d.links == s1.coupling.links
+        assert (by["r1"].stack_id, by["d1"].stack_id, by["r2"].stack_id) == (
+            "stack-d1",
+            "stack-d1",
+            None,
+        )
+        assert by["r1"].armed_ports == ("bottom",) and by["r2"].armed_ports == ()
+        assert by["d1"].kind == "dock" and by["d1"].armed_ports == ("dock",)
+        assert by["d1"].position_m == (0.0, 0.0, -0.85)
+        assert 0.5 < by["r1"].battery_soc < 0.6 and by["p1"].battery_soc is None
+        # the undeclared payload: its grip for docking agents, not its mass
+        pv = by["p1"].vehicle
+        assert not by["p1"].mass_declared and pv is not None and pv.mass.mass_kg == 1.0
+        assert pv.port("grip").position_m == (0.0, 0.0, 0.15)
+
+        # the dock's flow, every tick while it supplies: 72 W reach r1 over one link
+        f1 = flows.flows[-1]
+        assert f1.power_on and f1.occupants == ("r1",)
+        assert f1.supplied_w == pytest.approx(72.0 / 0.95, rel=1e-12)
+        assert f1.loss_w == pytest.approx(72.0 / 0.95 - 72.0, rel=1e-9)
+        assert [(x.robot_id, x.depth, x.power_w) for x in f1.shares] == [("r1", 1, 60.0)]
+        ticks = [x.tick for x in flows.flows if x.supplied_w > 0]
+        assert ticks == list(range(ticks[0], ticks[0] + len(ticks)))
+        # energy: what left the dock is stored, lost, or ran r1's avionics (12 W)
+        used = f1.energy_supplied_j - f1.energy_stored_j - f1.energy_lost_j
+        assert used == pytest.approx(12.0 * (f1.time_s - 0.01), rel=1e-9)
+
+        # the station: power off stops the charging; its token going disarms the port
+        station = session.liveliness().declare_token(KEYS.dock_alive("d1"))
+        off = wire.DockStatus(
+            dock_id="d1",
+            time_s=0.0,
+            state="occupied",
+            power_on=False,
+            rated_power_w=100.0,
+            link_efficiency=0.95,
+            port_position_m=(0.0, 0.0, -0.85),
+            port_axis=(0.0, 0.0, 1.0),
+        )
+        session.put(KEYS.dock_status("d1"), wire.encode(off))
+        assert wait_until(lambda: listener.of_kind("charging_stopped"))
+        assert wait_until(lambda: not flows.flows[-1].power_on)
+        assert flows.flows[-1].supplied_w == 0.0
+        station.undeclare()
+        station = None
+        assert wait_until(
+            lambda: (
+                query(session, wire.WorldRequest(op="describe", body_id="d1")).bodies[0].armed_ports
+                == ()
+            )
+        )
+        # nothing flows now: a flow at least every second of sim time all the same
+        n = len(flows.flows)
+        assert wait_until(lambda: len(flows.flows) >= n + 2)
+        gaps = np.diff([x.tick for x in flows.flows[n - 1 :]])
+        assert np.all(gaps <= 100)
+
+        # uncouple: bad requests are refused and change nothing
+        for req, reason in [
+            (wire.WorldRequest(op="uncouple", body_id="ghost"), "unknown body 'ghost'"),
+            (wire.WorldRequest(op="uncouple", body_id="r2"), "'r2' is not coupled to anything"),
+            (
+                wire.WorldRequest(op="uncouple", body_id="r1", other_id="p1"),
+                "'r1' is not coupled to 'p1'",
+            ),
+        ]:
+            reply = query(session, req)
+            assert not reply.ok and reason in reply.reason and reply.reason.startswith("uncouple")
+        assert query(session, wire.WorldRequest(op="describe")).links == s1.coupling.links
+        assert not listener.of_kind("uncoupled")
+        # and a good one pushes r1 away from the dock at the requested speed
+        req = wire.WorldRequest(op="uncouple", body_id="r1", separation_m_s=0.05, requester="r1")
+        reply = query(session, req)
+        assert reply.ok and reply.links == ()
+        assert wait_until(lambda: listener.of_kind("uncoupled"))
+        ev = listener.of_kind("uncoupled")[0]
+        assert ev.bodies == ("r1", "d1") and ev.detail["requester"] == "r1"
+        assert ev.detail["ports"] == ("bottom", "dock") and ev.detail["separation_m_s"] == 0.05
+        assert wait_until(lambda: r1.sensors[max(r1.sensors)].tick > ev.tick + 2)
+        after = r1.sensors[max(r1.sensors)]
+        assert after.coupling is None
+        assert after.velocity_m_s == pytest.approx((0.0, 0.0, 0.05), abs=1e-9)
+        assert sim.stop(signal.SIGTERM) == 0
+    finally:
+        sim.stop(signal.SIGKILL)
+        if station is not None:
+            station.undeclare()
+        r1.close()
+        r2.close()
+    listener.close()
+    flows.close()
+    assert "Traceback" not in sim.stderr
+    assert sim.final_stats()["dropped"] == 0
+
+
+def test_gate_refuses_ports_a_robot_does_not_have():
+    g = CommandGate()
+    g.set_robots({"r1": 6}, {"r1": ["top", "bottom"]})
+    g.open_tick(0)
+    refused = g.offer_motors("r1", 0, np.zeros(6), ("side",))
+    assert refused == ("malformed", "robot 'r1' has no port 'side' (ports: ['bottom', 'top'])")
+    assert g.offer_motors("r1", 0, np.zeros(6), ("top",)) is None
+    g.token("r1", True)
+    result = g.wait_tick(time.monotonic() + 1.0)
+    assert result is not None and result.armed == {"r1": ("top",)}
