@@ -21,7 +21,7 @@ from __future__ import annotations
 import queue
 import time
 import uuid
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Mapping
 from typing import Any
 
 import zenoh
@@ -73,6 +73,21 @@ class FleetClient:
         self.session = session
         self.keys = keys
         self.timeout_s = timeout_s
+
+    def wait_ready(self, timeout_s: float = 10.0) -> bool:
+        """Wait until the manager's liveliness token ``fleet/alive`` is seen (it is
+        declared after the queryable, so queries are answered from then on).
+        Returns False if it did not show up within ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        key = self.keys.fleet_alive()
+        while True:
+            left = deadline - time.monotonic()
+            for reply in self.session.liveliness().get(key, timeout=max(0.1, min(1.0, left))):
+                if reply.ok is not None:
+                    return True
+            if left <= 0:
+                return False
+            time.sleep(min(0.05, max(left, 0.0)))
 
     def _reply(self, key: str, msg: wire.Message) -> wire.FleetReply:
         return net.request(self.session, key, msg, wire.FleetReply, self.timeout_s)
@@ -147,29 +162,12 @@ class FleetClient:
         )
         return list(rep.robots)
 
-    def watch(
-        self, task_id: str | None = None, timeout_s: float | None = None
-    ) -> Iterator[wire.FleetEvent]:
+    def watch(self, task_id: str | None = None, timeout_s: float | None = None) -> EventStream:
         """State changes as they happen (a subscription to ``fleet/events``), of one
-        task or all; ends after ``timeout_s`` without one (None: never)."""
-        inbox: queue.Queue[wire.FleetEvent] = queue.Queue()
-        drops = net.DropCounter()
-
-        def on_event(_key: str, ev: wire.FleetEvent) -> None:
-            if task_id is None or ev.task_id == task_id:
-                inbox.put(ev)
-
-        sub = self.session.declare_subscriber(
-            self.keys.fleet_events(), net.guarded(on_event, wire.FleetEvent, drops)
-        )
-        try:
-            while True:
-                try:
-                    yield inbox.get(timeout=timeout_s)
-                except queue.Empty:
-                    return
-        finally:
-            sub.undeclare()
+        task or all: an iterator that ends after ``timeout_s`` without a change
+        (None: never). The subscription is declared by this call, so changes made
+        after it returns are seen; ``close()`` it (or use ``with``) to undeclare."""
+        return EventStream(self.session, self.keys, task_id, timeout_s)
 
     def wait(
         self, task_id: str, states: Iterable[str] = TERMINAL, timeout_s: float = 60.0
@@ -186,17 +184,7 @@ class FleetClient:
         """
         want = frozenset(states)
         deadline = time.monotonic() + timeout_s
-        inbox: queue.Queue[wire.FleetEvent] = queue.Queue()
-        drops = net.DropCounter()
-
-        def on_event(_key: str, ev: wire.FleetEvent) -> None:
-            if ev.task_id == task_id:
-                inbox.put(ev)
-
-        sub = self.session.declare_subscriber(
-            self.keys.fleet_events(), net.guarded(on_event, wire.FleetEvent, drops)
-        )
-        try:
+        with self.watch(task_id, timeout_s=None) as events:
             while True:
                 task = self.get(task_id)
                 if task.state in want:
@@ -207,9 +195,60 @@ class FleetClient:
                         f"task {task_id} is {task.state} after {timeout_s:g} s "
                         f"(waited for {', '.join(sorted(want))})"
                     )
-                try:
-                    inbox.get(timeout=min(1.0, left))  # a change: ask again at once
-                except queue.Empty:
-                    pass
-        finally:
-            sub.undeclare()
+                events.poll(min(1.0, left))  # a change: ask again at once; else every second
+
+
+class EventStream:
+    """An iterator of :class:`cobot.wire.FleetEvent` from a ``fleet/events`` subscription."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: wire.Keys,
+        task_id: str | None = None,
+        timeout_s: float | None = None,
+    ) -> None:
+        self._inbox: queue.Queue[wire.FleetEvent] = queue.Queue()
+        self._task_id = task_id
+        self._timeout_s = timeout_s
+        self.drops = net.DropCounter()
+        self._sub: Any = session.declare_subscriber(
+            keys.fleet_events(), net.guarded(self._on_event, wire.FleetEvent, self.drops)
+        )
+
+    def _on_event(self, _key: str, ev: wire.FleetEvent) -> None:
+        if self._task_id is None or ev.task_id == self._task_id:
+            self._inbox.put(ev)
+
+    def __iter__(self) -> EventStream:
+        return self
+
+    def __next__(self) -> wire.FleetEvent:
+        if self._sub is None:
+            raise StopIteration
+        try:
+            return self._inbox.get(timeout=self._timeout_s)
+        except queue.Empty:
+            self.close()
+            raise StopIteration from None
+
+    def poll(self, timeout_s: float) -> wire.FleetEvent | None:
+        """The next change within ``timeout_s``, or None."""
+        try:
+            return self._inbox.get(timeout=timeout_s)
+        except queue.Empty:
+            return None
+
+    def close(self) -> None:
+        if self._sub is not None:
+            try:
+                self._sub.undeclare()
+            except Exception:  # the session may be closed already
+                pass
+            self._sub = None
+
+    def __enter__(self) -> EventStream:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -96,6 +96,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     for p in (s, ls, g, c, w, sub.choices["robots"]):
         p.add_argument("--json-out", action="store_true", help="print JSON instead of text")
+        p.add_argument(
+            "--ready-timeout",
+            type=float,
+            default=10.0,
+            metavar="S",
+            help="wait this long for the fleet manager to be there (default 10)",
+        )
         net.add_net_arguments(p)
 
 
@@ -187,7 +194,14 @@ def run(args: argparse.Namespace) -> int:
     keys = net.keys_from_args(args)
     try:
         with net.open_session(netcfg) as session:
-            return _act(args, FleetClient(session, keys), body)
+            fc = FleetClient(session, keys)
+            if not fc.wait_ready(args.ready_timeout):
+                sys.stderr.write(
+                    f"cobot task: no fleet manager ({keys.fleet_alive()} not seen within "
+                    f"{args.ready_timeout:g} s)\n"
+                )
+                return 1
+            return _act(args, fc, body)
     except TaskRejected as exc:
         sys.stderr.write(f"cobot task: {exc}\n")
         return 1

@@ -81,7 +81,7 @@ HELP = "the fleet manager: task queries, auction, execution, battery care, SQLit
 log = logging.getLogger("cobot.fleet")
 
 #: Modes in which a robot takes no new work (besides undock tasks naming it).
-_BUSY_MODES = frozenset(("docked", "charging", "off", "no_sensors", "docking"))
+_BUSY_MODES = frozenset(("docked", "charging", "off", "no_sensors", "docking", "undocking"))
 #: How often the dispatcher looks at everything even when nothing woke it.
 _POLL_S = 0.1
 _MIN_TICK_S = 0.02
@@ -423,6 +423,8 @@ class FleetManager:
         self._notes: dict[str, str] = {}  # task -> why it is still queued
         self._next_auction: dict[str, float] = {}
         self._coupled: set[frozenset[str]] = set()
+        self._uncoupled: set[frozenset[str]] = set()  # pairs seen to uncouple
+        self._battery_care_due = 0.0
         self._battery_empty: set[str] = set()
         self._charge_backoff: dict[str, float] = {}
         self._describe_due = 0.0  # next periodic describe (monotonic s)
@@ -543,6 +545,9 @@ class FleetManager:
             self.drops.drop(key, f"robot_id {st.robot_id!r} on the key of {rid!r}")
             return
         self.roster.set_status(rid, st, self.clock())
+        if st.battery_soc is not None and st.battery_soc > 0.0 and rid in self._battery_empty:
+            with self._mu:
+                self._battery_empty.discard(rid)  # charged again
         self.wake()
 
     def _on_dock_status(self, key: str, st: wire.DockStatus) -> None:
@@ -565,12 +570,17 @@ class FleetManager:
 
     def _on_event(self, key: str, ev: wire.Event) -> None:
         with self._mu:
-            if ev.kind == "coupled" and len(ev.bodies) >= 2:
-                self._coupled.add(frozenset(ev.bodies[:2]))
-            elif ev.kind == "uncoupled" and len(ev.bodies) >= 2:
-                self._coupled.discard(frozenset(ev.bodies[:2]))
+            pair = frozenset(ev.bodies[:2])
+            if ev.kind == "coupled" and len(pair) == 2:
+                self._coupled.add(pair)
+                self._uncoupled.discard(pair)
+            elif ev.kind == "uncoupled" and len(pair) == 2:
+                self._coupled.discard(pair)
+                self._uncoupled.add(pair)
             elif ev.kind == "battery_empty":
                 self._battery_empty.update(ev.bodies)
+            elif ev.kind in ("charging_started", "battery_full"):
+                self._battery_empty.difference_update(ev.bodies)
             if ev.kind in ("spawned", "removed", "coupled", "uncoupled"):
                 self._describe_dirty = True
         self.wake()
@@ -836,6 +846,8 @@ class FleetManager:
         busy = self._task_of(robot_id)
         if busy is not None and not self.options.queueing:
             return f"busy with {busy}"
+        if robot_id in self._orphans:
+            return "back after vanishing: dropping its old tasks first"
         if st.health == "fault":
             return "health fault"
         if robot_id in self._battery_empty and kind != "dock":
@@ -860,6 +872,9 @@ class FleetManager:
     # -- charging
 
     def _battery_care(self) -> None:
+        if time.monotonic() < self._battery_care_due:
+            return
+        self._battery_care_due = time.monotonic() + 1.0
         pic = self.picture()
         if not pic.docks:
             return
@@ -1276,18 +1291,21 @@ class FleetManager:
                 ex.phase = "soc"
                 self._save(tid, ex)
             elif op == "undock":
+                with self._mu:
+                    self._uncoupled = {p for p in self._uncoupled if rid not in p}
                 rep = self._ask(
                     rid, wire.TaskRequest(op="undock", task_id=tid, target_id=step.target_id)
                 )
-                if (
-                    isinstance(rep, wire.TaskReply)
-                    and not rep.ok
-                    and "not coupled" not in rep.reason
-                ):
-                    raise StepFailed(f"{ex.label()}: robot {rid} refused: {rep.reason}")
                 if not isinstance(rep, wire.TaskReply):
                     raise _Retry(f"undock: {rep}")
-                next_step()
+                if not rep.ok:
+                    if "not coupled" not in rep.reason:
+                        raise StepFailed(f"{ex.label()}: robot {rid} refused: {rep.reason}")
+                    next_step()  # nothing to undock from: done
+                elif isinstance(rep.detail.get("goal_seq"), int):
+                    sent(rep, "wait")  # the agent counts an undock as a goal
+                else:
+                    next_step()
             elif op == "release":
                 d = step.target_id or ex.dock_id or self._dock_held_by(rid)
                 if d is not None:
@@ -1310,6 +1328,11 @@ class FleetManager:
                 raise StepFailed(f"{ex.label()} failed on {rid}: {faults}")
         if ex.phase == "wait":
             coupled = step.op == "dock" and frozenset((rid, step.target_id or "")) in self._coupled
+            if step.op == "undock":
+                coupled = any(
+                    rid in p and (step.target_id is None or step.target_id in p)
+                    for p in self._uncoupled
+                )
             reached = (
                 ex.goal_seq is not None
                 and st.goal_seq == ex.goal_seq

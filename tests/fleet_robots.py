@@ -75,7 +75,10 @@ class FakeRobot:
         )
 
     def _task(self, req: wire.TaskRequest) -> wire.TaskReply:
-        self.say(f"op {req.op} {req.task_id or '-'}")
+        extra = ""
+        if req.position_m is not None:
+            extra = " " + ",".join(f"{x:.6f}" for x in (*req.position_m, *req.quat_wxyz))
+        self.say(f"op {req.op} {req.task_id or '-'}{extra}")
         if req.op == "bid":
             if self.decline:
                 return self._reply(req, False, "bid: declined by --decline")

@@ -1,0 +1,342 @@
+"""The fleet manager as a real process over real Zenoh (loopback router), with the
+Python client, the ``cobot task`` CLI and stand-in robots (tests/fleet_robots.py:
+real Zenoh peers answering bids with robot_agent.bidding)."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import uuid
+
+import msgpack
+import numpy as np
+import pytest
+from cobot_procs import REPO, Proc, child_env, cobot_argv, wait_until
+
+from cobot import so3, wire
+from fleet.client import FleetClient, FleetError, TaskNotFound, TaskRejected
+
+SCENARIO = """
+name = "fleet-test"
+[world]
+module_min_m = [-4.0, -3.0, -1.0]
+module_max_m = [4.0, 3.0, 5.0]
+[[robots]]
+id = "r1"
+position_m = [0.0, 0.0, 1.0]
+[[robots]]
+id = "r2"
+position_m = [2.0, 0.0, 1.0]
+[[robots]]
+id = "r3"
+position_m = [-2.0, 0.0, 1.0]
+[[payloads]]
+id = "box1"
+mass_kg = 2.0
+radius_m = 0.15
+position_m = [1.0, 1.5, 1.0]
+"""
+
+
+@pytest.fixture
+def fleet(router, session, tmp_path, no_orphans):
+    """A helper to start the manager and stand-in robots under a fresh key root."""
+    root = "t" + uuid.uuid4().hex[:12]
+    scn = tmp_path / "scenario.toml"
+    scn.write_text(SCENARIO)
+    procs: list[Proc] = []
+
+    class Fleet:
+        keys = wire.Keys(root)
+        client = FleetClient(session, wire.Keys(root))
+        db = tmp_path / "fleet.db"
+
+        def manager(self, *extra: str) -> Proc:
+            p = Proc(
+                cobot_argv(
+                    "fleet",
+                    "--world",
+                    str(scn),
+                    "--db",
+                    str(self.db),
+                    "--connect",
+                    router,
+                    "--key-root",
+                    root,
+                    "--reconcile-grace-s",
+                    "0.5",
+                    "--bid-timeout-s",
+                    "1",
+                    *extra,
+                ),
+                "cobot fleet: ready",
+            )
+            procs.append(p)
+            # its token comes after its queryable: from then on queries are answered
+            assert self.client.wait_ready(10.0)
+            return p
+
+        def robots(self, *specs: str, speed: float = 2.0, rate: float = 5.0, extra=()) -> Proc:
+            argv = [
+                sys.executable,
+                "tests/fleet_robots.py",
+                "--connect",
+                router,
+                "--key-root",
+                root,
+                "--speed",
+                str(speed),
+                "--rate",
+                str(rate),
+                *extra,
+            ]
+            for s in specs:
+                argv += ["--robot", s]
+            p = Proc(argv, "ready")
+            procs.append(p)
+            return p
+
+        def cli(self, *args: str) -> subprocess.CompletedProcess:
+            return subprocess.run(
+                cobot_argv("task", *args, "--connect", router, "--key-root", root),
+                cwd=REPO,
+                env=child_env(),
+                capture_output=True,
+                text=True,
+                timeout=30,
+            )
+
+        def present(self, *ids: str) -> None:
+            def ok():
+                rs = {r.robot_id: r for r in self.client.robots()}
+                return all(i in rs and rs[i].available for i in ids)
+
+            assert wait_until(ok, 15.0), self.client.robots()
+
+    yield Fleet()
+    for p in reversed(procs):
+        if p.proc.poll() is None:
+            p.stop()
+
+
+def ops(p: Proc) -> list[list[str]]:
+    """Requests a stand-in robot process printed so far: [robot, op, task, pose?]."""
+    while p.next_line(0.0):
+        pass
+    return [ln.split()[:1] + ln.split()[2:] for ln in p.seen if " op " in ln]
+
+
+def states(t: wire.FleetTask) -> list[str]:
+    return [h.state for h in t.history]
+
+
+GOTO = {"kind": "goto", "position_m": [2.5, 0.0, 1.0]}
+
+
+def test_submit_get_list_cancel_watch_round_trip(fleet):
+    m = fleet.manager()
+    fc = fleet.client
+    with fc.watch() as events:
+        t1 = fc.submit(GOTO)
+        t2 = fc.submit({"kind": "hold", "duration_s": 5.0, "robot_id": "r3"})
+        assert (t1, t2) == ("t-000001", "t-000002")
+        task = fc.get(t1)
+        assert task.state == "queued" and states(task) == ["queued"] and task.robot_id is None
+        assert task.body.position_m == (2.5, 0.0, 1.0) and task.created_s > 0
+        assert [t.task_id for t in fc.list()] == [t1, t2]
+        assert [t.task_id for t in fc.list(kind="hold")] == [t2]
+        assert [t.task_id for t in fc.list(state=["queued"], robot=None)] == [t1, t2]
+        c = fc.cancel(t1, "changed my mind")
+        assert c.state == "cancelled" and c.reason == "changed my mind" and c.ended_s
+        with pytest.raises(FleetError, match="t-000001 is cancelled already"):
+            fc.cancel(t1)
+        with pytest.raises(TaskNotFound, match="unknown task 't-999999'"):
+            fc.get("t-999999")
+        assert [t.task_id for t in fc.list(state="cancelled")] == [t1]
+        seen = [next(events) for _ in range(3)]
+    assert [(e.task_id, e.state, e.previous) for e in seen] == [
+        (t1, "queued", None),
+        (t2, "queued", None),
+        (t1, "cancelled", "queued"),
+    ]
+    assert seen[0].seq < seen[1].seq < seen[2].seq
+    # the command line: the same over Zenoh queries
+    out = fleet.cli("list", "--json-out")
+    assert out.returncode == 0, out.stderr
+    assert [(t["task_id"], t["state"]) for t in json.loads(out.stdout)] == [
+        (t1, "cancelled"),
+        (t2, "queued"),
+    ]
+    got = fleet.cli("get", t2)
+    assert got.returncode == 0 and "submitted" in got.stdout and "hold" in got.stdout
+    bad = fleet.cli("submit", "hold", "--duration", "-1")
+    assert bad.returncode == 1 and "duration_s: -1 is negative" in bad.stderr
+    assert m.stop() == 0
+    assert m.stats()["submitted"] == 2 and m.stats()["rejected"] == 1
+
+
+def test_repeated_submit_with_one_request_id_makes_one_task(fleet):
+    fleet.manager()
+    fc = fleet.client
+    ids = {fc.submit(GOTO, request_id="op-42") for _ in range(5)}
+    assert ids == {"t-000001"}
+    with pytest.raises(TaskRejected) as info:
+        fc.submit({"kind": "hold"}, request_id="op-42")
+    assert "request_id: 'op-42' was used for task t-000001" in str(info.value)
+    out = fleet.cli("submit", "goto", "--position", "2.5,0,1", "--request-id", "op-42")
+    assert out.returncode == 0 and out.stdout.strip() == "t-000001"
+    assert len(fc.list()) == 1
+
+
+def test_invalid_tasks_are_rejected_naming_the_field_and_nothing_is_stored(fleet, session):
+    fleet.manager()
+    fc = fleet.client
+    cases = [
+        ({"kind": "fly"}, "kind: 'fly' is not one of"),
+        ({"kind": "hold", "duration_s": -2.0}, "duration_s: -2 is negative"),
+        ({"kind": "goto", "position_m": [9.0, 0.0, 1.0]}, "position_m: (9, 0, 1) is outside"),
+        ({"kind": "telepresence", "target_id": "ghost", "duration_s": 5}, "target_id: unknown"),
+        ({"kind": "transport", "payload_id": "crate", "destination_m": [0, 0, 1]}, "payload_id"),
+        ({"kind": "goto", "position_m": [0, 0, 1], "robot_id": "r9"}, "robot_id: unknown robot"),
+    ]
+    for task, field in cases:
+        with pytest.raises(TaskRejected) as info:
+            fc.submit(task)
+        assert any(e.startswith(field) for e in info.value.errors), (field, info.value.errors)
+    # several bad fields at once: each is named
+    with pytest.raises(TaskRejected) as info:
+        fc.submit({"kind": "telepresence", "target_m": [0, 0, 9], "duration_s": -1, "dock_id": "d"})
+    assert [e.split(":")[0] for e in info.value.errors] == ["dock_id", "target_m", "duration_s"]
+    # a wrong type sent raw (another client's bytes): refused by the wire, field named
+    raw = msgpack.packb(
+        {"type": "fleet_submit", "schema": 1, "task": {"kind": "hold", "duration_s": "ten"}}
+    )
+    replies = list(session.get(fleet.keys.fleet_submit(), payload=raw, timeout=5.0))
+    err = wire.decode(wire.ErrorReply, replies[0].err.payload.to_bytes())
+    assert "fleet_submit.task.duration_s: expected a number, got str" in err.reason
+    assert fc.list() == []
+
+
+def test_auction_lowest_bid_wins_and_tasks_run_through_their_primitives(fleet):
+    fleet.manager()
+    bots = fleet.robots("r1:0,0,1", "r2:2,0,1")
+    fleet.present("r1", "r2")
+    fc = fleet.client
+    # r2 is 0.5 m away, r1 2.5 m: r2 wins
+    t = fc.wait(fc.submit(GOTO), timeout_s=30)
+    assert (t.state, t.robot_id, t.attempts) == ("done", "r2", 1)
+    assert states(t) == ["queued", "assigned", "active", "done"]
+    assert t.history[1].reason.startswith("bid ") and "also r1" in t.history[1].reason
+    assert "r3: not present" in t.history[1].reason
+    assert t.created_s <= t.assigned_s <= t.started_s <= t.ended_s
+    # a task naming its robot goes to it
+    named = fc.wait(fc.submit({**GOTO, "robot_id": "r1"}), timeout_s=30)
+    assert (named.state, named.robot_id) == ("done", "r1")
+    # telepresence: goto the standoff facing the target with the screen axis, hold
+    target = np.array([1.0, 2.0, 1.0])
+    tp = fc.wait(
+        fc.submit(
+            {
+                "kind": "telepresence",
+                "target_m": target.tolist(),
+                "standoff_m": 1.2,
+                "duration_s": 2.0,
+            }
+        ),
+        timeout_s=30,
+    )
+    assert tp.state == "done", tp
+    mine = [o for o in ops(bots) if len(o) > 2 and o[2] == tp.task_id]
+    assert [o[1] for o in mine] == ["bid", "bid", "assign", "goto", "hold"]
+    pose = np.array([float(x) for x in mine[3][3].split(",")])
+    pos, quat = pose[:3], pose[3:]
+    assert np.linalg.norm(target - pos) == pytest.approx(1.2, abs=1e-5)  # printed to 1e-6
+    screen = so3.quat_to_rot(quat) @ np.array([1.0, 0.0, 0.0])  # space_cobot's screen axis
+    assert np.allclose(screen, (target - pos) / 1.2, atol=1e-6)
+    # hold for a duration of the robot's time
+    h = fc.wait(fc.submit({"kind": "hold", "duration_s": 1.0, "robot_id": "r2"}), timeout_s=30)
+    assert h.state == "done" and [o[1] for o in ops(bots) if o[2:3] == [h.task_id]] == [
+        "bid",
+        "assign",
+        "hold",
+    ]
+
+
+def test_battery_too_low_declines_and_an_in_flight_cancel_reaches_the_robot(fleet):
+    fleet.manager()
+    # r1 is nearest but at 35 %: an hour of telepresence needs ~25 % + 15 % in reserve
+    bots = fleet.robots("r1:0,0,1:0.35", "r2:2,0,1:0.95", speed=0.5, rate=1.0)
+    fleet.present("r1", "r2")
+    fc = fleet.client
+    tid = fc.submit({"kind": "telepresence", "target_m": [0.0, 1.0, 1.0], "duration_s": 3600.0})
+    t = fc.wait(tid, states=("active",), timeout_s=30)
+    assert t.robot_id == "r2"
+    assert "r1: declined: battery: soc 0.350 cannot cover" in t.history[1].reason
+    c = fc.cancel(tid, "crew left")
+    assert c.state == "cancelled"
+    assert wait_until(lambda: ["r2", "cancel", tid] in [o[:3] for o in ops(bots)], 10.0)
+    assert not any(o[0] == "r1" and o[1] != "bid" for o in ops(bots))
+
+
+def test_a_robot_that_vanishes_has_its_task_requeued_and_done_by_another(fleet):
+    fleet.manager()
+    slow = fleet.robots("r2:2,0,1", speed=0.1, rate=1.0)  # nearest: wins, then dies
+    fast = fleet.robots("r1:0,0,1", speed=5.0, rate=5.0)
+    fleet.present("r1", "r2")
+    fc = fleet.client
+    tid = fc.submit({"kind": "goto", "position_m": [3.0, 0.0, 1.0]})
+    t = fc.wait(tid, states=("active",), timeout_s=30)
+    assert t.robot_id == "r2"
+    assert slow.stop(signal.SIGKILL) == -signal.SIGKILL
+    t = fc.wait(tid, timeout_s=30)
+    assert (t.state, t.robot_id, t.attempts) == ("done", "r1", 2)
+    assert states(t) == ["queued", "assigned", "active", "queued", "assigned", "active", "done"]
+    assert t.history[3].reason == "robot r2 vanished (liveliness token gone)"
+    # it bid (and lost) first, then won the re-auction
+    assert [o[1] for o in ops(fast) if o[2:3] == [tid]] == ["bid", "bid", "assign", "goto"]
+
+
+def test_manager_sigkilled_and_restarted_restores_every_task_without_duplicates(fleet):
+    m = fleet.manager()
+    bots = fleet.robots("r1:0,0,1", "r2:2,0,1", speed=0.2, rate=1.0)
+    fleet.present("r1", "r2")
+    fc = fleet.client
+    quick = fc.submit({"kind": "hold", "robot_id": "r1"}, request_id="q")
+    fc.wait(quick, timeout_s=30)
+    long_ = fc.submit({"kind": "goto", "position_m": [3.0, 0.0, 1.0]}, request_id="long")
+    waiting = fc.submit({"kind": "hold", "robot_id": "r3"}, request_id="w")  # r3 never comes
+    fc.wait(long_, states=("active",), timeout_s=30)
+    before = {t.task_id: fc.get(t.task_id) for t in fc.list()}
+    assert m.stop(signal.SIGKILL) == -signal.SIGKILL
+    assert wait_until(lambda: not fc.wait_ready(0.2), 10.0)  # the router saw it go
+    m2 = fleet.manager("--reconcile-grace-s", "1.5")
+    after = {t.task_id: fc.get(t.task_id) for t in fc.list()}
+    assert set(after) == set(before) == {quick, long_, waiting}
+    for tid, t in before.items():  # restored as they were (the long one is still active)
+        a = after[tid]
+        assert (a.state, a.robot_id, a.history, a.attempts, a.created_s, a.request_id) == (
+            t.state,
+            t.robot_id,
+            t.history,
+            t.attempts,
+            t.created_s,
+            t.request_id,
+        )
+    # retried submits after the restart: the same tasks
+    assert [
+        fc.submit(b, request_id=r)
+        for r, b in [
+            ("q", {"kind": "hold", "robot_id": "r1"}),
+            ("long", {"kind": "goto", "position_m": [3.0, 0.0, 1.0]}),
+            ("w", {"kind": "hold", "robot_id": "r3"}),
+        ]
+    ] == [quick, long_, waiting]
+    done = fc.wait(long_, timeout_s=60)
+    # carried on with the robot that was flying it: one assignment, one goto sent
+    assert (done.state, done.attempts) == ("done", 1)
+    assert states(done) == ["queued", "assigned", "active", "done"]
+    assert [o[1] for o in ops(bots) if o[2:3] == [long_]].count("goto") == 1
+    assert fc.get(waiting).state == "queued" and len(fc.list()) == 3
+    assert m2.stop() == 0 and m2.stats()["resumed"] == 1
