@@ -61,17 +61,16 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import FrameType
 from typing import Any
 
-import numpy as np
 import zenoh
 
 from cobot import net, wire
 from cobot.errors import UsageError, check_number_flag
-from cobot.scenario import ScenarioError, load_scenario, read_toml
+from cobot.scenario import ScenarioError, load_scenario
 from fleet import plan
 from fleet.ledger import Ledger, LedgerError, RequestIdConflict
 from fleet.plan import BodyState, DockState, Picture, Step
@@ -151,8 +150,19 @@ class FleetOptions:
 # ---------------------------------------------------------------------------
 
 
-def picture_from_scenario(path: str | Path) -> tuple[Picture, WorldFacts]:
-    """The module, robots, payloads and docks of a scenario file.
+@dataclass(frozen=True)
+class ScenarioWorld:
+    """What the manager takes from the scenario file: the picture, the facts for
+    validation, and the crew (whose paths give their positions at any sim time:
+    the simulator moves them along the same paths and does not describe them)."""
+
+    picture: Picture
+    facts: WorldFacts
+    crew: dict[str, Any] = field(default_factory=dict)  # id -> cobot.scenario.CrewSpec
+
+
+def picture_from_scenario(path: str | Path) -> ScenarioWorld:
+    """The module, robots, payloads, docks and crew of a scenario file.
 
     Raises
     ------
@@ -161,7 +171,6 @@ def picture_from_scenario(path: str | Path) -> tuple[Picture, WorldFacts]:
     """
     try:
         scn = load_scenario(path)
-        raw = read_toml(path, "scenario file")
     except ScenarioError as exc:
         raise UsageError(f"--world: {exc}") from None
     bodies: dict[str, BodyState] = {}
@@ -181,40 +190,30 @@ def picture_from_scenario(path: str | Path) -> tuple[Picture, WorldFacts]:
         )
         margin = max(margin, plan.robot_margin_m(bodies[r.id]))
     for p in scn.payloads:
+        port = getattr(p, "port", None)
         bodies[p.id] = BodyState(
             p.id,
             "payload",
             p.position_m,
             radius_m=p.radius_m,
             height_m=2 * p.radius_m,
-            mass_kg=p.mass_kg,
+            mass_kg=p.mass_kg if getattr(p, "mass_declared", True) else None,
+            ports=() if port is None else (port,),
         )
-    docks: dict[str, DockState] = {}
-    raw_docks = raw.get("docks", [])
-    if not isinstance(raw_docks, list):
-        raise UsageError("--world: docks: expected an array of tables")
-    for i, d in enumerate(raw_docks):
-        where = f"--world: docks[{i}]"
-        try:
-            did = wire.check_id(d.get("id"), f"{where}.id")
-            pos = tuple(float(x) for x in d["port_position_m"])
-            axis = np.asarray(d.get("port_axis", (0.0, 0.0, 1.0)), dtype=float)
-            axis = tuple(float(x) for x in axis / np.linalg.norm(axis))
-            if len(pos) != 3 or len(axis) != 3:
-                raise ValueError("expected 3 numbers")
-        except (wire.WireError, KeyError, TypeError, ValueError, AttributeError) as exc:
-            raise UsageError(f"{where}: {exc}") from None
-        docks[did] = DockState(did, pos, axis)  # type: ignore[arg-type]
+    docks = {
+        d.id: DockState(d.id, d.port_position_m, d.port_axis) for d in getattr(scn, "docks", ())
+    }
+    crew = {c.id: c for c in getattr(scn, "crew", ())}
     module = scn.world.module
-    pic = Picture(module, bodies, docks)
     facts = WorldFacts(
         module=module,
         robots=frozenset(r.id for r in scn.robots),
         payloads=frozenset(p.id for p in scn.payloads),
         docks=frozenset(docks),
+        others=frozenset(crew),
         margin_m=margin or plan.robot_margin_m(BodyState("x", "robot", (0.0, 0.0, 0.0))),
     )
-    return pic, facts
+    return ScenarioWorld(Picture(module, bodies, docks), facts, crew)
 
 
 def body_from_info(b: wire.BodyInfo) -> BodyState:
@@ -385,8 +384,9 @@ class FleetManager:
     session : an open Zenoh session (the caller closes it after :meth:`close`).
     keys : the fleet's key expressions.
     ledger : the task ledger (restored; the manager reconciles its open tasks).
-    picture, facts : the world as the scenario describes it (updated from the
-        simulator's describe replies and the dock stations' status).
+    world : the world as the scenario describes it (updated from the simulator's
+        describe replies and the dock stations' status; crew positions from their
+        paths at the robots' sim time).
     options : see :class:`FleetOptions`.
     clock : wall clock (Unix s) for timestamps.
     """
@@ -396,8 +396,7 @@ class FleetManager:
         session: zenoh.Session,
         keys: wire.Keys,
         ledger: Ledger,
-        picture: Picture,
-        facts: WorldFacts,
+        world: ScenarioWorld,
         options: FleetOptions | None = None,
         stop: threading.Event | None = None,
         clock: Callable[[], float] = time.time,
@@ -409,11 +408,12 @@ class FleetManager:
         self.stop = stop or threading.Event()
         self.clock = clock
         self.drops = net.DropCounter(log)
-        self.roster = Roster(tuple(sorted(facts.robots)))
+        self.roster = Roster(tuple(sorted(world.facts.robots)))
         self._mu = threading.RLock()  # task state changes, the picture, the executions
         self._wake = threading.Event()
-        self._picture = picture
-        self._facts = facts
+        self._picture = world.picture
+        self._facts = world.facts
+        self._crew = dict(world.crew)
         self._sim_time_s: float | None = None
         self._exec: dict[str, Execution] = {}
         # (task, robot to tell to cancel it, dock to release, its owner): done by the dispatcher
@@ -876,8 +876,8 @@ class FleetManager:
             return
         self._battery_care_due = time.monotonic() + 1.0
         pic = self.picture()
-        if not pic.docks:
-            return
+        if not any(d.alive for d in pic.docks.values()):
+            return  # no station to charge at: low robots just take no work
         for rid in self.roster.ids():
             info = self.roster.get(rid)
             st = info.status
@@ -1227,7 +1227,7 @@ class FleetManager:
                         raise StepFailed(f"carry: payload {step.target_id!r} not in the world")
                     pos, quat = plan.carry_goal(robot, pay, step.position_m, step.quat_wxyz)  # type: ignore[arg-type]
                 else:
-                    target = self._target(step)
+                    target = self._target(step, sim_now)
                     if target is None:
                         raise StepFailed(
                             f"telepresence: target {step.target_id!r} not in the world"
@@ -1348,7 +1348,7 @@ class FleetManager:
             if ex.t0_s is not None and st.time_s - ex.t0_s >= (step.duration_s or 0.0):
                 next_step()
                 return
-            self._retrack(task, ex, step, rid)
+            self._retrack(task, ex, step, rid, st.time_s)
         elif ex.phase == "time":
             if ex.t0_s is None or st.time_s - ex.t0_s >= (step.duration_s or 0.0) - 1e-9:
                 next_step()
@@ -1365,13 +1365,21 @@ class FleetManager:
                     ex.reserved_at_s = st.time_s
                     self._save(tid, ex)
 
-    def _target(self, step: Step) -> tuple[float, float, float] | None:
+    def _target(self, step: Step, sim_time_s: float | None) -> tuple[float, float, float] | None:
+        """Where a telepresence target is now: a point, a crew member on its path at
+        ``sim_time_s`` (the robot's clock), or a body as last described."""
         if step.target_m is not None:
             return step.target_m
+        crew = self._crew.get(step.target_id or "")
+        if crew is not None:
+            t = sim_time_s if sim_time_s is not None else (self._sim_time_s or 0.0)
+            return tuple(map(float, crew.position_at(t)))  # type: ignore[return-value]
         b = self.picture().bodies.get(step.target_id or "")
         return None if b is None else b.position_m
 
-    def _retrack(self, task: wire.FleetTask, ex: Execution, step: Step, rid: str) -> None:
+    def _retrack(
+        self, task: wire.FleetTask, ex: Execution, step: Step, rid: str, sim_now: float
+    ) -> None:
         """A body target that moved: face it again from the standoff."""
         if (
             step.target_id is None
@@ -1380,7 +1388,7 @@ class FleetManager:
             return
         ex.last_track_wall_s = time.monotonic()
         robot = self._robot_now(rid, fresh=True)
-        target = self._target(step)
+        target = self._target(step, sim_now)
         if target is None or ex.last_target_m is None:
             return
         if math.dist(target, ex.last_target_m) < self.options.track_moved_m:
@@ -1515,7 +1523,7 @@ def _say(text: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     options = options_from_args(args)
-    picture, facts = picture_from_scenario(args.world)
+    world = picture_from_scenario(args.world)
     netcfg = net.net_config_from_args(args)
     keys = net.keys_from_args(args)
     if not logging.getLogger().handlers:
@@ -1535,13 +1543,14 @@ def run(args: argparse.Namespace) -> int:
     manager: FleetManager | None = None
     try:
         with net.open_session(netcfg) as session:
-            manager = FleetManager(session, keys, ledger, picture, facts, options, stop)
+            manager = FleetManager(session, keys, ledger, world, options, stop)
             try:
                 open_ = ledger.open_tasks()
                 flying = sum(t.state in IN_FLIGHT for t in open_)
                 _say(
                     f"ready, {len(ledger)} tasks in {args.db} ({len(open_) - flying} queued, "
-                    f"{flying} in flight), {len(facts.robots)} robots, {len(picture.docks)} docks "
+                    f"{flying} in flight), {len(world.facts.robots)} robots, "
+                    f"{len(world.picture.docks)} docks, {len(world.crew)} crew "
                     f"in the scenario, key root {keys.root}, {netcfg.describe()}"
                 )
                 manager.run()

@@ -340,3 +340,57 @@ def test_manager_sigkilled_and_restarted_restores_every_task_without_duplicates(
     assert [o[1] for o in ops(bots) if o[2:3] == [long_]].count("goto") == 1
     assert fc.get(waiting).state == "queued" and len(fc.list()) == 3
     assert m2.stop() == 0 and m2.stats()["resumed"] == 1
+
+
+DOCK = """
+[[docks]]
+id = "d1"
+port_position_m = [3.0, 0.0, -0.85]
+port_axis = [0.0, 0.0, 1.0]
+"""
+
+
+def test_a_low_robot_is_sent_to_charge_at_a_reserved_dock_and_released(fleet, router, tmp_path):
+    scn = tmp_path / "scenario.toml"  # the file the fixture's manager reads
+    scn.write_text(SCENARIO + DOCK)
+    station = Proc(
+        cobot_argv(
+            "dock",
+            "--id",
+            "d1",
+            "--world",
+            str(scn),
+            "--connect",
+            router,
+            "--key-root",
+            fleet.keys.root,
+        ),
+        "ready",
+    )
+    try:
+        fleet.manager("--charge-below", "0.3", "--charge-to", "0.6")
+        bots = fleet.robots("r1:0,0,1:0.25")  # charges at 0.05/s of its time, 5x wall
+        fc = fleet.client
+
+        def charge_task():
+            ts = fc.list(kind="dock")
+            return ts[0] if ts else None
+
+        t = wait_until(charge_task, 20.0)
+        assert t and t.source == "battery" and t.body.robot_id == "r1"
+        assert t.body.charge_to_soc == 0.6 and t.body.dock_id == "nearest"
+        done = fc.wait(t.task_id, timeout_s=60)
+        assert done.state == "done", done
+        assert [o[1] for o in ops(bots) if o[2:3] == [t.task_id]] == [
+            "bid",
+            "assign",
+            "dock",
+            "undock",
+        ]
+        rs = {r.robot_id: r for r in fc.robots()}
+        assert rs["r1"].battery_soc >= 0.6 and rs["r1"].available
+        assert len(fc.list(kind="dock")) == 1  # charged: no second charge task
+    finally:
+        assert station.stop() == 0
+    assert "d1 reserve by r1: ok" in station.stderr
+    assert "d1 release by r1: ok" in station.stderr
