@@ -768,6 +768,9 @@ class Agent:
                 g(self._on_allocation, wire.StackAllocation, self.drops),
             ),
         ]
+        # The world once before tasks can come (a dock task needs its target), here
+        # in the constructing thread; the world thread keeps it fresh from then on.
+        self._refresh_world()
         self._queryable = session.declare_queryable(
             keys.task(self.robot_id),
             net.guarded_queryable(
@@ -1570,6 +1573,8 @@ class Agent:
         ap = self.autopilot
         last = self.allocations.latest(coupling.stack_id)
         ap.hold()
+        if self._job is not None and self._job.state != "active":
+            self._job = None  # its report gives way to the goals we now fly
         goals: list[Goal] = []
         for g in () if last is None else last.goals:
             try:

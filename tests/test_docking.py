@@ -4,14 +4,18 @@ manoeuvre flown in-process against the simulator's World (its coupling rule)."""
 from __future__ import annotations
 
 import math
+import signal
 
 import numpy as np
 import pytest
+import zenoh
+from cobot_procs import wait_until
+from test_agent import KEYS, AgentProc, StatusLog, TruthLog, goto, sim_proc, task, write
 
-from cobot import so3, wire
+from cobot import net, so3, wire
 from cobot.scenario import ModuleBox
 from cobot.vehicle import Port, space_cobot
-from robot_agent.autopilot import Autopilot, AutopilotParams
+from robot_agent.autopilot import Autopilot, AutopilotParams, Goal
 from robot_agent.docking import (
     Docking,
     DockingParams,
@@ -323,3 +327,151 @@ def test_an_unarmed_port_never_couples_the_machine_retries_then_fails_naming_it(
     )
     assert "backoff" in phases and "retry" in phases
     assert world.stack("r1") is None
+
+
+# ---------------------------------------------------------------------------
+# End to end: cobot sim + cobot agent processes over Zenoh, lockstep
+# ---------------------------------------------------------------------------
+
+GRASP = """
+    name = "grasp"
+    seed = 3
+    [world]
+    noise = "paper"
+    [[robots]]
+    id = "r1"
+    position_m = [-1.0, 0.3, 1.0]
+    attitude_deg = [0.0, 0.0, 40.0]
+    [[payloads]]
+    id = "p1"
+    mass_kg = 3.0
+    radius_m = 0.15
+    position_m = [0.3, 0.0, 1.0]
+    port_position_m = [-0.15, 0.0, 0.0]
+    port_axis = [-1.0, 0.0, 0.0]
+"""
+
+
+class EventLog:
+    """Every simulator event."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.items: list[wire.Event] = []
+        self.drops = net.DropCounter()
+        self.sub = session.declare_subscriber(
+            KEYS.events(), net.guarded(lambda k, m: self.items.append(m), wire.Event, self.drops)
+        )
+
+    def of(self, kind: str) -> list[wire.Event]:
+        return [e for e in list(self.items) if e.kind == kind]
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        assert self.drops.total == 0
+
+
+def test_e2e_a_robot_grasps_a_payload_carries_it_and_lets_go(router, session, tmp_path):
+    """Lockstep, paper noise: the agent docks r1 to the payload's grip (the sim's
+    coupled event names both and the ports), flies the pair to a goal as one body
+    (the declared 3 kg in its model), then undocks (uncoupled event) and holds."""
+    f = write(tmp_path, "grasp.toml", GRASP)
+    truth = TruthLog(session)
+    events = EventLog(session)
+    status = StatusLog(session, "r1")
+    sim = sim_proc(f, router, 90.0)
+    agent = AgentProc(router, "r1", "--await-task", "--neighbour-wait-ms", "5000")
+    try:
+        r = task(session, "r1", op="dock", task_id="grab", target_id="p1")
+        assert r.ok, r.reason
+        assert r.detail["port"] == "top" and r.detail["target_port"] == "grip"
+        assert r.detail["goal_seq"] == 1
+        st = status.wait_for(lambda s: s.goal_state == "reached" and s.task_id == "grab", 60)
+        assert st.stack_role == "leader" and st.stack_id == "stack-p1"
+        coupled = events.of("coupled")
+        assert len(coupled) == 1 and set(coupled[0].bodies) == {"r1", "p1"}
+        assert coupled[0].detail["relative_speed_m_s"] <= 0.15
+        # a goal for the pair (r1's frame): a turn and a move with the payload
+        q = tuple(so3.rot_to_quat(so3.euler_xyz_to_rot((0.0, 0.0, -30.0))).tolist())
+        goal = Goal((0.5, -0.5, 1.4), q, tolerance_m=0.05, hold_s=0.3, task_id="carry")
+        r = goto(session, "r1", goal)
+        assert r.ok and r.detail["goal_seq"] == 2
+        st = status.wait_for(lambda s: s.goal_state == "reached" and s.task_id == "carry", 60)
+        k = st.tick
+        assert wait_until(lambda: k in truth.frames, 10)
+        fr = truth.frames[k]
+        i = fr.body_ids.index("r1")
+        assert np.linalg.norm(np.array(fr.position_m[i]) - goal.position_m) < goal.tolerance_m
+        r = task(session, "r1", op="undock", task_id="drop")
+        assert r.ok and r.detail["goal_seq"] == 3
+        st = status.wait_for(lambda s: s.goal_state == "reached" and s.task_id == "drop", 30)
+        assert st.stack_role == "none" and st.mode == "hold"
+        un = events.of("uncoupled")
+        assert len(un) == 1 and set(un[0].bodies) == {"r1", "p1"}
+        r = task(session, "r1", op="undock")
+        assert not r.ok and r.reason == "undock: not coupled"
+    finally:
+        stats = agent.stop_ok()
+        sim.stop()
+        for x in (status, events, truth):
+            x.close()
+    assert stats["dropped"] == 0 and stats["update_errors"] == 0, stats
+
+
+ROBOT_ON_ROBOT = """
+    name = "stack"
+    seed = 5
+    [world]
+    noise = "none"
+    [[robots]]
+    id = "a"
+    position_m = [0.0, 0.0, 0.6]
+    [[robots]]
+    id = "b"
+    position_m = [0.8, 0.3, 1.6]
+    attitude_deg = [0.0, 0.0, 30.0]
+"""
+
+
+def test_e2e_a_robot_stacks_onto_another_they_fly_as_one_and_the_member_takes_over(
+    router, session, tmp_path
+):
+    """b docks its bottom port onto a's top port (a arms it when b asks); the stack
+    (leader a, the lower id) flies to a goal; a's agent is SIGKILLed on the way: b
+    takes over and the stack reaches a's goal on the ground truth."""
+    f = write(tmp_path, "stack.toml", ROBOT_ON_ROBOT)
+    truth = TruthLog(session)
+    events = EventLog(session)
+    status = {r: StatusLog(session, r) for r in "ab"}
+    sim = sim_proc(f, router, 120.0)
+    agents = {r: AgentProc(router, r, "--await-task", "--neighbour-wait-ms", "5000") for r in "ab"}
+    try:
+        assert task(session, "a", op="hold", task_id="wait").ok
+        r = task(session, "b", op="dock", task_id="stack", target_id="a", port="bottom")
+        assert r.ok and r.detail["target_port"] == "top", r
+        status["b"].wait_for(lambda s: s.goal_state == "reached" and s.task_id == "stack", 60)
+        coupled = events.of("coupled")
+        assert len(coupled) == 1 and set(coupled[0].bodies) == {"a", "b"}
+        st = status["a"].wait_for(lambda s: s.stack_role == "leader", 10)
+        assert st.stack_id == "stack-a"
+        r = goto(session, "b", Goal((0.0, 0.0, 1.0)))
+        assert not r.ok and r.reason == "stacked: send goals to leader a"
+        goal = Goal((-0.8, 0.6, 1.0), tolerance_m=0.05, hold_s=0.3, task_id="go")
+        assert goto(session, "a", goal).ok
+        assert wait_until(lambda: status["a"].items[-1].goal_state == "active", 10)
+        k0 = max(truth.frames)
+        assert wait_until(lambda: max(truth.frames) > k0 + 200, 30)  # on the way
+        agents["a"].stop(signal.SIGKILL)
+        st = status["b"].wait_for(lambda s: s.goal_state == "reached" and s.task_id == "go", 60)
+        assert st.stack_role == "leader"
+        k = st.tick
+        assert wait_until(lambda: k in truth.frames, 10)
+        fr = truth.frames[k]
+        i = fr.body_ids.index("a")
+        assert np.linalg.norm(np.array(fr.position_m[i]) - goal.position_m) < goal.tolerance_m
+    finally:
+        stats = agents["b"].stop_ok()
+        agents["a"].stop()
+        sim.stop()
+        for x in (*status.values(), events, truth):
+            x.close()
+    assert stats["takeovers"] == 1 and stats["update_errors"] == 0, stats
