@@ -515,6 +515,7 @@ class FleetManager:
     def _on_token(self, sample: zenoh.Sample) -> None:
         rid = net.token_id(sample, self.keys, "alive", self.drops)
         if rid is not None and self.roster.set_present(rid, sample.kind == zenoh.SampleKind.PUT):
+            self._next_auction.clear()  # a robot came or went: auction the queue again
             self.wake()
 
     def _on_dock_token(self, sample: zenoh.Sample) -> None:
@@ -726,6 +727,8 @@ class FleetManager:
             step=None if progress is None else progress.label(),
             **kw,
         )
+        if state in TERMINAL or state == "queued":
+            self._next_auction.clear()  # a robot may be free now: auction the queue at once
         if state in ("done", "failed", "cancelled"):
             self.counters[state] += 1
         elif state == "queued":
