@@ -116,10 +116,13 @@ def near_pairs(position_m: Array, radius_m: float) -> IntArray:
     starts = np.cumsum(counts) - counts
     second = first + 1 + (np.arange(total) - np.repeat(starts, counts))
     a, b = order[first], order[second]
-    d = np.linalg.norm(p[a] - p[b], axis=1)
-    keep = d <= radius_m
-    pairs = np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1)[keep]
-    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))] if len(pairs) else pairs
+    diff = p[a] - p[b]
+    keep = np.einsum("ki,ki->k", diff, diff) <= radius_m * radius_m
+    if not keep.any():  # the common case: points near along the sweep only
+        return np.zeros((0, 2), dtype=np.intp)
+    a, b = a[keep], b[keep]
+    pairs = np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1)
+    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
 
 
 @dataclass(frozen=True)

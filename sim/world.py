@@ -100,6 +100,9 @@ BATTERY_EXTRA_KEYS = {
 }
 #: A state of charge this close to 1 counts as full.
 _FULL_TOL = 1e-12
+#: Extra reach of the coupling check's broad phase (m): it uses attitudes up to one
+#: physics step old (a port 0.2 m out turning at 5 rad/s moves 2 mm in 2 ms).
+_BROAD_MARGIN_M = 0.01
 
 
 @dataclass(frozen=True)
@@ -881,6 +884,7 @@ class World:
         """Set a robot's state of charge (tests, scenarios that start mid-mission)."""
         k = self._row[self._robot(robot_id).body_id]
         self._row_state["soc"][k] = _fraction(soc, f"robot {robot_id!r}: battery_soc")
+        self._any_empty = bool(self._row_state["soc"].min(initial=1.0) <= 0.0)
 
     # ------------------------------------------------------------------- step
 
@@ -918,9 +922,8 @@ class World:
 
     def _period(self, u_cmd: Array, events: list[WorldEvent]) -> None:
         """One control period: physics, then the bookkeeping after it."""
-        soc = self._row_state["soc"]
-        if self._robots and soc.min() <= 0.0:  # empty batteries: motors off
-            u_cmd = np.where((soc <= 0.0)[:, None], 0.0, u_cmd)
+        if self._any_empty:  # empty batteries: motors off
+            u_cmd = np.where((self._row_state["soc"] <= 0.0)[:, None], 0.0, u_cmd)
         m, d = self._model, self._data
         n = len(self._order)
         gen, xfrc = self._qfrc, self._xfrc
@@ -1015,9 +1018,9 @@ class World:
                 )
         else:  # nothing to charge from: the common case, kept cheap
             new = old - consumption * self._dt_over_capacity
-            if new.min() < 0.0:
-                np.maximum(new, 0.0, out=new)
-        if new.min() <= 0.0:
+        self._any_empty = bool(new.min() <= 0.0)
+        if self._any_empty:
+            np.maximum(new, 0.0, out=new)
             for k in np.flatnonzero((new <= 0.0) & (old > 0.0)):
                 events.append(self._event("battery_empty", (self._order[k],), {"battery_soc": 0.0}))
         rs["soc"] = new
@@ -1092,6 +1095,19 @@ class World:
         cand = self._pt_cand
         if cand.size < 2:
             return
+        # Broad phase on the attitudes of the last physics step (MuJoCo's xmat: at
+        # most one step old, well under the margin), then exact states of the few.
+        rows = self._pt_row[cand]
+        free = rows >= 0
+        rough = self._pt_wpos[cand]
+        rot = self._xmat if self._body_view else self._data.xmat[self._body_sel]
+        rot = rot.reshape(-1, 3, 3)[rows[free]]
+        local = self._pt_local[cand[free]]
+        rough[free] = self._qpos7[rows[free], :3] + np.einsum("pij,pj->pi", rot, local)
+        near = coupling.near_pairs(rough, self._rule.distance_m + _BROAD_MARGIN_M)
+        if not len(near):
+            return
+        cand = cand[np.unique(near)]
         pos, axis, vel, om = self._ports_world(cand)
         pairs = coupling.near_pairs(pos, self._rule.distance_m)
         if not len(pairs):
@@ -1508,6 +1524,7 @@ class World:
                 arr[k] = old_state[name][ko]
         for c in self._crew.values():
             self._data.mocap_pos[c.mocap] = c.at(self.time_s)[0]
+        self._any_empty = bool(self._row_state["soc"].min(initial=1.0) <= 0.0)
 
     def _reindex(self) -> None:
         """Refresh MuJoCo addresses and the per-body arrays after a (re)compile.
@@ -1566,6 +1583,7 @@ class World:
         self._rotor_w *= self._is_robot
         soc = np.array([b.initial_soc if b.kind == "robot" else 1.0 for b in order])
         self._dt_over_capacity = self._config.control_period_s / self._capacity_j
+        self._any_empty = bool(soc.min(initial=1.0) <= 0.0)
         self._row_state = {
             "soc": soc,
             "charging": np.zeros(n, dtype=bool),
