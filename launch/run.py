@@ -139,6 +139,8 @@ class RunResult:
     truth: list[wire.TruthFrame] | None = None  # every frame, with RunOptions.keep_truth
     couplings: list[dict[str, object]] = field(default_factory=list)  # coupled / uncoupled
     battery_events: list[dict[str, object]] = field(default_factory=list)
+    # each dock station's last status: state, power, per-robot shares, energy totals
+    docks: dict[str, dict[str, object]] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, object]:
         d = asdict(replace(self, truth=None))
@@ -179,6 +181,12 @@ class RunResult:
             for e in (*self.couplings, *self.battery_events):
                 n[str(e["kind"])] += 1
             lines.append("events: " + ", ".join(f"{k} {v}" for k, v in n.items() if v))
+        for d, st in self.docks.items():
+            lines.append(
+                f"dock {d}: {st['state']}, energy supplied {st['energy_supplied_j']:.0f} J = "
+                f"stored {st['energy_stored_j']:.0f} + lost in links {st['energy_lost_j']:.0f}"
+                f" + drawn by docked robots {st['balance_j']:.0f}"
+            )
         return "\n".join(lines)
 
 
@@ -314,7 +322,11 @@ class Director:
             session.declare_subscriber(
                 keys.events(), guarded(self._on_event, wire.Event, self.counter)
             ),
+            session.declare_subscriber(
+                keys.dock_status_all(), guarded(self._on_dock, wire.DockStatus, self.counter)
+            ),
         ]
+        self.docks: dict[str, wire.DockStatus] = {}
         self._radius = {r.id: r.vehicle.radius_m for r in scenario.robots}
         #: ``abort(robot_id)`` is checked while a request waits for that robot's agent:
         #: a reason to give up (the sim or the agent exited), or None.
@@ -328,6 +340,12 @@ class Director:
                 pass
 
     # -- callbacks ---------------------------------------------------------
+    def _on_dock(self, key: str, st: wire.DockStatus) -> None:
+        with self.lock:
+            last = self.docks.get(st.dock_id)
+            if last is None or st.time_s >= last.time_s:
+                self.docks[st.dock_id] = st
+
     def _on_truth(self, key: str, frame: wire.TruthFrame) -> None:
         with self.lock:
             self.truth.append(frame)
@@ -1023,8 +1041,26 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
             director.trajectory,
             director.couplings,
             director.battery_events,
+            {d: _dock_summary(st) for d, st in sorted(director.docks.items())},
         )
     return result
+
+
+def _dock_summary(st: wire.DockStatus) -> dict[str, object]:
+    """A dock's last status as plain data; ``balance_j`` is supplied - stored - lost:
+    what the robots drew from the dock for their own consumption while docked."""
+    return {
+        "state": st.state,
+        "power_on": st.power_on,
+        "time_s": st.time_s,
+        "power_w": st.power_w,
+        "loss_w": st.loss_w,
+        "shares": [asdict(s) for s in st.shares],
+        "energy_supplied_j": st.energy_supplied_j,
+        "energy_stored_j": st.energy_stored_j,
+        "energy_lost_j": st.energy_lost_j,
+        "balance_j": st.energy_supplied_j - st.energy_stored_j - st.energy_lost_j,
+    }
 
 
 # ---------------------------------------------------------------------------
