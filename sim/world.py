@@ -437,7 +437,8 @@ class World:
         quat_wxyz : (4,) body-to-world attitude.
         velocity_m_s : (3,) world velocity of the origin (m/s).
         omega_rad_s : (3,) body-frame angular velocity (rad/s).
-        battery_soc : initial state of charge in [0, 1].
+        battery_soc : initial state of charge in [0, 1] (0: its motors are off from the
+            start; ``battery_empty`` is reported only when a battery runs down).
 
         Raises
         ------
