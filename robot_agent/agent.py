@@ -1458,6 +1458,10 @@ class Agent:
         self._walls = st.walls or not near
         self._ignore = frozenset({tid}) if near and tid else frozenset()
         job.state, job.fault = st.state, st.fault
+        if st.phase != was and st.phase in ("align", "retry"):
+            # At the standoff: where the target port is now (it may have drifted or
+            # turned since the task began), before the last leg.
+            self._work.put(("prep", job.ident, tid, job.target_port, job.target_kind, False))
         if st.phase != was:
             log.info(
                 "dock %s/%s: %s -> %s (attempt %d)", tid, job.target_port, was, st.phase, st.attempt
@@ -1472,6 +1476,10 @@ class Agent:
         for ident, target, fault in self._prep_results:
             job = self._job
             if job is None or job.ident != ident or job.docking is None:
+                continue
+            if job.ready:  # a fresher pose before a last leg
+                if target is not None and job.docking.update_target(target):
+                    log.info("dock %s/%s: target pose refreshed", job.target_id, job.target_port)
                 continue
             if target is None:
                 job.state, job.fault = "failed", fault
@@ -1648,8 +1656,11 @@ class Agent:
         with self._world_lock:
             self.world = WorldCache({b.body_id: b for b in reply.bodies}, reply.links, True)
 
-    def _prepare_dock(self, ident: int, target_id: str, target_port: str, kind: str) -> None:
-        """The target port's pose now (describe), and a robot target arms its port."""
+    def _prepare_dock(
+        self, ident: int, target_id: str, target_port: str, kind: str, arm: bool = True
+    ) -> None:
+        """The target port's pose now (describe), and a robot target arms its port
+        (``arm``: the first time; later only the pose, before each last leg)."""
         target: PortPose | None = None
         fault: str | None = None
         try:

@@ -347,42 +347,12 @@ class Docking:
         params: DockingParams | None = None,
         task_id: str | None = None,
     ) -> None:
-        self.params = p = params or DockingParams()
+        self.params = params or DockingParams()
         self.target_id = target_id
         self.target_port = target_port
-        self.target = target
         self.own_port = own_port
-        self.rotation = mating_rotation(target.axis, own_port.axis, current_quat_wxyz)
-        sp, sq = mating_pose(target, own_port, self.rotation, p.standoff_m)
-        cp, cq = mating_pose(target, own_port, self.rotation, 0.0)
-        self.standoff_position_m, self.contact_position_m = sp, cp
-        tid = task_id
-        self._standoff = Goal(
-            tuple(map(float, sp)),  # type: ignore[arg-type]
-            tuple(map(float, sq)),  # type: ignore[arg-type]
-            tolerance_m=p.approach_tolerance_m,
-            tolerance_rad=p.approach_tolerance_rad,
-            hold_s=0.0,
-            task_id=tid,
-        )
-        self._backoff = Goal(
-            self._standoff.position_m,
-            self._standoff.quat_wxyz,
-            max_speed_m_s=p.approach_speed_m_s,
-            tolerance_m=p.approach_tolerance_m,
-            tolerance_rad=p.approach_tolerance_rad,
-            hold_s=0.0,
-            task_id=tid,
-        )
-        self._contact = Goal(
-            tuple(map(float, cp)),  # type: ignore[arg-type]
-            tuple(map(float, cq)),  # type: ignore[arg-type]
-            max_speed_m_s=p.approach_speed_m_s,
-            tolerance_m=min(p.align_tolerance_m, 0.005),
-            tolerance_rad=p.align_tolerance_rad,
-            hold_s=0.0,
-            task_id=tid,
-        )
+        self.task_id = task_id
+        self._set_target(target, current_quat_wxyz)
         self.phase = "approach"
         self.attempt = 1
         self.fault: str | None = None
@@ -391,6 +361,41 @@ class Docking:
         self._goal = self._standoff
         self._issued: Goal = self._standoff  # the agent starts with first_goal
         self._near = False  # the robot is (or was, when it failed) close to the target
+
+    def _set_target(self, target: PortPose, current_quat_wxyz: ArrayLike) -> None:
+        p = self.params
+        self.target = target
+        self.rotation = mating_rotation(target.axis, self.own_port.axis, current_quat_wxyz)
+        sp, sq = mating_pose(target, self.own_port, self.rotation, p.standoff_m)
+        cp, cq = mating_pose(target, self.own_port, self.rotation, 0.0)
+        self.standoff_position_m, self.contact_position_m = sp, cp
+        pose = {"task_id": self.task_id, "hold_s": 0.0}
+        near = {"tolerance_m": p.approach_tolerance_m, "tolerance_rad": p.approach_tolerance_rad}
+        spos = tuple(map(float, sp))
+        squat = tuple(map(float, sq))
+        self._standoff = Goal(spos, squat, **near, **pose)  # type: ignore[arg-type]
+        slow = {"max_speed_m_s": p.approach_speed_m_s}
+        self._backoff = Goal(spos, squat, **slow, **near, **pose)  # type: ignore[arg-type]
+        self._contact = Goal(
+            tuple(map(float, cp)),  # type: ignore[arg-type]
+            tuple(map(float, cq)),  # type: ignore[arg-type]
+            **slow,
+            tolerance_m=min(p.align_tolerance_m, 0.005),
+            tolerance_rad=p.align_tolerance_rad,
+            **pose,
+        )
+
+    def update_target(self, target: PortPose) -> bool:
+        """A fresher pose of the target port (it may have drifted or turned since the
+        task began): taken while approaching or aligning, when the last leg is still
+        to come (the mating attitude stays the closest to the one chosen); the next
+        :meth:`step` hands the new standoff goal over. Returns whether it was taken."""
+        if self.phase not in ("approach", "align", "retry"):
+            return False
+        self._set_target(target, so3.rot_to_quat(self.rotation))
+        self._goal = self._standoff
+        self._aligned_since_s = None
+        return True
 
     @property
     def first_goal(self) -> Goal:
