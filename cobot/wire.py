@@ -1188,7 +1188,7 @@ HEALTH = ("ok", "degraded", "fault")
 MEMBER_KINDS = ("robot", "payload", "dock")
 STACK_ROLES = ("none", "leader", "member")
 WORLD_OPS = ("spawn_robot", "spawn_payload", "spawn_dock", "remove", "describe", "uncouple")
-BODY_KINDS = ("robot", "payload", "dock")
+BODY_KINDS = ("robot", "payload", "dock", "crew")
 TASK_OPS = ("goto", "hold", "cancel", "bid", "assign", "dock", "undock", "arm")
 #: Dock station states (see :class:`DockStatus`).
 DOCK_STATES = ("free", "reserved", "occupied", "charging")
@@ -1676,8 +1676,10 @@ class ChargeShare(Struct):
 class DockFlow(Message):
     """``<root>/dock/<id>/flow``, sim -> dock station: what flows out of the dock.
 
-    ``supplied_w`` leaves the dock; ``shares`` reach the batteries; the rest
-    (``loss_w``) is lost in the links. Energies are totals since the sim started.
+    ``supplied_w`` leaves the dock; ``shares`` reach the batteries, ``consumed_w``
+    powers the docked robots themselves (avionics, rotors), ``loss_w`` is lost in
+    the links: ``supplied = stored + consumed + lost``. Energies are totals since the
+    sim started.
     """
 
     dock_id: str = ident()
@@ -1687,10 +1689,12 @@ class DockFlow(Message):
     occupants: tuple[str, ...] = ident_list(MAX_STACK_MEMBERS)  # bodies coupled in its chain
     supplied_w: float = number(0.0)
     loss_w: float = number(0.0)
+    consumed_w: float = number(0.0, default=0.0)  # the docked robots' own use, paid by the dock
     shares: tuple[ChargeShare, ...] = nested_list(ChargeShare, MAX_STACK_MEMBERS)
     energy_supplied_j: float = number(0.0)
     energy_stored_j: float = number(0.0)
     energy_lost_j: float = number(0.0)
+    energy_consumed_j: float = number(0.0, default=0.0)
 
 
 @message("dock_status")
@@ -1715,6 +1719,7 @@ class DockStatus(Message):
     energy_supplied_j: float = number(0.0, default=0.0)
     energy_stored_j: float = number(0.0, default=0.0)
     energy_lost_j: float = number(0.0, default=0.0)
+    energy_consumed_j: float = number(0.0, default=0.0)
 
 
 @message("dock_request")

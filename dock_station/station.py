@@ -301,6 +301,7 @@ class DockLedger:
             energy_supplied_j=0.0 if last is None else last.energy_supplied_j,
             energy_stored_j=0.0 if last is None else last.energy_stored_j,
             energy_lost_j=0.0 if last is None else last.energy_lost_j,
+            energy_consumed_j=0.0 if last is None else last.energy_consumed_j,
         )
 
 

@@ -63,6 +63,7 @@ BODY_KINDS: dict[str, str] = {
     "payload": "payloads",
     "dock": "docks",
     "stack": "stacks",
+    "crew": "crew",
 }
 LEVELS = ("TRACE", "DEBUG", "INFO", "WARN", "ERROR", "CRITICAL")
 _ID_RE = re.compile(r"^[A-Za-z0-9_\-][A-Za-z0-9_.\-]*$")

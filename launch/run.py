@@ -185,7 +185,8 @@ class RunResult:
             lines.append(
                 f"dock {d}: {st['state']}, energy supplied {st['energy_supplied_j']:.0f} J = "
                 f"stored {st['energy_stored_j']:.0f} + lost in links {st['energy_lost_j']:.0f}"
-                f" + drawn by docked robots {st['balance_j']:.0f}"
+                f" + used by the docked robots {st['energy_consumed_j']:.0f}"
+                f" (unexplained {st['balance_j']:.2g} J)"
             )
         return "\n".join(lines)
 
@@ -1047,8 +1048,8 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
 
 
 def _dock_summary(st: wire.DockStatus) -> dict[str, object]:
-    """A dock's last status as plain data; ``balance_j`` is supplied - stored - lost:
-    what the robots drew from the dock for their own consumption while docked."""
+    """A dock's last status as plain data; ``balance_j`` is supplied - stored - lost -
+    consumed (what the energy balance leaves unexplained)."""
     return {
         "state": st.state,
         "power_on": st.power_on,
@@ -1059,7 +1060,12 @@ def _dock_summary(st: wire.DockStatus) -> dict[str, object]:
         "energy_supplied_j": st.energy_supplied_j,
         "energy_stored_j": st.energy_stored_j,
         "energy_lost_j": st.energy_lost_j,
-        "balance_j": st.energy_supplied_j - st.energy_stored_j - st.energy_lost_j,
+        "energy_consumed_j": st.energy_consumed_j,
+        # what the three terms leave unexplained (0 up to rounding)
+        "balance_j": st.energy_supplied_j
+        - st.energy_stored_j
+        - st.energy_lost_j
+        - st.energy_consumed_j,
     }
 
 

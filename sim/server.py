@@ -747,12 +747,6 @@ class SimServer:
         if req.op == "describe":
             if req.body_id is not None and req.body_id not in w.body_ids:
                 return self._reply(False, f"describe: unknown body {req.body_id!r}")
-            if req.body_id is not None and w.kind(req.body_id) == "crew":
-                return self._reply(
-                    False,
-                    f"describe: {req.body_id!r} is a crew member (not described: its pose "
-                    "is in the truth frames)",
-                )
             ids = w.body_ids if req.body_id is None else (req.body_id,)
             return self._reply(
                 True,
@@ -817,12 +811,11 @@ class SimServer:
         return self._reply(True, body_id=body_id, bodies=self._infos((body_id,)))
 
     def _infos(self, ids: tuple[str, ...]) -> tuple[wire.BodyInfo, ...]:
-        """``BodyInfo`` of the bodies (crew members are left out: the wire has no kind
-        for them). A payload whose mass is not declared gets a geometry-only vehicle
+        """``BodyInfo`` of the bodies (crew members with their sphere; they move on
+        their scenario path). A payload whose mass is not declared gets a geometry-only vehicle
         (its port and envelope, a placeholder mass of 1 kg): agents need its port,
         and ``mass_declared = false`` tells them the mass is not its own."""
         w = self.world
-        ids = tuple(b for b in ids if w.kind(b) != "crew")
         if not ids:
             return ()
         kinds = {b.body_id: b for b in w.bodies()}
@@ -1005,6 +998,8 @@ class SimServer:
                 energy_supplied_j=st.energy_supplied_j,
                 energy_stored_j=st.energy_stored_j,
                 energy_lost_j=st.energy_lost_j,
+                consumed_w=st.consumed_w,
+                energy_consumed_j=st.energy_consumed_j,
             )
             self._pub_flow[d].put(wire.encode(msg))
             self._flow_tick[d] = w.tick

@@ -378,12 +378,11 @@ class World:
     def body_vehicle(self, body_id: str) -> Vehicle | None:
         """A body's description as a :class:`Vehicle`: a robot's own; for a payload
         and a dock a rotor-less one with their mass properties, port and envelope
-        (a dock's mass is nominal: it never moves); None for crew."""
+        (a dock's mass is nominal: it never moves); for crew their sphere (a nominal
+        mass: they move on their path whatever pushes them)."""
         b = self._body(body_id)
         if b.kind == "robot":
             return b.vehicle
-        if b.kind == "crew":
-            return None
         return Vehicle(b.kind, b.mass, (), b.ports, b.radius_m, b.height_m)
 
     def ports(self, body_id: str) -> tuple[Port, ...]:

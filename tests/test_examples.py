@@ -54,7 +54,10 @@ def _check_stack_charge(scenario, result) -> None:
     assert {k: s["depth"] for k, s in shares.items()} == {"cobot1": 1, "cobot2": 2, "cobot3": 3}
     # Power crosses one more link at each depth: what leaves the dock is at least what
     # reaches the batteries plus the link losses, all positive.
-    assert dock["energy_stored_j"] > 0 and dock["energy_lost_j"] > 0 and dock["balance_j"] > 0
+    assert dock["energy_stored_j"] > 0 and dock["energy_lost_j"] > 0
+    assert dock["energy_consumed_j"] > 0  # the docked robots' avionics run on the dock
+    # energy in = stored + link losses + what the robots used, to rounding
+    assert abs(dock["balance_j"]) <= 1e-9 * dock["energy_supplied_j"]
     eta = scenario.docks[0].link_efficiency
     assert dock["loss_w"] >= (1 - eta) * dock["power_w"] - 1e-9
 

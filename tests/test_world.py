@@ -694,7 +694,8 @@ def test_crew_follows_its_path_and_pushes_robots():
     np.testing.assert_allclose(w.truth("astro").position_m, [1.0, 0, 1], atol=1e-12)
     assert w.truth_batch().ids == ("astro", "r1")
     assert {b.body_id: b.kind for b in w.bodies()} == {"astro": "crew", "r1": "robot"}
-    assert w.body_vehicle("astro") is None
+    v = w.body_vehicle("astro")
+    assert v is not None and v.n_rotors == 0 and v.radius_m == 0.25 and not v.ports
 
 
 def test_crew_path_loops_and_errors_name_the_field():
