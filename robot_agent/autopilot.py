@@ -142,6 +142,11 @@ class AutopilotParams:
     # wrench budget stays with the attitude loop (see robot_agent.safety).
     safety_margin: float = 0.75
     integral_pole_ratio: float = 0.5  # robust controller only
+    # With noisy sensors, a hold that starts before any goal follows the filtered
+    # estimate this long (s of sim time): the first estimate is one raw reading (the
+    # paper's 5 deg per axis can tilt it 15 deg), and holding that would turn the
+    # robot by the reading's error.
+    initial_hold_settle_s: float = 2.0
 
     def __post_init__(self) -> None:
         if self.controller not in ("paper", "robust"):
@@ -230,6 +235,7 @@ class Autopilot:
         self._tracker = _GoalTracker()
         self._trajectory: Trajectory | None = None
         self._hold_goal: Goal | None = None
+        self._settle_until_s: float | None = None  # see AutopilotParams.initial_hold_settle_s
         self._integral = IntegralState.zero()
         # The estimator filters noisy sensors; with noise-free sensors (or none
         # given) the measurement is used as it is.
@@ -512,6 +518,19 @@ class Autopilot:
             self._replan = None  # nothing planned yet: planned from the state anyway
         if self._trajectory is None and tr.goal is None and not tr.queue:
             # First update or after hold(): brake to rest from the estimate.
+            self._plan_hold(reference_from_state(state), t_s)
+            if self._settle_until_s is None:  # the very first update
+                noisy = self.estimator is not None
+                self._settle_until_s = t_s + (self.params.initial_hold_settle_s if noisy else 0.0)
+            return
+        if (
+            tr.goal is None
+            and not tr.queue
+            and self._settle_until_s is not None
+            and t_s < self._settle_until_s
+            and self._hold_goal is not None
+        ):
+            # Holding from the start while the estimate converges: hold the estimate.
             self._plan_hold(reference_from_state(state), t_s)
             return
         if self._replan is not None and self._trajectory is not None:

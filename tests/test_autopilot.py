@@ -78,3 +78,39 @@ def test_bad_goal_is_named():
         Goal((0, 0, 0), (2, 0, 0, 0))
     with pytest.raises(ValueError, match="controller"):
         AutopilotParams(controller="fuzzy")
+
+
+def _hold_tilt_deg(seed: int, settle_s: float) -> float:
+    import dataclasses
+
+    from cobot import so3
+    from robot_agent.estimator import EstimatorParams
+    from sim.config import WorldConfig
+    from sim.world import World
+
+    w = World(WorldConfig(noise="paper", seed=seed))
+    w.add_robot("r", space_cobot("r"), (0.0, 0.0, 1.0))
+    ap = Autopilot(
+        space_cobot("r"),
+        AutopilotParams(initial_hold_settle_s=settle_s),
+        ModuleBox(),
+        control_period_s=0.01,
+        sensor_noise=EstimatorParams(**dataclasses.asdict(w.config.noise)),
+    )
+    ap.hold()
+    for _ in range(600):
+        s = w.sensors("r")
+        w.step({"r": ap.update(s.time_s, s.state).commands})
+    return math.degrees(so3.rotation_angle(w.truth("r").rotation))
+
+
+def test_a_hold_from_the_start_under_noise_keeps_the_true_attitude():
+    """A robot starting level and told to hold must stay level, whatever its first
+    (raw, 5 deg per axis) attitude reading: the hold follows the filtered estimate
+    while it converges. Latching the first reading instead tilts it by that
+    reading's error (several degrees for some seeds), which a 6 deg docking cone
+    cannot take; the filtered estimate is good to well under 2 deg."""
+    with_settle = [_hold_tilt_deg(seed, 2.0) for seed in range(4)]
+    latched = [_hold_tilt_deg(seed, 0.0) for seed in range(4)]
+    assert max(with_settle) < 2.0, with_settle
+    assert max(latched) > 3.0, latched  # what the settling is for
