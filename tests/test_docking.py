@@ -475,3 +475,61 @@ def test_e2e_a_robot_stacks_onto_another_they_fly_as_one_and_the_member_takes_ov
         for x in (*status.values(), events, truth):
             x.close()
     assert stats["takeovers"] == 1 and stats["update_errors"] == 0, stats
+
+
+DOCKED = """
+    name = "docked"
+    seed = 2
+    [world]
+    noise = "none"
+    [[docks]]
+    id = "d1"
+    port_position_m = [0.0, 0.0, -0.7]
+    port_axis = [0.0, 0.0, 1.0]
+    [[robots]]
+    id = "r1"
+    position_m = [0.1, 0.0, -0.3]
+    initial_soc = 0.5
+"""
+
+
+def test_e2e_a_docked_robot_charges_with_its_motors_off_and_takes_only_undock(
+    router, session, tmp_path
+):
+    """Docked to a powered dock (a short standoff): motors off, mode charging, goals
+    refused until it undocks; undock separates it (uncoupled event) and it holds."""
+    f = write(tmp_path, "docked.toml", DOCKED)
+    events = EventLog(session)
+    status = StatusLog(session, "r1")
+    motors: list[wire.Motors] = []
+    drops = net.DropCounter()
+    sub = session.declare_subscriber(
+        KEYS.motors("r1"), net.guarded(lambda k, m: motors.append(m), wire.Motors, drops)
+    )
+    sim = sim_proc(f, router, 60.0)
+    agent = AgentProc(router, "r1", "--await-task", "--neighbour-wait-ms", "5000")
+    try:
+        r = task(session, "r1", op="dock", task_id="park", target_id="d1", standoff_m=0.15)
+        assert r.ok and r.detail["port"] == "bottom" and r.detail["target_port"] == "dock", r
+        st = status.wait_for(lambda s: s.mode == "charging", 40)
+        assert (st.goal_state, st.task_id, st.stack_id) == ("reached", "park", "stack-d1")
+        n = len(motors)
+        assert wait_until(lambda: len(motors) > n + 20, 10)
+        assert all(c == 0.0 for m in motors[-20:] for c in m.commands)
+        assert motors[-1].armed_ports == ("bottom",)
+        r = goto(session, "r1", Goal((0.0, 0.0, 1.0)))
+        assert not r.ok and r.reason == "docked: undock first"
+        assert not task(session, "r1", op="dock", target_id="d1").ok
+        r = task(session, "r1", op="undock", task_id="leave")
+        assert r.ok, r.reason
+        st = status.wait_for(lambda s: s.goal_state == "reached" and s.task_id == "leave", 20)
+        assert st.mode == "hold" and st.stack_role == "none"
+        assert [set(e.bodies) for e in events.of("uncoupled")] == [{"r1", "d1"}]
+        assert goto(session, "r1", Goal((0.0, 0.0, 0.5))).ok
+    finally:
+        agent.stop_ok()
+        sim.stop()
+        sub.undeclare()
+        status.close()
+        events.close()
+    assert drops.total == 0
