@@ -42,6 +42,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cobot import so3
+from cobot.attainable import analyse
 from cobot.errors import UsageError
 from cobot.metrics import axis_convergence, overshoot, rms, settling_time
 from cobot.scenario import ModuleBox
@@ -401,6 +402,12 @@ def run_case(
             "stack": simulate(dataclasses.replace(case, stack_size=2), controller, seed),
         }
         m = {k: case_metrics(case, v) for k, v in traces.items()}
+        for k, c in (("single", case), ("stack", dataclasses.replace(case, stack_size=2))):
+            body, _ = carried_body(c, "cobot")
+            att = analyse(body.effectiveness())
+            m[k]["attainable_force_n"] = float(att.F_max)
+            m[k]["attainable_torque_nm"] = float(att.M_max)
+            m[k]["carried_mass_kg"] = float(body.mass.mass_kg)
         res = dict(m["single"])
         res["stack"] = m["stack"]
         res["converged"] = bool(m["single"]["converged"] and m["stack"]["converged"])
@@ -588,7 +595,10 @@ def summary_table(results: dict[str, dict[str, dict[str, object]]]) -> str:
                 t2 = m["stack"]["waypoints"][-1].get("reached_at_s")
                 lines.append(
                     f"{'':<19}last waypoint reached at: one robot {_fmt_s(t1)}, "
-                    f"stack of two {_fmt_s(t2)} (stack converged: {m['stack']['converged']})"
+                    f"stack of two {_fmt_s(t2)} (stack converged: {m['stack']['converged']}); "
+                    f"attainable force {m['attainable_force_n']:.3f} N vs "
+                    f"{m['stack']['attainable_force_n']:.3f} N for {m['carried_mass_kg']:.2f} vs "
+                    f"{m['stack']['carried_mass_kg']:.2f} kg"
                 )
             if name == "saturation":
                 lines.append(
