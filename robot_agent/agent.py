@@ -24,8 +24,10 @@ clock"):
   sequence number changes; no sensors for ``--sensor-timeout-s`` -> mode
   ``no_sensors``, health ``degraded``, the gap in ``sensor_gap_s``; the goals
   are kept and no motors are published until sensors return;
-- ``robot/<id>/task`` queries: ``goto``, ``hold``, ``cancel`` (``bid`` and
-  ``assign`` are refused until the fleet manager lands);
+- ``robot/<id>/task`` queries: ``goto``, ``hold``, ``cancel``, ``dock``,
+  ``undock``, ``arm``; ``bid`` (the fleet task's estimated completion time,
+  :mod:`robot_agent.bidding`, or why not) and ``assign`` (the bid again; the
+  manager then sends the primitives);
 - a tick not above the last one seen means the simulator restarted: the goals
   are kept (the current one is flown again, from wherever the new world put
   the robot) and goal numbering carries on.
@@ -60,7 +62,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from types import FrameType
 from typing import Any
 
@@ -79,6 +81,16 @@ from robot_agent.autopilot import (
     AutopilotParams,
     Goal,
     envelope_radius_m,
+)
+from robot_agent.bidding import (
+    BidParams,
+    Capability,
+    EnergyModel,
+    Leg,
+    QueueState,
+    bid,
+    bid_reply,
+    estimate_route,
 )
 from robot_agent.docking import (
     Docking,
@@ -536,6 +548,7 @@ class _StackView:
     leader: str
     role: str  # leader | member
     anchored: bool
+    effectiveness: Array = field(default_factory=lambda: np.zeros((6, 0)))  # model's, 6 x N
 
 
 def _composition(c: wire.Coupling) -> tuple[Any, ...]:
@@ -731,6 +744,7 @@ class Agent:
         self.allocation_timeouts = 0
         self.takeovers = 0
         self.stack_changes = 0
+        self._bidding: tuple[Capability, EnergyModel] | None = None  # built at the first bid
 
         block = zenoh.CongestionControl.BLOCK
         # Lockstep must lose nothing; express: out at once, not batched.
@@ -909,7 +923,7 @@ class Agent:
             )
 
         if req.op in ("bid", "assign"):
-            return reply(False, f"{req.op}: not supported yet")
+            return self._on_bid(req, reply)
         if req.op in ("dock", "undock", "arm"):
             if req.op != "arm" and req.queue and self._busy():
                 # Nothing waits behind a goal for it: the director sends it once done.
@@ -953,6 +967,63 @@ class Agent:
                 detail["tick"] = self._snap.tick
         self._accepted(req)
         return reply(True, detail=detail)
+
+    def _on_bid(
+        self, req: wire.TaskRequest, reply: Callable[..., wire.TaskReply]
+    ) -> wire.TaskReply:
+        """``bid``: the fleet task's estimated completion time from here
+        (:func:`robot_agent.bidding.bid`: the planned route after what this robot still
+        has to fly, its battery with a reserve), or why it cannot take it. ``assign``:
+        the same bid again, refused if it no longer holds; nothing moves (the fleet
+        manager sends the primitives)."""
+        spec = req.task
+        assert spec is not None  # the wire requires it for bid and assign
+        if self._bidding is None:
+            try:  # once: the vehicle's attainable force and battery model
+                energy = EnergyModel.from_vehicle(self.vehicle)
+                self._bidding = (Capability.of(self.vehicle, energy), energy)
+            except ValueError as exc:
+                return reply(False, f"{req.op}: {exc}")
+        cap, energy = self._bidding
+        p = self.params
+        params = BidParams(max_speed_m_s=p.max_speed_m_s, trajectory_margin=p.trajectory_margin)
+        gap = self.sensor_gap_s()
+        with self._lock:
+            snap, v, job, ap = self._snap, self._view, self._job, self.autopilot
+            why = None
+            if snap.estimate is None or gap > self.options.sensor_timeout_s:
+                why = "no sensors"
+            elif v is not None and v.role == "member":
+                why = f"stacked in {v.coupling.stack_id}: leader {v.leader} bids"
+            elif (snap.mode in ("docked", "charging") or (v is not None and v.anchored)) and (
+                spec.kind not in ("dock", "undock")
+            ):
+                why = f"{snap.mode or 'docked'}: undock first"
+            elif job is not None and job.state == "active":
+                why = f"a {job.kind} task is under way"
+            if why is not None:
+                return reply(False, f"{req.op}: {why}")
+            start = snap.estimate.position_m  # type: ignore[union-attr]
+            goals = [] if ap.goal is None or ap.goal_state == "reached" else [ap.goal]
+            goals += list(ap.queued)
+            detail = self._snap_tuple()
+        # What it still has to fly comes first (zero when idle or holding).
+        queue = QueueState()
+        if goals:
+            legs = [
+                Leg(g.position_m, g.max_speed_m_s, 0.0, max(0.0, g.hold_s - params.settle_s))
+                for g in goals
+            ]
+            r = estimate_route(cap, energy, start, legs, 0.0, params)
+            queue = QueueState(r.time_s, r.energy_j, r.end_m)
+        b = bid(cap, energy, spec, start, snap.battery_soc, queue, params)
+        out = bid_reply(self.robot_id, req.task_id, b)
+        out = replace(out, detail={**out.detail, **detail})
+        if not b.ok:
+            return replace(out, reason=f"{req.op}: {out.reason}"[: wire.MAX_STR_LEN])
+        if req.op == "assign":
+            log.info("task %s assigned (%s, eta %.1f s)", req.task_id, spec.kind, b.eta_s)
+        return out
 
     def _accepted(self, req: wire.TaskRequest) -> None:
         if not self._token_wanted:
@@ -1249,7 +1320,7 @@ class Agent:
                 shares = {m.robot_id: m.commands for m in alloc.members}
                 try:
                     u = join_commands(view.model, shares)
-                    ap.applied(view.model.assembly.effectiveness() @ np.clip(u, -1.0, 1.0))
+                    ap.applied(view.effectiveness @ np.clip(u, -1.0, 1.0))
                 except ValueError:  # a share of the wrong size: not this stack's model
                     ap.applied(None)
                 own = alloc.commands_for(self.robot_id)
@@ -1564,7 +1635,9 @@ class Agent:
             if job is not None and job.kind == "dock" and job.state != "active":
                 self._walls, self._ignore = True, frozenset()
             log.info("stack %s: %s, %s (leader %s)", c.stack_id, ", ".join(c.members), role, leader)
-            self._view = _StackView(comp, c, model, live, known, leader, role, is_anchored(c))
+            self._view = _StackView(
+                comp, c, model, live, known, leader, role, is_anchored(c), ap.effectiveness
+            )
         elif v.live != live or v.known != known:
             model = build_stack(v.coupling, self.robot_id, vehicles, live)
             ap.set_vehicle(model.assembly, model.radius_m)  # goals kept, re-planned
@@ -1572,7 +1645,9 @@ class Agent:
                 self._take_over(v.coupling, v.leader)
             elif model.dropped != v.model.dropped:
                 log.warning("stack %s: dropped %s", c.stack_id, ", ".join(model.dropped))
-            self._view = _StackView(comp, v.coupling, model, live, known, leader, role, v.anchored)
+            self._view = _StackView(
+                comp, v.coupling, model, live, known, leader, role, v.anchored, ap.effectiveness
+            )
         return self._view
 
     def _take_over(self, coupling: wire.Coupling, old: str) -> None:
