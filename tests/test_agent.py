@@ -526,10 +526,11 @@ def task_errors(session: zenoh.Session) -> None:
         session, "r1", op="goto", task_id="far", position_m=(3.9, 0.0, 1.0), quat_wxyz=(1, 0, 0, 0)
     )
     assert not outside.ok and outside.reason.startswith("position_m: (3.9, 0, 1) is outside")
+    # a bid counts what the robot still flies (goal g1, not reached yet)
     spec = wire.TaskSpec(task_id="tp", kind="telepresence", position_m=(0.0, 0.0, 1.0))
     for op in ("bid", "assign"):
         r = task(session, "r1", op=op, task_id="tp", task=spec)
-        assert not r.ok and r.reason == f"{op}: not supported yet"
+        assert r.ok and r.cost == r.eta_s and r.detail["queue_s"] > 0.5, r
 
 
 def test_gap_restart_cancel_hold_and_goal_numbering(router, session):
