@@ -40,6 +40,17 @@ one, each followed through the robot's ``Status`` (``goal_seq``,
 ``goal_state``, ``task_id``, time) and ``sim/events`` (``coupled``,
 ``battery_empty``).
 
+**Heavy transport.** A payload whose carrier (:func:`fleet.plan.carry_check`,
+the scenario's ``[fleet] min_acceleration_m_s2``) needs two robots is auctioned
+to pairs: every two free candidates (the lower id leads: the agents elect it to
+fly a stack) bid on their parts of the joint work
+(:func:`fleet.plan.pair_routes`), the pair with the earliest finish wins, and
+both robots fly the task (:func:`fleet.plan.heavy_steps`) and show it in the
+roster; either vanishing puts it back. Before a transport is auctioned the
+payload is freed from where things are (:func:`fleet.plan.links_to_free`: a
+robot that vanished holding it, a helper left on a vanished leader), by
+``WorldRequest(op="uncouple")`` to the simulator; the assignment's history says so.
+
 **Energy.** A present, idle robot under ``--charge-below`` gets the fleet's own
 dock task (``source = battery``: the nearest free station, reserved through
 ``dock/<id>/reserve``, charge to ``--charge-to``, undock, release); it is not
@@ -60,7 +71,8 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
+import tomllib
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import FrameType
@@ -159,10 +171,12 @@ class ScenarioWorld:
     picture: Picture
     facts: WorldFacts
     crew: dict[str, Any] = field(default_factory=dict)  # id -> cobot.scenario.CrewSpec
+    rule: plan.TransportRule = field(default_factory=plan.TransportRule)
 
 
 def picture_from_scenario(path: str | Path) -> ScenarioWorld:
-    """The module, robots, payloads, docks and crew of a scenario file.
+    """The module, robots, payloads, docks and crew of a scenario file, and its
+    ``[fleet]`` table (:class:`fleet.plan.TransportRule`).
 
     Raises
     ------
@@ -173,6 +187,11 @@ def picture_from_scenario(path: str | Path) -> ScenarioWorld:
         scn = load_scenario(path)
     except ScenarioError as exc:
         raise UsageError(f"--world: {exc}") from None
+    try:
+        with open(path, "rb") as f:
+            rule = plan.TransportRule.from_table(tomllib.load(f).get("fleet"))
+    except ValueError as exc:  # tomllib.TOMLDecodeError is one too
+        raise UsageError(f"--world: {path}: {exc}") from None
     bodies: dict[str, BodyState] = {}
     margin = 0.0
     for r in scn.robots:
@@ -187,6 +206,7 @@ def picture_from_scenario(path: str | Path) -> ScenarioWorld:
             v.mass.mass_kg,
             v.ports,
             v.screen_axis,
+            vehicle=v,
         )
         margin = max(margin, plan.robot_margin_m(bodies[r.id]))
     for p in scn.payloads:
@@ -205,6 +225,7 @@ def picture_from_scenario(path: str | Path) -> ScenarioWorld:
     }
     crew = {c.id: c for c in getattr(scn, "crew", ())}
     module = scn.world.module
+    picture = Picture(module, bodies, docks)
     facts = WorldFacts(
         module=module,
         robots=frozenset(r.id for r in scn.robots),
@@ -213,7 +234,7 @@ def picture_from_scenario(path: str | Path) -> ScenarioWorld:
         others=frozenset(crew),
         margin_m=margin or plan.robot_margin_m(BodyState("x", "robot", (0.0, 0.0, 0.0))),
     )
-    return ScenarioWorld(Picture(module, bodies, docks), facts, crew)
+    return ScenarioWorld(picture, facts, crew, rule)
 
 
 def body_from_info(b: wire.BodyInfo) -> BodyState:
@@ -233,6 +254,7 @@ def body_from_info(b: wire.BodyInfo) -> BodyState:
         mass,
         v.ports,
         v.screen_axis,
+        vehicle=v,
     )
 
 
@@ -305,6 +327,7 @@ class Execution:
     reserved_at_s: float | None = None
     last_target_m: tuple[float, float, float] | None = None
     started: bool = False  # a primitive was accepted (the task is active)
+    helper: str | None = None  # a two-robot transport's second robot (the task's is the leader)
     # not persisted
     next_try_wall_s: float = 0.0
     last_track_wall_s: float = 0.0
@@ -316,7 +339,10 @@ class Execution:
 
     def label(self) -> str:
         s = self.step
-        return "" if s is None else f"{s.op} {self.index + 1}/{len(self.steps)}"
+        if s is None:
+            return ""
+        who = f" ({s.robot_id})" if self.helper is not None and s.robot_id else ""
+        return f"{s.op} {self.index + 1}/{len(self.steps)}{who}"
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -329,6 +355,7 @@ class Execution:
             "reserved_at_s": self.reserved_at_s,
             "last_target_m": None if self.last_target_m is None else list(self.last_target_m),
             "started": self.started,
+            "helper": self.helper,
         }
 
     @staticmethod
@@ -344,6 +371,7 @@ class Execution:
             reserved_at_s=d.get("reserved_at_s"),
             last_target_m=None if t is None else tuple(t),  # type: ignore[arg-type]
             started=bool(d.get("started", False)),
+            helper=d.get("helper"),
         )
 
 
@@ -414,6 +442,7 @@ class FleetManager:
         self._picture = world.picture
         self._facts = world.facts
         self._crew = dict(world.crew)
+        self._rule = world.rule
         self._sim_time_s: float | None = None
         self._exec: dict[str, Execution] = {}
         # (task, robot to tell to cancel it, dock to release, its owner): done by the dispatcher
@@ -430,6 +459,8 @@ class FleetManager:
         self._describe_due = 0.0  # next periodic describe (monotonic s)
         self._describe_next = 0.0  # no describe before this, even when dirty
         self._describe_dirty = True
+        self._no_sim_until = 0.0
+        self._freed_at: dict[str, float] = {}  # robot -> when the fleet uncoupled it (wall)
         self._started_wall = time.monotonic()
         self.counters: dict[str, int] = {
             "submitted": 0,
@@ -445,6 +476,9 @@ class FleetManager:
             "cancelled": 0,
             "charge_tasks": 0,
             "resumed": 0,
+            "pairs": 0,
+            "uncoupled": 0,
+            "dock_already": 0,
         }
         for t in ledger.list(IN_FLIGHT)[0]:
             ex = Execution.from_json(ledger.progress(t.task_id))
@@ -617,6 +651,8 @@ class FleetManager:
         """Validate, store (committed), publish, then acknowledge a submission."""
         with self._mu:
             facts = self._facts
+            if req.task.kind == "transport":  # which payloads nobody can carry (cached)
+                facts = replace(facts, too_heavy=plan.too_heavy(self._picture, self._rule))
         try:
             body = validate(req.task, facts)
         except TaskError as exc:
@@ -663,11 +699,12 @@ class FleetManager:
                 return wire.FleetReply(
                     ok=False, reason=f"task {task_id} is {t.state} already", task_id=task_id, task=t
                 )
-            robot = t.robot_id
+            t0 = t
             t = self._change(task_id, "cancelled", reason=reason)
             ex = self._exec.pop(task_id, None)
-            if robot is not None:
-                self._cleanup.append((task_id, robot, None if ex is None else ex.dock_id, robot))
+            for i, robot in enumerate(_robots_of(t0, ex)):
+                dock = None if ex is None or i else ex.dock_id
+                self._cleanup.append((task_id, robot, dock, robot))
         self.wake()
         return wire.FleetReply(ok=True, task_id=task_id, task=t)
 
@@ -713,18 +750,19 @@ class FleetManager:
         state: str,
         *,
         reason: str = "",
-        progress: Execution | None = None,
+        progress: Execution | dict[str, Any] | None = None,
         **kw: Any,
     ) -> wire.FleetTask:
-        """Commit a state change, then publish it (caller holds ``_mu``)."""
+        """Commit a state change, then publish it (caller holds ``_mu``). ``progress``:
+        the execution, or what a queued task keeps (its earlier robots)."""
         t, ev = self.ledger.transition(
             task_id,
             state,
             self.clock(),
             reason=reason,
             sim_time_s=self._sim_time_s,
-            progress=None if progress is None else progress.to_json(),
-            step=None if progress is None else progress.label(),
+            progress=progress.to_json() if isinstance(progress, Execution) else progress,
+            step=progress.label() if isinstance(progress, Execution) else None,
             **kw,
         )
         if state in TERMINAL or state == "queued":
@@ -745,10 +783,12 @@ class FleetManager:
         return t
 
     def _task_of(self, robot_id: str) -> str | None:
-        """The in-flight task of a robot."""
+        """The in-flight task of a robot (the leader's or the helper's of a pair)."""
         with self._mu:
-            ids = list(self._exec)
-        for tid in ids:
+            items = list(self._exec.items())
+        for tid, ex in items:
+            if ex.helper == robot_id:
+                return tid
             t = self.ledger.get(tid)
             if t is not None and t.robot_id == robot_id:
                 return tid
@@ -765,6 +805,9 @@ class FleetManager:
             self._follow(tid, grace)
         if grace:
             self._battery_care()
+            # a task put back just now: its robots hear "drop it" before it is re-auctioned
+            # (they may win it again, under the same task id)
+            self._run_cleanups()
             self._auctions()
 
     def _run_cleanups(self) -> None:
@@ -787,9 +830,15 @@ class FleetManager:
 
     # -- the world
 
-    def _refresh_world(self) -> None:
+    def _refresh_world(self, force: bool = False) -> None:
+        """Describe the world (every ``describe_every_s``, at most 5 a second when
+        events mark it dirty, at once when ``force``d)."""
         now = time.monotonic()
-        if now < self._describe_next or (now < self._describe_due and not self._describe_dirty):
+        if force and now < self._no_sim_until:
+            return
+        if not force and (
+            now < self._describe_next or (now < self._describe_due and not self._describe_dirty)
+        ):
             return
         # at most 5 describes a second even when events keep coming
         self._describe_next = now + 0.2
@@ -805,12 +854,15 @@ class FleetManager:
             )
         except (net.NoReplyError, net.RemoteError, wire.WireError):
             self._describe_due = now + 2.0  # no simulator: the scenario's picture stands
+            self._no_sim_until = now + 2.0  # nor forced describes meanwhile (0.5 s each)
             return
         bodies = {b.body_id: body_from_info(b) for b in reply.bodies}
         with self._mu:
             merged = dict(self._picture.bodies)
             merged.update(bodies)
-            self._picture = replace(self._picture, bodies=merged)
+            self._picture = replace(
+                self._picture, bodies=merged, links=tuple(reply.links), links_known=True
+            )
             f = self._facts
             kinds = {
                 k: frozenset(i for i, b in bodies.items() if b.kind == k)
@@ -857,8 +909,17 @@ class FleetManager:
             return "battery empty"
         if st.mode in _BUSY_MODES and not (own and kind in ("undock", "dock")):
             return f"mode {st.mode}"
-        if st.stack_role == "member":
+        # a status from before the fleet uncoupled the robot is stale as to its stack
+        freed = self._freed_at.get(robot_id, -math.inf) >= info.status_wall_s
+        if st.stack_role == "member" and not freed:
             return f"stacked in {st.stack_id} (member)"
+        if kind == "transport":
+            # its ports must be free to grasp (or to stack): the coupling graph when
+            # a simulator described it (fresh after the payload was freed), else Status
+            pic = self.picture()
+            held = pic.coupled_to(robot_id) if pic.links_known else ()
+            if held or (not pic.links_known and st.stack_role != "none" and not freed):
+                return f"coupled to {', '.join(held) or st.stack_id}"
         soc = st.battery_soc
         if kind != "dock" and soc is not None and soc < self.options.charge_below_soc:
             return f"battery low ({soc:.2f} < {self.options.charge_below_soc:.2f})"
@@ -929,7 +990,15 @@ class FleetManager:
     def _auction(self, task: wire.FleetTask) -> None:
         self.counters["auctions"] += 1
         named = task.body.robot_id
-        ids = (named,) if named is not None else self.roster.ids()
+        freed: list[str] = []
+        if task.kind == "transport":
+            got = self._free_payload(task)
+            if got is None:
+                return
+            freed = got
+            ids = self.roster.ids()  # a pair may be needed: the named robot and another
+        else:
+            ids = (named,) if named is not None else self.roster.ids()
         why: dict[str, str] = {}
         candidates = []
         for rid in ids:
@@ -942,6 +1011,35 @@ class FleetManager:
             self._note(task.task_id, "no robot available: " + _summary(why))
             return
         pic = self.picture()
+        prefix = ""
+        if freed:
+            prefix = "re-planned from where things are: " + "; ".join(freed) + "; "
+        if task.kind == "transport":
+            pay = pic.bodies.get(task.body.payload_id or "")
+            solo = []
+            check = None
+            for rid in candidates:
+                c = (
+                    plan.carry_check([plan.vehicle_of(pic.robot(rid))], pay, self._rule)
+                    if pay is not None
+                    else None
+                )
+                if c is None or c.robots == 1:
+                    solo.append(rid)
+                else:
+                    check = c
+            if named is not None:
+                solo = [r for r in solo if r == named]
+            if not solo and check is not None and pay is not None:
+                self._auction_pair(task, candidates, why, pic, pay, check, prefix)
+                return
+            if not solo:
+                self._note(task.task_id, "no robot available: " + _summary(why))
+                return
+            for rid in candidates:
+                if rid not in solo and rid not in why:
+                    why[rid] = "not named" if named is not None else "cannot carry it alone"
+            candidates = solo
         docks: dict[str, str | None] = {}
         if task.kind == "dock":
             for rid in list(candidates):
@@ -978,6 +1076,7 @@ class FleetManager:
                 continue
             others = ", ".join(f"{r} {c:.1f} s" for c, r in bids if r != rid)
             ex = Execution(plan.steps_for(task.body, docks.get(rid)))
+            why.pop(rid, None)
             with self._mu:
                 cur = self.ledger.get(task.task_id)
                 if cur is None or cur.state != "queued":
@@ -988,7 +1087,8 @@ class FleetManager:
                     task.task_id,
                     "assigned",
                     robot_id=rid,
-                    reason=f"bid {cost:.1f} s"
+                    reason=prefix
+                    + f"bid {cost:.1f} s"
                     + (f" (also {others})" if others else "")
                     + (f"; {_summary(why)}" if why else ""),
                     progress=ex,
@@ -998,6 +1098,172 @@ class FleetManager:
             self._follow(task.task_id, True)
             return
         self._note(task.task_id, "no bid: " + _summary(why))
+
+    def _free_payload(self, task: wire.FleetTask) -> list[str] | None:
+        """Free a transport's payload from where things are before it is auctioned
+        (:func:`fleet.plan.links_to_free`): ``WorldRequest(op="uncouple")`` per link.
+
+        Returns what was done (kept in the task's progress, so that the assignment's
+        history says it even after a restart), or None when the task must wait
+        (noted).
+        """
+        tid = task.task_id
+        pid = task.body.payload_id or ""
+        prog = self.ledger.progress(tid)
+        done = [str(x) for x in prog.get("freed", [])]
+        self._refresh_world(force=True)
+        pic = self.picture()
+        if not pic.links_known:
+            return done  # no simulator described the couplings: nothing to free
+        present = {r for r in self.roster.ids() if self.roster.get(r).present}
+        dead = {
+            b
+            for b, st in pic.bodies.items()
+            if st.kind == "robot" and (b not in present or b in self._battery_empty)
+        }
+        busy = {r: t for r in present if (t := self._task_of(r)) is not None and t != tid}
+        links, wait = plan.links_to_free(pid, pic, dead, prog.get("previous_robots", ()), busy)
+        if wait is not None:
+            self._note(tid, wait)
+            return None
+        for ln in links:
+            a, b = ln.body_a, ln.body_b
+            if pid in (a, b):
+                body, other = pid, (b if a == pid else a)
+            else:
+                body, other = (a, b) if a in dead else (b, a)
+            req = wire.WorldRequest(
+                op="uncouple",
+                body_id=body,
+                other_id=other,
+                separation_m_s=plan.FREE_SEPARATION_M_S,
+                requester="fleet",
+            )
+            try:
+                rep = net.request(
+                    self.session, self.keys.world(), req, wire.WorldReply, timeout_s=1.0
+                )
+            except (net.NoReplyError, net.RemoteError, wire.WireError) as exc:
+                self._note(tid, f"{body} is coupled to {other}: uncouple: {exc}")
+                return None
+            if not rep.ok and "not coupled" not in rep.reason:
+                self._note(tid, f"{body} is coupled to {other}: {rep.reason}")
+                return None
+            gone = [x for x in (body, other) if x in dead]
+            what = f"{' and '.join(gone)} gone" if gone else f"{other} not flying it"
+            done.append(f"uncoupled {body} from {other} ({what})")
+            for x in (body, other):
+                self._freed_at[x] = self.clock()
+            self.counters["uncoupled"] += 1
+            log.info("task %s: uncoupled %s from %s (%s)", tid, body, other, what)
+        if links:
+            with self._mu:
+                cur = self.ledger.get(tid)
+                if cur is not None and cur.state == "queued":
+                    self.ledger.set_progress(tid, {**prog, "freed": done})
+            self._refresh_world(force=True)
+        return done
+
+    def _auction_pair(
+        self,
+        task: wire.FleetTask,
+        candidates: list[str],
+        why: dict[str, str],
+        pic: Picture,
+        pay: BodyState,
+        check: plan.CarryCheck,
+        prefix: str,
+    ) -> None:
+        """Auction a transport to two robots (the lower id leads): every pair of
+        candidates whose carrier reaches the rule bids (both robots, on their parts:
+        :func:`fleet.plan.pair_routes`); the earliest finish (the later of the two
+        bids) wins, ties by ids; both are assigned."""
+        named = task.body.robot_id
+        need = f"needs two: {check.why}"
+        pv = plan.payload_vehicle(pay)
+        lo = self._rule.min_acceleration_m_s2
+        pairs: list[tuple[str, str]] = []
+        specs: dict[tuple[str, str], tuple[wire.TaskSpec, wire.TaskSpec]] = {}
+        ids = sorted(candidates)
+        for i, a in enumerate(ids):
+            for b in ids[i + 1 :]:
+                if named is not None and named not in (a, b):
+                    continue
+                va, vb = plan.vehicle_of(pic.robot(a)), plan.vehicle_of(pic.robot(b))
+                try:
+                    acc = plan.carrier_acceleration_m_s2((va, vb), pv)
+                    spec = plan.pair_routes(task.body, task.task_id, pic, a, b)
+                except ValueError as exc:
+                    why[f"{a}+{b}"] = str(exc)
+                    continue
+                if acc < lo:
+                    why[f"{a}+{b}"] = f"stacked reach {acc:.3f} m/s^2 < {lo:g}"
+                    continue
+                pairs.append((a, b))
+                specs[(a, b)] = spec
+        if not pairs:
+            self._note(task.task_id, f"{need}; no pair available: " + _summary(why))
+            return
+        reqs = []
+        for a, b in pairs:
+            sa, sb = specs[(a, b)]
+            reqs += [
+                (a, wire.TaskRequest(op="bid", task_id=task.task_id, task=sa)),
+                (b, wire.TaskRequest(op="bid", task_id=task.task_id, task=sb)),
+            ]
+        replies = self._ask_many(reqs, self.options.bid_timeout_s)
+        bids = []
+        for k, (a, b) in enumerate(pairs):
+            ra, rb = replies[2 * k], replies[2 * k + 1]
+            ok = [isinstance(r, wire.TaskReply) and r.ok and r.cost is not None for r in (ra, rb)]
+            if all(ok):
+                ca, cb = ra.cost, rb.cost  # type: ignore[union-attr]
+                bids.append((max(ca, cb), a, b, ca, cb))  # type: ignore[type-var]
+            else:
+                who = [(r, x) for r, x, good in ((a, ra, ok[0]), (b, rb, ok[1])) if not good]
+                why[f"{a}+{b}"] = "; ".join(f"{r} declined: {_reason(x)}" for r, x in who)
+        self.counters["bids"] += 2 * len(bids)
+        bids.sort()
+        refused: set[str] = set()
+        for cost, a, b, ca, cb in bids:
+            if a in refused or b in refused:
+                continue
+            sa, sb = specs[(a, b)]
+            rep_a = self._ask(a, wire.TaskRequest(op="assign", task_id=task.task_id, task=sa))
+            if not (isinstance(rep_a, wire.TaskReply) and rep_a.ok):
+                why[a] = "assign refused: " + _reason(rep_a)
+                refused.add(a)
+                continue
+            rep_b = self._ask(b, wire.TaskRequest(op="assign", task_id=task.task_id, task=sb))
+            if not (isinstance(rep_b, wire.TaskReply) and rep_b.ok):
+                why[b] = "assign refused: " + _reason(rep_b)
+                refused.add(b)
+                self._ask(a, wire.TaskRequest(op="cancel", task_id=task.task_id))  # a drops it
+                continue
+            others = ", ".join(f"{x}+{y} {c:.1f} s" for c, x, y, _, _ in bids if (x, y) != (a, b))
+            for r in (a, b):
+                why.pop(r, None)
+            why.pop(f"{a}+{b}", None)
+            ex = Execution(plan.heavy_steps(task.body, a, b), helper=b)
+            reason = (
+                prefix
+                + f"pair {a} (leads) + {b}: bid {cost:.1f} s ({a} {ca:.1f} s, {b} {cb:.1f} s)"
+                + (f" (also {others})" if others else "")
+                + f"; {need}"
+                + (f"; {_summary(why)}" if why else "")
+            )
+            with self._mu:
+                cur = self.ledger.get(task.task_id)
+                if cur is None or cur.state != "queued":
+                    self._cleanup += [(task.task_id, a, None, None), (task.task_id, b, None, None)]
+                    return
+                self._change(task.task_id, "assigned", robot_id=a, reason=reason, progress=ex)
+                self._exec[task.task_id] = ex
+            self.counters["assigned"] += 1
+            self.counters["pairs"] += 1
+            self._follow(task.task_id, True)
+            return
+        self._note(task.task_id, f"{need}; no pair bid: " + _summary(why))
 
     def _choose_dock(self, body: wire.FleetTaskBody, robot_id: str, pic: Picture) -> str | None:
         if body.dock_id not in (None, NEAREST):
@@ -1015,12 +1281,21 @@ class FleetManager:
         self, reqs: dict[str, wire.TaskRequest], timeout_s: float
     ) -> dict[str, wire.TaskReply | Exception]:
         """Send every request at once, then collect the first reply of each."""
-        out: dict[str, wire.TaskReply | Exception] = {}
+        items = list(reqs.items())
+        return dict(zip(reqs, self._ask_many(items, timeout_s), strict=True))
+
+    def _ask_many(
+        self, reqs: list[tuple[str, wire.TaskRequest]], timeout_s: float
+    ) -> list[wire.TaskReply | Exception]:
+        """Send every ``(robot, request)`` at once (a robot may get several), then
+        collect the first reply of each, in order."""
+        out: list[wire.TaskReply | Exception | None] = [None] * len(reqs)
         pending = []
-        for rid, req in reqs.items():
+        for i, (rid, req) in enumerate(reqs):
             try:
                 pending.append(
                     (
+                        i,
                         rid,
                         self.session.get(
                             self.keys.task(rid), payload=wire.encode(req), timeout=timeout_s
@@ -1028,8 +1303,8 @@ class FleetManager:
                     )
                 )
             except Exception as exc:
-                out[rid] = exc
-        for rid, replies in pending:
+                out[i] = exc
+        for i, rid, replies in pending:
             res: wire.TaskReply | Exception = net.NoReplyError(f"robot {rid}: no reply")
             for reply in replies:
                 if reply.ok is not None:
@@ -1042,8 +1317,8 @@ class FleetManager:
                 if reason != "Timeout":
                     res = net.RemoteError(reason)
                     break
-            out[rid] = res
-        return out
+            out[i] = res
+        return out  # type: ignore[return-value]
 
     def _dock_request(self, dock_id: str, op: str, owner: str) -> wire.DockReply | Exception:
         key = (
@@ -1070,17 +1345,22 @@ class FleetManager:
         if task.state not in IN_FLIGHT:
             self._exec.pop(task_id, None)
             return
-        rid = task.robot_id or ""
-        info = self.roster.get(rid)
+        robots = _robots_of(task, ex)
         if ex.resumed:
             if not grace:
                 return
-            if not info.present:
-                self._put_back(task_id, f"after a restart: robot {rid} is not present", gone=True)
+            gone = [r for r in robots if not self.roster.get(r).present]
+            if gone:
+                self._put_back(
+                    task_id,
+                    f"after a restart: robot {', '.join(gone)} is not present",
+                    gone=gone,
+                )
                 return
             ex.resumed = False
             self.counters["resumed"] += 1
-            st = info.status
+            rid = _step_robot(task, ex)
+            st = self.roster.get(rid).status
             if st is None or st.task_id != task_id:
                 if ex.phase in ("wait", "approach", "track"):
                     ex.phase = "send"  # it is not flying ours (any more): send the step again
@@ -1095,18 +1375,22 @@ class FleetManager:
                 log.info(
                     "task %s resumed on %s at %s, phase %s", task_id, rid, ex.label(), ex.phase
                 )
-        if not info.present:
-            self._put_back(task_id, f"robot {rid} vanished (liveliness token gone)", gone=True)
+        gone = [r for r in robots if not self.roster.get(r).present]
+        if gone:
+            reason = f"robot {', '.join(gone)} vanished (liveliness token gone)"
+            self._put_back(task_id, reason + self._payload_note(task, gone), gone=gone)
             return
-        if rid in self._battery_empty and task.kind != "dock":
-            self._put_back(task_id, f"robot {rid} battery empty")
+        empty = [r for r in robots if r in self._battery_empty]
+        if empty and task.kind != "dock":
+            reason = f"robot {', '.join(empty)} battery empty"
+            self._put_back(task_id, reason + self._payload_note(task, empty))
             return
         if time.monotonic() < ex.next_try_wall_s:
             return
         try:
             for _ in range(len(ex.steps) + 1):  # several quick steps may pass in one round
                 before = (ex.index, ex.phase)
-                self._step(task, ex, info.status)
+                self._step(task, ex, self.roster.get(_step_robot(task, ex)).status)
                 if ex.step is None:
                     with self._mu:
                         if self._still(task_id):
@@ -1120,6 +1404,26 @@ class FleetManager:
             self._finish(task_id, "failed", str(exc))
         except PutBack as exc:
             self._put_back(task_id, str(exc))
+
+    def _payload_note(self, task: wire.FleetTask, robots: list[str]) -> str:
+        """For a transport whose payload is coupled to a robot it loses: say so."""
+        pid = task.body.payload_id
+        if task.kind != "transport" or pid is None:
+            return ""
+        pic = self.picture()
+        with self._mu:
+            coupled = self._coupled
+            held = [
+                r
+                for r in robots
+                if frozenset((r, pid)) in coupled or r in pic.component(pid) - {pid}
+            ]
+        if not held:
+            return ""
+        return (
+            f"; {pid} is coupled to {', '.join(held)}: the next attempt frees it first"
+            " and docks to it where it is"
+        )
 
     def _still(self, task_id: str) -> bool:
         t = self.ledger.get(task_id)
@@ -1144,24 +1448,30 @@ class FleetManager:
             if t is None or t.state not in IN_FLIGHT:
                 return
             self._change(task_id, state, reason=reason)
-            dock = None if ex is None else ex.dock_id
-            self._cleanup.append((task_id, t.robot_id, dock, t.robot_id))
+            for i, rid in enumerate(_robots_of(t, ex)):
+                dock = None if ex is None or i else ex.dock_id
+                self._cleanup.append((task_id, rid, dock, rid))
 
-    def _put_back(self, task_id: str, reason: str, gone: bool = False) -> None:
-        """Back to the queue (re-auctioned). A robot that is ``gone`` is told to drop
-        the task when it comes back; its dock reservation is released now."""
+    def _put_back(self, task_id: str, reason: str, gone: Iterable[str] = ()) -> None:
+        """Back to the queue (re-auctioned). Robots that are ``gone`` are told to drop
+        the task when they come back, the others now; its dock reservation is
+        released. A transport keeps its robots (``previous_robots``) for the next
+        attempt's look at what they left coupled."""
+        gone = set(gone)
         with self._mu:
             t = self.ledger.get(task_id)
             ex = self._exec.pop(task_id, None)
             if t is None or t.state not in IN_FLIGHT:
                 return
-            self._change(task_id, "queued", reason=reason)
+            robots = _robots_of(t, ex)
+            keep = {"previous_robots": robots} if t.kind == "transport" else None
+            self._change(task_id, "queued", reason=reason, progress=keep)
             self._next_auction.pop(task_id, None)
-            rid = t.robot_id
-            dock = None if ex is None else ex.dock_id
-            if gone and rid is not None:
-                self._orphans.setdefault(rid, set()).add(task_id)
-            self._cleanup.append((task_id, None if gone else rid, dock, rid))
+            for i, rid in enumerate(robots):
+                if rid in gone:
+                    self._orphans.setdefault(rid, set()).add(task_id)
+                dock = None if ex is None or i else ex.dock_id
+                self._cleanup.append((task_id, None if rid in gone else rid, dock, rid))
 
     # -- one primitive
 
@@ -1185,13 +1495,13 @@ class FleetManager:
     def _robot_now(self, rid: str, fresh: bool) -> BodyState:
         if fresh:
             self._describe_dirty = True
-            self._refresh_world()
+            self._refresh_world(force=True)  # e.g. the pose it coupled at, this very tick
         return self.picture().robot(rid)
 
     def _step_inner(self, task: wire.FleetTask, ex: Execution, st: wire.Status | None) -> None:
         step = ex.step
         assert step is not None
-        rid = task.robot_id or ""
+        rid = _step_robot(task, ex)
         tid = task.task_id
         o = self.options
         sim_now = None if st is None else st.time_s
@@ -1277,18 +1587,33 @@ class FleetManager:
                 ]
                 next_step()
             elif op == "dock":
+                target = step.target_id or ""
+                if self._already_docked(rid, target, st):
+                    # e.g. re-sent after a restart: the robot docked while we were away
+                    self.counters["dock_already"] += 1
+                    log.info(
+                        "task %s: %s: %s is coupled to %s already", tid, ex.label(), rid, target
+                    )
+                    next_step()
+                    return
                 with self._mu:
-                    self._coupled.discard(frozenset((rid, step.target_id or "")))
-                rep = self._goal_reply(
-                    rid,
-                    wire.TaskRequest(
-                        op="dock",
-                        task_id=tid,
-                        target_id=step.target_id,
-                        target_port=step.target_port,
-                    ),
-                    ex.label(),
+                    self._coupled.discard(frozenset((rid, target)))
+                req = wire.TaskRequest(
+                    op="dock",
+                    task_id=tid,
+                    target_id=step.target_id,
+                    target_port=step.target_port,
+                    port=step.port,
                 )
+                try:
+                    rep = self._goal_reply(rid, req, ex.label())
+                except StepFailed as exc:
+                    if "already coupled" in str(exc):  # the robot says it is: it docked
+                        self.counters["dock_already"] += 1
+                        log.info("task %s: %s", tid, exc)
+                        next_step()
+                        return
+                    raise
                 sent(rep, "wait")
             elif op == "charge":
                 ex.phase = "soc"
@@ -1414,6 +1739,19 @@ class FleetManager:
         ex.last_target_m = target
         self._save(task.task_id, ex)
 
+    def _already_docked(self, rid: str, target: str, st: wire.Status | None) -> bool:
+        """Whether ``rid`` is coupled to ``target`` now: the simulator's coupling graph
+        (described afresh), else (no simulator answering) its anchored mode for a
+        dock or the coupled events seen."""
+        self._refresh_world(force=True)
+        pic = self.picture()
+        if pic.links_known:
+            return pic.linked(rid, target)
+        if target in pic.docks:
+            return st is not None and st.mode in ("docked", "charging")
+        with self._mu:
+            return frozenset((rid, target)) in self._coupled
+
     def _dock_held_by(self, robot_id: str) -> str | None:
         for d in self.picture().docks.values():
             if d.reserved_by == robot_id:
@@ -1423,6 +1761,20 @@ class FleetManager:
 
 class _Retry(Exception):
     """Nothing decided yet (no answer, no free dock): try the step again shortly."""
+
+
+def _robots_of(task: wire.FleetTask, ex: Execution | None) -> list[str]:
+    """The robots flying a task: its robot (a pair's leader), then the helper."""
+    out = [] if task.robot_id is None else [task.robot_id]
+    if ex is not None and ex.helper is not None and ex.helper not in out:
+        out.append(ex.helper)
+    return out
+
+
+def _step_robot(task: wire.FleetTask, ex: Execution) -> str:
+    """The robot that flies the current step."""
+    s = ex.step
+    return (s.robot_id if s is not None else None) or task.robot_id or ""
 
 
 def _reason(rep: object) -> str:

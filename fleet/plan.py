@@ -16,6 +16,10 @@
                     target moves) for ``duration_s``; then ``hold``
   ``transport``     ``dock`` to the payload's grip port, ``carry`` (``goto`` the pose
                     that puts the payload at its destination), ``undock`` from it
+  heavy transport   two robots (:func:`heavy_steps`): the leader holds (``hold``), the
+                    helper docks its bottom port onto the leader's top (``dock``), the
+                    leader, flying the stack, onto the grip (``dock``), ``carry``,
+                    ``undock`` (leader from the payload), ``undock`` (helper from leader)
   ``dock``          ``reserve`` the station, ``dock``; with ``charge_to_soc``:
                     ``charge`` (wait for the state of charge), ``undock``, ``release``
   ``undock``        ``undock``, ``release`` whatever dock the robot held
@@ -26,12 +30,31 @@ target's port point with the axes opposed; its approach point is the same pose
 ``standoff`` further out along the target's port axis. Facing: the rotation that
 takes the body's screen axis onto the direction to the target, with the body z
 axis as close to the world's z as the direction allows.
+
+**Heavy payloads** (:class:`TransportRule`, the scenario's ``[fleet]`` table): the
+*carrier* is the robot(s) with the payload welded at the port it is grasped by
+(a second robot's bottom port on the first one's top port; the payload's grip on
+the first one's bottom port), one rigid body about its combined centre of mass
+(:func:`cobot.vehicle.combine`). Its attainable acceleration is ``F_max / M``:
+``F_max`` the force :func:`cobot.attainable.analyse` finds in every direction at
+zero torque about that centre of mass, ``M`` the total mass. One robot carries a
+payload when its carrier reaches ``min_acceleration_m_s2``; else two, when theirs
+does; else nobody (the task is refused). A payload whose mass is not declared is
+carried by one robot (the fleet, like the controllers, does not know its mass).
+
+**Bids of a carrier.** A robot bids with its own vehicle: ``a = 0.5 F_own / (m_own
++ load)`` per leg (:mod:`robot_agent.bidding`). For a leg flown as a carrier the
+route states the *equivalent load* (:func:`equivalent_load_kg`) ``F_own M / F_max
+- m_own``, with which that formula gives the carrier's own reference acceleration
+``0.5 F_max / M`` exactly, and the rotor force the robot counts, ``(m_own + load)
+a``, is its share of the carrier's ``M a`` in proportion to its own ``F_own``.
 """
 
 from __future__ import annotations
 
+import functools
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -39,7 +62,7 @@ from numpy.typing import ArrayLike
 
 from cobot import so3, wire
 from cobot.scenario import ModuleBox
-from cobot.vehicle import Port, space_cobot
+from cobot.vehicle import MassProperties, Port, Vehicle, combine, space_cobot
 
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
@@ -53,6 +76,17 @@ DOCK_ALIGN_S = 2.0
 DOCK_CONFIRM_S = 1.0
 UNDOCK_S = 2.0
 _DEFAULT = space_cobot("robot")
+#: A payload's port; a robot's ports a helper stacks with (its bottom onto the leader's top).
+GRIP, TOP, BOTTOM = "grip", "top", "bottom"
+#: Relative speed (m/s) the fleet asks for when it uncouples a payload from a robot
+#: that can no longer carry it: small, so that the payload (which takes the larger
+#: share of the push only when it is the lighter side) barely drifts before the next
+#: robot docks to it, yet the two come apart.
+FREE_SEPARATION_M_S = 0.02
+#: Default of ``[fleet] min_acceleration_m_s2``: a Space CoBot's carrier reaches
+#: 0.427 m/s^2 empty, 0.240 with a 3 kg sphere on its bottom port, 0.088 with
+#: 12 kg; two stacked with 12 kg 0.185 (test_fleet_plan checks these figures).
+DEFAULT_MIN_ACCELERATION_M_S2 = 0.15
 
 
 @dataclass(frozen=True)
@@ -70,6 +104,8 @@ class BodyState:
     mass_kg: float | None = None
     ports: tuple[Port, ...] = ()
     screen_axis: Vec3 = (1.0, 0.0, 0.0)
+    #: the full vehicle model when known (robots: their rotors, for the carrier check)
+    vehicle: Vehicle | None = field(default=None, compare=False, hash=False)
 
     def port(self, name: str) -> Port | None:
         return next((p for p in self.ports if p.name == name), None)
@@ -90,16 +126,43 @@ class DockState:
 
 @dataclass(frozen=True)
 class Picture:
-    """What the fleet knows of the world now."""
+    """What the fleet knows of the world now: the bodies, the docks and the
+    coupling graph (``links``; ``links_known`` once a simulator described them)."""
 
     module: ModuleBox = field(default_factory=ModuleBox)
     bodies: Mapping[str, BodyState] = field(default_factory=dict)
     docks: Mapping[str, DockState] = field(default_factory=dict)
+    links: tuple[wire.CouplingLink, ...] = ()
+    links_known: bool = False
 
     def robot(self, robot_id: str) -> BodyState:
         """The robot (a default-sized one at the module's centre if never seen)."""
         b = self.bodies.get(robot_id)
         return b if b is not None else BodyState(robot_id, "robot", self.module.centre_m)
+
+    def coupled_to(self, body_id: str) -> tuple[str, ...]:
+        """The bodies coupled directly to ``body_id``, sorted."""
+        out = set()
+        for ln in self.links:
+            if ln.body_a == body_id:
+                out.add(ln.body_b)
+            elif ln.body_b == body_id:
+                out.add(ln.body_a)
+        return tuple(sorted(out))
+
+    def linked(self, a: str, b: str) -> bool:
+        """Whether ``a`` and ``b`` are coupled to each other."""
+        return any({ln.body_a, ln.body_b} == {a, b} for ln in self.links)
+
+    def component(self, body_id: str) -> frozenset[str]:
+        """The bodies welded to ``body_id`` through any chain of links (itself included)."""
+        seen, todo = {body_id}, [body_id]
+        while todo:
+            for other in self.coupled_to(todo.pop()):
+                if other not in seen:
+                    seen.add(other)
+                    todo.append(other)
+        return frozenset(seen)
 
 
 # ---------------------------------------------------------------------------
@@ -232,6 +295,214 @@ def carry_goal(
 
 
 # ---------------------------------------------------------------------------
+# Heavy payloads: carriers, the rule, equivalent loads
+# ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TransportRule:
+    """When a payload needs two robots: the scenario's ``[fleet]`` table.
+
+    Parameters
+    ----------
+    min_acceleration_m_s2 : the carrier (the robot, or two stacked, with the payload
+        welded at the port) must reach this attainable acceleration ``F_max / M``
+        in every direction, m/s^2 (default :data:`DEFAULT_MIN_ACCELERATION_M_S2`).
+    """
+
+    min_acceleration_m_s2: float = DEFAULT_MIN_ACCELERATION_M_S2
+
+    KEYS = ("min_acceleration_m_s2",)
+
+    def __post_init__(self) -> None:
+        v = self.min_acceleration_m_s2
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+            raise ValueError(f"fleet.min_acceleration_m_s2: {v!r} is not a number > 0")
+
+    @staticmethod
+    def from_table(table: object) -> TransportRule:
+        """From a scenario's ``[fleet]`` table (None: the defaults).
+
+        Raises
+        ------
+        ValueError
+            Naming the field: not a table, an unknown key, a value that is not a
+            positive number.
+        """
+        if table is None:
+            return TransportRule()
+        if not isinstance(table, Mapping):
+            raise ValueError(f"fleet: expected a table, got {type(table).__name__}")
+        unknown = sorted(set(table) - set(TransportRule.KEYS))
+        if unknown:
+            raise ValueError(
+                f"fleet.{unknown[0]}: unknown field (known: {', '.join(TransportRule.KEYS)})"
+            )
+        return TransportRule(**dict(table))  # type: ignore[arg-type]
+
+
+def vehicle_of(body: BodyState) -> Vehicle:
+    """A robot's vehicle model (the paper's Space CoBot when the fleet has none)."""
+    return body.vehicle if body.vehicle is not None else _DEFAULT
+
+
+def payload_vehicle(body: BodyState) -> Vehicle | None:
+    """A payload as a rotor-less vehicle (its mass properties and grip port), or None
+    when its mass is not declared."""
+    if body.mass_kg is None:
+        return None
+    v = body.vehicle
+    if v is not None and v.mass.mass_kg == body.mass_kg:
+        mass = v.mass
+    else:
+        mass = MassProperties.solid_sphere(body.mass_kg, body.radius_m)
+    grip = body.port(GRIP) or Port(GRIP, (0.0, 0.0, body.radius_m), (0.0, 0.0, 1.0))
+    return Vehicle("payload", mass, (), (grip,), body.radius_m, body.height_m)
+
+
+def _port_of(v: Vehicle, name: str) -> Port:
+    try:
+        return v.port(name)
+    except KeyError:
+        raise ValueError(f"vehicle {v.name!r} has no {name!r} port") from None
+
+
+def mated_pose(port_a: Port, port_b: Port) -> tuple[Vec3, Quat]:
+    """Pose, in body A's frame, of a body B whose ``port_b`` is mated with A's
+    ``port_a`` (the points together, the axes opposed; B's z as near A's z as it goes)."""
+    return mate_pose(port_a.position_m, port_a.axis, port_b, 0.0)
+
+
+def _compose(a: tuple[Vec3, Quat], b: tuple[Vec3, Quat]) -> tuple[Vec3, Quat]:
+    ra = so3.quat_to_rot(a[1])
+    p = np.asarray(a[0], float) + ra @ np.asarray(b[0], float)
+    q = so3.rot_to_quat(ra @ so3.quat_to_rot(b[1]))
+    return tuple(map(float, p)), tuple(map(float, q))  # type: ignore[return-value]
+
+
+def carrier_members(
+    vehicles: Sequence[Vehicle], payload: Vehicle | None
+) -> list[tuple[Vehicle, Vec3, Quat]]:
+    """The carrier's bodies and their poses in the first robot's frame: each next
+    robot's bottom port on the one before's top port, the payload's grip on the
+    first robot's bottom port.
+
+    Raises
+    ------
+    ValueError
+        When a robot lacks the port its place needs.
+    """
+    if not vehicles:
+        raise ValueError("a carrier needs at least one robot")
+    pose: tuple[Vec3, Quat] = ((0.0, 0.0, 0.0), IDENTITY)
+    out = [(vehicles[0], *pose)]
+    for below, v in zip(vehicles, vehicles[1:], strict=False):
+        pose = _compose(pose, mated_pose(_port_of(below, TOP), _port_of(v, BOTTOM)))
+        out.append((v, *pose))
+    if payload is not None:
+        rel = mated_pose(_port_of(vehicles[0], BOTTOM), _port_of(payload, GRIP))
+        out.append((payload, *rel))
+    return out  # type: ignore[return-value]
+
+
+@functools.lru_cache(maxsize=512)
+def _carrier(vehicles: tuple[Vehicle, ...], payload: Vehicle | None) -> tuple[float, float]:
+    from cobot.attainable import analyse  # here: it imports SciPy (seconds at a manager's start)
+
+    asm = combine(carrier_members(vehicles, payload))
+    att = analyse(asm.effectiveness())
+    return (float(att.F_max) if att.holonomic else 0.0), float(asm.mass.mass_kg)
+
+
+def _anonymous(v: Vehicle) -> Vehicle:
+    return replace(v, name="", extra={})  # the cache should not tell robots apart by name
+
+
+def carrier_force_mass(
+    vehicles: Sequence[Vehicle], payload: Vehicle | None = None
+) -> tuple[float, float]:
+    """``(F_max, M)`` of a carrier (:func:`carrier_members`): the force available in
+    every direction at zero torque about its centre of mass (N, 0 if not
+    holonomic) and its total mass (kg). Cached: two robots take ~12 ms."""
+    return _carrier(
+        tuple(_anonymous(v) for v in vehicles), None if payload is None else _anonymous(payload)
+    )
+
+
+def carrier_acceleration_m_s2(vehicles: Sequence[Vehicle], payload: Vehicle | None) -> float:
+    """The carrier's attainable acceleration ``F_max / M`` (m/s^2)."""
+    f, m = carrier_force_mass(vehicles, payload)
+    return f / m
+
+
+def equivalent_load_kg(
+    vehicle: Vehicle, vehicles: Sequence[Vehicle], payload: Vehicle | None
+) -> float:
+    """The load that makes ``vehicle``'s own bid formula ``0.5 F_own / (m_own + load)``
+    equal the carrier's reference acceleration ``0.5 F_max / M`` (kg, >= 0: a
+    carrier never gets a better figure than the robot alone)."""
+    f_own, m_own = carrier_force_mass((vehicle,), None)
+    f, m = carrier_force_mass(vehicles, payload)
+    if f <= 0:
+        return float("inf")
+    return max(0.0, f_own * m / f - m_own)
+
+
+@dataclass(frozen=True)
+class CarryCheck:
+    """How many robots a payload needs (``robots``: 1, 2, or 0 when even two do not
+    reach the rule), with the carriers' accelerations (m/s^2; None: not computed)."""
+
+    robots: int
+    one_m_s2: float | None = None
+    two_m_s2: float | None = None
+    why: str = ""
+
+
+def carry_check(vehicles: Sequence[Vehicle], payload: BodyState, rule: TransportRule) -> CarryCheck:
+    """Whether one robot of ``vehicles[0]`` carries ``payload``, else two
+    (``vehicles[0]`` leading, ``vehicles[1]`` or the same again helping), by ``rule``."""
+    pv = payload_vehicle(payload)
+    if pv is None:
+        return CarryCheck(1, why=f"{payload.body_id}: mass not declared, one robot")
+    lo = rule.min_acceleration_m_s2
+    one = carrier_acceleration_m_s2(vehicles[:1], pv)
+    m = payload.mass_kg
+    if one >= lo:
+        return CarryCheck(1, one, None, f"{payload.body_id} {m:g} kg: one robot {one:.3f} m/s^2")
+    pair = (vehicles[0], vehicles[1] if len(vehicles) > 1 else vehicles[0])
+    try:
+        two = carrier_acceleration_m_s2(pair, pv)
+    except ValueError as exc:
+        return CarryCheck(0, one, None, f"{payload.body_id}: {exc}")
+    head = (
+        f"{payload.body_id} {m:g} kg: one robot reaches {one:.3f} m/s^2 < {lo:g} "
+        "([fleet] min_acceleration_m_s2)"
+    )
+    if two >= lo:
+        return CarryCheck(2, one, two, f"{head}; two stacked {two:.3f}")
+    return CarryCheck(0, one, two, f"{head}, two stacked {two:.3f}: too heavy")
+
+
+def too_heavy(picture: Picture, rule: TransportRule) -> dict[str, str]:
+    """Payload id -> why neither one robot nor two stacked (of any of the picture's
+    robot vehicles; the Space CoBot if it has none) can carry it."""
+    vehicles: list[Vehicle] = []
+    for b in sorted(picture.bodies.values(), key=lambda b: b.body_id):
+        if b.kind == "robot" and _anonymous(vehicle_of(b)) not in vehicles:
+            vehicles.append(_anonymous(vehicle_of(b)))
+    vehicles = vehicles or [_DEFAULT]
+    out: dict[str, str] = {}
+    for pid, b in sorted(picture.bodies.items()):
+        if b.kind != "payload" or b.mass_kg is None:
+            continue
+        checks = [carry_check([u, w], b, rule) for u in vehicles for w in vehicles]
+        if all(c.robots == 0 for c in checks):
+            out[pid] = checks[0].why
+    return out
+
+
+# ---------------------------------------------------------------------------
 # Docks
 # ---------------------------------------------------------------------------
 
@@ -274,7 +545,8 @@ def dock_approach_points(picture: Picture, robot: BodyState) -> tuple[Vec3, ...]
 @dataclass(frozen=True)
 class Step:
     """One primitive of a task. ``op``: goto, hold, track, reserve, dock, charge,
-    carry, undock, release (see the module docstring)."""
+    carry, undock, release (see the module docstring). ``robot_id``: the robot that
+    flies it (None: the task's robot); ``port``: that robot's own port (dock)."""
 
     op: str
     position_m: Vec3 | None = None
@@ -286,6 +558,8 @@ class Step:
     duration_s: float | None = None
     soc: float | None = None
     max_speed_m_s: float | None = None
+    robot_id: str | None = None
+    port: str | None = None
 
     def to_json(self) -> dict[str, object]:
         return {
@@ -346,6 +620,78 @@ def steps_for(body: wire.FleetTaskBody, dock_id: str | None = None) -> list[Step
     if k == "undock":
         return [Step("undock"), Step("release")]
     raise ValueError(f"kind: {k!r} has no steps")
+
+
+def heavy_steps(body: wire.FleetTaskBody, leader_id: str, helper_id: str) -> list[Step]:
+    """The primitives of a transport by two robots. The leader is the lower id: the
+    agents elect the lowest live robot id of a stack to fly it, and only the leader
+    takes goals while stacked.
+
+    ``hold`` (leader: a still target), ``dock`` (helper: its bottom port onto the
+    leader's top), ``dock`` (leader, flying the stack: its bottom port onto the
+    payload's grip), ``carry``, ``undock`` (leader from the payload), ``undock``
+    (helper from the leader).
+    """
+    if not leader_id < helper_id:
+        raise ValueError(f"the leader {leader_id!r} must be the lower id (helper {helper_id!r})")
+    pay = body.payload_id
+    return [
+        Step("hold", duration_s=0.0, robot_id=leader_id),
+        Step("dock", target_id=leader_id, target_port=TOP, robot_id=helper_id, port=BOTTOM),
+        Step("dock", target_id=pay, target_port=GRIP, robot_id=leader_id, port=BOTTOM),
+        Step(
+            "carry",
+            body.destination_m,  # type: ignore[arg-type]
+            body.destination_quat_wxyz,  # type: ignore[arg-type]
+            target_id=pay,
+            max_speed_m_s=body.max_speed_m_s,
+            robot_id=leader_id,
+        ),
+        Step("undock", target_id=pay, robot_id=leader_id),
+        Step("undock", target_id=leader_id, robot_id=helper_id),
+    ]
+
+
+def links_to_free(
+    payload_id: str,
+    picture: Picture,
+    dead: Iterable[str],
+    previous: Iterable[str] = (),
+    busy: Mapping[str, str] | None = None,
+) -> tuple[list[wire.CouplingLink], str | None]:
+    """What the fleet uncouples before a transport is auctioned (again), from where
+    things are.
+
+    Every link of the payload's stack (the payload welded to a robot that vanished,
+    or to one that is no longer flying it), and every link between a robot of the
+    task's earlier attempt (``previous``) and a ``dead`` robot (a helper stacked on
+    a leader that vanished before the grasp). Returns ``(links, None)`` -- links
+    with the payload first -- or ``([], why)`` when the task must wait: the payload
+    sits on a dock, or a live robot of its stack is busy with another fleet task
+    (``busy``: robot -> task).
+    """
+    busy = busy or {}
+    dead = set(dead)
+    previous = set(previous)
+    kinds = {i: b.kind for i, b in picture.bodies.items()}
+    kinds.update({d: "dock" for d in picture.docks})
+    comp = picture.component(payload_id)
+    docks = sorted(m for m in comp if kinds.get(m) == "dock")
+    if docks:
+        return [], f"{payload_id} is coupled to dock {docks[0]}: left there"
+    held = sorted(f"{r} ({busy[r]})" for r in comp if r in busy and r not in dead)
+    if held:
+        return [], f"{payload_id} is held by {', '.join(held)}"
+    out = [ln for ln in picture.links if ln.body_a in comp]
+    for ln in picture.links:
+        a, b = ln.body_a, ln.body_b
+        if ln in out or kinds.get(a) != "robot" or kinds.get(b) != "robot":
+            continue
+        if (a in previous or b in previous) and (a in dead or b in dead):
+            if not any(x in busy and x not in dead for x in (a, b)):
+                out.append(ln)
+    out.sort(key=lambda ln: (payload_id not in (ln.body_a, ln.body_b), ln.body_a, ln.body_b))
+    return out, None
 
 
 # ---------------------------------------------------------------------------
@@ -416,13 +762,16 @@ def route_for(
         payload_id = body.payload_id
         pay = picture.bodies.get(body.payload_id or "")
         if pay is not None:
-            point, axis = target_port(pay, "grip")
+            point, axis = target_port(pay, GRIP)
             r.add(mate_pose(point, axis, port, DOCK_STANDOFF_M)[0], hold=DOCK_ALIGN_S)
             contact, q = mate_pose(point, axis, port, 0.0)
             r.add(contact, speed=DOCK_APPROACH_SPEED_M_S, hold=DOCK_CONFIRM_S)
             held = replace(robot, position_m=contact, quat_wxyz=q)
             goal, _ = carry_goal(held, pay, body.destination_m, body.destination_quat_wxyz)  # type: ignore[arg-type]
-            r.add(goal, load=pay.mass_kg or 0.0, hold=UNDOCK_S)
+            v = vehicle_of(robot)
+            pv = payload_vehicle(pay)
+            load = 0.0 if pv is None else _finite_load(equivalent_load_kg(v, (v,), pv))
+            r.add(goal, load=load, hold=UNDOCK_S)
         else:
             r.add(body.destination_m, hold=UNDOCK_S)  # type: ignore[arg-type]
     elif k == "dock":
@@ -459,4 +808,86 @@ def route_for(
         leg_hold_s=tuple(r.hold) if n else None,
         docks_m=dock_approach_points(picture, robot) or None,
         target_id=body.target_id,
+    )
+
+
+def _finite_load(load_kg: float) -> float:
+    # a carrier that cannot move at all: a load that makes any bid hopeless, not inf
+    return load_kg if math.isfinite(load_kg) else 1e6
+
+
+def pair_routes(
+    body: wire.FleetTaskBody,
+    task_id: str,
+    picture: Picture,
+    leader_id: str,
+    helper_id: str,
+) -> tuple[wire.TaskSpec, wire.TaskSpec]:
+    """The routes the leader and the helper of a two-robot transport bid on.
+
+    The helper's route is the whole joint work as it lives it: to the standoff
+    above the leader's top port, the last leg at the docking speed, then -- welded
+    -- the stack's legs at the helper's place in the stack: to the standoff above
+    the payload's grip, down onto it, the carry to where the payload reaches its
+    destination; then the two undocks. The leader's route is the stack's legs at
+    its own place (its wait while the helper docks is not counted: avionics only).
+    On the stack's legs each robot's load is its :func:`equivalent_load_kg` for
+    the stack (empty, then with the payload). The pair's cost is the later of the
+    two bids (the helper's, when neither has a queue).
+    """
+    lead, help_ = picture.robot(leader_id), picture.robot(helper_id)
+    pay = picture.bodies.get(body.payload_id or "")
+    if pay is None:
+        raise ValueError(f"payload_id: {body.payload_id!r} not in the picture")
+    lv, hv = vehicle_of(lead), vehicle_of(help_)
+    pv = payload_vehicle(pay)
+    # the helper onto the leader's top port, where the leader holds now
+    top_point, top_axis = port_in_world(lead, _port_of(lv, TOP))
+    hb = _port_of(hv, BOTTOM)
+    h_approach = mate_pose(top_point, top_axis, hb, DOCK_STANDOFF_M)[0]
+    h_contact = mate_pose(top_point, top_axis, hb, 0.0)[0]
+    rel = mated_pose(_port_of(lv, TOP), hb)  # the helper in the leader's frame
+    # the stack (flown by the leader) onto the payload's grip with its bottom port
+    point, axis = target_port(pay, GRIP)
+    lb = _port_of(lv, BOTTOM)
+    s_approach = mate_pose(point, axis, lb, DOCK_STANDOFF_M)
+    s_contact = mate_pose(point, axis, lb, 0.0)
+    held = replace(lead, position_m=s_contact[0], quat_wxyz=s_contact[1])
+    s_dest = carry_goal(held, pay, body.destination_m, body.destination_quat_wxyz)  # type: ignore[arg-type]
+    stack = (lv, hv)
+    # (pose of the leader, hold at the end, the docking speed?, the payload on board?)
+    legs = (
+        (s_approach, DOCK_ALIGN_S, False, False),
+        (s_contact, DOCK_CONFIRM_S, True, False),
+        (s_dest, UNDOCK_S, False, True),
+    )
+
+    def spec(robot: BodyState, v: Vehicle, r: _Route, role: str, partner: str) -> wire.TaskSpec:
+        for pose, hold, slow, loaded in legs:
+            p = pose[0] if robot is lead else _compose(pose, rel)[0]
+            load = _finite_load(equivalent_load_kg(v, stack, pv if loaded else None))
+            r.add(p, speed=DOCK_APPROACH_SPEED_M_S if slow else 0.0, load=load, hold=hold)
+        return wire.TaskSpec(
+            task_id=task_id,
+            kind="transport",
+            payload_id=body.payload_id,
+            destination_m=body.destination_m,
+            destination_quat_wxyz=body.destination_quat_wxyz,
+            duration_s=UNDOCK_S,  # the helper's undock from the leader
+            max_speed_m_s=body.max_speed_m_s,
+            priority=body.priority,
+            route_m=tuple(r.points),
+            leg_max_speed_m_s=tuple(r.speed),
+            leg_load_kg=tuple(r.load),
+            leg_hold_s=tuple(r.hold),
+            docks_m=dock_approach_points(picture, robot) or None,
+            detail={"role": role, "partner": partner, "robots": 2},
+        )
+
+    hr = _Route()
+    hr.add(h_approach, hold=DOCK_ALIGN_S)
+    hr.add(h_contact, speed=DOCK_APPROACH_SPEED_M_S, hold=DOCK_CONFIRM_S)
+    return (
+        spec(lead, lv, _Route(), "leader", helper_id),
+        spec(help_, hv, hr, "helper", leader_id),
     )

@@ -13,6 +13,8 @@ Kinds (:data:`KINDS`) and the fields each uses:
 ``telepresence``  ``target_m`` (a point) *or* ``target_id`` (a body that may move),
                   ``standoff_m`` (default 1 m), ``duration_s`` (required)
 ``transport``     ``payload_id``, ``destination_m``, optional ``destination_quat_wxyz``
+                  (one robot, or two stacked when the payload is heavy; refused when
+                  even two cannot carry it)
 ``goto``          ``position_m``, optional ``quat_wxyz``
 ``dock``          ``dock_id`` (a station, or ``"nearest"``: the default),
                   optional ``charge_to_soc`` (stay docked until charged, then undock)
@@ -36,7 +38,7 @@ Anything else raises :class:`IllegalTransition`; a terminal state is final.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, replace
 
 from cobot import wire
@@ -96,6 +98,8 @@ class WorldFacts:
         any other body, e.g. a crew member, that a telepresence task may face).
     margin_m : how far inside every wall a robot's centre must stay (its envelope:
         half the diagonal of its cylinder), m.
+    too_heavy : payload id -> why no robot, nor two stacked, can carry it (see
+        :func:`fleet.plan.carry_check`); a transport of it is refused.
     """
 
     module: ModuleBox = field(default_factory=ModuleBox)
@@ -104,6 +108,7 @@ class WorldFacts:
     docks: frozenset[str] = frozenset()
     others: frozenset[str] = frozenset()
     margin_m: float = 0.25
+    too_heavy: Mapping[str, str] = field(default_factory=dict)
 
     @property
     def bodies(self) -> frozenset[str]:
@@ -185,6 +190,8 @@ def validate(body: wire.FleetTaskBody, world: WorldFacts) -> wire.FleetTaskBody:
             errors.append("payload_id: missing")
         elif body.payload_id not in world.payloads:
             errors.append(f"payload_id: unknown payload {body.payload_id!r}")
+        elif body.payload_id in world.too_heavy:
+            errors.append(f"payload_id: {world.too_heavy[body.payload_id]}")
         if body.destination_m is None:
             errors.append("destination_m: missing")
         else:

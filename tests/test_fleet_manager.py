@@ -8,6 +8,7 @@ import json
 import signal
 import subprocess
 import sys
+import time
 import uuid
 
 import msgpack
@@ -15,7 +16,7 @@ import numpy as np
 import pytest
 from cobot_procs import REPO, Proc, child_env, cobot_argv, wait_until
 
-from cobot import so3, wire
+from cobot import net, so3, wire
 from fleet.client import FleetClient, FleetError, TaskNotFound, TaskRejected
 
 SCENARIO = """
@@ -37,7 +38,19 @@ id = "box1"
 mass_kg = 2.0
 radius_m = 0.15
 position_m = [1.0, 1.5, 1.0]
+[[payloads]]
+id = "crate"
+mass_kg = 12.0
+radius_m = 0.15
+position_m = [1.0, -1.5, 1.0]
+[[payloads]]
+id = "anvil"
+mass_kg = 40.0
+radius_m = 0.15
+position_m = [-1.0, -1.5, 1.0]
 """
+#: The payloads as the stand-in simulator (tests/fleet_robots.py --world) has them.
+PAYLOADS = ("--payload", "box1:1,1.5,1:2", "--payload", "crate:1,-1.5,1:12")
 
 
 @pytest.fixture
@@ -78,7 +91,12 @@ def fleet(router, session, tmp_path, no_orphans):
             assert self.client.wait_ready(10.0)
             return p
 
-        def robots(self, *specs: str, speed: float = 2.0, rate: float = 5.0, extra=()) -> Proc:
+        def robots(
+            self, *specs: str, speed: float = 2.0, rate: float = 5.0, extra=(), world=False
+        ) -> Proc:
+            """Stand-in robots; with ``world`` the process is the simulator too."""
+            if world:
+                extra = ("--world", *PAYLOADS, *extra)
             argv = [
                 sys.executable,
                 "tests/fleet_robots.py",
@@ -121,10 +139,16 @@ def fleet(router, session, tmp_path, no_orphans):
             p.stop()
 
 
-def ops(p: Proc) -> list[list[str]]:
-    """Requests a stand-in robot process printed so far: [robot, op, task, pose?]."""
+def lines(p: Proc) -> list[str]:
+    """Every line a process printed so far."""
     while p.next_line(0.0):
         pass
+    return p.seen
+
+
+def ops(p: Proc) -> list[list[str]]:
+    """Requests a stand-in robot process printed so far: [robot, op, task, pose?]."""
+    lines(p)
     return [ln.split()[:1] + ln.split()[2:] for ln in p.seen if " op " in ln]
 
 
@@ -198,8 +222,12 @@ def test_invalid_tasks_are_rejected_naming_the_field_and_nothing_is_stored(fleet
         ({"kind": "hold", "duration_s": -2.0}, "duration_s: -2 is negative"),
         ({"kind": "goto", "position_m": [9.0, 0.0, 1.0]}, "position_m: (9, 0, 1) is outside"),
         ({"kind": "telepresence", "target_id": "ghost", "duration_s": 5}, "target_id: unknown"),
-        ({"kind": "transport", "payload_id": "crate", "destination_m": [0, 0, 1]}, "payload_id"),
+        ({"kind": "transport", "payload_id": "ghost", "destination_m": [0, 0, 1]}, "payload_id"),
         ({"kind": "goto", "position_m": [0, 0, 1], "robot_id": "r9"}, "robot_id: unknown robot"),
+        (
+            {"kind": "transport", "payload_id": "anvil", "destination_m": [0, 0, 1]},
+            "payload_id: anvil 40 kg: one robot reaches 0.029 m/s^2 < 0.15",
+        ),
     ]
     for task, field in cases:
         with pytest.raises(TaskRejected) as info:
@@ -394,3 +422,195 @@ def test_a_low_robot_is_sent_to_charge_at_a_reserved_dock_and_released(fleet, ro
         assert station.stop() == 0
     assert "d1 reserve by r1: ok" in station.stderr
     assert "d1 release by r1: ok" in station.stderr
+
+
+# ---------------------------------------------------------------------------
+# Transport: heavy payloads (two robots), loss with the payload in hand, restart
+# ---------------------------------------------------------------------------
+
+
+def describe(session, keys) -> wire.WorldReply:
+    """The stand-in simulator's world."""
+    return net.request(session, keys.world(), wire.WorldRequest(op="describe"), wire.WorldReply, 5)
+
+
+def where(session, keys, body_id: str) -> np.ndarray:
+    return np.array(
+        next(b for b in describe(session, keys).bodies if b.body_id == body_id).position_m
+    )
+
+
+def links(session, keys) -> set[frozenset]:
+    return {frozenset((x.body_a, x.body_b)) for x in describe(session, keys).links}
+
+
+def vanish(session, keys, robot_id: str) -> None:
+    """The stand-in robot goes like a SIGKILLed agent (its body stays in the world)."""
+    session.put(f"{keys.root}/test/vanish", robot_id.encode())
+
+
+def mine(p: Proc, task_id: str) -> list[tuple[str, str, str]]:
+    """(robot, op, target or '') of every request for ``task_id``, in order."""
+    return [
+        (o[0], o[1], o[3] if len(o) > 3 and o[1] != "goto" else "")
+        for o in ops(p)
+        if o[2:3] == [task_id]
+    ]
+
+
+HEAVY = {"kind": "transport", "payload_id": "crate", "destination_m": [-1.0, 1.0, 2.0]}
+
+
+def test_a_heavy_payload_gets_two_robots_that_stack_carry_it_and_separate(fleet, session):
+    fleet.manager()
+    bots = fleet.robots("r1:0,0,1", "r2:2,0,1", "r3:-2.5,0,1", world=True)
+    fleet.present("r1", "r2", "r3")
+    fc = fleet.client
+    tid = fc.submit(HEAVY)
+    t = fc.wait(tid, states=("active",), timeout_s=30)
+    # both robots fly it: the roster shows both busy with it
+    rs = {r.robot_id: r for r in fc.robots()}
+    assert (rs["r1"].task_id, rs["r2"].task_id, rs["r3"].task_id) == (tid, tid, None)
+    assert not rs["r2"].available and "busy with " + tid in rs["r2"].why
+    t = fc.wait(tid, timeout_s=60)
+    assert (t.state, t.robot_id, t.attempts) == ("done", "r1", 1), t
+    assert states(t) == ["queued", "assigned", "active", "done"]
+    why = t.history[1].reason
+    # the pair with the earliest joint finish; r3 is 2.5 m from r1, r2 2 m: r1 + r2
+    assert why.startswith("pair r1 (leads) + r2: bid "), why
+    assert "also r1+r3" in why and "r2+r3" in why
+    assert "needs two: crate 12 kg: one robot reaches 0.088 m/s^2 < 0.15" in why
+    assert "two stacked 0.185" in why
+    # helper onto the leader's top, the stack onto the grip, carry, release, separate
+    assert [m for m in mine(bots, tid) if m[1] not in ("bid", "assign")] == [
+        ("r1", "hold", ""),
+        ("r2", "dock", "r1"),
+        ("r1", "dock", "crate"),
+        ("r1", "goto", ""),
+        ("r1", "undock", "crate"),
+        ("r2", "undock", "r1"),
+    ]
+    assert sorted(m[0] for m in mine(bots, tid) if m[1] == "assign") == ["r1", "r2"]
+    # every robot bid for each pair it is in (leader's part, helper's part)
+    assert sorted(m[0] for m in mine(bots, tid) if m[1] == "bid") == [
+        "r1",
+        "r1",
+        "r2",
+        "r2",
+        "r3",
+        "r3",
+    ]
+    # the payload sits at its destination (the stand-in moves bodies exactly), all apart
+    assert np.allclose(where(session, fleet.keys, "crate"), HEAVY["destination_m"], atol=1e-4)
+    assert links(session, fleet.keys) == set()
+
+
+def test_a_heavy_transport_whose_leader_vanishes_mid_carry_is_freed_and_redone(fleet, session):
+    m = fleet.manager()
+    bots = fleet.robots("r1:0,0,1", "r2:2,0,1", "r3:-2.5,0,1", world=True, speed=1.0, rate=2.0)
+    fleet.present("r1", "r2", "r3")
+    fc = fleet.client
+    tid = fc.submit({**HEAVY, "destination_m": [-2.0, 2.0, 3.0]})
+    assert wait_until(lambda: fc.get(tid).step.startswith("carry"), 30.0), fc.get(tid)
+    held = where(session, fleet.keys, "crate")
+    vanish(session, fleet.keys, "r1")  # the leader, welded to the crate and to r2
+    t = fc.wait(tid, timeout_s=60)
+    assert (t.state, t.robot_id, t.attempts) == ("done", "r2", 2), t
+    assert states(t) == ["queued", "assigned", "active", "queued", "assigned", "active", "done"]
+    assert t.history[3].reason.startswith(
+        "robot r1 vanished (liveliness token gone); crate is coupled to r1"
+    )
+    # re-planned from where things are: the crate freed from the dead leader, the helper too
+    again = t.history[4].reason
+    assert again.startswith(
+        "re-planned from where things are: uncoupled crate from r1 (r1 gone); "
+        "uncoupled r1 from r2 (r1 gone); pair r2 (leads) + r3: bid"
+    ), again
+    assert [ln for ln in lines(bots) if ln.startswith("world uncouple")] == [
+        "world uncouple crate r1 by fleet",
+        "world uncouple r1 r2 by fleet",
+    ]
+    second = mine(bots, tid)
+    second = second[max(i for i, x in enumerate(second) if x == ("r1", "goto", "")) + 1 :]
+    assert [x for x in second if x[1] not in ("bid", "assign", "cancel")] == [
+        ("r2", "hold", ""),
+        ("r3", "dock", "r2"),
+        ("r2", "dock", "crate"),  # where it is now: where the dead leader left it
+        ("r2", "goto", ""),
+        ("r2", "undock", "crate"),
+        ("r3", "undock", "r2"),
+    ]
+    assert ("r2", "cancel", "") in second  # told to drop the first attempt's goal
+    assert np.allclose(where(session, fleet.keys, "crate"), (-2.0, 2.0, 3.0), atol=1e-4)
+    assert np.linalg.norm(held - (-2.0, 2.0, 3.0)) > 0.5  # it was not there yet
+    assert links(session, fleet.keys) == set()
+    assert m.stop() == 0 and m.stats()["uncoupled"] == 2 and m.stats()["pairs"] == 2
+
+
+def test_a_light_transport_whose_robot_vanishes_holding_the_payload_is_freed_first(fleet, session):
+    fleet.manager()
+    bots = fleet.robots("r1:0,0,1", "r2:1,1,1", world=True, speed=1.0, rate=2.0)
+    fleet.present("r1", "r2")
+    fc = fleet.client
+    dest = [-2.0, -1.0, 3.0]
+    tid = fc.submit({"kind": "transport", "payload_id": "box1", "destination_m": dest})
+    assert wait_until(lambda: fc.get(tid).step.startswith("carry"), 30.0), fc.get(tid)
+    assert fc.get(tid).robot_id == "r2"  # nearest
+    vanish(session, fleet.keys, "r2")
+    t = fc.wait(tid, timeout_s=60)
+    assert (t.state, t.robot_id, t.attempts) == ("done", "r1", 2), t
+    assert t.history[3].reason.startswith(
+        "robot r2 vanished (liveliness token gone); box1 is coupled to r2"
+    )
+    assert t.history[4].reason.startswith(
+        "re-planned from where things are: uncoupled box1 from r2 (r2 gone); bid "
+    )
+    assert [ln for ln in lines(bots) if ln.startswith("world uncouple")] == [
+        "world uncouple box1 r2 by fleet"
+    ]
+    assert [x for x in mine(bots, tid) if x[0] == "r1" and x[1] not in ("bid", "assign")] == [
+        ("r1", "dock", "box1"),
+        ("r1", "goto", ""),
+        ("r1", "undock", "box1"),
+    ]
+    assert np.allclose(where(session, fleet.keys, "box1"), dest, atol=1e-4)
+
+
+@pytest.mark.parametrize("sim", [True, False], ids=["described", "no-sim"])
+def test_a_dock_step_resumed_after_a_restart_on_a_docked_robot_counts_as_done(fleet, session, sim):
+    """The manager went down after the robot took the dock and before it heard the
+    coupling: restarted, it resumes the dock step (the robot is on something else
+    now, so the step is to be sent again) and finds the robot docked: the
+    simulator's links say so (nothing re-sent), or the robot refuses "already
+    coupled" (no simulator answering): done either way, and the task goes on."""
+    from fleet import plan
+    from fleet.ledger import Ledger
+    from fleet.manager import Execution
+
+    body = wire.FleetTaskBody(kind="transport", payload_id="box1", destination_m=(-1.0, 0.0, 2.0))
+    ex = Execution(plan.steps_for(body), phase="wait", goal_seq=1, t0_s=0.0, started=True)
+    with Ledger(fleet.db) as led:
+        now = time.time()
+        t, _, _ = led.submit(body, now, "docked")
+        led.transition(
+            t.task_id, "assigned", now, robot_id="r1", reason="bid 9.9 s", progress=ex.to_json()
+        )
+        led.transition(t.task_id, "active", now, reason="dock 1/3 accepted", progress=ex.to_json())
+    tid = t.task_id
+    # r1 is docked to box1's grip: the coupling happened while the manager was down
+    extra = ("--coupled", "r1:bottom:box1:grip")
+    if not sim:  # the stand-in keeps its world to itself: the fleet sees no links
+        bots = fleet.robots("r1:1,1.5,1.5", "r2:2,0,1", extra=(*PAYLOADS, *extra))
+    else:
+        bots = fleet.robots("r1:1,1.5,1.5", "r2:2,0,1", extra=extra, world=True)
+    m = fleet.manager()
+    done = fleet.client.wait(tid, timeout_s=30)
+    assert (done.state, done.robot_id, done.attempts) == ("done", "r1", 1), done
+    assert states(done) == ["queued", "assigned", "active", "done"]
+    sent = [x[1:] for x in mine(bots, tid)]
+    if sim:
+        assert sent == [("goto", ""), ("undock", "box1")]  # the dock was not sent again
+        assert np.allclose(where(session, fleet.keys, "box1"), (-1.0, 0.0, 2.0), atol=1e-4)
+    else:
+        assert sent == [("dock", "box1"), ("goto", ""), ("undock", "box1")]  # refused: docked
+    assert m.stop() == 0 and m.stats()["dock_already"] == 1 and m.stats()["failed"] == 0

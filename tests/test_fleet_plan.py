@@ -3,27 +3,39 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from cobot import so3, wire
+from cobot.attainable import analyse
 from cobot.scenario import ModuleBox
-from cobot.vehicle import Port, space_cobot
+from cobot.vehicle import Port, Vehicle, combine, space_cobot
 from fleet.plan import (
     BodyState,
     DockState,
     Picture,
     Step,
+    TransportRule,
+    carrier_acceleration_m_s2,
+    carrier_members,
+    carry_check,
     carry_goal,
+    equivalent_load_kg,
     facing_quat,
+    heavy_steps,
+    links_to_free,
     mate_pose,
     nearest_dock,
+    pair_routes,
+    payload_vehicle,
     port_in_world,
     robot_margin_m,
     route_for,
     standoff_point,
     steps_for,
+    too_heavy,
 )
 
 MODULE = ModuleBox((-4.0, -3.0, -1.0), (4.0, 3.0, 5.0))
@@ -127,7 +139,11 @@ def test_route_for_transport_and_dock():
     approach, contact, dest = (np.array(p) for p in spec.route_m)
     assert approach[2] - contact[2] == pytest.approx(0.5)  # straight down onto the grip
     assert contact == pytest.approx((2.0, 1.0, 1.0 + 0.15 + V.height_m / 2))
-    assert spec.leg_load_kg == (0.0, 0.0, 4.0) and spec.leg_max_speed_m_s[1] == 0.05
+    # the carry leg's load: what makes the robot's own bid formula the carrier's
+    # (robot + 4 kg on its bottom port, about their centre of mass): see test_equivalent_load
+    assert spec.leg_load_kg[:2] == (0.0, 0.0) and spec.leg_max_speed_m_s[1] == 0.05
+    assert spec.leg_load_kg[2] == pytest.approx(equivalent_load_kg(V, (V,), payload_vehicle(BOX)))
+    assert spec.leg_load_kg[2] > 4.0  # the payload's offset costs force too
     # the payload ends at the destination: the robot sits above it by the same offset
     assert dest == pytest.approx((-2.0, 0.0, 2.0 + 0.15 + V.height_m / 2))
     assert spec.docks_m is not None and len(spec.docks_m) == 2  # the live stations
@@ -170,3 +186,239 @@ def test_steps_for_every_kind():
     assert charge[2].soc == 0.9
     s = Step("goto", (1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0), max_speed_m_s=0.2)
     assert Step.from_json(s.to_json()) == s
+
+
+# ---------------------------------------------------------------------------
+# Heavy payloads
+# ---------------------------------------------------------------------------
+
+
+def crate(mass_kg: float, at=(1.0, -1.5, 1.0)) -> BodyState:
+    grip = Port("grip", (0.0, 0.0, 0.15), (0.0, 0.0, 1.0))
+    return BodyState("crate", "payload", at, radius_m=0.15, mass_kg=mass_kg, ports=(grip,))
+
+
+def robot(rid: str, at) -> BodyState:
+    v = space_cobot(rid)
+    return BodyState(rid, "robot", at, mass_kg=v.mass.mass_kg, ports=v.ports, vehicle=v)
+
+
+def test_the_carrier_is_the_robots_and_payload_welded_at_their_ports():
+    members = carrier_members((V, V), payload_vehicle(crate(12.0)))
+    poses = [(p, q) for _, p, q in members]
+    h = V.height_m
+    assert np.allclose(poses[1][0], (0.0, 0.0, h)) and np.allclose(poses[1][1], (1, 0, 0, 0))
+    assert np.allclose(poses[2][0], (0.0, 0.0, -h / 2 - 0.15))  # the sphere under the bottom port
+    # attainable acceleration about the combined centre of mass, by hand
+    asm = combine([(v, p, q) for v, p, q in members])
+    by_hand = analyse(asm.effectiveness()).F_max / (2 * 6.05 + 12.0)
+    assert carrier_acceleration_m_s2((V, V), payload_vehicle(crate(12.0))) == pytest.approx(
+        by_hand, rel=1e-12
+    )
+    # the figures the default rule rests on (plan.DEFAULT_MIN_ACCELERATION_M_S2's comment)
+    alone = analyse(V.effectiveness()).F_max / 6.05
+    assert carrier_acceleration_m_s2((V,), None) == pytest.approx(alone, rel=1e-12)
+    assert alone == pytest.approx(0.427, abs=5e-4)
+    figures = {
+        1: carrier_acceleration_m_s2((V,), payload_vehicle(crate(3.0))),
+        2: carrier_acceleration_m_s2((V,), payload_vehicle(crate(12.0))),
+        3: carrier_acceleration_m_s2((V, V), payload_vehicle(crate(12.0))),
+    }
+    assert figures == pytest.approx({1: 0.240, 2: 0.088, 3: 0.185}, abs=5e-4)
+
+
+def test_carry_check_one_two_or_too_heavy_by_the_rule():
+    rule = TransportRule()
+    assert rule.min_acceleration_m_s2 == 0.15
+    assert carry_check([V], crate(3.0), rule).robots == 1
+    c = carry_check([V], crate(12.0), rule)
+    assert (c.robots, round(c.one_m_s2, 3), round(c.two_m_s2, 3)) == (2, 0.088, 0.185)
+    assert c.why == (
+        "crate 12 kg: one robot reaches 0.088 m/s^2 < 0.15 ([fleet] min_acceleration_m_s2); "
+        "two stacked 0.185"
+    )
+    heavy = carry_check([V], crate(40.0), rule)
+    assert heavy.robots == 0 and heavy.why.endswith("two stacked 0.064: too heavy")
+    # the threshold is the scenario's
+    assert carry_check([V], crate(12.0), TransportRule(0.05)).robots == 1
+    assert carry_check([V], crate(3.0), TransportRule(0.3)).robots == 2
+    # a payload of undeclared mass: the fleet cannot know, one robot (its controller identifies it)
+    unknown = replace(crate(12.0), mass_kg=None)
+    assert carry_check([V], unknown, rule).robots == 1
+    pic = Picture(MODULE, {"r1": R1, "c": replace(crate(40.0), body_id="c"), "b": crate(12.0)})
+    assert list(too_heavy(pic, rule)) == ["c"]
+
+
+def test_transport_rule_from_the_fleet_table():
+    assert TransportRule.from_table(None) == TransportRule()
+    assert TransportRule.from_table({"min_acceleration_m_s2": 0.2}).min_acceleration_m_s2 == 0.2
+    for table, msg in [
+        ({"min_accel": 0.2}, "fleet.min_accel: unknown field (known: min_acceleration_m_s2)"),
+        ({"min_acceleration_m_s2": -1}, "fleet.min_acceleration_m_s2: -1 is not a number > 0"),
+        ({"min_acceleration_m_s2": "fast"}, "fleet.min_acceleration_m_s2: 'fast' is not"),
+        ({"min_acceleration_m_s2": True}, "fleet.min_acceleration_m_s2: True is not"),
+        (3, "fleet: expected a table, got int"),
+    ]:
+        with pytest.raises(ValueError) as info:
+            TransportRule.from_table(table)
+        assert str(info.value).startswith(msg), info.value
+
+
+@pytest.mark.parametrize("mass", [0.0, 3.0, 12.0])
+def test_equivalent_load_makes_a_robots_own_bid_the_carriers(mass):
+    """bidding.py with the combined body (two robots + the payload) and bidding.py with
+    one robot and the equivalent load give the same leg time; the energy is the
+    robot's share (its rotors push its share of the force)."""
+    from robot_agent.bidding import Capability, EnergyModel, Leg, estimate_route
+
+    pv = payload_vehicle(crate(mass)) if mass else None
+    asm = combine(carrier_members((V, V), pv))
+    body = Vehicle("carrier", asm.mass, asm.rotors)
+    combined = Capability.of(body)
+    own = Capability.of(V)
+    load = equivalent_load_kg(V, (V, V), pv)
+    assert load >= 0.0 and (mass > 0 or load == pytest.approx(0.0, abs=1e-9))
+    e = EnergyModel()
+    for d in (0.3, 2.0, 5.0):  # a triangle and trapezoids
+        legs = [Leg((d, 0.0, 0.0))]
+        whole = estimate_route(combined, e, (0, 0, 0), legs)
+        mine = estimate_route(own, e, (0, 0, 0), [Leg((d, 0.0, 0.0), load_kg=load)])
+        assert mine.time_s == pytest.approx(whole.time_s, rel=1e-9)
+    # the share: (m + load) a over the carrier's M a is F_own / F_max
+    share = (6.05 + load) / asm.mass.mass_kg
+    assert share == pytest.approx(own.force_max_n / combined.force_max_n, rel=1e-9)
+
+
+def test_pair_routes_helper_onto_the_leader_then_the_stack_onto_the_grip():
+    r1, r2 = robot("r1", (0.0, 0.0, 1.0)), robot("r2", (2.0, 0.0, 1.0))
+    pay = crate(12.0)
+    pic = Picture(MODULE, {"r1": r1, "r2": r2, "crate": pay}, DOCKS)
+    body = wire.FleetTaskBody(kind="transport", payload_id="crate", destination_m=(-1.0, 1.0, 2.0))
+    lead, help_ = pair_routes(body, "t-9", pic, "r1", "r2")
+    h = V.height_m
+    assert lead.detail == {"role": "leader", "partner": "r2", "robots": 2}
+    assert help_.detail == {"role": "helper", "partner": "r1", "robots": 2}
+    assert len(lead.route_m) == 3 and len(help_.route_m) == 5
+    top = np.array([0.0, 0.0, 1.0 + h / 2])  # r1's top port
+    assert np.allclose(help_.route_m[0], top + (0, 0, 0.5 + h / 2))  # standoff above it
+    assert np.allclose(help_.route_m[1], top + (0, 0, h / 2))  # its bottom port on it
+    grip = np.array([1.0, -1.5, 1.15])
+    assert np.allclose(lead.route_m[0], grip + (0, 0, 0.5 + h / 2))
+    assert np.allclose(lead.route_m[1], grip + (0, 0, h / 2))
+    assert np.allclose(lead.route_m[2], np.array([-1.0, 1.0, 2.0]) + (0, 0, 0.15 + h / 2))
+    # the helper rides on top of the leader: the same legs, one robot height higher
+    assert np.allclose(np.array(help_.route_m[2:]) - lead.route_m, (0.0, 0.0, h))
+    assert help_.leg_max_speed_m_s == (0.0, 0.05, 0.0, 0.05, 0.0)
+    # stack legs: no load before the grasp; the carry leg: the equivalent load
+    pv = payload_vehicle(pay)
+    carry = equivalent_load_kg(V, (V, V), pv)
+    assert lead.leg_load_kg == pytest.approx((0.0, 0.0, carry))
+    assert help_.leg_load_kg == pytest.approx((0.0, 0.0, 0.0, 0.0, carry))
+    assert 6.0 < carry < 8.0  # about half the crate: each robot pushes half the carrier
+    # the pair's joint work: the helper's bid covers it all and is the later one
+    from robot_agent.bidding import Capability, EnergyModel, bid
+
+    cap = Capability.of(V)
+    bl = bid(cap, EnergyModel(), lead, r1.position_m, 0.9)
+    bh = bid(cap, EnergyModel(), help_, r2.position_m, 0.9)
+    assert bl.ok and bh.ok and bh.eta_s > bl.eta_s
+    with pytest.raises(ValueError, match="payload_id"):
+        pair_routes(replace(body, payload_id="ghost"), "t-9", pic, "r1", "r2")
+
+
+def test_heavy_steps_leader_is_the_lower_id():
+    body = wire.FleetTaskBody(kind="transport", payload_id="crate", destination_m=(0, 0, 1))
+    steps = heavy_steps(body, "r1", "r2")
+    assert [(s.op, s.robot_id, s.target_id, s.target_port, s.port) for s in steps] == [
+        ("hold", "r1", None, None, None),
+        ("dock", "r2", "r1", "top", "bottom"),
+        ("dock", "r1", "crate", "grip", "bottom"),
+        ("carry", "r1", "crate", None, None),
+        ("undock", "r1", "crate", None, None),
+        ("undock", "r2", "r1", None, None),
+    ]
+    assert steps[0].duration_s == 0.0 and steps[3].position_m == (0, 0, 1)
+    assert all(Step.from_json(s.to_json()) == s for s in steps)
+    with pytest.raises(ValueError, match="must be the lower id"):
+        heavy_steps(body, "r2", "r1")
+
+
+def link(a: str, pa: str, b: str, pb: str) -> wire.CouplingLink:
+    return wire.CouplingLink(body_a=a, port_a=pa, body_b=b, port_b=pb)
+
+
+def test_links_to_free_from_where_things_are():
+    bodies = {
+        "r1": robot("r1", (0, 0, 1)),
+        "r2": robot("r2", (0, 0, 1.3)),
+        "r3": robot("r3", (2, 0, 1)),
+        "r4": robot("r4", (2, 0, 1.3)),
+        "crate": crate(12.0),
+    }
+    held = link("r1", "bottom", "crate", "grip")
+    stacked = link("r2", "bottom", "r1", "top")
+    other = link("r4", "bottom", "r3", "top")  # someone else's stack
+    pic = Picture(MODULE, bodies, {}, (stacked, held, other), True)
+    assert pic.component("crate") == {"crate", "r1", "r2"} and pic.linked("r1", "crate")
+    assert pic.coupled_to("r1") == ("crate", "r2")
+    # the leader vanished holding the crate, the helper on it: everything in its stack
+    # goes (the payload's links first); the other stack is none of our business
+    assert links_to_free("crate", pic, dead={"r1"}) == ([held, stacked], None)
+    # a light payload held by a robot that vanished
+    solo = Picture(MODULE, bodies, {}, (held,), True)
+    assert links_to_free("crate", solo, dead={"r1"}) == ([held], None)
+    # a helper left on a leader that vanished before the grasp (not the payload's stack)
+    before = Picture(MODULE, bodies, {}, (stacked, other), True)
+    assert links_to_free("crate", before, dead={"r1"}, previous=("r1", "r2")) == ([stacked], None)
+    assert links_to_free("crate", before, dead={"r1"}) == ([], None)  # not ours
+    assert links_to_free("crate", before, dead=(), previous=("r1", "r2")) == ([], None)
+    # a live robot holding it for another task: wait
+    assert links_to_free("crate", solo, dead=(), busy={"r1": "t-7"}) == (
+        [],
+        "crate is held by r1 (t-7)",
+    )
+    # on a dock: left there
+    docked = Picture(
+        MODULE, bodies, {"d1": DOCKS["d1"]}, (link("crate", "grip", "d1", "dock"),), True
+    )
+    assert links_to_free("crate", docked, dead=()) == (
+        [],
+        "crate is coupled to dock d1: left there",
+    )
+
+
+def test_the_scenarios_fleet_table_sets_the_rule_and_too_heavy_payloads_are_refused(tmp_path):
+    from cobot.errors import UsageError
+    from fleet.manager import picture_from_scenario
+    from fleet.tasks import TaskError, validate
+
+    scn = tmp_path / "s.toml"
+    base = """
+name = "heavy"
+[[robots]]
+id = "r1"
+position_m = [0.0, 0.0, 1.0]
+[[payloads]]
+id = "crate"
+mass_kg = 12.0
+radius_m = 0.15
+position_m = [1.0, 1.0, 1.0]
+"""
+    scn.write_text(base)
+    w = picture_from_scenario(scn)
+    assert w.rule == TransportRule() and w.picture.bodies["r1"].vehicle is not None
+    scn.write_text(base + "[fleet]\nmin_acceleration_m_s2 = 0.2\n")
+    w = picture_from_scenario(scn)
+    assert w.rule.min_acceleration_m_s2 == 0.2
+    # 0.2 m/s^2: not even two Space CoBots (0.185) carry 12 kg
+    facts = replace(w.facts, too_heavy=too_heavy(w.picture, w.rule))
+    body = wire.FleetTaskBody(kind="transport", payload_id="crate", destination_m=(0, 0, 1))
+    with pytest.raises(TaskError) as info:
+        validate(body, facts)
+    assert info.value.errors == (
+        "payload_id: crate 12 kg: one robot reaches 0.088 m/s^2 < 0.2 "
+        "([fleet] min_acceleration_m_s2), two stacked 0.185: too heavy",
+    )
+    scn.write_text(base + "[fleet]\nmin_acceleration = 0.2\n")
+    with pytest.raises(UsageError, match="fleet.min_acceleration: unknown field"):
+        picture_from_scenario(scn)
