@@ -1655,7 +1655,13 @@ class FleetManager:
                 faults = "; ".join(st.faults) or "no reason given"
                 raise StepFailed(f"{ex.label()} failed on {rid}: {faults}")
         if ex.phase == "wait":
-            coupled = step.op == "dock" and frozenset((rid, step.target_id or "")) in self._coupled
+            # A dock the robot numbered counts when it says reached: it has taken the new
+            # body on by then (a goal sent on the bare coupled event could meet the old one)
+            coupled = (
+                step.op == "dock"
+                and ex.goal_seq is None
+                and frozenset((rid, step.target_id or "")) in self._coupled
+            )
             if step.op == "undock":
                 coupled = any(
                     rid in p and (step.target_id is None or step.target_id in p)

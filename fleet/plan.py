@@ -321,24 +321,19 @@ class TransportRule:
 
     @staticmethod
     def from_table(table: object) -> TransportRule:
-        """From a scenario's ``[fleet]`` table (None: the defaults).
+        """From a scenario's ``[fleet]`` table (None: the defaults). Its other keys
+        (the manager's options) are the scenario loader's to check.
 
         Raises
         ------
         ValueError
-            Naming the field: not a table, an unknown key, a value that is not a
-            positive number.
+            Naming the field: not a table, a value that is not a positive number.
         """
         if table is None:
             return TransportRule()
         if not isinstance(table, Mapping):
             raise ValueError(f"fleet: expected a table, got {type(table).__name__}")
-        unknown = sorted(set(table) - set(TransportRule.KEYS))
-        if unknown:
-            raise ValueError(
-                f"fleet.{unknown[0]}: unknown field (known: {', '.join(TransportRule.KEYS)})"
-            )
-        return TransportRule(**dict(table))  # type: ignore[arg-type]
+        return TransportRule(**{k: table[k] for k in TransportRule.KEYS if k in table})
 
 
 def vehicle_of(body: BodyState) -> Vehicle:

@@ -252,8 +252,9 @@ def test_carry_check_one_two_or_too_heavy_by_the_rule():
 def test_transport_rule_from_the_fleet_table():
     assert TransportRule.from_table(None) == TransportRule()
     assert TransportRule.from_table({"min_acceleration_m_s2": 0.2}).min_acceleration_m_s2 == 0.2
+    # the manager's options share the table: the scenario loader checks those
+    assert TransportRule.from_table({"charge_below": 0.3}) == TransportRule()
     for table, msg in [
-        ({"min_accel": 0.2}, "fleet.min_accel: unknown field (known: min_acceleration_m_s2)"),
         ({"min_acceleration_m_s2": -1}, "fleet.min_acceleration_m_s2: -1 is not a number > 0"),
         ({"min_acceleration_m_s2": "fast"}, "fleet.min_acceleration_m_s2: 'fast' is not"),
         ({"min_acceleration_m_s2": True}, "fleet.min_acceleration_m_s2: True is not"),
@@ -407,7 +408,7 @@ position_m = [1.0, 1.0, 1.0]
     scn.write_text(base)
     w = picture_from_scenario(scn)
     assert w.rule == TransportRule() and w.picture.bodies["r1"].vehicle is not None
-    scn.write_text(base + "[fleet]\nmin_acceleration_m_s2 = 0.2\n")
+    scn.write_text(base + "[fleet]\nmin_acceleration_m_s2 = 0.2\ncharge_below = 0.3\n")
     w = picture_from_scenario(scn)
     assert w.rule.min_acceleration_m_s2 == 0.2
     # 0.2 m/s^2: not even two Space CoBots (0.185) carry 12 kg
@@ -419,6 +420,6 @@ position_m = [1.0, 1.0, 1.0]
         "payload_id: crate 12 kg: one robot reaches 0.088 m/s^2 < 0.2 "
         "([fleet] min_acceleration_m_s2), two stacked 0.185: too heavy",
     )
-    scn.write_text(base + "[fleet]\nmin_acceleration = 0.2\n")
-    with pytest.raises(UsageError, match="fleet.min_acceleration: unknown field"):
+    scn.write_text(base + "[fleet]\nmin_acceleration_m_s2 = -0.2\n")
+    with pytest.raises(UsageError, match="fleet.min_acceleration_m_s2"):
         picture_from_scenario(scn)
