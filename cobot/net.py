@@ -334,6 +334,15 @@ def keys_from_args(args: argparse.Namespace) -> wire.Keys:
         raise UsageError(f"--key-root: {exc}") from None
 
 
+def undeclare(entity: Any) -> None:
+    """Undeclare a Zenoh publisher, subscriber, queryable or token; one that went
+    with a closed session already is only logged (at debug level)."""
+    try:
+        entity.undeclare()
+    except Exception as exc:
+        log.debug("undeclare failed: %r", exc)
+
+
 def free_tcp_port(host: str = "127.0.0.1") -> int:
     """A TCP port that was free a moment ago (for tests and launchers)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:

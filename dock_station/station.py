@@ -310,13 +310,6 @@ class DockLedger:
 # ---------------------------------------------------------------------------
 
 
-def _undeclare(entity: Any) -> None:
-    try:
-        entity.undeclare()
-    except Exception as exc:  # already gone with a closed session
-        log.debug("undeclare failed: %r", exc)
-
-
 class DockStation:
     """One dock's ledger on the wire (see the module docstring).
 
@@ -480,7 +473,7 @@ class DockStation:
     def close(self) -> None:
         """Undeclare the token first (the sim disarms the port), then the rest."""
         for d in [self._token, *self._queryables, *self._subs, self._pub]:
-            _undeclare(d)
+            net.undeclare(d)
         self._queryables, self._subs = [], []
 
     def stats(self) -> dict[str, object]:

@@ -624,9 +624,9 @@ class SimServer:
             *self._pub_sensors.values(),
             *self._pub_flow.values(),
         ]:
-            _undeclare(d)
+            net.undeclare(d)
         for p in (self._pub_clock, self._pub_events, self._pub_truth):
-            _undeclare(p)
+            net.undeclare(p)
         self._subs, self._pub_sensors, self._pub_flow = [], {}, {}
 
     def wake(self) -> None:
@@ -852,7 +852,7 @@ class SimServer:
                     self.keys.sensors(r), congestion_control=zenoh.CongestionControl.BLOCK
                 )
         for r in set(self._pub_sensors) - set(robots):
-            _undeclare(self._pub_sensors.pop(r))
+            net.undeclare(self._pub_sensors.pop(r))
             self._outage.discard(r)
             self._had_agent.discard(r)
             self._no_agent_at_start.discard(r)
@@ -863,7 +863,7 @@ class SimServer:
                     self.keys.dock_flow(d), congestion_control=zenoh.CongestionControl.BLOCK
                 )
         for d in set(self._pub_flow) - set(docks):
-            _undeclare(self._pub_flow.pop(d))
+            net.undeclare(self._pub_flow.pop(d))
             self._flow_tick.pop(d, None)
         self.gate.set_robots(
             {r: self.world.vehicle(r).n_rotors for r in robots},
@@ -1218,13 +1218,6 @@ def _dock_port_of(
         local, axis = np.zeros(3), np.array([0.0, 0.0, 1.0])
     a = r @ axis
     return np.asarray(position_m, float) + r @ local, a / np.linalg.norm(a)
-
-
-def _undeclare(entity: Any) -> None:
-    try:
-        entity.undeclare()
-    except Exception as exc:  # already gone with a closed session
-        log.debug("undeclare failed: %r", exc)
 
 
 def _drop_query(query: zenoh.Query) -> None:
