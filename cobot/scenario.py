@@ -79,6 +79,25 @@ A scenario file::
     path = [[0.0, 2.0, 0.0, 2.0], [20.0, -2.0, 0.0, 2.0]]  # [t_s, x, y, z], times increasing
     loop = false               # optional: true starts the path again after its last point
 
+    # Fleet tasks (a scenario with tasks gives its robots no goals: `cobot run` starts
+    # the fleet manager and submits each task at its sim time; see launch/run.py)
+    [fleet]                    # optional: the manager's options (`cobot fleet` flags)
+    charge_below = 0.3         # send robots under this state of charge to a dock
+    charge_to = 0.9            # and charge them to this
+    queueing = false           # bid on busy robots too
+    bid_timeout_s = 1.0        # also: request_timeout_s, reconcile_grace_s, status_stale_s
+
+    [[tasks]]
+    at_s = 5.0                 # sim time to submit it (default 0)
+    request_id = "crew-call-1" # optional: the submit's request id (default "task-<index>")
+    kind = "telepresence"      # then the fields `cobot task submit` takes (FleetTaskBody):
+    target_id = "astronaut1"   # robot_id, position_m, quat_wxyz or attitude_deg, target_m,
+    standoff_m = 1.2           # target_id, standoff_m, duration_s, payload_id, destination_m,
+    duration_s = 20.0          # destination_quat_wxyz or destination_attitude_deg, dock_id,
+                               # charge_to_soc, max_speed_m_s, priority
+    tolerance_m = 0.25         # optional: how the run judges the final pose on the truth
+    tolerance_deg = 15.0
+
 A vehicle file::
 
     name = "cobot"
@@ -108,7 +127,7 @@ from typing import Any
 
 import numpy as np
 
-from cobot import so3
+from cobot import so3, wire
 from cobot.vehicle import PROPELLER_4IN, MassProperties, Port, Vehicle, space_cobot
 
 ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
@@ -495,6 +514,116 @@ _WORLD_SIM_BOUNDS: dict[str, tuple[float, bool, float]] = {
     "rotor_rated_power_w": (0.0, True, math.inf),
 }
 WORLD_SIM_OPTIONS = tuple(_WORLD_SIM_BOUNDS)
+#: ``[world]`` battery keys that are also a vehicle's ``extra`` keys (per-robot battery).
+_VEHICLE_BATTERY_KEYS = frozenset(
+    (
+        "battery_capacity_wh",
+        "avionics_w",
+        "max_charge_w",
+        "motor_efficiency",
+        "charge_efficiency",
+        "rotor_rated_power_w",
+    )
+)
+
+
+#: Keys of a ``[[tasks]]`` entry besides the task body's own fields.
+TASK_EXTRA_KEYS = (
+    "at_s",
+    "request_id",
+    "tolerance_m",
+    "tolerance_deg",
+    "attitude_deg",
+    "destination_attitude_deg",
+)
+#: How the launcher judges a task's final pose on the ground truth, by kind:
+#: (position tolerance m, attitude tolerance deg). Goto: the agent's own goal
+#: tolerances; transport: the payload at its destination; telepresence: the
+#: standoff distance and the screen axis on the target while it is tracked.
+DEFAULT_TASK_TOLERANCES: dict[str, tuple[float, float]] = {
+    "goto": (0.05, 5.0),
+    "transport": (0.10, 10.0),
+    "telepresence": (0.25, 15.0),
+}
+
+
+@dataclass(frozen=True)
+class TaskEntry:
+    """One ``[[tasks]]`` entry: a fleet task submitted at sim time ``at_s``.
+
+    ``body`` is what ``fleet/tasks/submit`` takes (types checked here; the
+    fleet manager's validation checks it against the world when it is submitted);
+    ``request_id`` makes the submit idempotent; ``tolerance_m`` / ``tolerance_deg``
+    say how the run judges the final pose (None: :data:`DEFAULT_TASK_TOLERANCES`).
+    """
+
+    index: int
+    body: wire.FleetTaskBody
+    at_s: float = 0.0
+    request_id: str | None = None
+    tolerance_m: float | None = None
+    tolerance_deg: float | None = None
+
+    @property
+    def kind(self) -> str:
+        return self.body.kind
+
+    @property
+    def submit_request_id(self) -> str:
+        return self.request_id or f"task-{self.index}"
+
+    def tolerances(self) -> tuple[float, float]:
+        """(m, deg) the final pose is judged with."""
+        m, d = DEFAULT_TASK_TOLERANCES.get(self.kind, (0.05, 5.0))
+        return (
+            m if self.tolerance_m is None else self.tolerance_m,
+            d if self.tolerance_deg is None else self.tolerance_deg,
+        )
+
+
+#: ``[fleet]`` keys -> the ``cobot fleet`` flag each sets, and whether it is a switch.
+FLEET_OPTIONS: dict[str, tuple[str, bool]] = {
+    "charge_below": ("--charge-below", False),
+    "charge_to": ("--charge-to", False),
+    "queueing": ("--queueing", True),
+    "bid_timeout_s": ("--bid-timeout-s", False),
+    "request_timeout_s": ("--request-timeout-s", False),
+    "reconcile_grace_s": ("--reconcile-grace-s", False),
+    "status_stale_s": ("--status-stale-s", False),
+}
+
+
+#: ``[fleet]`` keys the fleet manager reads from the scenario file itself (not flags).
+FLEET_FILE_KEYS = ("min_acceleration_m_s2",)
+
+
+@dataclass(frozen=True)
+class FleetSpec:
+    """The ``[fleet]`` table: options for the fleet manager (None: its default).
+
+    ``min_acceleration_m_s2`` (a payload needs two robots when one cannot reach
+    it) is read by the manager from the file; the others become its flags.
+    """
+
+    charge_below: float | None = None
+    charge_to: float | None = None
+    queueing: bool = False
+    bid_timeout_s: float | None = None
+    request_timeout_s: float | None = None
+    reconcile_grace_s: float | None = None
+    status_stale_s: float | None = None
+    min_acceleration_m_s2: float | None = None
+
+    def argv(self) -> list[str]:
+        """The ``cobot fleet`` flags of the options given."""
+        out: list[str] = []
+        for key, (flag, switch) in FLEET_OPTIONS.items():
+            v = getattr(self, key)
+            if switch:
+                out += [flag] if v else []
+            elif v is not None:
+                out += [flag, f"{v}"]
+        return out
 
 
 @dataclass(frozen=True)
@@ -508,6 +637,13 @@ class Scenario:
     source: str | None = None
     docks: tuple[DockSpec, ...] = ()
     crew: tuple[CrewSpec, ...] = ()
+    tasks: tuple[TaskEntry, ...] = ()
+    fleet: FleetSpec | None = None  # the [fleet] table, if given
+
+    @property
+    def uses_fleet(self) -> bool:
+        """Whether ``cobot run`` starts the fleet manager: tasks or a [fleet] table."""
+        return bool(self.tasks) or self.fleet is not None
 
     def robot(self, robot_id: str) -> RobotSpec:
         for r in self.robots:
@@ -866,6 +1002,85 @@ def _crew(c: Mapping[str, Any], where: str, module: ModuleBox) -> CrewSpec:
     return CrewSpec(cid, tuple(path), radius, _flag(c.get("loop", False), f"{where}.loop"))
 
 
+def _fleet(f: Any) -> FleetSpec:
+    if not isinstance(f, Mapping):
+        raise ScenarioError("fleet: expected a table")
+    _check_keys(f, set(FLEET_OPTIONS) | set(FLEET_FILE_KEYS), "fleet.")
+    kw: dict[str, Any] = {
+        k: _num(f[k], f"fleet.{k}", 0.0, strict_lo=True) for k in FLEET_FILE_KEYS if k in f
+    }
+    for key, (_, switch) in FLEET_OPTIONS.items():
+        if key not in f:
+            continue
+        if switch:
+            kw[key] = _flag(f[key], f"fleet.{key}")
+        elif key in ("charge_below", "charge_to"):
+            kw[key] = _num(f[key], f"fleet.{key}", 0.0, 1.0)
+        else:
+            kw[key] = _num(f[key], f"fleet.{key}", 0.0, strict_lo=key != "reconcile_grace_s")
+    spec = FleetSpec(**kw)
+    below = 0.3 if spec.charge_below is None else spec.charge_below
+    to = 0.9 if spec.charge_to is None else spec.charge_to
+    if to <= below:
+        raise ScenarioError(f"fleet.charge_to: {to} must be above charge_below {below}")
+    return spec
+
+
+def _euler_quat(x: Any, where: str) -> tuple[float, float, float, float]:
+    deg = _vec(x, 3, where)
+    return tuple(map(float, so3.rot_to_quat(so3.euler_xyz_to_rot(deg))))  # type: ignore[return-value]
+
+
+_BODY_FIELDS = frozenset(wire.FleetTaskBody.__dataclass_fields__)
+
+
+def _task(t: Mapping[str, Any], i: int, kinds: Mapping[str, str]) -> TaskEntry:
+    """A ``[[tasks]]`` entry; ``kinds``: body id -> its kind (robot, payload, dock, crew)."""
+    where = f"tasks[{i}]"
+    _check_keys(t, set(_BODY_FIELDS) | set(TASK_EXTRA_KEYS), f"{where}.")
+    body = {k: v for k, v in t.items() if k in _BODY_FIELDS}
+    if "kind" not in body:
+        raise ScenarioError(f"{where}.kind: missing (one of {', '.join(wire.FLEET_TASK_KINDS)})")
+    if body["kind"] not in wire.FLEET_TASK_KINDS:
+        raise ScenarioError(
+            f"{where}.kind: must be one of {', '.join(wire.FLEET_TASK_KINDS)}, got {t['kind']!r}"
+        )
+    for deg, quat in (
+        ("attitude_deg", "quat_wxyz"),
+        ("destination_attitude_deg", "destination_quat_wxyz"),
+    ):
+        if deg in t:
+            if quat in t:
+                raise ScenarioError(f"{where}.{deg}: give {deg} or {quat}, not both")
+            body[quat] = _euler_quat(t[deg], f"{where}.{deg}")
+    try:
+        fb = wire.FleetTaskBody(**body)
+    except wire.WireError as exc:
+        raise ScenarioError(f"{where}.{exc}") from None
+    except TypeError as exc:
+        raise ScenarioError(f"{where}: {exc}") from None
+    for key, want in (("robot_id", "robot"), ("payload_id", "payload")):
+        v = getattr(fb, key)
+        if v is not None and kinds.get(v) != want:
+            raise ScenarioError(f"{where}.{key}: unknown {want} {v!r}")
+    if fb.dock_id is not None and fb.dock_id != "nearest" and kinds.get(fb.dock_id) != "dock":
+        raise ScenarioError(f'{where}.dock_id: unknown dock {fb.dock_id!r} (or "nearest")')
+    if fb.target_id is not None and fb.target_id not in kinds:
+        raise ScenarioError(f"{where}.target_id: unknown body {fb.target_id!r}")
+    rid = t.get("request_id")
+    if rid is not None:
+        try:
+            wire.check_id(rid, f"{where}.request_id")
+        except wire.WireError as exc:
+            raise ScenarioError(str(exc)) from None
+    tol = {
+        k: _num(t[k], f"{where}.{k}", 0.0, strict_lo=True)
+        for k in ("tolerance_m", "tolerance_deg")
+        if k in t
+    }
+    return TaskEntry(i, fb, _num(t.get("at_s", 0.0), f"{where}.at_s", 0.0), rid, **tol)
+
+
 def _check_goal_refs(
     robots: list[RobotSpec], payloads: list[PayloadSpec], docks: list[DockSpec]
 ) -> None:
@@ -978,6 +1193,35 @@ def scenario_from_table(
 
     _check_goal_refs(robots, payloads, docks)
 
+    kinds = {r.id: "robot" for r in robots}
+    kinds.update({p.id: "payload" for p in payloads})
+    kinds.update({d.id: "dock" for d in docks})
+    kinds.update({c.id: "crew" for c in crew})
+    tasks = tuple(_task(x, i, kinds) for i, x in enumerate(_array_of_tables(t, "tasks")))
+    fleet = _fleet(t["fleet"]) if "fleet" in t else None
+    if tasks or fleet is not None:
+        for i, r in enumerate(robots):
+            if r.goals:
+                raise ScenarioError(
+                    f"robots[{i}].goals: a scenario with [[tasks]] or [fleet] has no scripted "
+                    "goals (the fleet manager dispatches the tasks)"
+                )
+    seen_rid: dict[str, int] = {}
+    for k in tasks:
+        prev = seen_rid.setdefault(k.submit_request_id, k.index)
+        if prev != k.index:
+            raise ScenarioError(
+                f"tasks[{k.index}].request_id: {k.submit_request_id!r} is tasks[{prev}]'s too"
+            )
+    # The world's battery figures travel with each robot's vehicle (its ``extra``): the
+    # simulator reads them there and describes them, so an agent's bids use the same.
+    battery = {k: v for k, v in world.sim_options().items() if k in _VEHICLE_BATTERY_KEYS}
+    if battery:
+        robots = [
+            replace(r, vehicle=replace(r.vehicle, extra={**battery, **r.vehicle.extra}))
+            for r in robots
+        ]
+
     return Scenario(
         name=str(t.get("name", "scenario")),
         duration_s=_num(t.get("duration_s", 60.0), "duration_s", 0.0, strict_lo=True),
@@ -988,6 +1232,8 @@ def scenario_from_table(
         source=source,
         docks=tuple(docks),
         crew=tuple(crew),
+        tasks=tasks,
+        fleet=fleet,
     )
 
 

@@ -70,6 +70,7 @@ from cobot.net import (
     tcp_endpoint,
 )
 from cobot.scenario import GoalSpec, RobotSpec, Scenario, ScenarioError, load_scenario
+from launch.fleet_run import FleetSummary, FleetWatch
 from launch.procs import Child, Supervisor
 
 HELP = "run a fleet scenario: router, simulator, agents, observer; print a summary"
@@ -141,6 +142,7 @@ class RunResult:
     battery_events: list[dict[str, object]] = field(default_factory=list)
     # each dock station's last status: state, power, per-robot shares, energy totals
     docks: dict[str, dict[str, object]] = field(default_factory=dict)
+    fleet: FleetSummary | None = None  # a scenario with fleet tasks: how they went
 
     def to_json(self) -> dict[str, object]:
         d = asdict(replace(self, truth=None))
@@ -188,6 +190,8 @@ class RunResult:
                 f" + used by the docked robots {st['energy_consumed_j']:.0f}"
                 f" (unexplained {st['balance_j']:.2g} J)"
             )
+        if self.fleet is not None:
+            lines += self.fleet.lines()
         return "\n".join(lines)
 
 
@@ -857,6 +861,9 @@ class RunOptions:
     # a dead agent is noticed at once through its liveliness token anyway.
     step_timeout_ms: float | None = 2000.0
     neighbour_wait_ms: float = 500.0
+    # A fleet scenario: run on after its tasks ended (until the duration or Ctrl-C),
+    # so that tasks can be dispatched from outside (examples/dispatch.py).
+    keep_alive: bool = False
 
 
 def scenario_path(path: str | Path) -> Path:
@@ -896,7 +903,11 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
     opts = options or RunOptions()
     path = scenario_path(path)
     scenario = load_scenario(path)
+    if scenario.uses_fleet:
+        check_tasks(scenario, path)
     duration = opts.duration_s if opts.duration_s is not None else scenario.duration_s
+    if opts.keep_alive and opts.duration_s is None and scenario.uses_fleet:
+        duration = math.inf  # until Ctrl-C: the fleet serves whoever dispatches to it
     stamp = time.strftime("%Y%m%d-%H%M%S")
     log_dir = opts.log_dir or Path("out") / "runs" / f"{scenario.name}-{stamp}"
     port = opts.port if opts.port is not None else free_tcp_port()
@@ -916,13 +927,18 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
             "--world",
             str(path),
             *net,
-            "--duration",
-            f"{duration}",
             "--start-timeout-s",
             f"{opts.start_timeout_s}",
         ]
+        if math.isfinite(duration):
+            sim_cmd += ["--duration", f"{duration}"]
         if opts.realtime:
             sim_cmd.append("--realtime")
+        if scenario.uses_fleet and not opts.rerun:
+            # Fleet runs judge poses at task ends: a truth frame every 50 ms is enough
+            # (and every tick's frame would cost the sim and this process for nothing).
+            every = max(1, round(0.05 / scenario.world.control_period_s))
+            sim_cmd += ["--truth-every", f"{every}"]
         if opts.step_timeout_ms is not None and not opts.realtime:
             sim_cmd += ["--step-timeout-ms", f"{opts.step_timeout_ms}"]
         sup.start("sim", sim_cmd)
@@ -930,10 +946,30 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
         stations = [d.id for d in scenario.docks if d.station]
         for d in stations:
             sup.start(f"dock-{d}", [*PY, "dock", "--id", d, "--world", str(path), *net])
+        fleet_argv: list[str] = []
+        if scenario.uses_fleet:
+            # A run is a fresh day: a ledger left in a reused log folder goes first.
+            for f in Path(log_dir).glob("fleet.db*"):
+                f.unlink()
+            # After the docks, before the agents: it takes tasks from tick 0 on.
+            fleet_argv = [
+                *PY,
+                "fleet",
+                "--world",
+                str(path),
+                "--db",
+                str(Path(log_dir) / "fleet.db"),
+                *net,
+                *(scenario.fleet.argv() if scenario.fleet is not None else []),
+            ]
+            sup.start("fleet", fleet_argv).wait_for_line("cobot fleet: ready", 30.0)
         agents: dict[str, Child] = {}
         for r in scenario.robots:
             cmd = [*PY, "agent", "--id", r.id, *net, "--controller", opts.controller]
-            cmd.append("--await-task")  # tick 0 waits for the routes: deterministic start
+            if not scenario.uses_fleet:
+                # tick 0 waits for the routes: deterministic start. Under the fleet the
+                # agents' tokens come at once (tasks arrive from the manager, at any tick).
+                cmd.append("--await-task")
             if not opts.realtime:
                 cmd += ["--neighbour-wait-ms", f"{opts.neighbour_wait_ms}"]
             if r.vehicle_path:
@@ -949,6 +985,20 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
                 raise UsageError(f"--rerun: expected save:FILE, spawn or serve, got {opts.rerun!r}")
             sup.start("observer", cmd)
         client = NetConfig(mode="client", connect=(ep,))
+        if scenario.uses_fleet:
+            return _run_fleet(
+                scenario,
+                opts,
+                sup,
+                agents,
+                fleet_argv,
+                client,
+                keys,
+                ep,
+                duration,
+                t0 + wall_timeout,
+                log_dir,
+            )
         reason = "all goals reached"
         ok = True
         lost: list[str] = []  # robots whose agent exited: the rest fly on without them
@@ -1047,6 +1097,156 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
     return result
 
 
+def check_tasks(scenario: Scenario, path: str | Path) -> None:
+    """Validate a scenario's fleet tasks as the fleet manager will (against the
+    scenario's module, robots, payloads, docks and crew) before anything starts.
+
+    Raises
+    ------
+    ScenarioError
+        ``tasks[i]: field: why; ...`` for the first invalid task.
+    """
+    from fleet.manager import picture_from_scenario
+    from fleet.tasks import TaskError, validate
+
+    facts = picture_from_scenario(path).facts
+    for t in scenario.tasks:
+        try:
+            validate(t.body, facts)
+        except TaskError as exc:
+            raise ScenarioError(f"tasks[{t.index}]: " + "; ".join(exc.errors)) from None
+
+
+#: A fleet manager that exits during a run is started again (same ledger) this often.
+MAX_MANAGER_RESTARTS = 3
+
+
+def _run_fleet(
+    scenario: Scenario,
+    opts: RunOptions,
+    sup: Supervisor,
+    agents: dict[str, Child],
+    fleet_argv: list[str],
+    client: NetConfig,
+    keys: wire.Keys,
+    endpoint: str,
+    duration: float,
+    wall_deadline: float,
+    log_dir: Path,
+) -> RunResult:
+    """The loop of a fleet scenario: submit the tasks on time, follow them to the end.
+
+    It ends when every task in the ledger has ended and every scenario task was
+    submitted (unless ``keep_alive``), when the duration is over, at the wall
+    deadline, when a child other than an agent or the manager exits, or on Ctrl-C
+    with ``keep_alive``. An agent that exits does not end it (the fleet puts its task
+    back and another robot takes it); a manager that exits is started again on the
+    same ledger (at most :data:`MAX_MANAGER_RESTARTS` times). ``ok`` means every task
+    ended done, and the done goto, transport and telepresence tasks are within their
+    tolerances on the ground truth.
+    """
+    t0 = time.monotonic()
+    ok, reason = True, "all tasks ended"
+    lost: list[str] = []
+    fleet_child = next(c for c in sup.children if c.name == "fleet")
+    retired: list[Child] = []
+    with open_session(client) as session:
+        watch = FleetWatch(scenario, session, keys)
+        if opts.keep_alive:
+            sys.stderr.write(
+                f"cobot run: fleet running: --connect {endpoint} --key-root {keys.root} "
+                f"(logs and ledger in {log_dir}; Ctrl-C to stop)\n"
+            )
+            sys.stderr.flush()
+        try:
+            try:
+                while True:
+                    for rid, child in agents.items():
+                        if rid not in lost and child.returncode() is not None:
+                            lost.append(rid)
+                            log.warning("%s exited with %s", child.name, child.returncode())
+                    if fleet_child.returncode() is not None:
+                        code = fleet_child.returncode()
+                        if watch.manager_restarts >= MAX_MANAGER_RESTARTS:
+                            ok, reason = False, f"fleet manager exited with {code} (again)"
+                            break
+                        watch.manager_restarts += 1
+                        log.warning("fleet manager exited with %s: started again", code)
+                        retired.append(fleet_child)
+                        fleet_child = sup.start(f"fleet-{watch.manager_restarts}", fleet_argv)
+                    sim = next(c for c in sup.children if c.name == "sim")
+                    crashed = [
+                        c
+                        for c in sup.crashed()
+                        if c is not sim
+                        and c not in agents.values()
+                        and c is not fleet_child
+                        and c not in retired
+                    ]
+                    if crashed:
+                        c = crashed[0]
+                        ok, reason = False, f"{c.name} exited with {c.returncode()}"
+                        break
+                    if sim.returncode() is not None:
+                        if sim.returncode() != 0:
+                            ok, reason = False, f"sim exited with {sim.returncode()}"
+                        else:
+                            reason = "duration over"
+                        break
+                    watch.submit_due()
+                    watch.refresh()
+                    if not opts.keep_alive and watch.all_ended():
+                        break
+                    if watch.time_s >= duration:
+                        reason = "duration over"
+                        break
+                    if time.monotonic() > wall_deadline:
+                        ok, reason = False, "wall-clock timeout"
+                        break
+                    time.sleep(0.02)
+            except KeyboardInterrupt:
+                if not opts.keep_alive:
+                    raise
+                reason = "stopped (Ctrl-C)"
+            watch.refresh(force=True)
+            summary = watch.summary(watch.final_socs())
+        finally:
+            watch.close()
+    done, why = watch.ok(summary)
+    if not done:
+        ok = False
+    reason = f"{reason}; {why}"
+    if lost:
+        reason += "; agents exited: " + ", ".join(f"{r} ({agents[r].returncode()})" for r in lost)
+    robots = []
+    for r in scenario.robots:
+        st = watch.status.get(r.id)
+        rr = RobotResult(r.id, [], status_mode=None if st is None else st.mode)
+        rr.alive_at_end = r.id not in lost
+        end = summary.socs.get(r.id)
+        rr.final_battery_soc = end[1] if end else (None if st is None else st.battery_soc)
+        robots.append(rr)
+    ev = watch.events
+    return RunResult(
+        scenario.name,
+        ok,
+        reason,
+        watch.time_s,
+        time.monotonic() - t0,
+        watch.tick + 1,
+        robots,
+        None if math.isinf(watch.min_sep) else watch.min_sep,
+        ev,
+        str(log_dir),
+        watch.counter.counts(),
+        None,
+        [e for e in ev if e["kind"] in COUPLING_EVENTS],
+        [e for e in ev if e["kind"] in BATTERY_EVENTS],
+        {d: _dock_summary(st) for d, st in sorted(watch.docks.items())},
+        summary,
+    )
+
+
 def _dock_summary(st: wire.DockStatus) -> dict[str, object]:
     """A dock's last status as plain data; ``balance_j`` is supplied - stored - lost -
     consumed (what the energy balance leaves unexplained)."""
@@ -1094,6 +1294,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="MS",
         help="lockstep: how long the sim waits for a live agent's motors (default 2000)",
     )
+    p.add_argument(
+        "--keep-alive",
+        action="store_true",
+        help="fleet scenarios: keep running after the tasks ended (until the duration or "
+        "Ctrl-C) for tasks dispatched from outside, e.g. examples/dispatch.py",
+    )
+    p.add_argument(
+        "--port",
+        type=int,
+        metavar="PORT",
+        help="the router's loopback TCP port (default: a free one); clients connect to "
+        "tcp/127.0.0.1:PORT",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -1111,6 +1324,8 @@ def run(args: argparse.Namespace) -> int:
                 controller=args.controller,
                 log_dir=Path(args.log_dir) if args.log_dir else None,
                 step_timeout_ms=args.step_timeout_ms,
+                keep_alive=args.keep_alive,
+                port=args.port,
             ),
         )
     except ScenarioError as exc:

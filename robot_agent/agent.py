@@ -1603,7 +1603,8 @@ class Agent:
                 # Uncoupled: back to our own body, brake to rest from where we are.
                 self.stack_changes += 1
                 ap.set_vehicle(self.vehicle)
-                ap.hold()
+                if ap.goal is not None or not ap.queued:
+                    ap.hold()  # (a goal accepted since the last tick is kept, as below)
                 self._armed.clear()
                 self._arm_for.clear()
                 self._walls, self._ignore = True, frozenset()
@@ -1631,7 +1632,10 @@ class Agent:
             model = build_stack(c, self.robot_id, vehicles, live)
             self.stack_changes += 1
             ap.set_vehicle(model.assembly, model.radius_m)
-            ap.hold()  # a new body: brake to rest from where it is
+            if ap.goal is not None or not ap.queued:
+                ap.hold()  # a new body: brake to rest from where it is
+            # else: goals accepted since the last tick (e.g. the fleet's carry goto right
+            # after the coupled event) were given for this body: kept, planned from here
             if job is not None and job.kind == "dock" and job.state != "active":
                 self._walls, self._ignore = True, frozenset()
             log.info("stack %s: %s, %s (leader %s)", c.stack_id, ", ".join(c.members), role, leader)
