@@ -328,6 +328,7 @@ class Execution:
     last_target_m: tuple[float, float, float] | None = None
     started: bool = False  # a primitive was accepted (the task is active)
     helper: str | None = None  # a two-robot transport's second robot (the task's is the leader)
+    seqs: dict[str, int] = field(default_factory=dict)  # robot -> newest goal number of ours
     # not persisted
     next_try_wall_s: float = 0.0
     last_track_wall_s: float = 0.0
@@ -356,6 +357,7 @@ class Execution:
             "last_target_m": None if self.last_target_m is None else list(self.last_target_m),
             "started": self.started,
             "helper": self.helper,
+            "seqs": dict(self.seqs),
         }
 
     @staticmethod
@@ -372,6 +374,7 @@ class Execution:
             last_target_m=None if t is None else tuple(t),  # type: ignore[arg-type]
             started=bool(d.get("started", False)),
             helper=d.get("helper"),
+            seqs={str(k): int(v) for k, v in dict(d.get("seqs") or {}).items()},
         )
 
 
@@ -1361,7 +1364,29 @@ class FleetManager:
             self.counters["resumed"] += 1
             rid = _step_robot(task, ex)
             st = self.roster.get(rid).status
-            if st is None or st.task_id != task_id:
+            step = ex.step
+            if (
+                st is not None
+                and st.task_id == task_id
+                and ex.phase == "send"
+                and step is not None
+                and step.op in ("goto", "carry", "track", "dock", "undock")
+                and st.goal_seq > ex.seqs.get(rid, 0)
+            ):
+                # killed between sending the step and storing that: the robot flies a
+                # newer goal of ours than any we stored, so it is this step's
+                ex.phase = "approach" if step.op == "track" else "wait"
+                ex.goal_seq = ex.seqs[rid] = st.goal_seq
+                ex.t0_s = st.time_s
+                self._save(task_id, ex)
+                log.info(
+                    "task %s resumed on %s at %s: its goal %d was sent, not stored",
+                    task_id,
+                    rid,
+                    ex.label(),
+                    st.goal_seq,
+                )
+            elif st is None or st.task_id != task_id:
                 if ex.phase in ("wait", "approach", "track"):
                     ex.phase = "send"  # it is not flying ours (any more): send the step again
                 log.info(
@@ -1517,6 +1542,8 @@ class FleetManager:
         def sent(rep: wire.TaskReply, phase: str) -> None:
             seq = rep.detail.get("goal_seq")
             ex.goal_seq = int(seq) if isinstance(seq, int) else None
+            if ex.goal_seq is not None:
+                ex.seqs[rid] = ex.goal_seq
             t = rep.detail.get("time_s")
             ex.t0_s = float(t) if isinstance(t, (int, float)) else sim_now
             ex.phase = phase
@@ -1742,6 +1769,8 @@ class FleetManager:
         )
         seq = rep.detail.get("goal_seq")
         ex.goal_seq = int(seq) if isinstance(seq, int) else ex.goal_seq
+        if ex.goal_seq is not None:
+            ex.seqs[rid] = ex.goal_seq
         ex.last_target_m = target
         self._save(task.task_id, ex)
 

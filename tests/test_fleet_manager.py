@@ -614,3 +614,28 @@ def test_a_dock_step_resumed_after_a_restart_on_a_docked_robot_counts_as_done(fl
     else:
         assert sent == [("dock", "box1"), ("goto", ""), ("undock", "box1")]  # refused: docked
     assert m.stop() == 0 and m.stats()["dock_already"] == 1 and m.stats()["failed"] == 0
+
+
+def test_manager_sigkilled_mid_heavy_carry_resumes_the_pair_without_resending(fleet, session):
+    m = fleet.manager()
+    bots = fleet.robots("r1:0,0,1", "r2:2,0,1", world=True, speed=1.0, rate=2.0)
+    fleet.present("r1", "r2")
+    fc = fleet.client
+    tid = fc.submit({**HEAVY, "destination_m": [-2.0, 2.0, 3.0]})
+    assert wait_until(lambda: fc.get(tid).step.startswith("carry"), 30.0), fc.get(tid)
+    assert m.stop(signal.SIGKILL) == -signal.SIGKILL
+    m2 = fleet.manager("--reconcile-grace-s", "1.0")
+    rs = {r.robot_id: r for r in fc.robots()}  # the pair, restored from the ledger
+    assert (rs["r1"].task_id, rs["r2"].task_id) == (tid, tid)
+    t = fc.wait(tid, timeout_s=60)
+    assert (t.state, t.robot_id, t.attempts) == ("done", "r1", 1), t
+    assert [x for x in mine(bots, tid) if x[1] not in ("bid", "assign")] == [
+        ("r1", "hold", ""),
+        ("r2", "dock", "r1"),
+        ("r1", "dock", "crate"),
+        ("r1", "goto", ""),  # the carry, sent once
+        ("r1", "undock", "crate"),
+        ("r2", "undock", "r1"),
+    ]
+    assert np.allclose(where(session, fleet.keys, "crate"), (-2.0, 2.0, 3.0), atol=1e-4)
+    assert m2.stop() == 0 and m2.stats()["resumed"] == 1

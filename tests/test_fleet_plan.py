@@ -423,3 +423,20 @@ position_m = [1.0, 1.0, 1.0]
     scn.write_text(base + "[fleet]\nmin_acceleration_m_s2 = -0.2\n")
     with pytest.raises(UsageError, match="fleet.min_acceleration_m_s2"):
         picture_from_scenario(scn)
+
+
+def test_a_pairs_execution_survives_the_ledger_with_its_helper():
+    from fleet.manager import Execution
+
+    body = wire.FleetTaskBody(kind="transport", payload_id="crate", destination_m=(0, 0, 1))
+    ex = Execution(heavy_steps(body, "r1", "r2"), index=2, phase="wait", goal_seq=4, helper="r2")
+    back = Execution.from_json(ex.to_json())
+    assert (back.steps, back.index, back.phase, back.goal_seq, back.helper) == (
+        ex.steps,
+        2,
+        "wait",
+        4,
+        "r2",
+    )
+    assert back.label() == "dock 3/6 (r1)"
+    assert Execution.from_json(Execution(steps_for(body)).to_json()).helper is None
