@@ -391,13 +391,6 @@ class PutBack(Exception):
 # ---------------------------------------------------------------------------
 
 
-def _undeclare(entity: Any) -> None:
-    try:
-        entity.undeclare()
-    except Exception as exc:
-        log.debug("undeclare failed: %r", exc)
-
-
 def _error_reason(err: Any) -> str:
     raw = err.payload.to_bytes()
     try:
@@ -535,7 +528,7 @@ class FleetManager:
 
     def close(self) -> None:
         for d in [self._token, self._queryable, *self._subs, self._pub_events]:
-            _undeclare(d)
+            net.undeclare(d)
         self._subs = []
 
     def stats(self) -> dict[str, object]:
