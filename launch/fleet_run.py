@@ -59,6 +59,8 @@ log = logging.getLogger("cobot.run")
 TRUTH_KEEP_EVERY_S = 0.05
 #: Wall seconds between two task listings.
 LIST_EVERY_S = 0.5
+#: A task assigned within this many sim seconds of its submit found a robot free.
+FREE_WAIT_S = 1.0
 
 
 @dataclass
@@ -104,6 +106,10 @@ class FleetSummary:
     latency_max_s: float | None = None
     latency_sim_p50_s: float | None = None
     latency_sim_max_s: float | None = None
+    # the same for the tasks that found a robot free (assigned within FREE_WAIT_S sim)
+    free_n: int = 0
+    free_latency_p50_s: float | None = None
+    free_latency_max_s: float | None = None
     battery_drawn_j: float | None = None
     dock_consumed_j: float = 0.0
     energy_used_j: float | None = None
@@ -125,7 +131,9 @@ class FleetSummary:
             + (f" ({self.longest_wait_task})" if self.longest_wait_task else ""),
             f"fleet: dispatch latency (submit -> assigned) p50 {_f(self.latency_p50_s, 3)} s "
             f"max {_f(self.latency_max_s, 3)} s wall, p50 {_f(self.latency_sim_p50_s, 2)} s "
-            f"max {_f(self.latency_sim_max_s, 2)} s sim",
+            f"max {_f(self.latency_sim_max_s, 2)} s sim; with a robot free ({self.free_n} "
+            f"tasks) p50 {_f(self.free_latency_p50_s, 3)} s max {_f(self.free_latency_max_s, 3)}"
+            " s wall",
             f"fleet: energy used {_f(self.energy_used_j, 0)} J = drawn from batteries "
             f"{_f(self.battery_drawn_j, 0)} J (of which recharged {self.charged_j:.0f} J) "
             f"+ drawn from docks while docked {self.dock_consumed_j:.0f} J"
@@ -181,7 +189,7 @@ class FleetWatch:
         self.scenario = scenario
         self.session = session
         self.keys = keys
-        self.client = FleetClient(session, keys, timeout_s=3.0)
+        self.client = FleetClient(session, keys, timeout_s=1.0)
         self.counter = DropCounter(log)
         self.lock = threading.Lock()
         self.pending: list[TaskEntry] = sorted(scenario.tasks, key=lambda t: (t.at_s, t.index))
@@ -504,6 +512,14 @@ class FleetWatch:
         sim_lat = [r.wait_s for r in mine if r.wait_s is not None]
         if sim_lat:
             s.latency_sim_p50_s, s.latency_sim_max_s = statistics.median(sim_lat), max(sim_lat)
+        free = [
+            r.latency_s
+            for r in mine
+            if r.latency_s is not None and r.wait_s is not None and r.wait_s <= FREE_WAIT_S
+        ]
+        if free:
+            s.free_n = len(free)
+            s.free_latency_p50_s, s.free_latency_max_s = statistics.median(free), max(free)
         # energy
         with self.lock:
             docks = dict(self.docks)

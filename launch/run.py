@@ -934,10 +934,11 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
             sim_cmd += ["--duration", f"{duration}"]
         if opts.realtime:
             sim_cmd.append("--realtime")
-        if scenario.uses_fleet and not opts.rerun:
+        if scenario.uses_fleet:
             # Fleet runs judge poses at task ends: a truth frame every 50 ms is enough
-            # (and every tick's frame would cost the sim and this process for nothing).
-            every = max(1, round(0.05 / scenario.world.control_period_s))
+            # (every tick's would cost the sim and this process for nothing); the
+            # observer draws at 50 Hz.
+            every = max(1, round((0.02 if opts.rerun else 0.05) / scenario.world.control_period_s))
             sim_cmd += ["--truth-every", f"{every}"]
         if opts.step_timeout_ms is not None and not opts.realtime:
             sim_cmd += ["--step-timeout-ms", f"{opts.step_timeout_ms}"]
@@ -962,7 +963,12 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
                 *net,
                 *(scenario.fleet.argv() if scenario.fleet is not None else []),
             ]
-            sup.start("fleet", fleet_argv).wait_for_line("cobot fleet: ready", 30.0)
+            first = list(fleet_argv)
+            if scenario.fleet is None or scenario.fleet.reconcile_grace_s is None:
+                # A fresh ledger has nothing in flight to reconcile: auction from the
+                # start (a restarted manager keeps the grace, for the robots to show up).
+                first += ["--reconcile-grace-s", "0"]
+            sup.start("fleet", first).wait_for_line("cobot fleet: ready", 30.0)
         agents: dict[str, Child] = {}
         for r in scenario.robots:
             cmd = [*PY, "agent", "--id", r.id, *net, "--controller", opts.controller]

@@ -15,19 +15,24 @@ import pytest
 from cobot.scenario import load_scenario
 from robot_agent.autopilot import AutopilotParams, envelope_radius_m
 
+_DIR = Path(__file__).parents[1].joinpath("examples")
+#: Example scripts that are not scenarios (they talk to a running fleet).
+SCRIPTS = ("dispatch",)
 EXAMPLES = sorted(
-    p.stem
-    for p in Path(__file__).parents[1].joinpath("examples").glob("*.py")
-    if not p.stem.startswith("_")
+    p.stem for p in _DIR.glob("*.py") if not p.stem.startswith("_") and p.stem not in SCRIPTS
 )
 
 
 def test_every_example_has_a_scenario_and_run():
     assert {"paper_waypoints", "swap10", "showcase"} <= set(EXAMPLES)
+    assert {"transport", "telepresence", "busy_day"} <= set(EXAMPLES)
     for name in EXAMPLES:
         mod = importlib.import_module(f"examples.{name}")
         assert callable(mod.run)
         load_scenario(Path(mod.__file__).with_suffix(".toml"))
+    for name in SCRIPTS:  # importable, with a main(argv); run in tests/test_fleet_e2e.py
+        mod = importlib.import_module(f"examples.{name}")
+        assert callable(mod.main) and not _DIR.joinpath(f"{name}.toml").exists()
 
 
 def _kinds(result) -> list[str]:
@@ -70,10 +75,66 @@ def _check_stack_carry(scenario, result) -> None:
     assert uncoupled == [frozenset({"cobotA", "box1"}), frozenset({"cobotA", "cobotB"})]
 
 
+def _check_fleet(scenario, result) -> None:
+    """Every task done; goto, transport and telepresence poses within tolerance on
+    the ground truth (the launcher judged them); the figures are there."""
+    f = result.fleet
+    assert f is not None and f.total == len(scenario.tasks) and f.done == f.total, result.table()
+    for t in f.tasks:
+        assert t.state == "done" and t.judged is not False, t
+        if t.kind in ("goto", "transport", "telepresence"):
+            entry = scenario.tasks[t.index] if t.index is not None else None
+            tol_m, tol_deg = entry.tolerances() if entry is not None else (0.05, 5.0)
+            assert t.judged and t.position_error_m <= tol_m, t
+            if t.attitude_error_deg is not None:
+                assert t.attitude_error_deg <= tol_deg, t
+        assert t.wait_s is not None and t.wait_s >= 0 and t.latency_s >= 0
+    assert f.time_to_finish_s is not None and f.time_to_finish_s <= result.sim_time_s + 1e-6
+    assert f.energy_used_j > 0 and f.battery_drawn_j > 0
+    assert f.energy_used_j == f.battery_drawn_j + f.dock_consumed_j
+
+
+def _check_transport(scenario, result) -> None:
+    (t,) = result.fleet.tasks
+    assert t.position_error_m < 0.05  # the box's centre at its destination (truth)
+    assert _kinds(result) == ["coupled", "uncoupled"]
+    assert all("box1" in e["bodies"] for e in result.couplings)
+
+
+def _check_telepresence(scenario, result) -> None:
+    (t,) = result.fleet.tasks
+    # At the end 1.2 m from the moving astronaut, facing them; while it tracked them
+    # (they drift at 5 cm/s), the worst stays within a few re-aims of it.
+    assert t.position_error_m < 0.15 and t.attitude_error_deg < 10.0, t
+    assert t.track_worst_m < 0.4 and t.track_worst_deg < 25.0, t
+
+
+def _check_busy_day(scenario, result) -> None:
+    f = result.fleet
+    assert f.total == 20 and f.done == 20
+    # cobot1 and cobot2 start under [fleet] charge_below: the manager sent them to charge
+    own = [t for t in f.tasks if t.source == "battery"]
+    assert {t.robot_id for t in own} >= {"cobot1", "cobot2"} and all(t.state == "done" for t in own)
+    started = {e["bodies"][0] for e in result.battery_events if e["kind"] == "charging_started"}
+    assert {"cobot1", "cobot2"} <= started
+    for rid in ("cobot1", "cobot2"):
+        soc0, soc1 = f.socs[rid]
+        assert soc1 > scenario.fleet.charge_below > soc0, (rid, soc0, soc1)
+    # every scenario task went to a robot that was not charging then, once
+    assert all(len(t.robots) == 1 for t in f.tasks), [t.robots for t in f.tasks]
+    assert f.charged_j > 0 and not [
+        e for e in result.battery_events if e["kind"] == "battery_empty"
+    ]
+    print("\n".join(f.lines()[:3]))  # the day's figures, in the test log
+
+
 CHECKS = {
     "dock_charge": _check_dock_charge,
     "stack_charge": _check_stack_charge,
     "stack_carry": _check_stack_carry,
+    "transport": _check_transport,
+    "telepresence": _check_telepresence,
+    "busy_day": _check_busy_day,
 }
 
 
@@ -94,6 +155,8 @@ def test_example_runs_to_success(name, tmp_path, no_orphans):
             elif g.kind == "dock":  # the two ports, on the truth, when it was judged
                 assert g.position_error_m <= 0.03
     assert rec.stat().st_size > 10_000  # the observer recorded the run
+    if scenario.uses_fleet:
+        _check_fleet(scenario, result)
     CHECKS.get(name, lambda _s, _r: None)(scenario, result)
     if len(scenario.robots) > 1 and not result.couplings:
         radius = max(envelope_radius_m(r.vehicle) for r in scenario.robots)
