@@ -42,7 +42,7 @@ import statistics
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -64,6 +64,34 @@ FREE_WAIT_S = 1.0
 
 
 @dataclass
+class RunWatcher(Protocol):
+    """What :func:`subscribe_run` feeds: a run's judge (the director, the fleet watch)."""
+
+    def _on_truth(self, key: str, frame: wire.TruthFrame) -> None: ...
+    def _on_status(self, key: str, st: wire.Status) -> None: ...
+    def _on_event(self, key: str, ev: wire.Event) -> None: ...
+    def _on_dock(self, key: str, st: wire.DockStatus) -> None: ...
+
+
+def subscribe_run(
+    session: Any, keys: wire.Keys, watcher: RunWatcher, counter: DropCounter
+) -> list[Any]:
+    """The subscriptions a run is judged from: ground truth, robot status, sim events
+    and dock status, each decoded and guarded (malformed messages counted)."""
+    return [
+        session.declare_subscriber(
+            keys.truth_frame(), guarded(watcher._on_truth, wire.TruthFrame, counter)
+        ),
+        session.declare_subscriber(
+            keys.status_all(), guarded(watcher._on_status, wire.Status, counter)
+        ),
+        session.declare_subscriber(keys.events(), guarded(watcher._on_event, wire.Event, counter)),
+        session.declare_subscriber(
+            keys.dock_status_all(), guarded(watcher._on_dock, wire.DockStatus, counter)
+        ),
+    ]
+
+
 class TaskResult:
     """How one task went. Sim times (s) from the task's history; ``wait_s`` is
     submit to first assigned (sim), ``latency_s`` the same on the wall clock."""
@@ -210,20 +238,7 @@ class FleetWatch:
         self._last_list = -math.inf
         self.manager_restarts = 0
         self._robots = {r.id for r in scenario.robots}
-        self._subs = [
-            session.declare_subscriber(
-                keys.truth_frame(), guarded(self._on_truth, wire.TruthFrame, self.counter)
-            ),
-            session.declare_subscriber(
-                keys.status_all(), guarded(self._on_status, wire.Status, self.counter)
-            ),
-            session.declare_subscriber(
-                keys.events(), guarded(self._on_event, wire.Event, self.counter)
-            ),
-            session.declare_subscriber(
-                keys.dock_status_all(), guarded(self._on_dock, wire.DockStatus, self.counter)
-            ),
-        ]
+        self._subs = subscribe_run(session, keys, self, self.counter)
 
     def close(self) -> None:
         for s in self._subs:

@@ -64,13 +64,12 @@ from cobot.net import (
     NoReplyError,
     RemoteError,
     free_tcp_port,
-    guarded,
     open_session,
     request,
     tcp_endpoint,
 )
 from cobot.scenario import GoalSpec, RobotSpec, Scenario, ScenarioError, load_scenario
-from launch.fleet_run import FleetSummary, FleetWatch
+from launch.fleet_run import FleetSummary, FleetWatch, subscribe_run
 from launch.procs import Child, Supervisor
 
 HELP = "run a fleet scenario: router, simulator, agents, observer; print a summary"
@@ -317,20 +316,7 @@ class Director:
             w.couple_distance_m if w.couple_distance_m is not None else DEFAULT_COUPLE_DISTANCE_M
         )
         self._pending: list[tuple[str, GoalResult, int]] = []  # statuses ahead of truth
-        self._subs = [
-            session.declare_subscriber(
-                keys.truth_frame(), guarded(self._on_truth, wire.TruthFrame, self.counter)
-            ),
-            session.declare_subscriber(
-                keys.status_all(), guarded(self._on_status, wire.Status, self.counter)
-            ),
-            session.declare_subscriber(
-                keys.events(), guarded(self._on_event, wire.Event, self.counter)
-            ),
-            session.declare_subscriber(
-                keys.dock_status_all(), guarded(self._on_dock, wire.DockStatus, self.counter)
-            ),
-        ]
+        self._subs = subscribe_run(session, keys, self, self.counter)
         self.docks: dict[str, wire.DockStatus] = {}
         self._radius = {r.id: r.vehicle.radius_m for r in scenario.robots}
         #: ``abort(robot_id)`` is checked while a request waits for that robot's agent:
@@ -1046,19 +1032,10 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
                         reason = "a goal failed"
                         break
                     director.pump(timeout_s=opts.start_timeout_s, skip=lost)
-                    crashed = [
-                        c for c in sup.crashed() if c.name != "sim" and c not in agents.values()
-                    ]
                     sim = next(c for c in sup.children if c.name == "sim")
-                    if crashed:
-                        c = crashed[0]
-                        ok, reason = False, f"{c.name} exited with {c.returncode()}"
-                        break
-                    if sim.returncode() is not None:
-                        if sim.returncode() != 0:
-                            ok, reason = False, f"sim exited with {sim.returncode()}"
-                        else:
-                            reason = "duration over"
+                    ended = _children_ended(sup, sim, agents.values())
+                    if ended is not None:
+                        ok, reason = ended[0] and ok, ended[1]
                         break
                     if director.time_s >= duration:
                         reason = "duration over"
@@ -1181,23 +1158,9 @@ def _run_fleet(
                         retired.append(fleet_child)
                         fleet_child = sup.start(f"fleet-{watch.manager_restarts}", fleet_argv)
                     sim = next(c for c in sup.children if c.name == "sim")
-                    crashed = [
-                        c
-                        for c in sup.crashed()
-                        if c is not sim
-                        and c not in agents.values()
-                        and c is not fleet_child
-                        and c not in retired
-                    ]
-                    if crashed:
-                        c = crashed[0]
-                        ok, reason = False, f"{c.name} exited with {c.returncode()}"
-                        break
-                    if sim.returncode() is not None:
-                        if sim.returncode() != 0:
-                            ok, reason = False, f"sim exited with {sim.returncode()}"
-                        else:
-                            reason = "duration over"
+                    ended = _children_ended(sup, sim, [*agents.values(), fleet_child, *retired])
+                    if ended is not None:
+                        ok, reason = ended[0] and ok, ended[1]
                         break
                     watch.submit_due()
                     watch.refresh()
@@ -1251,6 +1214,22 @@ def _run_fleet(
         {d: _dock_summary(st) for d, st in sorted(watch.docks.items())},
         summary,
     )
+
+
+def _children_ended(
+    sup: Supervisor, sim: Child, handled: Iterable[Child | None]
+) -> tuple[bool, str] | None:
+    """Whether the run must end because a child exited: a crashed child other than the
+    sim and those the caller handles itself (agents, the fleet manager) fails it; the
+    sim's own end is the duration's end (ok) or a failure. None: carry on."""
+    skip = [c for c in handled if c is not None]
+    crashed = [c for c in sup.crashed() if c is not sim and all(c is not h for h in skip)]
+    if crashed:
+        return False, f"{crashed[0].name} exited with {crashed[0].returncode()}"
+    rc = sim.returncode()
+    if rc is not None:
+        return (True, "duration over") if rc == 0 else (False, f"sim exited with {rc}")
+    return None
 
 
 def _dock_summary(st: wire.DockStatus) -> dict[str, object]:
