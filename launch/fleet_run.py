@@ -63,7 +63,6 @@ LIST_EVERY_S = 0.5
 FREE_WAIT_S = 1.0
 
 
-@dataclass
 class RunWatcher(Protocol):
     """What :func:`subscribe_run` feeds: a run's judge (the director, the fleet watch)."""
 
@@ -92,6 +91,7 @@ def subscribe_run(
     ]
 
 
+@dataclass
 class TaskResult:
     """How one task went. Sim times (s) from the task's history; ``wait_s`` is
     submit to first assigned (sim), ``latency_s`` the same on the wall clock."""
