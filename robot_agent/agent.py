@@ -658,13 +658,6 @@ class _Snapshot:
     estimate: RigidBodyState | None = None
 
 
-def _undeclare(entity: Any) -> None:
-    try:
-        entity.undeclare()
-    except Exception as exc:  # already gone with a closed session
-        log.debug("undeclare failed: %r", exc)
-
-
 class Agent:
     """One robot on the wire: declares everything on ``session`` and runs the loop.
 
@@ -851,9 +844,9 @@ class Agent:
             log.debug("last status failed: %r", exc)
         for d in [self._token, self._queryable, *self._subs]:
             if d is not None:
-                _undeclare(d)
+                net.undeclare(d)
         for p in (self._pub_state, self._pub_motors, self._pub_status, *self._pub_alloc.values()):
-            _undeclare(p)
+            net.undeclare(p)
         self._token, self._subs = None, []
 
     def stats(self) -> dict[str, object]:
