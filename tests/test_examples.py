@@ -103,8 +103,10 @@ def _check_transport(scenario, result) -> None:
 
 def _check_telepresence(scenario, result) -> None:
     (t,) = result.fleet.tasks
-    # At the end 1.2 m from the moving astronaut, facing them; while it tracked them
-    # (they drift at 5 cm/s), the worst stays within a few re-aims of it.
+    # At the end 1.2 m from the astronaut, facing them: they stopped about 9 s before
+    # the call ended, and the last re-aim is at most track_moved_m (0.1 m) from where
+    # they stopped (about 5 deg at 1.2 m), plus the estimate's error. While it tracked
+    # them (they drift at 5 cm/s), the worst stays within a few re-aims of it.
     assert t.position_error_m < 0.15 and t.attitude_error_deg < 10.0, t
     assert t.track_worst_m < 0.4 and t.track_worst_deg < 25.0, t
 
