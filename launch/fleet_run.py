@@ -47,7 +47,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from cobot import so3, wire
-from cobot.net import DropCounter, NoReplyError, RemoteError, guarded, request
+from cobot.net import DropCounter, NoReplyError, RemoteError, guarded, request, undeclare
 from cobot.scenario import Scenario, TaskEntry
 from fleet.client import FleetClient, TaskRejected
 from fleet.tasks import TERMINAL
@@ -70,6 +70,14 @@ class RunWatcher(Protocol):
     def _on_status(self, key: str, st: wire.Status) -> None: ...
     def _on_event(self, key: str, ev: wire.Event) -> None: ...
     def _on_dock(self, key: str, st: wire.DockStatus) -> None: ...
+
+
+def keep_newest_dock_status(docks: dict[str, wire.DockStatus], st: wire.DockStatus) -> None:
+    """Hold ``st`` as its dock's status unless one of a later sim time is held already
+    (statuses of one station may overtake each other on the way)."""
+    last = docks.get(st.dock_id)
+    if last is None or st.time_s >= last.time_s:
+        docks[st.dock_id] = st
 
 
 def subscribe_run(
@@ -242,10 +250,7 @@ class FleetWatch:
 
     def close(self) -> None:
         for s in self._subs:
-            try:
-                s.undeclare()
-            except Exception:
-                pass
+            undeclare(s)
 
     # -- callbacks ---------------------------------------------------------
     def _on_truth(self, key: str, frame: wire.TruthFrame) -> None:
@@ -282,9 +287,7 @@ class FleetWatch:
 
     def _on_dock(self, key: str, st: wire.DockStatus) -> None:
         with self.lock:
-            last = self.docks.get(st.dock_id)
-            if last is None or st.time_s >= last.time_s:
-                self.docks[st.dock_id] = st
+            keep_newest_dock_status(self.docks, st)
 
     # -- submitting and following -------------------------------------------
     def submit_due(self) -> None:

@@ -67,9 +67,10 @@ from cobot.net import (
     open_session,
     request,
     tcp_endpoint,
+    undeclare,
 )
 from cobot.scenario import GoalSpec, RobotSpec, Scenario, ScenarioError, load_scenario
-from launch.fleet_run import FleetSummary, FleetWatch, subscribe_run
+from launch.fleet_run import FleetSummary, FleetWatch, keep_newest_dock_status, subscribe_run
 from launch.procs import Child, Supervisor
 
 HELP = "run a fleet scenario: router, simulator, agents, observer; print a summary"
@@ -316,26 +317,22 @@ class Director:
             w.couple_distance_m if w.couple_distance_m is not None else DEFAULT_COUPLE_DISTANCE_M
         )
         self._pending: list[tuple[str, GoalResult, int]] = []  # statuses ahead of truth
-        self._subs = subscribe_run(session, keys, self, self.counter)
+        # Everything the callbacks touch exists before the subscriptions do.
         self.docks: dict[str, wire.DockStatus] = {}
         self._radius = {r.id: r.vehicle.radius_m for r in scenario.robots}
+        self._subs = subscribe_run(session, keys, self, self.counter)
         #: ``abort(robot_id)`` is checked while a request waits for that robot's agent:
         #: a reason to give up (the sim or the agent exited), or None.
         self.abort: Callable[[str], str | None] | None = None
 
     def close(self) -> None:
         for s in self._subs:
-            try:
-                s.undeclare()
-            except Exception:
-                pass
+            undeclare(s)
 
     # -- callbacks ---------------------------------------------------------
     def _on_dock(self, key: str, st: wire.DockStatus) -> None:
         with self.lock:
-            last = self.docks.get(st.dock_id)
-            if last is None or st.time_s >= last.time_s:
-                self.docks[st.dock_id] = st
+            keep_newest_dock_status(self.docks, st)
 
     def _on_truth(self, key: str, frame: wire.TruthFrame) -> None:
         with self.lock:
