@@ -456,6 +456,7 @@ class FleetManager:
         self._describe_next = 0.0  # no describe before this, even when dirty
         self._describe_dirty = True
         self._no_sim_until = 0.0
+        self._sim_seen = False  # a simulator spoke (events, clock): describes must answer
         self._freed_at: dict[str, float] = {}  # robot -> when the fleet uncoupled it (wall)
         self._started_wall = time.monotonic()
         self.counters: dict[str, int] = {
@@ -599,7 +600,13 @@ class FleetManager:
             )
         self.wake()
 
+    def _sim_spoke(self) -> None:
+        # a simulator is there (it may have started after the manager's first describe)
+        self._sim_seen = True
+        self._no_sim_until = 0.0
+
     def _on_event(self, key: str, ev: wire.Event) -> None:
+        self._sim_spoke()
         with self._mu:
             pair = frozenset(ev.bodies[:2])
             if ev.kind == "coupled" and len(pair) == 2:
@@ -618,6 +625,8 @@ class FleetManager:
 
     def _on_clock(self, key: str, c: wire.Clock) -> None:
         self._sim_time_s = c.time_s
+        if not self._sim_seen:
+            self._sim_spoke()
 
     # ------------------------------------------------------------------ queries
 
@@ -826,16 +835,19 @@ class FleetManager:
 
     # -- the world
 
-    def _refresh_world(self, force: bool = False) -> None:
+    def _refresh_world(self, force: bool = False) -> bool:
         """Describe the world (every ``describe_every_s``, at most 5 a second when
-        events mark it dirty, at once when ``force``d)."""
+        events mark it dirty, at once when ``force``d).
+
+        Returns whether the picture is fresh from the simulator now.
+        """
         now = time.monotonic()
         if force and now < self._no_sim_until:
-            return
+            return False
         if not force and (
             now < self._describe_next or (now < self._describe_due and not self._describe_dirty)
         ):
-            return
+            return False
         # at most 5 describes a second even when events keep coming
         self._describe_next = now + 0.2
         self._describe_due = now + self.options.describe_every_s
@@ -846,12 +858,15 @@ class FleetManager:
                 self.keys.world(),
                 wire.WorldRequest(op="describe"),
                 wire.WorldReply,
-                timeout_s=0.5,
+                timeout_s=1.0 if force else 0.5,
             )
         except (net.NoReplyError, net.RemoteError, wire.WireError):
-            self._describe_due = now + 2.0  # no simulator: the scenario's picture stands
-            self._no_sim_until = now + 2.0  # nor forced describes meanwhile (0.5 s each)
-            return
+            self._describe_due = now + 2.0
+            if not self._sim_known():
+                # no simulator yet: the scenario's picture stands, and no forced
+                # describes meanwhile (each would wait for its timeout)
+                self._no_sim_until = now + 2.0
+            return False
         bodies = {b.body_id: body_from_info(b) for b in reply.bodies}
         with self._mu:
             merged = dict(self._picture.bodies)
@@ -874,6 +889,26 @@ class FleetManager:
             for rid in kinds["robot"]:
                 if rid not in self.roster.ids():
                     self.roster.set_present(rid, False)
+        return True
+
+    def _sim_known(self) -> bool:
+        """Whether a simulator is there: it described the world or spoke on the wire."""
+        return self._sim_seen or self.picture().links_known
+
+    def _world_now(self, what: str) -> Picture:
+        """The picture described afresh for a decision that needs it (a carry goal from
+        where the robot coupled, whether it is docked already).
+
+        Raises
+        ------
+        _Retry
+            When a simulator has described the world before but did not answer now: a
+            stale pose or coupling graph would send the robot to the wrong place (a
+            loaded machine can delay one describe).
+        """
+        if not self._refresh_world(force=True) and self._sim_known():
+            raise _Retry(f"{what}: the simulator did not describe the world in time")
+        return self.picture()
 
     def picture(self) -> Picture:
         with self._mu:
@@ -1107,8 +1142,11 @@ class FleetManager:
         pid = task.body.payload_id or ""
         prog = self.ledger.progress(tid)
         done = [str(x) for x in prog.get("freed", [])]
-        self._refresh_world(force=True)
+        fresh = self._refresh_world(force=True)
         pic = self.picture()
+        if not fresh and self._sim_known():
+            self._note(tid, "waiting for the simulator to describe the couplings")
+            return None
         if not pic.links_known:
             return done  # no simulator described the couplings: nothing to free
         present = {r for r in self.roster.ids() if self.roster.get(r).present}
@@ -1512,8 +1550,8 @@ class FleetManager:
 
     def _robot_now(self, rid: str, fresh: bool) -> BodyState:
         if fresh:
-            self._describe_dirty = True
-            self._refresh_world(force=True)  # e.g. the pose it coupled at, this very tick
+            # e.g. the pose it coupled at, this very tick
+            return self._world_now(f"robot {rid}'s pose").robot(rid)
         return self.picture().robot(rid)
 
     def _step_inner(self, task: wire.FleetTask, ex: Execution, st: wire.Status | None) -> None:
@@ -1771,8 +1809,7 @@ class FleetManager:
         """Whether ``rid`` is coupled to ``target`` now: the simulator's coupling graph
         (described afresh), else (no simulator answering) its anchored mode for a
         dock or the coupled events seen."""
-        self._refresh_world(force=True)
-        pic = self.picture()
+        pic = self._world_now(f"whether {rid} is docked to {target}")
         if pic.links_known:
             return pic.linked(rid, target)
         if target in pic.docks:

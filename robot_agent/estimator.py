@@ -579,8 +579,16 @@ def estimator_update(
         conj = (q_pred[0], -q_pred[1], -q_pred[2], -q_pred[3])
         e_th = list(_qlog(_qmul(conj, tuple(qm))))
         e_w = [wm[i] - w_pred[i] for i in range(3)]
-        cov, d_th, d_w, nis_a = _fuse(x.attitude_cov, dt, params.angular_acceleration_noise_rad_s2,
-                                      ra0, ra1, e_th, e_w, params.restart_nis)
+        cov, d_th, d_w, nis_a = _fuse(
+            x.attitude_cov,
+            dt,
+            params.angular_acceleration_noise_rad_s2,
+            ra0,
+            ra1,
+            e_th,
+            e_w,
+            params.restart_nis,
+        )
         if cov is None or d_th is None or d_w is None:
             # restart from the reading, with the sign of the last estimate (continuity)
             flip = sum(q_pred[i] * qm[i] for i in range(4)) < 0.0
@@ -613,8 +621,16 @@ def estimator_update(
         rt0, rt1 = params.translation_variances
         e_p = [pm[i] - p_pred[i] for i in range(3)]
         e_v = [vm[i] - v_pred[i] for i in range(3)]
-        cov, d_p, d_v, nis_t = _fuse(x.translation_cov, dt, params.acceleration_noise_m_s2,
-                                     rt0, rt1, e_p, e_v, params.restart_nis)
+        cov, d_p, d_v, nis_t = _fuse(
+            x.translation_cov,
+            dt,
+            params.acceleration_noise_m_s2,
+            rt0,
+            rt1,
+            e_p,
+            e_v,
+            params.restart_nis,
+        )
         if cov is None or d_p is None or d_v is None:
             p_new, v_new, tr_cov = ms.position_m, ms.velocity_m_s, (rt0, 0.0, rt1)
             restarts += 1

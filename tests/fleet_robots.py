@@ -19,13 +19,15 @@ stack's leader flies; stacks follow the agents' rules (leader: the lowest live
 robot id; members refuse goals, ``stacked`` mode; ``already coupled`` and ``not
 coupled`` refusals). A robot named on ``<root>/test/vanish`` vanishes like a
 SIGKILLed agent: token, queryable and status gone, its body (and whatever is
-welded to it) left in the world.
+welded to it) left in the world. ``--stall-describe-s`` plays a loaded
+simulator: for that long after each coupling, ``describe`` answers only late.
 
 Usage::
 
     python tests/fleet_robots.py --connect EP --key-root ROOT \
         --robot r1:0,0,1 [--robot r2:2,0,1:0.2] [--speed 1] [--rate 5] [--decline r2] \
-        [--world] [--payload crate:1,1.5,1:12] [--coupled r1:bottom:crate:grip]
+        [--world] [--payload crate:1,1.5,1:12] [--coupled r1:bottom:crate:grip] \
+        [--stall-describe-s 1.5]
 
 ``ID:X,Y,Z[:SOC]`` per robot, ``ID:X,Y,Z:MASS[:RADIUS]`` per payload. The process
 runs until SIGTERM/SIGINT.
@@ -57,8 +59,10 @@ IDENTITY = (1.0, 0.0, 0.0, 0.0)
 class FakeWorld:
     """Bodies, poses and coupling links; optionally served on ``sim/world``."""
 
-    def __init__(self, session, keys, now, serve: bool) -> None:
+    def __init__(self, session, keys, now, serve: bool, stall_s: float = 0.0) -> None:
         self.lock = threading.RLock()
+        self.stall_s = stall_s  # describes this long after each coupling do not answer
+        self.stall_until = 0.0
         self.now = now
         self.bodies: dict[str, dict] = {}
         self.links: dict[frozenset, tuple[str, str, str, str]] = {}
@@ -126,6 +130,7 @@ class FakeWorld:
             self.move(rid, np.array(pos) - self.bodies[rid]["pos"])
             self.bodies[rid]["quat"] = quat
             self.links[frozenset((rid, target))] = (rid, own_port, target, target_port)
+            self.stall_until = time.monotonic() + self.stall_s
         self.event("coupled", (rid, target), {"ports": [own_port, target_port]})
 
     def uncouple(self, body_id, other=None) -> list[str]:
@@ -173,6 +178,10 @@ class FakeWorld:
             return wire.WorldReply(ok=True, body_id=req.body_id, links=self.wire_links())
         if req.op != "describe":
             return wire.WorldReply(ok=False, reason=f"{req.op}: not supported by the stand-in")
+        late = self.stall_until - time.monotonic()
+        if late > 0:  # like a loaded simulator: the answer comes after the asker gave up
+            time.sleep(late)
+            return wire.WorldReply(ok=False, reason="describe: stalled (--stall-describe-s)")
         with self.lock:
             infos = []
             for bid_, b in sorted(self.bodies.items()):
@@ -419,6 +428,12 @@ def main() -> int:
     p.add_argument("--world", action="store_true", help="serve sim/world and sim/events")
     p.add_argument("--payload", action="append", default=[], help="ID:X,Y,Z:MASS[:RADIUS]")
     p.add_argument("--coupled", action="append", default=[], help="ROBOT:PORT:BODY:PORT")
+    p.add_argument(
+        "--stall-describe-s",
+        type=float,
+        default=0.0,
+        help="for this many wall s after each coupling, describes answer only at its end",
+    )
     net.add_net_arguments(p)
     args = p.parse_args()
     stop = threading.Event()
@@ -427,7 +442,13 @@ def main() -> int:
     keys = net.keys_from_args(args)
     t0 = time.monotonic()
     with net.open_session(net.net_config_from_args(args)) as session:
-        world = FakeWorld(session, keys, lambda: (time.monotonic() - t0) * args.rate, args.world)
+        world = FakeWorld(
+            session,
+            keys,
+            lambda: (time.monotonic() - t0) * args.rate,
+            args.world,
+            args.stall_describe_s,
+        )
         for spec in args.payload:
             parts = spec.split(":")
             mass = float(parts[2])

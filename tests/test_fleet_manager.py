@@ -458,6 +458,16 @@ def mine(p: Proc, task_id: str) -> list[tuple[str, str, str]]:
     ]
 
 
+def wait_carried(session, fleet, task_id: str, payload_id: str) -> None:
+    """Until the payload is on its way: mid-carry (the task's step is named "carry"
+    before its goal is sent, so the step alone does not say the robot flies it)."""
+    start = where(session, fleet.keys, payload_id)
+    assert wait_until(
+        lambda: np.linalg.norm(where(session, fleet.keys, payload_id) - start) > 0.3, 30.0
+    ), fleet.client.get(task_id)
+    assert fleet.client.get(task_id).step.startswith("carry"), fleet.client.get(task_id)
+
+
 HEAVY = {"kind": "transport", "payload_id": "crate", "destination_m": [-1.0, 1.0, 2.0]}
 
 
@@ -511,7 +521,7 @@ def test_a_heavy_transport_whose_leader_vanishes_mid_carry_is_freed_and_redone(f
     fleet.present("r1", "r2", "r3")
     fc = fleet.client
     tid = fc.submit({**HEAVY, "destination_m": [-2.0, 2.0, 3.0]})
-    assert wait_until(lambda: fc.get(tid).step.startswith("carry"), 30.0), fc.get(tid)
+    wait_carried(session, fleet, tid, "crate")
     held = where(session, fleet.keys, "crate")
     vanish(session, fleet.keys, "r1")  # the leader, welded to the crate and to r2
     t = fc.wait(tid, timeout_s=60)
@@ -554,7 +564,7 @@ def test_a_light_transport_whose_robot_vanishes_holding_the_payload_is_freed_fir
     fc = fleet.client
     dest = [-2.0, -1.0, 3.0]
     tid = fc.submit({"kind": "transport", "payload_id": "box1", "destination_m": dest})
-    assert wait_until(lambda: fc.get(tid).step.startswith("carry"), 30.0), fc.get(tid)
+    wait_carried(session, fleet, tid, "box1")
     assert fc.get(tid).robot_id == "r2"  # nearest
     vanish(session, fleet.keys, "r2")
     t = fc.wait(tid, timeout_s=60)
@@ -572,6 +582,26 @@ def test_a_light_transport_whose_robot_vanishes_holding_the_payload_is_freed_fir
         ("r1", "dock", "box1"),
         ("r1", "goto", ""),
         ("r1", "undock", "box1"),
+    ]
+    assert np.allclose(where(session, fleet.keys, "box1"), dest, atol=1e-4)
+
+
+def test_a_carry_waits_for_a_fresh_pose_when_the_simulator_answers_late(fleet, session):
+    """The carry goal comes from where the robot coupled to the payload: while the
+    simulator does not describe the world (a loaded machine), the fleet waits and asks
+    again rather than plan from the pose it had before the dock (the box would end
+    up off by the robot's approach, here 1.5 m)."""
+    fleet.manager()
+    bots = fleet.robots("r1:1,0,1", world=True, extra=("--stall-describe-s", "2.5"))
+    fleet.present("r1")
+    dest = [-1.0, -1.0, 2.0]
+    tid = fleet.client.submit({"kind": "transport", "payload_id": "box1", "destination_m": dest})
+    t = fleet.client.wait(tid, timeout_s=60)
+    assert (t.state, t.attempts) == ("done", 1), t
+    assert [x[1] for x in mine(bots, tid) if x[1] not in ("bid", "assign")] == [
+        "dock",
+        "goto",
+        "undock",
     ]
     assert np.allclose(where(session, fleet.keys, "box1"), dest, atol=1e-4)
 
