@@ -331,7 +331,7 @@ class Execution:
     seqs: dict[str, int] = field(default_factory=dict)  # robot -> newest goal number of ours
     # not persisted
     next_try_wall_s: float = 0.0
-    last_track_wall_s: float = 0.0
+    last_track_s: float | None = None  # sim time of the last re-aim check (robot's clock)
     resumed: bool = False
 
     @property
@@ -1772,13 +1772,16 @@ class FleetManager:
     def _retrack(
         self, task: wire.FleetTask, ex: Execution, step: Step, rid: str, sim_now: float
     ) -> None:
-        """A body target that moved: face it again from the standoff."""
-        if (
-            step.target_id is None
-            or time.monotonic() - ex.last_track_wall_s < self.options.track_every_s
+        """A body target that moved: face it again from the standoff.
+
+        Checked every ``track_every_s`` of simulated time (the robot's clock), so how
+        closely the robot follows does not depend on how fast the simulation runs.
+        """
+        if step.target_id is None or (
+            ex.last_track_s is not None and sim_now - ex.last_track_s < self.options.track_every_s
         ):
             return
-        ex.last_track_wall_s = time.monotonic()
+        ex.last_track_s = sim_now
         robot = self._robot_now(rid, fresh=True)
         target = self._target(step, sim_now)
         if target is None or ex.last_target_m is None:

@@ -606,6 +606,58 @@ def test_a_carry_waits_for_a_fresh_pose_when_the_simulator_answers_late(fleet, s
     assert np.allclose(where(session, fleet.keys, "box1"), dest, atol=1e-4)
 
 
+def test_telepresence_re_aims_on_the_robots_clock_while_its_target_is_carried(fleet, session):
+    """r1 faces box1 from 1 m while r2 carries the box 2.2 m away: r1 is sent a new
+    goto each time the box has moved 10 cm, checked every 0.5 s of simulated time
+    (not of wall time: the stand-ins run 4 simulated s per wall s), and the last one
+    faces the box where it came to rest."""
+    fleet.manager()
+    speed, rate = 0.25, 4.0
+    bots = fleet.robots("r1:-2,0,1", "r2:1,1,1", world=True, speed=speed, rate=rate)
+    fleet.present("r1", "r2")
+    fc = fleet.client
+    box0 = where(session, fleet.keys, "box1")
+    tele = fc.submit(
+        {
+            "kind": "telepresence",
+            "target_id": "box1",
+            "standoff_m": 1.0,
+            "duration_s": 40.0,
+            "robot_id": "r1",
+        }
+    )
+
+    def facing() -> bool:
+        d = np.linalg.norm(where(session, fleet.keys, "r1") - box0)
+        return abs(d - 1.0) < 1e-6
+
+    assert wait_until(facing, 30.0), fc.get(tele)
+    dest = np.array([-1.0, 2.0, 1.8])
+    carry = fc.submit(
+        {"kind": "transport", "payload_id": "box1", "destination_m": dest.tolist(), "robot_id": "r2"}
+    )
+    assert fc.wait(carry, timeout_s=60).state == "done"
+    t = fc.wait(tele, timeout_s=60)
+    assert t.state == "done", t
+    gotos = [o for o in ops(bots) if o[1:3] == ["goto", tele]]
+    poses = [np.array([float(x) for x in o[3].split(",")]) for o in gotos]
+    # One goto to face it, then one per check while the box moved (each check sees it
+    # 0.5 s x 0.25 m/s = 12.5 cm on, over the 10 cm threshold). A check falls on the
+    # first status 0.5 s after the last, and the stand-ins report every 0.1 wall s =
+    # 0.4 s of their clock; a 0.5 s wall timer would check every 2 s of it (5 gotos).
+    moving_s = float(np.linalg.norm(dest - box0)) / speed
+    status_s = 0.1 * rate
+    low, high = moving_s / (0.5 + status_s), moving_s / 0.5
+    assert 1 + int(low) - 1 <= len(poses) <= 1 + int(high) + 2, (len(poses), low, high)
+    # each goto faces a point 1 m along its screen axis: the box where it was seen;
+    # the last one within the 10 cm threshold of where the box came to rest
+    aims = [p[:3] + so3.quat_to_rot(p[3:]) @ np.array([1.0, 0.0, 0.0]) for p in poses]
+    assert np.linalg.norm(aims[0] - box0) < 1e-5
+    assert np.linalg.norm(aims[-1] - dest) <= 0.1 + 1e-5, aims[-1]
+    steps = np.linalg.norm(np.diff(aims, axis=0), axis=1)
+    assert np.all(steps >= 0.1 - 1e-5), steps  # none re-sent for less than 10 cm
+
+
 @pytest.mark.parametrize("sim", [True, False], ids=["described", "no-sim"])
 def test_a_dock_step_resumed_after_a_restart_on_a_docked_robot_counts_as_done(fleet, session, sim):
     """The manager went down after the robot took the dock and before it heard the
