@@ -634,7 +634,12 @@ def test_telepresence_re_aims_on_the_robots_clock_while_its_target_is_carried(fl
     assert wait_until(facing, 30.0), fc.get(tele)
     dest = np.array([-1.0, 2.0, 1.8])
     carry = fc.submit(
-        {"kind": "transport", "payload_id": "box1", "destination_m": dest.tolist(), "robot_id": "r2"}
+        {
+            "kind": "transport",
+            "payload_id": "box1",
+            "destination_m": dest.tolist(),
+            "robot_id": "r2",
+        }
     )
     assert fc.wait(carry, timeout_s=60).state == "done"
     t = fc.wait(tele, timeout_s=60)
