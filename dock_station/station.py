@@ -255,15 +255,16 @@ class DockLedger:
     def charging(self) -> tuple[str, ...]:
         """Robots the dock's power reaches now (sorted)."""
         f = self.fresh_flow()
-        if f is None or not self.power_on:
-            return ()
+        if f is None or not self.power_on or not self.occupants:
+            return ()  # nothing coupled (an event newer than the flow may say so)
         return tuple(sorted(s.robot_id for s in f.shares if s.power_w > 0))
 
     def state(self) -> str:
         """``charging`` if power flows, else ``occupied`` if anything is coupled in its
         chain, else ``reserved`` if reserved, else ``free``."""
         f = self.fresh_flow()
-        if self.power_on and f is not None and (f.supplied_w > 0 or self.charging()):
+        flowing = f is not None and (f.supplied_w > 0 or bool(self.charging()))
+        if self.occupants and self.power_on and flowing:
             return "charging"
         if self.occupants:
             return "occupied"

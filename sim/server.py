@@ -583,6 +583,8 @@ class SimServer:
         self._links_seen: tuple[Link, ...] | None = None
         self._coupling_of: dict[str, wire.Coupling] = {}
         self._flow_tick: dict[str, int] = {}  # tick of each dock's last DockFlow
+        # what each dock's last DockFlow said: (supplying, occupants, power on)
+        self._flow_said: dict[str, tuple[bool, tuple[str, ...], bool]] = {}
 
         # Lockstep must not lose a message (a lost Sensors is a timeout); real time
         # must not be slowed by a slow observer of the ground truth.
@@ -865,6 +867,7 @@ class SimServer:
         for d in set(self._pub_flow) - set(docks):
             net.undeclare(self._pub_flow.pop(d))
             self._flow_tick.pop(d, None)
+            self._flow_said.pop(d, None)
         self.gate.set_robots(
             {r: self.world.vehicle(r).n_rotors for r in robots},
             {r: [p.name for p in self.world.ports(r)] for r in robots},
@@ -969,14 +972,22 @@ class SimServer:
         )
 
     def _publish_flows(self) -> None:
-        """``DockFlow`` of every dock that supplied power in the last period, and of
-        every dock at least once per second of sim time."""
+        """``DockFlow`` of every dock that supplied power in the last period, of every
+        dock whose supply stopped, occupants or switch changed (the tick it happens: a
+        station must not report charging after the robot left), and of every dock at
+        least once per second of sim time."""
         w = self.world
         every = max(1, round(DOCK_FLOW_EVERY_S / w.config.control_period_s))
         for d in w.dock_ids:
             st = w.dock(d)
             last = self._flow_tick.get(d)
-            if st.supplied_w <= 0.0 and last is not None and w.tick - last < every:
+            said = (st.supplied_w > 0.0, tuple(st.occupants), bool(st.power_on))
+            if (
+                st.supplied_w <= 0.0
+                and last is not None
+                and w.tick - last < every
+                and self._flow_said.get(d) == said
+            ):
                 continue
             msg = wire.DockFlow(
                 dock_id=d,
@@ -1003,6 +1014,7 @@ class SimServer:
             )
             self._pub_flow[d].put(wire.encode(msg))
             self._flow_tick[d] = w.tick
+            self._flow_said[d] = said
 
     def _publish_truth(self) -> None:
         tb = self.world.truth_batch()

@@ -127,9 +127,12 @@ def test_state_from_reservation_occupants_and_flow():
     led.apply_event(event("coupled", 130, "r2", "r1", members=["d1", "r1", "r2"]))
     assert led.apply_event(event("uncoupled", 140, "r2", "r1"))
     assert led.occupants == ("r1",)
-    # r1 leaves the dock: the dock has one port, so it is alone
+    # r1 leaves the dock while power flows: not charging from the event on, although
+    # the last flow (still fresh) said so
+    led.apply_flow(flow(145, led.time_s))
+    assert led.state() == "charging"
     assert led.apply_event(event("uncoupled", 150, "r1", "d1"))
-    assert led.occupants == () and led.state() == "reserved"
+    assert led.occupants == () and led.state() == "reserved" and led.charging() == ()
     # an older flow does not bring back occupants a newer event removed
     led.apply_flow(flow(149, 4.0))
     assert led.occupants == ()

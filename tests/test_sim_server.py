@@ -867,6 +867,11 @@ def test_docking_charging_and_uncoupling_over_the_wire(tmp_path, router, session
         assert wait_until(lambda: listener.of_kind("charging_stopped"))
         assert wait_until(lambda: not flows.flows[-1].power_on)
         assert flows.flows[-1].supplied_w == 0.0
+        # the flow that says it stopped comes the tick it stops, not up to 1 s later
+        stop_tick = listener.of_kind("charging_stopped")[0].tick
+        first_off = next(x for x in flows.flows if not x.power_on)
+        assert first_off.tick - stop_tick in (0, 1), (first_off.tick, stop_tick)
+        assert [x.supplied_w > 0 for x in flows.flows if x.tick < first_off.tick][-1]
         station.undeclare()
         station = None
         assert wait_until(
@@ -901,6 +906,10 @@ def test_docking_charging_and_uncoupling_over_the_wire(tmp_path, router, session
         assert wait_until(lambda: listener.of_kind("uncoupled"))
         ev = listener.of_kind("uncoupled")[0]
         assert ev.bodies == ("r1", "d1") and ev.detail["requester"] == "r1"
+        # the dock's flow says it is alone from that tick on
+        assert wait_until(lambda: any(x.tick >= ev.tick for x in flows.flows))
+        gone = next(x for x in flows.flows if x.tick >= ev.tick)
+        assert gone.occupants == () and gone.tick - ev.tick in (0, 1), (gone.tick, ev.tick)
         assert ev.detail["ports"] == ("bottom", "dock") and ev.detail["separation_m_s"] == 0.05
         assert wait_until(lambda: r1.sensors[max(r1.sensors)].tick > ev.tick + 2)
         after = r1.sensors[max(r1.sensors)]
