@@ -88,8 +88,10 @@ from robot_agent.bidding import (
     EnergyModel,
     Leg,
     QueueState,
+    StackBidding,
     bid,
     bid_reply,
+    bid_stack,
     estimate_route,
 )
 from robot_agent.docking import (
@@ -738,6 +740,9 @@ class Agent:
         self.takeovers = 0
         self.stack_changes = 0
         self._bidding: tuple[Capability, EnergyModel] | None = None  # built at the first bid
+        # A stack leader's: built at its first bid per stack model (membership, live set)
+        self._stack_bidding: tuple[StackModel, StackBidding] | None = None
+        self.bid_capability_builds = 0
 
         block = zenoh.CongestionControl.BLOCK
         # Lockstep must lose nothing; express: out at once, not batched.
@@ -862,6 +867,7 @@ class Agent:
             "stack_changes": self.stack_changes,
             "takeovers": self.takeovers,
             "allocation_timeouts": self.allocation_timeouts,
+            "bid_capability_builds": self.bid_capability_builds,
             "dropped": self.drops.total,
             "dropped_by_key": self.drops.counts(),
         }
@@ -966,8 +972,10 @@ class Agent:
     ) -> wire.TaskReply:
         """``bid``: the fleet task's estimated completion time from here
         (:func:`robot_agent.bidding.bid`: the planned route after what this robot still
-        has to fly, its battery with a reserve), or why it cannot take it. ``assign``:
-        the same bid again, refused if it no longer holds; nothing moves (the fleet
+        has to fly, its battery with a reserve), or why it cannot take it. A stack's
+        leader bids for the stack (:func:`robot_agent.bidding.bid_stack`: its mass,
+        combined force, each live robot's battery as far as known). ``assign``: the
+        same bid again, refused if it no longer holds; nothing moves (the fleet
         manager sends the primitives)."""
         spec = req.task
         assert spec is not None  # the wire requires it for bid and assign
@@ -975,6 +983,7 @@ class Agent:
             try:  # once: the vehicle's attainable force and battery model
                 energy = EnergyModel.from_vehicle(self.vehicle)
                 self._bidding = (Capability.of(self.vehicle, energy), energy)
+                self.bid_capability_builds += 1
             except ValueError as exc:
                 return reply(False, f"{req.op}: {exc}")
         cap, energy = self._bidding
@@ -1001,15 +1010,24 @@ class Agent:
             goals += list(ap.queued)
             detail = self._snap_tuple()
         # What it still has to fly comes first (zero when idle or holding).
-        queue = QueueState()
-        if goals:
-            legs = [
-                Leg(g.position_m, g.max_speed_m_s, 0.0, max(0.0, g.hold_s - params.settle_s))
-                for g in goals
-            ]
-            r = estimate_route(cap, energy, start, legs, 0.0, params)
-            queue = QueueState(r.time_s, r.energy_j, r.end_m)
-        b = bid(cap, energy, spec, start, snap.battery_soc, queue, params)
+        legs = [
+            Leg(g.position_m, g.max_speed_m_s, 0.0, max(0.0, g.hold_s - params.settle_s))
+            for g in goals
+        ]
+        if v is not None and v.role == "leader":
+            try:
+                sb = self._stack_capability(v)
+            except ValueError as exc:
+                return reply(False, f"{req.op}: {exc}")
+            socs = self._member_socs(sb)
+            socs[self.robot_id] = snap.battery_soc
+            b = bid_stack(sb, spec, start, socs, legs, params)
+        else:
+            queue = QueueState()
+            if legs:
+                r = estimate_route(cap, energy, start, legs, 0.0, params)
+                queue = QueueState(r.time_s, r.energy_j, r.end_m)
+            b = bid(cap, energy, spec, start, snap.battery_soc, queue, params)
         out = bid_reply(self.robot_id, req.task_id, b)
         out = replace(out, detail={**out.detail, **detail})
         if not b.ok:
@@ -1017,6 +1035,43 @@ class Agent:
         if req.op == "assign":
             log.info("task %s assigned (%s, eta %.1f s)", req.task_id, spec.kind, b.eta_s)
         return out
+
+    def _stack_capability(self, v: _StackView) -> StackBidding:
+        """The stack's capabilities for its leader's bids, built once per stack model
+        (a new one comes with every change of members, live robots or known vehicles)."""
+        cached = self._stack_bidding
+        if cached is not None and cached[0] is v.model:
+            return cached[1]
+        vehicles = self._vehicles()
+        energies = {}
+        for r in v.model.live:
+            veh = vehicles.get(r)
+            energies[r] = EnergyModel() if veh is None else EnergyModel.from_vehicle(veh)
+        sb = StackBidding.of(
+            v.coupling.stack_id,
+            self.robot_id,
+            v.model.assembly,
+            energies,
+            len(v.coupling.members),
+        )
+        self._stack_bidding = (v.model, sb)
+        self.bid_capability_builds += 1
+        log.info("bidding as %s: F_max %.2f N", sb.describe(), sb.leader.force_max_n)
+        return sb
+
+    def _member_socs(self, sb: StackBidding) -> dict[str, float | None]:
+        """The other live robots' states of charge as the last full describe said: it
+        comes after every coupled/uncoupled event, so it is at most as old as the
+        stack's composition; off a dock batteries only drain, so it is an upper bound
+        (a decline on it holds, an acceptance may be optimistic by what the members
+        used since)."""
+        with self._world_lock:
+            bodies = self.world.bodies
+            return {
+                r: (bodies[r].battery_soc if r in bodies else None)
+                for r in sb.robots
+                if r != self.robot_id
+            }
 
     def _accepted(self, req: wire.TaskRequest) -> None:
         if not self._token_wanted:

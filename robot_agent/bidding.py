@@ -31,21 +31,40 @@ answers :func:`bid_reply` of :func:`bid`:
   nearest of ``docks_m``. A ``dock`` task is the trip to the dock itself: it is
   declined only when the battery cannot reach it at all.
 
+- **A stack** (:class:`StackBidding`, :func:`bid_stack`): its leader bids for
+  the whole stack, with the combined vehicle it flies (robot_agent.stack: mass
+  of every robot and declared payload, every live robot's rotors about the
+  combined centre of mass). ``F_max`` is the combined matrix's
+  (:func:`cobot.attainable.analyse`, any rank-6 ``6 x N``): two bare Space
+  CoBots top to bottom have twice one's force for twice its mass, so the same
+  time; a declared payload only adds mass. Power: the stack allocates
+  ``u = A^+ w`` over all live rotors and each robot drives its own columns, so
+  each battery pays only its rotors' ``sum P_rated |u_i|^1.5 / eta`` (two bare
+  robots: ``2^-1.5`` of the solo figure each), plus its own avionics. The
+  leader's battery is checked with its share; every other live robot whose
+  state of charge is given is checked with its own, and any that cannot cover
+  its share declines the bid (naming it). The agent gives the members' states
+  of charge from its last full ``describe`` (after every coupling event), an
+  upper bound off a dock; a member of unknown charge is not checked (counted
+  in ``members_unknown``).
+
 The cost is the estimated completion time from now (``eta_s``): lower wins.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from cobot import wire
 from cobot.attainable import analyse
-from cobot.vehicle import PROPELLER_4IN, Vehicle
+from cobot.vehicle import PROPELLER_4IN, Assembly, Vehicle
+
+Array = NDArray[np.float64]
 
 #: Leg speed cap meaning "the robot's own".
 NO_CAP = 0.0
@@ -141,19 +160,55 @@ class Capability:
     def of(vehicle: Vehicle, energy: EnergyModel | None = None) -> Capability:
         """From the vehicle's actuation matrix (raises ValueError if not holonomic)."""
         energy = energy or EnergyModel.from_vehicle(vehicle)
-        a = vehicle.effectiveness()
+        try:
+            return Capability.from_effectiveness(
+                vehicle.effectiveness(), float(vehicle.mass.mass_kg), energy
+            )
+        except ValueError as exc:
+            raise ValueError(f"vehicle {vehicle.name!r}: {exc}") from None
+
+    @staticmethod
+    def from_effectiveness(
+        effectiveness: ArrayLike,
+        mass_kg: float,
+        energy: EnergyModel,
+        own_columns: ArrayLike | None = None,
+    ) -> Capability:
+        """From any rank-6 actuation matrix: a robot's, or a stack's about its centre of mass.
+
+        Parameters
+        ----------
+        effectiveness : (6, N) actuation matrix ``A`` (N per unit command).
+        mass_kg : the mass it moves (a stack: every robot and declared payload), kg.
+        energy : the battery whose rotors are counted (their rated power, efficiency).
+        own_columns : indices of the rotors that battery drives (default: all N). A
+            stack's commands are ``u = A^+ w`` over every live rotor (the allocator's
+            least-effort solution inside the attainable set, which a bid's
+            ``0.5 F_max`` always is), each robot driving its own columns
+            (:func:`robot_agent.stack.split_commands`): a robot's battery pays only
+            ``sum_{i in own} P_rated |u_i|^1.5 / eta``.
+
+        Raises
+        ------
+        ValueError if ``A`` is not 6 x N of rank 6, the mass is not positive, or a
+        column index is out of range.
+        """
+        a = np.asarray(effectiveness, dtype=float)
+        if a.ndim != 2 or a.shape[0] != 6:
+            raise ValueError(f"effectiveness must be 6 x N, got shape {a.shape}")
+        if not (math.isfinite(mass_kg) and mass_kg > 0):
+            raise ValueError(f"mass_kg: {mass_kg!r} must be a positive number")
         att = analyse(a)
         if not att.holonomic:
-            raise ValueError(f"vehicle {vehicle.name!r}: {att.message}")
-        pinv = np.linalg.pinv(a)
-        axes = np.vstack([np.eye(3), -np.eye(3)])
-        worst = max(
-            float(np.sum(np.abs(pinv @ np.concatenate([e, np.zeros(3)])) ** 1.5)) for e in axes
-        )
+            raise ValueError(att.message)
+        n = a.shape[1]
+        cols = np.arange(n) if own_columns is None else np.asarray(own_columns, dtype=int)
+        if cols.ndim != 1 or np.any(cols < 0) or np.any(cols >= n):
+            raise ValueError(f"own_columns: {own_columns!r} are not column indices of 0..{n - 1}")
         return Capability(
-            mass_kg=float(vehicle.mass.mass_kg),
+            mass_kg=float(mass_kg),
             force_max_n=float(att.F_max),
-            power_coeff_w=worst * energy.rotor_rated_power_w / energy.motor_efficiency,
+            power_coeff_w=_power_coeff_w(np.linalg.pinv(a)[cols], energy),
         )
 
     def acceleration_m_s2(self, load_kg: float = 0.0, margin: float = 0.5) -> float:
@@ -163,6 +218,14 @@ class Capability:
     def rotor_power_w(self, force_n: float) -> float:
         """Rotor electric power to push ``force_n`` (worst axis), W."""
         return self.power_coeff_w * abs(force_n) ** 1.5
+
+
+def _power_coeff_w(pinv_rows: Array, energy: EnergyModel) -> float:
+    """Rotor power (W) for 1 N along the worst body axis (zero torque), of the rotors
+    whose rows of ``A^+`` are given ((k, 6): ``u = A^+ [F; 0]``, least effort)."""
+    axes = np.vstack([np.eye(3), -np.eye(3)])
+    worst = float(np.max(np.sum(np.abs(pinv_rows[:, :3] @ axes.T) ** 1.5, axis=0)))
+    return worst * energy.rotor_rated_power_w / energy.motor_efficiency
 
 
 def move_time_s(distance_m: float, accel_m_s2: float, max_speed_m_s: float) -> tuple[float, float]:
@@ -340,6 +403,164 @@ def bid(
         )
         return Bid(False, eta, eta, need, after, reason, detail)
     return Bid(True, eta, eta, need, after, "", detail)
+
+
+@dataclass(frozen=True)
+class StackBidding:
+    """What a stack's leader bids with: one :class:`Capability` per live robot (built
+    once per membership by :meth:`of`).
+
+    Every robot's capability has the stack's total mass and the ``F_max`` of the
+    combined matrix (so the same time for all); its ``power_coeff_w`` is what that
+    robot's own battery pays, its rotors' share of ``u = A^+ [F; 0]``.
+
+    Attributes
+    ----------
+    stack_id, leader_id : the stack and the robot that bids (flies it).
+    capabilities : live robot id -> its capability in the stack (leader included).
+    energies : live robot id -> its battery model.
+    n_members : bodies in the stack (robots, payloads, counted or not).
+    """
+
+    stack_id: str
+    leader_id: str
+    capabilities: Mapping[str, Capability]
+    energies: Mapping[str, EnergyModel]
+    n_members: int
+
+    @property
+    def leader(self) -> Capability:
+        return self.capabilities[self.leader_id]
+
+    @property
+    def robots(self) -> tuple[str, ...]:
+        """The live robots, the leader first, then by id."""
+        others = sorted(r for r in self.capabilities if r != self.leader_id)
+        return (self.leader_id, *others)
+
+    @staticmethod
+    def of(
+        stack_id: str,
+        leader_id: str,
+        assembly: Assembly,
+        energies: Mapping[str, EnergyModel],
+        n_members: int | None = None,
+    ) -> StackBidding:
+        """From the combined vehicle the leader flies (:class:`cobot.vehicle.Assembly`:
+        mass of every robot and declared payload, every live robot's rotors about the
+        combined centre of mass, ``rotor_owner`` naming each column's robot).
+
+        Parameters
+        ----------
+        stack_id, leader_id : the stack and its leader (must own rotor columns).
+        assembly : the stack as one vehicle (:attr:`robot_agent.stack.StackModel.assembly`).
+        energies : each live robot's battery model (missing: the defaults).
+        n_members : bodies in the stack (default: the assembly's members).
+
+        Raises
+        ------
+        ValueError if the combined matrix is not of rank 6 or the leader has no rotors.
+        """
+        owners = np.array(assembly.rotor_owner)
+        if leader_id not in assembly.rotor_owner:
+            raise ValueError(f"stack {stack_id}: the leader {leader_id!r} has no rotors in it")
+        a = assembly.effectiveness()
+        att = analyse(a)  # once: the facets of a 6 x 6k matrix are the costly part
+        if not att.holonomic:
+            raise ValueError(f"stack {stack_id}: {att.message}")
+        pinv = np.linalg.pinv(a)
+        mass = float(assembly.mass.mass_kg)
+        caps: dict[str, Capability] = {}
+        used: dict[str, EnergyModel] = {}
+        for r in dict.fromkeys(assembly.rotor_owner):  # first-seen order
+            e = energies.get(r) or EnergyModel()
+            rows = pinv[np.flatnonzero(owners == r)]
+            caps[r] = Capability(mass, float(att.F_max), _power_coeff_w(rows, e))
+            used[r] = e
+        n = len(assembly.members) if n_members is None else n_members
+        return StackBidding(stack_id, leader_id, caps, used, n)
+
+    def describe(self) -> str:
+        """``stack S (N robots, M members, X kg)`` for a reply's reason."""
+        lead = self.leader
+        return (
+            f"stack {self.stack_id} ({len(self.capabilities)} robots, {self.n_members} members,"
+            f" {lead.mass_kg:.1f} kg)"
+        )
+
+
+def bid_stack(
+    sb: StackBidding,
+    task: wire.TaskSpec,
+    position_m: ArrayLike,
+    battery_soc: Mapping[str, float | None],
+    queue_legs: Sequence[Leg] = (),
+    params: BidParams | None = None,
+) -> Bid:
+    """A stack's bid, by its leader: the time of the whole stack, every battery checked.
+
+    Parameters
+    ----------
+    sb : the stack's capabilities (:meth:`StackBidding.of`).
+    task : the fleet's task with the route planned for the leader.
+    position_m : (3,) the leader's position, m.
+    battery_soc : robot id -> its state of charge (missing or None: not known, its
+        battery is not checked; the leader's unknown: the bid is on time alone).
+    queue_legs : what the stack still flies before the task (its goals).
+    params : estimation parameters.
+
+    Returns
+    -------
+    The leader's :func:`bid` with the leader's capability (the stack's mass and
+    ``F_max``, its own rotors' power), declined when any robot's battery cannot
+    cover its own share of the queue, the task and the trip to a dock with the
+    reserve (reason names the robot). ``detail`` adds ``stack_id``,
+    ``stack_robots``, ``stack_members``, ``stack_mass_kg``, ``stack_force_max_n``,
+    ``members_checked``, ``members_unknown`` and ``member_soc_after_min``.
+    """
+    p = params or BidParams()
+    out: Bid | None = None
+    checked, unknown = 0, 0
+    worst: float | None = None
+    decline: Bid | None = None
+    for r in sb.robots:
+        cap, energy = sb.capabilities[r], sb.energies[r]
+        soc = battery_soc.get(r)
+        queue = QueueState()
+        if queue_legs:
+            q = estimate_route(cap, energy, position_m, queue_legs, 0.0, p)
+            queue = QueueState(q.time_s, q.energy_j, q.end_m)
+        b = bid(cap, energy, task, position_m, soc, queue, p)
+        if r == sb.leader_id:
+            out = b
+            if not b.ok:
+                decline = b
+            continue
+        if soc is None:
+            unknown += 1
+            continue
+        checked += 1
+        assert b.soc_after is not None
+        worst = b.soc_after if worst is None else min(worst, b.soc_after)
+        if not b.ok and decline is None:
+            decline = replace(b, reason=f"member {r}'s {b.reason}")
+    assert out is not None
+    lead = sb.leader
+    detail = {
+        **out.detail,
+        "stack_id": sb.stack_id,
+        "stack_robots": len(sb.capabilities),
+        "stack_members": sb.n_members,
+        "stack_mass_kg": lead.mass_kg,
+        "stack_force_max_n": lead.force_max_n,
+        "members_checked": checked,
+        "members_unknown": unknown,
+    }
+    if worst is not None:
+        detail["member_soc_after_min"] = worst
+    base = decline or out
+    reason = sb.describe() + (f": {base.reason}" if base.reason else "")
+    return replace(out, ok=decline is None, reason=reason, detail=detail)
 
 
 def bid_reply(robot_id: str, task_id: str | None, b: Bid) -> wire.TaskReply:
