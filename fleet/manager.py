@@ -1090,10 +1090,13 @@ class FleetManager:
             self.options.bid_timeout_s,
         )
         bids = []
+        notes: dict[str, str] = {}  # what a bid said of itself (a stack's: its stack)
         for rid in candidates:
             rep = replies.get(rid)
             if isinstance(rep, wire.TaskReply) and rep.ok and rep.cost is not None:
                 bids.append((rep.cost, rid))
+                if rep.reason:
+                    notes[rid] = rep.reason
             else:
                 why[rid] = "declined: " + _reason(rep)
         self.counters["bids"] += len(bids)
@@ -1120,6 +1123,7 @@ class FleetManager:
                     robot_id=rid,
                     reason=prefix
                     + f"bid {cost:.1f} s"
+                    + (f" [{notes[rid]}]" if rid in notes else "")
                     + (f" (also {others})" if others else "")
                     + (f"; {_summary(why)}" if why else ""),
                     progress=ex,

@@ -145,11 +145,14 @@ class BidParams:
 
 @dataclass(frozen=True)
 class Capability:
-    """What one vehicle can do, computed once from its model.
+    """What one vehicle (or one robot's part of a stack) can do, computed once from
+    its model.
 
-    ``force_max_n``: force available in every direction at zero torque (N);
-    ``power_coeff_w``: rotor electric power for 1 N along the worst body axis is
-    ``power_coeff_w * 1**1.5``; for ``F`` newtons ``power_coeff_w * F**1.5`` (W).
+    ``mass_kg``: the mass moved (a stack's total), kg; ``force_max_n``: force
+    available in every direction at zero torque (N); ``power_coeff_w``: rotor
+    electric power for 1 N along the worst body axis is ``power_coeff_w * 1**1.5``;
+    for ``F`` newtons ``power_coeff_w * F**1.5`` (W), of the rotors one battery
+    drives (a stack: that robot's own, :meth:`from_effectiveness`).
     """
 
     mass_kg: float

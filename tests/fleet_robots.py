@@ -29,8 +29,8 @@ Usage::
         [--world] [--payload crate:1,1.5,1:12] [--coupled r1:bottom:crate:grip] \
         [--stall-describe-s 1.5]
 
-``ID:X,Y,Z[:SOC]`` per robot, ``ID:X,Y,Z:MASS[:RADIUS]`` per payload. The process
-runs until SIGTERM/SIGINT.
+``ID:X,Y,Z[:SOC]`` per robot (SOC ``none``: not known), ``ID:X,Y,Z:MASS[:RADIUS]``
+per payload. The process runs until SIGTERM/SIGINT.
 """
 
 from __future__ import annotations
@@ -348,7 +348,7 @@ class FakeRobot:
             g = self.goal
             t = self.now()
             if self.docked_to is not None:
-                self.soc = min(1.0, self.soc + 0.05 * dt_s)
+                self.soc = min(1.0, (self.soc or 0.0) + 0.05 * dt_s)
                 self.mode = "charging" if self.soc < 1.0 else "docked"
             if g is None or self.state != "active":
                 return
@@ -462,7 +462,8 @@ def main() -> int:
         for spec in args.robot:
             parts = spec.split(":")
             pos = tuple(float(x) for x in parts[1].split(","))
-            soc = float(parts[2]) if len(parts) > 2 else 0.9
+            # "none": a robot that does not know its charge (bids on time alone)
+            soc = (None if parts[2] == "none" else float(parts[2])) if len(parts) > 2 else 0.9
             world.add(parts[0], "robot", pos, space_cobot(parts[0]))
             robots.append(
                 FakeRobot(

@@ -247,6 +247,21 @@ def test_invalid_tasks_are_rejected_naming_the_field_and_nothing_is_stored(fleet
     assert fc.list() == []
 
 
+def test_the_assignment_keeps_what_the_winning_bid_said_of_itself(fleet):
+    """A bid's own reason (a stack leader's names its stack; here a robot that does
+    not know its charge) goes into the assignment's history."""
+    fleet.manager()
+    fleet.robots("r1:0,0,1:none")
+    fleet.present("r1")
+    fc = fleet.client
+    t = fc.wait(fc.submit(GOTO), timeout_s=30)
+    assert (t.state, t.robot_id) == ("done", "r1")
+    why = t.history[1].reason
+    assert why.startswith("bid ") and why.split(" s", 1)[1].startswith(
+        " [battery unknown: bid on time only]"
+    ), why
+
+
 def test_auction_lowest_bid_wins_and_tasks_run_through_their_primitives(fleet):
     fleet.manager()
     bots = fleet.robots("r1:0,0,1", "r2:2,0,1")
