@@ -88,6 +88,7 @@ class FakeSim:
 
     def __init__(self, session: zenoh.Session, world: World) -> None:
         self.session, self.world = session, world
+        self.soc: dict[str, float] = {}  # battery states the describe and Sensors give
         self.cond = threading.Condition()
         self.motors: dict[tuple[str, int], tuple[float, ...]] = {}
         self.drops = net.DropCounter()
@@ -107,12 +108,13 @@ class FakeSim:
             bodies = tuple(
                 wire.BodyInfo(
                     body_id=r,
-                    kind="robot",
+                    kind=w.kind(r),
                     position_m=tuple(w.truth(r).position_m),
                     quat_wxyz=tuple(w.truth(r).quat_wxyz),
-                    vehicle=w.vehicle(r),
+                    vehicle=w.body_vehicle(r),
+                    battery_soc=self.soc.get(r),
                 )
-                for r in w.robot_ids
+                for r in w.body_ids
             )
             reply = wire.WorldReply(
                 ok=True,

@@ -354,6 +354,7 @@ class StackSim(FakeSim):
                 quat_wxyz=tuple(b.quat_wxyz[i].tolist()),
                 omega_rad_s=tuple(b.omega_rad_s[i].tolist()),
                 coupling=c,
+                battery_soc=self.soc.get(r),
             )
             self.session.put(KEYS.sensors(r), wire.encode(msg), congestion_control=BLOCK)
         return b.tick - self.first_tick

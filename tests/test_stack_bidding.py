@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 from cobot_procs import wait_until
-from test_agent import BLOCK, KEYS, AgentProc, StatusLog, task, token_present
+from test_agent import KEYS, AgentProc, StatusLog, task, token_present
 from test_docking import world_coupling
 from test_stack import Allocations, H, StackSim, coupling, payload_vehicle, stop_stack
 
@@ -189,48 +189,8 @@ class PayloadStackSim(StackSim):
         super().__init__(session, world)
         self.soc = soc
 
-    def _on_query(self, query) -> None:
-        try:
-            w = self.world
-            bodies = tuple(
-                wire.BodyInfo(
-                    body_id=r,
-                    kind=w.kind(r),
-                    position_m=tuple(w.truth(r).position_m),
-                    quat_wxyz=tuple(w.truth(r).quat_wxyz),
-                    vehicle=w.body_vehicle(r),
-                    battery_soc=self.soc.get(r),
-                )
-                for r in w.body_ids
-            )
-            reply = wire.WorldReply(
-                ok=True,
-                bodies=bodies,
-                module_min_m=w.config.module.min_m,
-                module_max_m=w.config.module.max_m,
-                control_period_s=w.config.control_period_s,
-            )
-            query.reply(KEYS.world(), wire.encode(reply))
-        finally:
-            query.drop()
-
-    def publish_all(self) -> int:
-        c = world_coupling(self.world, "a")
-        b = self.world.sensors_batch()
-        for i, r in enumerate(b.ids):
-            msg = wire.Sensors(
-                robot_id=r,
-                tick=b.tick - self.first_tick,
-                time_s=b.time_s,
-                position_m=tuple(b.position_m[i].tolist()),
-                velocity_m_s=tuple(b.velocity_m_s[i].tolist()),
-                quat_wxyz=tuple(b.quat_wxyz[i].tolist()),
-                omega_rad_s=tuple(b.omega_rad_s[i].tolist()),
-                coupling=c,
-                battery_soc=self.soc[r],
-            )
-            self.session.put(KEYS.sensors(r), wire.encode(msg), congestion_control=BLOCK)
-        return b.tick - self.first_tick
+    def coupling(self) -> wire.Coupling:
+        return world_coupling(self.world, "a")
 
 
 def payload_stack_world() -> World:
