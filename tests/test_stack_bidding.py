@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from cobot_procs import wait_until
 from test_agent import KEYS, AgentProc, StatusLog, task, token_present
+from test_agent_bidding import spec
 from test_docking import world_coupling
 from test_stack import Allocations, H, StackSim, coupling, payload_vehicle, stop_stack
 
@@ -42,21 +43,6 @@ ENERGY = EnergyModel()
 PAYLOAD_KG = 12.0
 PAYLOAD_R = 0.15
 START = (0.0, 0.0, 1.0)
-
-
-def spec(route=((2.0, 0.0, 1.0),), duration_s: float = 0.0, kind: str = "goto") -> wire.TaskSpec:
-    n = len(route)
-    return wire.TaskSpec(
-        task_id="t-000001",
-        kind=kind,
-        position_m=route[-1] if kind == "goto" else None,
-        duration_s=duration_s,
-        route_m=route,
-        leg_max_speed_m_s=(0.0,) * n,
-        leg_load_kg=(0.0,) * n,
-        leg_hold_s=(0.0,) * n,
-        docks_m=((0.0, 0.0, -0.2),),
-    )
 
 
 def pair():
@@ -124,7 +110,7 @@ def test_a_declared_payload_slows_the_stack_to_f_max_over_the_total_mass():
     a = 0.5 * f_max / total
     assert lead.acceleration_m_s2() == pytest.approx(a, rel=1e-12)
     for d in (0.1, 2.0, 4.0):  # a triangle and two trapezoids
-        s = spec(((START[0] + d, 0.0, 1.0),))
+        s = spec(route=((START[0] + d, 0.0, 1.0),))
         b = bid_stack(sb, s, START, {"a": 0.9, "b": 0.9})
         want = move_time_s(d, a, 0.5)[0] + BidParams().settle_s
         assert b.ok and abs(b.detail["route_s"] - want) < 1e-9, (d, b.detail["route_s"], want)
