@@ -18,7 +18,8 @@ A scenario file::
     # optional, passed on to the simulator (its defaults otherwise):
     # couple_distance_m, couple_angle_deg, couple_speed_m_s, couple_omega_rad_s,
     # contact_gap_s, battery_capacity_wh, avionics_w, max_charge_w, motor_efficiency,
-    # charge_efficiency, rotor_rated_power_w
+    # charge_efficiency, rotor_rated_power_w,
+    # obstacle_range_m (robots sense crew members this close, default 3 m)
 
     [[robots]]
     id = "cobot1"
@@ -493,6 +494,7 @@ class WorldSpec:
     motor_efficiency: float | None = None
     charge_efficiency: float | None = None
     rotor_rated_power_w: float | None = None
+    obstacle_range_m: float | None = None
 
     def sim_options(self) -> dict[str, float]:
         """The optional simulator parameters the file gives: ``{name: value}``."""
@@ -512,6 +514,7 @@ _WORLD_SIM_BOUNDS: dict[str, tuple[float, bool, float]] = {
     "motor_efficiency": (0.0, True, 1.0),
     "charge_efficiency": (0.0, True, 1.0),
     "rotor_rated_power_w": (0.0, True, math.inf),
+    "obstacle_range_m": (0.0, False, math.inf),
 }
 WORLD_SIM_OPTIONS = tuple(_WORLD_SIM_BOUNDS)
 #: ``[world]`` battery keys that are also a vehicle's ``extra`` keys (per-robot battery).

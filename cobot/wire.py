@@ -100,6 +100,8 @@ MAX_BODIES = MAX_ARRAY_LEN
 MAX_STACK_MEMBERS = 64
 #: Most waypoints of a fleet task's route (:class:`TaskSpec`).
 MAX_ROUTE_LEGS = 32
+#: Most obstacles one :class:`Sensors` message carries (the nearest ones).
+MAX_OBSTACLES = 16
 #: Default largest payload of one message type (see ``message(max_bytes=...)``).
 DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024
 #: Allowed deviation of a quaternion's norm from 1.
@@ -1266,13 +1268,29 @@ class Coupling(Struct):
         return tuple(m for m in self.members if self.kind_of(m) == "robot")
 
 
+@dataclass(frozen=True, kw_only=True)
+class Obstacle(Struct):
+    """A body the robot senses near it that is not a robot on the wire (a crew
+    member): its centre's world position and velocity and the radius of the sphere
+    that holds it, at the tick of the :class:`Sensors` that carries it."""
+
+    body_id: str = ident()
+    position_m: Vec = vector(3)
+    velocity_m_s: Vec = vector(3)
+    radius_m: float = number(positive=True)
+
+
 @message("sensors")
 @dataclass(frozen=True, kw_only=True)
 class Sensors(Message):
     """``<root>/robot/<id>/sensors``: what the robot measures at ``tick`` (noisy).
 
     World-frame position and velocity, body-to-world quaternion, body-frame
-    angular velocity (see :mod:`cobot.conventions`).
+    angular velocity (see :mod:`cobot.conventions`). ``obstacles``: the crew
+    members within the sensing range (a proximity sensor's stand-in), nearest
+    first, at most :data:`MAX_OBSTACLES`; None (left out on the wire) when none is
+    in range, so a message from before the field decodes as "none" and a receiver
+    from before it still reads the messages of a robot with nobody near.
     """
 
     robot_id: str = ident()
@@ -1286,10 +1304,16 @@ class Sensors(Message):
     # power into the battery from a dock (through a chain), W; None: not charging
     charge_power_w: float | None = number(0.0, default=None)
     coupling: Coupling | None = nested(Coupling, default=None)
+    obstacles: tuple[Obstacle, ...] | None = nested_list(Obstacle, MAX_OBSTACLES, default=None)
 
     def validate(self) -> None:
         if self.coupling is not None and self.robot_id not in self.coupling.members:
             raise WireError(f"coupling.members does not include robot {self.robot_id!r}")
+        seen: set[str] = set()
+        for ob in self.obstacles or ():
+            if ob.body_id == self.robot_id or ob.body_id in seen:
+                raise WireError(f"obstacles: {ob.body_id!r} is the robot itself or repeated")
+            seen.add(ob.body_id)
 
 
 @message("motors")

@@ -14,7 +14,8 @@ clock"):
   in-process run does);
 - per ``Sensors(k)``: wait (bounded by ``--neighbour-wait-ms``) for every live
   neighbour's ``RobotState(k-1)``, run the autopilot (estimator -> reference ->
-  controller -> safety filter -> allocator), publish ``RobotState(k)`` (its
+  controller -> safety filter -> allocator; the crew members the sensors report
+  are obstacles the robot alone keeps clear of), publish ``RobotState(k)`` (its
   estimate) and then ``Motors(k)``. The sim's tick ``k+1`` comes only after
   every ``Motors(k)``, so the states a neighbour waits for are already out; and
   the neighbours' previous tick makes every agent's input independent of message
@@ -80,6 +81,7 @@ from robot_agent.autopilot import (
     AutopilotOutput,
     AutopilotParams,
     Goal,
+    Obstacles,
     envelope_radius_m,
 )
 from robot_agent.bidding import (
@@ -197,6 +199,19 @@ def state_from_sensors(msg: wire.Sensors) -> RigidBodyState:
         np.array(msg.velocity_m_s, dtype=float),
         np.array(msg.quat_wxyz, dtype=float),
         np.array(msg.omega_rad_s, dtype=float),
+    )
+
+
+def obstacles_from_sensors(msg: wire.Sensors) -> Obstacles | None:
+    """The crew members a :class:`cobot.wire.Sensors` message says are near (None: none),
+    for :meth:`Autopilot.update`; built the same way in-process from the world's
+    :meth:`sim.world.World.obstacles_batch`."""
+    if not msg.obstacles:
+        return None
+    return Obstacles(
+        np.array([o.position_m for o in msg.obstacles], dtype=float),
+        np.array([o.velocity_m_s for o in msg.obstacles], dtype=float),
+        np.array([o.radius_m for o in msg.obstacles], dtype=float),
     )
 
 
@@ -1255,7 +1270,15 @@ class Agent:
                 if view is not None:
                     ignore |= set(view.coupling.members)  # one body with us
                 q, qv = _without(nb, ignore)
-                out = self.autopilot.update(msg.time_s, state, q, qv, walls=self._walls)
+                # Crew stay in the filter even on a docking leg that drops walls and target.
+                out = self.autopilot.update(
+                    msg.time_s,
+                    state,
+                    q,
+                    qv,
+                    walls=self._walls,
+                    obstacles=obstacles_from_sensors(msg),
+                )
                 self._dock_step(msg, out, events)
                 seq = out.goal_seq + self._seq_offset
                 if view is not None:

@@ -18,7 +18,8 @@ Each :meth:`Autopilot.update` (one control period):
 3. the controller (the paper's, or the robust variant) gives a body wrench;
 4. its force is turned back into the commanded world acceleration
    ``p = R F / m`` and passed through the decentralised safety filter
-   (neighbours and walls), then ``F = m R^T p_safe``;
+   (neighbours, walls and sensed obstacles: crew members, which the robot alone
+   keeps clear of), then ``F = m R^T p_safe``;
 5. the allocator turns the wrench into rotor commands within ``|u| <= 1``;
    the robust controller's anti-windup sees what was achieved.
 
@@ -121,6 +122,41 @@ class Goal:
 
 
 @dataclass(frozen=True)
+class Obstacles:
+    """Sensed bodies the robot alone keeps clear of (crew members), world frame.
+
+    Attributes
+    ----------
+    positions_m : (J, 3) centres, m
+    velocities_m_s : (J, 3) velocities, m/s
+    radii_m : (J,) radii of the spheres that hold them, m
+    """
+
+    positions_m: Array
+    velocities_m_s: Array
+    radii_m: Array
+
+    def __post_init__(self) -> None:
+        p = np.asarray(self.positions_m, dtype=float).reshape(-1, 3)
+        v = np.asarray(self.velocities_m_s, dtype=float).reshape(-1, 3)
+        r = np.asarray(self.radii_m, dtype=float).reshape(-1)
+        if not (len(p) == len(v) == len(r)):
+            raise ValueError(
+                f"obstacles: {len(p)} positions, {len(v)} velocities and {len(r)} radii differ"
+            )
+        if not (np.isfinite(p).all() and np.isfinite(v).all() and np.isfinite(r).all()):
+            raise ValueError("obstacles: positions, velocities and radii must be finite")
+        if (r <= 0).any():
+            raise ValueError(f"obstacles: radii_m must be > 0, got {r.tolist()}")
+        object.__setattr__(self, "positions_m", p)
+        object.__setattr__(self, "velocities_m_s", v)
+        object.__setattr__(self, "radii_m", r)
+
+    def __len__(self) -> int:
+        return len(self.radii_m)
+
+
+@dataclass(frozen=True)
 class AutopilotParams:
     """How the autopilot flies. Gains are natural frequencies and damping ratios;
     the controllers derive their gains from them and the body's mass and inertia."""
@@ -136,6 +172,9 @@ class AutopilotParams:
     max_speed_m_s: float = 0.5  # cruise speed cap of the reference
     max_angular_speed_rad_s: float = 1.0
     clearance_m: float = 0.1  # kept between two robots' envelopes and to the walls
+    # kept between the robot's envelope and a sensed obstacle's sphere (a crew member):
+    # 0.25 + 0.25 + 0.1 m stays well inside a telepresence standoff of 1 m
+    obstacle_clearance_m: float = 0.1
     safety: bool = True  # the decentralised safety filter (neighbours, walls)
     # Share of the attainable force the filter may command: above the reference's
     # share, so it can brake harder than any reference asks, and a quarter of the
@@ -153,6 +192,9 @@ class AutopilotParams:
             raise ValueError(f"controller must be 'paper' or 'robust', got {self.controller!r}")
         if self.reference not in ("trajectory", "step"):
             raise ValueError(f"reference must be 'trajectory' or 'step', got {self.reference!r}")
+        c = self.obstacle_clearance_m
+        if not (isinstance(c, int | float) and math.isfinite(c) and c >= 0):
+            raise ValueError(f"obstacle_clearance_m must be a finite number >= 0, got {c!r}")
         if self.allocation not in (
             "preserve_direction",
             "torque_priority",
@@ -409,6 +451,7 @@ class Autopilot:
         neighbour_positions_m: ArrayLike | None = None,
         neighbour_velocities_m_s: ArrayLike | None = None,
         walls: bool = True,
+        obstacles: Obstacles | None = None,
     ) -> AutopilotOutput:
         """One control period at simulation time ``t_s`` from the estimated ``state``.
 
@@ -421,6 +464,9 @@ class Autopilot:
             last heard (K may be 0).
         walls : keep the module's walls in the safety filter (off for the last leg
             of a docking manoeuvre, whose target may sit near a wall).
+        obstacles : sensed bodies that do not take part (crew members), kept clear
+            of by ``radius_m + obstacle radius + obstacle_clearance_m``; they stay
+            in the filter whatever ``walls`` says.
         """
         if not math.isfinite(t_s):
             raise ValueError(f"t_s must be finite, got {t_s!r}")
@@ -443,7 +489,13 @@ class Autopilot:
             else self.mass.mass_kg
         )
         wrench, active, dmin = self._filter(
-            state, wrench, neighbour_positions_m, neighbour_velocities_m_s, mass_kg, walls
+            state,
+            wrench,
+            neighbour_positions_m,
+            neighbour_velocities_m_s,
+            mass_kg,
+            walls,
+            obstacles,
         )
         result = self.allocator.allocate(wrench, self.params.allocation)
         if self.params.controller == "robust":
@@ -585,18 +637,36 @@ class Autopilot:
         qv: ArrayLike | None,
         m: float,
         walls: bool = True,
+        obstacles: Obstacles | None = None,
     ) -> tuple[Array, bool, float]:
         box = self._box if walls else None
-        if not self.params.safety or (box is None and q is None):
+        if obstacles is not None and not len(obstacles):
+            obstacles = None
+        if not self.params.safety or (box is None and q is None and obstacles is None):
             return wrench, False, math.inf
         q = np.zeros((0, 3)) if q is None else np.asarray(q, dtype=float).reshape(-1, 3)
         qv = np.zeros_like(q) if qv is None else np.asarray(qv, dtype=float).reshape(-1, 3)
         r = state.rotation
         p_nom = r @ wrench[:3] / m
-        res = safe_acceleration(
-            state.position_m, state.velocity_m_s, p_nom, q, qv, box, self.safety
-        )
-        active = bool(len(res.active_neighbours) or len(res.active_walls) or res.relaxed)
+        if obstacles is None:
+            res = safe_acceleration(
+                state.position_m, state.velocity_m_s, p_nom, q, qv, box, self.safety
+            )
+        else:
+            res = safe_acceleration(
+                state.position_m,
+                state.velocity_m_s,
+                p_nom,
+                q,
+                qv,
+                box,
+                self.safety,
+                obstacle_positions_m=obstacles.positions_m,
+                obstacle_velocities_m_s=obstacles.velocities_m_s,
+                obstacle_distances_m=obstacles.radii_m
+                + (self.radius_m + self.params.obstacle_clearance_m),
+            )
+        active = bool(res.active or res.relaxed)
         if not active and not res.tie_break:
             # nothing binds: the filter only bounded |a| (keep the controller's wrench
             # unless that bound changed it)
@@ -662,6 +732,7 @@ __all__ = [
     "AutopilotOutput",
     "AutopilotParams",
     "Goal",
+    "Obstacles",
     "envelope_radius_m",
     "goal_from_euler",
 ]

@@ -28,6 +28,17 @@ right-hand side on its own ``n . u_i`` and robot ``j`` the other half on
 ``-n . u_j``; when both do their half the pair constraint holds without
 either knowing what the other commands. A wall is all the robot's own.
 
+Obstacles (crew members) do not cooperate: they keep their course whatever the
+robots do. Their rows are a pair row with the wall's factors: the gap is
+``|p - p_o| - D_o`` (``D_o`` = robot radius + obstacle radius + clearance, per
+obstacle, plus ``buffer_m``), the rate and drift use the relative velocity
+``v - v_o`` with the obstacle's own velocity, and the robot brakes alone
+(``A = a_b``) and takes the whole right-hand side (share 1). For an obstacle at
+constant velocity that is exact (``g_ddot = n . u + drift``), and the wall's
+argument below holds unchanged in the obstacle's frame: ``u = a_b n`` meets the
+row on its boundary. A crew member binding a robot at low speed triggers the
+tie-breaker as a neighbour does (the robot goes round a person in its way).
+
 Why it is safe under the acceleration bound: ``{h >= 0, g >= 0}`` is forward
 invariant under any ``u`` meeting the constraint, and on its boundary
 ``h = 0`` the robot's half reads ``n . u_i >= a_b - (w_perp^2 / d) / 2``
@@ -226,6 +237,9 @@ class SafetyResult:
     relaxation_m_s2 : by how much each was relaxed (0 if not)
     tie_break : True if the nominal was turned right to break a deadlock
     n_constraints : constraints that could bind (after dropping those the bound implies)
+    active_obstacles : indices (rows of the obstacle arrays) of binding obstacle constraints
+    min_obstacle_gap_m : smallest distance to an obstacle centre minus that obstacle's
+        allowed distance (inf with none), m
     """
 
     acceleration_m_s2: Array
@@ -237,11 +251,13 @@ class SafetyResult:
     relaxation_m_s2: float
     tie_break: bool
     n_constraints: int
+    active_obstacles: tuple[int, ...] = ()
+    min_obstacle_gap_m: float = math.inf
 
     @property
     def active(self) -> bool:
         """True if any constraint binds (the filter changed or held the nominal)."""
-        return bool(self.active_neighbours or self.active_walls)
+        return bool(self.active_neighbours or self.active_walls or self.active_obstacles)
 
 
 # ---------------------------------------------------------------------------
@@ -644,12 +660,46 @@ _WALL_NORMALS = np.concatenate([-np.eye(3), np.eye(3)])
 
 
 @functools.lru_cache(maxsize=256)
-def _pair_and_wall_factors(k: int, n_walls: int, a_b: float) -> tuple[Array, Array]:
-    """Barrier deceleration ``A`` and own share per constraint (pairs, then walls)."""
-    decel = np.concatenate([np.full(k, 2.0 * a_b), np.full(n_walls, a_b)])
-    share = np.concatenate([np.full(k, 0.5), np.ones(n_walls)])
+def _pair_and_wall_factors(
+    k: int, n_walls: int, a_b: float, n_obstacles: int = 0
+) -> tuple[Array, Array]:
+    """Barrier deceleration ``A`` and own share per constraint (pairs, then walls,
+    then obstacles). An obstacle does not brake for the robot: like a wall, the robot
+    alone brakes (``A = a_b``) and takes the whole constraint (share 1)."""
+    n_own = n_walls + n_obstacles
+    decel = np.concatenate([np.full(k, 2.0 * a_b), np.full(n_own, a_b)])
+    share = np.concatenate([np.full(k, 0.5), np.ones(n_own)])
     decel.flags.writeable = share.flags.writeable = False  # cached: shared by every call
     return decel, share
+
+
+def _obstacle_arrays(
+    positions: ArrayLike | None, velocities: ArrayLike | None, distances: ArrayLike | None
+) -> tuple[Array, Array, Array]:
+    """Checked obstacle positions (K, 3), velocities (K, 3) and distances (K,)."""
+    given = [x is not None for x in (positions, velocities, distances)]
+    if not any(given):
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)
+    if not all(given):
+        raise ValueError(
+            "obstacle_positions_m, obstacle_velocities_m_s and obstacle_distances_m "
+            "go together: give all three or none"
+        )
+    op = _as_points(positions, "obstacle_positions_m")
+    ov = _as_points(velocities, "obstacle_velocities_m_s")
+    if op.shape != ov.shape:
+        raise ValueError(
+            f"obstacle_positions_m {op.shape} and obstacle_velocities_m_s {ov.shape} differ"
+        )
+    od = np.asarray(distances, dtype=float)
+    if od.shape == (0,) or od.size == 0:
+        od = np.zeros(0)
+    if od.shape != (len(op),) or not np.isfinite(od).all() or (od <= 0).any():
+        raise ValueError(
+            f"obstacle_distances_m must be {len(op)} finite values > 0 (one per obstacle), "
+            f"got {distances!r}"
+        )
+    return op, ov, od
 
 
 def safe_acceleration(
@@ -661,6 +711,9 @@ def safe_acceleration(
     box_m: ArrayLike | None,
     params: SafetyParams,
     neighbour_age_s: ArrayLike = 0.0,
+    obstacle_positions_m: ArrayLike | None = None,
+    obstacle_velocities_m_s: ArrayLike | None = None,
+    obstacle_distances_m: ArrayLike | None = None,
 ) -> SafetyResult:
     """The acceleration closest to ``nominal_m_s2`` that keeps this robot safe.
 
@@ -677,6 +730,13 @@ def safe_acceleration(
     params : SafetyParams
     neighbour_age_s : scalar or (K,), how old each neighbour's state is (s); its
         position is carried forward by ``velocity * age``
+    obstacle_positions_m, obstacle_velocities_m_s : (J, 3), J >= 0, bodies that do
+        not take part (crew members): the robot alone keeps clear of each, as of a
+        wall that moves at the obstacle's velocity (all three obstacle arguments or
+        none)
+    obstacle_distances_m : (J,) smallest allowed distance between this robot's
+        centre and each obstacle's (robot radius + obstacle radius + clearance), m;
+        ``buffer_m`` is added as for a pair
 
     Returns
     -------
@@ -703,6 +763,10 @@ def safe_acceleration(
         raise ValueError(f"neighbour_age_s must be >= 0, got {age!r}")
     if k and age.any():
         q = q + qv * (age[:, None] if age.ndim else age)
+    op, ov, od = _obstacle_arrays(
+        obstacle_positions_m, obstacle_velocities_m_s, obstacle_distances_m
+    )
+    n_obs = len(op)
     a_max = params.max_acceleration_m_s2
     a_b = params.braking_m_s2
     # Every gap, pairs first then walls: g_ddot = -normal . u + drift (own part).
@@ -737,8 +801,25 @@ def safe_acceleration(
         rate.append(np.concatenate([v, -v]))
         drift.append(np.zeros(6))
     n_walls = 6 if box_m is not None else 0
+    min_obs_gap = math.inf
+    if n_obs:
+        # As a pair row, but the obstacle's velocity is its own (it does not brake):
+        # g_ddot = n . u + drift exactly while it moves at constant velocity.
+        rel = p - op
+        dist = np.sqrt((rel * rel).sum(axis=1))
+        min_obs_gap = float((dist - od).min())
+        safe_d = np.maximum(dist, 1e-9)
+        nrm = rel / safe_d[:, None]
+        nrm[dist < 1e-9] = (1.0, 0.0, 0.0)  # coincident: any fixed direction
+        w = v - ov
+        r = (nrm * w).sum(axis=1)
+        normals.append(-nrm)
+        gap.append(dist - (od + params.buffer_m))
+        rate.append(r)
+        drift.append(((w * w).sum(axis=1) - r * r) / safe_d)
+    first_obs = k + n_walls
     if normals:
-        decel, share = _pair_and_wall_factors(k, n_walls, a_b)
+        decel, share = _pair_and_wall_factors(k, n_walls, a_b, n_obs)
         bounds = _barrier_bounds(
             np.concatenate(gap),
             np.concatenate(rate),
@@ -759,8 +840,10 @@ def safe_acceleration(
     u, relax = _solve(u_nom, n_k, c_k, a_max)
     active = _active(u, n_k, c_k, relax)
     tie = False
-    if params.tie_break_deg > 0 and speed_nom > 1e-9 and (keep[active] < k).any():
-        # A neighbour holds this robot: turn right, more the slower it goes.
+    held = (keep[active] < k) | (keep[active] >= first_obs)
+    if params.tie_break_deg > 0 and speed_nom > 1e-9 and held.any():
+        # A neighbour (or a crew member) holds this robot: turn right, more the slower
+        # it goes.
         stall = max(0.0, 1.0 - math.sqrt(float(v @ v)) / params.tie_break_speed_m_s)
         if stall > 0.0:
             psi = math.radians(params.tie_break_deg * stall)
@@ -775,13 +858,15 @@ def safe_acceleration(
     return SafetyResult(
         u,
         tuple(int(i) for i in hit if i < k),
-        tuple(_WALL_NAMES[i - k] for i in hit if i >= k),
+        tuple(_WALL_NAMES[i - k] for i in hit if k <= i < first_obs),
         min_dist,
         min_gap,
         relax > 0.0,
         relax,
         tie,
         len(c_k),
+        tuple(int(i - first_obs) for i in hit if i >= first_obs),
+        min_obs_gap,
     )
 
 

@@ -17,7 +17,9 @@ module box is given, as in scenario files, by ``module_min_m`` / ``module_max_m`
      "couple_speed_m_s": 0.15, "couple_omega_rad_s": 0.3, "contact_gap_s": 0.1,
      # every robot's battery (sim.battery.BatteryParams)
      "battery_capacity_wh": 60.0, "avionics_w": 12.0, "max_charge_w": 60.0,
-     "motor_efficiency": 0.8, "charge_efficiency": 1.0, "rotor_rated_power_w": 24.4}
+     "motor_efficiency": 0.8, "charge_efficiency": 1.0, "rotor_rated_power_w": 24.4,
+     # the crew members a robot senses (sim.world.World.obstacles_batch)
+     "obstacle_range_m": 3.0, "max_obstacles": 8}
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from dataclasses import dataclass, field, fields
 from typing import Any
 
 from cobot.scenario import ModuleBox
+from cobot.wire import MAX_OBSTACLES
 from sim.battery import BatteryParams
 from sim.coupling import CouplingRule
 
@@ -146,6 +149,10 @@ class WorldConfig:
         couple until it ends).
     battery : every robot's battery (a vehicle's ``extra`` may override a field,
         see :class:`sim.world.World`).
+    obstacle_range_m : a robot senses the crew members whose sphere comes within
+        this distance of its centre (:meth:`sim.world.World.obstacles_batch`), m.
+    max_obstacles : at most this many of them, the nearest (the wire's bound is
+        :data:`cobot.wire.MAX_OBSTACLES`).
     """
 
     module: ModuleBox = field(default_factory=ModuleBox)
@@ -162,6 +169,8 @@ class WorldConfig:
     couple_omega_rad_s: float = 0.3
     contact_gap_s: float = 0.1
     battery: BatteryParams = field(default_factory=BatteryParams)
+    obstacle_range_m: float = 3.0
+    max_obstacles: int = 8
 
     def __post_init__(self) -> None:
         dt = _finite(self.physics_dt_s, "physics_dt_s", strict=True)
@@ -193,6 +202,10 @@ class WorldConfig:
         _finite(self.contact_gap_s, "contact_gap_s")
         if not isinstance(self.battery, BatteryParams):
             raise ValueError(f"battery: expected a BatteryParams, got {self.battery!r}")
+        _finite(self.obstacle_range_m, "obstacle_range_m")
+        n = self.max_obstacles
+        if isinstance(n, bool) or not isinstance(n, int) or not 0 <= n <= MAX_OBSTACLES:
+            raise ValueError(f"max_obstacles: expected an integer in 0..{MAX_OBSTACLES}, got {n!r}")
 
     @property
     def coupling_rule(self) -> CouplingRule:
@@ -226,6 +239,8 @@ class WorldConfig:
             "wall_thickness_m",
             *_COUPLING_KEYS,
             *_BATTERY_KEYS,
+            "obstacle_range_m",
+            "max_obstacles",
         }
         unknown = sorted(set(table) - allowed)
         if unknown:
@@ -251,9 +266,11 @@ class WorldConfig:
             )
         if table.get("cabin_drag") is not None:
             kw["cabin_drag"] = _table_of(CabinDrag, table["cabin_drag"], "world.cabin_drag")
-        for key in _COUPLING_KEYS:
+        for key in (*_COUPLING_KEYS, "obstacle_range_m"):
             if key in table:
                 kw[key] = _finite(table[key], f"world.{key}")
+        if "max_obstacles" in table:
+            kw["max_obstacles"] = table["max_obstacles"]
         battery = {
             field_name: _finite(table[key], f"world.{key}")
             for key, field_name in _BATTERY_KEYS.items()

@@ -70,7 +70,7 @@ from cobot.scenario import (
 )
 from cobot.vehicle import MassProperties, Vehicle
 from sim.config import SensorNoise, WorldConfig
-from sim.world import DOCK_PORT, PAYLOAD_PORT, Link, World, WorldEvent
+from sim.world import DOCK_PORT, PAYLOAD_PORT, Link, SensedObstacle, World, WorldEvent
 
 HELP = "the simulator server: the shared MuJoCo world over Zenoh"
 
@@ -944,6 +944,7 @@ class SimServer:
             q, om = b.quat_wxyz.tolist(), b.omega_rad_s.tolist()
             soc, charge = (x.tolist() for x in w.battery_batch(b.ids))
             coupling = self._couplings()
+            sensed = w.obstacles_batch(b.ids)
             for i, r in enumerate(b.ids):
                 msg = wire.Sensors(
                     robot_id=r,
@@ -956,6 +957,7 @@ class SimServer:
                     battery_soc=soc[i],
                     charge_power_w=charge[i] if charge[i] > 0.0 else None,
                     coupling=coupling.get(r),
+                    obstacles=_wire_obstacles(sensed.get(r)),
                 )
                 self._pub_sensors[r].put(wire.encode(msg))
         if tick % self.options.truth_every == 0:
@@ -1196,6 +1198,21 @@ class SimServer:
 
 def _wire_link(x: Link) -> wire.CouplingLink:
     return wire.CouplingLink(body_a=x.body_a, port_a=x.port_a, body_b=x.body_b, port_b=x.port_b)
+
+
+def _wire_obstacles(sensed: Sequence[SensedObstacle] | None) -> tuple[wire.Obstacle, ...] | None:
+    """The sensed crew members as the wire's obstacles (None: nobody in range)."""
+    if not sensed:
+        return None
+    return tuple(
+        wire.Obstacle(
+            body_id=o.body_id,
+            position_m=tuple(o.position_m.tolist()),
+            velocity_m_s=tuple(o.velocity_m_s.tolist()),
+            radius_m=o.radius_m,
+        )
+        for o in sensed
+    )
 
 
 def _geometry_only(v: Vehicle) -> Vehicle:

@@ -122,6 +122,17 @@ class BodyInfo:
 
 
 @dataclass(frozen=True)
+class SensedObstacle:
+    """A crew member a robot senses (:meth:`World.obstacles_batch`): ground truth."""
+
+    body_id: str
+    position_m: Array  # (3,) centre, world frame
+    velocity_m_s: Array  # (3,) world frame
+    radius_m: float  # the sphere's radius
+    distance_m: float  # from the robot's centre to the sphere's surface
+
+
+@dataclass(frozen=True)
 class WorldEvent:
     """Something that happened at ``tick`` (the tick after the step that caused it)."""
 
@@ -1333,6 +1344,47 @@ class World:
             z = self._draws.draw(self._config.seed, keys, self._tick)
             p, v, q, w = apply_noise(p, v, q, w, z, noise)
         return StateBatch(ids, self._tick, self.time_s, p, v, q, w)
+
+    def obstacles_batch(
+        self, robot_ids: Sequence[str] | None = None
+    ) -> dict[str, tuple[SensedObstacle, ...]]:
+        """The crew members each robot senses now (a proximity sensor's stand-in).
+
+        A crew member is sensed when its sphere comes within ``obstacle_range_m``
+        of the robot's centre (the body frame's origin): distance from the centre
+        to the sphere's surface, nearest first (ties by id), at most
+        ``max_obstacles`` (both :class:`sim.config.WorldConfig`). Ground truth, no
+        noise: the crew's centre, its path's velocity and its radius at this tick,
+        so a lockstep run stays deterministic (the robot's own reading is noisy;
+        the relative position inherits that noise through the robot's estimate).
+
+        Returns
+        -------
+        robot id -> its obstacles (only robots that sense any).
+        """
+        ids = tuple(self._robots) if robot_ids is None else tuple(robot_ids)
+        cfg = self._config
+        if not self._crew or not ids or cfg.max_obstacles == 0:
+            return {}
+        rows = np.array([self._row[self._robot(r).body_id] for r in ids], dtype=np.intp)
+        p_r = self._states(rows)[0]
+        crew = sorted(self._crew)  # by id: ties between equal distances break by id
+        at = [self._crew[c].at(self.time_s) for c in crew]
+        p_c = np.array([a[0] for a in at])
+        radius = np.array([self._bodies[c].radius_m for c in crew])
+        rel = p_c[None, :, :] - p_r[:, None, :]
+        gap = np.sqrt((rel * rel).sum(axis=2)) - radius[None, :]  # (R, C)
+        out: dict[str, tuple[SensedObstacle, ...]] = {}
+        for i in np.flatnonzero(gap.min(axis=1) <= cfg.obstacle_range_m):
+            near = np.flatnonzero(gap[i] <= cfg.obstacle_range_m)
+            order = near[np.argsort(gap[i, near], kind="stable")][: cfg.max_obstacles]
+            out[ids[i]] = tuple(
+                SensedObstacle(
+                    crew[j], at[j][0].copy(), at[j][1].copy(), float(radius[j]), float(gap[i, j])
+                )
+                for j in order
+            )
+        return out
 
     def _states(self, rows: NDArray[np.intp]) -> tuple[Array, Array, Array, Array]:
         """Positions, velocities, attitudes, angular velocities of body rows (copies)."""

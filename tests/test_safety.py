@@ -397,3 +397,172 @@ def test_cost_per_call_with_nine_neighbours(capsys):
     u, ok = closest_feasible(nom, qp_n, qp_c, 0.32)
     ref = slsqp_projection(nom, qp_n, qp_c, 0.32)
     assert ok and np.allclose(u, ref.x, atol=1e-5)
+
+
+# --------------------------------------------------------------------------- obstacles (crew)
+
+
+def _closing_bound(gap: float, closing: float, decel: float, share: float, gain: float) -> float:
+    """The bound ``c`` of ``n_away . u >= -c`` for a head-on row, by hand from the
+    module docstring: ``h = -closing + sqrt(2 A g)``, ``least = -gain h + A closing /
+    sqrt(2 A g)``, ``c = share (0 - least)`` (no tangential drift head-on)."""
+    root = math.sqrt(2.0 * decel * gap)
+    h = -closing + root
+    least = -gain * h + decel * closing / root
+    return share * -least
+
+
+def test_crew_row_takes_the_whole_constraint_a_robot_row_half():
+    # A robot at rest, something 0.9 m ahead on +x closing at 0.3 m/s; nominal zero.
+    params = params_from_vehicle(VEHICLE, SAFETY_DISTANCE_M, 0.09, tie_break_deg=0.0)
+    a_b, gain = params.braking_m_s2, params.gain_1_s
+    other, closing = CENTRE + [0.9, 0.0, 0.0], 0.3
+    gap = 0.9 - (SAFETY_DISTANCE_M + params.buffer_m)
+    crew = safe_acceleration(
+        CENTRE,
+        np.zeros(3),
+        np.zeros(3),
+        [],
+        [],
+        None,
+        params,
+        obstacle_positions_m=[other],
+        obstacle_velocities_m_s=[[-closing, 0.0, 0.0]],
+        obstacle_distances_m=[SAFETY_DISTANCE_M],
+    )
+    robot = safe_acceleration(
+        CENTRE, np.zeros(3), np.zeros(3), [other], [[-closing, 0.0, 0.0]], None, params
+    )
+    # The crew member: A = a_b, share 1 (as a wall); the robot: A = 2 a_b, share 1/2.
+    c_crew = _closing_bound(gap, closing, a_b, 1.0, gain)
+    c_robot = _closing_bound(gap, closing, 2.0 * a_b, 0.5, gain)
+    # Both bind; the crew row asks for more (-0.196 against -0.014 m/s^2), within the bound.
+    assert -params.max_acceleration_m_s2 < c_crew < c_robot < 0.0
+    np.testing.assert_allclose(crew.acceleration_m_s2, [c_crew, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(robot.acceleration_m_s2, [c_robot, 0.0, 0.0], atol=1e-12)
+    assert crew.active_obstacles == (0,) and crew.active_neighbours == () and crew.active
+    assert robot.active_neighbours == (0,) and robot.active_obstacles == ()
+    assert crew.min_obstacle_gap_m == pytest.approx(0.9 - SAFETY_DISTANCE_M)
+    assert crew.min_distance_m == math.inf  # no neighbour
+    # Moving with the crew member (the same velocity), nothing closes: no push.
+    along = safe_acceleration(
+        CENTRE,
+        [-closing, 0.0, 0.0],
+        np.zeros(3),
+        [],
+        [],
+        None,
+        params,
+        obstacle_positions_m=[other],
+        obstacle_velocities_m_s=[[-closing, 0.0, 0.0]],
+        obstacle_distances_m=[SAFETY_DISTANCE_M],
+    )
+    assert not along.active and np.array_equal(along.acceleration_m_s2, np.zeros(3))
+
+
+def _crew_walks_through(speed, params, as_robot=False, d=SAFETY_DISTANCE_M):
+    """A robot holding CENTRE by its PD loop, a crew member walking at ``speed`` from
+    2.5 m on +x straight through CENTRE (it does not brake), until it is 2.5 m past.
+    Returns the closest centre distance, the robot's end offset from CENTRE, and
+    whether the filter ever pushed it away along -x and ever relaxed."""
+    crew_v = np.array([-speed, 0.0, 0.0])
+    p, v, crew_p = CENTRE.copy(), np.zeros(3), CENTRE + [2.5, 0.0, 0.0]
+    closest, pushed, relaxed = math.inf, False, False
+    for _ in range(int(round(5.0 / speed / DT))):
+        nominal = KX * (CENTRE - p) - KV * v
+        if as_robot:  # as if it were a robot that brakes too
+            res = safe_acceleration(p, v, nominal, [crew_p], [crew_v], None, params)
+        else:
+            res = safe_acceleration(
+                p,
+                v,
+                nominal,
+                [],
+                [],
+                None,
+                params,
+                obstacle_positions_m=[crew_p],
+                obstacle_velocities_m_s=[crew_v],
+                obstacle_distances_m=[d],
+            )
+            pushed |= bool(res.active_obstacles) and res.acceleration_m_s2[0] < 0.0
+        relaxed |= res.relaxed
+        assert np.linalg.norm(res.acceleration_m_s2) <= params.max_acceleration_m_s2 + 1e-12
+        u = res.acceleration_m_s2
+        p, v = p + v * DT + 0.5 * u * DT * DT, v + u * DT
+        crew_p = crew_p + crew_v * DT
+        closest = min(closest, float(np.linalg.norm(p - crew_p)))
+    return closest, p - CENTRE, pushed, relaxed
+
+
+@pytest.mark.parametrize("speed", [0.1, 0.3, 0.45])
+def test_a_robot_holding_position_keeps_clear_of_crew_walking_through_it(speed):
+    # Pure filter (no tie-breaker): the robot is pushed straight back ahead of the
+    # crew member, the hardest case. The gap never closes: the 1 cm buffer absorbs
+    # the 10 ms hold, and it runs at the crew's pace about d + buffer ahead.
+    plain = params_from_vehicle(VEHICLE, SAFETY_DISTANCE_M, 0.09, tie_break_deg=0.0)
+    closest, end, pushed, relaxed = _crew_walks_through(speed, plain)
+    assert pushed and not relaxed
+    assert SAFETY_DISTANCE_M <= closest <= SAFETY_DISTANCE_M + plain.buffer_m + 1e-3
+    assert end[0] < -3.0  # pushed along to 0.5 m past the crew's end point
+    if speed >= 0.45:
+        # The same body as a robot row (A = 2 a_b, half the work): caught, 2.5 cm in.
+        as_robot, *_ = _crew_walks_through(speed, plain, as_robot=True)
+        assert as_robot < SAFETY_DISTANCE_M - 0.02
+    # With the tie-breaker the robot steps aside and lets them pass, then goes back.
+    d = 0.25 + 0.25 + 0.1  # robot + crew radius + clearance
+    closest, end, _, relaxed = _crew_walks_through(speed, PARAMS, d=d)
+    assert d <= closest and not relaxed
+    assert np.linalg.norm(end) < 0.05
+
+
+def test_obstacles_leave_the_rest_bit_identical():
+    # Empty obstacle arrays (or None) change nothing, neighbours and walls alike.
+    rng = np.random.default_rng(3)
+    for _ in range(30):
+        q = CENTRE + rng.uniform(-1.0, 1.0, (3, 3))
+        qv = rng.uniform(-0.3, 0.3, (3, 3))
+        v = rng.uniform(-0.3, 0.3, 3)
+        nom = rng.uniform(-0.4, 0.4, 3)
+        base = safe_acceleration(CENTRE, v, nom, q, qv, BOX, PARAMS)
+        empty = safe_acceleration(
+            CENTRE,
+            v,
+            nom,
+            q,
+            qv,
+            BOX,
+            PARAMS,
+            obstacle_positions_m=np.zeros((0, 3)),
+            obstacle_velocities_m_s=np.zeros((0, 3)),
+            obstacle_distances_m=np.zeros(0),
+        )
+        assert np.array_equal(base.acceleration_m_s2, empty.acceleration_m_s2)
+        for name in ("active_neighbours", "active_walls", "relaxation_m_s2", "tie_break"):
+            assert getattr(base, name) == getattr(empty, name)
+        assert empty.active_obstacles == () and empty.min_obstacle_gap_m == math.inf
+
+
+def test_bad_obstacle_input_is_named():
+    z = np.zeros(3)
+
+    def call(**kw):
+        return safe_acceleration(CENTRE, z, z, [], [], None, PARAMS, **kw)
+
+    good = {
+        "obstacle_positions_m": [[1.0, 0.0, 2.0]],
+        "obstacle_velocities_m_s": [[0.0, 0.0, 0.0]],
+        "obstacle_distances_m": [0.6],
+    }
+    call(**good)
+    with pytest.raises(ValueError, match="obstacle_positions_m"):
+        call(**{**good, "obstacle_positions_m": [[1.0, 0.0]]})
+    with pytest.raises(ValueError, match="obstacle_velocities_m_s"):
+        call(**{**good, "obstacle_velocities_m_s": [[0.0, np.inf, 0.0]]})
+    with pytest.raises(ValueError, match="differ"):
+        call(**{**good, "obstacle_velocities_m_s": [[0.0, 0.0, 0.0]] * 2})
+    for bad in ([0.6, 0.6], [0.0], [-0.1], [np.nan], 0.6):
+        with pytest.raises(ValueError, match="obstacle_distances_m"):
+            call(**{**good, "obstacle_distances_m": bad})
+    with pytest.raises(ValueError, match="all three or none"):
+        call(obstacle_positions_m=[[1.0, 0.0, 2.0]])
