@@ -9,7 +9,7 @@ import pytest
 
 from cobot.scenario import ModuleBox
 from cobot.vehicle import space_cobot
-from robot_agent.autopilot import Autopilot, AutopilotParams, Goal, goal_from_euler
+from robot_agent.autopilot import Autopilot, AutopilotParams, Goal, Obstacles, goal_from_euler
 from sim.config import WorldConfig
 from sim.world import World
 
@@ -114,3 +114,48 @@ def test_a_hold_from_the_start_under_noise_keeps_the_true_attitude():
     latched = [_hold_tilt_deg(seed, 0.0) for seed in range(4)]
     assert max(with_settle) < 2.0, with_settle
     assert max(latched) > 3.0, latched  # what the settling is for
+
+
+def _crew_walks_through_a_holding_robot(feed: bool, walls: bool) -> tuple[float, int]:
+    """An astronaut (0.25 m) walks at 0.3 m/s straight through where r1 holds; the
+    autopilot gets the world's sensed crew (``feed``) or nothing. Returns the closest
+    approach of the centres on the truth and the number of contact events."""
+    v = space_cobot("r1")
+    w = World(WorldConfig())
+    w.add_robot("r1", v, [0.0, 0.0, 1.5])
+    w.add_crew("astro", 0.25, [(1.0, -2.5, 0.0, 1.5), (1.0 + 5.0 / 0.3, 2.5, 0.0, 1.5)])
+    ap = Autopilot(v, AutopilotParams(), ModuleBox())
+    closest, contacts = math.inf, 0
+    for _ in range(2000):
+        s = w.sensors("r1")
+        sensed = w.obstacles_batch().get("r1", ()) if feed else ()
+        obstacles = (
+            Obstacles(
+                np.array([o.position_m for o in sensed]),
+                np.array([o.velocity_m_s for o in sensed]),
+                np.array([o.radius_m for o in sensed]),
+            )
+            if sensed
+            else None
+        )
+        out = ap.update(s.time_s, s.state, walls=walls, obstacles=obstacles)
+        contacts += sum(e.kind == "contact" for e in w.step({"r1": out.commands}))
+        d = np.linalg.norm(w.truth("r1").position_m - w.truth("astro").position_m)
+        closest = min(closest, float(d))
+    return closest, contacts
+
+
+def test_crew_stay_in_the_filter_without_walls_and_are_kept_clear_of():
+    # As on a docking leg's last part (walls off): the crew member is still avoided,
+    # at the envelope (0.252) + crew radius (0.25) + clearance (0.1) + buffer (0.01);
+    # without the feed it walks into the robot (0.21 + 0.25 = 0.46 m on the side).
+    ap = Autopilot(space_cobot("r1"), AutopilotParams(), ModuleBox())
+    d = ap.radius_m + 0.25 + ap.params.obstacle_clearance_m
+    closest, contacts = _crew_walks_through_a_holding_robot(feed=True, walls=False)
+    assert contacts == 0 and d <= closest <= d + ap.safety.buffer_m + 0.005
+    closest, contacts = _crew_walks_through_a_holding_robot(feed=False, walls=False)
+    assert contacts >= 1 and closest < 0.21 + 0.25
+    with pytest.raises(ValueError, match="radii differ"):
+        Obstacles(np.zeros((2, 3)), np.zeros((2, 3)), np.ones(1))
+    with pytest.raises(ValueError, match="obstacle_clearance_m"):
+        AutopilotParams(obstacle_clearance_m=-0.1)

@@ -569,6 +569,58 @@ def test_lockstep_steps_without_a_silent_or_vanished_agent(tmp_path, router, ses
     frames_equal(listener.truth[40], world)
 
 
+CREW_NEAR = """
+    seed = 4
+    [world]
+    noise = "paper"
+    obstacle_range_m = 1.5
+    [[robots]]
+    id = "r1"
+    position_m = [0.0, 0.0, 1.0]
+    [[crew]]
+    id = "walker"
+    # 2 m/s towards r1: its surface comes within 1.5 m at x = 1.75 m, t = 0.225 s
+    path = [[0.0, 2.2, 0.0, 1.0], [0.3, 1.6, 0.0, 1.0]]
+    [[crew]]
+    id = "far"
+    path = [[0.0, -3.0, 2.0, 4.0]]
+"""
+
+
+def test_sensors_carry_the_crew_within_range_and_not_beyond(tmp_path, router, session):
+    """The crew member walking up is in r1's Sensors from the tick its sphere is
+    within obstacle_range_m, with its true position, velocity and radius (the robot's
+    own reading is noisy); the one across the module never is."""
+    f = write(tmp_path, "crew.toml", CREW_NEAR)
+    sim = Sim(session, f, router, "--duration", "0.3", "--step-timeout-ms", "2000")
+    try:
+        agent = FakeAgent(session, "r1", 0, still=True)
+        assert sim.wait() == 0
+    finally:
+        sim.stop(signal.SIGKILL)
+    agent.close()
+    got = agent.sensors
+    assert sorted(got) == list(range(31))
+    world = build_world(load_world_file(f))
+    for k in range(31):
+        msg = got[k]
+        walker = world.truth("walker")
+        gap = float(np.linalg.norm(walker.position_m - world.truth("r1").position_m)) - 0.25
+        if gap > 1.5:
+            assert msg.obstacles is None, k
+        else:
+            assert msg.obstacles is not None, k
+            (ob,) = msg.obstacles  # not "far"
+            assert ob.body_id == "walker" and ob.radius_m == 0.25
+            assert ob.position_m == tuple(walker.position_m.tolist())
+            assert ob.velocity_m_s == tuple(walker.velocity_m_s.tolist())
+            v = [-2.0, 0.0, 0.0] if k < 30 else [0.0, 0.0, 0.0]  # stopped at its end
+            np.testing.assert_allclose(ob.velocity_m_s, v, atol=1e-9)
+        world.step({"r1": (0.0,) * N_ROTORS})
+    # Sensed from tick 23 (t = 0.23 s, the walker's surface 1.49 m away) to the end.
+    assert [k for k in range(31) if got[k].obstacles] == list(range(23, 31))
+
+
 # ---------------------------------------------------------------------------
 # World queries, robots joining, signals
 # ---------------------------------------------------------------------------

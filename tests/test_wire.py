@@ -96,6 +96,14 @@ SAMPLES: dict[str, wire.Message] = {
         omega_rad_s=(0.001, 0.002, -0.003),
         battery_soc=0.87,
         coupling=COUPLING,
+        obstacles=(
+            wire.Obstacle(
+                body_id="astronaut1",
+                position_m=(1.1, -0.2, 1.3),
+                velocity_m_s=(-0.05, 0.0, 0.0),
+                radius_m=0.25,
+            ),
+        ),
     ),
     "motors": wire.Motors(robot_id="r1", tick=42, commands=(0.1, -0.2, 0.3, -0.4, 0.5, -1.0)),
     "robot_state": wire.RobotState(
@@ -292,9 +300,13 @@ def test_optional_fields_are_omitted_and_default():
         omega_rad_s=[0, 0, 0],
     )
     raw = msgpack.unpackb(wire.encode(m))
-    assert "battery_soc" not in raw and "coupling" not in raw
+    assert "battery_soc" not in raw and "coupling" not in raw and "obstacles" not in raw
     back = wire.decode(wire.Sensors, wire.encode(m))
-    assert back.battery_soc is None and back.coupling is None
+    assert back.battery_soc is None and back.coupling is None and back.obstacles is None
+    # A message from before the obstacles field decodes as "nobody near".
+    old = msgpack.unpackb(wire.encode(SAMPLES["sensors"]))
+    del old["obstacles"]
+    assert wire.decode(wire.Sensors, msgpack.packb(old)).obstacles is None
     s = wire.decode(
         wire.Status,
         msgpack.packb(
@@ -454,6 +466,7 @@ def _mutated(name: str, **changes: object) -> bytes:
 
 _DELETE = object()
 NAN, INF = float("nan"), float("inf")
+_OBSTACLE = {"body_id": "a1", "position_m": [1, 0, 1], "velocity_m_s": [0, 0, 0], "radius_m": 0.25}
 
 MALFORMED = [
     # (expected kind, payload, reason pattern)
@@ -544,6 +557,37 @@ MALFORMED = [
         r"coupling.members: 'r1' appears more than once",
     ),
     ("sensors", _mutated("sensors", coupling=[1]), r"coupling: expected a Coupling map, got tuple"),
+    (
+        "sensors",
+        _mutated("sensors", obstacles=[{"body_id": "a1", "position_m": [0, 0, 0]}]),
+        r"sensors.obstacles\[0\]: missing field 'velocity_m_s'",
+    ),
+    (
+        "sensors",
+        _mutated("sensors", obstacles=[_OBSTACLE | {"radius_m": 0.0}]),
+        r"sensors.obstacles\[0\].radius_m: 0.0 is not > 0",
+    ),
+    (
+        "sensors",
+        _mutated("sensors", obstacles=[_OBSTACLE | {"position_m": [0, NAN, 0]}]),
+        r"sensors.obstacles\[0\].position_m\[1\]: nan is not finite",
+    ),
+    (
+        "sensors",
+        _mutated("sensors", obstacles=[_OBSTACLE] * 17),
+        r"sensors.obstacles: expected 0 to 16 items, got 17",
+    ),
+    (
+        "sensors",
+        _mutated("sensors", obstacles=[_OBSTACLE] * 2),
+        r"obstacles: 'a1' is the robot itself or repeated",
+    ),
+    (
+        "sensors",
+        _mutated("sensors", obstacles=[_OBSTACLE | {"body_id": "r1"}]),
+        r"obstacles: 'r1' is the robot itself or repeated",
+    ),
+    ("sensors", _mutated("sensors", obstacles={"a": 1}), r"sensors.obstacles: expected an array"),
     (
         "motors",
         _mutated("motors", commands=[]),

@@ -698,6 +698,39 @@ def test_crew_follows_its_path_and_pushes_robots():
     assert v is not None and v.n_rotors == 0 and v.radius_m == 0.25 and not v.ports
 
 
+def test_robots_sense_the_crew_within_range_nearest_first():
+    w = World(WorldConfig(obstacle_range_m=1.0, max_obstacles=2))
+    w.add_robot("r1", COBOT, [0.0, 0.0, 1.0])
+    w.add_robot("r2", COBOT, [3.0, 0.0, 1.0])
+    # Surface distances from r1's centre: 0.75 (b), 0.75 (a), 0.95 (c), 1.05 (d).
+    w.add_crew("b", 0.25, [(0.0, 1.0, 0.0, 1.0)])
+    w.add_crew("a", 0.25, [(0.0, 0.0, 1.0, 1.0)])
+    w.add_crew("c", 0.2, [(0.0, 0.0, 0.0, 2.15), (10.0, 1.0, 0.0, 2.15)])
+    w.add_crew("d", 0.25, [(0.0, -1.3, 0.0, 1.0)])
+    seen = w.obstacles_batch()
+    assert list(seen) == ["r1"]  # r2 has nobody within 1 m (b at 1.75)
+    # nearest first, ties by id, at most max_obstacles
+    assert [(o.body_id, o.distance_m) for o in seen["r1"]] == [("a", 0.75), ("b", 0.75)]
+    w2 = World(WorldConfig(obstacle_range_m=1.0))
+    w2.add_robot("r1", COBOT, [0.0, 0.0, 1.0])
+    w2.add_crew("c", 0.2, [(0.0, 0.0, 0.0, 2.15), (10.0, 1.0, 0.0, 2.15)])
+    w2.add_crew("d", 0.25, [(0.0, -1.3, 0.0, 1.0)])
+    w2.step(n_periods=100)  # c walked 0.1 m along +x: still 0.955 m away; d beyond
+    (c,) = w2.obstacles_batch()["r1"]
+    truth = w2.truth("c")
+    assert c.body_id == "c" and c.radius_m == 0.2
+    np.testing.assert_array_equal(c.position_m, truth.position_m)
+    np.testing.assert_array_equal(c.velocity_m_s, truth.velocity_m_s)
+    np.testing.assert_allclose(c.velocity_m_s, [0.1, 0.0, 0.0], atol=1e-12)
+    assert c.distance_m == pytest.approx(math.hypot(0.1, 1.15) - 0.2, abs=1e-6)
+    assert World().obstacles_batch() == {}  # no crew: nothing sensed
+    with pytest.raises(ValueError, match="max_obstacles"):
+        WorldConfig(max_obstacles=17)
+    with pytest.raises(ValueError, match="world.obstacle_range_m"):
+        WorldConfig.from_dict({"obstacle_range_m": -1.0})
+    assert WorldConfig.from_dict({"obstacle_range_m": 2.0}).obstacle_range_m == 2.0
+
+
 def test_crew_path_loops_and_errors_name_the_field():
     w = World()
     w.add_crew("c", 0.2, [(0.0, (0, 0, 1)), (1.0, (1, 0, 1)), (2.0, (0, 0, 1))], loop=True)
