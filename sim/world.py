@@ -21,7 +21,8 @@ the simulator server that puts it on the wire.
   is the dock's frame (origin at the port, z along its outward axis; the box
   sits behind it). Armed unless the server says its station has gone.
 - Crew: kinematic spheres (MuJoCo mocap bodies) moved along a piecewise-linear
-  path; robots bounce off them.
+  path; robots bounce off them. :meth:`World.obstacles_batch` is each robot's
+  proximity sensor for them (ground truth within ``obstacle_range_m``).
 - Ports and coupling (:mod:`sim.coupling`): after every control period, two
   armed free ports of bodies not yet in one stack couple when the coupling rule
   holds (only port pairs within ``couple_distance_m`` are examined: a sweep over
