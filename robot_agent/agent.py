@@ -1661,6 +1661,21 @@ class Agent:
         return out
 
     def _follow_stack(self, msg: wire.Sensors) -> _StackView | None:
+        """:meth:`_update_stack`, and the snapshot's stack role and id with it (under the
+        same lock): the status thread reads the job and the snapshot together, so an
+        undock reported reached never comes with the stack it left."""
+        view = self._update_stack(msg)
+        role = "none" if view is None else view.role
+        sid = None if view is None else view.coupling.stack_id
+        snap = self._snap
+        if (snap.stack_role, snap.stack_id) != (role, sid):
+            mode = None if view is None or not view.anchored else snap.mode
+            if view is not None and view.role == "member":
+                mode = "stacked"
+            self._snap = replace(snap, stack_role=role, stack_id=sid, mode=mode)
+        return view
+
+    def _update_stack(self, msg: wire.Sensors) -> _StackView | None:
         """Follow the composition in ``msg.coupling`` (under the lock): a new or changed
         stack is flown as one body from where it is (hold); a lost member's rotors are
         dropped (goals kept); a lost leader is replaced by the next robot id, which
