@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(VENV)/bin/cobot run examples/paper_waypoints --rerun save:$(OUT)/main.rrd --json $(OUT)/main.json
+	$(VENV)/bin/cobot run examples/busy_day --rerun save:$(OUT)/main.rrd --json $(OUT)/main.json
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
