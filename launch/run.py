@@ -162,22 +162,11 @@ class RunResult:
                 if self.min_separation_m is None
                 else f", closest robots {self.min_separation_m:.3f} m"
             ),
-            f"{'robot':<12}{'goals':>8}{'final pos err m':>17}{'final att err deg':>19}"
-            f"{'last reached s':>16}{'battery':>9}",
         ]
-        for r in self.robots:
-            last = max(
-                (g.reached_at_s for g in r.goals if g.reached_at_s is not None), default=None
-            )
-            soc = "-" if r.final_battery_soc is None else f"{100 * r.final_battery_soc:.1f}%"
-            lines.append(
-                f"{r.robot_id:<12}{f'{r.reached}/{len(r.goals)}':>8}"
-                f"{_fmt(r.final_position_error_m, 4):>17}{_fmt(r.final_attitude_error_deg, 2):>19}"
-                f"{_fmt(last, 2):>16}{soc:>9}"
-            )
-            for g in r.goals:
-                if g.failed:
-                    lines.append(f"  goal {g.index} ({g.kind}) failed: {g.failed}")
+        if self.fleet is not None and not any(r.goals for r in self.robots):
+            lines += self._fleet_robot_lines(self.fleet)
+        else:
+            lines += self._robot_lines()
         if self.couplings or self.battery_events:
             n = {k: 0 for k in (*COUPLING_EVENTS, *BATTERY_EVENTS)}
             for e in (*self.couplings, *self.battery_events):
@@ -193,6 +182,39 @@ class RunResult:
         if self.fleet is not None:
             lines += self.fleet.lines()
         return "\n".join(lines)
+
+    def _robot_lines(self) -> list[str]:
+        """Per robot, its scenario goals: reached, final errors, battery at the end."""
+        lines = [
+            f"{'robot':<12}{'goals':>8}{'final pos err m':>17}{'final att err deg':>19}"
+            f"{'last reached s':>16}{'battery':>9}"
+        ]
+        for r in self.robots:
+            last = max(
+                (g.reached_at_s for g in r.goals if g.reached_at_s is not None), default=None
+            )
+            soc = "-" if r.final_battery_soc is None else f"{100 * r.final_battery_soc:.1f}%"
+            lines.append(
+                f"{r.robot_id:<12}{f'{r.reached}/{len(r.goals)}':>8}"
+                f"{_fmt(r.final_position_error_m, 4):>17}{_fmt(r.final_attitude_error_deg, 2):>19}"
+                f"{_fmt(last, 2):>16}{soc:>9}"
+            )
+            for g in r.goals:
+                if g.failed:
+                    lines.append(f"  goal {g.index} ({g.kind}) failed: {g.failed}")
+        return lines
+
+    def _fleet_robot_lines(self, fleet: FleetSummary) -> list[str]:
+        """Per robot, the fleet's work (no scenario goals): tasks it finished, tasks it
+        was assigned to (a pair's helper too), battery at the start and the end."""
+        lines = [f"{'robot':<12}{'tasks done':>11}{'assigned':>10}{'battery start -> end':>23}"]
+        for r in self.robots:
+            done = sum(t.state == "done" and t.robot_id == r.robot_id for t in fleet.tasks)
+            assigned = sum(r.robot_id in t.robots for t in fleet.tasks)
+            soc = fleet.socs.get(r.robot_id)
+            bat = "-" if soc is None else f"{100 * soc[0]:.1f}% -> {100 * soc[1]:.1f}%"
+            lines.append(f"{r.robot_id:<12}{done:>11}{assigned:>10}{bat:>23}")
+        return lines
 
 
 def _fmt(x: float | None, digits: int) -> str:

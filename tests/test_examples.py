@@ -114,6 +114,12 @@ def _check_telepresence(scenario, result) -> None:
 def _check_busy_day(scenario, result) -> None:
     f = result.fleet
     assert f.total == 20 and f.done == 20
+    # the summary's robot table (no scenario goals): what each robot did for the fleet
+    table = result.table().splitlines()
+    head = next(i for i, ln in enumerate(table) if ln.split()[:3] == ["robot", "tasks", "done"])
+    rows = [ln.split() for ln in table[head + 1 : head + 1 + len(scenario.robots)]]
+    assert [r[0] for r in rows] == [r.id for r in scenario.robots]
+    assert sum(int(r[1]) for r in rows) == f.done + f.fleet_tasks_done
     # cobot1 and cobot2 start under [fleet] charge_below: the manager sent them to charge
     own = [t for t in f.tasks if t.source == "battery"]
     assert {t.robot_id for t in own} >= {"cobot1", "cobot2"} and all(t.state == "done" for t in own)
