@@ -18,6 +18,17 @@ Entities
 ``world/<kind>s/<id>/rotors``    one arrow per rotor from its hub along its axis,
                                  length ``K1 u * thrust_arrow_m_per_n``
 ``world/<kind>s/<id>/ports``     docking ports (points)
+``world/robots/<id>/camera``     the camera: a fixed Transform3D (on the hull
+                                 along ``camera_axis``, rotation from the
+                                 pinhole's RDF frame, see
+                                 :func:`camera_rotation`) and a Pinhole (a
+                                 frustum, ``camera_fov_deg`` across
+                                 ``camera_resolution_px``)
+``world/robots/<id>/screen``     the screen axis: an arrow from the hull along
+                                 ``screen_axis``
+``world/telepresence/<task>``    a line from the robot to what it faces, while
+                                 its telepresence task is active
+                                 (:meth:`FleetRecorder.log_telepresence`)
 ``world/goals/<id>``             the body's goal pose
 ``world/trails``                 one decimated line strip per body
 ``plots/<id>/pos_err_m``         position error, series x, y, z
@@ -26,9 +37,13 @@ Entities
 ``plots/<id>/<name>``            any other series (:meth:`FleetRecorder.log_series`)
 ``events``                       text log
 
-Body geometry is logged on ``sim_time`` at the time the body was added, so
-:meth:`FleetRecorder.remove_body` can clear it (a temporal clear does not hide
-static data).
+Body geometry (envelope, rotors, ports, camera and screen) is logged on
+``sim_time`` at the time the body was added, so :meth:`FleetRecorder.remove_body`
+can clear it (a temporal clear does not hide static data): "fixed" here means
+logged once, not Rerun-static. A Pinhole with nothing logged under it adds a
+frustum to the 3-D view and no 2-D view: the viewer's heuristics spawn 2-D views
+only for subspaces with 2-D content (images, 2-D primitives), and the camera
+visualiser prefers neither kind, so the default blueprint is unchanged.
 
 Quaternions are the project's ``(w, x, y, z)`` everywhere in this API;
 :func:`to_rerun_quat` is the one place they become Rerun's ``(x, y, z, w)``.
@@ -37,6 +52,7 @@ Quaternions are the project's ``(w, x, y, z)`` everywhere in this API;
 from __future__ import annotations
 
 import functools
+import logging
 import math
 import re
 import threading
@@ -52,9 +68,11 @@ import pyarrow as pa
 import rerun as rr
 from numpy.typing import ArrayLike, NDArray
 
+from cobot.so3 import rot_to_quat
 from cobot.vehicle import Vehicle
 
 Array = NDArray[np.float64]
+log = logging.getLogger("cobot.recorder")
 
 TIMELINE = "sim_time"
 #: body kind -> entity group under ``world/``
@@ -94,6 +112,59 @@ _SPIN_COLOUR = {1: (255, 140, 0, 255), -1: (0, 160, 255, 255)}
 def to_rerun_quat(quat_wxyz: ArrayLike) -> Array:
     """Project quaternion(s) ``(..., 4)`` in ``(w, x, y, z)`` -> Rerun's ``(x, y, z, w)``."""
     return np.asarray(quat_wxyz, dtype=float)[..., [1, 2, 3, 0]]
+
+
+def camera_rotation(camera_axis_body: ArrayLike) -> Array:
+    """Rotation (3, 3) from a pinhole's RDF frame to the body frame.
+
+    Rerun's default pinhole convention (``ViewCoordinates.RDF``) looks along
+    its +z with image right +x and image down +y. The returned ``R`` maps +z
+    onto the unit camera axis, and keeps the image's up (-y) along the body's
+    +z projected square to the axis, or along the body's +y when the axis is
+    (within 1e-6 rad of) parallel to z; the columns are then right, down,
+    forward, right-handed.
+
+    Parameters
+    ----------
+    camera_axis_body : (3,) the camera's looking direction in the body frame
+        (any non-zero length; normalised here).
+
+    Returns
+    -------
+    R : (3, 3) orthonormal, ``det R = +1``: ``R @ (0, 0, 1)`` is the unit axis.
+
+    Raises
+    ------
+    ValueError
+        The axis is not three finite numbers of non-zero length.
+    """
+    a = np.asarray(camera_axis_body, dtype=float)
+    n = float(np.linalg.norm(a)) if a.shape == (3,) else math.nan
+    if not (math.isfinite(n) and n > 0):
+        raise ValueError(f"camera axis must be 3 finite numbers, not all zero, got {a.tolist()}")
+    f = a / n
+    for hint in ((0.0, 0.0, 1.0), (0.0, 1.0, 0.0)):
+        up = np.asarray(hint) - np.dot(hint, f) * f
+        norm = float(np.linalg.norm(up))
+        if norm > 1e-6:  # |sin| of the angle between the axis and the hint
+            break
+    up /= norm
+    right = np.cross(f, up)
+    return np.column_stack((right, -up, f))
+
+
+def _hull_distance_m(
+    axis: Array, radius_m: float | None, height_m: float | None, half_sizes_m: Array | None
+) -> float:
+    """Distance from the body origin along the unit ``axis`` to the envelope's surface."""
+    with np.errstate(divide="ignore"):
+        if half_sizes_m is not None:
+            return float(np.min(half_sizes_m / np.abs(axis)))
+        assert radius_m is not None and height_m is not None
+        radial = float(np.hypot(axis[0], axis[1]))
+        side = radius_m / radial if radial > 0 else math.inf
+        cap = 0.5 * height_m / abs(axis[2]) if axis[2] != 0 else math.inf
+        return min(side, cap)
 
 
 # ---------------------------------------------------------------------------
@@ -159,6 +230,12 @@ class RecorderParams:
     ``trail_period_s`` and ``trail_points``: one trail point per body per
     period, the last ``trail_points`` of them drawn.
     ``thrust_arrow_m_per_n``: rotor arrow length per newton of thrust.
+    ``camera_fov_deg``: the camera frustum's horizontal field of view across
+    ``camera_resolution_px`` (width, height), whose focal length in pixels
+    follows (``(w / 2) / tan(fov / 2)``, square pixels);
+    ``camera_plane_m``: how far the frustum reaches (drawing only).
+    ``screen_arrow_m``: length of the screen-axis arrow, from the hull.
+    ``telepresence_radius_m``: line radius of the robot-to-target lines.
     """
 
     batch_period_s: float = 0.1
@@ -169,6 +246,11 @@ class RecorderParams:
     thrust_arrow_m_per_n: float = 0.15
     body_axis_length_m: float = 0.15
     trail_radius_m: float = 0.01
+    camera_fov_deg: float = 90.0
+    camera_resolution_px: tuple[int, int] = (640, 480)
+    camera_plane_m: float = 0.3
+    screen_arrow_m: float = 0.25
+    telepresence_radius_m: float = 0.008
 
     def __post_init__(self) -> None:
         for name in (
@@ -178,14 +260,34 @@ class RecorderParams:
             "thrust_arrow_m_per_n",
             "body_axis_length_m",
             "trail_radius_m",
+            "camera_plane_m",
+            "screen_arrow_m",
+            "telepresence_radius_m",
         ):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"RecorderParams.{name} must be finite and > 0, got {v!r}")
+        fov = self.camera_fov_deg
+        if not (np.isfinite(fov) and 0 < fov < 180):
+            raise ValueError(f"RecorderParams.camera_fov_deg must be in (0, 180), got {fov!r}")
+        res = self.camera_resolution_px
+        if not (
+            isinstance(res, tuple)
+            and len(res) == 2
+            and all(isinstance(v, int) and v >= 1 for v in res)
+        ):
+            raise ValueError(
+                f"RecorderParams.camera_resolution_px must be two integers >= 1, got {res!r}"
+            )
         for name in ("max_buffered_rows", "trail_points"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"RecorderParams.{name} must be an integer >= 1, got {v!r}")
+
+    @property
+    def camera_focal_px(self) -> float:
+        """Focal length (pixels) of the frustum's ``camera_fov_deg`` across its width."""
+        return 0.5 * self.camera_resolution_px[0] / math.tan(math.radians(self.camera_fov_deg) / 2)
 
 
 # ---------------------------------------------------------------------------
@@ -324,6 +426,16 @@ class _Body:
     cmd_u: list[Array] = field(default_factory=list)
 
 
+@dataclass
+class _Link:
+    path: str
+    colour: tuple[int, int, int, int]
+    label: str
+    t_ns: list[int] = field(default_factory=list)
+    ends: list[Array] = field(default_factory=list)  # (2, 3) each: robot, target
+    sent_ns: int | None = None  # newest row sent since the line was last cleared
+
+
 class FleetRecorder:
     """Batched Rerun logging of a fleet on the ``sim_time`` timeline.
 
@@ -384,6 +496,7 @@ class FleetRecorder:
         self._last_idx: NDArray[np.intp] = np.zeros(0, np.intp)
         self._goals: dict[str, list[tuple[int, Array, Array]]] = {}
         self._events: list[tuple[int, str, str]] = []
+        self._links: dict[str, _Link] = {}
         self._scene = _Lane(_to_ns(self.params.batch_period_s, "batch_period_s"))
         self._plots = _Lane(_to_ns(self.params.plot_batch_period_s, "plot_batch_period_s"))
         self._trail_ns = _to_ns(self.params.trail_period_s, "trail_period_s")
@@ -522,6 +635,8 @@ class FleetRecorder:
         half_sizes_m: ArrayLike | None,
     ) -> None:
         rec, p = self._rec, body.path
+        hs: Array | None = None
+        r = h = None
         if half_sizes_m is not None:
             hs = _finite(half_sizes_m, (3,), "half_sizes_m")
             if np.any(hs <= 0):
@@ -578,6 +693,51 @@ class FleetRecorder:
                     show_labels=False,
                 ),
             )
+        if vehicle is not None and body.kind == "robot":
+            self._log_camera_and_screen(body, vehicle, r, h, hs)
+
+    def _log_camera_and_screen(
+        self,
+        body: _Body,
+        vehicle: Vehicle,
+        radius_m: float | None,
+        height_m: float | None,
+        half_sizes_m: Array | None,
+    ) -> None:
+        """The camera frustum and the screen arrow, both starting on the hull."""
+        rec, p, prm = self._rec, body.path, self.params
+        try:
+            cam_r = camera_rotation(vehicle.camera_axis)
+            screen = camera_rotation(vehicle.screen_axis)[:, 2]  # the unit screen axis
+        except ValueError as exc:
+            # A describe from the wire is not checked for this: draw the body without.
+            log.warning("body %r: no camera or screen drawn: %s", body.body_id, exc)
+            return
+        cam_axis = cam_r[:, 2]
+        cam_at = cam_axis * _hull_distance_m(cam_axis, radius_m, height_m, half_sizes_m)
+        rec.log(
+            f"{p}/camera",
+            rr.Transform3D(translation=cam_at, quaternion=to_rerun_quat(rot_to_quat(cam_r))),
+            rr.Pinhole(
+                resolution=list(prm.camera_resolution_px),
+                focal_length=prm.camera_focal_px,
+                camera_xyz=rr.ViewCoordinates.RDF,
+                image_plane_distance=prm.camera_plane_m,
+                color=body.colour,
+            ),
+        )
+        screen_at = screen * _hull_distance_m(screen, radius_m, height_m, half_sizes_m)
+        rec.log(
+            f"{p}/screen",
+            rr.Arrows3D(
+                origins=[screen_at],
+                vectors=[screen * prm.screen_arrow_m],
+                colors=[(255, 255, 255, 255)],
+                radii=0.008,
+                labels=["screen"],
+                show_labels=False,
+            ),
+        )
 
     def remove_body(self, t_s: float, body_id: str) -> None:
         """The body is gone from ``t_s`` on (its pose, geometry and goal are cleared)."""
@@ -727,6 +887,89 @@ class FleetRecorder:
             self._scene.rows += 1
             self._maybe_flush(t_ns)
 
+    def log_telepresence(
+        self,
+        t_s: float,
+        task_id: str,
+        robot_id: str,
+        robot_m: ArrayLike,
+        target_m: ArrayLike,
+        label: str | None = None,
+    ) -> None:
+        """The line from a robot to what its telepresence task faces, at ``t_s``.
+
+        Drawn at ``world/telepresence/<task_id>`` in the robot's colour (grey if
+        the robot is not a known body) until :meth:`clear_telepresence`.
+
+        Parameters
+        ----------
+        t_s : simulation time (s).
+        task_id : entity-path-safe task id.
+        robot_id : the robot flying the task (for the colour and the label).
+        robot_m, target_m : (3,) world positions (m) of the robot and its target.
+        label : the line's label (default ``"<task_id>: <robot_id>"``).
+        """
+        with self._lock:
+            self._check_open()
+            if not isinstance(task_id, str) or not _ID_RE.match(task_id):
+                raise ValueError(
+                    f"log_telepresence: task_id must be entity-path safe, got {task_id!r}"
+                )
+            t_ns = _to_ns(t_s, "log_telepresence")
+            a = _finite(robot_m, (3,), "log_telepresence: robot_m")
+            b = _finite(target_m, (3,), "log_telepresence: target_m")
+            link = self._links.get(task_id)
+            if link is None:
+                body = self._bodies.get(robot_id)
+                colour = body.colour if body is not None else _KIND_COLOUR["stack"]
+                link = self._links[task_id] = _Link(
+                    f"world/telepresence/{task_id}",
+                    colour,
+                    label if label is not None else f"{task_id}: {robot_id}",
+                )
+            link.t_ns.append(t_ns)
+            link.ends.append(np.stack((a, b)))
+            self._scene.rows += 1
+            self._maybe_flush(t_ns)
+
+    def clear_telepresence(self, t_s: float, task_id: str) -> None:
+        """Hide the task's line from ``t_s`` on (rows buffered at or after ``t_s`` are
+        dropped; if a row at or after ``t_s`` was already sent, the clear goes 1 ns
+        after it, so the line does not come back). Unknown task ids are ignored."""
+        with self._lock:
+            self._check_open()
+            t_ns = _to_ns(t_s, "clear_telepresence")
+            link = self._links.pop(task_id, None)
+            if link is None:
+                return
+            keep = [i for i, t in enumerate(link.t_ns) if t < t_ns]
+            link.t_ns = [link.t_ns[i] for i in keep]
+            link.ends = [link.ends[i] for i in keep]
+            self._send_link(link)
+            if link.sent_ns is None:
+                return  # never drawn: nothing to clear
+            t_ns = max(t_ns, link.sent_ns + 1)
+            self._rec.set_time(TIMELINE, duration=np.timedelta64(t_ns, "ns"))
+            try:
+                self._rec.log(link.path, rr.Clear(recursive=False))
+            finally:
+                self._rec.reset_time()
+
+    def _send_link(self, link: _Link) -> None:
+        if not link.t_ns:
+            return
+        n = len(link.t_ns)
+        cols = rr.LineStrips3D.columns(
+            strips=np.array(link.ends),
+            colors=np.tile(link.colour, (n, 1)),
+            radii=np.full(n, self.params.telepresence_radius_m),
+            labels=[link.label] * n,
+        )
+        t = np.array(link.t_ns, np.int64)
+        self._send(link.path, t, list(cols))
+        link.sent_ns = int(t.max()) if link.sent_ns is None else max(link.sent_ns, int(t.max()))
+        link.t_ns, link.ends = [], []
+
     # -- series bookkeeping --------------------------------------------------
 
     def _series_for(
@@ -827,6 +1070,8 @@ class FleetRecorder:
                 ]
                 self._send(f"world/goals/{body_id}", t, cols)
         self._goals.clear()
+        for link in self._links.values():
+            self._send_link(link)
         if self._events:
             t = np.array([e[0] for e in self._events], np.int64)
             cols = list(

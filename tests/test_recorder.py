@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import socket
 import threading
 
@@ -12,9 +13,15 @@ import rerun as rr
 from rrd_read import column as _column
 from rrd_read import read_rrd as _read
 
-from cobot.so3 import axis_angle_to_rot, rot_to_quat
+from cobot.so3 import axis_angle_to_rot, quat_to_rot, rot_to_quat
 from cobot.vehicle import space_cobot
-from fleet.recorder import FleetRecorder, RecorderParams, RerunSink, to_rerun_quat
+from fleet.recorder import (
+    FleetRecorder,
+    RecorderParams,
+    RerunSink,
+    camera_rotation,
+    to_rerun_quat,
+)
 
 BOX_MIN = (-4.0, -3.0, -1.0)
 BOX_MAX = (4.0, 3.0, 5.0)
@@ -405,6 +412,11 @@ def rec(tmp_path):
         (lambda r: r.add_body("q", "payload", radius_m=-1, height_m=1), "must be finite and > 0"),
         (lambda r: r.add_body("q", "payload", half_sizes_m=(1, 0, 1)), "half_sizes_m must be > 0"),
         (lambda r: r.log_series(0.0, "r", "soc", [1, 2], names=["a"]), "1 names for 2 values"),
+        (lambda r: r.log_telepresence(0.0, "a/b", "r", [0, 0, 0], [1, 0, 0]), "task_id must be"),
+        (
+            lambda r: r.log_telepresence(0.0, "t", "r", [0, 0, 0], [1, np.nan, 0]),
+            "target_m must be finite",
+        ),
     ],
 )
 def test_bad_input_names_what_was_wrong(rec, call, message):
@@ -424,8 +436,158 @@ def test_series_width_is_fixed_and_closed_recorder_refuses(tmp_path):
         rec.log_event(0.0, "late")
 
 
+# ---------------------------------------------------------------------------
+# Camera, screen and telepresence lines
+# ---------------------------------------------------------------------------
+
+# Rotations and positions read back are float32: a unit vector through a float32
+# quaternion is off by a few 1e-8; 1e-6 is far below any wrong axis (>= 1e-3).
+AXIS_ATOL = 1e-6
+
+
+def _camera_of(temporal: dict, path: str) -> dict:
+    batches = temporal[f"{path}/camera"]
+    out = {}
+    for name in (
+        "Transform3D:translation",
+        "Transform3D:quaternion",
+        "Pinhole:resolution",
+        "Pinhole:image_from_camera",
+        "Pinhole:image_plane_distance",
+        "Pinhole:camera_xyz",
+    ):
+        t, rows = _column(batches, name)
+        assert len(rows) == 1, f"{path}/camera {name}: logged {len(rows)} times, expected once"
+        out[name.split(":")[1]] = (t[0], rows[0])
+    xyzw = np.array(out["quaternion"][1][0])
+    out["R"] = quat_to_rot(xyzw[[3, 0, 1, 2]])
+    return out
+
+
+def test_every_robot_has_a_camera_looking_along_its_axis_and_a_screen_arrow(recording):
+    temporal = recording["temporal"]
+    v = recording["vehicle"]
+    assert v.camera_axis == (1.0, 0.0, 0.0)
+    for r in ROBOTS:
+        cam = _camera_of(temporal, f"/world/robots/{r}")
+        assert cam["translation"][0] == 0  # logged with the body (it was added at 0 s)
+        r_cam = cam["R"]
+        # The pinhole looks along its +z (RDF): that is the body's +x.
+        np.testing.assert_allclose(r_cam @ [0, 0, 1], v.camera_axis, atol=AXIS_ATOL)
+        np.testing.assert_allclose(r_cam @ [0, -1, 0], [0, 0, 1], atol=AXIS_ATOL)  # up = body z
+        np.testing.assert_allclose(r_cam.T @ r_cam, np.eye(3), atol=AXIS_ATOL)
+        # On the hull: the cylinder's side, radius along +x.
+        np.testing.assert_allclose(cam["translation"][1], [[v.radius_m, 0, 0]], rtol=F32_RTOL)
+        assert cam["resolution"][1] == [[640.0, 480.0]]
+        k = np.array(cam["image_from_camera"][1][0]).reshape(3, 3).T  # stored column-major
+        # 90 deg across 640 px: f = 320 px, principal point at the centre.
+        np.testing.assert_allclose(k, [[320, 0, 320], [0, 320, 240], [0, 0, 1]], rtol=1e-6)
+        np.testing.assert_allclose(cam["image_plane_distance"][1], [0.3], rtol=F32_RTOL)
+        _, vec = _column(temporal[f"/world/robots/{r}/screen"], "Arrows3D:vectors")
+        _, origin = _column(temporal[f"/world/robots/{r}/screen"], "Arrows3D:origins")
+        np.testing.assert_allclose(vec, [[[0.25, 0, 0]]], rtol=F32_RTOL)
+        np.testing.assert_allclose(origin, [[[v.radius_m, 0, 0]]], rtol=F32_RTOL)
+    # Only robots look and show.
+    for path in ("/world/payloads/box1", "/world/docks/dock1"):
+        assert f"{path}/camera" not in temporal and f"{path}/screen" not in temporal
+
+
 @pytest.mark.parametrize(
-    "kwargs", [dict(batch_period_s=0.0), dict(trail_points=0), dict(thrust_arrow_m_per_n=-1.0)]
+    ("axis", "up"),
+    [
+        ((0.0, 0.0, -1.0), (0.0, 1.0, 0.0)),  # along z: image up falls back to +y
+        ((0.0, 0.0, 1.0), (0.0, 1.0, 0.0)),
+        ((0.0, 0.6, 0.8), (0.0, -0.8, 0.6)),  # z's part square to the axis
+        ((-1.0, -2.0, 0.5), None),
+        ((0.0, -1.0, 0.0), (0.0, 0.0, 1.0)),
+    ],
+)
+def test_a_custom_camera_axis_is_where_the_pinhole_looks(tmp_path, axis, up):
+    path = tmp_path / "cam.rrd"
+    unit = np.asarray(axis) / np.linalg.norm(axis)
+    v = dataclasses.replace(space_cobot(), camera_axis=tuple(unit), screen_axis=(0.0, -1.0, 0.0))
+    params = RecorderParams(camera_fov_deg=60.0, camera_resolution_px=(800, 600))
+    with FleetRecorder(BOX_MIN, BOX_MAX, RerunSink.save(path), params=params) as rec:
+        rec.add_body("c", "robot", v, t_s=2.5)
+    temporal, _ = _read(path)
+    cam = _camera_of(temporal, "/world/robots/c")
+    assert cam["translation"][0] == 2_500_000_000
+    r_cam = cam["R"]
+    np.testing.assert_allclose(r_cam @ [0, 0, 1], unit, atol=AXIS_ATOL)
+    np.testing.assert_allclose(r_cam.T @ r_cam, np.eye(3), atol=AXIS_ATOL)
+    assert np.linalg.det(r_cam) == pytest.approx(1.0, abs=AXIS_ATOL)
+    image_up = r_cam @ [0, -1, 0]
+    if up is None:  # up is z's part square to the axis, normalised
+        z_perp = np.array([0, 0, 1.0]) - unit[2] * unit
+        up = z_perp / np.linalg.norm(z_perp)
+    np.testing.assert_allclose(image_up, up, atol=AXIS_ATOL)
+    np.testing.assert_allclose(r_cam, camera_rotation(axis), atol=AXIS_ATOL)
+    # On the hull: the nearer of the side (r / |a_xy|) and the cap (h/2 / |a_z|).
+    with np.errstate(divide="ignore"):
+        d = min(v.radius_m / np.hypot(unit[0], unit[1]), 0.5 * v.height_m / abs(unit[2]))
+    np.testing.assert_allclose(cam["translation"][1][0], d * unit, rtol=1e-6, atol=1e-7)
+    f = 400 / np.tan(np.radians(30))
+    k = np.array(cam["image_from_camera"][1][0]).reshape(3, 3).T
+    np.testing.assert_allclose(k, [[f, 0, 400], [0, f, 300], [0, 0, 1]], rtol=1e-6)
+    _, vec = _column(temporal["/world/robots/c/screen"], "Arrows3D:vectors")
+    np.testing.assert_allclose(vec, [[[0, -0.25, 0]]], rtol=F32_RTOL)
+
+
+def test_a_degenerate_camera_axis_draws_the_robot_without_it(tmp_path):
+    path = tmp_path / "zero.rrd"
+    v = dataclasses.replace(space_cobot(), camera_axis=(0.0, 0.0, 0.0))
+    with FleetRecorder(BOX_MIN, BOX_MAX, RerunSink.save(path)) as rec:
+        rec.add_body("z", "robot", v)
+        rec.log_truth(0.0, ["z"], [[0.0, 0.0, 1.0]], [[1.0, 0, 0, 0]])
+    temporal, _ = _read(path)
+    assert "/world/robots/z/envelope" in temporal and "/world/robots/z/camera" not in temporal
+    with pytest.raises(ValueError, match="camera axis must be 3 finite numbers"):
+        camera_rotation((0.0, np.nan, 1.0))
+
+
+def test_telepresence_line_rows_and_clear(tmp_path):
+    path = tmp_path / "tp.rrd"
+    with FleetRecorder(BOX_MIN, BOX_MAX, RerunSink.save(path)) as rec:
+        rec.add_body("r", "robot", space_cobot())
+        for k in range(40):
+            t = k * DT_S
+            rec.log_truth(t, ["r"], [[0.01 * k, 0.0, 1.0]], [[1.0, 0, 0, 0]])
+            if k >= 10:
+                rec.log_telepresence(t, "task-1", "r", (0.01 * k, 0.0, 1.0), (2.0, 1.0, 1.5))
+        rec.clear_telepresence(0.35, "task-1")  # rows at 0.35.. were buffered: dropped
+        rec.clear_telepresence(0.35, "never")  # unknown: nothing
+    temporal, _ = _read(path)
+    batches = temporal["/world/telepresence/task-1"]
+    t, strips = _column(batches, "LineStrips3D:strips")
+    np.testing.assert_array_equal(t, _t_ns(35)[10:])
+    expected = [[[[0.01 * k, 0.0, 1.0], [2.0, 1.0, 1.5]]] for k in range(10, 35)]
+    np.testing.assert_allclose(np.array(strips), expected, rtol=F32_RTOL)
+    t_clear, _ = _column(batches, "Clear:is_recursive")
+    assert t_clear.tolist() == [350_000_000]
+    assert "/world/telepresence/never" not in temporal
+
+
+def test_a_late_clear_goes_after_the_last_line_sent(tmp_path):
+    path = tmp_path / "late.rrd"
+    with FleetRecorder(BOX_MIN, BOX_MAX, RerunSink.save(path)) as rec:
+        rec.log_telepresence(1.0, "t", "nobody", (0, 0, 0), (1, 0, 0))
+        rec.flush()
+        rec.clear_telepresence(0.5, "t")
+    temporal, _ = _read(path)
+    t_clear, _ = _column(temporal["/world/telepresence/t"], "Clear:is_recursive")
+    assert t_clear.tolist() == [1_000_000_001]
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(batch_period_s=0.0),
+        dict(trail_points=0),
+        dict(thrust_arrow_m_per_n=-1.0),
+        dict(camera_fov_deg=180.0),
+        dict(camera_resolution_px=(640,)),
+        dict(camera_plane_m=0.0),
+    ],
 )
 def test_bad_params(kwargs):
     with pytest.raises(ValueError, match=next(iter(kwargs))):
