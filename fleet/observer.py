@@ -14,7 +14,20 @@ logs on the ``sim_time`` timeline (seconds of simulation time):
 ``<root>/sim/events``          the ``events`` text log; ``spawned`` describes
                                the world again, ``removed`` clears the body
 ``<root>/sim/clock``           tick -> time (motor commands carry only a tick)
+``<root>/fleet/events``        task changes as events; while a telepresence
+                               task is active, a line from its robot to its
+                               target (``world/telepresence/<task id>``)
 =============================  ===============================================
+
+A :class:`~cobot.wire.FleetEvent` names the task, its kind, state and robot
+but not the target: on a telepresence task's ``active`` the observer asks the
+fleet for the task (``fleet/tasks/<id>``) once, and at start lists the active
+ones. The line joins the robot's and the target's truth positions (a point
+target stays put; a body, e.g. a crew member, is looked up in the same truth
+frame) and is cleared at the event that ends the task (or leaves ``active``).
+Lines are drawn ``reorder_window_s`` of truth time behind the newest frame, so
+an event that the truth overtook by less than that still starts or ends the line
+at its own time. Without a fleet manager nothing of this is logged.
 
 Poses, motor commands and status plots are decimated by simulation time to
 ``--rate`` Hz (the first sample of every ``1/rate`` period is kept); goal
@@ -54,7 +67,7 @@ import signal
 import sys
 import threading
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -77,6 +90,7 @@ from cobot.net import (
     open_session,
     request,
 )
+from fleet.client import FleetClient, FleetError
 from fleet.recorder import FleetRecorder, RecorderParams, RerunSink
 
 log = logging.getLogger("cobot.observe")
@@ -245,6 +259,29 @@ class Counts:
     unknown: int = 0  # names a body the observer does not know, or has no time yet
 
 
+@dataclass
+class _Telepresence:
+    """An active telepresence task as the observer draws it."""
+
+    task_id: str
+    robot_id: str
+    target_m: tuple[float, ...] | None
+    target_id: str | None
+    start_s: float
+    end_s: float | None = None
+    shown: bool = False  # a line is drawn now (not cleared since)
+
+
+@dataclass
+class _Frame:
+    """A kept truth frame waiting ``reorder_window_s`` for the telepresence lines."""
+
+    t_s: float
+    ids: tuple[str, ...]
+    position_m: np.ndarray  # (K, 3)
+    rows: dict[str, int] | None = None  # body id -> row, built when needed
+
+
 def _box_of(reply: wire.WorldReply) -> tuple[np.ndarray, np.ndarray]:
     if reply.module_min_m is not None and reply.module_max_m is not None:
         lo, hi = np.asarray(reply.module_min_m), np.asarray(reply.module_max_m)
@@ -277,9 +314,11 @@ class Observer:
     describe : returns a fresh ``describe`` reply (raises on failure); used when
         bodies appear. ``None``: never re-describe.
     clock : monotonic seconds, for rate-limiting re-describes.
+    fleet_task : returns a fleet task by id (``FleetClient.get``; raises on
+        failure), for a telepresence task's target. ``None``: no lines.
     """
 
-    KINDS = ("truth", "clock", "motors", "status", "event", "dock")
+    KINDS = ("truth", "clock", "motors", "status", "event", "dock", "fleet")
 
     def __init__(
         self,
@@ -287,10 +326,15 @@ class Observer:
         params: ObserverParams,
         describe: Callable[[], wire.WorldReply] | None = None,
         clock: Callable[[], float] = time.monotonic,
+        fleet_task: Callable[[str], wire.FleetTask] | None = None,
     ) -> None:
         self.recorder = recorder
         self.params = params
         self._describe = describe
+        self._fleet_task = fleet_task
+        self._tele: list[_Telepresence] = []  # lines drawn or still to clear, by start
+        self._tele_bodies: dict[str, wire.FleetTaskBody] = {}  # task id -> what it asked for
+        self._frames: deque[_Frame] = deque()  # kept truth, not yet drawn into lines
         self._clock = clock
         self._ticks = TickClock()
         self._decimate = Decimator(params.rate_hz)
@@ -383,8 +427,10 @@ class Observer:
                 self._remove(body_id)
 
     def finish(self) -> None:
-        """Apply what waits for the timeline (removals); call before closing the recorder."""
+        """Apply what waits for the timeline (removals, telepresence lines); call
+        before closing the recorder."""
         self._apply_removals(math.inf)
+        self._draw_lines(math.inf)
 
     def _redescribe(self, t_s: float, add: Sequence[str]) -> None:
         if self._describe is None:
@@ -478,10 +524,14 @@ class Observer:
             return
         if len(ids) == 0:
             return
-        pos = np.asarray(msg.position_m, dtype=float)[rows]
+        all_pos = np.asarray(msg.position_m, dtype=float)
+        pos = all_pos[rows]
         quat = np.asarray(msg.quat_wxyz, dtype=float)[rows]
         self.recorder.log_truth(t, ids, pos, quat)
         c.logged += 1
+        # Every body of the frame (crew too: the describe leaves them out).
+        self._frames.append(_Frame(t, msg.body_ids, all_pos))
+        self._draw_lines(t - self.params.reorder_window_s)
 
     def _robot(self, key: str, msg_robot: str, what: str) -> bool:
         if key and not key.endswith(f"/{msg_robot}/{what}"):
@@ -603,6 +653,121 @@ class Observer:
         elif msg.kind == "spawned":
             self._redescribe(t, msg.bodies)  # for the new body's vehicle
 
+    # -- the fleet: telepresence lines ----------------------------------------
+
+    def on_fleet(self, key: str, msg: wire.FleetEvent) -> None:
+        """A fleet task changed state: an event line; a telepresence task's line
+        starts at ``active`` and ends when it leaves ``active``."""
+        c = self.counts["fleet"]
+        t = msg.sim_time_s if msg.sim_time_s is not None else self.t_last_s
+        if t is None:
+            c.unknown += 1  # no time to put it at yet
+            return
+        if not self._in_window(t):
+            return
+        who = f" on {msg.robot_id}" if msg.robot_id else ""
+        why = f": {msg.reason}" if msg.reason else ""
+        level = "WARN" if msg.state == "failed" else "INFO"
+        self.recorder.log_event(t, f"task {msg.task_id} ({msg.kind}) {msg.state}{who}{why}", level)
+        c.logged += 1
+        if msg.kind != "telepresence":
+            return
+        if msg.state == "active":
+            if msg.robot_id is None:
+                c.unknown += 1
+                return
+            body = self._tele_bodies.get(msg.task_id)
+            if body is None:
+                body = self._ask_task(msg.task_id)
+                if body is None:
+                    c.unknown += 1
+                    return
+            self._start_line(msg.task_id, msg.robot_id, body, t)
+        else:
+            self._end_line(msg.task_id, t)
+
+    def start_tasks(self, tasks: Sequence[wire.FleetTask], t_s: float) -> None:
+        """Tasks already active when the observer starts (a ``fleet/tasks`` list):
+        their lines start at ``t_s``."""
+        for task in tasks:
+            if task.kind == "telepresence" and task.state == "active" and task.robot_id:
+                self._start_line(task.task_id, task.robot_id, task.body, t_s)
+
+    def _ask_task(self, task_id: str) -> wire.FleetTaskBody | None:
+        if self._fleet_task is None:
+            return None
+        try:
+            task = self._fleet_task(task_id)
+        except (NoReplyError, RemoteError, wire.WireError, FleetError) as exc:
+            log.warning("telepresence task %s: no target known: %s", task_id, exc)
+            return None
+        return task.body
+
+    def _start_line(
+        self, task_id: str, robot_id: str, body: wire.FleetTaskBody, t_s: float
+    ) -> None:
+        if body.target_m is None and body.target_id is None:
+            return  # the fleet validates this; nothing to draw to
+        if len(self._tele_bodies) > 4 * wire.MAX_FLEET_LIST:  # bounded memory
+            self._tele_bodies.clear()
+        self._tele_bodies[task_id] = body
+        for tp in self._tele:
+            if tp.task_id == task_id and tp.end_s is None:
+                if tp.robot_id == robot_id:
+                    return  # already drawn (the start-up list and the event both said so)
+                tp.end_s = max(t_s, tp.start_s)  # another robot took it over
+        target_m = None if body.target_m is None else tuple(map(float, body.target_m))
+        self._tele.append(_Telepresence(task_id, robot_id, target_m, body.target_id, t_s))
+
+    def _end_line(self, task_id: str, t_s: float) -> None:
+        for tp in self._tele:
+            if tp.task_id == task_id and tp.end_s is None:
+                tp.end_s = max(t_s, tp.start_s)
+
+    def _draw_lines(self, until_s: float) -> None:
+        """Draw the lines of the kept frames up to ``until_s``, in time order, clearing
+        each ended line once the frames pass its end."""
+        frames = self._frames
+        if not self._tele:
+            while frames and frames[0].t_s <= until_s:
+                frames.popleft()
+            return
+        while frames and frames[0].t_s <= until_s:
+            f = frames.popleft()
+            self._clear_ended(f.t_s)
+            for tp in self._tele:
+                if tp.start_s <= f.t_s:
+                    self._draw_line(tp, f)
+        self._clear_ended(until_s)
+
+    def _clear_ended(self, t_s: float) -> None:
+        ended = [tp for tp in self._tele if tp.end_s is not None and tp.end_s <= t_s]
+        for tp in ended:
+            if tp.shown:
+                self.recorder.clear_telepresence(tp.end_s, tp.task_id)  # type: ignore[arg-type]
+            self._tele.remove(tp)
+
+    def _draw_line(self, tp: _Telepresence, f: _Frame) -> None:
+        if f.rows is None:
+            f.rows = {b: i for i, b in enumerate(f.ids)}
+        rows = f.rows
+        i = rows.get(tp.robot_id)
+        if tp.target_m is not None:
+            target = tp.target_m
+        else:
+            j = rows.get(tp.target_id or "")
+            target = None if j is None else f.position_m[j]
+        if i is None or target is None:
+            if tp.shown:  # the robot or its target is not in the world now
+                self.recorder.clear_telepresence(f.t_s, tp.task_id)
+                tp.shown = False
+            return
+        label = f"{tp.task_id}: {tp.robot_id} -> {tp.target_id or 'point'}"
+        self.recorder.log_telepresence(
+            f.t_s, tp.task_id, tp.robot_id, f.position_m[i], target, label
+        )
+        tp.shown = True
+
     def stats(self) -> dict[str, Any]:
         """Counters per kind, the simulation time span seen and the bodies known."""
         return {
@@ -610,6 +775,7 @@ class Observer:
             "sim_time_first_s": self.t_first_s,
             "sim_time_last_s": self.t_last_s,
             "bodies": sorted(self._kinds),
+            "telepresence": sorted(tp.task_id for tp in self._tele if tp.end_s is None),
             "describes": self.describes,
             "done": self.done,
         }
@@ -793,6 +959,15 @@ def _describe_until(
     return None
 
 
+def _active_telepresence(fleet: FleetClient) -> list[wire.FleetTask]:
+    """The fleet's active telepresence tasks; none when no fleet manager answers."""
+    try:
+        return fleet.list(state="active", kind="telepresence")
+    except (NoReplyError, RemoteError, wire.WireError) as exc:
+        log.debug("no fleet tasks listed: %s", exc)
+        return []
+
+
 def _write_stats(path: str | None, stats: dict[str, Any]) -> None:
     if not path:
         return
@@ -837,6 +1012,7 @@ def observe(
                 ("status", keys.status_all(), wire.Status),
                 ("event", keys.events(), wire.Event),
                 ("dock", keys.dock_status_all(), wire.DockStatus),
+                ("fleet", keys.fleet_events(), wire.FleetEvent),
             )
         ]
         try:
@@ -855,8 +1031,10 @@ def observe(
                     session, keys.world(), wire.WorldRequest(op="describe"), wire.WorldReply, 1.0
                 )
 
-            observer = Observer(recorder, params, describe)
+            fleet = FleetClient(session, keys, timeout_s=params.describe_retry_s)
+            observer = Observer(recorder, params, describe, fleet_task=fleet.get)
             observer.apply_world(reply)
+            observer.start_tasks(_active_telepresence(fleet), reply.time_s or 0.0)
             worker = threading.Thread(
                 target=pipe.work, args=(observer, stop), name="observer-worker", daemon=True
             )

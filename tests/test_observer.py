@@ -350,6 +350,7 @@ def play(
         "status": 2 * N_TICKS // STATUS_EVERY,
         "event": 4,
         "dock": 0,
+        "fleet": 0,
     }
     return sorted(events, key=lambda e: e[0]), expected_received
 
@@ -572,7 +573,10 @@ def test_duration_stops_by_itself(router, observer_proc, tmp_path):
                 ),
             )
         assert p.wait(30) == 0, p.stderr
+    # No fleet manager on this key root: nothing of the fleet, and no complaint.
+    assert not any("Traceback" in e or "ERROR" in e for e in p.stderr), p.stderr
     temporal, _ = _read(rrd)
+    assert not any(e.startswith("/world/telepresence") for e in temporal)
     t, _ = _column(temporal["/world/robots/r0"], "Transform3D:translation")
     n = round(duration_s / DT_S) + 1  # both ends included
     np.testing.assert_array_equal(t, [t_ns(k) for k in range(100, 100 + n)])
@@ -817,3 +821,236 @@ def test_dock_status_becomes_plots_and_state_events(tmp_path):
     ]
     t_p, _ = _column(temporal["/plots/d1/power_w"], "Scalars:scalars")
     assert len(t_p) == len(seq)
+
+
+# ---------------------------------------------------------------------------
+# Telepresence: the fleet's tasks as lines from the robot to its target
+# ---------------------------------------------------------------------------
+
+
+def crew_position(k: int) -> np.ndarray:
+    return np.array([2.0 - 0.02 * k, 1.0, 1.5 + 0.005 * k])
+
+
+POINT = (3.0, -2.0, 2.0)
+
+
+def _task(task_id: str, robot: str, state: str = "active", **body: object) -> wire.FleetTask:
+    return wire.FleetTask(
+        task_id=task_id,
+        kind=str(body.pop("kind", "telepresence")),
+        state=state,
+        robot_id=robot,
+        body=wire.FleetTaskBody(kind="telepresence", **body),  # type: ignore[arg-type]
+        created_s=0.0,
+        updated_s=0.0,
+    )
+
+
+def _fleet_event(
+    seq: int, task_id: str, state: str, k: int, robot: str | None, kind: str = "telepresence"
+) -> wire.FleetEvent:
+    return wire.FleetEvent(
+        seq=seq,
+        task_id=task_id,
+        kind=kind,
+        state=state,
+        robot_id=robot,
+        time_s=1.7e9 + k,  # wall clock: never used as sim time
+        sim_time_s=k * DT_S,
+    )
+
+
+def _crew_frame(k: int) -> wire.TruthFrame:
+    """r0, r1 and a crew member c1 (in the truth, never in a describe)."""
+    pos = [position(0, k), position(1, k), crew_position(k)]
+    return wire.TruthFrame(
+        tick=k,
+        time_s=k * DT_S,
+        body_ids=("r0", "r1", "c1"),
+        position_m=pos,
+        quat_wxyz=[quat(0, k), quat(1, k), (1.0, 0.0, 0.0, 0.0)],
+        velocity_m_s=np.zeros((3, 3)),
+        omega_rad_s=np.zeros((3, 3)),
+    )
+
+
+def _lines(temporal: dict, task_id: str) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """(times ns, (n, 2, 3) end points, clear times ns) of a task's line."""
+    batches = temporal.get(f"/world/telepresence/{task_id}", [])
+    t, strips = _column(batches, "LineStrips3D:strips")
+    t_clear, _ = _column(batches, "Clear:is_recursive")
+    ends = np.array([row[0] for row in strips]).reshape(-1, 2, 3)
+    return t, ends, t_clear.tolist()
+
+
+def _check_line(temporal: dict, task_id: str, robot_j: int, ticks: list[int], target, end_k):
+    t, ends, clears = _lines(temporal, task_id)
+    np.testing.assert_array_equal(t, [t_ns(k) for k in ticks])
+    np.testing.assert_allclose(
+        ends[:, 0], [position(robot_j, k) for k in ticks], rtol=F32_RTOL, atol=1e-7
+    )
+    np.testing.assert_allclose(ends[:, 1], [target(k) for k in ticks], rtol=F32_RTOL, atol=1e-7)
+    assert clears == ([] if end_k is None else [t_ns(end_k)])
+
+
+def test_telepresence_lines_follow_the_tasks_in_process(tmp_path):
+    """Events that overtake the truth, and truth that overtakes events (within the
+    reorder window), start and end each line at the event's own time."""
+    path = tmp_path / "tp.rrd"
+    asked: list[str] = []
+    tasks = {
+        "tp1": _task("tp1", "r0", target_id="c1", standoff_m=1.0),
+        "tp2": _task("tp2", "r1", target_m=POINT),
+    }
+
+    def fleet_task(task_id: str) -> wire.FleetTask:
+        asked.append(task_id)
+        if task_id not in tasks:
+            raise net.NoReplyError(f"no reply on fleet/tasks/{task_id}")
+        return tasks[task_id]
+
+    with FleetRecorder(BOX_MIN, BOX_MAX, RerunSink.save(path)) as rec:
+        obs = Observer(
+            rec, ObserverParams(rate_hz=50.0, reorder_window_s=0.1), fleet_task=fleet_task
+        )
+        obs.apply_world(wire.WorldReply(ok=True, bodies=(_info("r0"), _info("r1"))))
+        # Listed at start: tp0 on r1, to a point, already active.
+        obs.start_tasks([_task("tp0", "r1", target_m=(0.0, 0.0, 0.5))], 0.0)
+        late = {
+            25: _fleet_event(1, "tp1", "active", 20, "r0"),  # the truth overtook it by 0.05 s
+            65: _fleet_event(4, "tp1", "done", 60, "r0"),
+            55: _fleet_event(3, "tp0", "done", 50, "r1"),
+        }
+        early = {
+            30: _fleet_event(2, "tp2", "active", 30, "r1"),  # it overtook the truth
+            80: _fleet_event(5, "tp2", "cancelled", 80, "r1"),
+            40: _fleet_event(6, "g1", "active", 40, "r0", kind="goto"),
+            45: _fleet_event(7, "tp9", "active", 45, "r0"),  # the fleet does not answer
+        }
+        for k in range(100):
+            if k in early:
+                obs.handle("fleet", "", early[k])
+            obs.handle("truth", "", _crew_frame(k))
+            if k in late:
+                obs.handle("fleet", "", late[k])
+        assert obs.stats()["telepresence"] == []
+        assert obs.counts["fleet"].logged == 7 and obs.counts["fleet"].unknown == 1
+        obs.finish()
+    assert asked == ["tp1", "tp2", "tp9"]  # once each; goto tasks are not asked about
+    temporal, _ = _read(path)
+    kept = range(0, 100, 2)  # 50 Hz of 100 Hz truth
+    _check_line(temporal, "tp0", 1, [k for k in kept if k < 50], lambda k: (0.0, 0.0, 0.5), 50)
+    _check_line(temporal, "tp1", 0, [k for k in kept if 20 <= k < 60], crew_position, 60)
+    _check_line(temporal, "tp2", 1, [k for k in kept if 30 <= k < 80], lambda k: POINT, 80)
+    assert "/world/telepresence/tp9" not in temporal and "/world/telepresence/g1" not in temporal
+    _, text = _column(temporal["/events"], "TextLog:text")
+    texts = [x[0] for x in text]
+    assert "task tp1 (telepresence) active on r0" in texts
+    assert "task g1 (goto) active on r0" in texts
+
+
+def test_a_telepresence_target_that_leaves_hides_the_line(tmp_path):
+    path = tmp_path / "gone.rrd"
+    with FleetRecorder(BOX_MIN, BOX_MAX, RerunSink.save(path)) as rec:
+        obs = Observer(rec, ObserverParams(rate_hz=100.0, reorder_window_s=0.0))
+        obs.apply_world(wire.WorldReply(ok=True, bodies=(_info("r0"), _info("r1"))))
+        obs.start_tasks([_task("tp", "r0", target_id="c1")], 0.0)
+        for k in range(30):
+            f = _crew_frame(k)
+            if 10 <= k < 20:  # the crew member is out of the module
+                f = dataclasses.replace(
+                    f,
+                    body_ids=f.body_ids[:2],
+                    position_m=f.position_m[:2],
+                    quat_wxyz=f.quat_wxyz[:2],
+                    velocity_m_s=f.velocity_m_s[:2],
+                    omega_rad_s=f.omega_rad_s[:2],
+                )
+            obs.handle("truth", "", f)
+        obs.finish()
+    t, ends, clears = _lines(_read(path)[0], "tp")
+    assert t.tolist() == [t_ns(k) for k in range(30) if not 10 <= k < 20]
+    assert clears == [t_ns(10)]
+    np.testing.assert_allclose(ends[-1, 1], crew_position(29), rtol=F32_RTOL)
+
+
+class FakeFleet:
+    """The fleet manager's task queries (``fleet/tasks``, ``fleet/tasks/<id>``)."""
+
+    def __init__(self, session: zenoh.Session, keys: wire.Keys, tasks: list[wire.FleetTask]):
+        self.keys = keys
+        self.tasks = {t.task_id: t for t in tasks}
+        self.asked: list[str] = []
+        self.counter = net.DropCounter()
+        self.queryable = session.declare_queryable(
+            keys.fleet_all(), net.guarded_queryable(self._answer, wire.FleetQuery, self.counter)
+        )
+
+    def _answer(self, key: str, q: wire.FleetQuery) -> wire.Message:
+        m = self.keys.parse(key)
+        self.asked.append(f"{m.topic} {m.id or ''}".strip())
+        if m.topic == "fleet_list":
+            return wire.FleetList(
+                tasks=tuple(
+                    t
+                    for t in self.tasks.values()
+                    if t.state in q.states and (q.kind is None or t.kind == q.kind)
+                )
+            )
+        task = self.tasks.get(m.id or "")
+        if task is None:
+            return wire.FleetReply(ok=False, reason=f"unknown task {m.id!r}")
+        return wire.FleetReply(ok=True, task_id=task.task_id, task=task)
+
+
+def test_telepresence_over_zenoh(router, observer_proc, tmp_path):
+    """A fleet with a telepresence task already active (listed at start) and one that
+    starts and ends during the run: each line joins the robot's and the target's
+    truth positions at every recorded frame while its task is active."""
+    rrd, stats_path = tmp_path / "tp.rrd", tmp_path / "stats.json"
+    keys = wire.Keys("obs_tp")
+    with net.open_session(net.NetConfig(mode="client", connect=(router,))) as session:
+        sim = FakeSim(session, keys)
+        sim.add("r0", "robot", space_cobot(), 0)
+        sim.add("r1", "robot", space_cobot(), 1)
+        fleet = FakeFleet(
+            session,
+            keys,
+            [
+                _task("tp0", "r1", target_m=POINT),
+                _task("tp1", "r0", state="assigned", target_id="c1"),
+            ],
+        )
+        p = observer_proc(
+            router, "--key-root", keys.root, "--save", str(rrd), "--stats", str(stats_path)
+        )
+        p.wait_line("ready")
+        pub = Publishers(session)
+        events = {
+            20: _fleet_event(1, "tp1", "active", 20, "r0"),
+            50: _fleet_event(2, "tp0", "done", 50, "r1"),
+            60: _fleet_event(3, "tp1", "done", 60, "r0"),
+        }
+        for k in range(N_TICKS):
+            pub.put(keys.truth_frame(), _crew_frame(k))
+            pub.put(keys.clock(), wire.Clock(tick=k, time_s=k * DT_S, mode="lockstep", dt_s=DT_S))
+            if k in events:  # after the truth of its tick, as a fleet manager sends it
+                pub.put(keys.fleet_events(), events[k])
+
+        def received() -> dict:
+            c = read_stats(stats_path).get("counts", {})
+            return {k: c.get(k, {}).get("received") for k in ("truth", "fleet")}
+
+        assert wait_until(lambda: received() == {"truth": N_TICKS, "fleet": 3}), received()
+        assert p.stop() == 0, p.stderr
+        asked = list(fleet.asked)
+    assert asked == ["fleet_list", "fleet_task tp1"]
+    temporal, _ = _read(rrd)
+    kept = range(0, N_TICKS, 2)  # --rate 50 of 100 Hz truth
+    _check_line(temporal, "tp0", 1, [k for k in kept if k < 50], lambda k: POINT, 50)
+    _check_line(temporal, "tp1", 0, [k for k in kept if 20 <= k < 60], crew_position, 60)
+    # The robots' cameras came with their bodies.
+    for r in ("r0", "r1"):
+        _, res = _column(temporal[f"/world/robots/{r}/camera"], "Pinhole:resolution")
+        assert res == [[[640.0, 480.0]]]
