@@ -270,6 +270,10 @@ class _Telepresence:
     start_s: float
     end_s: float | None = None
     shown: bool = False  # a line is drawn now (not cleared since)
+    label: str = ""
+
+    def __post_init__(self) -> None:
+        self.label = f"{self.task_id}: {self.robot_id} -> {self.target_id or 'point'}"
 
 
 @dataclass
@@ -762,9 +766,8 @@ class Observer:
                 self.recorder.clear_telepresence(f.t_s, tp.task_id)
                 tp.shown = False
             return
-        label = f"{tp.task_id}: {tp.robot_id} -> {tp.target_id or 'point'}"
         self.recorder.log_telepresence(
-            f.t_s, tp.task_id, tp.robot_id, f.position_m[i], target, label
+            f.t_s, tp.task_id, tp.robot_id, f.position_m[i], target, tp.label
         )
         tp.shown = True
 

@@ -303,6 +303,20 @@ def _sdk_type(columns: rr.ComponentColumnList) -> pa.DataType:
 _VEC3_TYPE = _sdk_type(rr.Transform3D.columns(translation=np.zeros((1, 3))))
 _QUAT_TYPE = _sdk_type(rr.Transform3D.columns(quaternion=np.array([[0.0, 0.0, 0.0, 1.0]])))
 _SCALAR_TYPE = _sdk_type(rr.Scalars.columns(scalars=np.zeros(1)))
+_LINE_COLUMNS = {
+    c.component_descriptor().component: c
+    for c in rr.LineStrips3D.columns(
+        strips=[np.zeros((2, 3))], colors=[(0, 0, 0, 255)], radii=[0.1], labels=["a"]
+    )
+}
+_STRIP_TYPE, _COLOUR_TYPE, _RADIUS_TYPE, _LABEL_TYPE = (
+    _LINE_COLUMNS[f"LineStrips3D:{n}"].as_arrow_array().type.value_type
+    for n in ("strips", "colors", "radii", "labels")
+)
+_D_STRIPS = rr.LineStrips3D.descriptor_strips()
+_D_LINE_COLOURS = rr.LineStrips3D.descriptor_colors()
+_D_LINE_RADII = rr.LineStrips3D.descriptor_radii()
+_D_LINE_LABELS = rr.LineStrips3D.descriptor_labels()
 _D_TRANSLATION = rr.Transform3D.descriptor_translation()
 _D_QUATERNION = rr.Transform3D.descriptor_quaternion()
 _D_VECTORS = rr.Arrows3D.descriptor_vectors()
@@ -958,15 +972,30 @@ class FleetRecorder:
     def _send_link(self, link: _Link) -> None:
         if not link.t_ns:
             return
+        # Arrow straight from numpy, as for the poses: LineStrips3D.columns costs
+        # about 1 ms a call, which at one call per task per batch was most of the cost.
         n = len(link.t_ns)
-        cols = rr.LineStrips3D.columns(
-            strips=np.array(link.ends),
-            colors=np.tile(link.colour, (n, 1)),
-            radii=np.full(n, self.params.telepresence_radius_m),
-            labels=[link.label] * n,
-        )
+        points = _fixed_lists(np.array(link.ends).reshape(-1, 3), _VEC3_TYPE)
+        strips = pa.ListArray.from_arrays(_offsets(n, 2), points, type=_STRIP_TYPE)
+        r, g, b, a = link.colour
+        cols = [
+            _column(_D_STRIPS, strips, n, 1),
+            _column(
+                _D_LINE_COLOURS,
+                pa.array(np.full(n, (r << 24) | (g << 16) | (b << 8) | a, np.uint32), _COLOUR_TYPE),
+                n,
+                1,
+            ),
+            _column(
+                _D_LINE_RADII,
+                pa.array(np.full(n, self.params.telepresence_radius_m, np.float32), _RADIUS_TYPE),
+                n,
+                1,
+            ),
+            _column(_D_LINE_LABELS, pa.array([link.label] * n, _LABEL_TYPE), n, 1),
+        ]
         t = np.array(link.t_ns, np.int64)
-        self._send(link.path, t, list(cols))
+        self._send(link.path, t, cols)
         link.sent_ns = int(t.max()) if link.sent_ns is None else max(link.sent_ns, int(t.max()))
         link.t_ns, link.ends = [], []
 

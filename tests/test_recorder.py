@@ -562,6 +562,11 @@ def test_telepresence_line_rows_and_clear(tmp_path):
     np.testing.assert_array_equal(t, _t_ns(35)[10:])
     expected = [[[[0.01 * k, 0.0, 1.0], [2.0, 1.0, 1.5]]] for k in range(10, 35)]
     np.testing.assert_allclose(np.array(strips), expected, rtol=F32_RTOL)
+    _, colours = _column(batches, "LineStrips3D:colors")
+    _, labels = _column(batches, "LineStrips3D:labels")
+    r, g, b, a = (31, 119, 180, 255)  # the first robot's colour
+    assert colours == [[(r << 24) | (g << 16) | (b << 8) | a]] * 25
+    assert labels == [["task-1: r"]] * 25
     t_clear, _ = _column(batches, "Clear:is_recursive")
     assert t_clear.tolist() == [350_000_000]
     assert "/world/telepresence/never" not in temporal
