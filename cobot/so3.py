@@ -6,6 +6,8 @@ are scalar-first ``(w, x, y, z)``.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -74,6 +76,23 @@ def quat_to_rot(q: ArrayLike) -> Mat3:
             np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
         ],
         -2,
+    )
+
+
+def quat_to_rot_floats(
+    q: tuple[float, float, float, float] | list[float],
+) -> tuple[tuple[float, float, float], ...]:
+    """:func:`quat_to_rot` of one quaternion in plain floats: the rows (3 tuples).
+
+    The same formula (normalised first); ~10x cheaper than the numpy version for
+    the per-tick path. ``q`` must be finite and non-zero (not checked)."""
+    w, x, y, z = q
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return (
+        (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+        (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+        (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
     )
 
 

@@ -81,3 +81,24 @@ class Reference:
         if float(np.abs(r.T @ r - _EYE3).max()) > 1e-6 or np.linalg.det(r) < 0:
             raise ValueError("rotation must be a proper rotation matrix")
         object.__setattr__(self, "rotation", r)
+
+
+def _trusted_state(p: Array, v: Array, q: Array, w: Array) -> RigidBodyState:
+    """A :class:`RigidBodyState` of (3,), (3,), unit (4,), (3,) float arrays the caller
+    computed from checked values (no validation: the 100 Hz path builds several a tick).
+    ``q`` must already be of unit norm."""
+    s = object.__new__(RigidBodyState)
+    object.__setattr__(s, "position_m", p)
+    object.__setattr__(s, "velocity_m_s", v)
+    object.__setattr__(s, "quat_wxyz", q)
+    object.__setattr__(s, "omega_rad_s", w)
+    return s
+
+
+def _trusted_reference(p: Array, v: Array, a: Array, r: Array, w: Array, wd: Array) -> Reference:
+    """A :class:`Reference` of finite float arrays the caller computed (no validation)."""
+    s = object.__new__(Reference)
+    d = s.__dict__
+    d["position_m"], d["velocity_m_s"], d["acceleration_m_s2"] = p, v, a
+    d["rotation"], d["omega_rad_s"], d["omega_dot_rad_s2"] = r, w, wd
+    return s

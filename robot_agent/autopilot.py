@@ -47,20 +47,21 @@ from numpy.typing import ArrayLike, NDArray
 from cobot import so3
 from cobot.attainable import analyse
 from cobot.scenario import ModuleBox
-from cobot.state import Reference, RigidBodyState
+from cobot.state import Reference, RigidBodyState, _trusted_reference
 from cobot.vehicle import Assembly, Vehicle
 from robot_agent.allocation import AllocationResult, Allocator
 from robot_agent.control import (
     ControllerParams,
     IntegralState,
+    PaperGainsFloats,
     RobustParams,
-    controller,
     integral_update,
     nominal_equivalent_wrench,
+    paper_wrench_floats,
     robust_control,
 )
 from robot_agent.estimator import EstimatorParams, StateEstimator
-from robot_agent.safety import SafetyParams, safe_acceleration
+from robot_agent.safety import SafetyParams, safe_acceleration_floats, wall_limits
 from robot_agent.trajectory import (
     Trajectory,
     limits_from_vehicle,
@@ -117,6 +118,14 @@ class Goal:
         if r is None:
             r = so3.quat_to_rot(np.asarray(self.quat_wxyz, dtype=float))
             object.__setattr__(self, "_rot", r)
+        return r
+
+    @property
+    def _rotation_rows(self) -> tuple[tuple[float, float, float], ...]:
+        r = self.__dict__.get("_rot_rows")
+        if r is None:
+            r = tuple(tuple(row) for row in self._rotation.tolist())
+            object.__setattr__(self, "_rot_rows", r)
         return r
 
 
@@ -292,6 +301,7 @@ class Autopilot:
             p.attitude_omega_n_rad_s,
             p.attitude_damping_ratio,
         )
+        self._gains_f = PaperGainsFloats.of(self.gains)
         self.limits = limits_from_vehicle(
             vehicle, p.trajectory_margin, p.max_speed_m_s, p.max_angular_speed_rad_s
         )
@@ -315,6 +325,10 @@ class Autopilot:
         )
         self._box = (
             None if self.module is None else np.array([self.module.min_m, self.module.max_m])
+        )
+        # The walls as the filter uses them (checked once, not every tick).
+        self._walls = (
+            None if self._box is None else wall_limits(self._box, self.safety.wall_margin_m)
         )
 
     # -- goals -----------------------------------------------------------------
@@ -430,11 +444,17 @@ class Autopilot:
         est = state
         state = self._at_com(est)  # what the controller flies: the centre of mass
         self._advance_goals(t_s, state)
-        ref = self._reference(t_s, state)
+        ref, ref_f = self._reference(t_s, state)
+        # The state as floats, the rotation once: the per-tick path works on floats
+        # (a numpy call on a 3-vector costs ~1 us).
+        pos = tuple(state.position_m.tolist())
+        vel = tuple(state.velocity_m_s.tolist())
+        rot = so3.quat_to_rot_floats(state.quat_wxyz.tolist())
         if self.params.controller == "robust":
             wrench = robust_control(state, ref, self._integral, self.robust)
         else:
-            wrench = controller(state, ref, self.gains)
+            om = tuple(state.omega_rad_s.tolist())
+            wrench = np.array(paper_wrench_floats(pos, vel, rot, om, ref_f, self._gains_f))
         requested = wrench
         # The mass that turned the commanded acceleration into force (identified or nominal).
         mass_kg = (
@@ -443,7 +463,7 @@ class Autopilot:
             else self.mass.mass_kg
         )
         wrench, active, dmin = self._filter(
-            state, wrench, neighbour_positions_m, neighbour_velocities_m_s, mass_kg, walls
+            pos, vel, rot, wrench, neighbour_positions_m, neighbour_velocities_m_s, mass_kg, walls
         )
         result = self.allocator.allocate(wrench, self.params.allocation)
         if self.params.controller == "robust":
@@ -466,9 +486,9 @@ class Autopilot:
                 result.achieved, self._integral, self.robust
             )
         if self._tracker.goal is not None:
-            pe, ae = self._errors(est, self._tracker.goal)
-        else:
-            pe, ae = self._errors(state, self._hold_goal)  # the hold is of the centre of mass
+            pe, ae = self._errors(est.position_m.tolist(), rot, self._tracker.goal)
+        else:  # the hold is of the centre of mass
+            pe, ae = self._errors(pos, rot, self._hold_goal)
         self._update_reached(t_s, pe, ae)
         return AutopilotOutput(
             commands=np.clip(result.commands, -1.0, 1.0),
@@ -569,49 +589,69 @@ class Autopilot:
             tuple(self._trajectory.goal_position_m), tuple(self._trajectory.goal_quat_wxyz)
         )
 
-    def _reference(self, t_s: float, state: RigidBodyState) -> Reference:
+    def _reference(self, t_s: float, state: RigidBodyState) -> tuple[Reference, _RefFloats]:
+        """The reference at ``t_s``, and the same as floats (for the controller)."""
         goal = self._tracker.goal
         if self.params.reference == "step" and goal is not None:
-            return Reference(np.asarray(self._goal_point(goal), float), rotation=goal.rotation)
+            ref = Reference(np.asarray(self._goal_point(goal), float), rotation=goal.rotation)
+            z = (0.0, 0.0, 0.0)
+            return ref, (tuple(ref.position_m.tolist()), z, z, goal._rotation_rows, z, z)
         if self._trajectory is None:  # no goal ever: hold the current estimate
             self._plan_hold(reference_from_state(state), t_s)
-        return self._trajectory.at(t_s)
+        assert self._trajectory is not None
+        f = self._trajectory.at_floats(t_s)
+        x, v, a, r, w, wd = f
+        ref = _trusted_reference(
+            np.array(x), np.array(v), np.array(a), np.array(r), np.array(w), np.array(wd)
+        )
+        return ref, f  # type: ignore[return-value]
 
     def _filter(
         self,
-        state: RigidBodyState,
+        pos: _V3,
+        vel: _V3,
+        r: _M3,
         wrench: Array,
         q: ArrayLike | None,
         qv: ArrayLike | None,
         m: float,
         walls: bool = True,
     ) -> tuple[Array, bool, float]:
-        box = self._box if walls else None
+        box = self._walls if walls else None
         if not self.params.safety or (box is None and q is None):
             return wrench, False, math.inf
-        q = np.zeros((0, 3)) if q is None else np.asarray(q, dtype=float).reshape(-1, 3)
-        qv = np.zeros_like(q) if qv is None else np.asarray(qv, dtype=float).reshape(-1, 3)
-        r = state.rotation
-        p_nom = r @ wrench[:3] / m
-        res = safe_acceleration(
-            state.position_m, state.velocity_m_s, p_nom, q, qv, box, self.safety
-        )
+        ql, qvl = _neighbours(q, qv)
+        f0, f1, f2 = wrench[:3].tolist()
+        p_nom = [(row[0] * f0 + row[1] * f1 + row[2] * f2) / m for row in r]  # R F / m
+        res = safe_acceleration_floats(list(pos), list(vel), p_nom, ql, qvl, box, self.safety)
         active = bool(len(res.active_neighbours) or len(res.active_walls) or res.relaxed)
+        a0, a1, a2 = res.acceleration_m_s2.tolist()
         if not active and not res.tie_break:
             # nothing binds: the filter only bounded |a| (keep the controller's wrench
             # unless that bound changed it)
-            if float(np.abs(res.acceleration_m_s2 - p_nom).max()) <= 1e-12:
+            if max(abs(a0 - p_nom[0]), abs(a1 - p_nom[1]), abs(a2 - p_nom[2])) <= 1e-12:
                 return wrench, False, res.min_distance_m
         out = wrench.copy()
-        out[:3] = m * (r.T @ res.acceleration_m_s2)
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = r
+        out[:3] = (  # m R^T a
+            m * (r00 * a0 + r10 * a1 + r20 * a2),
+            m * (r01 * a0 + r11 * a1 + r21 * a2),
+            m * (r02 * a0 + r12 * a1 + r22 * a2),
+        )
         return out, active, res.min_distance_m
 
-    def _errors(self, state: RigidBodyState, goal: Goal | None) -> tuple[float, float]:
+    def _errors(self, pos: _V3 | list[float], r: _M3, goal: Goal | None) -> tuple[float, float]:
+        """Distance (m) and rotation angle (rad) from the goal, in floats."""
         if goal is None:
             return 0.0, 0.0
-        pe = float(np.linalg.norm(state.position_m - np.asarray(goal.position_m)))
-        ae = so3.rotation_angle(goal._rotation.T @ state.rotation)
-        return pe, ae
+        g = goal.position_m
+        d0, d1, d2 = pos[0] - g[0], pos[1] - g[1], pos[2] - g[2]
+        pe = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        gr = goal._rotation_rows
+        # trace(G^T R) = sum of the element-wise products
+        tr = sum(gr[i][0] * r[i][0] + gr[i][1] * r[i][1] + gr[i][2] * r[i][2] for i in range(3))
+        c = (tr - 1.0) / 2.0
+        return pe, math.acos(min(1.0, max(-1.0, c)))
 
     def _update_reached(self, t_s: float, pe: float, ae: float) -> None:
         tr = self._tracker
@@ -630,6 +670,29 @@ class Autopilot:
                 tr.reached = True
         else:
             tr.inside_since_s = None
+
+
+_V3 = tuple[float, float, float]
+_M3 = tuple[_V3, _V3, _V3]
+_RefFloats = tuple[_V3, _V3, _V3, _M3, _V3, _V3]
+
+
+def _neighbours(
+    q: ArrayLike | None, qv: ArrayLike | None
+) -> tuple[list[list[float]], list[list[float]]]:
+    """The neighbours' positions and velocities as (K) lists of 3 floats, checked."""
+    if q is None:
+        return [], []
+    qa = np.asarray(q, dtype=float).reshape(-1, 3)
+    qva = np.zeros_like(qa) if qv is None else np.asarray(qv, dtype=float).reshape(-1, 3)
+    if qa.shape != qva.shape:
+        raise ValueError(
+            f"neighbour_positions_m {qa.shape} and neighbour_velocities_m_s {qva.shape} differ"
+        )
+    ql, qvl = qa.tolist(), qva.tolist()
+    if not math.isfinite(sum(map(sum, ql)) + sum(map(sum, qvl))):
+        raise ValueError("neighbour positions and velocities must be finite")
+    return ql, qvl
 
 
 def _shift_reference(ref: Reference, offset_m: Array) -> Reference:

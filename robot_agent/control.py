@@ -403,6 +403,131 @@ def controller(
     )
 
 
+V3 = tuple[float, float, float]
+M3 = tuple[V3, V3, V3]
+
+
+def _rows3(m: Array) -> M3:
+    a, b, c = m.tolist()
+    return (tuple(a), tuple(b), tuple(c))  # type: ignore[return-value]
+
+
+def _mtv(m: M3, x: V3) -> V3:
+    """``m^T x`` in floats."""
+    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = m
+    x0, x1, x2 = x
+    return (a0 * x0 + b0 * x1 + c0 * x2, a1 * x0 + b1 * x1 + c1 * x2, a2 * x0 + b2 * x1 + c2 * x2)
+
+
+def _mv3(m: M3, x: V3) -> V3:
+    x0, x1, x2 = x
+    return tuple(r0 * x0 + r1 * x1 + r2 * x2 for r0, r1, r2 in m)  # type: ignore[return-value]
+
+
+def _mtm(a: M3, b: M3) -> M3:
+    """``a^T b`` in floats."""
+    cols = tuple(zip(*a, strict=True))
+    return tuple(  # type: ignore[return-value]
+        (
+            c[0] * b[0][0] + c[1] * b[1][0] + c[2] * b[2][0],
+            c[0] * b[0][1] + c[1] * b[1][1] + c[2] * b[2][1],
+            c[0] * b[0][2] + c[1] * b[1][2] + c[2] * b[2][2],
+        )
+        for c in cols
+    )
+
+
+def _cross3(a: V3, b: V3) -> V3:
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+@dataclass(frozen=True, eq=False)
+class PaperGainsFloats:
+    """The paper controller's gains as plain floats, made once per body (the
+    per-tick path in :func:`paper_wrench_floats` avoids ~1 us per numpy call)."""
+
+    mass_kg: float
+    kx_1_s2: float
+    kv_1_s: float
+    inertia: M3
+    k_R: M3
+    k_omega: M3
+
+    @staticmethod
+    def of(params: ControllerParams) -> PaperGainsFloats:
+        g, a = params.position, params.attitude
+        return PaperGainsFloats(
+            float(g.mass_kg),
+            float(g.kx_1_s2),
+            float(g.kv_1_s),
+            _rows3(a.inertia_kg_m2),
+            _rows3(a.k_R_nm),
+            _rows3(a.k_omega_nm_s),
+        )
+
+
+def paper_wrench_floats(
+    position_m: V3,
+    velocity_m_s: V3,
+    rotation: M3,
+    omega_rad_s: V3,
+    ref: tuple[V3, V3, V3, M3, V3, V3],
+    g: PaperGainsFloats,
+) -> list[float]:
+    """:func:`controller` (the paper's feed-forward) in plain floats: the same
+    formula, the products summed in index order (numpy's BLAS may round the
+    last bit differently).
+
+    Parameters
+    ----------
+    position_m, velocity_m_s : world frame, m and m/s.
+    rotation : rows of the body-to-world rotation.
+    omega_rad_s : body-frame angular velocity, rad/s.
+    ref : the reference as :meth:`robot_agent.trajectory.Trajectory.at_floats`
+        gives it (position, velocity, acceleration, rotation rows, omega, omega_dot).
+    g : the gains.
+
+    Returns
+    -------
+    ``[Fx, Fy, Fz, Mx, My, Mz]`` body frame, N and N m.
+    """
+    xd, vd, ad, rd, wref, wdref = ref
+    kx, kv = g.kx_1_s2, g.kv_1_s
+    p = tuple(
+        ad[i] - kx * (position_m[i] - xd[i]) - kv * (velocity_m_s[i] - vd[i]) for i in range(3)
+    )
+    f = _mtv(rotation, p)  # type: ignore[arg-type]
+    m = g.mass_kg
+    transport = _mtm(rotation, rd)
+    w_d = _mv3(transport, wref)
+    wdot_d = _mv3(transport, wdref)
+    j = g.inertia
+    jw, jwd = _mv3(j, w_d), _mv3(j, wdot_d)
+    cw = _cross3(w_d, jw)
+    ff = (cw[0] + jwd[0], cw[1] + jwd[1], cw[2] + jwd[2])
+    re = _mtm(rd, rotation)
+    c = 1.0 + (re[0][0] + re[1][1] + re[2][2])
+    if c > SINGULARITY_GUARD:
+        s = 2.0 * math.sqrt(c)
+        e_r = (
+            (re[2][1] - re[1][2]) / s,
+            (re[0][2] - re[2][0]) / s,
+            (re[1][0] - re[0][1]) / s,
+        )
+    else:
+        e_r = tuple(rot_to_quat(np.array(re))[1:].tolist())
+    e_w = (omega_rad_s[0] - w_d[0], omega_rad_s[1] - w_d[1], omega_rad_s[2] - w_d[2])
+    a, b = _mv3(g.k_R, e_r), _mv3(g.k_omega, e_w)  # type: ignore[arg-type]
+    return [
+        m * f[0],
+        m * f[1],
+        m * f[2],
+        -a[0] - b[0] + ff[0],
+        -a[1] - b[1] + ff[1],
+        -a[2] - b[2] + ff[2],
+    ]
+
+
 # ---------------------------------------------------------------------------
 # Robust variant: PID, anti-windup, identification of an unknown load
 # ---------------------------------------------------------------------------

@@ -112,7 +112,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import solve_discrete_are
 
 from cobot import so3
-from cobot.state import RigidBodyState
+from cobot.state import RigidBodyState, _trusted_state
 from cobot.vehicle import MassProperties
 
 Array = NDArray[np.float64]
@@ -608,7 +608,7 @@ def estimator_update(
     if acc_b is None:
         acc_w = [0.0, 0.0, 0.0]
     else:  # the body force turns with the body: take the attitude half-way through
-        acc_w = _mv(tuple(map(tuple, so3.quat_to_rot(np.array(q_mid)).tolist())), acc_b)
+        acc_w = _mv(so3.quat_to_rot_floats(q_mid), acc_b)
     p0, v0 = s.position_m.tolist(), s.velocity_m_s.tolist()
     h2 = 0.5 * dt * dt
     p_pred = [p0[i] + v0[i] * dt + h2 * acc_w[i] for i in range(3)]
@@ -639,8 +639,17 @@ def estimator_update(
             v_new = [v_pred[i] + d_v[i] for i in range(3)]
             tr_cov = cov
 
+    # Finite by construction from checked inputs: built without re-validation, the
+    # quaternion normalised as RigidBodyState would.
+    qw, qx, qy, qz = q_new.tolist() if isinstance(q_new, np.ndarray) else q_new
+    qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
     return EstimatorState(
-        RigidBodyState(np.array(p_new), np.array(v_new), np.array(q_new), np.array(w_new)),
+        _trusted_state(
+            np.array(p_new),
+            np.array(v_new),
+            np.array((qw / qn, qx / qn, qy / qn, qz / qn)),
+            np.array(w_new),
+        ),
         tr_cov,
         att_cov,
         (nis_t, nis_a),

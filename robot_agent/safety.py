@@ -703,86 +703,139 @@ def safe_acceleration(
         raise ValueError(f"neighbour_age_s must be >= 0, got {age!r}")
     if k and age.any():
         q = q + qv * (age[:, None] if age.ndim else age)
-    a_max = params.max_acceleration_m_s2
-    a_b = params.braking_m_s2
-    # Every gap, pairs first then walls: g_ddot = -normal . u + drift (own part).
-    normals, gap, rate, drift = [], [], [], []
-    min_dist = min_gap = math.inf
-    if k:
-        rel = p - q
-        dist = np.sqrt((rel * rel).sum(axis=1))
-        min_dist = float(dist.min())
-        safe_d = np.maximum(dist, 1e-9)
-        nrm = rel / safe_d[:, None]
-        if min_dist < 1e-9:
-            nrm[dist < 1e-9] = (1.0, 0.0, 0.0)  # coincident: any fixed direction
-        w = v - qv
-        r = (nrm * w).sum(axis=1)
-        normals.append(-nrm)
-        gap.append(dist - (params.safety_distance_m + params.buffer_m))
-        rate.append(r)
-        drift.append(((w * w).sum(axis=1) - r * r) / safe_d)
+    walls = None
     if box_m is not None:
         box = np.asarray(box_m, dtype=float)
         if box.shape != (2, 3) or not np.isfinite(box).all():
             raise ValueError(f"box_m must be a finite 2 x 3 array [min, max], got {box_m!r}")
-        lo = box[0] + params.wall_margin_m
-        hi = box[1] - params.wall_margin_m
-        if (lo >= hi).any():
-            raise ValueError(f"box_m {box.tolist()} leaves no room inside the wall margin")
-        wall_gap = np.concatenate([p - lo, hi - p])
-        min_gap = float(wall_gap.min())
-        normals.append(_WALL_NORMALS)
-        gap.append(wall_gap - params.buffer_m)
-        rate.append(np.concatenate([v, -v]))
-        drift.append(np.zeros(6))
-    n_walls = 6 if box_m is not None else 0
-    if normals:
-        decel, share = _pair_and_wall_factors(k, n_walls, a_b)
-        bounds = _barrier_bounds(
-            np.concatenate(gap),
-            np.concatenate(rate),
-            np.concatenate(drift),
-            decel,
-            share,
-            params.gain_1_s,
-        )
-        keep = np.flatnonzero(bounds < a_max)  # c >= a_max: the bound already implies it
-        n_k, c_k = np.concatenate(normals)[keep], bounds[keep]
-    else:
-        keep, n_k, c_k = np.zeros(0, dtype=int), np.zeros((0, 3)), np.zeros(0)
+        walls = wall_limits(box, params.wall_margin_m)
+    return safe_acceleration_floats(
+        p.tolist(), v.tolist(), u_nom.tolist(), q.tolist(), qv.tolist(), walls, params
+    )
 
-    speed_nom = math.sqrt(float(u_nom @ u_nom))
+
+def wall_limits(box_m: Array, wall_margin_m: float) -> tuple[list[float], list[float]]:
+    """The box ``[min, max]`` (2, 3) shrunk by the wall margin, as float lists (checked)."""
+    lo = (box_m[0] + wall_margin_m).tolist()
+    hi = (box_m[1] - wall_margin_m).tolist()
+    if any(a >= b for a, b in zip(lo, hi, strict=True)):
+        raise ValueError(f"box_m {box_m.tolist()} leaves no room inside the wall margin")
+    return lo, hi
+
+
+def safe_acceleration_floats(
+    p: list[float],
+    v: list[float],
+    u_nom: list[float],
+    q: list[list[float]],
+    qv: list[list[float]],
+    walls: tuple[list[float], list[float]] | None,
+    params: SafetyParams,
+) -> SafetyResult:
+    """:func:`safe_acceleration` on checked inputs in plain floats: own position,
+    velocity and nominal acceleration (3 finite floats each), the neighbours'
+    positions (carried forward already) and velocities (K lists of 3 finite
+    floats), the box shrunk by the wall margin (:func:`wall_limits`) or None.
+
+    The barrier bounds are the same element-wise operations as the numpy form (the
+    same floats); only when some constraint can bind are arrays built for the QP.
+    """
+    a_max = params.max_acceleration_m_s2
+    a_b = params.braking_m_s2
+    gain = params.gain_1_s
+    buf = params.buffer_m
+    k = len(q)
+    # Every gap, pairs first then walls: g_ddot = -normal . u + drift (own part).
+    normals: list[tuple[float, float, float]] = []
+    bounds: list[float] = []
+    min_dist = min_gap = math.inf
+    p0, p1, p2 = p
+    v0, v1, v2 = v
+    if k:
+        a2 = 2.0 * a_b  # a pair brakes with both robots: A = 2 a_b, own share 1/2
+        sd = params.safety_distance_m + buf
+        for (q0, q1, q2), (w0, w1, w2) in zip(q, qv, strict=True):
+            r0, r1, r2 = p0 - q0, p1 - q1, p2 - q2
+            dist = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+            if dist < min_dist:
+                min_dist = dist
+            safe_d = max(dist, 1e-9)
+            if dist < 1e-9:
+                n0, n1, n2 = 1.0, 0.0, 0.0  # coincident: any fixed direction
+            else:
+                n0, n1, n2 = r0 / safe_d, r1 / safe_d, r2 / safe_d
+            w0, w1, w2 = v0 - w0, v1 - w1, v2 - w2
+            rate = n0 * w0 + n1 * w1 + n2 * w2
+            drift = ((w0 * w0 + w1 * w1 + w2 * w2) - rate * rate) / safe_d
+            normals.append((-n0, -n1, -n2))
+            bounds.append(0.5 * (drift - _least(dist - sd, rate, a2, gain)))
+    if walls is not None:
+        lo, hi = walls
+        gaps = (p0 - lo[0], p1 - lo[1], p2 - lo[2], hi[0] - p0, hi[1] - p1, hi[2] - p2)
+        min_gap = min(gaps)
+        rates = (v0, v1, v2, -v0, -v1, -v2)
+        for i in range(6):
+            normals.append(_WALL_NORMAL_ROWS[i])
+            bounds.append(1.0 * (0.0 - _least(gaps[i] - buf, rates[i], a_b, gain)))
+    keep = [i for i, c in enumerate(bounds) if c < a_max]  # c >= a_max: the bound implies it
+
+    ux, uy, uz = u_nom
+    speed_nom = math.sqrt(ux * ux + uy * uy + uz * uz)
     if speed_nom > a_max:
-        u_nom = u_nom * (a_max / speed_nom)
+        f = a_max / speed_nom
+        ux, uy, uz = ux * f, uy * f, uz * f
         speed_nom = a_max
-    u, relax = _solve(u_nom, n_k, c_k, a_max)
+    if not keep:
+        # Nothing can bind (the usual case in open space): the nominal within the ball.
+        nu0 = math.sqrt(ux * ux + uy * uy + uz * uz)
+        if nu0 > a_max:
+            f = a_max / nu0
+            ux, uy, uz = ux * f, uy * f, uz * f
+        return SafetyResult(np.array((ux, uy, uz)), (), (), min_dist, min_gap, False, 0.0, False, 0)
+    keep_a = np.array(keep, dtype=int)
+    n_k = np.array([normals[i] for i in keep])
+    c_k = np.array([bounds[i] for i in keep])
+    u_nom_a = np.array((ux, uy, uz))
+    u, relax = _solve(u_nom_a, n_k, c_k, a_max)
     active = _active(u, n_k, c_k, relax)
     tie = False
-    if params.tie_break_deg > 0 and speed_nom > 1e-9 and (keep[active] < k).any():
+    if params.tie_break_deg > 0 and speed_nom > 1e-9 and (keep_a[active] < k).any():
         # A neighbour holds this robot: turn right, more the slower it goes.
-        stall = max(0.0, 1.0 - math.sqrt(float(v @ v)) / params.tie_break_speed_m_s)
+        stall = max(0.0, 1.0 - math.sqrt(v0 * v0 + v1 * v1 + v2 * v2) / params.tie_break_speed_m_s)
         if stall > 0.0:
             psi = math.radians(params.tie_break_deg * stall)
-            ahead = u_nom / speed_nom
+            ahead = u_nom_a / speed_nom
             lateral = _right_of(ahead, np.asarray(params.up, dtype=float))
             turned = speed_nom * (math.cos(psi) * ahead + math.sin(psi) * lateral)
             u2, relax2 = _solve(turned, n_k, c_k, a_max)
             if relax2 <= relax + _TOL:  # never trade safety for the tie-break
                 u, relax, tie = u2, relax2, True
                 active = _active(u, n_k, c_k, relax)
-    hit = keep[active]
+    hit = keep_a[active].tolist()
     return SafetyResult(
         u,
-        tuple(int(i) for i in hit if i < k),
+        tuple(i for i in hit if i < k),
         tuple(_WALL_NAMES[i - k] for i in hit if i >= k),
         min_dist,
         min_gap,
         relax > 0.0,
         relax,
         tie,
-        len(c_k),
+        len(keep),
     )
+
+
+def _least(gap: float, rate: float, decel: float, gain: float) -> float:
+    """The floats of :func:`_barrier_bounds`' ``least`` for one constraint."""
+    mag = abs(gap)
+    sign = 1.0 if gap > 0.0 else (-1.0 if gap < 0.0 else 0.0)
+    h = rate + sign * math.sqrt(2.0 * decel * mag)
+    return -gain * h - decel * rate / math.sqrt(2.0 * decel * max(mag, _GAP_FLOOR_M))
+
+
+_WALL_NORMAL_ROWS: tuple[tuple[float, float, float], ...] = tuple(
+    tuple(r) for r in np.concatenate([-np.eye(3), np.eye(3)]).tolist()
+)
 
 
 def _solve(u0: Array, n: Array, c: Array, a_max: float) -> tuple[Array, float]:

@@ -60,7 +60,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from cobot.attainable import analyse
 from cobot.so3 import hat, quat_to_rot, rot_to_quat, vee
-from cobot.state import Reference, RigidBodyState
+from cobot.state import Reference, RigidBodyState, _trusted_reference
 from cobot.vehicle import MassProperties
 
 Array = NDArray[np.float64]
@@ -266,12 +266,34 @@ class _SplitMove:
         return max(self.along.duration_s, self.across.duration_s)
 
     def at(self, t: float) -> tuple[Array, Array, Array]:
+        x, v, a = self.at_floats(t)
+        return np.array(x), np.array(v), np.array(a)
+
+    def at_floats(self, t: float) -> tuple[V3, V3, V3]:
+        """:meth:`at` as float tuples (the same operations, element by element)."""
+        f = self.__dict__.get("_floats")
+        if f is None:  # the frozen arrays as floats, once
+            f = (
+                tuple(self.origin.tolist()),
+                tuple(self.axis_1.tolist()),
+                tuple(self.axis_2.tolist()),
+                tuple(self.goal.tolist()),
+            )
+            object.__setattr__(self, "_floats", f)
+        o, e1, e2, g = f
         if t >= self.duration_s:
-            return self.goal.copy(), np.zeros(3), np.zeros(3)
+            return g, _ZERO3, _ZERO3
         x1, v1, a1 = self.along.at(t)
         x2, v2, a2 = self.across.at(t)
-        e1, e2 = self.axis_1, self.axis_2
-        return self.origin + x1 * e1 + x2 * e2, v1 * e1 + v2 * e2, a1 * e1 + a2 * e2
+        return (
+            (
+                o[0] + x1 * e1[0] + x2 * e2[0],
+                o[1] + x1 * e1[1] + x2 * e2[1],
+                o[2] + x1 * e1[2] + x2 * e2[2],
+            ),
+            (v1 * e1[0] + v2 * e2[0], v1 * e1[1] + v2 * e2[1], v1 * e1[2] + v2 * e2[2]),
+            (a1 * e1[0] + a2 * e2[0], a1 * e1[1] + a2 * e2[1], a1 * e1[2] + a2 * e2[2]),
+        )
 
 
 @dataclass(frozen=True)
@@ -291,12 +313,21 @@ class VectorProfile:
 
         Before 0 it is the start; after :attr:`duration_s` it is the goal at rest.
         """
+        x, v, a = self.at_floats(t_s)
+        return np.array(x), np.array(v), np.array(a)
+
+    def at_floats(self, t_s: float) -> tuple[V3, V3, V3]:
+        """:meth:`at` as float tuples."""
         t = max(float(t_s), 0.0)
         for move in self.moves:
             if t < move.duration_s:
-                return move.at(t)
+                return move.at_floats(t)
             t -= move.duration_s
-        return self.goal.copy(), np.zeros(3), np.zeros(3)
+        g = self.__dict__.get("_goal")
+        if g is None:
+            g = tuple(self.goal.tolist())
+            object.__setattr__(self, "_goal", g)
+        return g, _ZERO3, _ZERO3
 
 
 def plan_vector(
@@ -460,6 +491,82 @@ def _body_rates(phi: Array, phi_dot: Array, phi_ddot: Array) -> tuple[Array, Arr
     return jr @ phi_dot, jr @ phi_ddot + jr_dot @ phi_dot
 
 
+V3 = tuple[float, float, float]
+M3 = tuple[V3, V3, V3]
+_ZERO3: V3 = (0.0, 0.0, 0.0)
+
+
+def _rows(m: Array) -> M3:
+    a, b, c = m.tolist()
+    return (tuple(a), tuple(b), tuple(c))  # type: ignore[return-value]
+
+
+def _mm(a: M3, b: M3) -> M3:
+    """3x3 product in floats."""
+    (b00, b01, b02), (b10, b11, b12), (b20, b21, b22) = b
+    return tuple(  # type: ignore[return-value]
+        (
+            r0 * b00 + r1 * b10 + r2 * b20,
+            r0 * b01 + r1 * b11 + r2 * b21,
+            r0 * b02 + r1 * b12 + r2 * b22,
+        )
+        for r0, r1, r2 in a
+    )
+
+
+def _mv3(a: M3, x: V3) -> V3:
+    x0, x1, x2 = x
+    return tuple(r0 * x0 + r1 * x1 + r2 * x2 for r0, r1, r2 in a)  # type: ignore[return-value]
+
+
+def _hat_f(v: V3) -> M3:
+    x, y, z = v
+    return ((0.0, -z, y), (z, 0.0, -x), (-y, x, 0.0))
+
+
+def _lin(terms: tuple[tuple[float, M3], ...]) -> M3:
+    """``sum c_k M_k`` of 3x3 float matrices, in the order given."""
+    out = [[0.0] * 3 for _ in range(3)]
+    first = True
+    for c, m in terms:
+        for i in range(3):
+            row, mr = out[i], m[i]
+            for j in range(3):
+                row[j] = c * mr[j] if first else row[j] + c * mr[j]
+        first = False
+    return tuple(tuple(r) for r in out)  # type: ignore[return-value]
+
+
+_I3F: M3 = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+
+
+def _exp_f(phi: V3) -> M3:
+    """:func:`_exp` in floats."""
+    x, y, z = phi
+    th = math.sqrt(x * x + y * y + z * z)
+    k = _hat_f(phi)
+    k2 = _mm(k, k)
+    if th < 1e-8:
+        return _lin(((1.0, _I3F), (1.0, k), (0.5, k2)))
+    return _lin(((1.0, _I3F), (math.sin(th) / th, k), ((1.0 - math.cos(th)) / th**2, k2)))
+
+
+def _body_rates_f(phi: V3, phi_dot: V3, phi_ddot: V3) -> tuple[V3, V3]:
+    """:func:`_body_rates` in floats."""
+    x, y, z = phi
+    th = math.sqrt(x * x + y * y + z * z)
+    a, b, da, db = _jr_coeffs(th)
+    k, kd = _hat_f(phi), _hat_f(phi_dot)
+    k2 = _mm(k, k)
+    jr = _lin(((1.0, _I3F), (-a, k), (b, k2)))
+    rate = x * phi_dot[0] + y * phi_dot[1] + z * phi_dot[2]  # th * th_dot
+    sym = _lin(((1.0, _mm(kd, k)), (1.0, _mm(k, kd))))
+    jr_dot = _lin(((-da * rate, k), (-a, kd), (db * rate, k2), (b, sym)))
+    w = _mv3(jr, phi_dot)
+    u, v = _mv3(jr, phi_ddot), _mv3(jr_dot, phi_dot)
+    return w, (u[0] + v[0], u[1] + v[1], u[2] + v[2])
+
+
 @dataclass(frozen=True)
 class RotationProfile:
     """``R_d(t) = R_0 Exp(phi(t))`` with a planned rotation vector ``phi(t)``."""
@@ -474,11 +581,21 @@ class RotationProfile:
 
     def at(self, t_s: float) -> tuple[Array, Array, Array]:
         """``R_d`` (3, 3), ``omega_d``, ``omega_dot_d`` (3,) body frame, ``t_s`` after the plan."""
+        r, w, wd = self.at_floats(t_s)
+        return np.array(r), np.array(w), np.array(wd)
+
+    def at_floats(self, t_s: float) -> tuple[M3, V3, V3]:
+        """:meth:`at` in plain floats (rows of ``R_d``): numpy costs ~1 us a call on
+        3-vectors, and this is on the 100 Hz path."""
+        f = self.__dict__.get("_floats")
+        if f is None:
+            f = (_rows(self.rotation_0), _rows(self.goal_rotation))
+            object.__setattr__(self, "_floats", f)
         if t_s >= self.duration_s:
-            return self.goal_rotation.copy(), np.zeros(3), np.zeros(3)
-        p, pd, pdd = self.phi.at(t_s)
-        omega, omega_dot = _body_rates(p, pd, pdd)
-        return self.rotation_0 @ _exp(p), omega, omega_dot
+            return f[1], _ZERO3, _ZERO3
+        p, pd, pdd = self.phi.at_floats(t_s)
+        omega, omega_dot = _body_rates_f(p, pd, pdd)
+        return _mm(f[0], _exp_f(p)), omega, omega_dot
 
 
 def _rotation(r: ArrayLike, name: str) -> Array:
@@ -555,10 +672,18 @@ class Trajectory:
         """The reference at time ``t_s`` (clamped to the start before ``start_time_s``)."""
         if not math.isfinite(t_s):
             raise ValueError(f"time must be finite, got {t_s!r}")
+        x, v, a, r, w, wd = self.at_floats(t_s)
+        return _trusted_reference(
+            np.array(x), np.array(v), np.array(a), np.array(r), np.array(w), np.array(wd)
+        )
+
+    def at_floats(self, t_s: float) -> tuple[V3, V3, V3, M3, V3, V3]:
+        """:meth:`at` as float tuples: position, velocity, acceleration, the rows of
+        the rotation, angular velocity and acceleration (finite by construction)."""
         tau = t_s - self.start_time_s
-        x, v, a = self.translation.at(tau)
-        r, w, wd = self.attitude.at(tau)
-        return Reference(x, v, a, r, w, wd)
+        x, v, a = self.translation.at_floats(tau)
+        r, w, wd = self.attitude.at_floats(tau)
+        return x, v, a, r, w, wd
 
 
 def reference_from_state(state: RigidBodyState) -> Reference:
