@@ -180,10 +180,10 @@ def _timed_agent(session: zenoh.Session, keys: wire.Keys, stop: threading.Event,
     times: dict[str, list[float]] = {"step": [], "update": [], "gather": [], "put": []}
 
     def timed(name: str, fn: Callable[..., object]) -> Callable[..., object]:
-        def wrapper(*args: object) -> object:
+        def wrapper(*args: object, **kwargs: object) -> object:
             t0 = time.perf_counter()
             try:
-                return fn(*args)
+                return fn(*args, **kwargs)
             finally:
                 times[name].append(time.perf_counter() - t0)
 

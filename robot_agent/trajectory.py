@@ -524,20 +524,15 @@ def _hat_f(v: V3) -> M3:
     return ((0.0, -z, y), (z, 0.0, -x), (-y, x, 0.0))
 
 
-def _lin(terms: tuple[tuple[float, M3], ...]) -> M3:
-    """``sum c_k M_k`` of 3x3 float matrices, in the order given."""
-    out = [[0.0] * 3 for _ in range(3)]
-    first = True
-    for c, m in terms:
-        for i in range(3):
-            row, mr = out[i], m[i]
-            for j in range(3):
-                row[j] = c * mr[j] if first else row[j] + c * mr[j]
-        first = False
-    return tuple(tuple(r) for r in out)  # type: ignore[return-value]
-
-
 _I3F: M3 = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+
+
+def _i_plus(c1: float, m1: M3, c2: float, m2: M3) -> M3:
+    """``I + c1 m1 + c2 m2`` element-wise, summed left to right (as numpy does)."""
+    return tuple(  # type: ignore[return-value]
+        tuple(e + c1 * x + c2 * y for e, x, y in zip(ri, r1, r2, strict=True))
+        for ri, r1, r2 in zip(_I3F, m1, m2, strict=True)
+    )
 
 
 def _exp_f(phi: V3) -> M3:
@@ -547,8 +542,8 @@ def _exp_f(phi: V3) -> M3:
     k = _hat_f(phi)
     k2 = _mm(k, k)
     if th < 1e-8:
-        return _lin(((1.0, _I3F), (1.0, k), (0.5, k2)))
-    return _lin(((1.0, _I3F), (math.sin(th) / th, k), ((1.0 - math.cos(th)) / th**2, k2)))
+        return _i_plus(1.0, k, 0.5, k2)
+    return _i_plus(math.sin(th) / th, k, (1.0 - math.cos(th)) / th**2, k2)
 
 
 def _body_rates_f(phi: V3, phi_dot: V3, phi_ddot: V3) -> tuple[V3, V3]:
@@ -558,12 +553,19 @@ def _body_rates_f(phi: V3, phi_dot: V3, phi_ddot: V3) -> tuple[V3, V3]:
     a, b, da, db = _jr_coeffs(th)
     k, kd = _hat_f(phi), _hat_f(phi_dot)
     k2 = _mm(k, k)
-    jr = _lin(((1.0, _I3F), (-a, k), (b, k2)))
+    jr = _i_plus(-a, k, b, k2)
     rate = x * phi_dot[0] + y * phi_dot[1] + z * phi_dot[2]  # th * th_dot
-    sym = _lin(((1.0, _mm(kd, k)), (1.0, _mm(k, kd))))
-    jr_dot = _lin(((-da * rate, k), (-a, kd), (db * rate, k2), (b, sym)))
+    c1, c3 = -da * rate, db * rate
+    kdk, kkd = _mm(kd, k), _mm(k, kd)
+    jr_dot = tuple(
+        tuple(
+            c1 * e1 - a * e2 + c3 * e3 + b * (e4 + e5)
+            for e1, e2, e3, e4, e5 in zip(r1, r2, r3, r4, r5, strict=True)
+        )
+        for r1, r2, r3, r4, r5 in zip(k, kd, k2, kdk, kkd, strict=True)
+    )
     w = _mv3(jr, phi_dot)
-    u, v = _mv3(jr, phi_ddot), _mv3(jr_dot, phi_dot)
+    u, v = _mv3(jr, phi_ddot), _mv3(jr_dot, phi_dot)  # type: ignore[arg-type]
     return w, (u[0] + v[0], u[1] + v[1], u[2] + v[2])
 
 

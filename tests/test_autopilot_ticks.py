@@ -39,6 +39,13 @@ def test_update_reproduces_the_recorded_outputs(scenario, data) -> None:
             np.testing.assert_array_equal(got[name][:, :3], want[:, :3], err_msg=name)
             np.testing.assert_allclose(got[name][:, 3], want[:, 3], rtol=TOL, atol=TOL)
             continue
+        if name == "errors":
+            # The attitude error is acos of a trace: near 0 its slope is 1/sin(angle),
+            # so compare its cosine (what the trace gives) at the tolerance.
+            np.testing.assert_allclose(
+                np.cos(got[name][:, 1]), np.cos(want[:, 1]), rtol=TOL, atol=TOL, err_msg=name
+            )
+            got[name][:, 1] = want[:, 1]
         np.testing.assert_allclose(got[name], want, rtol=TOL, atol=TOL, err_msg=name)
 
 

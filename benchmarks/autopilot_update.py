@@ -1,0 +1,139 @@
+"""``Autopilot.update`` per tick: this tree's code against a baseline commit, same run.
+
+The baseline is the code before the per-tick path was made cheaper (default
+``fd50fda``, main when the work started): its ``cobot`` and ``robot_agent``
+are taken with ``git archive`` into a temporary directory, and each variant
+runs in its own process with its packages first on ``PYTHONPATH``. Both replay
+the same recorded ticks (``tests/data/autopilot_ticks.npz``, see
+``tests/autopilot_ticks.py``) open loop through a fresh autopilot:
+
+* ``hold``: no goal, paper sensor noise (the estimator), the module's walls, no
+  neighbour: what ``cobot agent`` does in ``benchmarks/loop_latency.py``;
+* ``turn``: a trajectory with a 90 degree turn, a neighbour crossing (the
+  safety filter binds);
+* ``saturate``: the robust controller on a saturating step;
+* ``stack``: a two-robot assembly (centre of mass off the origin), a neighbour.
+
+The processes alternate for ``--rounds`` rounds; each reports the mean time per
+tick of its best of ``--repeats`` replays; the table gives the median over the
+rounds and the ratio baseline / new. The machine is shared: the load average
+is printed.
+
+    .venv/bin/python benchmarks/autopilot_update.py [--rounds 5] [--repeats 3] [--baseline fd50fda]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+NAMES = ("hold", "turn", "saturate", "stack")
+
+
+def worker(repeats: int) -> None:
+    """Time the replays with whatever ``robot_agent`` is first on the path; print JSON."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    import dataclasses
+
+    import autopilot_ticks as T  # noqa: N812
+
+    from cobot.scenario import ModuleBox
+
+    data = T.load()
+    module = ModuleBox()
+    scenarios = {s.name: s for s in T.SCENARIOS}
+    # The hold: the turn's sensor readings, no goal and no neighbour.
+    hold = dataclasses.replace(scenarios["turn"], name="hold")
+    out: dict[str, float] = {}
+    for name in NAMES:
+        s = hold if name == "hold" else scenarios[name]
+        inputs = T.inputs_of(data, "turn" if name == "hold" else name)
+        if name == "hold":
+            inputs = dict(inputs, nq=inputs["nq"] * float("nan"))
+        best = float("inf")
+        for _ in range(repeats):
+            ap = T.make_autopilot(s, module)
+            if name == "hold":
+                ap.hold()
+            ticks = []
+            for k in range(len(inputs["t"])):
+                x = inputs["x"][k]
+                st = T.RigidBodyState(x[0:3], x[3:6], x[6:10], x[10:13])
+                nq = inputs["nq"][k]
+                q = qv = None
+                if nq[0] == nq[0]:  # not NaN: a neighbour
+                    q, qv = nq[None, :], inputs["nv"][k][None, :]
+                ticks.append((float(inputs["t"][k]), st, q, qv))
+            t0 = time.perf_counter()
+            for t, st, q, qv in ticks:
+                ap.update(t, st, q, qv)
+            best = min(best, (time.perf_counter() - t0) / len(ticks))
+        out[name] = best * 1e6
+    import robot_agent
+
+    out["_from"] = str(Path(robot_agent.__file__).parent)  # type: ignore[assignment]
+    print(json.dumps(out))
+
+
+def run_variant(pythonpath: str, repeats: int) -> dict[str, float]:
+    env = dict(os.environ, PYTHONPATH=pythonpath)
+    res = subprocess.run(
+        [sys.executable, __file__, "--worker", "--repeats", str(repeats)],
+        env=env,
+        check=True,
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rounds", type=int, default=5, help="alternating rounds per variant")
+    ap.add_argument("--repeats", type=int, default=3, help="replays per round (best taken)")
+    ap.add_argument("--baseline", default="fd50fda", help="git revision of the baseline")
+    ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.worker:
+        worker(a.repeats)
+        return
+    if a.rounds < 1 or a.repeats < 1:
+        ap.error("--rounds and --repeats must be >= 1")
+    with tempfile.TemporaryDirectory(prefix="autopilot-baseline-") as tmp:
+        archive = subprocess.run(
+            ["git", "archive", a.baseline, "cobot", "robot_agent"],
+            cwd=ROOT,
+            check=True,
+            capture_output=True,
+        ).stdout
+        subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
+        runs: dict[str, list[dict[str, float]]] = {"baseline": [], "new": []}
+        for r in range(a.rounds):
+            order = ("baseline", "new") if r % 2 == 0 else ("new", "baseline")
+            for v in order:
+                runs[v].append(run_variant(tmp if v == "baseline" else str(ROOT), a.repeats))
+    for v in runs:
+        print(f"{v:8} code from {runs[v][0]['_from']}")
+    load = os.getloadavg()[0]
+    print(
+        f"Autopilot.update per tick, median over {a.rounds} alternating rounds "
+        f"(best of {a.repeats} replays each); {os.cpu_count()} cores, 1-min load {load:.1f}"
+    )
+    print(f"{'scenario':10} {'baseline us':>12} {'new us':>8} {'baseline/new':>13}")
+    for name in NAMES:
+        b = statistics.median(x[name] for x in runs["baseline"])
+        n = statistics.median(x[name] for x in runs["new"])
+        print(f"{name:10} {b:12.1f} {n:8.1f} {b / n:12.2f}x")
+
+
+if __name__ == "__main__":
+    main()
