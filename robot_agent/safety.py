@@ -607,23 +607,6 @@ def least_violation(normals: ArrayLike, bounds: ArrayLike, radius: float) -> tup
 # ---------------------------------------------------------------------------
 
 
-def _barrier_bounds(
-    gap: Array, rate: Array, drift: Array, decel: Array, share: Array, gain: float
-) -> Array:
-    """Bounds ``c`` of the half-spaces ``n . u <= c`` for gaps ``g`` whose second
-    derivative is ``-n . u + drift`` (own part only).
-
-    The CBF asks ``g_ddot >= -gain h - A g_dot / sqrt(2 A g)`` with ``h = g_dot +
-    sqrt(2 A g)``; the robot takes ``share`` of it (1/2 for a pair, 1 for a wall).
-    A negative gap (already inside) gives a negative ``h``: the constraint then
-    pushes out instead of merely braking.
-    """
-    mag = np.abs(gap)
-    h = rate + np.sign(gap) * np.sqrt(2.0 * decel * mag)
-    least = -gain * h - decel * rate / np.sqrt(2.0 * decel * np.maximum(mag, _GAP_FLOOR_M))
-    return share * (drift - least)
-
-
 def _as_points(x: ArrayLike, name: str) -> Array:
     a = np.asarray(x, dtype=float)
     if a.size == 0:
@@ -638,18 +621,6 @@ def _as_vec(x: ArrayLike, name: str) -> Array:
     if a.shape != (3,) or not np.isfinite(a).all():
         raise ValueError(f"{name} must be 3 finite numbers, got {x!r}")
     return a
-
-
-_WALL_NORMALS = np.concatenate([-np.eye(3), np.eye(3)])
-
-
-@functools.lru_cache(maxsize=256)
-def _pair_and_wall_factors(k: int, n_walls: int, a_b: float) -> tuple[Array, Array]:
-    """Barrier deceleration ``A`` and own share per constraint (pairs, then walls)."""
-    decel = np.concatenate([np.full(k, 2.0 * a_b), np.full(n_walls, a_b)])
-    share = np.concatenate([np.full(k, 0.5), np.ones(n_walls)])
-    decel.flags.writeable = share.flags.writeable = False  # cached: shared by every call
-    return decel, share
 
 
 def safe_acceleration(
@@ -826,7 +797,16 @@ def safe_acceleration_floats(
 
 
 def _least(gap: float, rate: float, decel: float, gain: float) -> float:
-    """The floats of :func:`_barrier_bounds`' ``least`` for one constraint."""
+    """The least ``g_ddot`` the barrier allows for a gap ``gap`` (m) closing at
+    ``rate`` with braking ``decel``; the bound is ``share * (drift - least)``.
+
+    Bounds ``c`` of the half-spaces ``n . u <= c`` for gaps ``g`` whose second
+    derivative is ``-n . u + drift`` (own part only): the CBF asks ``g_ddot >=
+    -gain h - A g_dot / sqrt(2 A g)`` with ``h = g_dot + sqrt(2 A g)``; the robot
+    takes ``share`` of it (1/2 for a pair, 1 for a wall). A negative gap (already
+    inside) gives a negative ``h``: the constraint then pushes out instead of
+    merely braking.
+    """
     mag = abs(gap)
     sign = 1.0 if gap > 0.0 else (-1.0 if gap < 0.0 else 0.0)
     h = rate + sign * math.sqrt(2.0 * decel * mag)
