@@ -8,7 +8,9 @@ the same recorded ticks (``tests/data/autopilot_ticks.npz``, see
 ``tests/autopilot_ticks.py``) open loop through a fresh autopilot:
 
 * ``hold``: no goal, paper sensor noise (the estimator), the module's walls, no
-  neighbour: what ``cobot agent`` does in ``benchmarks/loop_latency.py``;
+  neighbour: what ``cobot agent`` does in ``benchmarks/loop_latency.py`` (ticks
+  from 2.5 s on); ``settle`` is its first 2 s, when the hold is re-planned on the
+  filtered estimate every tick;
 * ``turn``: a trajectory with a 90 degree turn, a neighbour crossing (the
   safety filter binds);
 * ``saturate``: the robust controller on a saturating step;
@@ -35,7 +37,10 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-NAMES = ("hold", "turn", "saturate", "stack")
+NAMES = ("settle", "hold", "turn", "saturate", "stack")
+#: The hold's ticks: the first 2 s re-plan the hold on the filtered estimate each
+#: tick (AutopilotParams.initial_hold_settle_s), later ones only fly it.
+SETTLE, STEADY = slice(0, 200), slice(250, None)
 
 
 def worker(repeats: int) -> None:
@@ -53,12 +58,13 @@ def worker(repeats: int) -> None:
     # The hold: the turn's sensor readings, no goal and no neighbour.
     hold = dataclasses.replace(scenarios["turn"], name="hold")
     out: dict[str, float] = {}
-    for name in NAMES:
+    for name in NAMES[1:]:
         s = hold if name == "hold" else scenarios[name]
         inputs = T.inputs_of(data, "turn" if name == "hold" else name)
         if name == "hold":
             inputs = dict(inputs, nq=inputs["nq"] * float("nan"))
         best = float("inf")
+        best_settle = float("inf")
         for _ in range(repeats):
             ap = T.make_autopilot(s, module)
             if name == "hold":
@@ -72,11 +78,19 @@ def worker(repeats: int) -> None:
                 if nq[0] == nq[0]:  # not NaN: a neighbour
                     q, qv = nq[None, :], inputs["nv"][k][None, :]
                 ticks.append((float(inputs["t"][k]), st, q, qv))
-            t0 = time.perf_counter()
+            pc = time.perf_counter
+            per = []
             for t, st, q, qv in ticks:
+                t0 = pc()
                 ap.update(t, st, q, qv)
-            best = min(best, (time.perf_counter() - t0) / len(ticks))
+                per.append(pc() - t0)
+            if name == "hold":
+                best_settle = min(best_settle, statistics.fmean(per[SETTLE]))
+                per = per[STEADY]
+            best = min(best, statistics.fmean(per))
         out[name] = best * 1e6
+        if name == "hold":
+            out["settle"] = best_settle * 1e6
     import robot_agent
 
     out["_from"] = str(Path(robot_agent.__file__).parent)  # type: ignore[assignment]

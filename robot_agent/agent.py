@@ -73,7 +73,7 @@ from numpy.typing import NDArray
 from cobot import net, so3, wire
 from cobot.errors import UsageError, check_number_flag
 from cobot.scenario import ModuleBox, ScenarioError, load_vehicle
-from cobot.state import RigidBodyState
+from cobot.state import RigidBodyState, _trusted_state
 from cobot.vehicle import Vehicle
 from robot_agent.autopilot import (
     Autopilot,
@@ -193,11 +193,16 @@ class AgentOptions:
 
 def state_from_sensors(msg: wire.Sensors) -> RigidBodyState:
     """The estimate a :class:`cobot.wire.Sensors` message carries (built exactly as
-    :meth:`sim.sensors.StateBatch.state` builds it, so in-process runs match)."""
-    return RigidBodyState(
+    :meth:`sim.sensors.StateBatch.state` builds it, so in-process runs match).
+
+    The message's fields are already checked (finite, the quaternion of unit norm
+    within the wire's tolerance): only the quaternion is normalised, as
+    :class:`RigidBodyState` does, without checking everything again."""
+    q = np.array(msg.quat_wxyz, dtype=float)
+    return _trusted_state(
         np.array(msg.position_m, dtype=float),
         np.array(msg.velocity_m_s, dtype=float),
-        np.array(msg.quat_wxyz, dtype=float),
+        q / np.linalg.norm(q),
         np.array(msg.omega_rad_s, dtype=float),
     )
 
