@@ -17,6 +17,9 @@ measured state, and the neighbour's position and velocity. Running this module
 writes the reference file::
 
     .venv/bin/python tests/autopilot_ticks.py tests/data/autopilot_ticks.npz
+
+The committed file was written by main's code at fd50fda (before the per-tick
+path was made cheaper); rewriting it with newer code would pin that code instead.
 """
 
 from __future__ import annotations
@@ -29,7 +32,6 @@ from pathlib import Path
 
 import numpy as np
 
-from cobot import so3
 from cobot.state import RigidBodyState
 from cobot.vehicle import Assembly, Vehicle, combine, space_cobot
 from robot_agent.autopilot import Autopilot, AutopilotOutput, AutopilotParams, Goal
@@ -265,4 +267,3 @@ def main(path: str) -> None:
 
 if __name__ == "__main__":
     main(sys.argv[1] if len(sys.argv) > 1 else str(DATA))
-    _ = so3  # kept for scenario edits (rotations of goals)
