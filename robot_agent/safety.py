@@ -786,20 +786,11 @@ def safe_acceleration_floats(
     if k:
         a2 = 2.0 * a_b  # a pair brakes with both robots: A = 2 a_b, own share 1/2
         sd = params.safety_distance_m + buf
-        for (q0, q1, q2), (w0, w1, w2) in zip(q, qv, strict=True):
-            r0, r1, r2 = p0 - q0, p1 - q1, p2 - q2
-            dist = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+        for qi, wi in zip(q, qv, strict=True):
+            dist, normal, rate, drift = _sphere_gap(p, v, qi, wi)
             if dist < min_dist:
                 min_dist = dist
-            safe_d = max(dist, 1e-9)
-            if dist < 1e-9:
-                n0, n1, n2 = 1.0, 0.0, 0.0  # coincident: any fixed direction
-            else:
-                n0, n1, n2 = r0 / safe_d, r1 / safe_d, r2 / safe_d
-            w0, w1, w2 = v0 - w0, v1 - w1, v2 - w2
-            rate = n0 * w0 + n1 * w1 + n2 * w2
-            drift = ((w0 * w0 + w1 * w1 + w2 * w2) - rate * rate) / safe_d
-            normals.append((-n0, -n1, -n2))
+            normals.append(normal)
             bounds.append(0.5 * (drift - _least(dist - sd, rate, a2, gain)))
     if walls is not None:
         lo, hi = walls
@@ -814,20 +805,11 @@ def safe_acceleration_floats(
     if obstacles is not None:
         # As a pair row, but the obstacle's velocity is its own (it does not brake):
         # the robot alone brakes (A = a_b) and takes the whole constraint (share 1).
-        for (o0, o1, o2), (w0, w1, w2), d_o in zip(*obstacles, strict=True):
-            r0, r1, r2 = p0 - o0, p1 - o1, p2 - o2
-            dist = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+        for oi, wi, d_o in zip(*obstacles, strict=True):
+            dist, normal, rate, drift = _sphere_gap(p, v, oi, wi)
             if dist - d_o < min_obs_gap:
                 min_obs_gap = dist - d_o
-            safe_d = max(dist, 1e-9)
-            if dist < 1e-9:
-                n0, n1, n2 = 1.0, 0.0, 0.0  # coincident: any fixed direction
-            else:
-                n0, n1, n2 = r0 / safe_d, r1 / safe_d, r2 / safe_d
-            w0, w1, w2 = v0 - w0, v1 - w1, v2 - w2
-            rate = n0 * w0 + n1 * w1 + n2 * w2
-            drift = ((w0 * w0 + w1 * w1 + w2 * w2) - rate * rate) / safe_d
-            normals.append((-n0, -n1, -n2))
+            normals.append(normal)
             bounds.append(1.0 * (drift - _least(dist - (d_o + buf), rate, a_b, gain)))
     keep = [i for i, c in enumerate(bounds) if c < a_max]  # c >= a_max: the bound implies it
 
@@ -881,6 +863,27 @@ def safe_acceleration_floats(
         tuple(i - first_obs for i in hit if i >= first_obs),
         min_obs_gap,
     )
+
+
+def _sphere_gap(
+    p: Sequence[float], v: Sequence[float], q: Sequence[float], w: Sequence[float]
+) -> tuple[float, tuple[float, float, float], float, float]:
+    """For own position ``p`` and velocity ``v`` and another centre ``q`` moving at
+    ``w`` (3 floats each): the distance, the row's normal (towards the other, so that
+    ``n . u <= c`` limits the approach), the gap's rate and the drift of its second
+    derivative, ``(|w_rel|^2 - rate^2) / d`` (the part the own acceleration does not
+    set)."""
+    r0, r1, r2 = p[0] - q[0], p[1] - q[1], p[2] - q[2]
+    dist = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+    safe_d = max(dist, 1e-9)
+    if dist < 1e-9:
+        n0, n1, n2 = 1.0, 0.0, 0.0  # coincident: any fixed direction
+    else:
+        n0, n1, n2 = r0 / safe_d, r1 / safe_d, r2 / safe_d
+    w0, w1, w2 = v[0] - w[0], v[1] - w[1], v[2] - w[2]
+    rate = n0 * w0 + n1 * w1 + n2 * w2
+    drift = ((w0 * w0 + w1 * w1 + w2 * w2) - rate * rate) / safe_d
+    return dist, (-n0, -n1, -n2), rate, drift
 
 
 def _least(gap: float, rate: float, decel: float, gain: float) -> float:

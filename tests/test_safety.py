@@ -412,24 +412,29 @@ def _closing_bound(gap: float, closing: float, decel: float, share: float, gain:
     return share * -least
 
 
+def _crew_only(velocity, crew_position, crew_velocity, params: SafetyParams):
+    """The filter at CENTRE with a zero nominal, one crew member and nothing else."""
+    return safe_acceleration(
+        CENTRE,
+        velocity,
+        np.zeros(3),
+        [],
+        [],
+        None,
+        params,
+        obstacle_positions_m=[crew_position],
+        obstacle_velocities_m_s=[crew_velocity],
+        obstacle_distances_m=[SAFETY_DISTANCE_M],
+    )
+
+
 def test_crew_row_takes_the_whole_constraint_a_robot_row_half():
     # A robot at rest, something 0.9 m ahead on +x closing at 0.3 m/s; nominal zero.
     params = params_from_vehicle(VEHICLE, SAFETY_DISTANCE_M, 0.09, tie_break_deg=0.0)
     a_b, gain = params.braking_m_s2, params.gain_1_s
     other, closing = CENTRE + [0.9, 0.0, 0.0], 0.3
     gap = 0.9 - (SAFETY_DISTANCE_M + params.buffer_m)
-    crew = safe_acceleration(
-        CENTRE,
-        np.zeros(3),
-        np.zeros(3),
-        [],
-        [],
-        None,
-        params,
-        obstacle_positions_m=[other],
-        obstacle_velocities_m_s=[[-closing, 0.0, 0.0]],
-        obstacle_distances_m=[SAFETY_DISTANCE_M],
-    )
+    crew = _crew_only(np.zeros(3), other, [-closing, 0.0, 0.0], params)
     robot = safe_acceleration(
         CENTRE, np.zeros(3), np.zeros(3), [other], [[-closing, 0.0, 0.0]], None, params
     )
@@ -445,18 +450,7 @@ def test_crew_row_takes_the_whole_constraint_a_robot_row_half():
     assert crew.min_obstacle_gap_m == pytest.approx(0.9 - SAFETY_DISTANCE_M)
     assert crew.min_distance_m == math.inf  # no neighbour
     # Moving with the crew member (the same velocity), nothing closes: no push.
-    along = safe_acceleration(
-        CENTRE,
-        [-closing, 0.0, 0.0],
-        np.zeros(3),
-        [],
-        [],
-        None,
-        params,
-        obstacle_positions_m=[other],
-        obstacle_velocities_m_s=[[-closing, 0.0, 0.0]],
-        obstacle_distances_m=[SAFETY_DISTANCE_M],
-    )
+    along = _crew_only([-closing, 0.0, 0.0], other, [-closing, 0.0, 0.0], params)
     assert not along.active and np.array_equal(along.acceleration_m_s2, np.zeros(3))
 
 
