@@ -27,7 +27,10 @@ target stays put; a body, e.g. a crew member, is looked up in the same truth
 frame) and is cleared at the event that ends the task (or leaves ``active``).
 Lines are drawn ``reorder_window_s`` of truth time behind the newest frame, so
 an event that the truth overtook by less than that still starts or ends the line
-at its own time. Without a fleet manager nothing of this is logged.
+at its own time; a start that comes later still (the event, or the fleet's answer
+about the target, late by up to :data:`LINE_BACKFILL_S` of truth time) is drawn
+back from its own time on the frames kept since. Without a fleet manager nothing
+of this is logged.
 
 Poses, motor commands and status plots are decimated by simulation time to
 ``--rate`` Hz (the first sample of every ``1/rate`` period is kept); goal
@@ -113,6 +116,12 @@ _STATUS_SERIES = (
 # ---------------------------------------------------------------------------
 # Parameters
 # ---------------------------------------------------------------------------
+
+
+#: How far back (s of truth time) a telepresence line that starts late is drawn from
+#: the frames kept: the fleet's event or its answer about the target may come after
+#: the truth frames that follow it.
+LINE_BACKFILL_S = 5.0
 
 
 @dataclass(frozen=True)
@@ -339,6 +348,7 @@ class Observer:
         self._tele: list[_Telepresence] = []  # lines drawn or still to clear, by start
         self._tele_bodies: dict[str, wire.FleetTaskBody] = {}  # task id -> what it asked for
         self._frames: deque[_Frame] = deque()  # kept truth, not yet drawn into lines
+        self._drawn: deque[_Frame] = deque()  # the last LINE_BACKFILL_S of drawn frames
         self._clock = clock
         self._ticks = TickClock()
         self._decimate = Decimator(params.rate_hz)
@@ -721,7 +731,11 @@ class Observer:
                     return  # already drawn (the start-up list and the event both said so)
                 tp.end_s = max(t_s, tp.start_s)  # another robot took it over
         target_m = None if body.target_m is None else tuple(map(float, body.target_m))
-        self._tele.append(_Telepresence(task_id, robot_id, target_m, body.target_id, t_s))
+        tp = _Telepresence(task_id, robot_id, target_m, body.target_id, t_s)
+        self._tele.append(tp)
+        for f in self._drawn:  # a late start: the frames already past its time
+            if f.t_s >= t_s:
+                self._draw_line(tp, f)
 
     def _end_line(self, task_id: str, t_s: float) -> None:
         for tp in self._tele:
@@ -731,18 +745,19 @@ class Observer:
     def _draw_lines(self, until_s: float) -> None:
         """Draw the lines of the kept frames up to ``until_s``, in time order, clearing
         each ended line once the frames pass its end."""
-        frames = self._frames
-        if not self._tele:
-            while frames and frames[0].t_s <= until_s:
-                frames.popleft()
-            return
+        frames, drawn = self._frames, self._drawn
         while frames and frames[0].t_s <= until_s:
             f = frames.popleft()
-            self._clear_ended(f.t_s)
-            for tp in self._tele:
-                if tp.start_s <= f.t_s:
-                    self._draw_line(tp, f)
-        self._clear_ended(until_s)
+            if self._tele:
+                self._clear_ended(f.t_s)
+                for tp in self._tele:
+                    if tp.start_s <= f.t_s:
+                        self._draw_line(tp, f)
+            drawn.append(f)
+        while drawn and drawn[0].t_s < until_s - LINE_BACKFILL_S:
+            drawn.popleft()
+        if self._tele:
+            self._clear_ended(until_s)
 
     def _clear_ended(self, t_s: float) -> None:
         ended = [tp for tp in self._tele if tp.end_s is not None and tp.end_s <= t_s]

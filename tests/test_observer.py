@@ -896,7 +896,8 @@ def _check_line(temporal: dict, task_id: str, robot_j: int, ticks: list[int], ta
 
 def test_telepresence_lines_follow_the_tasks_in_process(tmp_path):
     """Events that overtake the truth, and truth that overtakes events (within the
-    reorder window), start and end each line at the event's own time."""
+    reorder window, or beyond it for a start: drawn back on the frames kept), start
+    and end each line at the event's own time."""
     path = tmp_path / "tp.rrd"
     asked: list[str] = []
     tasks = {
@@ -918,7 +919,8 @@ def test_telepresence_lines_follow_the_tasks_in_process(tmp_path):
         # Listed at start: tp0 on r1, to a point, already active.
         obs.start_tasks([_task("tp0", "r1", target_m=(0.0, 0.0, 0.5))], 0.0)
         late = {
-            25: _fleet_event(1, "tp1", "active", 20, "r0"),  # the truth overtook it by 0.05 s
+            # the truth overtook it by 0.25 s, past the reorder window: drawn back
+            45: _fleet_event(1, "tp1", "active", 20, "r0"),
             65: _fleet_event(4, "tp1", "done", 60, "r0"),
             55: _fleet_event(3, "tp0", "done", 50, "r1"),
         }
@@ -937,7 +939,7 @@ def test_telepresence_lines_follow_the_tasks_in_process(tmp_path):
         assert obs.stats()["telepresence"] == []
         assert obs.counts["fleet"].logged == 7 and obs.counts["fleet"].unknown == 1
         obs.finish()
-    assert asked == ["tp1", "tp2", "tp9"]  # once each; goto tasks are not asked about
+    assert asked == ["tp2", "tp9", "tp1"]  # once each, as they came; not goto tasks
     temporal, _ = _read(path)
     kept = range(0, 100, 2)  # 50 Hz of 100 Hz truth
     _check_line(temporal, "tp0", 1, [k for k in kept if k < 50], lambda k: (0.0, 0.0, 0.5), 50)
