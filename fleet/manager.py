@@ -96,6 +96,10 @@ _BUSY_MODES = frozenset(("docked", "charging", "off", "no_sensors", "docking", "
 #: How often the dispatcher looks at everything even when nothing woke it.
 _POLL_S = 0.1
 _MIN_TICK_S = 0.02
+#: A body's velocity is measured over describes at least this far apart (sim s), and
+#: unknown (zero) after a gap longer than the max (a mean over it says little of now).
+MOTION_MIN_DT_S = 0.2
+MOTION_MAX_DT_S = 2.0
 
 
 @dataclass(frozen=True)
@@ -438,6 +442,7 @@ class FleetManager:
         self._picture = world.picture
         self._facts = world.facts
         self._crew = dict(world.crew)
+        self._motion: dict[str, plan.Motion] = {}  # body -> its motion over the describes
         self._rule = world.rule
         self._sim_time_s: float | None = None
         self._exec: dict[str, Execution] = {}
@@ -869,6 +874,8 @@ class FleetManager:
             return False
         bodies = {b.body_id: body_from_info(b) for b in reply.bodies}
         with self._mu:
+            if reply.time_s is not None:
+                self._track_motion(reply.time_s, bodies)
             merged = dict(self._picture.bodies)
             merged.update(bodies)
             self._picture = replace(
@@ -890,6 +897,16 @@ class FleetManager:
                 if rid not in self.roster.ids():
                     self.roster.set_present(rid, False)
         return True
+
+    def _track_motion(self, time_s: float, bodies: dict[str, BodyState]) -> None:
+        """Each described body's velocity from its successive poses (sim time)."""
+        for bid, b in bodies.items():
+            m = self._motion.get(bid)
+            self._motion[bid] = (
+                plan.Motion(time_s, b.position_m)
+                if m is None
+                else m.update(time_s, b.position_m, MOTION_MIN_DT_S, MOTION_MAX_DT_S)
+            )
 
     def _sim_known(self) -> bool:
         """Whether a simulator is there: it described the world or spoke on the wire."""
@@ -1602,7 +1619,7 @@ class FleetManager:
                         raise StepFailed(f"carry: payload {step.target_id!r} not in the world")
                     pos, quat = plan.carry_goal(robot, pay, step.position_m, step.quat_wxyz)  # type: ignore[arg-type]
                 else:
-                    target = self._target(step, sim_now)
+                    target = self._aim(step, robot, sim_now)
                     if target is None:
                         raise StepFailed(
                             f"telepresence: target {step.target_id!r} not in the world"
@@ -1761,22 +1778,51 @@ class FleetManager:
                     ex.reserved_at_s = st.time_s
                     self._save(tid, ex)
 
-    def _target(self, step: Step, sim_time_s: float | None) -> tuple[float, float, float] | None:
-        """Where a telepresence target is now: a point, a crew member on its path at
-        ``sim_time_s`` (the robot's clock), or a body as last described."""
+    def _target_at(
+        self, step: Step, sim_time_s: float | None
+    ) -> Callable[[float], tuple[float, float, float]] | None:
+        """Where a telepresence target will be ``lead_s`` after ``sim_time_s`` (the
+        robot's clock): a point stays; a crew member on its path; a body at constant
+        velocity from its last describe (:class:`fleet.plan.Motion`, clipped to the
+        module; where last described when never seen twice). None: not in the world."""
         if step.target_m is not None:
-            return step.target_m
+            point = step.target_m
+            return lambda _lead_s: point
+        t = sim_time_s if sim_time_s is not None else (self._sim_time_s or 0.0)
         crew = self._crew.get(step.target_id or "")
         if crew is not None:
-            t = sim_time_s if sim_time_s is not None else (self._sim_time_s or 0.0)
-            return tuple(map(float, crew.position_at(t)))  # type: ignore[return-value]
-        b = self.picture().bodies.get(step.target_id or "")
-        return None if b is None else b.position_m
+            return lambda lead_s: tuple(map(float, crew.position_at(t + lead_s)))  # type: ignore[return-value]
+        pic = self.picture()
+        b = pic.bodies.get(step.target_id or "")
+        if b is None:
+            return None
+        with self._mu:
+            m = self._motion.get(b.body_id)
+        if m is None:
+            return lambda _lead_s: b.position_m
+        now = max(t, m.time_s)  # a describe fresher than the robot's last status
+        return lambda lead_s: m.at(now + lead_s, pic.module)
+
+    def _aim(
+        self, step: Step, robot: BodyState, sim_time_s: float | None
+    ) -> tuple[float, float, float] | None:
+        """The point a telepresence goto faces: a fixed point as it is; a moving
+        target where it will be when the robot reaches its standoff
+        (:func:`fleet.plan.predicted_aim`). None: the target is not in the world."""
+        at = self._target_at(step, sim_time_s)
+        if at is None or step.target_m is not None:
+            return None if at is None else step.target_m
+        aim, lead = plan.predicted_aim(
+            self.picture(), robot, at, step.standoff_m or 1.0, step.max_speed_m_s
+        )
+        log.debug("telepresence %s: aim %s, %.2f s ahead", step.target_id, aim, lead)
+        return aim
 
     def _retrack(
         self, task: wire.FleetTask, ex: Execution, step: Step, rid: str, sim_now: float
     ) -> None:
-        """A body target that moved: face it again from the standoff.
+        """A body target that moved: face it again from the standoff, aimed where it
+        will be when the robot gets there (the threshold compares these aims).
 
         Checked every ``track_every_s`` of simulated time (the robot's clock), so how
         closely the robot follows does not depend on how fast the simulation runs.
@@ -1787,7 +1833,7 @@ class FleetManager:
             return
         ex.last_track_s = sim_now
         robot = self._robot_now(rid, fresh=True)
-        target = self._target(step, sim_now)
+        target = self._aim(step, robot, sim_now)
         if target is None or ex.last_target_m is None:
             return
         if math.dist(target, ex.last_target_m) < self.options.track_moved_m:

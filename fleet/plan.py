@@ -54,7 +54,7 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -720,6 +720,110 @@ def telepresence_pose(
     d = np.asarray(target_m, float) - np.asarray(p)
     q = robot.quat_wxyz if np.linalg.norm(d) < 1e-9 else facing_quat(robot.screen_axis, d)
     return p, q
+
+
+#: The agents' reference trajectory (robot_agent's autopilot): the share of the
+#: attainable force it uses and its cruise speed cap (m/s).
+TRAJECTORY_MARGIN = 0.5
+REFERENCE_MAX_SPEED_M_S = 0.5
+
+
+def rest_to_rest_time_s(distance_m: float, accel_m_s2: float, max_speed_m_s: float) -> float:
+    """Minimum time (s) to move ``distance_m`` (m) from rest to rest under
+    ``|a| <= accel_m_s2`` (m/s^2) and ``|v| <= max_speed_m_s`` (m/s): bang-coast-bang,
+    the agents' reference (the same formula as their bids)."""
+    d = abs(float(distance_m))
+    if d == 0.0:
+        return 0.0
+    if d <= max_speed_m_s**2 / accel_m_s2:  # triangle: never reaches the cap
+        return 2.0 * math.sqrt(d / accel_m_s2)
+    return d / max_speed_m_s + max_speed_m_s / accel_m_s2
+
+
+def reference_acceleration_m_s2(robot: BodyState) -> float:
+    """The acceleration of the robot's reference trajectory: ``TRAJECTORY_MARGIN
+    F_max / m`` of its vehicle (m/s^2)."""
+    return TRAJECTORY_MARGIN * carrier_acceleration_m_s2((vehicle_of(robot),), None)
+
+
+@dataclass(frozen=True)
+class Motion:
+    """A body's motion as successive describes show it: its last seen position
+    (m, world) at ``time_s`` (sim s) and the velocity (m/s) over the last interval
+    of at least ``min_dt_s`` (zero when unknown).
+
+    ``base_*`` is the sample the velocity is measured from."""
+
+    time_s: float
+    position_m: Vec3
+    velocity_m_s: Vec3 = (0.0, 0.0, 0.0)
+    base_time_s: float | None = None
+    base_position_m: Vec3 | None = None
+
+    def update(
+        self, time_s: float, position_m: Sequence[float], min_dt_s: float, max_dt_s: float
+    ) -> Motion:
+        """With a new sample: the velocity over ``[base, time_s]`` once that spans
+        ``min_dt_s``; zero after a gap over ``max_dt_s`` (sim s) or time going back
+        (the mean over a long gap would say little about the motion now)."""
+        p = tuple(map(float, position_m))
+        t0 = self.base_time_s if self.base_time_s is not None else self.time_s
+        p0 = self.base_position_m if self.base_position_m is not None else self.position_m
+        dt = time_s - t0
+        if dt < 0.0 or time_s - self.time_s > max_dt_s:
+            return Motion(time_s, p)  # type: ignore[arg-type]
+        if dt < min_dt_s:  # too close to the base: keep the velocity, move the point
+            return replace(self, time_s=time_s, position_m=p)  # type: ignore[arg-type]
+        v = tuple((a - b) / dt for a, b in zip(p, p0, strict=True))
+        return Motion(time_s, p, v, time_s, p)  # type: ignore[arg-type]
+
+    def at(self, time_s: float, module: ModuleBox) -> Vec3:
+        """Constant-velocity extrapolation to ``time_s`` (sim s), clipped to the module."""
+        dt = max(0.0, time_s - self.time_s)
+        p = np.asarray(self.position_m) + dt * np.asarray(self.velocity_m_s)
+        return tuple(map(float, np.clip(p, module.min_m, module.max_m)))  # type: ignore[return-value]
+
+
+def predicted_aim(
+    picture: Picture,
+    robot: BodyState,
+    target_at: Callable[[float], Sequence[float]],
+    standoff_m: float,
+    max_speed_m_s: float | None = None,
+    iterations: int = 2,
+) -> tuple[Vec3, float]:
+    """Where to aim a telepresence re-aim: the target where it will be when the robot
+    gets to its standoff.
+
+    The lead is the robot's rest-to-rest time (:func:`rest_to_rest_time_s` at its
+    reference acceleration, cruise capped at ``max_speed_m_s`` or the agents'
+    :data:`REFERENCE_MAX_SPEED_M_S`) from where it is to the standoff of the
+    predicted point; it depends on that point, so it is iterated ``iterations``
+    times from a lead of zero.
+
+    Parameters
+    ----------
+    target_at : the target's position (3,) m, ``lead_s`` seconds from now.
+
+    Returns
+    -------
+    (aim_m, lead_s) : the predicted target position (3,) m and the lead (s).
+    """
+    a = reference_acceleration_m_s2(robot)
+    vmax = REFERENCE_MAX_SPEED_M_S
+    if max_speed_m_s is not None:
+        vmax = min(vmax, max_speed_m_s)
+    lead = 0.0
+    aim = tuple(map(float, target_at(0.0)))
+    if not a > 0.0:
+        return aim, lead  # type: ignore[return-value]
+    here = np.asarray(robot.position_m, float)
+    margin = robot_margin_m(robot)
+    for _ in range(iterations):
+        p = standoff_point(aim, standoff_m, robot.position_m, picture.module, margin)
+        lead = rest_to_rest_time_s(float(np.linalg.norm(np.asarray(p) - here)), a, vmax)
+        aim = tuple(map(float, target_at(lead)))
+    return aim, lead  # type: ignore[return-value]
 
 
 def target_point(picture: Picture, body: wire.FleetTaskBody) -> Vec3 | None:

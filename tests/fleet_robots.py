@@ -64,6 +64,7 @@ class FakeWorld:
         self.stall_s = stall_s  # describes this long after each coupling do not answer
         self.stall_until = 0.0
         self.now = now
+        self.stepped_s: float | None = None  # the clock the poses are at (the last step)
         self.bodies: dict[str, dict] = {}
         self.links: dict[frozenset, tuple[str, str, str, str]] = {}
         self.dead: set[str] = set()
@@ -196,9 +197,9 @@ class FakeWorld:
                         stack_id=stack,
                     )
                 )
-            return wire.WorldReply(
-                ok=True, time_s=self.now(), bodies=tuple(infos), links=self.wire_links()
-            )
+            # the poses' own time, as a simulator's describe gives it
+            t = self.now() if self.stepped_s is None else self.stepped_s
+            return wire.WorldReply(ok=True, time_s=t, bodies=tuple(infos), links=self.wire_links())
 
     def wire_links(self) -> tuple[wire.CouplingLink, ...]:
         with self.lock:
@@ -266,6 +267,13 @@ class FakeRobot:
         elif req.target_id is not None:
             extra = f" {req.target_id}"
         self.say(f"op {req.op} {req.task_id or '-'}{extra}")
+        if req.position_m is not None:  # where everything is as the goal comes in
+            with self.world.lock:
+                seen = " ".join(
+                    f"{b}=" + ",".join(f"{x:.6f}" for x in self.world.pos(b))
+                    for b in sorted(self.world.bodies)
+                )
+                self.say(f"seen {self.world.stepped_s} {seen}")
         w = self.world
         role, _, leader = w.role(self.rid)
         if role == "member" and req.op in ("goto", "hold", "dock"):
@@ -501,6 +509,8 @@ def main() -> int:
                 if n % 5 == 0:
                     with r.lock:
                         r.publish()  # 10 Hz, like the agent
+            with world.lock:
+                world.stepped_s = (now - t0) * args.rate
             last = now
             n += 1
         vanish_sub.undeclare()

@@ -17,6 +17,7 @@ import pytest
 from cobot_procs import REPO, Proc, child_env, cobot_argv, wait_until
 
 from cobot import net, so3, wire
+from fleet import plan
 from fleet.client import FleetClient, FleetError, TaskNotFound, TaskRejected
 
 SCENARIO = """
@@ -676,6 +677,27 @@ def test_telepresence_re_aims_on_the_robots_clock_while_its_target_is_carried(fl
     assert np.linalg.norm(aims[-1] - dest) <= 0.1 + 1e-5, aims[-1]
     steps = np.linalg.norm(np.diff(aims, axis=0), axis=1)
     assert np.all(steps >= 0.1 - 1e-5), steps  # none re-sent for less than 10 cm
+    # Each re-aim faces where the box will be when r1 gets to the standoff: the box
+    # as seen when the goto came in, plus its velocity times r1's rest-to-rest time
+    # there (fleet.plan.predicted_aim). Judged while the box moved steadily: over
+    # 0.5 m (2 s, the longest interval a velocity is measured over) from its start,
+    # not yet at rest. Tolerance: one status period of the stand-ins (0.4 s of their
+    # clock) of the box's motion, for the manager's latency from status to goto.
+    seen = [ln.split() for ln in lines(bots) if ln.startswith("r1 seen ")]
+    seen = seen[len(seen) - len(poses) :]  # one per goto, the ones of this task last
+    u = (dest - box0) / np.linalg.norm(dest - box0)
+    checked = 0
+    for aim, row in zip(aims, seen, strict=True):
+        at = {kv.split("=")[0]: np.array(kv.split("=")[1].split(","), float) for kv in row[3:]}
+        box = at["box1"]
+        if np.linalg.norm(box - box0) < 0.5 or np.linalg.norm(box - dest) < 1e-3:
+            continue
+        r1 = plan.BodyState("r1", "robot", tuple(at["r1"]))
+        want, lead = plan.predicted_aim(plan.Picture(), r1, lambda s, b=box: b + speed * s * u, 1.0)
+        assert lead > 1.0, lead  # a 10 cm step at the Space CoBot's 0.21 m/s^2 takes > 1 s
+        assert np.linalg.norm(aim - np.asarray(want)) <= speed * status_s, (aim, want, box)
+        checked += 1
+    assert checked >= 3, checked
 
 
 @pytest.mark.parametrize("sim", [True, False], ids=["described", "no-sim"])

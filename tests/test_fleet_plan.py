@@ -15,6 +15,7 @@ from cobot.vehicle import Port, Vehicle, combine, space_cobot
 from fleet.plan import (
     BodyState,
     DockState,
+    Motion,
     Picture,
     Step,
     TransportRule,
@@ -31,6 +32,9 @@ from fleet.plan import (
     pair_routes,
     payload_vehicle,
     port_in_world,
+    predicted_aim,
+    reference_acceleration_m_s2,
+    rest_to_rest_time_s,
     robot_margin_m,
     route_for,
     standoff_point,
@@ -440,3 +444,40 @@ def test_a_pairs_execution_survives_the_ledger_with_its_helper():
     )
     assert back.label() == "dock 3/6 (r1)"
     assert Execution.from_json(Execution(steps_for(body)).to_json()).helper is None
+
+
+@pytest.mark.parametrize("d", [0.0, 0.05, 0.3, 0.5, 2.0])
+def test_rest_to_rest_time_is_the_bids_formula(d):
+    """The fleet's copy of the agents' bang-coast-bang time (robot_agent.bidding)."""
+    from robot_agent.bidding import Capability, move_time_s
+
+    a = Capability.of(V).acceleration_m_s2(0.0, 0.5)
+    assert reference_acceleration_m_s2(R1) == pytest.approx(a, rel=1e-9)
+    assert rest_to_rest_time_s(d, a, 0.5) == pytest.approx(move_time_s(d, a, 0.5)[0], abs=1e-12)
+
+
+def test_motion_measures_the_velocity_over_describes_and_extrapolates_inside_the_module():
+    m = Motion(10.0, (0.0, 0.0, 1.0))
+    m = m.update(10.1, (0.01, 0.0, 1.0), 0.2, 2.0)  # too close: no velocity yet
+    assert m.velocity_m_s == (0.0, 0.0, 0.0) and m.position_m == (0.01, 0.0, 1.0)
+    m = m.update(10.5, (0.05, 0.0, 1.0), 0.2, 2.0)  # 5 cm in 0.5 s since the first
+    assert np.allclose(m.velocity_m_s, (0.1, 0.0, 0.0))
+    assert np.allclose(m.at(12.5, MODULE), (0.25, 0.0, 1.0))
+    assert np.allclose(m.at(200.0, MODULE), (4.0, 0.0, 1.0))  # clipped to the wall
+    assert m.update(13.0, (0.3, 0.0, 1.0), 0.2, 2.0).velocity_m_s == (0.0, 0.0, 0.0)  # a gap
+
+
+def test_predicted_aim_leads_a_moving_target_by_the_robots_time_to_its_standoff():
+    """The aim is the target at ``now + lead``, lead the rest-to-rest time to the
+    standoff of that aim: a fixed point of the iteration, to well under a cm."""
+    pic = Picture(MODULE)
+    v = np.array([0.0, 0.05, 0.0])
+    x0 = np.array([-1.5, 0.0, 1.5])
+    robot = replace(R1, position_m=(0.5, -0.5, 1.5))
+    aim, lead = predicted_aim(pic, robot, lambda s: x0 + s * v, 1.2)
+    assert np.allclose(aim, x0 + lead * v)
+    p = standoff_point(aim, 1.2, robot.position_m, MODULE, robot_margin_m(robot))
+    a = reference_acceleration_m_s2(robot)
+    want = rest_to_rest_time_s(float(np.linalg.norm(np.subtract(p, robot.position_m))), a, 0.5)
+    assert lead == pytest.approx(want, abs=0.02) and lead > 3.0
+    assert predicted_aim(pic, robot, lambda s: x0, 1.2)[0] == tuple(x0)  # a still one: as it is
