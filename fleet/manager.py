@@ -120,6 +120,8 @@ class FleetOptions:
     reservation_s : dock reservations last this long (sim s; renewed at half).
     step_timeout_s : a primitive that takes longer (robot sim time) fails the task.
     queueing : bid on busy robots too (their bid counts their queue).
+    track_every_s, track_moved_m : a telepresence re-aim is checked this often (robot
+        sim s) and sent when its aim, predicted at the robot's arrival, moved this far (m).
     """
 
     charge_below_soc: float = 0.3

@@ -12,8 +12,9 @@
   ``goto``          ``goto`` the pose
   ``hold``          ``hold``, then wait ``duration_s`` of the robot's sim time
   ``telepresence``  ``track``: ``goto`` the standoff point facing the target with the
-                    screen axis; once reached, keep facing it (re-sent when a body
-                    target moves) for ``duration_s``; then ``hold``
+                    screen axis; once reached, keep facing it (re-sent, aimed where a
+                    moving target will be on arrival: :func:`predicted_aim`) for
+                    ``duration_s``; then ``hold``
   ``transport``     ``dock`` to the payload's grip port, ``carry`` (``goto`` the pose
                     that puts the payload at its destination), ``undock`` from it
   heavy transport   two robots (:func:`heavy_steps`): the leader holds (``hold``), the

@@ -105,10 +105,16 @@ def _check_telepresence(scenario, result) -> None:
     (t,) = result.fleet.tasks
     # At the end 1.2 m from the astronaut, facing them: they stopped about 9 s before
     # the call ended, and the last re-aim is at most track_moved_m (0.1 m) from where
-    # they stopped (about 5 deg at 1.2 m), plus the estimate's error. While it tracked
-    # them (they drift at 5 cm/s), the worst stays within a few re-aims of it.
+    # they stopped (about 5 deg at 1.2 m), plus the estimate's error.
     assert t.position_error_m < 0.15 and t.attitude_error_deg < 10.0, t
-    assert t.track_worst_m < 0.4 and t.track_worst_deg < 25.0, t
+    # While it tracked them (5 cm/s), each re-aim is aimed where they will be when the
+    # robot gets there, so they drift at most track_moved_m + 5 cm/s x track_every_s
+    # = 12.5 cm off its aim before the next: 6 deg at 1.2 m (+ attitude control and
+    # noise: 10), and the standoff error is the part of that along the line of sight
+    # (about half here, as the robot trails round them; 0.043-0.061 m in 5 runs) plus
+    # control: < 0.075 m. Without the prediction the robot also lags by 5 cm/s x the
+    # ~1.4 s of each re-aim's flight, 7 cm more: 0.078-0.091 m in 5 runs.
+    assert t.track_worst_m < 0.075 and t.track_worst_deg < 10.0, t
 
 
 def _check_busy_day(scenario, result) -> None:
