@@ -57,6 +57,11 @@ def run(args: argparse.Namespace) -> int:
         watchdog = threading.Timer(CLOSE_TIMEOUT_S, lambda: os._exit(0))
         watchdog.daemon = True
         watchdog.start()
+        # The timer needs the GIL; a close stuck in native code while holding it (a
+        # router outlived its SIGKILLed launcher by 30 s once) would starve it. The
+        # kernel's default SIGALRM action ends the process whatever Python is doing.
+        signal.signal(signal.SIGALRM, signal.SIG_DFL)
+        signal.alarm(int(CLOSE_TIMEOUT_S) + 2)
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
