@@ -449,7 +449,10 @@ def test_no_task_is_assigned_to_a_robot_that_cannot_finish_it_on_its_battery(tmp
     assert tasks["long-call"]["robot_id"] == "far" and tasks["long-call"]["robots"] == ["far"]
     assert tasks["short-hop"]["robot_id"] == "near"
     fleet_log = (tmp_path / "logs" / "fleet.log").read_text()
-    assert re.search(r"near: declined: bid: battery: soc 0\.4\d\d cannot cover", fleet_log)
+    # declined on its battery: below the 50 % it started at (its avionics drain it while
+    # it waits; how long depends on when the auction ran), above the reserve
+    m = re.search(r"near: declined: bid: battery: soc (0\.\d+) cannot cover", fleet_log)
+    assert m is not None and 0.15 < float(m.group(1)) < 0.5, fleet_log[-2000:]
     assert not [e for e in data["events"] if e["kind"] == "battery_empty"]
     socs = data["fleet"]["socs"]
     # 'far' used about 20 s x 12 W of avionics plus the flight: above the reserve still
