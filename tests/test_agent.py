@@ -555,8 +555,12 @@ def test_gap_restart_cancel_hold_and_goal_numbering(router, session):
         assert st.goal_state == "none" and st.goal_seq == 0
         assert goto(session, "r1", Goal((2.0, 0.0, 1.0), task_id="t1")).detail["goal_seq"] == 1
         fly(150)
-        # the sensors stop: the gap is reported, the goal kept, no motors sent
-        st = status.wait_for(lambda s: s.mode == "no_sensors" and s.sensor_gap_s > 0.5)
+        # the sensors stop: the gap is reported, the goal kept, no motors sent (at the
+        # last tick flown: a loaded machine may have stalled this process for a moment
+        # mid-flight, and that gap's report is not the one meant here)
+        st = status.wait_for(
+            lambda s: s.mode == "no_sensors" and s.sensor_gap_s > 0.5 and s.tick == 149
+        )
         assert st.health == "degraded" and "no sensors" in st.faults[0]
         assert (st.tick, st.goal_seq, st.goal_state, st.task_id) == (149, 1, "active", "t1")
         assert st.goal_position_m == (2.0, 0.0, 1.0)
