@@ -41,6 +41,7 @@ import math
 import statistics
 import threading
 import time
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -70,6 +71,18 @@ class RunWatcher(Protocol):
     def _on_status(self, key: str, st: wire.Status) -> None: ...
     def _on_event(self, key: str, ev: wire.Event) -> None: ...
     def _on_dock(self, key: str, st: wire.DockStatus) -> None: ...
+
+
+def closest_pair_m(frame: wire.TruthFrame, ids: Collection[str]) -> float:
+    """The smallest distance between the centres of two of ``ids`` in ``frame`` (m);
+    inf with fewer than two of them."""
+    pos = [frame.position_m[i] for i, b in enumerate(frame.body_ids) if b in ids]
+    if len(pos) < 2:
+        return math.inf
+    p = np.asarray(pos)
+    d = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=-1)
+    d[np.diag_indices(len(p))] = np.inf
+    return float(d.min())
 
 
 def keep_newest_dock_status(docks: dict[str, wire.DockStatus], st: wire.DockStatus) -> None:
@@ -262,12 +275,7 @@ class FleetWatch:
                 self._frames.append(frame)
             elif frame.time_s < self._times[-1]:  # a restarted simulator: a new history
                 self._times, self._frames = [frame.time_s], [frame]
-            pos = [frame.position_m[i] for i, b in enumerate(frame.body_ids) if b in self._robots]
-            if len(pos) >= 2:
-                p = np.asarray(pos)
-                d = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=-1)
-                d[np.diag_indices(len(p))] = np.inf
-                self.min_sep = min(self.min_sep, float(d.min()))
+            self.min_sep = min(self.min_sep, closest_pair_m(frame, self._robots))
 
     def _on_status(self, key: str, st: wire.Status) -> None:
         with self.lock:

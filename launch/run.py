@@ -70,7 +70,13 @@ from cobot.net import (
     undeclare,
 )
 from cobot.scenario import GoalSpec, RobotSpec, Scenario, ScenarioError, load_scenario
-from launch.fleet_run import FleetSummary, FleetWatch, keep_newest_dock_status, subscribe_run
+from launch.fleet_run import (
+    FleetSummary,
+    FleetWatch,
+    closest_pair_m,
+    keep_newest_dock_status,
+    subscribe_run,
+)
 from launch.procs import Child, Supervisor
 
 HELP = "run a fleet scenario: router, simulator, agents, observer; print a summary"
@@ -370,12 +376,7 @@ class Director:
                     self._judge(robot_id, g, self._truth_at(tick))
             for rid in self.routes:
                 self._advance(rid)
-            pos = [frame.position_m[i] for i, b in enumerate(frame.body_ids) if b in self._radius]
-            if len(pos) >= 2:
-                p = np.asarray(pos)
-                d = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=-1)
-                d[np.diag_indices(len(p))] = np.inf
-                self.min_sep = min(self.min_sep, float(d.min()))
+            self.min_sep = min(self.min_sep, closest_pair_m(frame, self._radius))
 
     def _goal_of(self, st: wire.Status) -> int | None:
         """The route index a status is about: by its task id, else its goal number."""
