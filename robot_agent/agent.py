@@ -94,7 +94,6 @@ from robot_agent.bidding import (
     bid,
     bid_reply,
     bid_stack,
-    estimate_route,
 )
 from robot_agent.docking import (
     Docking,
@@ -1043,10 +1042,7 @@ class Agent:
             socs[self.robot_id] = snap.battery_soc
             b = bid_stack(sb, spec, start, socs, legs, params)
         else:
-            queue = QueueState()
-            if legs:
-                r = estimate_route(cap, energy, start, legs, 0.0, params)
-                queue = QueueState(r.time_s, r.energy_j, r.end_m)
+            queue = QueueState.of(cap, energy, start, legs, params)
             b = bid(cap, energy, spec, start, snap.battery_soc, queue, params)
         out = bid_reply(self.robot_id, req.task_id, b)
         out = replace(out, detail={**out.detail, **detail})

@@ -341,6 +341,21 @@ class QueueState:
     energy_j: float = 0.0
     end_m: tuple[float, float, float] | None = None
 
+    @staticmethod
+    def of(
+        cap: Capability,
+        energy: EnergyModel,
+        position_m: ArrayLike,
+        legs: Sequence[Leg],
+        params: BidParams,
+    ) -> QueueState:
+        """What flying ``legs`` from ``position_m`` (m) commits the robot to (nothing
+        when there are none)."""
+        if not legs:
+            return QueueState()
+        r = estimate_route(cap, energy, position_m, legs, 0.0, params)
+        return QueueState(r.time_s, r.energy_j, r.end_m)
+
 
 @dataclass(frozen=True)
 class Bid:
@@ -529,10 +544,7 @@ def bid_stack(
     for r in sb.robots:
         cap, energy = sb.capabilities[r], sb.energies[r]
         soc = battery_soc.get(r)
-        queue = QueueState()
-        if queue_legs:
-            q = estimate_route(cap, energy, position_m, queue_legs, 0.0, p)
-            queue = QueueState(q.time_s, q.energy_j, q.end_m)
+        queue = QueueState.of(cap, energy, position_m, queue_legs, p)
         b = bid(cap, energy, task, position_m, soc, queue, p)
         if r == sb.leader_id:
             out = b
