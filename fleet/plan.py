@@ -62,6 +62,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from cobot import so3, wire
+from cobot.motion import REFERENCE_MAX_SPEED_M_S, REFERENCE_TRAJECTORY_MARGIN, move_time_s
 from cobot.scenario import ModuleBox
 from cobot.vehicle import MassProperties, Port, Vehicle, combine, space_cobot
 
@@ -723,28 +724,10 @@ def telepresence_pose(
     return p, q
 
 
-#: The agents' reference trajectory (robot_agent's autopilot): the share of the
-#: attainable force it uses and its cruise speed cap (m/s).
-TRAJECTORY_MARGIN = 0.5
-REFERENCE_MAX_SPEED_M_S = 0.5
-
-
-def rest_to_rest_time_s(distance_m: float, accel_m_s2: float, max_speed_m_s: float) -> float:
-    """Minimum time (s) to move ``distance_m`` (m) from rest to rest under
-    ``|a| <= accel_m_s2`` (m/s^2) and ``|v| <= max_speed_m_s`` (m/s): bang-coast-bang,
-    the agents' reference (the same formula as their bids)."""
-    d = abs(float(distance_m))
-    if d == 0.0:
-        return 0.0
-    if d <= max_speed_m_s**2 / accel_m_s2:  # triangle: never reaches the cap
-        return 2.0 * math.sqrt(d / accel_m_s2)
-    return d / max_speed_m_s + max_speed_m_s / accel_m_s2
-
-
 def reference_acceleration_m_s2(robot: BodyState) -> float:
-    """The acceleration of the robot's reference trajectory: ``TRAJECTORY_MARGIN
-    F_max / m`` of its vehicle (m/s^2)."""
-    return TRAJECTORY_MARGIN * carrier_acceleration_m_s2((vehicle_of(robot),), None)
+    """The acceleration of the robot's reference trajectory:
+    ``REFERENCE_TRAJECTORY_MARGIN F_max / m`` of its vehicle (m/s^2)."""
+    return REFERENCE_TRAJECTORY_MARGIN * carrier_acceleration_m_s2((vehicle_of(robot),), None)
 
 
 @dataclass(frozen=True)
@@ -796,7 +779,7 @@ def predicted_aim(
     """Where to aim a telepresence re-aim: the target where it will be when the robot
     gets to its standoff.
 
-    The lead is the robot's rest-to-rest time (:func:`rest_to_rest_time_s` at its
+    The lead is the robot's rest-to-rest time (:func:`cobot.motion.move_time_s` at its
     reference acceleration, cruise capped at ``max_speed_m_s`` or the agents'
     :data:`REFERENCE_MAX_SPEED_M_S`) from where it is to the standoff of the
     predicted point; it depends on that point, so it is iterated ``iterations``
@@ -822,7 +805,7 @@ def predicted_aim(
     margin = robot_margin_m(robot)
     for _ in range(iterations):
         p = standoff_point(aim, standoff_m, robot.position_m, picture.module, margin)
-        lead = rest_to_rest_time_s(float(np.linalg.norm(np.asarray(p) - here)), a, vmax)
+        lead = move_time_s(float(np.linalg.norm(np.asarray(p) - here)), a, vmax)[0]
         aim = tuple(map(float, target_at(lead)))
     return aim, lead  # type: ignore[return-value]
 

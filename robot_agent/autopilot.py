@@ -47,6 +47,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from cobot import so3
 from cobot.attainable import analyse
+from cobot.motion import REFERENCE_MAX_SPEED_M_S, REFERENCE_TRAJECTORY_MARGIN
 from cobot.scenario import ModuleBox
 from cobot.state import Reference, RigidBodyState, _trusted_reference
 from cobot.vehicle import Assembly, Vehicle
@@ -177,8 +178,9 @@ class AutopilotParams:
     attitude_damping_ratio: float = 1.0
     allocation: str = "preserve_direction"
     reference: Literal["trajectory", "step"] = "trajectory"
-    trajectory_margin: float = 0.5  # share of the attainable force the reference may use
-    max_speed_m_s: float = 0.5  # cruise speed cap of the reference
+    # share of the attainable force the reference may use, its cruise speed cap (m/s)
+    trajectory_margin: float = REFERENCE_TRAJECTORY_MARGIN
+    max_speed_m_s: float = REFERENCE_MAX_SPEED_M_S
     max_angular_speed_rad_s: float = 1.0
     clearance_m: float = 0.1  # kept between two robots' envelopes and to the walls
     # kept between the robot's envelope and a sensed obstacle's sphere (a crew member):

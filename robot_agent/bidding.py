@@ -62,6 +62,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from cobot import wire
 from cobot.attainable import analyse
+from cobot.motion import REFERENCE_MAX_SPEED_M_S, REFERENCE_TRAJECTORY_MARGIN, move_time_s
 from cobot.vehicle import PROPELLER_4IN, Assembly, Vehicle
 
 Array = NDArray[np.float64]
@@ -128,8 +129,8 @@ class BidParams:
     energy_margin : factor on the estimated energy (model error, feedback effort).
     """
 
-    trajectory_margin: float = 0.5
-    max_speed_m_s: float = 0.5
+    trajectory_margin: float = REFERENCE_TRAJECTORY_MARGIN
+    max_speed_m_s: float = REFERENCE_MAX_SPEED_M_S
     settle_s: float = 0.5
     reserve_soc: float = 0.15
     energy_margin: float = 1.25
@@ -229,24 +230,6 @@ def _power_coeff_w(pinv_rows: Array, energy: EnergyModel) -> float:
     axes = np.vstack([np.eye(3), -np.eye(3)])
     worst = float(np.max(np.sum(np.abs(pinv_rows[:, :3] @ axes.T) ** 1.5, axis=0)))
     return worst * energy.rotor_rated_power_w / energy.motor_efficiency
-
-
-def move_time_s(distance_m: float, accel_m_s2: float, max_speed_m_s: float) -> tuple[float, float]:
-    """Rest-to-rest minimum time over ``distance_m`` under ``|a| <= accel``, ``|v| <= vmax``.
-
-    Returns
-    -------
-    (total_s, thrusting_s) : the move's duration and the part spent accelerating
-        or braking (s).
-    """
-    d = abs(float(distance_m))
-    if d == 0.0:
-        return 0.0, 0.0
-    if d <= max_speed_m_s**2 / accel_m_s2:  # triangle: never reaches the cap
-        t = 2.0 * math.sqrt(d / accel_m_s2)
-        return t, t
-    ramp = max_speed_m_s / accel_m_s2
-    return d / max_speed_m_s + ramp, 2.0 * ramp
 
 
 @dataclass(frozen=True)

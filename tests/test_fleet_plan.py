@@ -10,6 +10,7 @@ import pytest
 
 from cobot import so3, wire
 from cobot.attainable import analyse
+from cobot.motion import move_time_s
 from cobot.scenario import ModuleBox
 from cobot.vehicle import Port, Vehicle, combine, space_cobot
 from fleet.plan import (
@@ -34,7 +35,6 @@ from fleet.plan import (
     port_in_world,
     predicted_aim,
     reference_acceleration_m_s2,
-    rest_to_rest_time_s,
     robot_margin_m,
     route_for,
     standoff_point,
@@ -448,12 +448,18 @@ def test_a_pairs_execution_survives_the_ledger_with_its_helper():
 
 @pytest.mark.parametrize("d", [0.0, 0.05, 0.3, 0.5, 2.0])
 def test_rest_to_rest_time_is_the_bids_formula(d):
-    """The fleet's copy of the agents' bang-coast-bang time (robot_agent.bidding)."""
-    from robot_agent.bidding import Capability, move_time_s
+    """The fleet times the lead with the agents' bang-coast-bang time (one copy, in
+    cobot.motion) at the acceleration the agents' bids use."""
+    from fleet import plan
+    from robot_agent import bidding
+    from robot_agent.bidding import Capability
 
     a = Capability.of(V).acceleration_m_s2(0.0, 0.5)
     assert reference_acceleration_m_s2(R1) == pytest.approx(a, rel=1e-9)
-    assert rest_to_rest_time_s(d, a, 0.5) == pytest.approx(move_time_s(d, a, 0.5)[0], abs=1e-12)
+    assert plan.move_time_s is bidding.move_time_s
+    assert plan.move_time_s(d, a, 0.5)[0] == pytest.approx(
+        bidding.move_time_s(d, a, 0.5)[0], abs=1e-12
+    )
 
 
 def test_motion_measures_the_velocity_over_describes_and_extrapolates_inside_the_module():
@@ -478,6 +484,6 @@ def test_predicted_aim_leads_a_moving_target_by_the_robots_time_to_its_standoff(
     assert np.allclose(aim, x0 + lead * v)
     p = standoff_point(aim, 1.2, robot.position_m, MODULE, robot_margin_m(robot))
     a = reference_acceleration_m_s2(robot)
-    want = rest_to_rest_time_s(float(np.linalg.norm(np.subtract(p, robot.position_m))), a, 0.5)
+    want = move_time_s(float(np.linalg.norm(np.subtract(p, robot.position_m))), a, 0.5)[0]
     assert lead == pytest.approx(want, abs=0.02) and lead > 3.0
     assert predicted_aim(pic, robot, lambda s: x0, 1.2)[0] == tuple(x0)  # a still one: as it is
