@@ -694,9 +694,13 @@ def test_telepresence_re_aims_on_the_robots_clock_while_its_target_is_carried(fl
             continue
         r1 = plan.BodyState("r1", "robot", tuple(at["r1"]))
         want, lead = plan.predicted_aim(plan.Picture(), r1, lambda s, b=box: b + speed * s * u, 1.0)
-        assert lead > 1.0, lead  # a 10 cm step at the Space CoBot's 0.21 m/s^2 takes > 1 s
+        assert lead > 0.0, lead
         assert np.linalg.norm(aim - np.asarray(want)) <= speed * status_s, (aim, want, box)
-        checked += 1
+        # Only a lead over one status period tells a predicted aim from one at the box
+        # as seen (speed x lead > the tolerance). Most are (a 10 cm step from rest at
+        # 0.21 m/s^2 takes 1.4 s), but r1 may be seen mid-way to its last standoff,
+        # with less left to fly.
+        checked += lead > status_s
     assert checked >= 3, checked
 
 
