@@ -50,6 +50,7 @@ from cobot.attainable import analyse
 from cobot.motion import REFERENCE_MAX_SPEED_M_S, REFERENCE_TRAJECTORY_MARGIN
 from cobot.scenario import ModuleBox
 from cobot.state import Reference, RigidBodyState, _trusted_reference
+from cobot.vec3 import M3, V3, rows3
 from cobot.vehicle import Assembly, Vehicle
 from robot_agent.allocation import AllocationResult, Allocator
 from robot_agent.control import (
@@ -123,10 +124,10 @@ class Goal:
         return r
 
     @property
-    def _rotation_rows(self) -> tuple[tuple[float, float, float], ...]:
+    def _rotation_rows(self) -> M3:
         r = self.__dict__.get("_rot_rows")
         if r is None:
-            r = tuple(tuple(row) for row in self._rotation.tolist())
+            r = rows3(self._rotation)
             object.__setattr__(self, "_rot_rows", r)
         return r
 
@@ -664,9 +665,9 @@ class Autopilot:
 
     def _filter(
         self,
-        pos: _V3,
-        vel: _V3,
-        r: _M3,
+        pos: V3,
+        vel: V3,
+        r: M3,
         wrench: Array,
         q: ArrayLike | None,
         qv: ArrayLike | None,
@@ -707,7 +708,7 @@ class Autopilot:
         )
         return out, active, res.min_distance_m
 
-    def _errors(self, pos: _V3 | list[float], r: _M3, goal: Goal | None) -> tuple[float, float]:
+    def _errors(self, pos: V3 | list[float], r: M3, goal: Goal | None) -> tuple[float, float]:
         """Distance (m) and rotation angle (rad) from the goal, in floats."""
         if goal is None:
             return 0.0, 0.0
@@ -739,9 +740,7 @@ class Autopilot:
             tr.inside_since_s = None
 
 
-_V3 = tuple[float, float, float]
-_M3 = tuple[_V3, _V3, _V3]
-_RefFloats = tuple[_V3, _V3, _V3, _M3, _V3, _V3]
+_RefFloats = tuple[V3, V3, V3, M3, V3, V3]
 
 
 def _neighbours(

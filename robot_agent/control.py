@@ -163,6 +163,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from cobot.so3 import rot_to_quat, vee
 from cobot.state import Reference, RigidBodyState
+from cobot.vec3 import M3, V3, cross3, mtm3, mtv3, mv3, rows3
 from cobot.vehicle import MassProperties
 
 Array = NDArray[np.float64]
@@ -403,44 +404,6 @@ def controller(
     )
 
 
-V3 = tuple[float, float, float]
-M3 = tuple[V3, V3, V3]
-
-
-def _rows3(m: Array) -> M3:
-    a, b, c = m.tolist()
-    return (tuple(a), tuple(b), tuple(c))  # type: ignore[return-value]
-
-
-def _mtv(m: M3, x: V3) -> V3:
-    """``m^T x`` in floats."""
-    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = m
-    x0, x1, x2 = x
-    return (a0 * x0 + b0 * x1 + c0 * x2, a1 * x0 + b1 * x1 + c1 * x2, a2 * x0 + b2 * x1 + c2 * x2)
-
-
-def _mv3(m: M3, x: V3) -> V3:
-    x0, x1, x2 = x
-    return tuple(r0 * x0 + r1 * x1 + r2 * x2 for r0, r1, r2 in m)  # type: ignore[return-value]
-
-
-def _mtm(a: M3, b: M3) -> M3:
-    """``a^T b`` in floats."""
-    cols = tuple(zip(*a, strict=True))
-    return tuple(  # type: ignore[return-value]
-        (
-            c[0] * b[0][0] + c[1] * b[1][0] + c[2] * b[2][0],
-            c[0] * b[0][1] + c[1] * b[1][1] + c[2] * b[2][1],
-            c[0] * b[0][2] + c[1] * b[1][2] + c[2] * b[2][2],
-        )
-        for c in cols
-    )
-
-
-def _cross3(a: V3, b: V3) -> V3:
-    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
-
-
 @dataclass(frozen=True, eq=False)
 class PaperGainsFloats:
     """The paper controller's gains as plain floats, made once per body (the
@@ -460,9 +423,9 @@ class PaperGainsFloats:
             float(g.mass_kg),
             float(g.kx_1_s2),
             float(g.kv_1_s),
-            _rows3(a.inertia_kg_m2),
-            _rows3(a.k_R_nm),
-            _rows3(a.k_omega_nm_s),
+            rows3(a.inertia_kg_m2),
+            rows3(a.k_R_nm),
+            rows3(a.k_omega_nm_s),
         )
 
 
@@ -496,16 +459,16 @@ def paper_wrench_floats(
     p = tuple(
         ad[i] - kx * (position_m[i] - xd[i]) - kv * (velocity_m_s[i] - vd[i]) for i in range(3)
     )
-    f = _mtv(rotation, p)  # type: ignore[arg-type]
+    f = mtv3(rotation, p)  # type: ignore[arg-type]
     m = g.mass_kg
-    transport = _mtm(rotation, rd)
-    w_d = _mv3(transport, wref)
-    wdot_d = _mv3(transport, wdref)
+    transport = mtm3(rotation, rd)
+    w_d = mv3(transport, wref)
+    wdot_d = mv3(transport, wdref)
     j = g.inertia
-    jw, jwd = _mv3(j, w_d), _mv3(j, wdot_d)
-    cw = _cross3(w_d, jw)
+    jw, jwd = mv3(j, w_d), mv3(j, wdot_d)
+    cw = cross3(w_d, jw)
     ff = (cw[0] + jwd[0], cw[1] + jwd[1], cw[2] + jwd[2])
-    re = _mtm(rd, rotation)
+    re = mtm3(rd, rotation)
     c = 1.0 + (re[0][0] + re[1][1] + re[2][2])
     if c > SINGULARITY_GUARD:
         s = 2.0 * math.sqrt(c)
@@ -517,7 +480,7 @@ def paper_wrench_floats(
     else:
         e_r = tuple(rot_to_quat(np.array(re))[1:].tolist())
     e_w = (omega_rad_s[0] - w_d[0], omega_rad_s[1] - w_d[1], omega_rad_s[2] - w_d[2])
-    a, b = _mv3(g.k_R, e_r), _mv3(g.k_omega, e_w)  # type: ignore[arg-type]
+    a, b = mv3(g.k_R, e_r), mv3(g.k_omega, e_w)  # type: ignore[arg-type]
     return [
         m * f[0],
         m * f[1],

@@ -115,6 +115,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cobot.attainable import analyse
+from cobot.vec3 import cross3, dot3
 from cobot.vehicle import MassProperties
 
 Array = NDArray[np.float64]
@@ -378,10 +379,6 @@ def _solve3(m: list[list[float]], b: list[float]) -> list[float] | None:
     ]
 
 
-def _dot3(a: Sequence[float], b: Sequence[float]) -> float:
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
 def _project_face(
     u0: list[float], ns: list[list[float]], cs: list[float], r: float
 ) -> tuple[list[float], list[float]] | None:
@@ -412,21 +409,21 @@ def _project_face(
         ua = (x0 - l1 * a0 - l2 * b0, y0 - l1 * a1 - l2 * b1, z0 - l1 * a2 - l2 * b2)
     else:
         n1, n2, n3 = ns
-        k1, k2, k3 = _cross3(n2, n3), _cross3(n3, n1), _cross3(n1, n2)
-        det = _dot3(n1, k1)
+        k1, k2, k3 = cross3(n2, n3), cross3(n3, n1), cross3(n1, n2)
+        det = dot3(n1, k1)
         if abs(det) < 1e-12:
             return None
         c1, c2, c3 = cs
         p = tuple((c1 * k1[i] + c2 * k2[i] + c3 * k3[i]) / det for i in range(3))
         d = (x0 - p[0], y0 - p[1], z0 - p[2])
-        lam = [_dot3(k1, d) / det, _dot3(k2, d) / det, _dot3(k3, d) / det]
+        lam = [dot3(k1, d) / det, dot3(k2, d) / det, dot3(k3, d) / det]
         ua = p
     r2 = r * r
-    if _dot3(ua, ua) <= r2 * (1.0 + 1e-12):
+    if dot3(ua, ua) <= r2 * (1.0 + 1e-12):
         return list(ua), lam
-    rho2 = r2 - _dot3(p, p)
+    rho2 = r2 - dot3(p, p)
     d = (ua[0] - p[0], ua[1] - p[1], ua[2] - p[2])
-    nd = math.sqrt(_dot3(d, d))
+    nd = math.sqrt(dot3(d, d))
     if rho2 < 0.0 or nd < 1e-15:
         return None
     s = math.sqrt(rho2) / nd
@@ -434,14 +431,10 @@ def _project_face(
     # KKT on the sphere: u0 - u = mu u + sum lam_j n_j; solve the normal equations.
     cols = [u, *ns]
     rhs = (x0 - u[0], y0 - u[1], z0 - u[2])
-    coef = _solve3([[_dot3(a, b) for b in cols] for a in cols], [_dot3(a, rhs) for a in cols])
+    coef = _solve3([[dot3(a, b) for b in cols] for a in cols], [dot3(a, rhs) for a in cols])
     if coef is None or coef[0] < -1e-9:
         return None
     return u, coef[1:]
-
-
-def _cross3(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float]:
-    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
 
 
 def _active_set(u0: Array, n: Array, c: Array, r: float, tol: float) -> Array | None:
@@ -463,7 +456,7 @@ def _active_set(u0: Array, n: Array, c: Array, r: float, tol: float) -> Array | 
                 continue
         worst, jw = tol, -1
         for j in range(m):
-            viol = _dot3(nl[j], u) - cl[j]
+            viol = dot3(nl[j], u) - cl[j]
             if viol > worst:
                 worst, jw = viol, j
         if jw < 0:
@@ -478,7 +471,7 @@ def _active_set(u0: Array, n: Array, c: Array, r: float, tol: float) -> Array | 
         # The full face is empty or over-determined: keep the violated plane and the
         # subset of the others with valid multipliers and the largest cost (dual ascent).
         du = [u[i] - u0l[i] for i in range(3)]
-        cost = _dot3(du, du)
+        cost = dot3(du, du)
         best, best_cost = None, cost
         for size in (2, 1, 0):
             for keep in itertools.combinations(act, size):
@@ -487,8 +480,8 @@ def _active_set(u0: Array, n: Array, c: Array, r: float, tol: float) -> Array | 
                 if sol is None or (sol[1] and min(sol[1]) < -tol):
                     continue
                 du = [sol[0][i] - u0l[i] for i in range(3)]
-                if _dot3(du, du) > best_cost:
-                    best, best_cost = cand, _dot3(du, du)
+                if dot3(du, du) > best_cost:
+                    best, best_cost = cand, dot3(du, du)
         if best is None:
             return None
         act = best

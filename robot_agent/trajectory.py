@@ -61,6 +61,7 @@ from numpy.typing import ArrayLike, NDArray
 from cobot.attainable import analyse
 from cobot.so3 import hat, quat_to_rot, rot_to_quat, vee
 from cobot.state import Reference, RigidBodyState, _trusted_reference
+from cobot.vec3 import M3, V3, hat3, mm3, mv3, rows3
 from cobot.vehicle import MassProperties
 
 Array = NDArray[np.float64]
@@ -491,37 +492,7 @@ def _body_rates(phi: Array, phi_dot: Array, phi_ddot: Array) -> tuple[Array, Arr
     return jr @ phi_dot, jr @ phi_ddot + jr_dot @ phi_dot
 
 
-V3 = tuple[float, float, float]
-M3 = tuple[V3, V3, V3]
 _ZERO3: V3 = (0.0, 0.0, 0.0)
-
-
-def _rows(m: Array) -> M3:
-    a, b, c = m.tolist()
-    return (tuple(a), tuple(b), tuple(c))  # type: ignore[return-value]
-
-
-def _mm(a: M3, b: M3) -> M3:
-    """3x3 product in floats."""
-    (b00, b01, b02), (b10, b11, b12), (b20, b21, b22) = b
-    return tuple(  # type: ignore[return-value]
-        (
-            r0 * b00 + r1 * b10 + r2 * b20,
-            r0 * b01 + r1 * b11 + r2 * b21,
-            r0 * b02 + r1 * b12 + r2 * b22,
-        )
-        for r0, r1, r2 in a
-    )
-
-
-def _mv3(a: M3, x: V3) -> V3:
-    x0, x1, x2 = x
-    return tuple(r0 * x0 + r1 * x1 + r2 * x2 for r0, r1, r2 in a)  # type: ignore[return-value]
-
-
-def _hat_f(v: V3) -> M3:
-    x, y, z = v
-    return ((0.0, -z, y), (z, 0.0, -x), (-y, x, 0.0))
 
 
 _I3F: M3 = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
@@ -539,8 +510,8 @@ def _exp_f(phi: V3) -> M3:
     """:func:`_exp` in floats."""
     x, y, z = phi
     th = math.sqrt(x * x + y * y + z * z)
-    k = _hat_f(phi)
-    k2 = _mm(k, k)
+    k = hat3(phi)
+    k2 = mm3(k, k)
     if th < 1e-8:
         return _i_plus(1.0, k, 0.5, k2)
     return _i_plus(math.sin(th) / th, k, (1.0 - math.cos(th)) / th**2, k2)
@@ -551,12 +522,12 @@ def _body_rates_f(phi: V3, phi_dot: V3, phi_ddot: V3) -> tuple[V3, V3]:
     x, y, z = phi
     th = math.sqrt(x * x + y * y + z * z)
     a, b, da, db = _jr_coeffs(th)
-    k, kd = _hat_f(phi), _hat_f(phi_dot)
-    k2 = _mm(k, k)
+    k, kd = hat3(phi), hat3(phi_dot)
+    k2 = mm3(k, k)
     jr = _i_plus(-a, k, b, k2)
     rate = x * phi_dot[0] + y * phi_dot[1] + z * phi_dot[2]  # th * th_dot
     c1, c3 = -da * rate, db * rate
-    kdk, kkd = _mm(kd, k), _mm(k, kd)
+    kdk, kkd = mm3(kd, k), mm3(k, kd)
     jr_dot = tuple(
         tuple(
             c1 * e1 - a * e2 + c3 * e3 + b * (e4 + e5)
@@ -564,8 +535,8 @@ def _body_rates_f(phi: V3, phi_dot: V3, phi_ddot: V3) -> tuple[V3, V3]:
         )
         for r1, r2, r3, r4, r5 in zip(k, kd, k2, kdk, kkd, strict=True)
     )
-    w = _mv3(jr, phi_dot)
-    u, v = _mv3(jr, phi_ddot), _mv3(jr_dot, phi_dot)  # type: ignore[arg-type]
+    w = mv3(jr, phi_dot)
+    u, v = mv3(jr, phi_ddot), mv3(jr_dot, phi_dot)  # type: ignore[arg-type]
     return w, (u[0] + v[0], u[1] + v[1], u[2] + v[2])
 
 
@@ -591,13 +562,13 @@ class RotationProfile:
         3-vectors, and this is on the 100 Hz path."""
         f = self.__dict__.get("_floats")
         if f is None:
-            f = (_rows(self.rotation_0), _rows(self.goal_rotation))
+            f = (rows3(self.rotation_0), rows3(self.goal_rotation))
             object.__setattr__(self, "_floats", f)
         if t_s >= self.duration_s:
             return f[1], _ZERO3, _ZERO3
         p, pd, pdd = self.phi.at_floats(t_s)
         omega, omega_dot = _body_rates_f(p, pd, pdd)
-        return _mm(f[0], _exp_f(p)), omega, omega_dot
+        return mm3(f[0], _exp_f(p)), omega, omega_dot
 
 
 def _rotation(r: ArrayLike, name: str) -> Array:
