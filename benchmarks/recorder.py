@@ -24,7 +24,7 @@ import numpy as np
 import rerun as rr
 
 from cobot.vehicle import space_cobot
-from fleet.recorder import FleetRecorder, RecorderParams, RerunSink, to_rerun_quat
+from observer.recorder import FleetRecorder, RecorderParams, RerunSink, to_rerun_quat
 
 BOX_MIN, BOX_MAX = (-4.0, -3.0, -1.0), (4.0, 3.0, 5.0)
 

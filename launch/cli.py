@@ -24,7 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("sim.server", "the simulator server: the shared MuJoCo world over Zenoh"),
     "agent": ("robot_agent.agent", "one robot's agent process"),
     "dock": ("dock_station.station", "a charging dock's station: reservations, power, status"),
-    "observe": ("fleet.observer", "watch the fleet in Rerun, live or saved to a recording"),
+    "observe": ("observer.observer", "watch the fleet in Rerun, live or saved to a recording"),
     "fleet": ("fleet.manager", "the fleet manager: task queries, auction, execution, ledger"),
     "task": ("fleet.dispatch_cli", "submit, list, get, cancel, watch fleet tasks"),
     "run": ("launch.run", "run a fleet scenario end to end and print its summary"),

@@ -541,7 +541,7 @@ def run_validation(
                 )
     recorder = None
     if rerun_path is not None:
-        from fleet.recorder import FleetRecorder, RerunSink
+        from observer.recorder import FleetRecorder, RerunSink
 
         recorder = FleetRecorder(
             module.min_m,

@@ -44,7 +44,7 @@ frames are the timeline: a removal takes effect once truth has passed it by
 that names it (see :class:`Observer`).
 
 Threads: Zenoh's callbacks decode and validate (:func:`cobot.net.guarded`) and
-only enqueue; one worker thread feeds the :class:`~fleet.recorder.FleetRecorder`
+only enqueue; one worker thread feeds the :class:`~observer.recorder.FleetRecorder`
 (which batches into one ``send_columns`` per entity per batch). A full queue
 drops the newest message and counts it, so a slow sink never stalls Zenoh.
 Anything malformed is counted per key and logged once a second, never raised.
@@ -93,8 +93,8 @@ from cobot.net import (
     open_session,
     request,
 )
-from fleet.client import FleetClient, FleetError
-from fleet.recorder import FleetRecorder, RecorderParams, RerunSink
+from observer.fleet_link import FleetClient, FleetError
+from observer.recorder import FleetRecorder, RecorderParams, RerunSink
 
 log = logging.getLogger("cobot.observe")
 

@@ -29,9 +29,9 @@ from rrd_read import read_rrd as _read
 from cobot import net, wire
 from cobot.so3 import axis_angle_to_rot, rot_to_quat
 from cobot.vehicle import MassProperties, Vehicle, space_cobot
-from fleet.observer import Decimator, Observer, ObserverParams, TickClock
-from fleet.recorder import FleetRecorder, RerunSink, to_rerun_quat
 from launch.cli import main as cli_main
+from observer.observer import Decimator, Observer, ObserverParams, TickClock
+from observer.recorder import FleetRecorder, RerunSink, to_rerun_quat
 
 REPO = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.timeout(90)

@@ -15,7 +15,7 @@ from rrd_read import read_rrd as _read
 
 from cobot.so3 import axis_angle_to_rot, quat_to_rot, rot_to_quat
 from cobot.vehicle import space_cobot
-from fleet.recorder import (
+from observer.recorder import (
     FleetRecorder,
     RecorderParams,
     RerunSink,
