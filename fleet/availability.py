@@ -1,0 +1,80 @@
+"""Whether a robot can be bid on for a task, and if not why: a pure function of
+what the manager knows of it."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from cobot import wire
+from fleet.options import FleetOptions, RobotInfo
+from fleet.plan import Picture
+
+#: Modes in which a robot takes no new work (besides undock tasks naming it).
+BUSY_MODES = frozenset(("docked", "charging", "off", "no_sensors", "docking", "undocking"))
+
+
+def unavailable(
+    info: RobotInfo,
+    task: wire.FleetTask | None,
+    *,
+    now_s: float,
+    options: FleetOptions,
+    busy_with: str | None,
+    orphan: bool,
+    battery_empty: bool,
+    freed_at_s: float,
+    picture: Picture,
+    charge_task: Callable[[], str | None],
+) -> str | None:
+    """Why the robot of ``info`` cannot be bid on for ``task`` (None: it can).
+
+    Parameters
+    ----------
+    info : the robot's roster entry (presence, its last status and when, wall s).
+    task : the task (None: any task, as the roster shows).
+    now_s : wall clock now, s.
+    options : the manager's thresholds (stale status, charge level, queueing).
+    busy_with : the task it flies, if any.
+    orphan : it came back after vanishing and still has old tasks to drop.
+    battery_empty : the simulator said its battery is empty.
+    freed_at_s : when the fleet last uncoupled it (wall s; -inf: never).
+    picture : the world (its couplings, for a transport).
+    charge_task : its open charge task, if any (asked last: a ledger query).
+    """
+    robot_id = info.robot_id
+    if not info.present:
+        return "not present"
+    st = info.status
+    if st is None or info.status_wall_s is None:
+        return "no status yet"
+    age = now_s - info.status_wall_s
+    if age > options.status_stale_s:
+        return f"status {age:.1f} s old"
+    kind = None if task is None else task.kind
+    own = task is not None and task.body.robot_id == robot_id
+    if busy_with is not None and not options.queueing:
+        return f"busy with {busy_with}"
+    if orphan:
+        return "back after vanishing: dropping its old tasks first"
+    if st.health == "fault":
+        return "health fault"
+    if battery_empty and kind != "dock":
+        return "battery empty"
+    if st.mode in BUSY_MODES and not (own and kind in ("undock", "dock")):
+        return f"mode {st.mode}"
+    # a status from before the fleet uncoupled the robot is stale as to its stack
+    freed = freed_at_s >= info.status_wall_s
+    if st.stack_role == "member" and not freed:
+        return f"stacked in {st.stack_id} (member)"
+    if kind == "transport":
+        # its ports must be free to grasp (or to stack): the coupling graph when
+        # a simulator described it (fresh after the payload was freed), else Status
+        held = picture.coupled_to(robot_id) if picture.links_known else ()
+        if held or (not picture.links_known and st.stack_role != "none" and not freed):
+            return f"coupled to {', '.join(held) or st.stack_id}"
+    soc = st.battery_soc
+    if kind != "dock" and soc is not None and soc < options.charge_below_soc:
+        return f"battery low ({soc:.2f} < {options.charge_below_soc:.2f})"
+    if kind != "dock" and charge_task() is not None:
+        return "waiting to charge"
+    return None

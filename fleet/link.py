@@ -1,0 +1,158 @@
+"""Everything the fleet manager says on the wire, behind one small interface.
+
+:class:`FleetLink` is what the auction, the execution and the world view are
+given to talk to robots (``robot/<id>/task``), dock stations
+(``dock/<id>/reserve|release``) and the simulator (``sim/world``), and to
+publish the fleet's task events. :class:`ZenohLink` is the real one; a test
+drives the manager in-process with a stand-in of its own.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any, Protocol
+
+import zenoh
+
+from cobot import net, wire
+
+log = logging.getLogger("cobot.fleet")
+
+#: What a robot's or a dock's request gives: the reply, or why there was none.
+TaskAnswer = wire.TaskReply | Exception
+DockAnswer = wire.DockReply | Exception
+
+
+class FleetLink(Protocol):
+    """The manager's wire: robots, docks, the simulator, the events stream."""
+
+    def ask_many(
+        self, reqs: list[tuple[str, wire.TaskRequest]], timeout_s: float
+    ) -> list[TaskAnswer]:
+        """Send every ``(robot, request)`` at once; the first reply of each, in order."""
+        ...
+
+    def dock(self, dock_id: str, req: wire.DockRequest, timeout_s: float) -> DockAnswer:
+        """A dock station's reserve or release (``req.op``)."""
+        ...
+
+    def world(self, req: wire.WorldRequest, timeout_s: float) -> wire.WorldReply:
+        """The simulator's answer (describe, uncouple).
+
+        Raises
+        ------
+        cobot.net.NoReplyError, cobot.net.RemoteError, cobot.wire.WireError
+            No simulator answered, it refused, or its reply was malformed.
+        """
+        ...
+
+    def publish(self, ev: wire.FleetEvent) -> None:
+        """Publish a task event on ``fleet/events`` (may raise: the caller logs it)."""
+        ...
+
+
+def _error_reason(err: Any) -> str:
+    raw = err.payload.to_bytes()
+    try:
+        return wire.decode(wire.ErrorReply, raw).reason
+    except wire.WireError:
+        return raw.decode("utf-8", "replace")[:200] or "error reply"
+
+
+class ZenohLink:
+    """:class:`FleetLink` on a Zenoh session under ``keys``; declares the events
+    publisher (undeclared by :meth:`close`)."""
+
+    def __init__(self, session: zenoh.Session, keys: wire.Keys) -> None:
+        self.session = session
+        self.keys = keys
+        self._pub_events = session.declare_publisher(
+            keys.fleet_events(), congestion_control=zenoh.CongestionControl.BLOCK
+        )
+
+    def ask_many(
+        self, reqs: list[tuple[str, wire.TaskRequest]], timeout_s: float
+    ) -> list[TaskAnswer]:
+        out: list[TaskAnswer | None] = [None] * len(reqs)
+        pending = []
+        for i, (rid, req) in enumerate(reqs):
+            try:
+                got = self.session.get(
+                    self.keys.task(rid), payload=wire.encode(req), timeout=timeout_s
+                )
+                pending.append((i, rid, got))
+            except Exception as exc:
+                out[i] = exc
+        for i, rid, replies in pending:
+            res: TaskAnswer = net.NoReplyError(f"robot {rid}: no reply")
+            for reply in replies:
+                if reply.ok is not None:
+                    try:
+                        res = wire.decode(wire.TaskReply, reply.ok.payload.to_bytes())
+                    except wire.WireError as exc:
+                        res = exc
+                    break
+                reason = _error_reason(reply.err)
+                if reason != "Timeout":
+                    res = net.RemoteError(reason)
+                    break
+            out[i] = res
+        return out  # type: ignore[return-value]
+
+    def dock(self, dock_id: str, req: wire.DockRequest, timeout_s: float) -> DockAnswer:
+        key = (
+            self.keys.dock_reserve(dock_id)
+            if req.op == "reserve"
+            else self.keys.dock_release(dock_id)
+        )
+        try:
+            return net.request(self.session, key, req, wire.DockReply, timeout_s)
+        except (net.NoReplyError, net.RemoteError, wire.WireError) as exc:
+            return exc
+
+    def world(self, req: wire.WorldRequest, timeout_s: float) -> wire.WorldReply:
+        return net.request(self.session, self.keys.world(), req, wire.WorldReply, timeout_s)
+
+    def publish(self, ev: wire.FleetEvent) -> None:
+        self._pub_events.put(wire.encode(ev))
+
+    def close(self) -> None:
+        net.undeclare(self._pub_events)
+
+
+def reason_of(rep: object) -> str:
+    """Why a request did not succeed, from its reply or its exception."""
+    if isinstance(rep, (wire.TaskReply, wire.DockReply)):
+        return rep.reason or "no reason given"
+    if rep is None:
+        return "no reply"
+    return str(rep) or type(rep).__name__
+
+
+class Robots:
+    """The requests the manager's rooms make of robots and docks over a
+    :class:`FleetLink`, with the manager's timeouts (wall s)."""
+
+    def __init__(self, link: FleetLink, request_timeout_s: float, reservation_s: float) -> None:
+        self.link = link
+        self.request_timeout_s = request_timeout_s
+        self.reservation_s = reservation_s
+
+    def ask(self, robot_id: str, req: wire.TaskRequest) -> TaskAnswer:
+        return self.link.ask_many([(robot_id, req)], self.request_timeout_s)[0]
+
+    def ask_all(self, reqs: dict[str, wire.TaskRequest], timeout_s: float) -> dict[str, TaskAnswer]:
+        """Send every request at once, then collect the first reply of each."""
+        return dict(zip(reqs, self.link.ask_many(list(reqs.items()), timeout_s), strict=True))
+
+    def ask_many(
+        self, reqs: list[tuple[str, wire.TaskRequest]], timeout_s: float
+    ) -> list[TaskAnswer]:
+        return self.link.ask_many(reqs, timeout_s)
+
+    def dock(self, dock_id: str, op: str, owner: str) -> DockAnswer:
+        """Reserve (for ``reservation_s``) or release ``dock_id`` for ``owner``."""
+        req = wire.DockRequest(
+            op=op, owner=owner, duration_s=self.reservation_s if op == "reserve" else None
+        )
+        return self.link.dock(dock_id, req, self.request_timeout_s)
