@@ -78,3 +78,22 @@ def unavailable(
     if kind != "dock" and charge_task() is not None:
         return "waiting to charge"
     return None
+
+
+def roster_entry(
+    info: RobotInfo, task_id: str | None, why: str | None, now_s: float
+) -> wire.RobotEntry:
+    """One robot as the fleet's roster shows it (``why``: why it is not available)."""
+    st = info.status
+    return wire.RobotEntry(
+        robot_id=info.robot_id,
+        present=info.present,
+        mode=None if st is None else st.mode,
+        battery_soc=None if st is None else st.battery_soc,
+        goal_state=None if st is None else st.goal_state,
+        task_id=task_id,
+        charging=st is not None and st.mode == "charging",
+        status_age_s=None if info.status_wall_s is None else max(0.0, now_s - info.status_wall_s),
+        available=why is None,
+        why=why or "",
+    )

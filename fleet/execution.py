@@ -356,18 +356,22 @@ class Executor:
             pos, quat = plan.telepresence_pose(
                 self.world.picture(), robot, target, step.standoff_m or 1.0
             )
-        rep = self._goal_reply(
-            t.rid,
-            wire.TaskRequest(
-                op="goto",
-                task_id=t.tid,
-                position_m=pos,
-                quat_wxyz=quat,
-                max_speed_m_s=step.max_speed_m_s,
-            ),
-            t.ex.label(),
-        )
+        rep = self._goto(t, pos, quat)
         t.sent(rep, Phase.APPROACH if op == "track" else Phase.WAIT)
+
+    def _goto(
+        self, t: _Turn, pos: plan.Vec3, quat: tuple[float, ...] | None, hold_s: float | None = None
+    ) -> wire.TaskReply:
+        """Send the step's robot a goto (with the step's speed cap) for this task."""
+        req = wire.TaskRequest(
+            op="goto",
+            task_id=t.tid,
+            position_m=pos,
+            quat_wxyz=quat,
+            max_speed_m_s=t.step.max_speed_m_s,
+            hold_s=hold_s,
+        )
+        return self._goal_reply(t.rid, req, t.ex.label())
 
     def _send_hold(self, t: _Turn) -> None:
         rep = self._goal_reply(t.rid, wire.TaskRequest(op="hold", task_id=t.tid), t.ex.label())
@@ -522,18 +526,7 @@ class Executor:
         pos, quat = plan.telepresence_pose(
             self.world.picture(), robot, target, step.standoff_m or 1.0
         )
-        rep = self._goal_reply(
-            rid,
-            wire.TaskRequest(
-                op="goto",
-                task_id=t.tid,
-                position_m=pos,
-                quat_wxyz=quat,
-                max_speed_m_s=step.max_speed_m_s,
-                hold_s=0.0,
-            ),
-            ex.label(),
-        )
+        rep = self._goto(t, pos, quat, hold_s=0.0)
         seq = rep.detail.get("goal_seq")
         ex.goal_seq = int(seq) if isinstance(seq, int) else ex.goal_seq
         if ex.goal_seq is not None:

@@ -156,3 +156,59 @@ class Robots:
             op=op, owner=owner, duration_s=self.reservation_s if op == "reserve" else None
         )
         return self.link.dock(dock_id, req, self.request_timeout_s)
+
+
+class FleetInbox(Protocol):
+    """What the manager hears on the wire (called on Zenoh's threads)."""
+
+    def robot_token(self, robot_id: str, alive: bool) -> None: ...
+
+    def dock_token(self, dock_id: str, alive: bool) -> None: ...
+
+    def on_status(self, key: str, st: wire.Status) -> None: ...
+
+    def on_dock_status(self, key: str, st: wire.DockStatus) -> None: ...
+
+    def on_event(self, key: str, ev: wire.Event) -> None: ...
+
+    def on_clock(self, key: str, c: wire.Clock) -> None: ...
+
+    def on_query(self, key: str, msg: wire.Message) -> wire.Message: ...
+
+
+def declare_inbox(
+    session: zenoh.Session, keys: wire.Keys, inbox: FleetInbox, drops: net.DropCounter
+) -> list[Any]:
+    """Declare the manager's subscriptions, its queryable on ``fleet/**`` and, last,
+    its token (whoever sees the token finds the queryable in place).
+
+    Returns the declarations in the order to undeclare them (the token first).
+    """
+    g = net.guarded
+
+    def on_token(sample: zenoh.Sample) -> None:
+        rid = net.token_id(sample, keys, "alive", drops)
+        if rid is not None:
+            inbox.robot_token(rid, sample.kind == zenoh.SampleKind.PUT)
+
+    def on_dock_token(sample: zenoh.Sample) -> None:
+        did = net.token_id(sample, keys, "dock_alive", drops)
+        if did is not None:
+            inbox.dock_token(did, sample.kind == zenoh.SampleKind.PUT)
+
+    live = session.liveliness()
+    subs = [
+        live.declare_subscriber(keys.alive_all(), on_token, history=True),
+        live.declare_subscriber(keys.dock_alive_all(), on_dock_token, history=True),
+        session.declare_subscriber(keys.status_all(), g(inbox.on_status, wire.Status, drops)),
+        session.declare_subscriber(
+            keys.dock_status_all(), g(inbox.on_dock_status, wire.DockStatus, drops)
+        ),
+        session.declare_subscriber(keys.events(), g(inbox.on_event, wire.Event, drops)),
+        session.declare_subscriber(keys.clock(), g(inbox.on_clock, wire.Clock, drops)),
+    ]
+    queryable = session.declare_queryable(
+        keys.fleet_all(), net.guarded_queryable(inbox.on_query, wire.decode_any, drops)
+    )
+    token = live.declare_token(keys.fleet_alive())
+    return [token, queryable, *subs]

@@ -81,10 +81,10 @@ import zenoh
 from cobot import net, wire
 from cobot.errors import UsageError
 from fleet.auction import Auctioneer, Award, Note, summary
-from fleet.availability import unavailable
+from fleet.availability import roster_entry, unavailable
 from fleet.execution import Execution, Executor, Phase, PutBack, StepFailed, robots_of, step_robot
 from fleet.ledger import Ledger, LedgerError, RequestIdConflict
-from fleet.link import FleetLink, Robots, ZenohLink, reason_of
+from fleet.link import FleetLink, Robots, ZenohLink, declare_inbox, reason_of
 from fleet.options import FleetOptions, RobotInfo, Roster
 from fleet.plan import Picture
 from fleet.tasks import IN_FLIGHT, NEAREST, TERMINAL, TaskError, validate
@@ -135,7 +135,7 @@ class FleetManager:
     ----------
     session : an open Zenoh session (the caller closes it after :meth:`close`); None
         with a ``link``: nothing is declared (a test drives the manager in-process,
-        feeding it with :meth:`robot_token`, :meth:`_on_status`, :meth:`_on_event`...).
+        feeding it with :meth:`robot_token`, :meth:`on_status`, :meth:`on_event`...).
     keys : the fleet's key expressions.
     ledger : the task ledger (restored; the manager reconciles its open tasks).
     world : the world as the scenario describes it (updated from the simulator's
@@ -205,33 +205,10 @@ class FleetManager:
             ex = Execution.from_json(ledger.progress(t.task_id))
             ex.resumed = True
             self._exec[t.task_id] = ex
-        self._subs: list[Any] = []
-        self._queryable: Any = None
-        self._token: Any = None
+        # the token, the queryable, the subscriptions (in the order to undeclare)
+        self._declared: list[Any] = []
         if session is not None:
-            self._declare(session, keys)
-
-    def _declare(self, session: zenoh.Session, keys: wire.Keys) -> None:
-        g = net.guarded
-        self._subs = [
-            session.liveliness().declare_subscriber(keys.alive_all(), self._on_token, history=True),
-            session.liveliness().declare_subscriber(
-                keys.dock_alive_all(), self._on_dock_token, history=True
-            ),
-            session.declare_subscriber(
-                keys.status_all(), g(self._on_status, wire.Status, self.drops)
-            ),
-            session.declare_subscriber(
-                keys.dock_status_all(), g(self._on_dock_status, wire.DockStatus, self.drops)
-            ),
-            session.declare_subscriber(keys.events(), g(self._on_event, wire.Event, self.drops)),
-            session.declare_subscriber(keys.clock(), g(self._on_clock, wire.Clock, self.drops)),
-        ]
-        self._queryable = session.declare_queryable(
-            keys.fleet_all(), net.guarded_queryable(self._on_query, wire.decode_any, self.drops)
-        )
-        # Last: whoever sees the token finds the queryable in place.
-        self._token = session.liveliness().declare_token(keys.fleet_alive())
+            self._declared = declare_inbox(session, keys, self, self.drops)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -255,12 +232,11 @@ class FleetManager:
         self._wake.set()
 
     def close(self) -> None:
-        for d in [self._token, self._queryable, *self._subs]:
-            if d is not None:
-                net.undeclare(d)
+        for d in self._declared:
+            net.undeclare(d)
         if self._zenoh_link is not None:
             self._zenoh_link.close()
-        self._subs = []
+        self._declared = []
 
     def stats(self) -> dict[str, object]:
         return {
@@ -288,17 +264,7 @@ class FleetManager:
             self.world.dock_token(dock_id, alive)
         self.wake()
 
-    def _on_token(self, sample: zenoh.Sample) -> None:
-        rid = net.token_id(sample, self.keys, "alive", self.drops)
-        if rid is not None:
-            self.robot_token(rid, sample.kind == zenoh.SampleKind.PUT)
-
-    def _on_dock_token(self, sample: zenoh.Sample) -> None:
-        did = net.token_id(sample, self.keys, "dock_alive", self.drops)
-        if did is not None:
-            self.dock_token(did, sample.kind == zenoh.SampleKind.PUT)
-
-    def _on_status(self, key: str, st: wire.Status) -> None:
+    def on_status(self, key: str, st: wire.Status) -> None:
         rid = self.keys.id_of(key, "status")
         if st.robot_id != rid:
             self.drops.drop(key, f"robot_id {st.robot_id!r} on the key of {rid!r}")
@@ -307,7 +273,7 @@ class FleetManager:
         self.world.robot_status(rid, st)
         self.wake()
 
-    def _on_dock_status(self, key: str, st: wire.DockStatus) -> None:
+    def on_dock_status(self, key: str, st: wire.DockStatus) -> None:
         did = self.keys.id_of(key, "dock_status")
         if st.dock_id != did:
             self.drops.drop(key, f"dock_id {st.dock_id!r} on the key of {did!r}")
@@ -315,16 +281,16 @@ class FleetManager:
         self.world.dock_status(did, st)
         self.wake()
 
-    def _on_event(self, key: str, ev: wire.Event) -> None:
+    def on_event(self, key: str, ev: wire.Event) -> None:
         self.world.event(ev)
         self.wake()
 
-    def _on_clock(self, key: str, c: wire.Clock) -> None:
+    def on_clock(self, key: str, c: wire.Clock) -> None:
         self.world.clock(c.time_s)
 
     # ------------------------------------------------------------------ queries
 
-    def _on_query(self, key: str, msg: wire.Message) -> wire.Message:
+    def on_query(self, key: str, msg: wire.Message) -> wire.Message:
         m = self.keys.parse(key)
         if m.topic == "fleet_submit":
             if not isinstance(msg, wire.FleetSubmit):
@@ -407,27 +373,12 @@ class FleetManager:
         return wire.FleetReply(ok=True, task_id=task_id, task=t)
 
     def robots(self) -> wire.FleetRobots:
-        entries = []
-        for rid in self.roster.ids():
-            info = self.roster.get(rid)
-            st = info.status
-            why = self._unavailable(rid, None)
-            entries.append(
-                wire.RobotEntry(
-                    robot_id=rid,
-                    present=info.present,
-                    mode=None if st is None else st.mode,
-                    battery_soc=None if st is None else st.battery_soc,
-                    goal_state=None if st is None else st.goal_state,
-                    task_id=self._task_of(rid),
-                    charging=st is not None and st.mode == "charging",
-                    status_age_s=None
-                    if info.status_wall_s is None
-                    else max(0.0, self.clock() - info.status_wall_s),
-                    available=why is None,
-                    why=why or "",
-                )
+        entries = [
+            roster_entry(
+                self.roster.get(rid), self._task_of(rid), self._unavailable(rid, None), self.clock()
             )
+            for rid in self.roster.ids()
+        ]
         return wire.FleetRobots(robots=tuple(entries), time_s=self.clock())
 
     # ------------------------------------------------------------------ state changes

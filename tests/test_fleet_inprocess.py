@@ -117,7 +117,7 @@ def fleet(tmp_path):
 
 
 def status(m, keys, rid, *, seq=0, goal="none", task=None, time_s=10.0, soc=0.9):
-    m._on_status(
+    m.on_status(
         keys.status(rid),
         wire.Status(
             robot_id=rid,
