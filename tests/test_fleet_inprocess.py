@@ -93,15 +93,8 @@ class Clock:
         return self.t
 
 
-@pytest.fixture
-def fleet(tmp_path):
-    scn = tmp_path / "scn.toml"
-    scn.write_text(SCENARIO)
-    ledger = Ledger(tmp_path / "fleet.db")
-    link = StandInLink({"r1": 5.0, "r2": 3.0, "r3": 4.0})
-    clock = Clock()
-    keys = wire.Keys("inproc")
-    m = FleetManager(
+def manager(scn, ledger, link, clock, keys) -> FleetManager:
+    return FleetManager(
         None,
         keys,
         ledger,
@@ -111,6 +104,22 @@ def fleet(tmp_path):
         link=link,
         monotonic=clock,
     )
+
+
+@pytest.fixture
+def scenario(tmp_path):
+    scn = tmp_path / "scn.toml"
+    scn.write_text(SCENARIO)
+    return scn
+
+
+@pytest.fixture
+def fleet(tmp_path, scenario):
+    ledger = Ledger(tmp_path / "fleet.db")
+    link = StandInLink({"r1": 5.0, "r2": 3.0, "r3": 4.0})
+    clock = Clock()
+    keys = wire.Keys("inproc")
+    m = manager(scenario, ledger, link, clock, keys)
     yield m, link, clock, keys
     m.close()
     ledger.close()
@@ -308,3 +317,33 @@ def test_every_primitive_has_a_send_handler_and_every_phase_but_send_a_follow_on
     ops = {"goto", "carry", "track", "hold", "reserve", "dock", "charge", "undock", "release"}
     assert set(ex.SEND) == ops
     assert set(ex.FOLLOW) == set(Phase) - {Phase.SEND}
+
+
+@pytest.mark.parametrize("back", [True, False])
+def test_a_restarted_manager_carries_on_with_a_robot_still_flying_its_task_or_puts_it_back(
+    fleet, scenario, back
+):
+    m, link, _clock, keys = fleet
+    all_present(m, keys)
+    tid = submit(m, kind="goto", position_m=(2.5, 0.0, 1.0))
+    m.tick()
+    assert m.ledger.get(tid).state == "active"
+    m.close()  # "killed": a new manager on the same ledger, robots as they are
+    m2 = manager(scenario, m.ledger, link, m.clock, keys)
+    assert m2._exec[tid].resumed and m2._exec[tid].phase is Phase.WAIT
+    for rid in ("r1", "r3") + (("r2",) if back else ()):
+        m2.robot_token(rid, True)
+        status(m2, keys, rid)
+    status(m2, keys, "r2", seq=1, goal="active", task=tid)
+    m2.tick()
+    t = m2.ledger.get(tid)
+    if not back:
+        # r2 did not come back: the task is queued again and goes to r3 (4.0 s)
+        assert "after a restart: robot r2 is not present" in t.history[3].reason
+        assert (t.state, t.robot_id) == ("active", "r3")
+        return
+    assert (t.state, t.robot_id) == ("active", "r2") and m2.counters["resumed"] == 1
+    assert link.ops("r2") == ["bid", "assign", "goto"]  # not sent again: it flies it
+    status(m2, keys, "r2", seq=1, goal="reached", task=tid)
+    m2.tick()
+    assert states(m2, tid) == ["queued", "assigned", "active", "done"]
