@@ -53,7 +53,6 @@ The cost is the estimated completion time from now (``eta_s``): lower wins.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
@@ -62,57 +61,15 @@ from numpy.typing import ArrayLike, NDArray
 
 from cobot import wire
 from cobot.attainable import analyse
-from cobot.motion import REFERENCE_MAX_SPEED_M_S, REFERENCE_TRAJECTORY_MARGIN, move_time_s
-from cobot.vehicle import PROPELLER_4IN, Assembly, Vehicle
+from cobot.energy import Capability, EnergyModel, Leg, _power_coeff_w, estimate_route
+from cobot.motion import REFERENCE_MAX_SPEED_M_S, REFERENCE_TRAJECTORY_MARGIN
+from cobot.motion import move_time_s as move_time_s
+from cobot.vehicle import Assembly
 
 Array = NDArray[np.float64]
 
 #: Leg speed cap meaning "the robot's own".
 NO_CAP = 0.0
-
-
-@dataclass(frozen=True)
-class EnergyModel:
-    """The battery and power draw a bid assumes (defaults: the simulator's).
-
-    Parameters
-    ----------
-    capacity_wh : usable battery energy (a 4S 4 Ah Li-ion pack, 14.8 V: ~60 Wh), Wh.
-    avionics_w : flight computer, sensors and screen, always on, W.
-    rotor_rated_power_w : one rotor's electric-side shaft power at full command
-        (4-inch propeller: ``C_P rho n^3 D^5`` = 24.4 W), W.
-    motor_efficiency : motor and ESC efficiency (electric = mechanical / eta).
-    """
-
-    capacity_wh: float = 60.0
-    avionics_w: float = 12.0
-    rotor_rated_power_w: float = PROPELLER_4IN.rated_power_w
-    motor_efficiency: float = 0.8
-
-    def __post_init__(self) -> None:
-        for name in ("capacity_wh", "avionics_w", "rotor_rated_power_w", "motor_efficiency"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0) or (name != "avionics_w" and v == 0):
-                raise ValueError(f"EnergyModel.{name}: {v!r} must be a positive number")
-        if self.motor_efficiency > 1:
-            raise ValueError(f"EnergyModel.motor_efficiency: {self.motor_efficiency} > 1")
-
-    @property
-    def capacity_j(self) -> float:
-        return self.capacity_wh * 3600.0
-
-    @staticmethod
-    def from_vehicle(vehicle: Vehicle) -> EnergyModel:
-        """The defaults, overridden by the vehicle's ``extra`` keys ``battery_capacity_wh``,
-        ``avionics_w``, ``rotor_rated_power_w``, ``motor_efficiency`` when present."""
-        e = vehicle.extra
-        base = EnergyModel()
-        return EnergyModel(
-            capacity_wh=float(e.get("battery_capacity_wh", base.capacity_wh)),
-            avionics_w=float(e.get("avionics_w", base.avionics_w)),
-            rotor_rated_power_w=float(e.get("rotor_rated_power_w", base.rotor_rated_power_w)),
-            motor_efficiency=float(e.get("motor_efficiency", base.motor_efficiency)),
-        )
 
 
 @dataclass(frozen=True)
@@ -144,105 +101,6 @@ class BidParams:
             raise ValueError("settle_s >= 0, reserve_soc in [0, 1), energy_margin >= 1 required")
 
 
-@dataclass(frozen=True)
-class Capability:
-    """What one vehicle (or one robot's part of a stack) can do, computed once from
-    its model.
-
-    ``mass_kg``: the mass moved (a stack's total), kg; ``force_max_n``: force
-    available in every direction at zero torque (N); ``power_coeff_w``: rotor
-    electric power for 1 N along the worst body axis is ``power_coeff_w * 1**1.5``;
-    for ``F`` newtons ``power_coeff_w * F**1.5`` (W), of the rotors one battery
-    drives (a stack: that robot's own, :meth:`from_effectiveness`).
-    """
-
-    mass_kg: float
-    force_max_n: float
-    power_coeff_w: float
-
-    @staticmethod
-    def of(vehicle: Vehicle, energy: EnergyModel | None = None) -> Capability:
-        """From the vehicle's actuation matrix (raises ValueError if not holonomic)."""
-        energy = energy or EnergyModel.from_vehicle(vehicle)
-        try:
-            return Capability.from_effectiveness(
-                vehicle.effectiveness(), float(vehicle.mass.mass_kg), energy
-            )
-        except ValueError as exc:
-            raise ValueError(f"vehicle {vehicle.name!r}: {exc}") from None
-
-    @staticmethod
-    def from_effectiveness(
-        effectiveness: ArrayLike,
-        mass_kg: float,
-        energy: EnergyModel,
-        own_columns: ArrayLike | None = None,
-    ) -> Capability:
-        """From any rank-6 actuation matrix: a robot's, or a stack's about its centre of mass.
-
-        Parameters
-        ----------
-        effectiveness : (6, N) actuation matrix ``A`` (N per unit command).
-        mass_kg : the mass it moves (a stack: every robot and declared payload), kg.
-        energy : the battery whose rotors are counted (their rated power, efficiency).
-        own_columns : indices of the rotors that battery drives (default: all N). A
-            stack's commands are ``u = A^+ w`` over every live rotor (the allocator's
-            least-effort solution inside the attainable set, which a bid's
-            ``0.5 F_max`` always is), each robot driving its own columns
-            (:func:`robot_agent.stack.split_commands`): a robot's battery pays only
-            ``sum_{i in own} P_rated |u_i|^1.5 / eta``.
-
-        Raises
-        ------
-        ValueError if ``A`` is not 6 x N of rank 6, the mass is not positive, or a
-        column index is out of range.
-        """
-        a = np.asarray(effectiveness, dtype=float)
-        if a.ndim != 2 or a.shape[0] != 6:
-            raise ValueError(f"effectiveness must be 6 x N, got shape {a.shape}")
-        if not (math.isfinite(mass_kg) and mass_kg > 0):
-            raise ValueError(f"mass_kg: {mass_kg!r} must be a positive number")
-        att = analyse(a)
-        if not att.holonomic:
-            raise ValueError(att.message)
-        n = a.shape[1]
-        cols = np.arange(n) if own_columns is None else np.asarray(own_columns, dtype=int)
-        if cols.ndim != 1 or np.any(cols < 0) or np.any(cols >= n):
-            raise ValueError(f"own_columns: {own_columns!r} are not column indices of 0..{n - 1}")
-        return Capability(
-            mass_kg=float(mass_kg),
-            force_max_n=float(att.F_max),
-            power_coeff_w=_power_coeff_w(np.linalg.pinv(a)[cols], energy),
-        )
-
-    def acceleration_m_s2(self, load_kg: float = 0.0, margin: float = 0.5) -> float:
-        """The reference's acceleration carrying ``load_kg``: ``margin F_max / (m + load)``."""
-        return margin * self.force_max_n / (self.mass_kg + load_kg)
-
-    def rotor_power_w(self, force_n: float) -> float:
-        """Rotor electric power to push ``force_n`` (worst axis), W."""
-        return self.power_coeff_w * abs(force_n) ** 1.5
-
-
-def _power_coeff_w(pinv_rows: Array, energy: EnergyModel) -> float:
-    """Rotor power (W) for 1 N along the worst body axis (zero torque), of the rotors
-    whose rows of ``A^+`` are given ((k, 6): ``u = A^+ [F; 0]``, least effort)."""
-    axes = np.vstack([np.eye(3), -np.eye(3)])
-    worst = float(np.max(np.sum(np.abs(pinv_rows[:, :3] @ axes.T) ** 1.5, axis=0)))
-    return worst * energy.rotor_rated_power_w / energy.motor_efficiency
-
-
-@dataclass(frozen=True)
-class Leg:
-    """One leg of a route: to ``end_m``, capped at ``max_speed_m_s`` (None: the
-    robot's own), carrying ``load_kg``, then ``hold_s`` at its end."""
-
-    end_m: tuple[float, float, float]
-    max_speed_m_s: float | None = None
-    load_kg: float = 0.0
-    hold_s: float = 0.0
-
-
 def legs_of(task: wire.TaskSpec) -> list[Leg]:
     """The legs of a :class:`cobot.wire.TaskSpec`'s route (empty without one)."""
     route = task.route_m or ()
@@ -259,60 +117,6 @@ def legs_of(task: wire.TaskSpec) -> list[Leg]:
         )
         for i in range(n)
     ]
-
-
-@dataclass(frozen=True)
-class RouteEstimate:
-    """Time (s) and energy (J) of a route, where it ends, and each leg's time."""
-
-    time_s: float
-    energy_j: float
-    end_m: tuple[float, float, float]
-    leg_times_s: tuple[float, ...] = ()
-
-
-def estimate_route(
-    cap: Capability,
-    energy: EnergyModel,
-    start_m: ArrayLike,
-    legs: Sequence[Leg],
-    dwell_s: float = 0.0,
-    params: BidParams | None = None,
-    speed_cap_m_s: float | None = None,
-) -> RouteEstimate:
-    """Time and energy to fly ``legs`` from ``start_m`` at rest, then stay ``dwell_s``.
-
-    Parameters
-    ----------
-    cap, energy : the vehicle's capability and energy model.
-    start_m : (3,) where the route starts, m.
-    legs : the route.
-    dwell_s : time spent at the end (telepresence, hold), s.
-    params : estimation parameters (default :class:`BidParams`).
-    speed_cap_m_s : the task's own speed cap on every leg, m/s.
-    """
-    p = params or BidParams()
-    pos = np.asarray(start_m, dtype=float).reshape(3)
-    t_total = 0.0
-    e_total = 0.0
-    times = []
-    for leg in legs:
-        end = np.asarray(leg.end_m, dtype=float)
-        a = cap.acceleration_m_s2(leg.load_kg, p.trajectory_margin)
-        v = p.max_speed_m_s
-        for c in (leg.max_speed_m_s, speed_cap_m_s):
-            if c is not None:
-                v = min(v, c)
-        move, thrust = move_time_s(float(np.linalg.norm(end - pos)), a, v)
-        t = move + p.settle_s + leg.hold_s
-        force = (cap.mass_kg + leg.load_kg) * a
-        e_total += energy.avionics_w * t + cap.rotor_power_w(force) * thrust
-        t_total += t
-        times.append(t)
-        pos = end
-    t_total += dwell_s
-    e_total += energy.avionics_w * dwell_s
-    return RouteEstimate(t_total, e_total, tuple(map(float, pos)), tuple(times))  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True)
