@@ -99,6 +99,26 @@ A scenario file::
     tolerance_m = 0.25         # optional: how the run judges the final pose on the truth
     tolerance_deg = 15.0
 
+    # A day that keeps itself alive (issue 11):
+    [[parking]]                # optional: where idle robots wait (none: derived by the
+    id = "park1"               # fleet from the module and the docks, fleet/parking.py)
+    position_m = [-3.2, 0.0, 3.0]  # inside the module with every robot's envelope
+    yaw_deg = 90.0             # optional: the attitude there (about z)
+
+    [traffic]                  # optional: a seeded stream of tasks (fleet/traffic.py)
+    rate_per_h = 40.0          # Poisson arrivals, tasks per hour of sim time
+    seed = 11                  # the stream is a function of the file and this seed
+    start_s = 10.0             # first arrival not before (default 0)
+    end_s = 7200.0             # no arrival after
+    mix = { goto = 4, hold = 1, telepresence = 2, transport = 1 }  # weights per kind
+    margin_m = 0.3             # optional: generated points keep this much beyond the envelope
+    [traffic.goto]             # optional, per kind:
+    max_speed_m_s = 0.4        #   goto: max_speed_m_s, yaw (random heading: true/false)
+    [traffic.hold]             #   hold: duration_s = [min, max]
+    duration_s = [2.0, 6.0]    #   telepresence: duration_s, standoff_m, targets (crew ids),
+    [traffic.telepresence]     #     point_share (share aimed at points), max_speed_m_s
+    targets = ["astronaut1"]   #   transport: payloads (ids; default all), max_speed_m_s
+
 A vehicle file::
 
     name = "cobot"
@@ -629,6 +649,69 @@ class FleetSpec:
         return out
 
 
+#: Task kinds a ``[traffic]`` stream may draw, and the keys each kind's table takes.
+TRAFFIC_KIND_KEYS: dict[str, frozenset[str]] = {
+    "goto": frozenset({"max_speed_m_s", "yaw"}),
+    "hold": frozenset({"duration_s"}),
+    "telepresence": frozenset(
+        {"duration_s", "standoff_m", "targets", "point_share", "max_speed_m_s"}
+    ),
+    "transport": frozenset({"payloads", "max_speed_m_s"}),
+}
+#: Defaults of a traffic kind's parameters.
+TRAFFIC_HOLD_S = (2.0, 6.0)
+TRAFFIC_TELEPRESENCE_S = (5.0, 12.0)
+TRAFFIC_STANDOFF_M = 1.0
+
+
+@dataclass(frozen=True)
+class ParkingSpec:
+    """A ``[[parking]]`` spot: where an idle robot waits (world frame, m; yaw about z, deg)."""
+
+    id: str
+    position_m: tuple[float, float, float]
+    yaw_deg: float = 0.0
+
+
+@dataclass(frozen=True)
+class TrafficKind:
+    """One kind of a ``[traffic]`` stream: its weight in the mix and its parameters.
+
+    ``duration_s``: (min, max) of a hold's or a telepresence's duration, drawn
+    uniformly (s); ``standoff_m``: telepresence distance; ``targets``: crew ids a
+    telepresence may face (empty: points only); ``point_share``: share of
+    telepresence tasks aimed at a point; ``payloads``: boxes a transport may move
+    (empty: every payload); ``yaw``: gotos with a random heading about z.
+    """
+
+    kind: str
+    weight: float
+    duration_s: tuple[float, float] = (0.0, 0.0)
+    standoff_m: float = TRAFFIC_STANDOFF_M
+    targets: tuple[str, ...] = ()
+    point_share: float = 0.5
+    payloads: tuple[str, ...] = ()
+    max_speed_m_s: float | None = None
+    yaw: bool = False
+
+
+@dataclass(frozen=True)
+class TrafficSpec:
+    """The ``[traffic]`` table: Poisson arrivals at ``rate_per_h`` between ``start_s``
+    and ``end_s`` (sim s), kinds drawn by weight, all from ``seed``; generated
+    points stay ``margin_m`` beyond a robot's envelope inside the walls."""
+
+    rate_per_h: float
+    end_s: float
+    kinds: tuple[TrafficKind, ...]
+    seed: int = 0
+    start_s: float = 0.0
+    margin_m: float = 0.3
+
+    def kind(self, name: str) -> TrafficKind | None:
+        return next((k for k in self.kinds if k.kind == name), None)
+
+
 @dataclass(frozen=True)
 class Scenario:
     name: str
@@ -642,11 +725,14 @@ class Scenario:
     crew: tuple[CrewSpec, ...] = ()
     tasks: tuple[TaskEntry, ...] = ()
     fleet: FleetSpec | None = None  # the [fleet] table, if given
+    parking: tuple[ParkingSpec, ...] = ()  # declared spots (none: the fleet derives them)
+    traffic: TrafficSpec | None = None  # the [traffic] stream, if given
 
     @property
     def uses_fleet(self) -> bool:
-        """Whether ``cobot run`` starts the fleet manager: tasks or a [fleet] table."""
-        return bool(self.tasks) or self.fleet is not None
+        """Whether ``cobot run`` starts the fleet manager: tasks, a [fleet] table or a
+        [traffic] stream."""
+        return bool(self.tasks) or self.fleet is not None or self.traffic is not None
 
     def robot(self, robot_id: str) -> RobotSpec:
         for r in self.robots:
@@ -1084,6 +1170,119 @@ def _task(t: Mapping[str, Any], i: int, kinds: Mapping[str, str]) -> TaskEntry:
     return TaskEntry(i, fb, _num(t.get("at_s", 0.0), f"{where}.at_s", 0.0), rid, **tol)
 
 
+def _parking(raw: list[Any], module: ModuleBox, envelope_m: float) -> tuple[ParkingSpec, ...]:
+    """The ``[[parking]]`` spots: inside the module with ``envelope_m`` (the largest
+    robot's), ids unique, two spots at least two envelopes apart."""
+    out: list[ParkingSpec] = []
+    for i, t in enumerate(raw):
+        where = f"parking[{i}]"
+        _check_keys(t, {"id", "position_m", "yaw_deg"}, f"{where}.")
+        pid = _ident(t.get("id", f"park{i + 1}"), f"{where}.id")
+        if any(o.id == pid for o in out):
+            raise ScenarioError(f"{where}.id: duplicate parking id {pid!r}")
+        pos = _vec(_get(t, "position_m", f"{where}."), 3, f"{where}.position_m")
+        if not module.contains(pos, envelope_m):
+            raise ScenarioError(
+                f"{where}.position_m: {pos} is outside the module (with the robots' "
+                f"{envelope_m:.2f} m envelope) {module.min_m}..{module.max_m}"
+            )
+        for j, o in enumerate(out):
+            gap = math.dist(pos, o.position_m)
+            if gap < 2.0 * envelope_m:
+                raise ScenarioError(
+                    f"{where}.position_m: {gap:.2f} m from parking[{j}], closer than two "
+                    f"robot envelopes ({2.0 * envelope_m:.2f} m)"
+                )
+        yaw = _num(t.get("yaw_deg", 0.0), f"{where}.yaw_deg", -360.0, 360.0)
+        out.append(ParkingSpec(pid, pos, yaw))
+    return tuple(out)
+
+
+def _range(x: Any, where: str) -> tuple[float, float]:
+    lo, hi = _vec(x, 2, where)
+    if lo < 0 or hi < lo:
+        raise ScenarioError(f"{where}: expected [min, max] with 0 <= min <= max, got {[lo, hi]}")
+    return lo, hi
+
+
+def _ids(x: Any, where: str, known: set[str], what: str) -> tuple[str, ...]:
+    if not isinstance(x, list):
+        raise ScenarioError(f"{where}: expected an array of {what} ids")
+    for k, v in enumerate(x):
+        if v not in known:
+            raise ScenarioError(f"{where}[{k}]: unknown {what} {v!r} (known: {sorted(known)})")
+    return tuple(x)
+
+
+def _traffic_kind(
+    name: str, weight: float, t: Any, crew: set[str], payloads: set[str]
+) -> TrafficKind:
+    where = f"traffic.{name}"
+    if not isinstance(t, Mapping):
+        raise ScenarioError(f"{where}: expected a table")
+    _check_keys(t, set(TRAFFIC_KIND_KEYS[name]), f"{where}.")
+    kw: dict[str, Any] = {}
+    if "max_speed_m_s" in t:
+        kw["max_speed_m_s"] = _num(t["max_speed_m_s"], f"{where}.max_speed_m_s", 0.0, True)
+    if name == "goto":
+        kw["yaw"] = _flag(t.get("yaw", False), f"{where}.yaw")
+    if name in ("hold", "telepresence"):
+        default = TRAFFIC_HOLD_S if name == "hold" else TRAFFIC_TELEPRESENCE_S
+        kw["duration_s"] = _range(t.get("duration_s", list(default)), f"{where}.duration_s")
+    if name == "telepresence":
+        kw["standoff_m"] = _num(
+            t.get("standoff_m", TRAFFIC_STANDOFF_M), f"{where}.standoff_m", 0.0, strict_lo=True
+        )
+        kw["targets"] = _ids(t.get("targets", sorted(crew)), f"{where}.targets", crew, "crew")
+        share = t.get("point_share", 0.5 if kw["targets"] else 1.0)
+        kw["point_share"] = _num(share, f"{where}.point_share", 0.0, 1.0)
+        if not kw["targets"] and kw["point_share"] < 1.0:
+            raise ScenarioError(f"{where}.point_share: no crew targets, so it must be 1")
+    if name == "transport":
+        kw["payloads"] = _ids(
+            t.get("payloads", sorted(payloads)), f"{where}.payloads", payloads, "payload"
+        )
+        if not kw["payloads"]:
+            raise ScenarioError(f"{where}.payloads: a transport needs a payload to move")
+    return TrafficKind(name, weight, **kw)
+
+
+def _traffic(t: Any, crew: set[str], payloads: set[str]) -> TrafficSpec:
+    """The ``[traffic]`` table (see the module docstring), every error naming its key."""
+    if not isinstance(t, Mapping):
+        raise ScenarioError("traffic: expected a table")
+    base = {"rate_per_h", "seed", "start_s", "end_s", "mix", "margin_m"}
+    _check_keys(t, base | set(TRAFFIC_KIND_KEYS), "traffic.")
+    rate = _num(_get(t, "rate_per_h", "traffic."), "traffic.rate_per_h", 0.0, strict_lo=True)
+    start = _num(t.get("start_s", 0.0), "traffic.start_s", 0.0)
+    end = _num(_get(t, "end_s", "traffic."), "traffic.end_s", start, strict_lo=True)
+    seed = t.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ScenarioError(f"traffic.seed: expected an integer >= 0, got {seed!r}")
+    mix = _get(t, "mix", "traffic.")
+    if not isinstance(mix, Mapping) or not mix:
+        raise ScenarioError("traffic.mix: expected a table of kind = weight")
+    for k in mix:
+        if k not in TRAFFIC_KIND_KEYS:
+            raise ScenarioError(
+                f"traffic.mix.{k}: not a kind a stream can draw "
+                f"(one of {sorted(TRAFFIC_KIND_KEYS)})"
+            )
+    weights = {k: _num(w, f"traffic.mix.{k}", 0.0) for k, w in mix.items()}
+    if sum(weights.values()) <= 0:
+        raise ScenarioError("traffic.mix: the weights must not all be 0")
+    for k in TRAFFIC_KIND_KEYS:
+        if k in t and weights.get(k, 0.0) <= 0:
+            raise ScenarioError(f"traffic.{k}: parameters for a kind the mix does not draw")
+    kinds = tuple(
+        _traffic_kind(k, w, t.get(k, {}), crew, payloads)
+        for k, w in sorted(weights.items())
+        if w > 0
+    )
+    margin = _num(t.get("margin_m", 0.3), "traffic.margin_m", 0.0)
+    return TrafficSpec(rate, end, kinds, seed, start, margin)
+
+
 def _check_goal_refs(
     robots: list[RobotSpec], payloads: list[PayloadSpec], docks: list[DockSpec]
 ) -> None:
@@ -1152,6 +1351,8 @@ def scenario_from_table(
             "crew",
             "tasks",
             "fleet",
+            "parking",
+            "traffic",
         },
         "",
     )
@@ -1202,12 +1403,18 @@ def scenario_from_table(
     kinds.update({c.id: "crew" for c in crew})
     tasks = tuple(_task(x, i, kinds) for i, x in enumerate(_array_of_tables(t, "tasks")))
     fleet = _fleet(t["fleet"]) if "fleet" in t else None
-    if tasks or fleet is not None:
+    parking = _parking(_array_of_tables(t, "parking"), module, max(e[1] for e in envelopes))
+    traffic = (
+        _traffic(t["traffic"], {c.id for c in crew}, {p.id for p in payloads})
+        if "traffic" in t
+        else None
+    )
+    if tasks or fleet is not None or traffic is not None:
         for i, r in enumerate(robots):
             if r.goals:
                 raise ScenarioError(
-                    f"robots[{i}].goals: a scenario with [[tasks]] or [fleet] has no scripted "
-                    "goals (the fleet manager dispatches the tasks)"
+                    f"robots[{i}].goals: a scenario with [[tasks]], [fleet] or [traffic] has "
+                    "no scripted goals (the fleet manager dispatches the tasks)"
                 )
     seen_rid: dict[str, int] = {}
     for k in tasks:
@@ -1237,6 +1444,8 @@ def scenario_from_table(
         crew=tuple(crew),
         tasks=tasks,
         fleet=fleet,
+        parking=parking,
+        traffic=traffic,
     )
 
 
