@@ -52,6 +52,7 @@ from cobot.net import DropCounter, NoReplyError, RemoteError, guarded, request, 
 from cobot.scenario import Scenario, TaskEntry
 from fleet.client import FleetClient, TaskRejected
 from fleet.tasks import TERMINAL
+from launch import traffic_feed
 from sim.battery import BatteryParams
 
 log = logging.getLogger("cobot.run")
@@ -241,7 +242,9 @@ class FleetWatch:
         self.client = FleetClient(session, keys, timeout_s=1.0)
         self.counter = DropCounter(log)
         self.lock = threading.Lock()
-        self.pending: list[TaskEntry] = sorted(scenario.tasks, key=lambda t: (t.at_s, t.index))
+        # the scripted [[tasks]] and the [traffic] stream's, by index
+        self.entries: tuple[TaskEntry, ...] = traffic_feed.all_entries(scenario)
+        self.pending: list[TaskEntry] = sorted(self.entries, key=lambda t: (t.at_s, t.index))
         self.submitted: dict[int, str] = {}  # scenario index -> task id
         self.rejected: dict[int, str] = {}  # scenario index -> why
         self.tasks: dict[str, wire.FleetTask] = {}  # latest listing (no history)
@@ -372,7 +375,7 @@ class FleetWatch:
     def _entry_of(self, task: wire.FleetTask) -> TaskEntry | None:
         for k, tid in self.submitted.items():
             if tid == task.task_id:
-                return self.scenario.tasks[k]
+                return self.entries[k]
         return None
 
     def _result(self, task: wire.FleetTask) -> TaskResult:
@@ -492,7 +495,7 @@ class FleetWatch:
     def summary(self, final_socs: dict[str, float] | None = None) -> FleetSummary:
         """The tasks and the totals (see the module docstring for the energy)."""
         results: list[TaskResult] = []
-        for entry in self.scenario.tasks:
+        for entry in self.entries:
             tid = self.submitted.get(entry.index)
             if tid is None:
                 state = "rejected" if entry.index in self.rejected else "not submitted"

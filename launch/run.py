@@ -1111,13 +1111,16 @@ def check_tasks(scenario: Scenario, path: str | Path) -> None:
     """
     from fleet.manager import picture_from_scenario
     from fleet.tasks import TaskError, validate
+    from launch.traffic_feed import all_entries
 
     facts = picture_from_scenario(path).facts
-    for t in scenario.tasks:
+    for t in all_entries(scenario):
         try:
             validate(t.body, facts)
         except TaskError as exc:
-            raise ScenarioError(f"tasks[{t.index}]: " + "; ".join(exc.errors)) from None
+            own = t.index < len(scenario.tasks)
+            where = f"tasks[{t.index}]" if own else f"traffic task {t.request_id}"
+            raise ScenarioError(f"{where}: " + "; ".join(exc.errors)) from None
 
 
 #: A fleet manager that exits during a run is started again (same ledger) this often.
