@@ -40,3 +40,36 @@ def move_time_s(distance_m: float, accel_m_s2: float, max_speed_m_s: float) -> t
         return t, t
     ramp = max_speed_m_s / accel_m_s2
     return d / max_speed_m_s + ramp, 2.0 * ramp
+
+
+def leg_time_limit_s(
+    distance_m: float,
+    accel_m_s2: float,
+    max_speed_m_s: float = REFERENCE_MAX_SPEED_M_S,
+    factor: float = 2.0,
+    slack_s: float = 10.0,
+) -> float:
+    """A leg's time limit from its planned rest-to-rest time (instead of a fixed 120 s).
+
+    ``factor * T + slack_s`` with ``T`` = :func:`move_time_s` over ``distance_m``: room
+    for the safety filter's detours and the settle, yet a leg that takes twice its
+    plan is over long before the battery is (a blocked leg is diagnosed sooner:
+    ``robot_agent.blocked``).
+
+    Parameters
+    ----------
+    distance_m : the leg's straight-line length, m.
+    accel_m_s2, max_speed_m_s : the reference's acceleration bound and speed cap.
+    factor : multiple of the planned time allowed (>= 1).
+    slack_s : fixed allowance on top (settling, alignment), s (>= 0).
+
+    Raises
+    ------
+    ValueError for a factor below 1, a negative slack or bounds that are not > 0.
+    """
+    if not (factor >= 1 and slack_s >= 0 and accel_m_s2 > 0 and max_speed_m_s > 0):
+        raise ValueError(
+            f"leg_time_limit_s: factor {factor} >= 1, slack_s {slack_s} >= 0 and positive "
+            f"bounds ({accel_m_s2}, {max_speed_m_s}) required"
+        )
+    return factor * move_time_s(distance_m, accel_m_s2, max_speed_m_s)[0] + slack_s

@@ -1,0 +1,149 @@
+"""robot_agent.blocked: what binds, the progress monitor, and the blocked approach
+(pure: the real safety filter on a double integrator), plus cobot.motion's leg limit."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from cobot.motion import leg_time_limit_s
+from robot_agent import blocked
+from robot_agent.safety import SafetyParams, SafetyResult, safe_acceleration
+
+SAFETY = SafetyParams(safety_distance_m=0.6, wall_margin_m=0.3, max_acceleration_m_s2=0.6)
+BOX = np.array([[-4.0, -3.0, -1.0], [4.0, 3.0, 5.0]])
+
+
+def _result(**kw: object) -> SafetyResult:
+    base = dict(
+        acceleration_m_s2=np.zeros(3),
+        active_neighbours=(),
+        active_walls=(),
+        min_distance_m=math.inf,
+        min_wall_gap_m=math.inf,
+        relaxed=False,
+        relaxation_m_s2=0.0,
+        tie_break=False,
+        n_constraints=0,
+    )
+    base.update(kw)
+    return SafetyResult(**base)  # type: ignore[arg-type]
+
+
+def test_binding_constraints_name_the_body_and_order_by_the_way() -> None:
+    res = _result(
+        active_neighbours=(1,), active_walls=("-z",), active_obstacles=(0,), tie_break=True
+    )
+    got = blocked.binding_constraints(
+        res,
+        (0.0, 0.0, 0.0),
+        (2.0, 0.0, 0.0),  # the goal: +x
+        ("cobot2", "cobot3"),
+        [(0.0, 3.0, 0.0), (0.7, 0.0, 0.0)],
+        0.6,
+        ("astronaut1",),
+        [(0.0, 0.9, 0.0)],
+        [0.6],
+        BOX,
+        0.3,
+    )
+    assert [(b.kind, b.body_id) for b in got] == [
+        ("robot", "cobot3"),  # straight ahead (cos 1)
+        ("obstacle", "astronaut1"),  # to the side (cos 0), gap 0.3
+        ("wall", "-z"),  # to the side too, gap 1 - 0.3 = 0.7
+    ]
+    r, o, w = got
+    assert r.distance_m == pytest.approx(0.7) and r.gap_m == pytest.approx(0.1)
+    assert r.in_way == pytest.approx(1.0) and r.constraint == "pair braking barrier (tie-break)"
+    assert o.distance_m == pytest.approx(0.9) and o.gap_m == pytest.approx(0.3)
+    assert w.distance_m == pytest.approx(1.0) and w.gap_m == pytest.approx(0.7)
+    assert w.constraint.startswith("wall braking barrier -z")
+    assert blocked.binding_constraints(_result(), (0, 0, 0), None) == ()
+
+
+def test_progress_monitor_says_blocked_after_the_window() -> None:
+    p = blocked.ProgressParams(window_s=4.0, min_progress_m=0.05, arrive_m=0.1)
+    mon = blocked.progress_start(0.0, 3.0)
+    b = blocked.Binding("robot", "cobot2", 0.61, 0.01, "pair braking barrier", 1.0)
+    t = 0.0
+    # progress at 0.1 m/s for 10 s, then stuck at 2.0 m from the goal
+    while t < 10.0 - 1e-9:
+        t += 0.1
+        mon = blocked.progress_step(mon, t, 3.0 - 0.1 * t, (), p)
+        assert blocked.diagnosis(mon) is None
+    last = mon.best_t_s
+    assert last == pytest.approx(10.0, abs=0.051)
+    while t < last + 4.0 - 0.05:
+        t += 0.1
+        mon = blocked.progress_step(mon, t, 2.0, (b,), p)
+        assert blocked.diagnosis(mon) is None, t
+    t += 0.1
+    mon = blocked.progress_step(mon, t, 2.0, (), p)
+    d = blocked.diagnosis(mon)
+    assert d == blocked.Diagnosis("robot", "cobot2", 0.61, "pair braking barrier", last)
+    # moving again clears it; at the goal (settling) it never starts
+    mon = blocked.progress_step(mon, t + 0.1, 1.9, (), p)
+    assert blocked.diagnosis(mon) is None
+    mon = blocked.progress_start(0.0, 0.05)
+    for k in range(100):
+        mon = blocked.progress_step(mon, 0.1 * k, 0.05, (), p)
+    assert blocked.diagnosis(mon) is None
+    stuck = blocked.progress_start(0.0, 1.0)
+    stuck = blocked.progress_step(stuck, 5.0, 1.0, (), p)
+    d = blocked.diagnosis(stuck)
+    assert d is not None and (d.kind, d.body_id, d.since_s) == ("stalled", None, 0.0)
+    assert math.isnan(d.distance_m)
+
+
+def _fly(goal: np.ndarray, parked: np.ndarray | None, seconds: float) -> tuple:
+    """A double integrator under a PD nominal (omega 1 rad/s) and the real safety
+    filter, with a robot parked (still) at ``parked``; the monitor fed each tick."""
+    dt = 0.02
+    p = np.array([0.0, 0.0, 0.0])
+    v = np.zeros(3)
+    mon = blocked.progress_start(0.0, float(np.linalg.norm(goal - p)))
+    nbr = np.zeros((0, 3)) if parked is None else parked.reshape(1, 3)
+    first = None
+    for k in range(1, int(seconds / dt) + 1):
+        t = k * dt
+        nominal = 1.0 * (goal - p) - 2.0 * v
+        res = safe_acceleration(p, v, nominal, nbr, np.zeros_like(nbr), BOX, SAFETY)
+        binds = blocked.binding_constraints(
+            res, p, goal, ("cobot2",), nbr, SAFETY.safety_distance_m, box_m=BOX, wall_margin_m=0.3
+        )
+        v = v + res.acceleration_m_s2 * dt
+        p = p + v * dt
+        mon = blocked.progress_step(mon, t, float(np.linalg.norm(goal - p)), binds)
+        if first is None and blocked.diagnosis(mon) is not None:
+            first = (t, blocked.diagnosis(mon))
+    return p, first
+
+
+def test_a_robot_parked_on_the_standoff_is_diagnosed_within_seconds() -> None:
+    """The docking robot flies 2 m to its standoff; an idle robot sits 0.2 m past it:
+    the pair barrier keeps 0.6 m + buffer, the leg stalls, and the monitor names
+    cobot2 at about the safety distance a few seconds after (not 120 s)."""
+    goal = np.array([2.0, 0.0, 0.0])
+    end, first = _fly(goal, goal + np.array([0.2, 0.0, 0.0]), 30.0)
+    assert first is not None
+    t, d = first
+    assert d.kind == "robot" and d.body_id == "cobot2"
+    # the barrier holds the centres at the safety distance (+ the 1 cm buffer)
+    assert SAFETY.safety_distance_m - 0.02 <= d.distance_m <= SAFETY.safety_distance_m + 0.1
+    assert t <= 20.0  # 2 m at <= 0.5 m/s under this PD, then the 4 s window
+    assert np.linalg.norm(end - goal) > 0.3  # it never got in
+    # the same leg with the spot clear: reached, never blocked
+    end, first = _fly(goal, None, 30.0)
+    assert first is None and np.linalg.norm(end - goal) < 0.05
+
+
+def test_leg_time_limit_from_the_planned_time() -> None:
+    # 2 m at 0.2 m/s^2, 0.5 m/s: trapezoid, 2 / 0.5 + 0.5 / 0.2 = 6.5 s
+    assert leg_time_limit_s(2.0, 0.2, 0.5) == pytest.approx(2 * 6.5 + 10.0)
+    # 0.1 m: triangle, 2 sqrt(0.1 / 0.2)
+    assert leg_time_limit_s(0.1, 0.2, 0.5, 3.0, 0.0) == pytest.approx(3 * 2 * math.sqrt(0.5))
+    assert leg_time_limit_s(0.0, 0.2) == pytest.approx(10.0)
+    with pytest.raises(ValueError, match="factor"):
+        leg_time_limit_s(1.0, 0.2, 0.5, 0.5)
