@@ -52,7 +52,7 @@ from cobot.net import DropCounter, NoReplyError, RemoteError, guarded, request, 
 from cobot.scenario import Scenario, TaskEntry
 from fleet.client import FleetClient, TaskRejected
 from fleet.tasks import TERMINAL
-from launch import traffic_feed
+from launch import day_metrics, traffic_feed
 from sim.battery import BatteryParams
 
 log = logging.getLogger("cobot.run")
@@ -166,6 +166,7 @@ class FleetSummary:
     charged_j: float = 0.0  # stored into batteries by the docks
     manager_restarts: int = 0
     socs: dict[str, tuple[float, float]] = field(default_factory=dict)  # robot: (start, end)
+    day: day_metrics.DayMetrics | None = None  # a [traffic] day's figures and criteria
 
     def lines(self) -> list[str]:
         """The summary table's fleet lines."""
@@ -188,6 +189,7 @@ class FleetSummary:
             f"{_f(self.battery_drawn_j, 0)} J (of which recharged {self.charged_j:.0f} J) "
             f"+ drawn from docks while docked {self.dock_consumed_j:.0f} J"
             + (f"; manager restarted {self.manager_restarts}x" if self.manager_restarts else ""),
+            *(self.day.lines() if self.day is not None else []),
             f"{'task':<10}{'kind':<13}{'state':<10}{'robot':<9}{'submit s':>9}{'assigned':>9}"
             f"{'ended s':>9}{'wait s':>8} {'pose err':>10}  reason",
         ]
@@ -256,6 +258,8 @@ class FleetWatch:
         self._frames: list[wire.TruthFrame] = []
         self.latest: wire.TruthFrame | None = None
         self.status: dict[str, wire.Status] = {}
+        self.samples: list[day_metrics.RobotSample] = []  # a [traffic] day's, per sim s
+        self._sampled: dict[str, float] = {}
         self.docks: dict[str, wire.DockStatus] = {}
         self.events: list[dict[str, object]] = []
         self.min_sep = math.inf
@@ -283,6 +287,15 @@ class FleetWatch:
     def _on_status(self, key: str, st: wire.Status) -> None:
         with self.lock:
             self.status[st.robot_id] = st
+            if self.scenario.traffic is not None and day_metrics.keep_sample(
+                self._sampled, st.robot_id, st.time_s
+            ):
+                self._sampled[st.robot_id] = st.time_s
+                self.samples.append(
+                    day_metrics.RobotSample(
+                        st.robot_id, st.time_s, st.battery_soc, st.mode, st.task_id is not None
+                    )
+                )
 
     def _on_event(self, key: str, ev: wire.Event) -> None:
         with self.lock:
@@ -564,6 +577,15 @@ class FleetWatch:
                 s.socs[r.id] = (r.initial_soc, final_socs[r.id])
             s.battery_drawn_j = drawn + s.charged_j
             s.energy_used_j = s.battery_drawn_j + s.dock_consumed_j
+        if self.scenario.traffic is not None:
+            cap = {
+                r.id: 3600.0
+                * r.vehicle.extra.get("battery_capacity_wh", BatteryParams().capacity_wh)
+                for r in self.scenario.robots
+            }
+            with self.lock:
+                samples = list(self.samples)
+            s.day = day_metrics.day_metrics(results, samples, cap)
         return s
 
     def ok(self, summary: FleetSummary) -> tuple[bool, str]:
@@ -576,6 +598,8 @@ class FleetWatch:
         ]
         if not summary.tasks:
             return True, "no tasks"
+        if summary.day is not None:  # a [traffic] day: its own criteria
+            return day_metrics.verdict(summary.day)
         if bad:
             return False, "tasks not done: " + ", ".join(bad[:8]) + ("..." if len(bad) > 8 else "")
         return True, f"all {len(summary.tasks)} tasks done"
