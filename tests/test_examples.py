@@ -154,7 +154,13 @@ CHECKS = {
 }
 
 
-@pytest.mark.parametrize("name", EXAMPLES)
+#: Examples too long for the suite (two hours of sim time): `pytest -m slow`.
+SLOW = ("long_day",)
+
+
+@pytest.mark.parametrize(
+    "name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n for n in EXAMPLES]
+)
 def test_example_runs_to_success(name, tmp_path, no_orphans):
     mod = importlib.import_module(f"examples.{name}")
     rec = tmp_path / f"{name}.rrd"
@@ -178,3 +184,22 @@ def test_example_runs_to_success(name, tmp_path, no_orphans):
         radius = max(envelope_radius_m(r.vehicle) for r in scenario.robots)
         safety = 2 * radius + AutopilotParams().clearance_m
         assert result.min_separation_m is not None and result.min_separation_m >= safety
+
+
+def test_long_day_smoke(tmp_path, no_orphans):
+    """The long day's first 46 s headless: its stream's first task (a transport at
+    41 s) is submitted by the launcher like a scripted one, the day's figures are
+    there, and no battery empties while cobot1 and cobot2 (under charge_below at the
+    start) charge. The whole day is the slow example run and benchmarks/long_day.py."""
+    from examples.long_day import run
+
+    result = run(duration_s=46.0, log_dir=tmp_path / "logs")
+    f = result.fleet
+    assert f is not None and f.day is not None, result.table()
+    first = [t for t in f.tasks if t.request_id == "traffic-11-0"]
+    assert len(first) == 1 and first[0].kind == "transport" and first[0].state != "rejected"
+    # the manager stamps its own sim time on receipt: at or a little after 41.1 s
+    assert first[0].submit_s is not None and 41.0 <= first[0].submit_s <= 46.0
+    assert f.day.emptied == () and f.day.lowest_soc is not None and f.day.lowest_soc > 0.1
+    assert not [e for e in result.battery_events if e["kind"] == "battery_empty"]
+    assert any(ln.startswith("day: ") for ln in f.lines())
