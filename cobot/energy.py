@@ -29,11 +29,15 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from cobot import wire
 from cobot.attainable import analyse
 from cobot.motion import REFERENCE_MAX_SPEED_M_S, REFERENCE_TRAJECTORY_MARGIN, move_time_s
 from cobot.vehicle import PROPELLER_4IN, Vehicle
 
 Array = NDArray[np.float64]
+
+#: Leg speed cap meaning "the robot's own" (a route's ``leg_max_speed_m_s``).
+NO_CAP = 0.0
 
 
 class RouteTiming(Protocol):
@@ -252,3 +256,21 @@ def estimate_route(
     t_total += dwell_s
     e_total += energy.avionics_w * dwell_s
     return RouteEstimate(t_total, e_total, tuple(map(float, pos)), tuple(times))  # type: ignore[arg-type]
+
+
+def legs_of(task: wire.TaskSpec) -> list[Leg]:
+    """The legs of a :class:`cobot.wire.TaskSpec`'s route (empty without one)."""
+    route = task.route_m or ()
+    n = len(route)
+    speed = task.leg_max_speed_m_s or (NO_CAP,) * n
+    load = task.leg_load_kg or (0.0,) * n
+    hold = task.leg_hold_s or (0.0,) * n
+    return [
+        Leg(
+            tuple(route[i]),  # type: ignore[arg-type]
+            None if speed[i] <= NO_CAP else speed[i],
+            load[i],
+            hold[i],
+        )
+        for i in range(n)
+    ]

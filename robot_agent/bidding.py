@@ -61,15 +61,19 @@ from numpy.typing import ArrayLike, NDArray
 
 from cobot import wire
 from cobot.attainable import analyse
-from cobot.energy import Capability, EnergyModel, Leg, _power_coeff_w, estimate_route
+from cobot.energy import (
+    Capability,
+    EnergyModel,
+    Leg,
+    _power_coeff_w,
+    estimate_route,
+    legs_of,
+)
 from cobot.motion import REFERENCE_MAX_SPEED_M_S, REFERENCE_TRAJECTORY_MARGIN
 from cobot.motion import move_time_s as move_time_s
 from cobot.vehicle import Assembly
 
 Array = NDArray[np.float64]
-
-#: Leg speed cap meaning "the robot's own".
-NO_CAP = 0.0
 
 
 @dataclass(frozen=True)
@@ -99,24 +103,6 @@ class BidParams:
             raise ValueError(f"max_speed_m_s: {self.max_speed_m_s} is not > 0")
         if not (self.settle_s >= 0 and 0 <= self.reserve_soc < 1 and self.energy_margin >= 1):
             raise ValueError("settle_s >= 0, reserve_soc in [0, 1), energy_margin >= 1 required")
-
-
-def legs_of(task: wire.TaskSpec) -> list[Leg]:
-    """The legs of a :class:`cobot.wire.TaskSpec`'s route (empty without one)."""
-    route = task.route_m or ()
-    n = len(route)
-    speed = task.leg_max_speed_m_s or (NO_CAP,) * n
-    load = task.leg_load_kg or (0.0,) * n
-    hold = task.leg_hold_s or (0.0,) * n
-    return [
-        Leg(
-            tuple(route[i]),  # type: ignore[arg-type]
-            None if speed[i] <= NO_CAP else speed[i],
-            load[i],
-            hold[i],
-        )
-        for i in range(n)
-    ]
 
 
 @dataclass(frozen=True)
