@@ -96,34 +96,28 @@ def binding_constraints(
     tags = (" (relaxed)" if result.relaxed else "") + (" (tie-break)" if result.tie_break else "")
     out: list[Binding] = []
     nbr = np.asarray(neighbour_positions_m, dtype=float).reshape(-1, 3)
-    for i in result.active_neighbours:
-        d = nbr[i] - p
-        dist = float(np.linalg.norm(d))
-        out.append(
-            Binding(
-                "robot",
-                neighbour_ids[i],
-                dist,
-                dist - safety_distance_m,
-                "pair braking barrier" + tags,
-                _cos(ahead, d),
-            )
-        )
     obs = np.asarray(obstacle_positions_m, dtype=float).reshape(-1, 3)
-    allowed = np.asarray(obstacle_distances_m, dtype=float).reshape(-1)
-    for j in result.active_obstacles:
-        d = obs[j] - p
-        dist = float(np.linalg.norm(d))
-        out.append(
-            Binding(
-                "obstacle",
-                obstacle_ids[j],
-                dist,
-                dist - float(allowed[j]),
-                "obstacle braking barrier" + tags,
-                _cos(ahead, d),
+    keeps = np.asarray(obstacle_distances_m, dtype=float).reshape(-1)
+    # the bodies' rows: (kind, binding row indices, ids, positions, distance each keeps)
+    rows = (
+        ("robot", result.active_neighbours, neighbour_ids, nbr, None, "pair"),
+        ("obstacle", result.active_obstacles, obstacle_ids, obs, keeps, "obstacle"),
+    )
+    for kind, active, ids, pos, keep, name in rows:
+        for i in active:
+            d = pos[i] - p
+            dist = float(np.linalg.norm(d))
+            kept = safety_distance_m if keep is None else float(keep[i])
+            out.append(
+                Binding(
+                    kind,
+                    ids[i],
+                    dist,
+                    dist - kept,
+                    f"{name} braking barrier" + tags,
+                    _cos(ahead, d),
+                )
             )
-        )
     if result.active_walls and box_m is not None:
         box = np.asarray(box_m, dtype=float).reshape(2, 3)
         for name in result.active_walls:
