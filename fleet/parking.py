@@ -338,3 +338,84 @@ def docks_of(scenario_docks: Iterable[object]) -> tuple[DockState, ...]:
         DockState(d.id, d.port_position_m, d.port_axis, alive=True)  # type: ignore[attr-defined]
         for d in scenario_docks
     )
+
+
+@dataclass(frozen=True)
+class MoveAside:
+    """Ask idle ``robot_id`` out of ``dock_id``'s approach, to ``spot`` (responsive wait)."""
+
+    robot_id: str
+    dock_id: str
+    spot: ParkingSpot | None
+
+
+def move_aside(
+    robots: Mapping[str, tuple[ArrayLike, float]],
+    idle: Iterable[str],
+    approaches: Sequence[ApproachVolume],
+    holders: Mapping[str, str | None],
+    spots: Sequence[ParkingSpot],
+    claimed: Mapping[str, str],
+) -> tuple[MoveAside, ...]:
+    """The idle robots inside an approach they do not hold and where each goes: the
+    nearest free spot (:func:`choose_spot`; spots given to an earlier one count as
+    claimed; None: no spot free, hold where it is). Robots flying work are left to
+    their own safety filter. Deepest intrusion first."""
+    idle = set(idle)
+    taken = dict(claimed)
+    centres = {r: p for r, (p, _) in robots.items()}
+    out = []
+    seen: set[str] = set()
+    for i in intrusions(robots, approaches, holders):
+        if i.robot_id not in idle or i.robot_id in seen:
+            continue
+        seen.add(i.robot_id)
+        pos, env = robots[i.robot_id]
+        pick = choose_spot(i.robot_id, pos, spots, taken, centres, approaches, env)
+        if pick is not None:
+            taken[pick.spot.spot_id] = i.robot_id
+        out.append(MoveAside(i.robot_id, i.dock_id, None if pick is None else pick.spot))
+    return tuple(out)
+
+
+#: What the fleet does about a blocked leg (:func:`react_to_block`).
+REACTIONS = ("move_blocker", "wait", "other_dock", "replan")
+
+
+@dataclass(frozen=True)
+class Reaction:
+    """The fleet's answer to a robot's blocked diagnosis: ``action`` (:data:`REACTIONS`),
+    the blocker to move, the dock to try instead, and why."""
+
+    action: str
+    blocker: str | None = None
+    dock_id: str | None = None
+    reason: str = ""
+
+
+def react_to_block(
+    kind: str,
+    body_id: str | None,
+    blocked_for_s: float,
+    idle: Iterable[str],
+    other_docks: Sequence[str] = (),
+    wait_limit_s: float = 20.0,
+) -> Reaction:
+    """What to do when a robot's leg is blocked (its ``Status.blocked``).
+
+    ``kind``, ``body_id``: what binds (``robot``, ``obstacle``, ``wall``, ``stalled``);
+    ``blocked_for_s``: how long (s); ``idle``: robots that may be moved; ``other_docks``:
+    for a dock leg, the other usable docks, nearest first. An idle robot is moved
+    aside at once; a busy robot or a crew member is waited for up to ``wait_limit_s``,
+    then a dock leg goes to another dock and any other leg is planned again; a wall
+    or nothing binding: planned again.
+    """
+    if kind == "robot" and body_id in set(idle):
+        return Reaction("move_blocker", body_id, None, f"{body_id} idle in the way")
+    if kind in ("robot", "obstacle") and blocked_for_s < wait_limit_s:
+        return Reaction("wait", None, None, f"{kind} {body_id} moving: wait")
+    if other_docks:
+        return Reaction(
+            "other_dock", None, other_docks[0], f"{kind} {body_id}: try {other_docks[0]}"
+        )
+    return Reaction("replan", None, None, f"{kind} {body_id or ''}: plan the leg again".strip())

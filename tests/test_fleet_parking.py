@@ -237,3 +237,40 @@ def test_derived_spots_keep_off_the_crew_paths() -> None:
         if parking.segment_distance_m(sp.position_m, (-3.4, -1, 3.5), (-3.4, 1, 3.5)) < 0.6
     ]
     assert near and not set(near) & set(spots)
+
+
+def test_move_aside_sends_idle_intruders_to_distinct_spots() -> None:
+    vols = parking.approach_volumes([DOCK])
+    spots = (
+        parking.ParkingSpot("s1", (2.0, 0.0, 0.0)),
+        parking.ParkingSpot("s2", (-2.0, 0.0, 0.0)),
+    )
+    robots = {
+        "idle1": ((0.0, 0.0, -0.5), ENV),  # on the axis
+        "idle2": ((0.3, 0.0, -0.2), ENV),  # off it, still in
+        "busy": ((0.0, 0.3, -0.3), ENV),  # flying work: its own filter deals with it
+        "holder": ((0.0, 0.0, 0.0), ENV),
+        "far": ((3.0, 2.0, 2.0), ENV),
+    }
+    got = parking.move_aside(
+        robots, {"idle1", "idle2", "far"}, vols, {"dock1": "holder"}, spots, {}
+    )
+    assert [(m.robot_id, m.spot.spot_id if m.spot else None) for m in got] == [
+        ("idle1", "s1"),
+        ("idle2", "s2"),
+    ]
+    full = parking.move_aside(robots, {"idle1"}, vols, {"dock1": "holder"}, spots[:1], {"s1": "x"})
+    assert full == (parking.MoveAside("idle1", "dock1", None),)
+
+
+def test_react_to_block() -> None:
+    r = parking.react_to_block
+    assert r("robot", "cobot2", 1.0, {"cobot2"}).action == "move_blocker"
+    assert r("robot", "cobot2", 1.0, {"cobot2"}).blocker == "cobot2"
+    assert r("robot", "cobot3", 5.0, {"cobot2"}).action == "wait"
+    assert r("obstacle", "astronaut1", 25.0, (), ("dock2",)) == parking.Reaction(
+        "other_dock", None, "dock2", "obstacle astronaut1: try dock2"
+    )
+    assert r("robot", "cobot3", 25.0, ()).action == "replan"
+    assert r("wall", "-z", 0.5, ()).action == "replan"
+    assert r("stalled", None, 0.5, (), ("dock2",)).action == "other_dock"
