@@ -15,10 +15,10 @@ is the bids' own route estimate (:func:`cobot.energy.estimate_route`), plus
   docking overhead each (reserve, align, final leg, confirm, undock, release).
 
 With the bids' energy margin ``m``: ``need = m (E_committed + E_route + E_blocked
-+ E_wait)``, and the robot's **charge threshold** at that dock is
-``need / C + reserve_soc``. It goes to charge while its state of charge is still
-above the least threshold over the docks (:func:`charge_threshold`), so it can
-still get in with a blocked approach and a queue.
++ E_wait)``, and the robot's need at that dock is ``need / C + reserve_soc``
+(:func:`charge_threshold`). Its **charge threshold** is the least need over the
+docks plus ``charge_band_soc``: it goes to charge while it can still get in with
+a blocked approach and the queue, before it is an alarm.
 
 **Alarm.** A robot whose state of charge is within ``alarm_band_soc`` of what it
 needs to reach the nearest dock *without* a queue (route and blocked approach
@@ -65,6 +65,8 @@ class ChargeParams:
     energy_margin : factor on the estimated energy (the bids' 1.25).
     reserve_soc : state of charge left on arrival after all of it.
     alarm_band_soc : alarm within this of the least a robot needs to reach a dock.
+    charge_band_soc : go to charge within this of the need at the best dock (above
+        the alarm band, so a robot goes before it is an alarm).
     horizon_s : plan the charge of robots that will cross their threshold this soon, s.
     draw_w : a working robot's average draw used to look ahead (avionics plus some
         thrust), W.
@@ -77,6 +79,7 @@ class ChargeParams:
     energy_margin: float = 1.25
     reserve_soc: float = 0.05
     alarm_band_soc: float = 0.03
+    charge_band_soc: float = 0.06
     horizon_s: float = 120.0
     draw_w: float = 15.0
     charge_to_soc: float = 0.9
@@ -88,7 +91,12 @@ class ChargeParams:
                 raise ValueError(f"ChargeParams.{name}: {v!r} must be a number >= 0")
         if not self.energy_margin >= 1:
             raise ValueError(f"ChargeParams.energy_margin: {self.energy_margin!r} must be >= 1")
-        for name in ("reserve_soc", "alarm_band_soc", "charge_to_soc"):
+        if self.charge_band_soc < self.alarm_band_soc:
+            raise ValueError(
+                f"ChargeParams.charge_band_soc: {self.charge_band_soc} is under the alarm band "
+                f"{self.alarm_band_soc}"
+            )
+        for name in ("reserve_soc", "alarm_band_soc", "charge_band_soc", "charge_to_soc"):
             v = getattr(self, name)
             if not 0 <= v <= 1:
                 raise ValueError(f"ChargeParams.{name}: {v!r} must be in [0, 1]")
@@ -333,22 +341,24 @@ def energy_state(robot: RobotEnergy, snap: FleetSnapshot, params: ChargeParams) 
     least = min(quiet, key=lambda n: (n.threshold_soc, n.dock_id))
     soc = robot.soc
     look = params.draw_w * params.horizon_s / robot.energy.capacity_j
+    # go while more than the alarm band is left above the need (free docks: least == best)
+    threshold = best.threshold_soc + params.charge_band_soc
     if soc <= least.threshold_soc - params.reserve_soc:
         level = "stranded"
         why = f"soc {soc:.3f} cannot reach any dock (least {least.need_j:.0f} J, {least.dock_id})"
     elif soc <= least.threshold_soc + params.alarm_band_soc:
         level = "alarm"
         why = f"soc {soc:.3f} near the least it needs to reach a dock ({least.threshold_soc:.3f})"
-    elif soc <= best.threshold_soc:
+    elif soc <= threshold:
         level = "charge"
-        why = f"soc {soc:.3f} at its threshold {best.threshold_soc:.3f} ({best.dock_id})"
-    elif soc - look <= best.threshold_soc:
+        why = f"soc {soc:.3f} at its threshold {threshold:.3f} ({best.dock_id})"
+    elif soc - look <= threshold:
         level = "soon"
-        why = f"soc {soc:.3f} reaches its threshold {best.threshold_soc:.3f} within the horizon"
+        why = f"soc {soc:.3f} reaches its threshold {threshold:.3f} within the horizon"
     else:
         level, why = "ok", ""
     return EnergyState(
-        robot.robot_id, level, soc, best.threshold_soc, least.threshold_soc, best.dock_id, why
+        robot.robot_id, level, soc, threshold, least.threshold_soc, best.dock_id, why
     )
 
 

@@ -82,10 +82,13 @@ def test_levels() -> None:
 
     assert level(least - 0.05 - 1e-6) == "stranded"
     assert level(least + 0.03 - 1e-6) == "alarm"
-    # with a free dock the threshold is the least: below the band is the alarm already
-    assert level(least + 0.03 + 1e-6) == "soon"
-    assert level(least + look - 1e-6) == "soon"
-    assert level(least + look + 1e-6) == "ok"
+    # the threshold keeps the alarm band above the need: charge before the alarm
+    assert level(least + 0.03 + 1e-6) == "charge"
+    assert level(least + 0.06 - 1e-6) == "charge"
+    assert level(least + 0.06 + 1e-6) == "soon"
+    assert level(least + 0.06 + look - 1e-6) == "soon"
+    assert level(least + 0.06 + look + 1e-6) == "ok"
+    assert ch.energy_state(robot("r", 0.5), snap, P).threshold_soc == pytest.approx(least + 0.06)
     st = ch.energy_state(robot("r", 0.1, mode="charging", dock_id="dock1"), snap, P)
     assert st.level == "ok" and st.reason == "charging"
     assert ch.charge_priority("alarm") > ch.charge_priority("charge") > ch.charge_priority("ok")
@@ -95,7 +98,7 @@ def test_plan_queues_one_dock_in_order_of_urgency() -> None:
     """Two low robots, one dock: the alarm first (though its id is higher), the other
     after its charge and the overhead; a third, well charged, gets no slot."""
     least = 1.25 * (SETTLE_J + 360.0) / C + 0.05
-    a = robot("a", least + 0.06)  # charge/soon, not alarm
+    a = robot("a", least + 0.05)  # charge, not alarm
     z = robot("z", least + 0.01)  # alarm
     full = robot("m", 0.95)
     plan = ch.plan_charging(ch.FleetSnapshot(10.0, (a, z, full), (dock(),)), P)
@@ -134,5 +137,7 @@ def test_a_robot_that_cannot_reach_any_dock_is_stranded_and_unreachable() -> Non
 def test_params_are_checked() -> None:
     with pytest.raises(ValueError, match="blocked_s"):
         ch.ChargeParams(blocked_s=-1.0)
+    with pytest.raises(ValueError, match="charge_band_soc"):
+        ch.ChargeParams(charge_band_soc=0.01)
     with pytest.raises(ValueError, match="energy_margin"):
         ch.ChargeParams(energy_margin=0.5)
