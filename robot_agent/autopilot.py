@@ -64,7 +64,7 @@ from robot_agent.control import (
     robust_control,
 )
 from robot_agent.estimator import EstimatorParams, StateEstimator
-from robot_agent.safety import SafetyParams, safe_acceleration_floats, wall_limits
+from robot_agent.safety import SafetyParams, SafetyResult, safe_acceleration_floats, wall_limits
 from robot_agent.trajectory import (
     Trajectory,
     limits_from_vehicle,
@@ -267,7 +267,12 @@ class Autopilot:
     control_period_s : the period of :meth:`update` calls (integrator step).
     sensor_noise : the sensors' noise figures; noisy sensors are filtered by a
         :class:`robot_agent.estimator.StateEstimator` fed the achieved wrench.
+
+    ``last_safety``: the safety filter's result of the last update (None when it did
+    not run), for the blocked diagnosis (``robot_agent.blocked``).
     """
+
+    last_safety: SafetyResult | None = None
 
     def __init__(
         self,
@@ -678,6 +683,7 @@ class Autopilot:
         box = self._walls if walls else None
         if obstacles is not None and not len(obstacles):
             obstacles = None
+        self.last_safety = None
         if not self.params.safety or (box is None and q is None and obstacles is None):
             return wrench, False, math.inf
         ql, qvl = _neighbours(q, qv)
@@ -692,6 +698,7 @@ class Autopilot:
                 (obstacles.radii_m + reach).tolist(),
             )
         res = safe_acceleration_floats(list(pos), list(vel), p_nom, ql, qvl, box, self.safety, obs)
+        self.last_safety = res
         active = bool(res.active or res.relaxed)
         a0, a1, a2 = res.acceleration_m_s2.tolist()
         if not active and not res.tie_break:

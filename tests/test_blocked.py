@@ -147,3 +147,30 @@ def test_leg_time_limit_from_the_planned_time() -> None:
     assert leg_time_limit_s(0.0, 0.2) == pytest.approx(10.0)
     with pytest.raises(ValueError, match="factor"):
         leg_time_limit_s(1.0, 0.2, 0.5, 0.5)
+
+
+def test_the_autopilot_keeps_its_filter_result_for_the_diagnosis() -> None:
+    """A robot flying at 0.3 m/s towards a neighbour 0.65 m ahead: the autopilot's
+    last safety result names the pair row, and binding_constraints reads it back."""
+    from cobot.scenario import ModuleBox
+    from cobot.state import RigidBodyState
+    from cobot.vehicle import space_cobot
+    from robot_agent.autopilot import Autopilot, AutopilotParams, Goal
+
+    ap = Autopilot(space_cobot("r1"), AutopilotParams(), ModuleBox())
+    assert ap.last_safety is None
+    ap.goto(Goal((2.0, 0.0, 1.0)))
+    st = RigidBodyState((0.0, 0.0, 1.0), (0.3, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    nbr = np.array([[0.65, 0.0, 1.0]])
+    ap.update(0.0, st, nbr, np.zeros((1, 3)))
+    res = ap.last_safety
+    assert res is not None and res.active_neighbours == (0,)
+    (b,) = [
+        x
+        for x in blocked.binding_constraints(
+            res, st.position_m, (2.0, 0.0, 1.0), ("r2",), nbr, ap.safety.safety_distance_m
+        )
+        if x.kind == "robot"
+    ]
+    assert b.body_id == "r2" and b.distance_m == pytest.approx(0.65)
+    assert b.gap_m == pytest.approx(0.65 - ap.safety.safety_distance_m) and b.in_way == 1.0
