@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -299,6 +300,7 @@ class Autopilot:
         self._com: Array | None = None  # the body's centre of mass when not at the origin
         self._replan: Array | None = None  # vehicle changed in flight: move by this, re-plan
         self._t_last: float | None = None
+        self._stuck_wrench: Array | None = None  # what failed rotors push regardless (6,)
         self.set_vehicle(vehicle, self.radius_m)
 
     # -- configuration ------------------------------------------------------
@@ -339,6 +341,7 @@ class Autopilot:
             else:
                 self.estimator.set_mass(vehicle.mass)
         self.allocator = Allocator(self.effectiveness)
+        self._stuck_wrench = None  # a new body: the caller re-declares its failed rotors
         self.gains = ControllerParams.from_mass_properties(
             vehicle.mass,
             p.position_omega_n_rad_s,
@@ -375,6 +378,28 @@ class Autopilot:
         self._walls = (
             None if self._box is None else wall_limits(self._box, self.safety.wall_margin_m)
         )
+
+    def set_rotor_faults(
+        self, failed: Iterable[int], outputs: Mapping[int, float] | None = None
+    ) -> None:
+        """Fly without the rotors ``failed`` (columns of the current effectiveness).
+
+        Their columns leave the allocation (command 0, PX4's way), and a rotor that
+        still pushes (``outputs[i]``, command units: stuck at a command) is a known
+        wrench ``a_i c_i``: the others are asked for the request minus it, and the
+        estimator is told the sum. A body change (:meth:`set_vehicle`) clears this.
+        """
+        idx = tuple(sorted({int(i) for i in failed}))
+        self.allocator.set_failed(idx)
+        stuck = {int(i): float(c) for i, c in (outputs or {}).items() if i in idx and c != 0.0}
+        if not stuck:
+            self._stuck_wrench = None
+            return
+        for c in stuck.values():
+            if not (math.isfinite(c) and abs(c) <= 1.0):
+                raise ValueError(f"a failed rotor's output must be within [-1, 1], got {c!r}")
+        cols = list(stuck)
+        self._stuck_wrench = self.effectiveness[:, cols] @ np.array([stuck[i] for i in cols])
 
     # -- goals -----------------------------------------------------------------
     @property
@@ -522,7 +547,13 @@ class Autopilot:
             walls,
             obstacles,
         )
-        result = self.allocator.allocate(wrench, self.params.allocation)
+        stuck = self._stuck_wrench
+        if stuck is None:
+            result = self.allocator.allocate(wrench, self.params.allocation)
+            achieved = result.achieved
+        else:  # a stuck rotor's push is given: the others make up the rest
+            result = self.allocator.allocate(wrench - stuck, self.params.allocation)
+            achieved = result.achieved + stuck
         if self.params.controller == "robust":
             # Anti-windup compares the controller's own request with what the rotors
             # deliver, so the filter's acceleration bound counts as saturation too.
@@ -533,14 +564,14 @@ class Autopilot:
                 self.robust,
                 self.control_period_s,
                 requested,
-                result.achieved,
+                achieved,
             )
-        self._last_achieved = result.achieved
+        self._last_achieved = achieved
         if self.params.controller == "robust":
             # The estimator models the nominal body: give it the wrench under which
             # that body moves as the adapted model (m_hat, c_hat) predicts.
             self._last_achieved = nominal_equivalent_wrench(
-                result.achieved, self._integral, self.robust
+                achieved, self._integral, self.robust
             )
         if self._tracker.goal is not None:
             pe, ae = self._errors(est.position_m.tolist(), rot, self._tracker.goal)
