@@ -629,6 +629,22 @@ class FleetSpec:
         return out
 
 
+#: What a broken rotor does (``[[faults]] mode``; :mod:`sim.faults` applies them).
+FAULT_MODES = ("stuck_zero", "stuck", "scaled")
+
+
+@dataclass(frozen=True)
+class FaultSpec:
+    """``[[faults]]``: from ``time_s`` of sim time, rotor ``rotor`` of robot ``robot``
+    is ``stuck_zero``, ``stuck`` at the command ``value``, or ``scaled`` by ``value``."""
+
+    time_s: float
+    robot: str
+    rotor: int
+    mode: str = "stuck_zero"
+    value: float = 0.0
+
+
 @dataclass(frozen=True)
 class Scenario:
     name: str
@@ -642,6 +658,7 @@ class Scenario:
     crew: tuple[CrewSpec, ...] = ()
     tasks: tuple[TaskEntry, ...] = ()
     fleet: FleetSpec | None = None  # the [fleet] table, if given
+    faults: tuple[FaultSpec, ...] = ()  # rotor faults the simulator injects
 
     @property
     def uses_fleet(self) -> bool:
@@ -1005,6 +1022,32 @@ def _crew(c: Mapping[str, Any], where: str, module: ModuleBox) -> CrewSpec:
     return CrewSpec(cid, tuple(path), radius, _flag(c.get("loop", False), f"{where}.loop"))
 
 
+def _fault(f: Mapping[str, Any], where: str, robots: Mapping[str, RobotSpec]) -> FaultSpec:
+    _check_keys(f, {"time_s", "robot", "rotor", "mode", "value"}, f"{where}.")
+    t = _num(_get(f, "time_s", f"{where}."), f"{where}.time_s", 0.0)
+    rid = _ident(_get(f, "robot", f"{where}."), f"{where}.robot")
+    if rid not in robots:
+        raise ScenarioError(f"{where}.robot: no robot {rid!r} (robots: {sorted(robots)})")
+    n = robots[rid].vehicle.n_rotors
+    rotor = _get(f, "rotor", f"{where}.")
+    if isinstance(rotor, bool) or not isinstance(rotor, int) or not 0 <= rotor < n:
+        raise ScenarioError(f"{where}.rotor: expected an index 0..{n - 1}, got {rotor!r}")
+    mode = f.get("mode", "stuck_zero")
+    if mode not in FAULT_MODES:
+        raise ScenarioError(f"{where}.mode: expected one of {', '.join(FAULT_MODES)}, got {mode!r}")
+    if mode == "stuck":
+        value = _num(_get(f, "value", f"{where}."), f"{where}.value", -1.0, 1.0)
+    elif mode == "scaled":
+        value = _num(_get(f, "value", f"{where}."), f"{where}.value", 0.0, 1.0)
+        if value >= 1.0:
+            raise ScenarioError(f"{where}.value: a scaled rotor's factor must be < 1, got {value}")
+    else:
+        if "value" in f:
+            raise ScenarioError(f"{where}.value: a stuck_zero rotor takes no value")
+        value = 0.0
+    return FaultSpec(t, rid, rotor, mode, value)
+
+
 def _fleet(f: Any) -> FleetSpec:
     if not isinstance(f, Mapping):
         raise ScenarioError("fleet: expected a table")
@@ -1152,6 +1195,7 @@ def scenario_from_table(
             "crew",
             "tasks",
             "fleet",
+            "faults",
         },
         "",
     )
@@ -1202,6 +1246,10 @@ def scenario_from_table(
     kinds.update({c.id: "crew" for c in crew})
     tasks = tuple(_task(x, i, kinds) for i, x in enumerate(_array_of_tables(t, "tasks")))
     fleet = _fleet(t["fleet"]) if "fleet" in t else None
+    by_id = {r.id: r for r in robots}
+    faults = tuple(
+        _fault(f, f"faults[{i}]", by_id) for i, f in enumerate(_array_of_tables(t, "faults"))
+    )
     if tasks or fleet is not None:
         for i, r in enumerate(robots):
             if r.goals:
@@ -1237,6 +1285,7 @@ def scenario_from_table(
         crew=tuple(crew),
         tasks=tasks,
         fleet=fleet,
+        faults=faults,
     )
 
 

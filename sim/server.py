@@ -70,6 +70,7 @@ from cobot.scenario import (
 )
 from cobot.vehicle import MassProperties, Vehicle
 from sim.config import SensorNoise, WorldConfig
+from sim.faults import RotorFault
 from sim.world import DOCK_PORT, PAYLOAD_PORT, Link, SensedObstacle, World, WorldEvent
 
 HELP = "the simulator server: the shared MuJoCo world over Zenoh"
@@ -144,6 +145,7 @@ class WorldSetup:
     payloads: tuple[PayloadSpec, ...] = ()
     docks: tuple[Any, ...] = ()  # cobot.scenario.DockSpec
     crew: tuple[Any, ...] = ()  # cobot.scenario.CrewSpec
+    faults: tuple[Any, ...] = ()  # cobot.scenario.FaultSpec
 
 
 def world_config_of(scenario: Scenario, seed: int | None = None) -> WorldConfig:
@@ -194,6 +196,7 @@ def load_world_file(path: str | Path, seed: int | None = None) -> WorldSetup:
             scenario.payloads,
             tuple(getattr(scenario, "docks", ())),
             tuple(getattr(scenario, "crew", ())),
+            tuple(getattr(scenario, "faults", ())),
         )
     except (ScenarioError, ValueError) as exc:
         raise UsageError(f"--world {p}: {exc}") from None
@@ -230,6 +233,8 @@ def build_world(setup: WorldSetup) -> World:
         )
     for c in setup.crew:
         world.add_crew(c.id, c.radius_m, c.path, c.loop)
+    for f in setup.faults:
+        world.add_rotor_fault(RotorFault(f.time_s, f.robot, f.rotor, f.mode, f.value))
     return world
 
 

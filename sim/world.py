@@ -72,7 +72,7 @@ from cobot import so3
 from cobot.scenario import ID_RE
 from cobot.state import RigidBodyState
 from cobot.vehicle import MassProperties, Port, Vehicle
-from sim import battery, coupling, forces, mjcf
+from sim import battery, coupling, faults, forces, mjcf
 from sim.config import WorldConfig
 from sim.sensors import NoiseDraws, SensorReading, StateBatch, apply_noise, robot_key
 
@@ -326,6 +326,7 @@ class World:
         self._row_state: dict[str, Array] = {}
         self._draws = NoiseDraws()
         self._noise_keys: dict[str, int] = {}
+        self._rotor_faults: tuple[faults.RotorFault, ...] = ()
         self._reindex()
 
     # ------------------------------------------------------------------ clock
@@ -929,8 +930,33 @@ class World:
         u_cmd = self._command_array({} if commands is None else commands)
         events: list[WorldEvent] = []
         for _ in range(n_periods):
-            self._period(u_cmd, events)
+            u = u_cmd
+            if self._rotor_faults:  # a broken rotor does what it does, whatever it is told
+                u = faults.apply_faults(u_cmd, self._fault_rows(), self._rotor_faults, self.time_s)
+            self._period(u, events)
         return tuple(events)
+
+    def add_rotor_fault(self, fault: faults.RotorFault) -> None:
+        """Break one rotor from ``fault.time_s`` on (:mod:`sim.faults`).
+
+        Raises
+        ------
+        ValueError naming the robot (unknown) or the rotor (out of range).
+        """
+        n = self._robot(fault.robot_id).vehicle.n_rotors
+        if fault.rotor >= n:
+            raise ValueError(
+                f"fault on robot {fault.robot_id!r}: rotor {fault.rotor} out of range 0..{n - 1}"
+            )
+        self._rotor_faults = (*self._rotor_faults, fault)
+
+    @property
+    def rotor_faults(self) -> tuple[faults.RotorFault, ...]:
+        """The faults injected so far (active or to come)."""
+        return self._rotor_faults
+
+    def _fault_rows(self) -> dict[str, int]:
+        return {rid: k for rid, (k, _n) in self._command_slots.items()}
 
     def _period(self, u_cmd: Array, events: list[WorldEvent]) -> None:
         """One control period: physics, then the bookkeeping after it."""

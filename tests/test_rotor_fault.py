@@ -186,3 +186,71 @@ def test_a_stuck_rotors_push_is_estimated_after_it_is_dropped():
     det, _ = _fly((4, "stuck", 0.4), 1, duration_s=6.0)
     assert det.failed == (4,)
     assert det.outputs[4] == pytest.approx(0.4, abs=0.03)
+
+
+# --------------------------------------------------------------- injection
+
+
+def test_the_world_breaks_a_rotor_from_its_time_on():
+    from sim.faults import RotorFault
+
+    world = World(WorldConfig(module=ModuleBox()))
+    world.add_robot("r", space_cobot("r"), np.array([0.0, 0.0, 1.0]), np.array([1.0, 0, 0, 0]))
+    world.add_rotor_fault(RotorFault(0.05, "r", 2, "stuck", 0.4))
+    world.add_rotor_fault(RotorFault(0.05, "r", 4, "scaled", 0.5))
+    u = np.full(6, 0.2)
+    seen = []
+    for _ in range(10):
+        world.step({"r": u})
+        seen.append(world.rotor_commands("r").copy())
+    # ticks before 0.05 s fly the commands; from the tick that starts at 0.05 s the rotors
+    # do what they do
+    np.testing.assert_allclose(seen[4], u)
+    np.testing.assert_allclose(seen[5], [0.2, 0.2, 0.4, 0.2, 0.1, 0.2])
+    np.testing.assert_allclose(seen[-1], [0.2, 0.2, 0.4, 0.2, 0.1, 0.2])
+    with pytest.raises(ValueError, match="rotor 6 out of range 0..5"):
+        world.add_rotor_fault(RotorFault(0.0, "r", 6))
+    with pytest.raises(ValueError, match="unknown"):
+        world.add_rotor_fault(RotorFault(0.0, "nobody", 0))
+    with pytest.raises(ValueError, match="within \\[0, 1\\)"):
+        RotorFault(0.0, "r", 0, "scaled", 1.5)
+
+
+@pytest.mark.parametrize(
+    "fault, message",
+    [
+        ("time_s = 1.0\nrobot = 'x'\nrotor = 0", "faults\\[0\\].robot: no robot 'x'"),
+        ("time_s = 1.0\nrobot = 'a'\nrotor = 6", "faults\\[0\\].rotor: expected an index 0..5"),
+        ("time_s = 1.0\nrobot = 'a'\nrotor = 1\nmode = 'melted'", "faults\\[0\\].mode"),
+        ("time_s = 1.0\nrobot = 'a'\nrotor = 1\nmode = 'stuck'", "faults\\[0\\].value: missing"),
+        ("time_s = 1.0\nrobot = 'a'\nrotor = 1\nmode = 'scaled'\nvalue = 1.0", "must be < 1"),
+        ("time_s = -1.0\nrobot = 'a'\nrotor = 1", "faults\\[0\\].time_s: must be >= 0"),
+        ("time_s = 1.0\nrobot = 'a'\nrotor = 1\nvalue = 0.3", "stuck_zero rotor takes no value"),
+    ],
+)
+def test_a_bad_fault_is_named(fault, message):
+    import tomllib
+
+    from cobot.scenario import ScenarioError, scenario_from_table
+
+    text = f"[[robots]]\nid = 'a'\nposition_m = [0.0, 0.0, 1.0]\n\n[[faults]]\n{fault}\n"
+    with pytest.raises(ScenarioError, match=message):
+        scenario_from_table(tomllib.loads(text))
+
+
+def test_a_scenario_fault_reaches_the_world():
+    import tomllib
+
+    from cobot.scenario import scenario_from_table
+    from sim.server import WorldSetup, build_world, world_config_of
+
+    text = (
+        "[[robots]]\nid = 'a'\nposition_m = [0.0, 0.0, 1.0]\n\n"
+        "[[faults]]\ntime_s = 0.0\nrobot = 'a'\nrotor = 3\nmode = 'stuck'\nvalue = -0.25\n"
+    )
+    sc = scenario_from_table(tomllib.loads(text))
+    world = build_world(
+        WorldSetup(sc.name, world_config_of(sc, None), sc.robots, faults=sc.faults)
+    )
+    world.step({"a": np.zeros(6)})
+    np.testing.assert_allclose(world.rotor_commands("a"), [0, 0, 0, -0.25, 0, 0])
