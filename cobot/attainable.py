@@ -52,6 +52,24 @@ def rank(a: ArrayLike) -> int:
     return int(np.sum(s > RANK_TOL * max(1.0, s[0])))
 
 
+def lost_directions(a: ArrayLike) -> Array:
+    """The wrench directions ``A`` cannot push at all: an orthonormal basis (6 - r, 6)
+    of the left null space (``d^T A = 0``), each row ``[F; M]`` with its largest
+    component positive. Empty (0, 6) for rank 6. A Space CoBot without one rotor
+    loses one such direction (its 6 x 5 matrix has rank 5).
+    """
+    a = _matrix(a)
+    if a.shape[1] == 0:
+        return np.eye(6)
+    u, s, _ = np.linalg.svd(a)
+    r = int(np.sum(s > RANK_TOL * max(1.0, s[0])))
+    d = u[:, r:].T.copy()
+    for row in d:  # a sign convention, so a report does not flip between calls
+        if row[np.argmax(np.abs(row))] < 0:
+            row *= -1.0
+    return d
+
+
 def condition_number(a: ArrayLike) -> float:
     """Ratio of the largest to the smallest of the six singular values (inf if rank < 6)."""
     a = _matrix(a)
