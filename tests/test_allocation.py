@@ -37,18 +37,25 @@ def lp_scale(a: np.ndarray, target: np.ndarray, base: np.ndarray | None = None) 
 
 
 def least_effort_reference(a: np.ndarray, target: np.ndarray, x0: np.ndarray) -> float:
-    """min ||u|| with a u = target, |u| <= 1, by SLSQP (a generic reference)."""
-    res = minimize(
-        lambda u: u @ u,
-        x0,
-        jac=lambda u: 2 * u,
-        constraints=[{"type": "eq", "fun": lambda u: a @ u - target, "jac": lambda u: a}],
-        bounds=[(-1, 1)] * a.shape[1],
-        method="SLSQP",
-        options={"ftol": 1e-14, "maxiter": 500},
-    )
-    assert np.abs(a @ res.x - target).max() < 1e-7
-    return float(np.linalg.norm(res.x))
+    """min ||u|| with a u = target, |u| <= 1, by SLSQP (a generic reference), best of several
+    starts: the given feasible point, the clipped minimum-norm solution and zero. Only results
+    that meet the constraints count (SLSQP's own flag varies between SciPy versions)."""
+    best = None
+    for start in (x0, np.clip(np.linalg.pinv(a) @ target, -1, 1), np.zeros(a.shape[1])):
+        res = minimize(
+            lambda u: u @ u,
+            start,
+            jac=lambda u: 2 * u,
+            constraints=[{"type": "eq", "fun": lambda u: a @ u - target, "jac": lambda u: a}],
+            bounds=[(-1, 1)] * a.shape[1],
+            method="SLSQP",
+            options={"ftol": 1e-14, "maxiter": 500},
+        )
+        ok = np.abs(a @ res.x - target).max() < 1e-7 and np.abs(res.x).max() <= 1 + 1e-9
+        if ok and (best is None or res.x @ res.x < best @ best):
+            best = res.x
+    assert best is not None, f"SLSQP met a u = {target} within |u| <= 1 from no start"
+    return float(np.linalg.norm(best))
 
 
 def random_wrenches(a: np.ndarray, scale: float, n: int, seed: int) -> list[np.ndarray]:

@@ -109,10 +109,62 @@ def slsqp_projection(u0, n, c, r, starts=()):
     return best
 
 
+def nonnegative_fit(g, columns):
+    """``min |g - G lam|`` over ``lam >= 0`` by enumerating every support of ``lam``.
+
+    Exact for the few columns of a KKT check (at most a handful of active constraints):
+    the optimum's support is one of the subsets, and on its support ``lam`` is the plain
+    least-squares solution. Returns ``(residual, lam)``; no optimiser, no starting point.
+    """
+    g = np.asarray(g, dtype=float)
+    cols = np.asarray(columns, dtype=float).reshape(len(g), -1)
+    k = cols.shape[1]
+    best = (float(np.linalg.norm(g)), np.zeros(k))
+    for mask in range(1, 2**k):
+        idx = [i for i in range(k) if mask >> i & 1]
+        lam, *_ = np.linalg.lstsq(cols[:, idx], g, rcond=None)
+        if np.all(lam >= 0.0):
+            res = float(np.linalg.norm(g - cols[:, idx] @ lam))
+            if res < best[0]:
+                best = (res, np.zeros(k))
+                best[1][idx] = lam
+    return best
+
+
+KKT_ACTIVE = 1e-9  # a constraint this close to its bound counts as active
+KKT_RESIDUAL = 1e-8
+
+
+def projection_kkt_residual(u, u0, n, c, r):
+    """How far ``u`` is from the KKT conditions of ``min |x - u0|^2 s.t. n x <= c, |x| <= r``.
+
+    The problem is convex, so a feasible point whose residual is 0 is the global optimum:
+    ``u0 - u = sum lam_k n_k + mu u`` with ``lam, mu >= 0`` over the active constraints.
+    """
+    active = [n[k] for k in range(len(c)) if n[k] @ u >= c[k] - KKT_ACTIVE]
+    if u @ u >= r * r - 2 * r * KKT_ACTIVE:
+        active.append(u)
+    if not active:
+        return float(np.linalg.norm(u0 - u))
+    return nonnegative_fit(u0 - u, np.array(active).T)[0]
+
+
+def least_violation_kkt_residual(s, u, n, c, r):
+    """How far ``(u, s)`` is from the KKT conditions of ``min t s.t. n x - c <= t, |x| <= r``:
+    ``sum lam_k n_k + mu u = 0`` and ``sum lam_k = 1`` with ``lam, mu >= 0`` over the
+    constraints active at ``t = s`` (convex: residual 0 means ``s`` is the minimum)."""
+    cols = [np.r_[n[k], 1.0] for k in range(len(c)) if n[k] @ u - c[k] >= s - KKT_ACTIVE]
+    if u @ u >= r * r - 2 * r * KKT_ACTIVE:
+        cols.append(np.r_[u, 0.0])
+    if not cols:
+        return 1.0
+    return nonnegative_fit(np.r_[0.0, 0.0, 0.0, 1.0], np.array(cols).T)[0]
+
+
 @pytest.mark.parametrize("seed", range(6))
 def test_closest_feasible_is_the_exact_optimum(seed):
     rng = np.random.default_rng(seed)
-    for _ in range(40):
+    for case in range(40):
         m = int(rng.integers(1, 7))
         n = rng.normal(size=(m, 3))
         n /= np.linalg.norm(n, axis=1, keepdims=True)
@@ -122,25 +174,30 @@ def test_closest_feasible_is_the_exact_optimum(seed):
         s, u_star = least_violation(n, c, 1.0)
         assert ok == (s <= 1e-9)
         assert np.all(n @ u_star - c <= s + 1e-12) and u_star @ u_star <= 1 + 1e-12
+        # The references are the optimality conditions themselves (convex problems: KKT
+        # is sufficient), checked exactly, so they hold whatever optimiser SciPy ships.
         if ok:
             assert np.all(n @ u <= c + 1e-8) and u @ u <= 1 + 1e-8
-            ref = slsqp_projection(u0, n, c, 1.0, starts=(u_star,))
-            # Exact: never worse than SLSQP, and the same point (strictly convex).
-            assert ((u - u0) ** 2).sum() <= ref.fun + 1e-7  # SLSQP may overstep by 1e-8
-            np.testing.assert_allclose(u, ref.x, atol=1e-5)
+            kkt = projection_kkt_residual(u, u0, n, c, 1.0)
+            assert kkt <= KKT_RESIDUAL, f"case {case}: u={u} is not the optimum (KKT {kkt:.2e})"
         else:
-            # least_violation is the exact min-max: SLSQP on (u, t) finds no smaller t.
-            res = minimize(
-                lambda x: x[3],
-                np.r_[0.0, 0.0, 0.0, 10.0],
-                constraints=[
-                    {"type": "ineq", "fun": lambda x, n=n, c=c: c + x[3] - n @ x[:3]},
-                    {"type": "ineq", "fun": lambda x: 1.0 - x[:3] @ x[:3]},
-                ],
-                method="SLSQP",
-                options={"ftol": 1e-14, "maxiter": 500},
-            )
-            assert s == pytest.approx(res.x[3], abs=1e-6)
+            kkt = least_violation_kkt_residual(s, u_star, n, c, 1.0)
+            assert kkt <= KKT_RESIDUAL, f"case {case}: s={s} is not the minimum (KKT {kkt:.2e})"
+
+
+def test_the_kkt_references_reject_points_that_are_not_optimal():
+    """The references above can fail: a feasible non-optimal point, a too-large s."""
+    n = np.array([[1.0, 0.0, 0.0]])
+    u0 = np.array([2.0, 2.0, 0.0])
+    best = np.array([0.5, math.sqrt(0.75), 0.0])
+    assert projection_kkt_residual(best, u0, n, [0.5], 1.0) < 1e-12
+    assert projection_kkt_residual(np.array([0.5, 0.0, 0.0]), u0, n, [0.5], 1.0) > 0.5
+    assert projection_kkt_residual(np.array([0.0, 1.0, 0.0]), u0, n, [0.5], 1.0) > 0.1
+    # Two opposite planes x <= -0.8, -x <= -0.8: the least violation is 0.8 at x = 0.
+    n2 = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+    c2 = np.array([-0.8, -0.8])
+    assert least_violation_kkt_residual(0.8, np.zeros(3), n2, c2, 1.0) < 1e-12
+    assert least_violation_kkt_residual(1.0, np.array([0.2, 0, 0]), n2, c2, 1.0) > 0.1
 
 
 def test_projection_onto_one_plane_and_ball_by_hand():
@@ -395,8 +452,7 @@ def test_cost_per_call_with_nine_neighbours(capsys):
             f"scipy SLSQP {t_slsqp / 5 * 1e6:.0f} us, ratio {t_slsqp / 5 / (t_exact / 200):.0f}x"
         )
     u, ok = closest_feasible(nom, qp_n, qp_c, 0.32)
-    ref = slsqp_projection(nom, qp_n, qp_c, 0.32)
-    assert ok and np.allclose(u, ref.x, atol=1e-5)
+    assert ok and projection_kkt_residual(u, nom, qp_n, qp_c, 0.32) <= KKT_RESIDUAL
 
 
 # --------------------------------------------------------------------------- obstacles (crew)
