@@ -789,3 +789,104 @@ def test_launcher_killed_takes_its_children_with_it(tmp_path, no_orphans):
     left = leftovers(no_orphans, grace_s=30.0)
     logs = {f.name: f.read_text()[-500:] for f in sorted((tmp_path / "logs").glob("*.log"))}
     assert left == [], logs  # did the leftover get its SIGTERM ("stopped" in its log)?
+
+
+def _ignore_sigint() -> None:
+    # What a shell does to a job it starts in the background (`cobot run ... &`).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def test_launcher_sigterm_prints_the_summary_writes_the_json_and_stops_every_child(
+    tmp_path, no_orphans
+):
+    """SIGTERM (SIGINT ignored, as in a background job) mid-run ends it like Ctrl-C:
+    exit 143, the summary and the JSON of the run so far, every child stopped cleanly."""
+    out_json = tmp_path / "r.json"
+    with cobot_run(
+        tmp_path, long_run(tmp_path), "--json", str(out_json), preexec_fn=_ignore_sigint
+    ) as proc:
+        kids = wait_mid_run(proc, tmp_path)
+        proc.send_signal(signal.SIGINT)  # ignored
+        time.sleep(0.5)
+        assert proc.poll() is None, (tmp_path / "run.out").read_text()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(60) == 143, (tmp_path / "run.out").read_text()
+    text = (tmp_path / "run.out").read_text()
+    assert "scenario long: FAILED (stopped (SIGTERM)" in text, text
+    data = json.loads(out_json.read_text())
+    assert data["ok"] is False and data["reason"].startswith("stopped (SIGTERM)")
+    assert data["stop_signal"] == signal.SIGTERM
+    assert 0.0 < data["sim_time_s"] < 300.0 and data["ticks"] > 1
+    assert [r["robot_id"] for r in data["robots"]] == ["c1"]
+    assert leftovers(no_orphans) == []
+    assert not [p for p in kids if os.path.exists(f"/proc/{p}")]
+    logs = tmp_path / "logs"
+    for name, line in (("router", "cobot router: stopped"), ("sim", "cobot sim: stopped")):
+        assert line in (logs / f"{name}.log").read_text(), name
+    stopped_stats(logs / "agent-c1.log", "cobot agent c1: stopped")
+    assert_clean_logs(logs)
+
+
+SMALL_DAY = """
+name = "small-day"
+duration_s = 300.0
+
+[[docks]]
+id = "dock1"
+port_position_m = [-3.0, -2.0, -0.70]
+port_axis = [0.0, 0.0, 1.0]
+rated_power_w = 200.0
+
+[[robots]]
+id = "cobot1"
+position_m = [1.0, -0.5, 1.5]
+
+[[tasks]]
+at_s = 0.5
+kind = "goto"
+position_m = [-1.0, 1.0, 2.0]
+"""
+
+
+def test_every_process_of_a_fleet_run_stops_cleanly_on_sigterm(tmp_path, no_orphans):
+    """A fleet run with its observer: router, sim, agent, dock station, fleet manager and
+    observer, SIGTERMed with the launcher (SIGINT ignored) mid-run: each child prints its
+    ``stopped`` line (SIGTERM from the launcher is its clean stop); the launcher prints
+    its fleet summary and writes the JSON."""
+    scenario = tmp_path / "small_day.toml"
+    scenario.write_text(SMALL_DAY)
+    out_json = tmp_path / "r.json"
+    rrd = tmp_path / "day.rrd"
+    args = ("--json", str(out_json), "--rerun", f"save:{rrd}")
+    with cobot_run(tmp_path, scenario, *args, preexec_fn=_ignore_sigint) as proc:
+        agent_log = tmp_path / "logs" / "agent-cobot1.log"
+
+        def working() -> bool:
+            assert proc.poll() is None, (tmp_path / "run.out").read_text()
+            return agent_log.exists() and "accepted" in agent_log.read_text()
+
+        wait_for(working, 120.0, "the robot to accept the fleet's task")
+        kids = descendants(proc.pid)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(60) == 143, (tmp_path / "run.out").read_text()
+    text = (tmp_path / "run.out").read_text()
+    assert "scenario small-day: FAILED (stopped (SIGTERM)" in text, text
+    data = json.loads(out_json.read_text())
+    assert data["reason"].startswith("stopped (SIGTERM)")
+    assert [t["kind"] for t in data["fleet"]["tasks"]] == ["goto"]
+    assert leftovers(no_orphans) == []
+    assert not [p for p in kids if os.path.exists(f"/proc/{p}")]
+    logs = tmp_path / "logs"
+    expected = {
+        "router": "cobot router: stopped",
+        "sim": "cobot sim: stopped",
+        "fleet": "cobot fleet: stopped",
+        "observer": "cobot observe: stopped",
+        "dock-dock1": "cobot dock dock1: stopped",
+        "agent-cobot1": "cobot agent cobot1: stopped",
+    }
+    assert sorted(f.stem for f in logs.glob("*.log")) == sorted(expected)
+    for name, line in expected.items():
+        assert line in (logs / f"{name}.log").read_text(), f"{name}.log has no {line!r}"
+    assert_clean_logs(logs)
+    assert rrd.stat().st_size > 0

@@ -1,0 +1,73 @@
+"""The children's command lines of a ``cobot run``: a pure function, checked without a process."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from cobot.errors import UsageError
+from cobot.scenario import load_scenario
+from launch.commands import child_commands
+from launch.options import RunOptions
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+EP = "tcp/127.0.0.1:7999"
+PY = ("py", "-m", "launch.cli")
+
+
+def commands(name: str, duration_s: float = 20.0, **opts: object):
+    path = EXAMPLES / f"{name}.toml"
+    return child_commands(
+        load_scenario(path), path, RunOptions(**opts), EP, "/logs", duration_s, python=PY
+    )
+
+
+def test_a_scripted_scenario_starts_router_sim_and_agents_awaiting_their_routes():
+    c = commands("paper_waypoints")
+    world = str(EXAMPLES / "paper_waypoints.toml")
+    assert c.router == [*PY, "router", "--listen", EP]
+    assert c.sim == [
+        *PY, "sim", "--world", world, "--connect", EP, "--start-timeout-s", "60.0",
+        "--duration", "20.0", "--step-timeout-ms", "2000.0",
+    ]  # fmt: skip
+    assert list(c.agents) == ["cobot1"]
+    assert c.agents["cobot1"] == [
+        *PY, "agent", "--id", "cobot1", "--connect", EP, "--controller", "paper",
+        "--await-task", "--neighbour-wait-ms", "500.0",
+    ]  # fmt: skip
+    assert c.docks == {} and c.fleet is None and c.fleet_first is None and c.observer is None
+
+
+def test_a_fleet_scenario_adds_its_docks_and_the_manager_with_a_fresh_ledger():
+    c = commands("busy_day", rerun="save:/tmp/x.rrd")
+    world = str(EXAMPLES / "busy_day.toml")
+    assert list(c.docks) == ["dock1", "dock2"]
+    assert c.docks["dock1"] == [*PY, "dock", "--id", "dock1", "--world", world, "--connect", EP]
+    assert c.fleet is not None and c.fleet_first is not None
+    assert c.fleet[:7] == [*PY, "fleet", "--world", world, "--db"]
+    assert c.fleet[7] == "/logs/fleet.db" and c.fleet[8:10] == ["--connect", EP]
+    assert "--charge-below" in c.fleet  # the scenario's [fleet] options
+    # the first start has nothing in flight to reconcile; a restart keeps the grace
+    assert c.fleet_first == [*c.fleet, "--reconcile-grace-s", "0"]
+    assert all("--await-task" not in a for a in c.agents.values())
+    assert len(c.agents) == 5
+    # a truth frame every 20 ms for the observer (50 Hz): busy_day ticks at 20 ms;
+    # without the observer every 50 ms is enough
+    i = c.sim.index("--truth-every")
+    assert c.sim[i + 1] == "1"
+    assert commands("busy_day").sim[i + 1] == "2"  # round(0.05 / 0.02)
+    assert c.observer == [*PY, "observe", "--connect", EP, "--save", "/tmp/x.rrd"]
+
+
+def test_realtime_and_an_endless_run_drop_the_lockstep_flags_and_the_duration():
+    c = commands("paper_waypoints", duration_s=float("inf"), realtime=True, rerun="spawn")
+    assert "--duration" not in c.sim and "--step-timeout-ms" not in c.sim
+    assert c.sim[-1] == "--realtime"
+    assert "--neighbour-wait-ms" not in c.agents["cobot1"]
+    assert c.observer is not None and c.observer[-1] == "--spawn"
+
+
+def test_a_bad_rerun_option_is_refused_before_anything_starts():
+    with pytest.raises(UsageError, match="--rerun: expected save:FILE, spawn or serve"):
+        commands("paper_waypoints", rerun="nowhere")
