@@ -31,9 +31,12 @@ lock-upgrade: $(STAMP)
 run: $(STAMP)
 	$(VENV)/bin/cobot run examples/busy_day --rerun save:$(OUT)/main.rrd --json $(OUT)/main.json
 
+# Two workers (pytest-xdist): the tests pick free ports and their own tmp paths; a module
+# whose module-scoped fixture is costly carries an xdist_group mark (one worker builds it).
+TEST_WORKERS ?= 2
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
-	$(VENV)/bin/python -m pytest
+	$(VENV)/bin/python -m pytest -n $(TEST_WORKERS) --dist loadgroup
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -7,26 +7,16 @@ it, so a real ``zenohd`` listening on the same endpoint replaces it unchanged.
 
 Once listening it prints one line, ``cobot router: ready ...``, on stdout (the
 launcher and the tests wait for it), then runs until SIGINT or SIGTERM and
-closes its session before exiting 0.
+closes its session before exiting 0 (the process shell, :mod:`cobot.service`).
 """
 
 from __future__ import annotations
 
 import argparse
-import os
-import signal
-import sys
 import threading
-from collections.abc import Callable
-from types import FrameType
 
-from cobot.net import (
-    DEFAULT_ROUTER_ENDPOINT,
-    NetConfig,
-    add_net_arguments,
-    net_config_from_args,
-    open_session,
-)
+from cobot.net import DEFAULT_ROUTER_ENDPOINT, add_net_arguments, net_config_from_args
+from cobot.service import Service, Shell, serve
 
 #: seconds the router may take to close after SIGINT/SIGTERM before it exits anyway
 CLOSE_TIMEOUT_S = 5.0
@@ -38,42 +28,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_net_arguments(parser, modes=(), key_root=False)
 
 
-def serve(net: NetConfig, stop: threading.Event, on_ready: Callable[[str], None]) -> None:
-    """Run a router session until ``stop`` is set; ``on_ready(description)`` once listening."""
-    with open_session(net.with_mode("router")) as session:
-        on_ready(f"zid {session.zid()}, {net.with_mode('router').describe()}")
-        while not stop.wait(0.2):
-            pass
+def _until(stop: threading.Event) -> None:
+    while not stop.wait(0.2):  # a short wait: the signal handler runs between them
+        pass
 
 
 def run(args: argparse.Namespace) -> int:
-    net = net_config_from_args(args, mode="router")
-    stop = threading.Event()
+    net = net_config_from_args(args, mode="router").with_mode("router")
 
-    def on_signal(signum: int, _frame: FrameType | None) -> None:
-        stop.set()
-        # Closing the session normally takes milliseconds; if it ever hangs (seen
-        # once under heavy load), do not outlive the launcher that asked us to stop.
-        watchdog = threading.Timer(CLOSE_TIMEOUT_S, lambda: os._exit(0))
-        watchdog.daemon = True
-        watchdog.start()
-        # The timer needs the GIL; a close stuck in native code while holding it (a
-        # router outlived its SIGKILLed launcher by 30 s once) would starve it. The
-        # kernel's default SIGALRM action ends the process whatever Python is doing.
-        signal.signal(signal.SIGALRM, signal.SIG_DFL)
-        signal.alarm(int(CLOSE_TIMEOUT_S) + 2)
+    def build(shell: Shell) -> Service:
+        assert shell.session is not None
+        return Service(
+            ready=f"zid {shell.session.zid()}, {net.describe()}",
+            run=lambda: _until(shell.stop),
+        )
 
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-
-        def ready(description: str) -> None:
-            sys.stdout.write(f"cobot router: ready, {description}\n")
-            sys.stdout.flush()
-
-        serve(net, stop, ready)
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
-    sys.stdout.write("cobot router: stopped\n")
-    sys.stdout.flush()
-    return 0
+    return serve("cobot router", build, net, log_level=None, close_timeout_s=CLOSE_TIMEOUT_S)

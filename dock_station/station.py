@@ -32,13 +32,11 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
 import sys
 import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from types import FrameType
 from typing import Any
 
 import zenoh
@@ -46,6 +44,7 @@ import zenoh
 from cobot import net, wire
 from cobot.errors import UsageError, check_number_flag
 from cobot.scenario import DockSpec, ScenarioError, load_scenario
+from cobot.service import Service, Shell, serve
 
 HELP = "a charging dock's station: reservations, power switch, status over Zenoh"
 
@@ -551,34 +550,21 @@ def run(args: argparse.Namespace) -> int:
     spec = dock_spec_from_args(args)
     netcfg = net.net_config_from_args(args)
     keys = net.keys_from_args(args)
-    if not logging.getLogger().handlers:
-        logging.basicConfig(
-            stream=sys.stderr, level=logging.INFO, format="%(name)s: %(levelname)s: %(message)s"
+
+    def build(shell: Shell) -> Service:
+        assert shell.session is not None
+        # shell.stop is only a flag: the loop looks at it at least every 0.1 s
+        station = DockStation(
+            shell.session, keys, spec, args.reservation_s, args.status_hz, shell.stop
         )
-    stop = threading.Event()
-    station: DockStation | None = None
+        shell.stack.callback(station.close)
+        return Service(
+            ready=f"port {list(spec.port_position_m)} axis {list(spec.port_axis)}, "
+            f"rated {spec.rated_power_w:g} W, link efficiency {spec.link_efficiency:g}, "
+            f"power {'on' if spec.power_on else 'off'}, key root {keys.root}, "
+            f"{netcfg.describe()}",
+            run=station.run,
+            stopped=lambda: f", {json.dumps(station.stats(), sort_keys=True)}",
+        )
 
-    def on_signal(signum: int, _frame: FrameType | None) -> None:
-        stop.set()  # only a flag: the loop looks at it at least every 0.1 s
-
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        with net.open_session(netcfg) as session:
-            station = DockStation(session, keys, spec, args.reservation_s, args.status_hz, stop)
-            try:
-                _say(
-                    spec.id,
-                    f"ready, port {list(spec.port_position_m)} axis {list(spec.port_axis)}, "
-                    f"rated {spec.rated_power_w:g} W, link efficiency {spec.link_efficiency:g}, "
-                    f"power {'on' if spec.power_on else 'off'}, key root {keys.root}, "
-                    f"{netcfg.describe()}",
-                )
-                station.run()
-            finally:
-                station.close()
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
-    if station is not None:
-        _say(spec.id, f"stopped, {json.dumps(station.stats(), sort_keys=True)}")
-    return 0
+    return serve(f"cobot dock {spec.id}", build, netcfg)

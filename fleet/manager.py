@@ -67,7 +67,6 @@ import argparse
 import json
 import logging
 import math
-import signal
 import sys
 import threading
 import time
@@ -75,7 +74,6 @@ import tomllib
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
 import zenoh
@@ -83,6 +81,7 @@ import zenoh
 from cobot import net, wire
 from cobot.errors import UsageError, check_number_flag
 from cobot.scenario import ScenarioError, load_scenario
+from cobot.service import Service, Shell, serve
 from fleet import plan
 from fleet.ledger import Ledger, LedgerError, RequestIdConflict
 from fleet.plan import BodyState, DockState, Picture, Step
@@ -2001,39 +2000,27 @@ def run(args: argparse.Namespace) -> int:
     world = picture_from_scenario(args.world)
     netcfg = net.net_config_from_args(args)
     keys = net.keys_from_args(args)
-    if not logging.getLogger().handlers:
-        logging.basicConfig(
-            stream=sys.stderr, level=logging.INFO, format="%(name)s: %(levelname)s: %(message)s"
-        )
     try:
         ledger = Ledger(args.db)
     except LedgerError as exc:
         raise UsageError(f"--db: {exc}") from None
-    stop = threading.Event()
 
-    def on_signal(signum: int, _frame: FrameType | None) -> None:
-        stop.set()
+    def build(shell: Shell) -> Service:
+        assert shell.session is not None
+        manager = FleetManager(shell.session, keys, ledger, world, options, shell.stop)
+        shell.stack.callback(manager.close)
+        open_ = ledger.open_tasks()
+        flying = sum(t.state in IN_FLIGHT for t in open_)
+        return Service(
+            ready=f"{len(ledger)} tasks in {args.db} ({len(open_) - flying} queued, "
+            f"{flying} in flight), {len(world.facts.robots)} robots, "
+            f"{len(world.picture.docks)} docks, {len(world.crew)} crew "
+            f"in the scenario, key root {keys.root}, {netcfg.describe()}",
+            run=manager.run,
+            stopped=lambda: f", {json.dumps(manager.stats(), sort_keys=True)}",
+        )
 
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    manager: FleetManager | None = None
     try:
-        with net.open_session(netcfg) as session:
-            manager = FleetManager(session, keys, ledger, world, options, stop)
-            try:
-                open_ = ledger.open_tasks()
-                flying = sum(t.state in IN_FLIGHT for t in open_)
-                _say(
-                    f"ready, {len(ledger)} tasks in {args.db} ({len(open_) - flying} queued, "
-                    f"{flying} in flight), {len(world.facts.robots)} robots, "
-                    f"{len(world.picture.docks)} docks, {len(world.crew)} crew "
-                    f"in the scenario, key root {keys.root}, {netcfg.describe()}"
-                )
-                manager.run()
-            finally:
-                manager.close()
+        return serve("cobot fleet", build, netcfg)
     finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
         ledger.close()
-    _say(f"stopped, {json.dumps(manager.stats(), sort_keys=True)}")
-    return 0

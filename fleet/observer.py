@@ -66,7 +66,6 @@ import math
 import os
 import queue
 import shutil
-import signal
 import sys
 import threading
 import time
@@ -74,7 +73,6 @@ from collections import OrderedDict, deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
 import numpy as np
@@ -93,6 +91,7 @@ from cobot.net import (
     open_session,
     request,
 )
+from cobot.service import Service, Shell, serve
 from fleet.client import FleetClient, FleetError
 from fleet.recorder import FleetRecorder, RecorderParams, RerunSink
 
@@ -1099,49 +1098,49 @@ def run(args: argparse.Namespace) -> int:
     sinks = _sinks(args)
     net = net_config_from_args(args)
     keys = keys_from_args(args)
-    logging.basicConfig(level=logging.WARNING, format="cobot observe: %(levelname)s %(message)s")
-    stop = threading.Event()
+    final: dict[str, Any] = {}
 
-    def on_signal(signum: int, _frame: FrameType | None) -> None:
-        stop.set()
+    def build(shell: Shell) -> Service:
+        def waiting(key: str) -> None:
+            shell.say(f"waiting for the simulator to describe the world on {key}")
 
-    def ready(description: str) -> None:
-        sys.stdout.write(f"cobot observe: ready, {description}\n")
-        sys.stdout.flush()
+        def observe_until_stopped() -> int:
+            try:
+                final.update(
+                    observe(
+                        net,
+                        keys,
+                        sinks,
+                        params,
+                        shell.stop,
+                        on_ready=lambda description: shell.say(f"ready, {description}"),
+                        on_waiting=waiting,
+                        stats_path=args.stats,
+                    )
+                )
+            except TimeoutError as exc:
+                sys.stderr.write(f"cobot observe: error: {exc}\n")
+                return 1
+            return 0
 
-    def waiting(key: str) -> None:
-        sys.stdout.write(
-            f"cobot observe: waiting for the simulator to describe the world on {key}\n"
-        )
-        sys.stdout.flush()
+        return Service(ready=None, run=observe_until_stopped, stopped=lambda: _stopped(final))
 
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        final = observe(
-            net,
-            keys,
-            sinks,
-            params,
-            stop,
-            on_ready=ready,
-            on_waiting=waiting,
-            stats_path=args.stats,
-        )
-    except TimeoutError as exc:
-        sys.stderr.write(f"cobot observe: error: {exc}\n")
-        return 1
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
+    return serve(
+        "cobot observe",
+        build,
+        log_level=logging.WARNING,
+        log_format="cobot observe: %(levelname)s %(message)s",
+    )
+
+
+def _stopped(final: dict[str, Any]) -> str:
+    """The text after ``cobot observe: stopped``: what was logged of what was received."""
     if not final.get("recorded"):
-        sys.stdout.write("cobot observe: stopped before the simulator answered; nothing recorded\n")
-        return 0
+        return " before the simulator answered; nothing recorded"
     c = final["counts"]
     summary = ", ".join(f"{k} {v['logged']}/{v['received']}" for k, v in c.items())
     dropped = sum(final["dropped"].values())
-    sys.stdout.write(
-        f"cobot observe: stopped, logged/received {summary}; {dropped} dropped; "
-        f"sim time {final['sim_time_first_s']}..{final['sim_time_last_s']} s\n"
+    return (
+        f", logged/received {summary}; {dropped} dropped; "
+        f"sim time {final['sim_time_first_s']}..{final['sim_time_last_s']} s"
     )
-    sys.stdout.flush()
-    return 0

@@ -26,3 +26,6 @@ class RunOptions:
     # A fleet scenario: run on after its tasks ended (until the duration or Ctrl-C),
     # so that tasks can be dispatched from outside (examples/dispatch.py).
     keep_alive: bool = False
+    # SIGINT / SIGTERM end the run with its result so far (the command line, an example's
+    # main); False (in-process callers, tests): they raise as usual.
+    stop_signals: bool = False

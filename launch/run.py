@@ -90,7 +90,7 @@ from launch.results import (  # noqa: F401 - GoalResult: launch.run's API
     RobotResult,
     RunResult,
 )
-from launch.stopping import StopSignals
+from launch.stopping import Stopped, StopSignals
 
 HELP = "run a fleet scenario: router, simulator, agents, observer; print a summary"
 log = logging.getLogger("cobot.run")
@@ -121,7 +121,7 @@ def example(module_file: str) -> tuple[Callable[..., RunResult], Callable[[], No
         return run_scenario(module_file, RunOptions(**options))  # type: ignore[arg-type]
 
     def main() -> None:
-        result = run()
+        result = run(stop_signals=True)
         print(result.table())
         raise SystemExit(0 if result.ok else 1)
 
@@ -131,9 +131,9 @@ def example(module_file: str) -> tuple[Callable[..., RunResult], Callable[[], No
 def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResult:
     """Run a scenario file end to end and return its judged result.
 
-    SIGINT (unless ignored, as in a background job) and SIGTERM end it early, the same
-    way: every child stopped, the result so far returned (``ok`` false, the reason
-    names the signal); see :class:`launch.stopping.StopSignals`.
+    With ``stop_signals``, SIGINT (unless ignored, as in a background job) and SIGTERM
+    end it early, the same way: every child stopped, the result so far returned (``ok``
+    false, the reason names the signal); see :class:`launch.stopping.StopSignals`.
 
     Raises
     ------
@@ -157,7 +157,7 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
     wall_timeout = opts.wall_timeout_s or (
         60.0 + (4.0 if not opts.realtime else 1.5) * duration + 2.0 * len(scenario.robots)
     )
-    with StopSignals() as stops, Supervisor(log_dir) as sup:
+    with StopSignals(opts.stop_signals) as stops, Supervisor(log_dir) as sup:
         agents = _start_children(sup, cmds, Path(log_dir))
         client = NetConfig(mode="client", connect=(ep,))
         if scenario.uses_fleet:
@@ -269,7 +269,7 @@ def _start_and_follow(
         except (RuntimeError, NoReplyError, RemoteError, wire.WireError) as exc:
             return False, f"could not hand out the routes: {exc}"
         return _follow_routes(director, sup, agents, lost, opts, duration, t0, wall_timeout)
-    except KeyboardInterrupt:
+    except Stopped:
         return False, stops.reason()
 
 
@@ -447,7 +447,7 @@ def _run_fleet(
                         ok, reason = False, "wall-clock timeout"
                         break
                     time.sleep(0.02)
-            except KeyboardInterrupt:  # SIGINT or SIGTERM (StopSignals)
+            except Stopped:  # SIGINT or SIGTERM (StopSignals)
                 reason = stops.reason()
                 ok = ok and opts.keep_alive  # a stop is the end of a keep-alive run
             watch.refresh(force=True)
@@ -585,6 +585,7 @@ def run(args: argparse.Namespace) -> int:
                 step_timeout_ms=args.step_timeout_ms,
                 keep_alive=args.keep_alive,
                 port=args.port,
+                stop_signals=True,
             ),
         )
     except ScenarioError as exc:

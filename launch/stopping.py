@@ -30,10 +30,12 @@ class Stopped(KeyboardInterrupt):
 class StopSignals:
     """Context manager: SIGINT/SIGTERM raise :class:`Stopped` once, then are noted.
 
-    Outside the main thread (where Python cannot install handlers) it does nothing.
+    Disabled, or outside the main thread (where Python cannot install handlers), it
+    does nothing.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, enabled: bool = True) -> None:
+        self.enabled = enabled
         self.signum: int | None = None
         self._previous: dict[int, Any] = {}
 
@@ -50,7 +52,7 @@ class StopSignals:
         raise Stopped(signum)
 
     def __enter__(self) -> StopSignals:
-        if threading.current_thread() is threading.main_thread():
+        if self.enabled and threading.current_thread() is threading.main_thread():
             for s in STOP_SIGNALS:
                 if signal.getsignal(s) is signal.SIG_IGN:
                     continue  # a background job's SIGINT: the shell meant it ignored

@@ -57,14 +57,12 @@ import json
 import logging
 import math
 import queue
-import signal
 import sys
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from types import FrameType
 from typing import Any
 
 import numpy as np
@@ -74,6 +72,7 @@ from numpy.typing import NDArray
 from cobot import net, so3, wire
 from cobot.errors import UsageError, check_number_flag
 from cobot.scenario import ModuleBox, ScenarioError, load_vehicle
+from cobot.service import Service, Shell, serve
 from cobot.state import RigidBodyState, _trusted_state
 from cobot.vehicle import Vehicle
 from robot_agent.autopilot import (
@@ -2078,54 +2077,38 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError(f"--vehicle: {exc}") from None
     netcfg = net.net_config_from_args(args)
     keys = net.keys_from_args(args)
-    if not logging.getLogger().handlers:
-        logging.basicConfig(
-            stream=sys.stderr, level=logging.INFO, format="%(name)s: %(levelname)s: %(message)s"
-        )
     rid = options.robot_id
-    stop = threading.Event()
 
-    def on_signal(signum: int, _frame: FrameType | None) -> None:
-        stop.set()  # only a flag: the loops look at it at least every 0.1 s
-
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    agent: Agent | None = None
-    try:
-        with net.open_session(netcfg) as session:
-            try:
-                info = describe_world(
-                    session, keys, rid, options.describe_timeout_s, vehicle is None, stop
-                )
-            except net.NoReplyError as exc:
-                log.error("%s", exc)
-                return 1
-            if info is None:  # stopped while waiting
-                return 0
-            agent = Agent(
-                session,
-                keys,
-                options,
-                vehicle or info.vehicle,  # type: ignore[arg-type]
-                info.module,
-                info.control_period_s,
-                stop,
-                sensor_noise=info.sensor_noise,
+    def build(shell: Shell) -> Service | int:
+        assert shell.session is not None
+        try:
+            info = describe_world(
+                shell.session, keys, rid, options.describe_timeout_s, vehicle is None, shell.stop
             )
-            try:
-                token = "token declared" if agent.token_declared else "token after the first task"
-                _say(
-                    rid,
-                    f"ready, vehicle {agent.vehicle.name!r} ({agent.vehicle.n_rotors} rotors), "
-                    f"controller {options.controller}, control period "
-                    f"{info.control_period_s:g} s, {token}, key root {keys.root}, "
-                    f"{netcfg.describe()}",
-                )
-                agent.run()
-            finally:
-                agent.close()
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
-    if agent is not None:
-        _say(rid, f"stopped, {json.dumps(agent.stats(), sort_keys=True)}")
-    return 0
+        except net.NoReplyError as exc:
+            log.error("%s", exc)
+            return 1
+        if info is None:  # stopped while waiting
+            return 0
+        agent = Agent(
+            shell.session,
+            keys,
+            options,
+            vehicle or info.vehicle,  # type: ignore[arg-type]
+            info.module,
+            info.control_period_s,
+            shell.stop,  # only a flag: the loops look at it at least every 0.1 s
+            sensor_noise=info.sensor_noise,
+        )
+        shell.stack.callback(agent.close)
+        token = "token declared" if agent.token_declared else "token after the first task"
+        return Service(
+            ready=f"vehicle {agent.vehicle.name!r} ({agent.vehicle.n_rotors} rotors), "
+            f"controller {options.controller}, control period "
+            f"{info.control_period_s:g} s, {token}, key root {keys.root}, "
+            f"{netcfg.describe()}",
+            run=agent.run,
+            stopped=lambda: f", {json.dumps(agent.stats(), sort_keys=True)}",
+        )
+
+    return serve(f"cobot agent {rid}", build, netcfg)

@@ -43,7 +43,6 @@ import dataclasses
 import json
 import logging
 import math
-import signal
 import sys
 import threading
 import time
@@ -51,7 +50,6 @@ from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
 import numpy as np
@@ -68,6 +66,7 @@ from cobot.scenario import (
     read_toml,
     scenario_from_table,
 )
+from cobot.service import Service, Shell, serve
 from cobot.vehicle import MassProperties, Vehicle
 from sim.config import SensorNoise, WorldConfig
 from sim.world import DOCK_PORT, PAYLOAD_PORT, Link, SensedObstacle, World, WorldEvent
@@ -1351,40 +1350,22 @@ def run(args: argparse.Namespace) -> int:
         world = build_world(setup)
     except ValueError as exc:
         raise UsageError(f"--world {args.world}: {exc}") from None
-    if not logging.getLogger().handlers:
-        logging.basicConfig(
-            stream=sys.stderr, level=logging.INFO, format="%(name)s: %(levelname)s: %(message)s"
+
+    def build(shell: Shell) -> Service:
+        assert shell.session is not None
+        server = SimServer(world, shell.session, keys, options, shell.stop)
+        shell.stack.callback(server.close)
+        shell.on_signal(server.wake)
+        return Service(
+            ready=f"world {setup.name!r}, {len(world.robot_ids)} robots, "
+            f"{len(world.body_ids)} bodies, {server.mode}, key root {keys.root}, "
+            f"{netcfg.describe()}",
+            run=server.run,
+            stopped=lambda: f" at tick {world.tick} (t = {world.time_s:.3f} s), "
+            f"{server.stats_json()}",
         )
 
-    stop = threading.Event()
-    server: SimServer | None = None
-
-    def on_signal(signum: int, _frame: FrameType | None) -> None:
-        stop.set()
-        if server is not None:
-            server.wake()
-
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        with net.open_session(netcfg) as session:
-            server = SimServer(world, session, keys, options, stop)
-            try:
-                if stop.is_set():
-                    code = 0
-                else:
-                    _say(
-                        f"ready, world {setup.name!r}, {len(world.robot_ids)} robots, "
-                        f"{len(world.body_ids)} bodies, {server.mode}, "
-                        f"key root {keys.root}, {netcfg.describe()}"
-                    )
-                    code = server.run()
-            finally:
-                server.close()
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
-    _say(f"stopped at tick {world.tick} (t = {world.time_s:.3f} s), {server.stats_json()}")
-    return code
+    return serve("cobot sim", build, netcfg)
 
 
 def _noise_std(noise: SensorNoise) -> tuple[float, float, float, float]:

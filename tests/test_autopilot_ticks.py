@@ -21,6 +21,9 @@ from autopilot_ticks import OUTPUT_FIELDS, SCENARIOS, inputs_of, load, outputs_a
 
 from cobot.scenario import ModuleBox
 
+# one worker runs this module: its module-scoped fixture is built once (pytest-xdist)
+pytestmark = pytest.mark.xdist_group("test_autopilot_ticks")
+
 TOL = 1e-12
 
 

@@ -42,6 +42,9 @@ from cobot.design.problem import (
 from cobot.vehicle import hexarotor_matrix
 from launch.cli import main
 
+# one worker runs this module: its module-scoped fixture is built once (pytest-xdist)
+pytestmark = pytest.mark.xdist_group("test_design")
+
 MAGIC_DEG = math.degrees(math.atan(math.sqrt(2.0)))  # 54.7356: orthogonal thrust axes
 ALT = (-1, 1, -1, 1, -1, 1)
 D, RATIO = 0.16, 0.01

@@ -34,7 +34,8 @@ from fleet.recorder import FleetRecorder, RerunSink, to_rerun_quat
 from launch.cli import main as cli_main
 
 REPO = Path(__file__).resolve().parents[1]
-pytestmark = pytest.mark.timeout(90)
+# one worker runs this module: its module-scoped fixture is built once (pytest-xdist)
+pytestmark = [pytest.mark.timeout(90), pytest.mark.xdist_group("test_observer")]
 
 BOX_MIN, BOX_MAX = (-4.0, -3.0, -1.0), (4.0, 3.0, 5.0)
 DT_S = 0.01  # one tick of the played simulator

@@ -23,6 +23,9 @@ from fleet.recorder import (
     to_rerun_quat,
 )
 
+# one worker runs this module: its module-scoped fixture is built once (pytest-xdist)
+pytestmark = pytest.mark.xdist_group("test_recorder")
+
 BOX_MIN = (-4.0, -3.0, -1.0)
 BOX_MAX = (4.0, 3.0, 5.0)
 DT_S = 0.01

@@ -18,6 +18,9 @@ import pytest
 
 from launch.validate import build_cases, run_case, run_validation, simulate
 
+# one worker runs this module: its module-scoped fixture is built once (pytest-xdist)
+pytestmark = pytest.mark.xdist_group("test_validate")
+
 CASES = build_cases()
 
 
