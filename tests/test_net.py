@@ -16,10 +16,10 @@ import socket
 import subprocess
 import sys
 import threading
-import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import cobot_procs
 import pytest
 import zenoh
 
@@ -32,13 +32,8 @@ pytestmark = pytest.mark.timeout(60)
 
 
 def wait_until(pred: Callable[[], object], timeout_s: float = 5.0) -> object:
-    """Poll ``pred`` until it returns something truthy (or the time is up); return it."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        v = pred()
-        if v or time.monotonic() > deadline:
-            return v
-        time.sleep(0.01)
+    """:func:`cobot_procs.wait_until` with this module's 5 s default."""
+    return cobot_procs.wait_until(pred, timeout_s)
 
 
 def cfg_json(cfg: zenoh.Config, key: str) -> object:

@@ -10,7 +10,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import queue
 import signal
 import subprocess
@@ -20,6 +19,7 @@ import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import cobot_procs
 import numpy as np
 import pytest
 import zenoh
@@ -97,10 +97,7 @@ def t_ns(k: int) -> int:
 
 
 def _env() -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if k != net.CONFIG_ENV}
-    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
-    env["PYTHONUNBUFFERED"] = "1"
-    return env
+    return {**cobot_procs.child_env(), "PYTHONUNBUFFERED": "1"}
 
 
 class Proc:
@@ -157,15 +154,7 @@ class Proc:
         self.proc.wait()
 
 
-@pytest.fixture(scope="module")
-def router() -> Iterator[str]:
-    endpoint = net.tcp_endpoint(net.free_tcp_port())
-    r = Proc("router", "--listen", endpoint)
-    try:
-        r.wait_line("ready")
-        yield endpoint
-    finally:
-        assert r.stop() == 0
+# `router`: the module-scoped fixture of tests/conftest.py
 
 
 @pytest.fixture
@@ -223,12 +212,8 @@ class FakeSim:
 
 
 def wait_until(pred: Callable[[], object], timeout_s: float = 20.0) -> object:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        v = pred()
-        if v or time.monotonic() > deadline:
-            return v
-        time.sleep(0.02)
+    """:func:`cobot_procs.wait_until` with this module's 20 s default."""
+    return cobot_procs.wait_until(pred, timeout_s)
 
 
 def read_stats(path: Path) -> dict:
