@@ -16,12 +16,13 @@ end before ``ready``).
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import signal
 import sys
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from types import FrameType
@@ -49,6 +50,11 @@ class Service:
     ready: str | None
     run: Callable[[], int | None]
     stopped: Callable[[], str] = lambda: ""
+
+
+def counters(stats: Callable[[], Mapping[str, object]]) -> Callable[[], str]:
+    """A :attr:`Service.stopped` that reports ``stats()`` as JSON: ``", {...}"``."""
+    return lambda: f", {json.dumps(stats(), sort_keys=True)}"
 
 
 @dataclass

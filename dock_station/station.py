@@ -30,7 +30,6 @@ the main thread, which publishes; SIGINT and SIGTERM end it cleanly (exit 0).
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 import threading
@@ -44,7 +43,7 @@ import zenoh
 from cobot import net, wire
 from cobot.errors import UsageError, check_number_flag
 from cobot.scenario import DockSpec, ScenarioError, load_scenario
-from cobot.service import Service, Shell, serve
+from cobot.service import Service, Shell, counters, serve
 
 HELP = "a charging dock's station: reservations, power switch, status over Zenoh"
 
@@ -564,7 +563,7 @@ def run(args: argparse.Namespace) -> int:
             f"power {'on' if spec.power_on else 'off'}, key root {keys.root}, "
             f"{netcfg.describe()}",
             run=station.run,
-            stopped=lambda: f", {json.dumps(station.stats(), sort_keys=True)}",
+            stopped=counters(station.stats),
         )
 
     return serve(f"cobot dock {spec.id}", build, netcfg)

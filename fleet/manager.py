@@ -64,7 +64,6 @@ told to cancel the task if it comes back.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import math
 import sys
@@ -81,7 +80,7 @@ import zenoh
 from cobot import net, wire
 from cobot.errors import UsageError, check_number_flag
 from cobot.scenario import ScenarioError, load_scenario
-from cobot.service import Service, Shell, serve
+from cobot.service import Service, Shell, counters, serve
 from fleet import plan
 from fleet.ledger import Ledger, LedgerError, RequestIdConflict
 from fleet.plan import BodyState, DockState, Picture, Step
@@ -2017,7 +2016,7 @@ def run(args: argparse.Namespace) -> int:
             f"{len(world.picture.docks)} docks, {len(world.crew)} crew "
             f"in the scenario, key root {keys.root}, {netcfg.describe()}",
             run=manager.run,
-            stopped=lambda: f", {json.dumps(manager.stats(), sort_keys=True)}",
+            stopped=counters(manager.stats),
         )
 
     try:

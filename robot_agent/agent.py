@@ -72,7 +72,7 @@ from numpy.typing import NDArray
 from cobot import net, so3, wire
 from cobot.errors import UsageError, check_number_flag
 from cobot.scenario import ModuleBox, ScenarioError, load_vehicle
-from cobot.service import Service, Shell, serve
+from cobot.service import Service, Shell, counters, serve
 from cobot.state import RigidBodyState, _trusted_state
 from cobot.vehicle import Vehicle
 from robot_agent.autopilot import (
@@ -2108,7 +2108,7 @@ def run(args: argparse.Namespace) -> int:
             f"{info.control_period_s:g} s, {token}, key root {keys.root}, "
             f"{netcfg.describe()}",
             run=agent.run,
-            stopped=lambda: f", {json.dumps(agent.stats(), sort_keys=True)}",
+            stopped=counters(agent.stats),
         )
 
     return serve(f"cobot agent {rid}", build, netcfg)
