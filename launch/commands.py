@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from cobot.errors import UsageError
-from cobot.scenario import Scenario
+from cobot.scenario import RobotSpec, Scenario
 from launch.options import RunOptions
 
 #: How the launcher starts a ``cobot`` subcommand: this interpreter, this package.
@@ -51,6 +51,45 @@ def _client_args(endpoint: str, opts: RunOptions) -> list[str]:
     return ["--connect", endpoint]
 
 
+def _sim_argv(
+    py: list[str],
+    net: list[str],
+    scenario: Scenario,
+    world: str,
+    opts: RunOptions,
+    duration_s: float,
+) -> list[str]:
+    sim = [*py, "sim", "--world", world, *net, "--start-timeout-s", f"{opts.start_timeout_s}"]
+    if math.isfinite(duration_s):
+        sim += ["--duration", f"{duration_s}"]
+    if opts.realtime:
+        sim.append("--realtime")
+    if scenario.uses_fleet:
+        # Fleet runs judge poses at task ends: a truth frame every 50 ms is enough
+        # (every tick's would cost the sim and the launcher for nothing); the
+        # observer draws at 50 Hz.
+        every = max(1, round((0.02 if opts.rerun else 0.05) / scenario.world.control_period_s))
+        sim += ["--truth-every", f"{every}"]
+    if opts.step_timeout_ms is not None and not opts.realtime:
+        sim += ["--step-timeout-ms", f"{opts.step_timeout_ms}"]
+    return sim
+
+
+def _agent_argv(
+    py: list[str], net: list[str], scenario: Scenario, robot: RobotSpec, opts: RunOptions
+) -> list[str]:
+    cmd = [*py, "agent", "--id", robot.id, *net, "--controller", opts.controller]
+    if not scenario.uses_fleet:
+        # tick 0 waits for the routes: deterministic start. Under the fleet the agents'
+        # tokens come at once (tasks arrive from the manager, at any tick).
+        cmd.append("--await-task")
+    if not opts.realtime:
+        cmd += ["--neighbour-wait-ms", f"{opts.neighbour_wait_ms}"]
+    if robot.vehicle_path:
+        cmd += ["--vehicle", robot.vehicle_path]
+    return cmd
+
+
 def child_commands(
     scenario: Scenario,
     path: str | Path,
@@ -79,19 +118,6 @@ def child_commands(
     py = list(python)
     net = _client_args(endpoint, opts)
     world = str(path)
-    sim = [*py, "sim", "--world", world, *net, "--start-timeout-s", f"{opts.start_timeout_s}"]
-    if math.isfinite(duration_s):
-        sim += ["--duration", f"{duration_s}"]
-    if opts.realtime:
-        sim.append("--realtime")
-    if scenario.uses_fleet:
-        # Fleet runs judge poses at task ends: a truth frame every 50 ms is enough
-        # (every tick's would cost the sim and the launcher for nothing); the
-        # observer draws at 50 Hz.
-        every = max(1, round((0.02 if opts.rerun else 0.05) / scenario.world.control_period_s))
-        sim += ["--truth-every", f"{every}"]
-    if opts.step_timeout_ms is not None and not opts.realtime:
-        sim += ["--step-timeout-ms", f"{opts.step_timeout_ms}"]
     docks = {
         d.id: [*py, "dock", "--id", d.id, "--world", world, *net]
         for d in scenario.docks
@@ -100,32 +126,15 @@ def child_commands(
     fleet = fleet_first = None
     if scenario.uses_fleet:
         fleet = [
-            *py,
-            "fleet",
-            "--world",
-            world,
-            "--db",
-            str(Path(log_dir) / "fleet.db"),
-            *net,
+            *py, "fleet", "--world", world, "--db", str(Path(log_dir) / "fleet.db"), *net,
             *(scenario.fleet.argv() if scenario.fleet is not None else []),
-        ]
+        ]  # fmt: skip
         fleet_first = list(fleet)
         if scenario.fleet is None or scenario.fleet.reconcile_grace_s is None:
             # A fresh ledger has nothing in flight to reconcile: auction from the start
             # (a restarted manager keeps the grace, for the robots to show up).
             fleet_first += ["--reconcile-grace-s", "0"]
-    agents: dict[str, list[str]] = {}
-    for r in scenario.robots:
-        cmd = [*py, "agent", "--id", r.id, *net, "--controller", opts.controller]
-        if not scenario.uses_fleet:
-            # tick 0 waits for the routes: deterministic start. Under the fleet the
-            # agents' tokens come at once (tasks arrive from the manager, at any tick).
-            cmd.append("--await-task")
-        if not opts.realtime:
-            cmd += ["--neighbour-wait-ms", f"{opts.neighbour_wait_ms}"]
-        if r.vehicle_path:
-            cmd += ["--vehicle", r.vehicle_path]
-        agents[r.id] = cmd
+    agents = {r.id: _agent_argv(py, net, scenario, r, opts) for r in scenario.robots}
     observer = None
     if opts.rerun:
         observer = [*py, "observe", *net]
@@ -137,7 +146,7 @@ def child_commands(
             raise UsageError(f"--rerun: expected save:FILE, spawn or serve, got {opts.rerun!r}")
     return ChildCommands(
         router=[*py, "router", *_router_args(endpoint, opts)],
-        sim=sim,
+        sim=_sim_argv(py, net, scenario, world, opts, duration_s),
         docks=docks,
         fleet_first=fleet_first,
         fleet=fleet,

@@ -403,10 +403,7 @@ def _run_fleet(
     tasks are within their tolerances on the ground truth.
     """
     t0 = time.monotonic()
-    ok, reason = True, "all tasks ended"
     lost: list[str] = []
-    fleet_child = next(c for c in sup.children if c.name == "fleet")
-    retired: list[Child] = []
     with open_session(client) as session:
         watch = FleetWatch(scenario, session, keys)
         if opts.keep_alive:
@@ -417,39 +414,11 @@ def _run_fleet(
             sys.stderr.flush()
         try:
             try:
-                while True:
-                    for rid, child in agents.items():
-                        if rid not in lost and child.returncode() is not None:
-                            lost.append(rid)
-                            log.warning("%s exited with %s", child.name, child.returncode())
-                    if fleet_child.returncode() is not None:
-                        code = fleet_child.returncode()
-                        if watch.manager_restarts >= MAX_MANAGER_RESTARTS:
-                            ok, reason = False, f"fleet manager exited with {code} (again)"
-                            break
-                        watch.manager_restarts += 1
-                        log.warning("fleet manager exited with %s: started again", code)
-                        retired.append(fleet_child)
-                        fleet_child = sup.start(f"fleet-{watch.manager_restarts}", fleet_argv)
-                    sim = next(c for c in sup.children if c.name == "sim")
-                    ended = _children_ended(sup, sim, [*agents.values(), fleet_child, *retired])
-                    if ended is not None:
-                        ok, reason = ended[0] and ok, ended[1]
-                        break
-                    watch.submit_due()
-                    watch.refresh()
-                    if not opts.keep_alive and watch.all_ended():
-                        break
-                    if watch.time_s >= duration:
-                        reason = "duration over"
-                        break
-                    if time.monotonic() > wall_deadline:
-                        ok, reason = False, "wall-clock timeout"
-                        break
-                    time.sleep(0.02)
+                ok, reason = _follow_tasks(
+                    watch, opts, sup, agents, lost, fleet_argv, duration, wall_deadline
+                )
             except Stopped:  # SIGINT or SIGTERM (StopSignals)
-                reason = stops.reason()
-                ok = ok and opts.keep_alive  # a stop is the end of a keep-alive run
+                ok, reason = opts.keep_alive, stops.reason()  # the end of a keep-alive run
             watch.refresh(force=True)
             summary = watch.summary(watch.final_socs())
         finally:
@@ -488,6 +457,48 @@ def _run_fleet(
         summary,
         stops.signum,
     )
+
+
+def _follow_tasks(
+    watch: FleetWatch,
+    opts: RunOptions,
+    sup: Supervisor,
+    agents: dict[str, Child],
+    lost: list[str],
+    fleet_argv: list[str],
+    duration: float,
+    wall_deadline: float,
+) -> tuple[bool, str]:
+    """Submit the tasks on time and follow them until the run ends; ``(ok, reason)``.
+    Agents that exit are appended to ``lost``; a manager that exits is restarted."""
+    fleet_child = next(c for c in sup.children if c.name == "fleet")
+    retired: list[Child] = []
+    while True:
+        for rid, child in agents.items():
+            if rid not in lost and child.returncode() is not None:
+                lost.append(rid)
+                log.warning("%s exited with %s", child.name, child.returncode())
+        if fleet_child.returncode() is not None:
+            code = fleet_child.returncode()
+            if watch.manager_restarts >= MAX_MANAGER_RESTARTS:
+                return False, f"fleet manager exited with {code} (again)"
+            watch.manager_restarts += 1
+            log.warning("fleet manager exited with %s: started again", code)
+            retired.append(fleet_child)
+            fleet_child = sup.start(f"fleet-{watch.manager_restarts}", fleet_argv)
+        sim = next(c for c in sup.children if c.name == "sim")
+        ended = _children_ended(sup, sim, [*agents.values(), fleet_child, *retired])
+        if ended is not None:
+            return ended
+        watch.submit_due()
+        watch.refresh()
+        if not opts.keep_alive and watch.all_ended():
+            return True, "all tasks ended"
+        if watch.time_s >= duration:
+            return True, "duration over"
+        if time.monotonic() > wall_deadline:
+            return False, "wall-clock timeout"
+        time.sleep(0.02)
 
 
 def _children_ended(
