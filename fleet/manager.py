@@ -64,22 +64,20 @@ told to cancel the task if it comes back.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import math
-import signal
 import sys
 import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import replace
-from types import FrameType
 from typing import Any
 
 import zenoh
 
 from cobot import net, wire
 from cobot.errors import UsageError
+from cobot.service import Service, Shell, counters, serve
 from fleet.auction import Auctioneer, Award, Note, summary
 from fleet.availability import roster_entry, unavailable
 from fleet.execution import Execution, Executor, Phase, PutBack, StepFailed, robots_of, step_robot
@@ -820,39 +818,27 @@ def run(args: argparse.Namespace) -> int:
     world = picture_from_scenario(args.world)
     netcfg = net.net_config_from_args(args)
     keys = net.keys_from_args(args)
-    if not logging.getLogger().handlers:
-        logging.basicConfig(
-            stream=sys.stderr, level=logging.INFO, format="%(name)s: %(levelname)s: %(message)s"
-        )
     try:
         ledger = Ledger(args.db)
     except LedgerError as exc:
         raise UsageError(f"--db: {exc}") from None
-    stop = threading.Event()
 
-    def on_signal(signum: int, _frame: FrameType | None) -> None:
-        stop.set()
+    def build(shell: Shell) -> Service:
+        assert shell.session is not None
+        manager = FleetManager(shell.session, keys, ledger, world, options, shell.stop)
+        shell.stack.callback(manager.close)
+        open_ = ledger.open_tasks()
+        flying = sum(t.state in IN_FLIGHT for t in open_)
+        return Service(
+            ready=f"{len(ledger)} tasks in {args.db} ({len(open_) - flying} queued, "
+            f"{flying} in flight), {len(world.facts.robots)} robots, "
+            f"{len(world.picture.docks)} docks, {len(world.crew)} crew "
+            f"in the scenario, key root {keys.root}, {netcfg.describe()}",
+            run=manager.run,
+            stopped=counters(manager.stats),
+        )
 
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    manager: FleetManager | None = None
     try:
-        with net.open_session(netcfg) as session:
-            manager = FleetManager(session, keys, ledger, world, options, stop)
-            try:
-                open_ = ledger.open_tasks()
-                flying = sum(t.state in IN_FLIGHT for t in open_)
-                _say(
-                    f"ready, {len(ledger)} tasks in {args.db} ({len(open_) - flying} queued, "
-                    f"{flying} in flight), {len(world.facts.robots)} robots, "
-                    f"{len(world.picture.docks)} docks, {len(world.crew)} crew "
-                    f"in the scenario, key root {keys.root}, {netcfg.describe()}"
-                )
-                manager.run()
-            finally:
-                manager.close()
+        return serve("cobot fleet", build, netcfg)
     finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
         ledger.close()
-    _say(f"stopped, {json.dumps(manager.stats(), sort_keys=True)}")
-    return 0
