@@ -39,9 +39,19 @@ Zenoh callbacks only validate and hand over: the newest ``Sensors`` goes to a
 one-slot inbox, ``RobotState`` and liveliness changes to the
 :class:`Neighbours` table. The main thread is the worker that runs the control
 loop. The autopilot is not thread-safe: the task handler and the worker share
-one lock around it (an update takes well under a millisecond). A timer thread
-publishes the periodic status. Malformed input is counted per key
-(:class:`cobot.net.DropCounter`), never raised.
+one lock around it (:class:`robot_agent.agent_core.Flight`; an update takes well
+under a millisecond). A timer thread publishes the periodic status; the world
+link's thread makes the blocking world queries. Malformed input is counted per
+key (:class:`cobot.net.DropCounter`), never raised.
+
+Rooms
+-----
+:class:`Agent` wires: the inboxes (:mod:`robot_agent.inboxes`), the task desk
+(:mod:`robot_agent.task_desk`), the stack follower
+(:mod:`robot_agent.stack_follower`), the world link
+(:mod:`robot_agent.world_link`) and the status (:mod:`robot_agent.agent_status`);
+none of them imports this module (what they share is in
+:mod:`robot_agent.agent_core`).
 
 Neighbours that vanish (their liveliness token is gone, e.g. a SIGKILLed agent)
 are still bodies in the module: their last state is kept and extrapolated at
@@ -75,6 +85,7 @@ from robot_agent.agent_core import (
     MAX_QUEUED_GOALS,
     POLL_S,
     Flight,
+    Mode,
     Refresh,
     Snapshot,
     StackView,
@@ -487,7 +498,9 @@ class Agent:
         events = self.events.take()
         try:
             with self.flight.lock:
-                self.desk.take_results(self.flight.autopilot, *self.world.take_results())
+                prep, uncoupled = self.world.take_results()
+                if prep or uncoupled:
+                    self.desk.take_results(self.flight.autopilot, prep, uncoupled)
                 view = self._follow_stack(msg)
             if view is not None and view.anchored:
                 self._step_anchored(msg, state, view)
@@ -698,8 +711,11 @@ class Agent:
         c, desk, f = msg.coupling, self.desk, self.flight
         if c is not None:
             desk.coupled_with(c)
-        alive = self.neighbours.alive() | {self.robot_id}
-        out = self.follower.follow(f, c, alive, self.neighbours.seen())
+        if c is None:  # solo: no liveliness needed (hot path: no locks taken)
+            out = self.follower.follow(f, None, frozenset(), frozenset())
+        else:
+            alive = self.neighbours.alive() | {self.robot_id}
+            out = self.follower.follow(f, c, alive, self.neighbours.seen())
         if out.uncoupled:
             desk.uncoupled()
         elif out.new_stack:
@@ -749,7 +765,7 @@ class Agent:
         last = self.inbox.last_arrival_s
         return time.monotonic() - (self._started_s if last is None else last)
 
-    def status(self, mode: str | None = None) -> wire.Status:
+    def status(self, mode: Mode | None = None) -> wire.Status:
         """The current :class:`cobot.wire.Status` (``mode`` overrides the computed one)."""
         gap = self.sensor_gap_s()
         f, desk = self.flight, self.desk

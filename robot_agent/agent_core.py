@@ -47,6 +47,19 @@ JobState = Literal["active", "reached", "failed"]
 StackRole = Literal["none", "leader", "member"]
 #: What the stack decides about the mode, whatever the goals (None: the goals decide).
 StackMode = Literal["docked", "charging", "stacked"]
+#: ``Status.mode``: the goals', a job's, the stack's, no sensors, or ``off`` at close.
+Mode = Literal[
+    "idle",
+    "goto",
+    "hold",
+    "docking",
+    "undocking",
+    "stacked",
+    "docked",
+    "charging",
+    "no_sensors",
+    "off",
+]
 
 
 @dataclass

@@ -12,7 +12,7 @@ import math
 from dataclasses import dataclass
 
 from cobot import wire
-from robot_agent.agent_core import Job, JobKind, JobState, Snapshot
+from robot_agent.agent_core import Job, JobKind, JobState, Mode, Snapshot
 from robot_agent.autopilot import Goal
 
 
@@ -73,16 +73,16 @@ class StatusInputs:
     job: JobReport | None
     sensor_gap_s: float
     sensor_timeout_s: float
-    mode: str | None = None
+    mode: Mode | None = None
 
 
-def mode_of(s: StatusInputs) -> tuple[str, list[str]]:
+def mode_of(s: StatusInputs) -> tuple[Mode, list[str]]:
     """The mode (the stack's first, then a job's, then the goals'; ``no_sensors``
     over all) and the faults that come with it."""
     faults: list[str] = []
     if s.mode is not None:
         return s.mode, faults
-    mode = "goto" if s.busy else ("hold" if s.commanded else "idle")
+    mode: Mode = "goto" if s.busy else ("hold" if s.commanded else "idle")
     if s.snap.mode is not None:
         mode = s.snap.mode  # docked, charging, stacked
     elif s.job is not None and s.job.state == "active":

@@ -56,6 +56,10 @@ class FollowOutcome:
     seq_offset: int | None = None
 
 
+#: The outcome of every tick flown solo.
+_SOLO = FollowOutcome(None)
+
+
 class StackFollower:
     """Follows the stack in the sensors (call under the flight's lock).
 
@@ -82,6 +86,7 @@ class StackFollower:
         self._latest = latest_allocation
         self.stack_changes = 0
         self.takeovers = 0
+        self._same = _SOLO  # the outcome "no change" of the current view
 
     def follow(
         self,
@@ -98,7 +103,7 @@ class StackFollower:
         v = flight.view
         if c is None:
             if v is None:
-                return FollowOutcome(None)
+                return _SOLO
             # Uncoupled: back to our own body, brake to rest from where we are.
             self.stack_changes += 1
             ap.set_vehicle(self.vehicle)
@@ -128,7 +133,9 @@ class StackFollower:
             )
             return FollowOutcome(flight.view, new_stack=True)
         if v.live == live and v.known == known:
-            return FollowOutcome(v)
+            if self._same.view is not v:
+                self._same = FollowOutcome(v)  # once per view, not every tick
+            return self._same
         model = build_stack(v.coupling, self.robot_id, vehicles, live)
         ap.set_vehicle(model.assembly, model.radius_m)  # goals kept, re-planned
         took_over, offset = False, None

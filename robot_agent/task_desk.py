@@ -28,6 +28,7 @@ from robot_agent.agent_core import (
     DEFAULT_SEPARATION_M_S,
     MAX_QUEUED_GOALS,
     ArmRemote,
+    Array,
     Flight,
     Job,
     PrepareDock,
@@ -203,7 +204,11 @@ class TaskDesk:
     # ----------------------------------------------------------- requests
 
     def _reply(
-        self, req: wire.TaskRequest, ok: bool, reason: str = "", detail: dict | None = None
+        self,
+        req: wire.TaskRequest,
+        ok: bool,
+        reason: str = "",
+        detail: dict[str, object] | None = None,
     ) -> wire.TaskReply:
         return wire.TaskReply(
             ok=ok,
@@ -499,8 +504,8 @@ class TaskDesk:
         self,
         req: wire.TaskRequest,
         body: wire.BodyInfo,
-        own_p: Any,
-        own_q: Any,
+        own_p: Array,
+        own_q: Array,
         busy_t: tuple[str, ...],
         c: wire.Coupling | None,
     ) -> tuple[str, PortPose, str]:

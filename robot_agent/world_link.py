@@ -41,6 +41,8 @@ from robot_agent.estimator import EstimatorParams
 
 log = logging.getLogger("cobot.agent")
 
+_NONE: tuple[list[PrepResult], list[UncoupleResult]] = ([], [])  # never appended to
+
 
 @dataclass(frozen=True)
 class WorldInfo:
@@ -149,7 +151,10 @@ class WorldLink:
             return self._cache
 
     def take_results(self) -> tuple[list[PrepResult], list[UncoupleResult]]:
-        """What the thread learnt for the jobs since the last call."""
+        """What the thread learnt for the jobs since the last call (called every tick:
+        nothing to take costs no lock; one appended meanwhile is taken next tick)."""
+        if not self._prep and not self._uncoupled:
+            return _NONE
         with self._lock:
             prep, unc = self._prep, self._uncoupled
             self._prep, self._uncoupled = [], []
