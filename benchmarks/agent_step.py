@@ -13,7 +13,9 @@ nowhere, nobody answers its describe, which costs 2 s at start) and calls its
 
 The processes alternate for ``--rounds`` rounds; each reports the median and
 mean time per step of its best of ``--repeats`` passes over the ticks; the
-table gives the median over the rounds and the ratio baseline / new.
+table gives the median over the rounds and the ratio baseline / new, for the
+whole step and for the agent's own part of it (the step less the autopilot
+update and the two puts, timed inside: the part the agent's code decides).
 
     .venv/bin/python benchmarks/agent_step.py [--rounds 5] [--repeats 3] [--ticks 1500]
         [--baseline 57b8bb0]
@@ -30,9 +32,13 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 ROBOT = "r0"
+#: Per step: all of it (median, mean), and the agent's own part (step less the
+#: autopilot update and the two puts; its 10th percentile is the least disturbed).
+STATS = ("p50", "mean", "own p10", "own p50")
 
 
 def sensors_stream(ticks: int) -> list[bytes]:
@@ -71,6 +77,40 @@ def sensors_stream(ticks: int) -> list[bytes]:
     return out
 
 
+class _TimedPut:
+    """A publisher whose ``put`` time is added to ``sink[0]``."""
+
+    def __init__(self, pub: Any, sink: list[float]) -> None:
+        self._pub, self._sink = pub, sink
+
+    def put(self, data: bytes) -> None:
+        t0 = time.perf_counter()
+        self._pub.put(data)
+        self._sink[0] += time.perf_counter() - t0
+
+    def undeclare(self) -> None:
+        self._pub.undeclare()
+
+
+def _time_inner(agent: Any) -> list[float]:
+    """Time the agent's autopilot update and its two puts into the returned cell (what
+    is left of a step is the agent's own work: the rooms, the messages built)."""
+    cell = [0.0]
+    update = agent.autopilot.update
+
+    def timed_update(*args: object, **kwargs: object) -> object:
+        t0 = time.perf_counter()
+        try:
+            return update(*args, **kwargs)
+        finally:
+            cell[0] += time.perf_counter() - t0
+
+    agent.autopilot.update = timed_update
+    agent._pub_state = _TimedPut(agent._pub_state, cell)
+    agent._pub_motors = _TimedPut(agent._pub_motors, cell)
+    return cell
+
+
 def worker(repeats: int, ticks: int) -> None:
     """Time ``Agent._step`` with whatever ``robot_agent`` is first on the path; print JSON."""
     import robot_agent
@@ -82,7 +122,7 @@ def worker(repeats: int, ticks: int) -> None:
     stream = sensors_stream(ticks)
     cfg = WorldConfig()
     keys = wire.Keys(f"bench-step-{os.getpid()}")
-    best_p50, best_mean = float("inf"), float("inf")
+    best = dict.fromkeys(STATS, float("inf"))
     with net.open_session(net.NetConfig(mode="peer", connect=())) as session:
         for _ in range(repeats):
             agent = Agent(
@@ -93,18 +133,25 @@ def worker(repeats: int, ticks: int) -> None:
                 cfg.module,
                 cfg.control_period_s,
             )
+            inner = _time_inner(agent)
             msgs = [wire.decode(wire.Sensors, d) for d in stream]
-            times = []
+            times, own = [], []
             pc = time.perf_counter
             for msg in msgs:
+                inner[0] = 0.0
                 t0 = pc()
                 agent._step(msg)
-                times.append(pc() - t0)
+                dt = pc() - t0
+                times.append(dt)
+                own.append(dt - inner[0])
             agent.close()
-            steady = times[len(times) // 5 :]  # past the start and the settle
-            best_p50 = min(best_p50, statistics.median(steady) * 1e6)
-            best_mean = min(best_mean, statistics.fmean(steady) * 1e6)
-    out = {"p50": best_p50, "mean": best_mean, "_from": str(Path(robot_agent.__file__).parent)}
+            n0 = len(times) // 5  # past the start and the settle
+            steady, own = times[n0:], sorted(own[n0:])
+            best["p50"] = min(best["p50"], statistics.median(steady) * 1e6)
+            best["mean"] = min(best["mean"], statistics.fmean(steady) * 1e6)
+            best["own p10"] = min(best["own p10"], own[len(own) // 10] * 1e6)
+            best["own p50"] = min(best["own p50"], statistics.median(own) * 1e6)
+    out = {**best, "_from": str(Path(robot_agent.__file__).parent)}
     print(json.dumps(out))
 
 
@@ -157,7 +204,7 @@ def main() -> None:
         f"{os.cpu_count()} cores, 1-min load {load:.1f}"
     )
     print(f"{'statistic':10} {'baseline us':>12} {'new us':>8} {'baseline/new':>13}")
-    for k in ("p50", "mean"):
+    for k in STATS:
         b = statistics.median(x[k] for x in runs["baseline"])
         n = statistics.median(x[k] for x in runs["new"])
         print(f"{k:10} {b:12.1f} {n:8.1f} {b / n:12.2f}x")
