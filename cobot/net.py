@@ -230,7 +230,38 @@ def open_session(net: NetConfig) -> zenoh.Session:
     try:
         return zenoh.open(cfg)
     except Exception as exc:  # zenoh.ZError
-        raise NetError(f"cannot open a Zenoh session ({net.describe()}): {_zerr(exc)}") from None
+        why = _refused(cfg)
+        raise NetError(
+            f"cannot open a Zenoh session ({net.describe()}): {why or _zerr(exc)}"
+        ) from None
+
+
+def _refused(cfg: zenoh.Config) -> str | None:
+    """Why a client with a user name could not open: its router answers on TCP but
+    turned the session down (a wrong user/password or certificate), or None if
+    the config has no user or no router answers (then Zenoh's own text says it)."""
+    try:
+        user = json.loads(cfg.get_json("transport/auth/usrpwd/user"))
+        endpoints = json.loads(cfg.get_json("connect/endpoints"))
+    except Exception:
+        return None
+    if not user or not isinstance(endpoints, list):
+        return None
+    for ep in endpoints:
+        m = _ENDPOINT.fullmatch(str(ep))
+        if m is None or m.group(1) not in ("tcp", "tls"):
+            continue
+        host, _, port = m.group(2).rpartition(":")
+        try:
+            with socket.create_connection((host.strip("[]"), int(port)), timeout=1.0):
+                pass
+        except (OSError, ValueError):
+            continue
+        return (
+            f"the router at {ep} is up but refused the session of user {user!r}: "
+            "wrong user/password (or certificate) in the Zenoh config"
+        )
+    return None
 
 
 # ---------------------------------------------------------------------------

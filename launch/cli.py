@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "observe": ("fleet.observer", "watch the fleet in Rerun, live or saved to a recording"),
     "fleet": ("fleet.manager", "the fleet manager: task queries, auction, execution, ledger"),
     "task": ("fleet.dispatch_cli", "submit, list, get, cancel, watch fleet tasks"),
+    "secure": ("launch.secure", "credentials, role configs and the router's access control"),
     "run": ("launch.run", "run a fleet scenario end to end and print its summary"),
 }
 

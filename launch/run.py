@@ -78,6 +78,7 @@ from launch.fleet_run import (
     subscribe_run,
 )
 from launch.procs import Child, Supervisor
+from launch.secure import for_run as secure_run
 
 HELP = "run a fleet scenario: router, simulator, agents, observer; print a summary"
 log = logging.getLogger("cobot.run")
@@ -860,6 +861,7 @@ class RunOptions:
     wall_timeout_s: float | None = None  # default: generous, from the duration
     start_timeout_s: float = 60.0
     port: int | None = None  # the router's loopback TCP port; default a free one
+    secure: bool = False  # every process with its role's credentials, the router's ACL
     keep_truth: bool = False  # keep every truth frame in RunResult.truth
     # The sim's lockstep wait for a live agent's motors, and an agent's wait for its
     # neighbours' states. Wall time enters a lockstep run only through these two, so
@@ -919,20 +921,30 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
     port = opts.port if opts.port is not None else free_tcp_port()
     ep = tcp_endpoint(port)
     net = ["--connect", ep]
+    # --secure: every role's credentials and the router's ACL in the log folder
+    sec = secure_run(log_dir, path, ep) if opts.secure else None
+
+    def net_of(user: str) -> list[str]:
+        return [*net, *(sec.args(user) if sec else [])]
+
     t0 = time.monotonic()
     keys = wire.Keys()
     wall_timeout = opts.wall_timeout_s or (
         60.0 + (4.0 if not opts.realtime else 1.5) * duration + 2.0 * len(scenario.robots)
     )
     with Supervisor(log_dir) as sup:
-        router = sup.start("router", [*PY, "router", "--listen", ep], stop_last=True)
+        router = sup.start(
+            "router",
+            [*PY, "router", "--listen", ep, *(sec.args("router") if sec else [])],
+            stop_last=True,
+        )
         router.wait_for_line("ready", 20.0)
         sim_cmd = [
             *PY,
             "sim",
             "--world",
             str(path),
-            *net,
+            *net_of("sim"),
             "--start-timeout-s",
             f"{opts.start_timeout_s}",
         ]
@@ -952,7 +964,9 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
         # Dock stations after the sim (which holds the dock bodies), before the agents.
         stations = [d.id for d in scenario.docks if d.station]
         for d in stations:
-            sup.start(f"dock-{d}", [*PY, "dock", "--id", d, "--world", str(path), *net])
+            sup.start(
+                f"dock-{d}", [*PY, "dock", "--id", d, "--world", str(path), *net_of(f"dock-{d}")]
+            )
         fleet_argv: list[str] = []
         if scenario.uses_fleet:
             # A run is a fresh day: a ledger left in a reused log folder goes first.
@@ -966,7 +980,7 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
                 str(path),
                 "--db",
                 str(Path(log_dir) / "fleet.db"),
-                *net,
+                *net_of("fleet"),
                 *(scenario.fleet.argv() if scenario.fleet is not None else []),
             ]
             first = list(fleet_argv)
@@ -977,7 +991,15 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
             sup.start("fleet", first).wait_for_line("cobot fleet: ready", 30.0)
         agents: dict[str, Child] = {}
         for r in scenario.robots:
-            cmd = [*PY, "agent", "--id", r.id, *net, "--controller", opts.controller]
+            cmd = [
+                *PY,
+                "agent",
+                "--id",
+                r.id,
+                *net_of(f"agent-{r.id}"),
+                "--controller",
+                opts.controller,
+            ]
             if not scenario.uses_fleet:
                 # tick 0 waits for the routes: deterministic start. Under the fleet the
                 # agents' tokens come at once (tasks arrive from the manager, at any tick).
@@ -988,7 +1010,7 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
                 cmd += ["--vehicle", r.vehicle_path]
             agents[r.id] = sup.start(f"agent-{r.id}", cmd)
         if opts.rerun:
-            cmd = [*PY, "observe", *net]
+            cmd = [*PY, "observe", *net_of("observer")]
             if opts.rerun.startswith("save:"):
                 cmd += ["--save", opts.rerun[5:]]
             elif opts.rerun in ("spawn", "serve"):
@@ -996,7 +1018,9 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
             else:
                 raise UsageError(f"--rerun: expected save:FILE, spawn or serve, got {opts.rerun!r}")
             sup.start("observer", cmd)
-        client = NetConfig(mode="client", connect=(ep,))
+        client = NetConfig(
+            mode="client", connect=(ep,), config_file=str(sec.config("admin")) if sec else None
+        )
         if scenario.uses_fleet:
             return _run_fleet(
                 scenario,
@@ -1006,7 +1030,7 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
                 fleet_argv,
                 client,
                 keys,
-                ep,
+                ep if sec is None else f"{ep} --zenoh-config {sec.config('operator')}",
                 duration,
                 t0 + wall_timeout,
                 log_dir,
@@ -1313,6 +1337,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "tcp/127.0.0.1:PORT",
     )
 
+    p.add_argument(
+        "--secure",
+        action="store_true",
+        help="authentication and per-role access control: `cobot secure init` in the log "
+        "folder, every process with its role's config (see README)",
+    )
+
 
 def run(args: argparse.Namespace) -> int:
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
@@ -1331,6 +1362,7 @@ def run(args: argparse.Namespace) -> int:
                 step_timeout_ms=args.step_timeout_ms,
                 keep_alive=args.keep_alive,
                 port=args.port,
+                secure=args.secure,
             ),
         )
     except ScenarioError as exc:

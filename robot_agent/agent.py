@@ -110,6 +110,7 @@ from robot_agent.stack import (
     elect_leader,
     is_anchored,
     join_commands,
+    leaders_allocation,
     reexpress_pose,
     split_commands,
 )
@@ -453,14 +454,16 @@ class StackInbox:
         self._own = own_id
         self._history = history
         self._cond = threading.Condition()
-        self._by_tick: dict[tuple[str, int], wire.StackAllocation] = {}
+        self._by_tick: dict[tuple[str, int, str], wire.StackAllocation] = {}
         self._latest: dict[str, wire.StackAllocation] = {}
 
     def offer(self, msg: wire.StackAllocation) -> None:
         if msg.leader == self._own:
             return  # our own, back on the wildcard
         with self._cond:
-            key = (msg.stack_id, msg.tick)
+            # Keyed by the claimed leader too: another agent's allocation for the same
+            # stack and tick cannot push the leader's out (see leaders_allocation).
+            key = (msg.stack_id, msg.tick, msg.leader)
             self._by_tick.pop(key, None)
             self._by_tick[key] = msg
             if len(self._by_tick) > self._history:
@@ -486,14 +489,20 @@ class StackInbox:
             self._by_tick.clear()
 
     def wait(
-        self, stack_id: str, tick: int, deadline_s: float, give_up: Callable[[], bool]
+        self,
+        stack_id: str,
+        tick: int,
+        deadline_s: float,
+        give_up: Callable[[], bool],
+        leader: str | None = None,
     ) -> wire.StackAllocation | None:
-        """The allocation of ``stack_id`` for ``tick``, waiting until ``deadline_s``
-        (monotonic) or until ``give_up()`` (checked on every wake-up); None if none came."""
+        """The allocation of ``stack_id`` for ``tick`` from ``leader`` (only the elected
+        leader's counts), waiting until ``deadline_s`` (monotonic) or until ``give_up()``
+        (checked on every wake-up); None if none came."""
         with self._cond:
             while True:
-                msg = self._by_tick.get((stack_id, tick))
-                if msg is not None:
+                msg = self._by_tick.get((stack_id, tick, leader or ""))
+                if msg is not None and leaders_allocation(msg, stack_id, leader):
                     return msg
                 remaining = deadline_s - time.monotonic()
                 if remaining <= 0 or give_up():
@@ -1530,7 +1539,7 @@ class Agent:
         def gone() -> bool:
             return seen_before and leader not in self.neighbours.alive()
 
-        return self.allocations.wait(view.coupling.stack_id, tick, deadline, gone)
+        return self.allocations.wait(view.coupling.stack_id, tick, deadline, gone, leader)
 
     def _armed_now(self) -> tuple[str, ...]:
         """Ports armed this tick: by arm tasks, by the docking leg, and those coupled

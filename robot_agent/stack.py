@@ -33,7 +33,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from cobot import so3
 from cobot.vehicle import Assembly, Vehicle, combine
-from cobot.wire import Coupling
+from cobot.wire import Coupling, StackAllocation
 
 Array = NDArray[np.float64]
 
@@ -262,3 +262,16 @@ __all__ = [
     "robots_of",
     "split_commands",
 ]
+
+
+def leaders_allocation(msg: StackAllocation, stack_id: str, leader: str | None) -> bool:
+    """Whether ``msg`` is the allocation a member of ``stack_id`` may fly: only the
+    one from the stack's elected ``leader`` (:func:`elect_leader`) counts.
+
+    Any agent may put on ``stack/*/allocation`` (the stack ids are made at run time,
+    so the router's access control cannot say who leads one); the member checks
+    the claimed leader against its own election instead. The ``leader`` field is
+    the sender's claim: this stops a confused or stale agent, and a rogue one only
+    together with the router's per-agent keys (it cannot put on others' motors).
+    """
+    return leader is not None and msg.stack_id == stack_id and msg.leader == leader

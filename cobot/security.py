@@ -1,0 +1,409 @@
+"""Who may say what on the wire (pure): roles, their allow-lists, Zenoh's configuration.
+
+A secure fleet runs as a hub: one router holds the user/password dictionary and
+the access-control rules (default deny); every process is a client of it with its
+role's credentials (Zenoh's access control does not apply in a peer mesh). This
+module only builds data; :mod:`launch.secure` writes it to files.
+
+Roles and their user names: ``sim``, ``agent-<robot id>`` (one per robot),
+``dock-<dock id>`` (one per dock), ``fleet``, ``observer``, ``operator``
+(submits and cancels fleet tasks), ``admin`` (everything: the launcher, tools).
+What each may do is a :class:`Grants`, key expressions under the fleet's root:
+
+* ``pub``: keys it may put on; ``sub``: keys it may subscribe to (and receive);
+* ``query``: keys it may query (and receive replies from); ``serve``: keys it may
+  declare a queryable on and reply from;
+* ``token``: liveliness tokens it may declare; ``watch``: liveliness keys it may
+  subscribe to or query.
+
+The router checks what comes *in* from a client against its grants (put, query,
+reply, declarations) and what goes *out* to it (puts on its ``sub`` keys, replies
+on its ``query`` keys, tokens on its ``watch`` keys). A declaration must be
+included in a granted key expression: a subscriber on ``robot/*/motors`` needs
+the grant ``robot/*/motors``, ``robot/r1/motors`` is not enough. Queries and
+declarations going out are allowed for every authenticated role: the router sends
+them only to whoever declared a matching queryable or interest, which the
+ingress rules already decided.
+
+What a key cannot say (which robot leads a stack, which ``sim/world`` request
+is a describe, which ``robot/<id>/task`` op is an ``arm``) the receiver checks or
+the report lists as open.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from cobot.conventions import DEFAULT_KEY_ROOT
+from cobot.errors import UsageError
+
+#: the role kinds; ``agent`` and ``dock`` have one user per robot / dock id
+ROLE_KINDS = ("sim", "agent", "dock", "fleet", "observer", "operator", "admin")
+#: the router's own user name (it presents it; clients do not check it)
+ROUTER_USER = "router"
+
+_ALL_MESSAGES = (
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "declare_queryable",
+    "reply",
+    "liveliness_token",
+    "declare_liveliness_subscriber",
+    "liveliness_query",
+)
+_PASSWORD = re.compile(r"[A-Za-z0-9_-]{16,128}")
+
+
+@dataclass(frozen=True)
+class Grants:
+    """What one role may do, as key expressions relative to the root (see the module)."""
+
+    pub: tuple[str, ...] = ()
+    sub: tuple[str, ...] = ()
+    query: tuple[str, ...] = ()
+    serve: tuple[str, ...] = ()
+    token: tuple[str, ...] = ()
+    watch: tuple[str, ...] = ()
+    everything: bool = False  # admin
+
+
+@dataclass(frozen=True)
+class Role:
+    """One user: its kind, the robot or dock it speaks for, its grants."""
+
+    user: str
+    kind: str
+    grants: Grants
+    id: str | None = None
+    #: the configuration file's name, ``<user>.json5``
+    file: str = field(default="")
+
+    def __post_init__(self) -> None:
+        if not self.file:
+            object.__setattr__(self, "file", f"{self.user}.json5")
+
+
+def _robot(rid: str) -> str:
+    return f"robot/{rid}"
+
+
+def agent_grants(robot_id: str, robot_ids: Sequence[str]) -> Grants:
+    """Agent ``robot_id``: its own state, motors, status, token and stack allocations;
+    it hears the others' states, its sensors, the sim's events and allocations, asks
+    ``sim/world`` (describe, uncouple), dock reservations and other robots' ``arm``."""
+    me = _robot(robot_id)
+    others = tuple(f"{_robot(r)}/task" for r in robot_ids if r != robot_id)
+    return Grants(
+        pub=(f"{me}/state", f"{me}/motors", f"{me}/status", "stack/*/allocation"),
+        sub=("robot/*/state", f"{me}/sensors", "sim/events", "sim/clock", "stack/*/allocation"),
+        query=("sim/world", "dock/*/reserve", "dock/*/release", *others),
+        serve=(f"{me}/task",),
+        token=(f"{me}/alive",),
+        watch=("robot/*/alive",),
+    )
+
+
+def sim_grants(robot_ids: Sequence[str], dock_ids: Sequence[str]) -> Grants:
+    """The simulator: sensors, truth, clock, events and dock flows out; motors and dock
+    status in; it serves ``sim/world`` and watches the agents' and stations' tokens."""
+    return Grants(
+        pub=(
+            "sim/clock",
+            "sim/truth",
+            "sim/truth/*",
+            "sim/events",
+            *(f"{_robot(r)}/sensors" for r in robot_ids),
+            *(f"dock/{d}/flow" for d in dock_ids),
+        ),
+        sub=("robot/*/motors", "dock/*/status"),
+        serve=("sim/world",),
+        token=("sim/world",),
+        watch=("robot/*/alive", "dock/*/alive"),
+    )
+
+
+def dock_grants(dock_id: str) -> Grants:
+    """Dock station ``dock_id``: its status out, its flow, the clock and events in, its
+    reserve / release / power queryables and token."""
+    me = f"dock/{dock_id}"
+    return Grants(
+        pub=(f"{me}/status",),
+        sub=("sim/clock", "sim/events", f"{me}/flow"),
+        serve=(f"{me}/reserve", f"{me}/release", f"{me}/power"),
+        token=(f"{me}/alive",),
+    )
+
+
+FLEET = Grants(
+    pub=("fleet/events",),
+    sub=("robot/*/status", "dock/*/status", "sim/events", "sim/clock"),
+    query=("robot/*/task", "dock/*/reserve", "dock/*/release", "dock/*/power", "sim/world"),
+    serve=("fleet/**",),
+    token=("fleet/alive",),
+    watch=("robot/*/alive", "dock/*/alive"),
+)
+"""The fleet manager: robots' task keys and docks queried, its own task API served."""
+
+OBSERVER = Grants(
+    sub=(
+        "sim/truth",
+        "sim/clock",
+        "sim/events",
+        "robot/*/motors",
+        "robot/*/status",
+        "robot/*/state",
+        "dock/*/status",
+        "fleet/events",
+    ),
+    query=("sim/world",),
+)
+"""An observer: subscribes and describes the world, nothing else."""
+
+OPERATOR = Grants(
+    sub=("fleet/events",),
+    query=("fleet/tasks/**", "fleet/robots"),
+    watch=("fleet/alive",),
+)
+"""An operator: the fleet's task API (submit, list, get, cancel, watch) and roster."""
+
+ADMIN = Grants(everything=True)
+
+
+def roles(robot_ids: Sequence[str], dock_ids: Sequence[str]) -> tuple[Role, ...]:
+    """Every role of a fleet with these robots and docks, in a stable order.
+
+    Raises
+    ------
+    UsageError
+        An id repeated, or no robot.
+    """
+    for what, ids in (("robot", robot_ids), ("dock", dock_ids)):
+        if len(set(ids)) != len(ids):
+            raise UsageError(f"{what} ids repeat: {sorted(ids)}")
+    if not robot_ids:
+        raise UsageError("a fleet needs at least one robot")
+    out = [Role("sim", "sim", sim_grants(robot_ids, dock_ids))]
+    out += [Role(f"agent-{r}", "agent", agent_grants(r, robot_ids), r) for r in robot_ids]
+    out += [Role(f"dock-{d}", "dock", dock_grants(d), d) for d in dock_ids]
+    out += [
+        Role("fleet", "fleet", FLEET),
+        Role("observer", "observer", OBSERVER),
+        Role("operator", "operator", OPERATOR),
+        Role("admin", "admin", ADMIN),
+    ]
+    return tuple(out)
+
+
+# ---------------------------------------------------------------------------
+# Zenoh's access control
+# ---------------------------------------------------------------------------
+
+
+def _rule(
+    rid: str, flow: str, messages: Iterable[str], keys: Iterable[str], root: str
+) -> dict[str, Any] | None:
+    kx = [f"{root}/{k}" for k in keys]
+    if not kx:
+        return None
+    return {
+        "id": rid,
+        "permission": "allow",
+        "flows": [flow],
+        "messages": list(messages),
+        "key_exprs": kx,
+    }
+
+
+def role_rules(role: Role, root: str = DEFAULT_KEY_ROOT) -> list[dict[str, Any]]:
+    """The ACL rules of one role (see the module docstring for the mapping)."""
+    g, u = role.grants, role.user
+    if g.everything:
+        specs = [(f"{u}:all-in", "ingress", _ALL_MESSAGES, ("**",))]
+        specs.append((f"{u}:all-out", "egress", _ALL_MESSAGES, ("**",)))
+    else:
+        specs = [
+            (f"{u}:put", "ingress", ("put",), g.pub),
+            (f"{u}:subscribe", "ingress", ("declare_subscriber",), g.sub),
+            (f"{u}:hear", "egress", ("put",), g.sub),
+            (f"{u}:ask", "ingress", ("query",), g.query),
+            (f"{u}:answers", "egress", ("reply",), g.query),
+            (f"{u}:serve", "ingress", ("declare_queryable", "reply"), g.serve),
+            (f"{u}:token", "ingress", ("liveliness_token",), g.token),
+            (
+                f"{u}:watch",
+                "ingress",
+                ("declare_liveliness_subscriber", "liveliness_query"),
+                g.watch,
+            ),
+            (f"{u}:tokens", "egress", ("liveliness_token", "reply"), g.watch),
+            # Routing only: queries and declarations reach it only where its own
+            # (ingress-checked) queryables and interests match.
+            (
+                f"{u}:routing",
+                "egress",
+                ("query", "declare_subscriber", "declare_queryable"),
+                ("**",),
+            ),
+        ]
+    rules = (_rule(rid, flow, msgs, keys, root) for rid, flow, msgs, keys in specs)
+    return [r for r in rules if r is not None]
+
+
+def access_control(all_roles: Sequence[Role], root: str = DEFAULT_KEY_ROOT) -> dict[str, Any]:
+    """Zenoh 1.x ``access_control`` for the router: default deny, one subject per user."""
+    rules: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    subjects: list[dict[str, Any]] = []
+    for role in all_roles:
+        mine = role_rules(role, root)
+        rules += mine
+        subjects.append({"id": role.user, "usernames": [role.user]})
+        policies.append(
+            {"id": role.user, "rules": [r["id"] for r in mine], "subjects": [role.user]}
+        )
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
+
+
+# ---------------------------------------------------------------------------
+# Configuration files' contents
+# ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TlsFiles:
+    """Paths of one side's TLS material (PEM): the CA, its key and certificate."""
+
+    ca: str
+    key: str
+    cert: str
+
+
+def check_password(password: str) -> str:
+    """Return ``password`` if it is usable in a dictionary file, else raise UsageError."""
+    if not _PASSWORD.fullmatch(password):
+        raise UsageError("a password must be 16-128 characters of A-Z a-z 0-9 _ -")
+    return password
+
+
+def dictionary(passwords: Mapping[str, str]) -> str:
+    """The router's ``usrpwd`` dictionary file: ``user:password`` lines."""
+    return "".join(f"{u}:{check_password(p)}\n" for u, p in passwords.items())
+
+
+def _common(mode: str, lease_ms: int | None) -> dict[str, Any]:
+    cfg: dict[str, Any] = {
+        "mode": mode,
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+    }
+    if lease_ms is not None:
+        cfg["transport"] = {"link": {"tx": {"lease": lease_ms, "keep_alive": 4}}}
+    return cfg
+
+
+def _auth(cfg: dict[str, Any], usrpwd: dict[str, str], tls: dict[str, Any] | None) -> None:
+    transport = cfg.setdefault("transport", {})
+    transport["auth"] = {"usrpwd": usrpwd}
+    if tls is not None:
+        transport.setdefault("link", {})["tls"] = tls
+
+
+def router_config(
+    listen: Sequence[str],
+    router_password: str,
+    dictionary_file: str,
+    acl: Mapping[str, Any],
+    tls: TlsFiles | None = None,
+    lease_ms: int | None = None,
+) -> dict[str, Any]:
+    """The router's configuration: listen endpoints, the dictionary, the ACL; with
+    ``tls`` its certificate and mutual TLS (clients must show a certificate of the CA)."""
+    cfg = _common("router", lease_ms)
+    cfg["listen"] = {"endpoints": list(listen)}
+    cfg["connect"] = {"endpoints": []}
+    link = None
+    if tls is not None:
+        link = {
+            "root_ca_certificate": tls.ca,
+            "listen_private_key": tls.key,
+            "listen_certificate": tls.cert,
+            "enable_mtls": True,
+        }
+    _auth(
+        cfg,
+        {
+            "user": ROUTER_USER,
+            "password": check_password(router_password),
+            "dictionary_file": dictionary_file,
+        },
+        link,
+    )
+    cfg["access_control"] = dict(acl)
+    return cfg
+
+
+def client_config(
+    user: str,
+    password: str,
+    connect: Sequence[str],
+    tls: TlsFiles | None = None,
+    lease_ms: int | None = None,
+    connect_timeout_ms: int = 10_000,
+) -> dict[str, Any]:
+    """One role's client configuration: the router's endpoints, its user and password,
+    a bounded connect (a refused password ends the process instead of a silent retry)."""
+    cfg = _common("client", lease_ms)
+    cfg["connect"] = {
+        "endpoints": list(connect),
+        "timeout_ms": connect_timeout_ms,
+        "exit_on_failure": True,
+        "retry": {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2},
+    }
+    cfg["listen"] = {"endpoints": []}
+    link = None
+    if tls is not None:
+        link = {
+            "root_ca_certificate": tls.ca,
+            "connect_private_key": tls.key,
+            "connect_certificate": tls.cert,
+            "enable_mtls": True,
+        }
+    _auth(cfg, {"user": user, "password": check_password(password)}, link)
+    return cfg
+
+
+def dumps(cfg: Mapping[str, Any]) -> str:
+    """A configuration as text (JSON, which is JSON5)."""
+    return json.dumps(cfg, indent=2) + "\n"
+
+
+def allowed_keys_table(all_roles: Sequence[Role], root: str = DEFAULT_KEY_ROOT) -> str:
+    """A Markdown table of every role's grants (for docs and ``cobot secure init``)."""
+    lines = ["| role | put | subscribe | query | serve | token | watch |", "|" + " --- |" * 7]
+    seen: set[str] = set()
+    for r in all_roles:
+        name = r.kind if r.kind in ("agent", "dock") else r.user
+        if name in seen:
+            continue
+        seen.add(name)
+        g = r.grants
+        if g.everything:
+            lines.append(f"| {name} | " + " | ".join(["`**`"] * 6) + " |")
+            continue
+        cells = [
+            ", ".join(f"`{k}`" for k in ks) or "-"
+            for ks in (g.pub, g.sub, g.query, g.serve, g.token, g.watch)
+        ]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + f"\n\n(keys below `{root}/`)\n"

@@ -1,0 +1,305 @@
+"""Authentication and per-role access control, with real processes.
+
+One secure fleet (``cobot run --secure --keep-alive``: router with the generated
+ACL, lockstep sim, two agents, the fleet manager, every one with its role's
+config) is shared by the tests of this module:
+
+- an anonymous session cannot even open (the router refuses it): it learns and
+  changes nothing;
+- agent a's puts on b's motors never reach the simulator (its stale-motors count
+  does not move, b holds its pose), while the same puts on a's own key do arrive
+  (so the measurement can fail);
+- an observer cannot submit or cancel, nor see who is alive;
+- an operator submits and cancels, and cannot command a robot directly;
+- a wrong password is a clear error and exit code 2 from every ``cobot`` process;
+- no password is in any log.
+
+Plus the pure parts: the generated rules, files 0600, the stack leader's check.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import textwrap
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from cobot_procs import REPO, child_env, cobot_argv, wait_until
+from test_e2e_runtime import cobot_run
+
+from cobot import net, security, wire
+from fleet.client import FleetClient
+from launch.secure import init_dir
+from robot_agent.stack import leaders_allocation
+
+pytestmark = pytest.mark.timeout(240)
+KEYS = wire.Keys()
+
+SCENARIO = """
+    name = "secure-pair"
+    duration_s = 600
+    [world]
+    control_period_s = 0.02
+    [fleet]
+    charge_below = 0.05
+    [[robots]]
+    id = "a"
+    position_m = [-1.0, 0.0, 1.0]
+    [[robots]]
+    id = "b"
+    position_m = [1.0, 0.0, 1.0]
+"""
+
+
+# ---------------------------------------------------------------------------
+# pure
+# ---------------------------------------------------------------------------
+
+
+def _rules(role: str, all_roles: tuple[security.Role, ...]) -> dict[str, dict]:
+    acl = security.access_control(all_roles)
+    policy = next(p for p in acl["policies"] if p["subjects"] == [role])
+    return {r["id"]: r for r in acl["rules"] if r["id"] in policy["rules"]}
+
+
+def test_rules_are_default_deny_and_per_role():
+    all_roles = security.roles(["a", "b"], ["d1"])
+    acl = security.access_control(all_roles)
+    assert acl["default_permission"] == "deny" and acl["enabled"] is True
+    assert {s["id"] for s in acl["subjects"]} == {
+        "sim", "agent-a", "agent-b", "dock-d1", "fleet", "observer", "operator", "admin",
+    }  # fmt: skip
+    a = _rules("agent-a", all_roles)
+    assert a["agent-a:put"]["key_exprs"] == [
+        "cobot/robot/a/state", "cobot/robot/a/motors", "cobot/robot/a/status",
+        "cobot/stack/*/allocation",
+    ]  # fmt: skip
+    assert a["agent-a:put"]["flows"] == ["ingress"]
+    assert "cobot/robot/b/task" in a["agent-a:ask"]["key_exprs"]  # arm requests
+    obs = _rules("observer", all_roles)
+    assert "observer:put" not in obs and "observer:serve" not in obs
+    assert obs["observer:ask"]["key_exprs"] == ["cobot/sim/world"]
+    op = _rules("operator", all_roles)
+    assert op["operator:ask"]["key_exprs"] == ["cobot/fleet/tasks/**", "cobot/fleet/robots"]
+    sim = _rules("sim", all_roles)
+    assert "cobot/robot/b/sensors" in sim["sim:put"]["key_exprs"]
+    assert "cobot/dock/d1/flow" in sim["sim:put"]["key_exprs"]
+    with pytest.raises(Exception, match="robot ids repeat"):
+        security.roles(["a", "a"], [])
+
+
+def test_init_writes_private_files_and_never_prints_passwords(tmp_path, capsys):
+    scn = tmp_path / "s.toml"
+    scn.write_text(textwrap.dedent(SCENARIO))
+    s = init_dir(tmp_path / "sec", scn, connect=["tcp/127.0.0.1:7999"])
+    expected = {"router", "sim", "agent-a", "agent-b", "fleet", "observer", "operator", "admin"}
+    assert set(s.files) == expected
+    for p in [*s.files.values(), tmp_path / "sec" / "credentials.txt"]:
+        assert (p.stat().st_mode & 0o777) == 0o600, p
+    cfg = json.loads(s.config("agent-a").read_text())
+    assert cfg["mode"] == "client" and cfg["transport"]["auth"]["usrpwd"]["user"] == "agent-a"
+    assert cfg["connect"]["endpoints"] == ["tcp/127.0.0.1:7999"]
+    router = json.loads(s.config("router").read_text())
+    assert router["access_control"]["default_permission"] == "deny"
+    users = dict(ln.split(":") for ln in (tmp_path / "sec" / "credentials.txt").read_text().split())
+    assert set(users) == expected - {"router"}
+    assert len(set(users.values())) == len(users)  # one password each
+
+
+def test_only_the_elected_leaders_allocation_counts():
+    alloc = wire.StackAllocation(
+        stack_id="stack-a",
+        tick=3,
+        leader="b",
+        members=(wire.MemberCommands(robot_id="b", commands=(0.0,) * 6),),
+    )
+    assert leaders_allocation(alloc, "stack-a", "b")
+    assert not leaders_allocation(alloc, "stack-a", "a")  # a claims b's role: ignored
+    assert not leaders_allocation(alloc, "stack-x", "b")
+    assert not leaders_allocation(alloc, "stack-a", None)
+
+
+# ---------------------------------------------------------------------------
+# a secure fleet, shared
+# ---------------------------------------------------------------------------
+
+
+class Fleet:
+    def __init__(self, root: Path, endpoint: str, run_out: Path) -> None:
+        self.logs = root / "logs"
+        self.endpoint = endpoint
+        self.run_out = run_out
+
+    def config(self, user: str) -> Path:
+        return self.logs / f"{user}.json5"
+
+    def open(self, user: str) -> object:
+        return net.open_session(net.NetConfig(config_file=str(self.config(user))))
+
+    def describe(self, session: object) -> wire.WorldReply:
+        req = wire.WorldRequest(op="describe")
+        return net.request(session, KEYS.world(), req, wire.WorldReply, timeout_s=5.0)
+
+
+@pytest.fixture(scope="module")
+def fleet(tmp_path_factory) -> Iterator[Fleet]:
+    root = tmp_path_factory.mktemp("secure")
+    scn = root / "scenario.toml"
+    scn.write_text(textwrap.dedent(SCENARIO))
+    port = net.free_tcp_port()
+    with cobot_run(root, scn, "--secure", "--keep-alive", "--port", str(port)) as proc:
+        f = Fleet(root, net.tcp_endpoint(port), root / "run.out")
+        line = wait_until(
+            lambda: re.search(r"fleet running: .*", f.run_out.read_text(errors="replace")), 90
+        )
+        assert line, f.run_out.read_text(errors="replace")[-3000:]
+        f.running_line = line.group(0)
+        yield f
+        assert proc.poll() is None, f.run_out.read_text(errors="replace")[-3000:]
+
+
+def test_fleet_running_line_names_the_operators_config(fleet):
+    assert f"--zenoh-config {fleet.config('operator')}" in fleet.running_line
+    assert fleet.endpoint in fleet.running_line
+
+
+def test_anonymous_session_is_refused(fleet):
+    cfg = fleet.logs / "anonymous.json5"
+    cfg.write_text(
+        json.dumps(
+            {
+                "mode": "client",
+                "connect": {"endpoints": [fleet.endpoint], "timeout_ms": 1500},
+                "scouting": {"multicast": {"enabled": False}},
+            }
+        )
+    )
+    with pytest.raises(net.NetError, match="Timeout"):
+        net.open_session(net.NetConfig(config_file=str(cfg)))
+
+
+def _stale(fleet: Fleet, admin: object) -> int:
+    return int(json.loads(fleet.describe(admin).reason)["stale_motors"])
+
+
+def _body(reply: wire.WorldReply, body_id: str) -> wire.BodyInfo:
+    return next(b for b in reply.bodies if b.body_id == body_id)
+
+
+def test_agent_a_cannot_drive_b_but_reaches_its_own_key(fleet):
+    with fleet.open("admin") as admin, fleet.open("agent-a") as rogue:
+        w0 = fleet.describe(admin)
+        b0 = _body(w0, "b").position_m
+        stale0 = _stale(fleet, admin)
+        n = 60
+        tick = int(w0.tick or 0)
+        for i in range(n):  # b's motors at full thrust, for ticks now on and far ahead
+            if i % 20 == 0:
+                tick = int(fleet.describe(admin).tick or 0)
+            tick += 1
+            for t in (tick, 10**9 + i):
+                m = wire.Motors(robot_id="b", tick=t, commands=(1.0,) * 6)
+                rogue.put(KEYS.motors("b"), wire.encode(m))
+            time.sleep(0.01)
+        time.sleep(1.0)
+        stale1 = _stale(fleet, admin)
+        b1 = _body(fleet.describe(admin), "b").position_m
+        # the same session on its own motors key, a harmless far-future tick: counted
+        for i in range(n):
+            m = wire.Motors(robot_id="a", tick=2 * 10**9 + i, commands=(0.0,) * 6)
+            rogue.put(KEYS.motors("a"), wire.encode(m))
+        assert wait_until(lambda: _stale(fleet, admin) - stale1 >= n // 2, 10.0)
+    assert stale1 - stale0 < 3, (stale0, stale1)  # none of b's reached the sim
+    # b held its pose (full thrust for even one 20 ms tick moves it ~2.5 cm)
+    assert max(abs(x - y) for x, y in zip(b0, b1, strict=True)) < 0.01, (b0, b1)
+
+
+def test_observer_can_neither_submit_nor_cancel_nor_list_presence(fleet):
+    with fleet.open("operator") as op_s, fleet.open("observer") as obs_s:
+        op = FleetClient(op_s, KEYS)
+        assert op.wait_ready(30.0)
+        tid = op.submit({"kind": "hold", "duration_s": 120.0}, request_id="sec-obs")
+        obs = FleetClient(obs_s, KEYS, timeout_s=1.0)
+        with pytest.raises(net.NoReplyError):
+            obs.submit({"kind": "hold", "duration_s": 1.0}, request_id="sec-obs-2", retries=0)
+        with pytest.raises(net.NoReplyError):
+            obs.cancel(tid, "observer says so")
+        assert op.get(tid).state not in ("cancelled", "failed")
+        assert not any(t.request_id == "sec-obs-2" for t in op.list())
+        assert [r for r in obs_s.liveliness().get(f"{KEYS.root}/**", timeout=1.0) if r.ok] == []
+        # but it does hear and describe
+        assert {b.body_id for b in fleet.describe(obs_s).bodies} >= {"a", "b"}
+        op.cancel(tid, "cleanup")
+
+
+def test_operator_submits_and_cancels_but_cannot_command_a_robot(fleet):
+    with fleet.open("operator") as s, fleet.open("admin") as admin:
+        fc = FleetClient(s, KEYS)
+        assert fc.wait_ready(30.0)
+        tid = fc.submit({"kind": "hold", "duration_s": 120.0}, request_id="sec-op")
+        assert wait_until(lambda: fc.get(tid).state in ("assigned", "running"), 30.0)
+        assert fc.cancel(tid, "operator").state == "cancelled"
+        cancel = wire.TaskRequest(op="cancel")
+        with pytest.raises(net.NoReplyError):
+            net.request(s, KEYS.task("a"), cancel, wire.TaskReply, timeout_s=1.0)
+        stale0 = _stale(fleet, admin)
+        for i in range(30):
+            m = wire.Motors(robot_id="a", tick=3 * 10**9 + i, commands=(0.0,) * 6)
+            s.put(KEYS.motors("a"), wire.encode(m))
+        time.sleep(1.0)
+        assert _stale(fleet, admin) - stale0 < 3
+
+
+def _bad(fleet: Fleet, user: str) -> Path:
+    cfg = json.loads(fleet.config(user).read_text())
+    cfg["transport"]["auth"]["usrpwd"]["password"] = "not-the-password-0000"
+    cfg["connect"]["timeout_ms"] = 2000
+    p = fleet.logs / f"bad-{user}.json5"
+    p.write_text(json.dumps(cfg))
+    return p
+
+
+def test_wrong_password_is_a_clear_error_and_exit_2_from_every_process(fleet):
+    world = str(fleet.logs.parent / "scenario.toml")
+    cases = {
+        "sim": ["sim", "--world", world],
+        "agent-a": ["agent", "--id", "a"],
+        "fleet": ["fleet", "--world", world, "--db", str(fleet.logs / "bad.db")],
+        "observer": ["observe", "--save", str(fleet.logs / "bad.rrd")],
+        "operator": ["task", "list"],
+    }
+    procs = {
+        u: subprocess.Popen(
+            cobot_argv(*argv, "--zenoh-config", str(_bad(fleet, u))),
+            cwd=REPO,
+            env=child_env(),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for u, argv in cases.items()
+    }
+    for user, p in procs.items():
+        try:
+            out, err = p.communicate(timeout=90)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.communicate()
+            pytest.fail(f"{user}: still running after 90 s with a wrong password")
+        assert p.returncode == 2, (user, p.returncode, err[-2000:])
+        assert f"refused the session of user {user!r}" in err, (user, err[-2000:])
+
+
+def test_no_password_in_any_log(fleet):
+    users = dict(ln.split(":", 1) for ln in (fleet.logs / "credentials.txt").read_text().split())
+    texts = {p.name: p.read_text(errors="replace") for p in fleet.logs.glob("*.log")}
+    texts["run.out"] = fleet.run_out.read_text(errors="replace")
+    for name, text in texts.items():
+        for user, pw in users.items():
+            assert pw not in text, f"{user}'s password in {name}"
+    assert os.stat(fleet.logs / "credentials.txt").st_mode & 0o077 == 0
