@@ -40,6 +40,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import secrets
 import signal
 import struct
 import sys
@@ -47,12 +48,13 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable
+from contextlib import ExitStack
 from pathlib import Path
 
 import numpy as np
 import zenoh
 
-from cobot import net, wire
+from cobot import net, security, wire
 from cobot.vehicle import space_cobot
 from launch.procs import Child, Supervisor
 from robot_agent.agent import Agent, AgentOptions, SensorInbox, state_from_sensors
@@ -87,6 +89,37 @@ def wait_for_line(child: Child, text: str, timeout_s: float) -> None:
     child.wait_for_line(text, timeout_s)
 
 
+def _client(endpoint: str) -> net.NetConfig:
+    """A client of ``endpoint``, or of the config file it names (``--secure``)."""
+    if endpoint.endswith(".json5"):
+        return net.NetConfig(config_file=endpoint)
+    return net.NetConfig(mode="client", connect=(endpoint,))
+
+
+def start_secure_router(sup: Supervisor, tmp: Path, roots: list[str]) -> dict[str, str]:
+    """A second ``cobot router`` with user/password authentication and the ACL of
+    :mod:`cobot.security` for robot ``r0`` under ``roots``; returns user -> config."""
+    endpoint = net.tcp_endpoint(net.free_tcp_port())
+    roles = security.roles([ROBOT], [])
+    files: dict[str, str] = {}
+    pw = {r.user: secrets.token_urlsafe(24) for r in roles}
+    (tmp / "credentials.txt").write_text(security.dictionary(pw))
+    acl = security.access_control(roles, roots)
+    cfg = security.router_config(
+        [endpoint], secrets.token_urlsafe(24), str(tmp / "credentials.txt"), acl
+    )
+    for user, c in [("router", cfg)] + [
+        (r.user, security.client_config(r.user, pw[r.user], [endpoint])) for r in roles
+    ]:
+        files[user] = str(tmp / f"{user}.json5")
+        Path(files[user]).write_text(security.dumps(c))
+    router = sup.start(
+        "router-secure", [*PY, "router", "--zenoh-config", files["router"]], env=child_env()
+    )
+    wait_for_line(router, "ready", 30.0)
+    return files
+
+
 def start_router(sup: Supervisor) -> str:
     """A ``cobot router`` on a free loopback port; returns its endpoint once ready."""
     endpoint = net.tcp_endpoint(net.free_tcp_port())
@@ -118,8 +151,7 @@ def echo(kind: str, endpoint: str, root: str, reply_size: int, out: str) -> None
     """
     keys = wire.Keys(root)
     stop = threading.Event()
-    cfg = net.NetConfig(mode="client", connect=(endpoint,))
-    with net.open_session(cfg) as session:
+    with net.open_session(_client(endpoint)) as session:
         if kind == "timed":
             _timed_agent(session, keys, stop, Path(out))
             return
@@ -411,7 +443,12 @@ def profile_update(n: int) -> None:
 
 
 VARIANTS = ("bare", "wire", "timed", "agent")
+#: with --secure: the bare ping-pong and the agent again, through a router with
+#: user/password authentication and the access-control rules of cobot.security
+SECURE_VARIANTS = ("bare_secure", "agent_secure")
 LABELS = {
+    "bare_secure": "bare ping-pong, auth + ACL",
+    "agent_secure": "cobot agent process, auth + ACL",
     "bare": "bare ping-pong (baseline)",
     "wire": "wire echo (decode, hand-off, encode)",
     "timed": "Agent class, timed inside",
@@ -443,102 +480,121 @@ def _stopped_line(child: Child) -> str:
     return lines[-1].split(": stopped, ", 1)[1] if lines else child.log_tail(5)
 
 
+def _agent_side(
+    session: zenoh.Session, keys: wire.Keys, describe: wire.WorldReply
+) -> tuple[list[object], threading.Event]:
+    """This process plays the sim for an agent under ``keys``: it answers its
+    ``describe`` and waits for its token. Returns (entities to undeclare, token seen)."""
+    drops = net.DropCounter()
+    queryable = session.declare_queryable(
+        keys.world(), net.guarded_queryable(lambda k, r: describe, wire.WorldRequest, drops)
+    )
+    token_seen = threading.Event()
+
+    def on_token(sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            token_seen.set()
+
+    token_sub = session.liveliness().declare_subscriber(keys.alive(ROBOT), on_token, history=True)
+    return [queryable, token_sub], token_seen
+
+
 def measure(a: argparse.Namespace) -> tuple[dict[str, Pinger], dict[str, object]]:
     """Start everything, time every variant, stop everything."""
-    roots = {v: f"bench_loop_{v}" for v in VARIANTS}
+    variants = VARIANTS + (SECURE_VARIANTS if a.secure else ())
+    roots = {v: f"bench_loop_{v}" for v in variants}
     keys = {v: wire.Keys(r) for v, r in roots.items()}
     reply_size = len(wire.encode(wire.Motors(robot_id=ROBOT, tick=0, commands=(0.0,) * 6)))
     describe = _describe_reply(one_robot_world())
     info: dict[str, object] = {}
     t_start = time.monotonic()
-    with tempfile.TemporaryDirectory() as tmp, Supervisor(Path(tmp)) as sup:
+    with tempfile.TemporaryDirectory() as tmp, Supervisor(Path(tmp)) as sup, ExitStack() as stack:
         timed_out = Path(tmp) / "timed.json"
         endpoint = start_router(sup)
-        cfg = net.NetConfig(mode="client", connect=(endpoint,))
-        with net.open_session(cfg) as session:
-            drops = net.DropCounter()
-            queryable = session.declare_queryable(
-                keys["agent"].world(),
-                net.guarded_queryable(lambda k, r: describe, wire.WorldRequest, drops),
-            )
-            token_seen = threading.Event()
-
-            def on_token(sample: zenoh.Sample) -> None:
-                if sample.kind == zenoh.SampleKind.PUT:
-                    token_seen.set()
-
-            token_sub = session.liveliness().declare_subscriber(
-                keys["agent"].alive(ROBOT), on_token, history=True
-            )
-            agent = sup.start(
-                "agent",
-                [*PY, "agent", "--id", ROBOT, "--connect", endpoint, "--key-root", roots["agent"]],
+        session = stack.enter_context(net.open_session(_client(endpoint)))
+        # variant -> (its session, how its processes reach the router)
+        where = {v: (session, endpoint) for v in VARIANTS}
+        if a.secure:
+            files = start_secure_router(sup, Path(tmp), [roots[v] for v in SECURE_VARIANTS])
+            # this process plays the sim (its role), the echo and agent are agent r0
+            secure = stack.enter_context(net.open_session(_client(files["sim"])))
+            where.update({v: (secure, files[f"agent-{ROBOT}"]) for v in SECURE_VARIANTS})
+        undeclare: list[object] = []
+        agents: dict[str, Child] = {}
+        seen: dict[str, threading.Event] = {}
+        for v in ("agent", "agent_secure")[: 2 if a.secure else 1]:
+            ents, seen[v] = _agent_side(where[v][0], keys[v], describe)
+            undeclare += ents
+            reach = where[v][1]
+            flag = "--zenoh-config" if reach.endswith(".json5") else "--connect"
+            agents[v] = sup.start(
+                v,
+                [*PY, "agent", "--id", ROBOT, flag, reach, "--key-root", roots[v]],
                 env=child_env(),
             )
-            echoes = {
-                kind: sup.start(
-                    f"echo-{kind}",
-                    [
-                        sys.executable,
-                        __file__,
-                        "--echo",
-                        kind,
-                        endpoint,
-                        roots[kind],
-                        str(reply_size),
-                        str(timed_out),
-                    ],
-                    env=child_env(),
-                )
-                for kind in ("bare", "wire", "timed")
-            }
-            pingers = {
-                "bare": Pinger("bare", session, keys["bare"], _bare_ping, _bare_id),
-                "wire": Pinger("wire", session, keys["wire"], _same, _motors_tick),
-                "timed": Pinger("timed", session, keys["timed"], _same, _motors_id),
-                "agent": Pinger("agent", session, keys["agent"], _same, _motors_id),
-            }
-            try:
-                wait_for_line(agent, f"cobot agent {ROBOT}: ready", 90.0)
-                if not token_seen.wait(30.0):
-                    raise RuntimeError("the agent's liveliness token never appeared")
-                for kind, child in echoes.items():
-                    wait_for_line(child, f"echo {kind}: ready", 90.0)
-                for p in pingers.values():
-                    p.first_reply(20.0)
-                    for _ in range(a.warmup):
-                        p.sample(a.timeout_s)
-                info["startup_s"] = time.monotonic() - t_start
-                t_timed = time.monotonic()
-                per_round = max(1, a.samples // a.rounds)
-                order = list(pingers)
-                for r in range(a.rounds):
-                    shift = r % len(order)
-                    for name in order[shift:] + order[:shift]:
-                        p = pingers[name]
-                        for _ in range(per_round):
-                            rtt = p.sample(a.timeout_s)
-                            if rtt is None:
-                                p.lost += 1
-                            else:
-                                p.samples_s.append(rtt)
-                info["timed_s"] = time.monotonic() - t_timed
-                info["load"] = os.getloadavg()[0]
-            finally:
-                for p in pingers.values():
-                    p.close()
-                token_sub.undeclare()
-                queryable.undeclare()
-            info["agent_exit"] = sup.stop(agent, 10.0)
-            info["agent_stopped"] = _stopped_line(agent)
-            info["timed_exit"] = sup.stop(echoes["timed"], 10.0)
-            # The timed agent's first ticks are the warm-up: drop as many as were untimed.
-            skip = 1 + a.warmup
-            inside = json.loads(timed_out.read_text())
-            # Two puts per tick: RobotState, then Motors; one gather.
-            puts = np.asarray(inside["put"])
-            inside["put"] = puts[: puts.size // 2 * 2].reshape(-1, 2).sum(axis=1).tolist()
-            info["inside"] = {k: percentiles_us(v[skip:]) for k, v in inside.items()}
+        echo_of = {v: v.split("_")[0] for v in variants if not v.startswith("agent")}
+        echoes = {
+            v: sup.start(
+                f"echo-{v}",
+                [
+                    sys.executable,
+                    __file__,
+                    "--echo",
+                    kind,
+                    where[v][1],
+                    roots[v],
+                    str(reply_size),
+                    str(timed_out),
+                ],
+                env=child_env(),
+            )  # fmt: skip
+            for v, kind in echo_of.items()
+        }
+        shape = {"bare": (_bare_ping, _bare_id), "wire": (_same, _motors_tick)}
+        shape.update({"timed": (_same, _motors_id), "agent": (_same, _motors_id)})
+        pingers = {v: Pinger(v, where[v][0], keys[v], *shape[v.split("_")[0]]) for v in variants}
+        try:
+            for v, child in agents.items():
+                wait_for_line(child, f"cobot agent {ROBOT}: ready", 90.0)
+                if not seen[v].wait(30.0):
+                    raise RuntimeError(f"{v}: the agent's liveliness token never appeared")
+            for v, child in echoes.items():
+                wait_for_line(child, f"echo {echo_of[v]}: ready", 90.0)
+            for p in pingers.values():
+                p.first_reply(20.0)
+                for _ in range(a.warmup):
+                    p.sample(a.timeout_s)
+            info["startup_s"] = time.monotonic() - t_start
+            t_timed = time.monotonic()
+            per_round = max(1, a.samples // a.rounds)
+            order = list(pingers)
+            for r in range(a.rounds):
+                shift = r % len(order)
+                for name in order[shift:] + order[:shift]:
+                    p = pingers[name]
+                    for _ in range(per_round):
+                        rtt = p.sample(a.timeout_s)
+                        if rtt is None:
+                            p.lost += 1
+                        else:
+                            p.samples_s.append(rtt)
+            info["timed_s"] = time.monotonic() - t_timed
+            info["load"] = os.getloadavg()[0]
+        finally:
+            for p in pingers.values():
+                p.close()
+            for e in undeclare:
+                net.undeclare(e)
+        info["agent_exit"] = sup.stop(agents["agent"], 10.0)
+        info["agent_stopped"] = _stopped_line(agents["agent"])
+        info["timed_exit"] = sup.stop(echoes["timed"], 10.0)
+        # The timed agent's first ticks are the warm-up: drop as many as were untimed.
+        skip = 1 + a.warmup
+        inside = json.loads(timed_out.read_text())
+        # Two puts per tick: RobotState, then Motors; one gather.
+        puts = np.asarray(inside["put"])
+        inside["put"] = puts[: puts.size // 2 * 2].reshape(-1, 2).sum(axis=1).tolist()
+        info["inside"] = {k: percentiles_us(v[skip:]) for k, v in inside.items()}
     return pingers, info
 
 
@@ -550,6 +606,11 @@ def main() -> None:
     ap.add_argument("--timeout-s", type=float, default=1.0, help="a reply later than this is lost")
     ap.add_argument("--pieces", type=int, default=3000, help="in-process timings of each piece")
     ap.add_argument("--profile", action="store_true", help="also profile the autopilot update")
+    ap.add_argument(
+        "--secure",
+        action="store_true",
+        help="also the bare and agent loops through a router with authentication and ACL",
+    )
     ap.add_argument("--echo", nargs=5, metavar=("KIND", "ENDPOINT", "ROOT", "REPLY_BYTES", "OUT"))
     a = ap.parse_args()
     if a.echo:
@@ -574,7 +635,7 @@ def main() -> None:
         f"1-min load average after it {info['load']:.1f}"
     )
     print(f"{'variant':38} {'p50 us':>7} {'p90 us':>7} {'p99 us':>7} {'max us':>8} {'lost':>5}")
-    for n in VARIANTS:
+    for n in pingers:
         s = stats[n]
         print(
             f"{LABELS[n]:38} {s['p50']:7.0f} {s['p90']:7.0f} {s['p99']:7.0f} {s['max']:8.0f} "
@@ -585,6 +646,16 @@ def main() -> None:
             f"agent / bare at {q}: {agent[q] / bare[q]:.2f}x (the agent adds "
             f"{agent[q] - bare[q]:.0f} us = {(agent[q] - bare[q]) / bare[q]:.2f}x the bare one)"
         )
+    if a.secure:
+        for base in ("bare", "agent"):
+            sec, raw = stats[f"{base}_secure"], stats[base]
+            print(
+                f"{base} with authentication + ACL / without: "
+                + ", ".join(
+                    f"{q} {sec[q] / raw[q]:.2f}x ({sec[q] - raw[q]:+.0f} us)"
+                    for q in ("p50", "p99")
+                )
+            )
     met = agent["p99"] < 2.0 * bare["p99"]
     print(f"target, agent p99 < 2 x bare p99: {'met' if met else 'NOT met'}")
     if bare["p99"] > NOISY_TAIL * bare["p50"]:

@@ -255,13 +255,24 @@ def role_rules(role: Role, root: str = DEFAULT_KEY_ROOT) -> list[dict[str, Any]]
     return [r for r in rules if r is not None]
 
 
-def access_control(all_roles: Sequence[Role], root: str = DEFAULT_KEY_ROOT) -> dict[str, Any]:
-    """Zenoh 1.x ``access_control`` for the router: default deny, one subject per user."""
+def access_control(
+    all_roles: Sequence[Role], root: str | Sequence[str] = DEFAULT_KEY_ROOT
+) -> dict[str, Any]:
+    """Zenoh 1.x ``access_control`` for the router: default deny, one subject per user.
+
+    ``root`` may list several key roots (fleets sharing a router): each role gets its
+    grants under every one."""
+    roots = [root] if isinstance(root, str) else list(root)
     rules: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
     for role in all_roles:
-        mine = role_rules(role, root)
+        mine = []
+        for r in roots:
+            for rule in role_rules(role, r):
+                if len(roots) > 1:
+                    rule["id"] = f"{r}:{rule['id']}"
+                mine.append(rule)
         rules += mine
         subjects.append({"id": role.user, "usernames": [role.user]})
         policies.append(
