@@ -29,7 +29,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from cobot_procs import REPO, child_env, cobot_argv, wait_until
+from cobot_procs import REPO, Proc, child_env, cobot_argv, wait_until
 from test_e2e_runtime import cobot_run
 
 from cobot import net, security, wire
@@ -303,3 +303,27 @@ def test_no_password_in_any_log(fleet):
         for user, pw in users.items():
             assert pw not in text, f"{user}'s password in {name}"
     assert os.stat(fleet.logs / "credentials.txt").st_mode & 0o077 == 0
+
+
+def test_tls_option_is_mutual(tmp_path):
+    """``--tls``: the router asks for a certificate of the fleet's CA; a client with the
+    right password but no certificate is refused, one with its role's is let in."""
+    scn = tmp_path / "s.toml"
+    scn.write_text(textwrap.dedent(SCENARIO))
+    ep = net.tcp_endpoint(net.free_tcp_port())
+    s = init_dir(tmp_path / "sec", scn, connect=[ep], tls=True)
+    op = json.loads(s.config("operator").read_text())
+    assert op["connect"]["endpoints"] == [ep.replace("tcp/", "tls/")]
+    router = Proc(cobot_argv("router", "--zenoh-config", str(s.config("router"))), "ready")
+    try:
+        with net.open_session(net.NetConfig(config_file=str(s.config("operator")))) as ok:
+            assert ok.zid() is not None
+        tls = op["transport"]["link"]["tls"]
+        del tls["connect_private_key"], tls["connect_certificate"]
+        op["connect"]["timeout_ms"] = 1500
+        bare = tmp_path / "no-cert.json5"
+        bare.write_text(json.dumps(op))
+        with pytest.raises(net.NetError, match="refused the session of user 'operator'"):
+            net.open_session(net.NetConfig(config_file=str(bare)))
+    finally:
+        router.stop()
