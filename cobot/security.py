@@ -70,6 +70,8 @@ class Grants:
     serve: tuple[str, ...] = ()
     token: tuple[str, ...] = ()
     watch: tuple[str, ...] = ()
+    #: queries denied although ``query`` includes them (an explicit deny wins in Zenoh)
+    no_query: tuple[str, ...] = ()
     everything: bool = False  # admin
 
 
@@ -122,7 +124,7 @@ def sim_grants(robot_ids: Sequence[str], dock_ids: Sequence[str]) -> Grants:
             *(f"dock/{d}/flow" for d in dock_ids),
         ),
         sub=("robot/*/motors", "dock/*/status"),
-        serve=("sim/world",),
+        serve=("sim/world", "sim/world/describe"),
         token=("sim/world",),
         watch=("robot/*/alive", "dock/*/alive"),
     )
@@ -161,9 +163,12 @@ OBSERVER = Grants(
         "dock/*/status",
         "fleet/events",
     ),
-    query=("sim/world",),
+    # describe only (sim/world also spawns and removes); the fleet's task list and
+    # tasks (fleet/tasks/<id>, not .../<id>/cancel), but not a submit
+    query=("sim/world/describe", "fleet/tasks", "fleet/tasks/*", "fleet/robots"),
+    no_query=("fleet/tasks/submit",),
 )
-"""An observer: subscribes and describes the world, nothing else."""
+"""An observer: subscribes, describes the world and reads the fleet's tasks, nothing else."""
 
 OPERATOR = Grants(
     sub=("fleet/events",),
@@ -206,14 +211,19 @@ def roles(robot_ids: Sequence[str], dock_ids: Sequence[str]) -> tuple[Role, ...]
 
 
 def _rule(
-    rid: str, flow: str, messages: Iterable[str], keys: Iterable[str], root: str
+    rid: str,
+    flow: str,
+    messages: Iterable[str],
+    keys: Iterable[str],
+    root: str,
+    permission: str = "allow",
 ) -> dict[str, Any] | None:
     kx = [f"{root}/{k}" for k in keys]
     if not kx:
         return None
     return {
         "id": rid,
-        "permission": "allow",
+        "permission": permission,
         "flows": [flow],
         "messages": list(messages),
         "key_exprs": kx,
@@ -251,7 +261,8 @@ def role_rules(role: Role, root: str = DEFAULT_KEY_ROOT) -> list[dict[str, Any]]
                 ("**",),
             ),
         ]
-    rules = (_rule(rid, flow, msgs, keys, root) for rid, flow, msgs, keys in specs)
+    rules = [_rule(rid, flow, msgs, keys, root) for rid, flow, msgs, keys in specs]
+    rules.append(_rule(f"{u}:no-query", "ingress", ("query",), g.no_query, root, "deny"))
     return [r for r in rules if r is not None]
 
 

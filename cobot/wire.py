@@ -128,6 +128,7 @@ TOPICS: dict[str, str] = {
     "truth": "sim/truth/{id}",
     "events": "sim/events",
     "world": "sim/world",
+    "world_view": "sim/world/describe",
     "sensors": "robot/{id}/sensors",
     "motors": "robot/{id}/motors",
     "status": "robot/{id}/status",
@@ -225,6 +226,10 @@ class Keys:
 
     def world(self) -> str:
         return self.key("world")
+
+    def world_view(self) -> str:
+        """``describe`` only: what a read-only role (an observer) may query."""
+        return self.key("world_view")
 
     # Robots
     def sensors(self, robot_id: str) -> str:

@@ -955,14 +955,14 @@ def _describe_until(
         left = deadline - time.monotonic()
         if left <= 0:
             raise TimeoutError(
-                f"no describe reply on {keys.world()} within {params.describe_timeout_s:g} s "
+                f"no describe reply on {keys.world_view()} within {params.describe_timeout_s:g} s "
                 f"({last}); is `cobot sim` running on the same network and key root?"
             )
         t0 = time.monotonic()
         try:
             reply = request(
                 session,
-                keys.world(),
+                keys.world_view(),
                 wire.WorldRequest(op="describe"),
                 wire.WorldReply,
                 timeout_s=min(params.describe_retry_s, left),
@@ -1034,7 +1034,7 @@ def observe(
             )
         ]
         try:
-            on_waiting(keys.world())
+            on_waiting(keys.world_view())
             reply = _describe_until(session, keys, params, stop)
             if reply is None:  # stopped before the simulator answered
                 return {"counts": {}, "dropped": counter.counts(), "recorded": False}
@@ -1046,7 +1046,11 @@ def observe(
 
             def describe() -> wire.WorldReply:
                 return request(
-                    session, keys.world(), wire.WorldRequest(op="describe"), wire.WorldReply, 1.0
+                    session,
+                    keys.world_view(),
+                    wire.WorldRequest(op="describe"),
+                    wire.WorldReply,
+                    1.0,
                 )
 
             fleet = FleetClient(session, keys, timeout_s=params.describe_retry_s)

@@ -610,6 +610,11 @@ class SimServer:
             ),
         ]
         self._queryable = session.declare_queryable(keys.world(), self._on_query)
+        # The same describe for read-only roles: access control allows an observer this
+        # key only, so it cannot spawn, remove or uncouple (see cobot.security).
+        self._view = session.declare_queryable(
+            keys.world_view(), lambda q: self._on_query(q, describe_only=True)
+        )
         # Presence, declared last: declarations reach the router in order, so whoever
         # sees this token can query sim/world at once (and sees a restart as DELETE, PUT).
         self._token = session.liveliness().declare_token(keys.world())
@@ -623,6 +628,7 @@ class SimServer:
             self._token,
             *self._subs,
             self._queryable,
+            self._view,
             *self._pub_sensors.values(),
             *self._pub_flow.values(),
         ]:
@@ -674,7 +680,7 @@ class SimServer:
         if dock_id is not None:
             self.gate.dock_token(dock_id, sample.kind == zenoh.SampleKind.PUT)
 
-    def _on_query(self, query: zenoh.Query) -> None:
+    def _on_query(self, query: zenoh.Query, describe_only: bool = False) -> None:
         key = "?"
         try:
             key = str(query.key_expr)
@@ -682,15 +688,17 @@ class SimServer:
             if payload is None:
                 raise wire.WireError("query has no payload")
             request = wire.decode(wire.WorldRequest, payload.to_bytes())
+            if describe_only and request.op != "describe":
+                raise wire.WireError(f"op: {key} answers describe only, not {request.op!r}")
         except Exception as exc:  # malformed: refused here, so the querier learns why
             reason = str(exc) if isinstance(exc, wire.WireError) else f"bad query: {exc!r}"
             self.drops.drop(key, reason)
-            _reply_err(query, reason, self.keys.world())
+            _reply_err(query, reason, key)
             return
         # Answered later by the main loop, which holds the query object until then.
         if not self.gate.push_query(_Query(query, request)):
             self.drops.drop(key, "too many queued requests")
-            _reply_err(query, "the simulator is busy: too many queued requests", self.keys.world())
+            _reply_err(query, "the simulator is busy: too many queued requests", key)
 
     # ----------------------------------------------------------- world requests
 
@@ -713,7 +721,7 @@ class SimServer:
             log.exception("world request %s failed", q.request.op)
             reply = self._reply(False, f"internal error: {exc!r}")
         try:
-            q.query.reply(self.keys.world(), wire.encode(reply))
+            q.query.reply(q.query.key_expr, wire.encode(reply))
         except Exception as exc:  # the querier may have gone
             log.debug("could not reply to %s: %r", q.request.op, exc)
         finally:
@@ -721,7 +729,7 @@ class SimServer:
 
     def _reply_refused(self, q: _Query, reason: str) -> None:
         try:
-            q.query.reply(self.keys.world(), wire.encode(self._reply(False, reason)))
+            q.query.reply(q.query.key_expr, wire.encode(self._reply(False, reason)))
         except Exception:
             pass
         finally:

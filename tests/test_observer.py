@@ -190,7 +190,7 @@ class FakeSim:
         self.describes = 0
         self.counter = net.DropCounter()
         self.queryable = session.declare_queryable(
-            keys.world(),
+            keys.world_view(),  # the sim's describe-only key, which observers ask
             net.guarded_queryable(self._answer, wire.WorldRequest, self.counter),
         )
 
@@ -533,7 +533,7 @@ def test_no_simulator_is_a_clear_error(router, observer_proc, tmp_path):
         router, "--key-root", "nosim", "--save", str(tmp_path / "y.rrd"), "--describe-timeout", "1"
     )
     assert p2.wait(30) == 1
-    assert any("no describe reply on nosim/sim/world within 1 s" in e for e in p2.stderr)
+    assert any("no describe reply on nosim/sim/world/describe within 1 s" in e for e in p2.stderr)
     # SIGTERM while waiting for the simulator: a clean exit, nothing recorded.
     assert p.stop() == 0
     p.wait_line("nothing recorded", 5.0)

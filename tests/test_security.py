@@ -83,7 +83,9 @@ def test_rules_are_default_deny_and_per_role():
     assert "cobot/robot/b/task" in a["agent-a:ask"]["key_exprs"]  # arm requests
     obs = _rules("observer", all_roles)
     assert "observer:put" not in obs and "observer:serve" not in obs
-    assert obs["observer:ask"]["key_exprs"] == ["cobot/sim/world"]
+    assert "cobot/sim/world" not in obs["observer:ask"]["key_exprs"]
+    assert obs["observer:no-query"]["key_exprs"] == ["cobot/fleet/tasks/submit"]
+    assert obs["observer:no-query"]["permission"] == "deny"
     op = _rules("operator", all_roles)
     assert op["operator:ask"]["key_exprs"] == ["cobot/fleet/tasks/**", "cobot/fleet/robots"]
     sim = _rules("sim", all_roles)
@@ -141,9 +143,9 @@ class Fleet:
     def open(self, user: str) -> object:
         return net.open_session(net.NetConfig(config_file=str(self.config(user))))
 
-    def describe(self, session: object) -> wire.WorldReply:
+    def describe(self, session: object, key: str = KEYS.world()) -> wire.WorldReply:
         req = wire.WorldRequest(op="describe")
-        return net.request(session, KEYS.world(), req, wire.WorldReply, timeout_s=5.0)
+        return net.request(session, key, req, wire.WorldReply, timeout_s=10.0)
 
 
 @pytest.fixture(scope="module")
@@ -159,6 +161,8 @@ def fleet(tmp_path_factory) -> Iterator[Fleet]:
         )
         assert line, f.run_out.read_text(errors="replace")[-3000:]
         f.running_line = line.group(0)
+        with f.open("admin") as admin:  # the sim answers (a loaded machine starts slowly)
+            assert wait_until(lambda: _described(f, admin), 60.0), f.run_out.read_text()[-3000:]
         yield f
         assert proc.poll() is None, f.run_out.read_text(errors="replace")[-3000:]
 
@@ -181,6 +185,13 @@ def test_anonymous_session_is_refused(fleet):
     )
     with pytest.raises(net.NetError, match="Timeout"):
         net.open_session(net.NetConfig(config_file=str(cfg)))
+
+
+def _described(fleet: Fleet, admin: object) -> bool:
+    try:
+        return {"a", "b"} <= {b.body_id for b in fleet.describe(admin).bodies}
+    except net.NoReplyError:
+        return False
 
 
 def _stale(fleet: Fleet, admin: object) -> int:
@@ -232,8 +243,16 @@ def test_observer_can_neither_submit_nor_cancel_nor_list_presence(fleet):
         assert op.get(tid).state not in ("cancelled", "failed")
         assert not any(t.request_id == "sec-obs-2" for t in op.list())
         assert [r for r in obs_s.liveliness().get(f"{KEYS.root}/**", timeout=1.0) if r.ok] == []
-        # but it does hear and describe
-        assert {b.body_id for b in fleet.describe(obs_s).bodies} >= {"a", "b"}
+        # it reads the tasks and describes the world, on the describe-only key
+        assert obs.get(tid).task_id == tid and tid in {t.task_id for t in obs.list()}
+        bodies = fleet.describe(obs_s, KEYS.world_view()).bodies
+        assert {b.body_id for b in bodies} >= {"a", "b"}
+        remove = wire.WorldRequest(op="remove", body_id="b")
+        with pytest.raises(net.RemoteError, match="answers describe only"):
+            net.request(obs_s, KEYS.world_view(), remove, wire.WorldReply, timeout_s=2.0)
+        with pytest.raises(net.NoReplyError):  # sim/world itself: denied
+            net.request(obs_s, KEYS.world(), remove, wire.WorldReply, timeout_s=1.0)
+        assert "b" in {b.body_id for b in fleet.describe(obs_s, KEYS.world_view()).bodies}
         op.cancel(tid, "cleanup")
 
 

@@ -829,6 +829,7 @@ EXPECTED_KEYS = {
     "truth_frame": ("truth_frame", None, "cobot/sim/truth"),
     "events": ("events", None, "cobot/sim/events"),
     "world": ("world", None, "cobot/sim/world"),
+    "world_view": ("world_view", None, "cobot/sim/world/describe"),
     "sensors": ("sensors", "r1", "cobot/robot/r1/sensors"),
     "motors": ("motors", "r1", "cobot/robot/r1/motors"),
     "status": ("status", "r1", "cobot/robot/r1/status"),
