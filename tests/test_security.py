@@ -11,7 +11,8 @@ config) is shared by the tests of this module:
   (so the measurement can fail);
 - an observer cannot submit or cancel, nor see who is alive;
 - an operator submits and cancels, and cannot command a robot directly;
-- a wrong password is a clear error and exit code 2 from every ``cobot`` process;
+- a wrong password is a clear error and exit code 2 from every ``cobot`` process
+  that connects (sim, agent, dock, fleet, observe, task);
 - no password is in any log.
 
 Plus the pure parts: the generated rules, files 0600, the stack leader's check.
@@ -275,7 +276,10 @@ def test_operator_submits_and_cancels_but_cannot_command_a_robot(fleet):
 
 
 def _bad(fleet: Fleet, user: str) -> Path:
-    cfg = json.loads(fleet.config(user).read_text())
+    # the operator's file with another user name (a dock: this fleet has none) and a
+    # password the router does not know
+    cfg = json.loads(fleet.config("operator").read_text())
+    cfg["transport"]["auth"]["usrpwd"]["user"] = user
     cfg["transport"]["auth"]["usrpwd"]["password"] = "not-the-password-0000"
     cfg["connect"]["timeout_ms"] = 2000
     p = fleet.logs / f"bad-{user}.json5"
@@ -285,7 +289,11 @@ def _bad(fleet: Fleet, user: str) -> Path:
 
 def test_wrong_password_is_a_clear_error_and_exit_2_from_every_process(fleet):
     world = str(fleet.logs.parent / "scenario.toml")
+    docked = fleet.logs.parent / "with-dock.toml"
+    dock = '[[docks]]\nid = "d1"\nport_position_m = [0.0, 2.0, -0.7]\nport_axis = [0, 0, 1]\n'
+    docked.write_text(textwrap.dedent(SCENARIO) + dock)
     cases = {
+        "dock-d1": ["dock", "--id", "d1", "--world", str(docked)],
         "sim": ["sim", "--world", world],
         "agent-a": ["agent", "--id", "a"],
         "fleet": ["fleet", "--world", world, "--db", str(fleet.logs / "bad.db")],
