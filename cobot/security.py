@@ -334,6 +334,19 @@ def _common(mode: str, lease_ms: int | None) -> dict[str, Any]:
     return cfg
 
 
+def _tls_link(tls: TlsFiles | None, side: str) -> dict[str, Any] | None:
+    """``transport/link/tls`` for the ``listen`` (router) or ``connect`` (client) side:
+    the CA, this side's key and certificate, mutual TLS."""
+    if tls is None:
+        return None
+    return {
+        "root_ca_certificate": tls.ca,
+        f"{side}_private_key": tls.key,
+        f"{side}_certificate": tls.cert,
+        "enable_mtls": True,
+    }
+
+
 def _auth(cfg: dict[str, Any], usrpwd: dict[str, str], tls: dict[str, Any] | None) -> None:
     transport = cfg.setdefault("transport", {})
     transport["auth"] = {"usrpwd": usrpwd}
@@ -354,14 +367,6 @@ def router_config(
     cfg = _common("router", lease_ms)
     cfg["listen"] = {"endpoints": list(listen)}
     cfg["connect"] = {"endpoints": []}
-    link = None
-    if tls is not None:
-        link = {
-            "root_ca_certificate": tls.ca,
-            "listen_private_key": tls.key,
-            "listen_certificate": tls.cert,
-            "enable_mtls": True,
-        }
     _auth(
         cfg,
         {
@@ -369,7 +374,7 @@ def router_config(
             "password": check_password(router_password),
             "dictionary_file": dictionary_file,
         },
-        link,
+        _tls_link(tls, "listen"),
     )
     cfg["access_control"] = dict(acl)
     return cfg
@@ -393,15 +398,7 @@ def client_config(
         "retry": {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2},
     }
     cfg["listen"] = {"endpoints": []}
-    link = None
-    if tls is not None:
-        link = {
-            "root_ca_certificate": tls.ca,
-            "connect_private_key": tls.key,
-            "connect_certificate": tls.cert,
-            "enable_mtls": True,
-        }
-    _auth(cfg, {"user": user, "password": check_password(password)}, link)
+    _auth(cfg, {"user": user, "password": check_password(password)}, _tls_link(tls, "connect"))
     return cfg
 
 
