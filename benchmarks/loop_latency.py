@@ -499,6 +499,22 @@ def _agent_side(
     return [queryable, token_sub], token_seen
 
 
+def _interleaved(pingers: dict[str, Pinger], a: argparse.Namespace) -> None:
+    """The timed samples: ``a.rounds`` rounds, every variant in each, the order rotating."""
+    per_round = max(1, a.samples // a.rounds)
+    order = list(pingers)
+    for r in range(a.rounds):
+        shift = r % len(order)
+        for name in order[shift:] + order[:shift]:
+            p = pingers[name]
+            for _ in range(per_round):
+                rtt = p.sample(a.timeout_s)
+                if rtt is None:
+                    p.lost += 1
+                else:
+                    p.samples_s.append(rtt)
+
+
 def measure(a: argparse.Namespace) -> tuple[dict[str, Pinger], dict[str, object]]:
     """Start everything, time every variant, stop everything."""
     variants = VARIANTS + (SECURE_VARIANTS if a.secure else ())
@@ -566,18 +582,7 @@ def measure(a: argparse.Namespace) -> tuple[dict[str, Pinger], dict[str, object]
                     p.sample(a.timeout_s)
             info["startup_s"] = time.monotonic() - t_start
             t_timed = time.monotonic()
-            per_round = max(1, a.samples // a.rounds)
-            order = list(pingers)
-            for r in range(a.rounds):
-                shift = r % len(order)
-                for name in order[shift:] + order[:shift]:
-                    p = pingers[name]
-                    for _ in range(per_round):
-                        rtt = p.sample(a.timeout_s)
-                        if rtt is None:
-                            p.lost += 1
-                        else:
-                            p.samples_s.append(rtt)
+            _interleaved(pingers, a)
             info["timed_s"] = time.monotonic() - t_timed
             info["load"] = os.getloadavg()[0]
         finally:
