@@ -13,6 +13,7 @@ closes its session before exiting 0.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import signal
 import sys
@@ -41,9 +42,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def serve(net: NetConfig, stop: threading.Event, on_ready: Callable[[str], None]) -> None:
     """Run a router session until ``stop`` is set; ``on_ready(description)`` once listening."""
     with open_session(net.with_mode("router")) as session:
-        on_ready(f"zid {session.zid()}, {net.with_mode('router').describe()}")
+        on_ready(f"zid {session.zid()}, {net.with_mode('router').describe()}{_guard(net)}")
         while not stop.wait(0.2):
             pass
+
+
+def _guard(net: NetConfig) -> str:
+    """What the router enforces, for its ready line: its access control (a config
+    from ``cobot secure init``) and whether it asks for user names; never secrets."""
+    cfg = net.with_mode("router").to_zenoh()
+
+    def get(key: str) -> object:
+        try:
+            return json.loads(cfg.get_json(key))
+        except Exception:  # a key the config does not have
+            return None
+
+    acl = get("access_control") or {}
+    if not (isinstance(acl, dict) and acl.get("enabled")):
+        return ", access control off"
+    rules, default = len(acl.get("rules") or []), acl.get("default_permission", "deny")
+    users = "user/password required" if get("transport/auth/usrpwd/dictionary_file") else "no users"
+    return f", access control on ({rules} rules, default {default}), {users}"
 
 
 def run(args: argparse.Namespace) -> int:

@@ -34,12 +34,15 @@ from cobot_procs import REPO, Proc, child_env, cobot_argv, wait_until
 from test_e2e_runtime import cobot_run
 
 from cobot import net, security, wire
+from cobot.errors import UsageError
 from fleet.client import FleetClient
-from launch.secure import init_dir
+from launch import cli
+from launch.secure import SecureSet, init_dir
 from robot_agent.stack import leaders_allocation
 
 pytestmark = pytest.mark.timeout(240)
 KEYS = wire.Keys()
+USERS = ("router", "sim", "agent-a", "agent-b", "fleet", "observer", "operator", "admin")
 
 SCENARIO = """
     name = "secure-pair"
@@ -99,9 +102,12 @@ def test_rules_are_default_deny_and_per_role():
 def test_init_writes_private_files_and_never_prints_passwords(tmp_path, capsys):
     scn = tmp_path / "s.toml"
     scn.write_text(textwrap.dedent(SCENARIO))
-    s = init_dir(tmp_path / "sec", scn, connect=["tcp/127.0.0.1:7999"])
-    expected = {"router", "sim", "agent-a", "agent-b", "fleet", "observer", "operator", "admin"}
-    assert set(s.files) == expected
+    argv = ["secure", "init", str(tmp_path / "sec"), "--world", str(scn)]
+    assert cli.main([*argv, "--connect", "tcp/127.0.0.1:7999"]) == 0
+    printed = capsys.readouterr().out
+    assert "agent-a: --zenoh-config" in printed
+    s = SecureSet(tmp_path / "sec", {u: tmp_path / "sec" / f"{u}.json5" for u in USERS}, ())
+    expected = set(USERS)
     for p in [*s.files.values(), tmp_path / "sec" / "credentials.txt"]:
         assert (p.stat().st_mode & 0o777) == 0o600, p
     cfg = json.loads(s.config("agent-a").read_text())
@@ -112,6 +118,9 @@ def test_init_writes_private_files_and_never_prints_passwords(tmp_path, capsys):
     users = dict(ln.split(":") for ln in (tmp_path / "sec" / "credentials.txt").read_text().split())
     assert set(users) == expected - {"router"}
     assert len(set(users.values())) == len(users)  # one password each
+    assert not any(pw in printed for pw in users.values())
+    with pytest.raises(UsageError, match="--world"):
+        init_dir(tmp_path / "x", tmp_path / "missing.toml")
 
 
 def test_only_the_elected_leaders_allocation_counts():
@@ -169,6 +178,8 @@ def fleet(tmp_path_factory) -> Iterator[Fleet]:
 
 
 def test_fleet_running_line_names_the_operators_config(fleet):
+    ready = (fleet.logs / "router.log").read_text()
+    assert "access control on (" in ready and "default deny), user/password required" in ready
     assert f"--zenoh-config {fleet.config('operator')}" in fleet.running_line
     assert fleet.endpoint in fleet.running_line
 
