@@ -455,7 +455,7 @@ class StackInbox:
         self._history = history
         self._cond = threading.Condition()
         self._by_tick: dict[tuple[str, int, str], wire.StackAllocation] = {}
-        self._latest: dict[str, wire.StackAllocation] = {}
+        self._latest: dict[tuple[str, str], wire.StackAllocation] = {}
 
     def offer(self, msg: wire.StackAllocation) -> None:
         if msg.leader == self._own:
@@ -468,7 +468,8 @@ class StackInbox:
             self._by_tick[key] = msg
             if len(self._by_tick) > self._history:
                 del self._by_tick[next(iter(self._by_tick))]
-            self._latest[msg.stack_id] = msg
+            self._latest.pop((msg.stack_id, msg.leader), None)
+            self._latest[(msg.stack_id, msg.leader)] = msg
             if len(self._latest) > self._history:
                 del self._latest[next(iter(self._latest))]
             self._cond.notify_all()
@@ -478,10 +479,11 @@ class StackInbox:
         with self._cond:
             self._cond.notify_all()
 
-    def latest(self, stack_id: str) -> wire.StackAllocation | None:
-        """The newest allocation heard for ``stack_id`` (the goals a successor takes over)."""
+    def latest(self, stack_id: str, leader: str) -> wire.StackAllocation | None:
+        """The newest allocation heard for ``stack_id`` from ``leader`` (the goals its
+        successor takes over: only the old leader's count)."""
         with self._cond:
-            return self._latest.get(stack_id)
+            return self._latest.get((stack_id, leader))  # keyed by the leader it claims
 
     def restart(self) -> None:
         """A new simulator: its ticks start again."""
@@ -1754,7 +1756,7 @@ class Agent:
         """Lead the stack: carry on with the last allocation's goals in our own frame."""
         self.takeovers += 1
         ap = self.autopilot
-        last = self.allocations.latest(coupling.stack_id)
+        last = self.allocations.latest(coupling.stack_id, old)
         ap.hold()
         if self._job is not None and self._job.state != "active":
             self._job = None  # its report gives way to the goals we now fly

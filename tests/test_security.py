@@ -38,6 +38,7 @@ from cobot.errors import UsageError
 from fleet.client import FleetClient
 from launch import cli
 from launch.secure import SecureSet, init_dir
+from robot_agent.agent import StackInbox
 from robot_agent.stack import leaders_allocation
 
 pytestmark = pytest.mark.timeout(240)
@@ -134,6 +135,28 @@ def test_only_the_elected_leaders_allocation_counts():
     assert not leaders_allocation(alloc, "stack-a", "a")  # a claims b's role: ignored
     assert not leaders_allocation(alloc, "stack-x", "b")
     assert not leaders_allocation(alloc, "stack-a", None)
+
+
+def test_a_forged_allocation_does_not_push_out_the_leaders():
+    """Member c of stack-a waits for leader a's allocation of tick 3; b puts one for
+    the same stack and tick claiming to lead, after a's: c still flies a's, and a
+    successor takes over a's goals, not b's."""
+
+    def alloc(leader: str, u: float) -> wire.StackAllocation:
+        return wire.StackAllocation(
+            stack_id="stack-a",
+            tick=3,
+            leader=leader,
+            members=(wire.MemberCommands(robot_id=leader, commands=(u,) * 6),),
+        )
+
+    inbox = StackInbox("c")
+    inbox.offer(alloc("a", 0.1))
+    inbox.offer(alloc("b", 1.0))
+    got = inbox.wait("stack-a", 3, time.monotonic() + 0.1, lambda: False, leader="a")
+    assert got is not None and got.leader == "a" and got.members[0].commands[0] == 0.1
+    assert inbox.latest("stack-a", "a").leader == "a"
+    assert inbox.wait("stack-a", 3, time.monotonic() + 0.05, lambda: False, leader="d") is None
 
 
 # ---------------------------------------------------------------------------
