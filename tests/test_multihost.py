@@ -38,7 +38,7 @@ from launch.secure import SecureSet, init_dir
 _WHY = why_not()
 pytestmark = [
     pytest.mark.skipif(_WHY is not None, reason=f"multi-host test: {_WHY}"),
-    pytest.mark.timeout(300),
+    pytest.mark.timeout(600),
 ]
 
 PORT = 7447  # a fresh namespace: nothing else listens there
@@ -67,7 +67,7 @@ import json, sys
 from cobot import net, wire
 with net.open_session(net.NetConfig(config_file=sys.argv[2])) as s:
     r = net.request(s, wire.Keys().world(), wire.WorldRequest(op="describe"), wire.WorldReply, 5.0)
-    print(json.dumps({"stats": json.loads(r.reason),
+    print(json.dumps({"stats": json.loads(r.reason), "time_s": r.time_s,
                       "bodies": {b.body_id: list(b.position_m) for b in r.bodies}}))
 """
 
@@ -96,7 +96,7 @@ class Net:
     def log(self, name: str) -> str:
         return (self.tmp / f"{name}.log").read_text(errors="replace")
 
-    def wait_line(self, name: str, text: str, timeout_s: float = 60.0) -> None:
+    def wait_line(self, name: str, text: str, timeout_s: float = 180.0) -> None:
         deadline = time.monotonic() + timeout_s
         while text not in self.log(name):
             p = self.procs[name]
@@ -176,6 +176,27 @@ def _wait_task(n: Net, tid: str, pred, what: str, timeout_s: float) -> dict:
         time.sleep(0.5)
 
 
+#: sim seconds r1 may take for the re-auctioned goto: 3.6 m at 0.1 m/s is 36 s;
+#: four times that for the safety filter's detours round r2
+R1_BOUND_S = 150.0
+
+
+def _wait_sim(n: Net, tid: str, since_s: float) -> dict:
+    """Wait for ``tid`` to end, bounded in sim time (the physics) and in wall time (a
+    loaded machine runs the lockstep sim slowly: the wall bound is generous)."""
+    deadline = time.monotonic() + 420.0
+    for i in range(10_000):
+        t = n.task("get", tid)
+        if t["state"] in ("done", "failed", "cancelled"):
+            return t
+        if i % 5 == 4:
+            w = n.describe()  # bodies too, to say where they got stuck
+            assert w["time_s"] - since_s < R1_BOUND_S, (w, t, n.log("fleet")[-3000:])
+        assert time.monotonic() < deadline, (t, n.log("fleet")[-3000:])
+        time.sleep(1.0)
+    pytest.fail(f"{tid} did not end")
+
+
 def test_secure_fleet_across_hosts_survives_a_partition(fleet_net):
     n = fleet_net
     # 1. across the hosts
@@ -198,7 +219,7 @@ def test_secure_fleet_across_hosts_survives_a_partition(fleet_net):
     while f"robot r2 told to drop {t1}: ok" not in n.log("fleet"):
         assert time.monotonic() < deadline, n.log("fleet")[-3000:]
         time.sleep(0.5)
-    done = _wait_task(n, t1, lambda t: t["state"] in ("done", "failed"), "the end", 180)
+    done = _wait_sim(n, t1, during["history"][-1]["sim_time_s"])
     assert done["state"] == "done" and done["robot_id"] == "r1", done
     # every task done once
     tasks = n.task("list")
