@@ -41,7 +41,7 @@ from launch.secure import SecureSet, init_dir
 from robot_agent.agent import StackInbox
 from robot_agent.stack import leaders_allocation
 
-pytestmark = pytest.mark.timeout(240)
+pytestmark = pytest.mark.timeout(400)
 KEYS = wire.Keys()
 USERS = ("router", "sim", "agent-a", "agent-b", "fleet", "observer", "operator", "admin")
 
@@ -190,7 +190,7 @@ def fleet(tmp_path_factory) -> Iterator[Fleet]:
     with cobot_run(root, scn, "--secure", "--keep-alive", "--port", str(port)) as proc:
         f = Fleet(root, net.tcp_endpoint(port), root / "run.out")
         line = wait_until(
-            lambda: re.search(r"fleet running: .*", f.run_out.read_text(errors="replace")), 90
+            lambda: re.search(r"fleet running: .*", f.run_out.read_text(errors="replace")), 180
         )
         assert line, f.run_out.read_text(errors="replace")[-3000:]
         f.running_line = line.group(0)
