@@ -701,7 +701,7 @@ class Agent:
         def gone() -> bool:
             return seen_before and leader not in self.neighbours.alive()
 
-        return self.allocations.wait(view.coupling.stack_id, tick, deadline, gone)
+        return self.allocations.wait(view.coupling.stack_id, tick, deadline, gone, leader)
 
     def _follow_stack(self, msg: wire.Sensors) -> StackView | None:
         """Follow the stack in ``msg.coupling`` (under the lock), tell the desk what

@@ -19,6 +19,7 @@ import numpy as np
 
 from cobot import wire
 from robot_agent.agent_core import ALLOCATION_HISTORY, POLL_S, STATE_HISTORY, Array
+from robot_agent.stack import leaders_allocation
 
 
 @dataclass(frozen=True)
@@ -205,8 +206,9 @@ class SensorInbox:
 
 
 class StackInbox:
-    """Thread-safe store of other leaders' :class:`cobot.wire.StackAllocation`, by stack
-    and tick (the newest :data:`ALLOCATION_HISTORY`), for a stack member's wait.
+    """Thread-safe store of other leaders' :class:`cobot.wire.StackAllocation`, by stack,
+    tick and claimed leader (the newest :data:`ALLOCATION_HISTORY`), for a stack
+    member's wait: only the elected leader's allocation is handed out.
 
     An allocation may arrive before the member's own ``Sensors`` of that tick, or
     before the member knows it is in that stack: all are kept for a while.
@@ -216,19 +218,22 @@ class StackInbox:
         self._own = own_id
         self._history = history
         self._cond = threading.Condition()
-        self._by_tick: dict[tuple[str, int], wire.StackAllocation] = {}
-        self._latest: dict[str, wire.StackAllocation] = {}
+        self._by_tick: dict[tuple[str, int, str], wire.StackAllocation] = {}
+        self._latest: dict[tuple[str, str], wire.StackAllocation] = {}
 
     def offer(self, msg: wire.StackAllocation) -> None:
         if msg.leader == self._own:
             return  # our own, back on the wildcard
         with self._cond:
-            key = (msg.stack_id, msg.tick)
+            # Keyed by the claimed leader too: another agent's allocation for the same
+            # stack and tick cannot push the leader's out (see leaders_allocation).
+            key = (msg.stack_id, msg.tick, msg.leader)
             self._by_tick.pop(key, None)
             self._by_tick[key] = msg
             if len(self._by_tick) > self._history:
                 del self._by_tick[next(iter(self._by_tick))]
-            self._latest[msg.stack_id] = msg
+            self._latest.pop((msg.stack_id, msg.leader), None)
+            self._latest[(msg.stack_id, msg.leader)] = msg
             if len(self._latest) > self._history:
                 del self._latest[next(iter(self._latest))]
             self._cond.notify_all()
@@ -238,10 +243,11 @@ class StackInbox:
         with self._cond:
             self._cond.notify_all()
 
-    def latest(self, stack_id: str) -> wire.StackAllocation | None:
-        """The newest allocation heard for ``stack_id`` (the goals a successor takes over)."""
+    def latest(self, stack_id: str, leader: str) -> wire.StackAllocation | None:
+        """The newest allocation heard for ``stack_id`` from ``leader`` (the goals its
+        successor takes over: only the old leader's count)."""
         with self._cond:
-            return self._latest.get(stack_id)
+            return self._latest.get((stack_id, leader))  # keyed by the leader it claims
 
     def restart(self) -> None:
         """A new simulator: its ticks start again."""
@@ -249,14 +255,20 @@ class StackInbox:
             self._by_tick.clear()
 
     def wait(
-        self, stack_id: str, tick: int, deadline_s: float, give_up: Callable[[], bool]
+        self,
+        stack_id: str,
+        tick: int,
+        deadline_s: float,
+        give_up: Callable[[], bool],
+        leader: str | None = None,
     ) -> wire.StackAllocation | None:
-        """The allocation of ``stack_id`` for ``tick``, waiting until ``deadline_s``
-        (monotonic) or until ``give_up()`` (checked on every wake-up); None if none came."""
+        """The allocation of ``stack_id`` for ``tick`` from ``leader`` (only the elected
+        leader's counts), waiting until ``deadline_s`` (monotonic) or until ``give_up()``
+        (checked on every wake-up); None if none came."""
         with self._cond:
             while True:
-                msg = self._by_tick.get((stack_id, tick))
-                if msg is not None:
+                msg = self._by_tick.get((stack_id, tick, leader or ""))
+                if msg is not None and leaders_allocation(msg, stack_id, leader):
                     return msg
                 remaining = deadline_s - time.monotonic()
                 if remaining <= 0 or give_up():
