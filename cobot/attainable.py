@@ -204,3 +204,75 @@ def max_force_along_lp(a: ArrayLike, direction: ArrayLike, torque: bool = False)
     if res.status != 0:
         raise RuntimeError(f"linear programme failed: {res.message}")
     return float(res.x[-1])
+
+
+@dataclass(frozen=True)
+class PlanarAttainability:
+    """What a layout can do on a frictionless table (``|u_i| <= 1``, units of ``A``).
+
+    The plane is spanned by two body-frame directions ``x_p``, ``y_p`` with the
+    body-frame vertical ``up = x_p x y_p``; the projected matrix is
+    ``P A`` with ``P = [x_p 0; y_p 0; 0 up]`` (3 x 6): in-plane force and yaw torque.
+
+    ``force_max_n``, ``yaw_torque_max_nm``: the largest in-plane force in every
+    in-plane direction (zero yaw torque) and the largest yaw torque (zero
+    in-plane force) of the projected matrix, whatever the out-of-plane
+    components (the table carries them). ``force_max_held_n``,
+    ``yaw_torque_max_held_nm``: the same with the out-of-plane components held at
+    zero (what planar mode allocates: no load on the bearing from the rotors).
+    """
+
+    up: tuple[float, float, float]
+    force_max_n: float
+    yaw_torque_max_nm: float
+    force_max_held_n: float
+    yaw_torque_max_held_nm: float
+
+
+def plane_basis(up: ArrayLike) -> Array:
+    """(3, 3) rows ``x_p, y_p, up``: an orthonormal body-frame basis with ``up`` last."""
+    u = _unit(up)
+    seed = np.eye(3)[int(np.argmin(np.abs(u)))]
+    x = np.cross(seed, u)
+    x /= np.linalg.norm(x)
+    return np.array([x, np.cross(u, x), u])
+
+
+def planar_attainability(a: ArrayLike, up: ArrayLike) -> PlanarAttainability:
+    """In-plane force and yaw torque attainable on a table with body axis ``up`` vertical.
+
+    Exact: the projected matrix's zonotope in (F_x, F_y, M_up) has facets spanned by
+    column pairs (normal = their cross product); the held figures use the 6-D facets
+    (:func:`facets`) restricted to the plane's directions.
+
+    Raises
+    ------
+    ValueError
+        For a bad matrix or ``up``; ``NotHolonomicError`` when ``A`` has rank < 6
+        (the held figures need the full zonotope).
+    """
+    a = require_holonomic(a)
+    b = plane_basis(up)
+    p = np.zeros((3, 6))
+    p[0, :3], p[1, :3], p[2, 3:] = b[0], b[1], b[2]
+    pa = p @ a
+    cols = pa.T
+    pairs = np.array(list(itertools.combinations(range(cols.shape[0]), 2)))
+    normals = np.cross(cols[pairs[:, 0]], cols[pairs[:, 1]])
+    norm = np.linalg.norm(normals, axis=1)
+    normals = normals[norm > 1e-9 * max(1.0, float(norm.max(initial=0.0)))]
+    normals /= np.linalg.norm(normals, axis=1)[:, None]
+    support = np.abs(normals @ pa).sum(axis=1)
+    f_proj, _ = _worst(normals, support, slice(0, 2))
+    m_proj, _ = _worst(normals, support, slice(2, 3))
+    n6, s6 = facets(a)
+    in_plane = n6[:, :3] @ b[:2].T  # (K, 2): each facet normal's in-plane force part
+    f_held, _ = _worst(in_plane, s6, slice(0, 2))
+    m_held = _max_along(a, b[2], slice(3, 6))
+    return PlanarAttainability(
+        tuple(map(float, b[2])),
+        f_proj,
+        m_proj,
+        f_held,
+        m_held,  # type: ignore[arg-type]
+    )

@@ -374,10 +374,18 @@ class RobotSpec:
     vehicle_path: str | None = None
     goals: tuple[GoalSpec, ...] = ()
     initial_soc: float = 1.0  # battery state of charge at start, [0, 1]
+    #: planar table: the body axis that points up (``"+z"``, ``"-x"``, ...); then
+    #: ``attitude_deg`` gives only the yaw about the vertical (its third angle)
+    mounting: str | None = None
 
     @property
     def quat_wxyz(self) -> tuple[float, float, float, float]:
-        return tuple(map(float, so3.rot_to_quat(so3.euler_xyz_to_rot(self.attitude_deg))))
+        rot = so3.euler_xyz_to_rot(self.attitude_deg)
+        if self.mounting is not None:
+            rot = so3.euler_xyz_to_rot((0.0, 0.0, self.attitude_deg[2])) @ mounting_rotation(
+                self.mounting
+            )
+        return tuple(map(float, so3.rot_to_quat(rot)))
 
     @property
     def envelope_m(self) -> float:
@@ -474,6 +482,12 @@ class CrewSpec:
         return (0.0, 0.0, 0.0)  # pragma: no cover
 
 
+#: ``[world] kind``: the 3-D module (MuJoCo) or the planar air-bearing table (pymunk).
+WORLD_KINDS = ("module", "planar")
+#: ``[[robots]] mounting`` on the planar table: which body axis points up.
+MOUNTINGS = ("+z", "-z", "+x", "-x", "+y", "-y")
+
+
 @dataclass(frozen=True)
 class WorldSpec:
     """The ``[world]`` table. The optional simulator parameters (None: the
@@ -495,6 +509,14 @@ class WorldSpec:
     charge_efficiency: float | None = None
     rotor_rated_power_w: float | None = None
     obstacle_range_m: float | None = None
+    gravity_m_s2: float | None = None
+    bearing_pad_radius_m: float | None = None
+    kind: str = "module"  # or "planar": the air-bearing table (sim.planar)
+
+    @property
+    def planar(self) -> bool:
+        """Whether this is the planar air-bearing table (agents fly in planar mode)."""
+        return self.kind == "planar"
 
     def sim_options(self) -> dict[str, float]:
         """The optional simulator parameters the file gives: ``{name: value}``."""
@@ -515,6 +537,8 @@ _WORLD_SIM_BOUNDS: dict[str, tuple[float, bool, float]] = {
     "charge_efficiency": (0.0, True, 1.0),
     "rotor_rated_power_w": (0.0, True, math.inf),
     "obstacle_range_m": (0.0, False, math.inf),
+    "gravity_m_s2": (0.0, True, math.inf),
+    "bearing_pad_radius_m": (0.0, True, math.inf),
 }
 WORLD_SIM_OPTIONS = tuple(_WORLD_SIM_BOUNDS)
 #: ``[world]`` battery keys that are also a vehicle's ``extra`` keys (per-robot battery).
@@ -827,7 +851,7 @@ def _world(w: Any) -> WorldSpec:
         raise ScenarioError("world: expected a table")
     _check_keys(
         w,
-        {"module_min_m", "module_max_m", "noise", "physics_dt_s", "control_period_s"}
+        {"module_min_m", "module_max_m", "noise", "physics_dt_s", "control_period_s", "kind"}
         | set(WORLD_SIM_OPTIONS),
         "world.",
     )
@@ -849,12 +873,34 @@ def _world(w: Any) -> WorldSpec:
         for k, (lo, strict, hi) in _WORLD_SIM_BOUNDS.items()
         if k in w
     }
-    return WorldSpec(module, noise, dt, cp, **options)
+    kind = w.get("kind", "module")
+    if kind not in WORLD_KINDS:
+        raise ScenarioError(f"world.kind: must be one of {WORLD_KINDS}, got {kind!r}")
+    return WorldSpec(module, noise, dt, cp, **options, kind=kind)
+
+
+def mounting_rotation(mounting: str) -> Any:
+    """The attitude (3, 3) that points body axis ``mounting`` (one of
+    :data:`MOUNTINGS`) up (world +z), at zero yaw. Body z is the port axis, so
+    ``"+x"`` lays a Space CoBot on its side with its ports facing -x and +x."""
+    if mounting not in MOUNTINGS:
+        raise ScenarioError(f"mounting: must be one of {MOUNTINGS}, got {mounting!r}")
+    roll, pitch = {
+        "+z": (0.0, 0.0),
+        "-z": (180.0, 0.0),
+        "+x": (0.0, -90.0),
+        "-x": (0.0, 90.0),
+        "+y": (90.0, 0.0),
+        "-y": (-90.0, 0.0),
+    }[mounting]
+    return so3.euler_xyz_to_rot((roll, pitch, 0.0))
 
 
 def _robot(r: Mapping[str, Any], where: str, module: ModuleBox, base_dir: Path | None) -> RobotSpec:
     _check_keys(
-        r, {"id", "position_m", "attitude_deg", "vehicle", "goals", "initial_soc"}, f"{where}."
+        r,
+        {"id", "position_m", "attitude_deg", "vehicle", "goals", "initial_soc", "mounting"},
+        f"{where}.",
     )
     rid = _ident(_get(r, "id", f"{where}."), f"{where}.id")
     vehicle = space_cobot(rid)
@@ -889,7 +935,23 @@ def _robot(r: Mapping[str, Any], where: str, module: ModuleBox, base_dir: Path |
         vpath,
         goals,
         _num(r.get("initial_soc", 1.0), f"{where}.initial_soc", 0.0, 1.0),
+        _mounting(r, where),
     )
+
+
+def _mounting(r: Mapping[str, Any], where: str) -> str | None:
+    m = r.get("mounting")
+    if m is None:
+        return None
+    if m not in MOUNTINGS:
+        raise ScenarioError(f"{where}.mounting: must be one of {MOUNTINGS}, got {m!r}")
+    att = r.get("attitude_deg", [0, 0, 0])
+    if isinstance(att, list) and len(att) == 3 and (att[0] != 0 or att[1] != 0):
+        raise ScenarioError(
+            f"{where}.attitude_deg: with a mounting only the yaw (third angle) may be set, "
+            f"got {att!r}"
+        )
+    return str(m)
 
 
 def _payload(p: Mapping[str, Any], where: str, module: ModuleBox, robots: set[str]) -> PayloadSpec:

@@ -1184,6 +1184,7 @@ EVENT_KINDS = (
     "rotor_failed",
     "spawned",
     "removed",
+    "bearing_limit",  # the planar table: a robot's rotors lift it off or tip it
 )
 HEALTH = ("ok", "degraded", "fault")
 #: What a body is; docks are held fixed in the module.

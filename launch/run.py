@@ -986,6 +986,8 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
                 cmd += ["--neighbour-wait-ms", f"{opts.neighbour_wait_ms}"]
             if r.vehicle_path:
                 cmd += ["--vehicle", r.vehicle_path]
+            if scenario.world.kind == "planar":
+                cmd.append("--planar")
             agents[r.id] = sup.start(f"agent-{r.id}", cmd)
         if opts.rerun:
             cmd = [*PY, "observe", *net]

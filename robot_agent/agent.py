@@ -76,6 +76,7 @@ from cobot.errors import UsageError, check_number_flag
 from cobot.scenario import ModuleBox, ScenarioError, load_vehicle
 from cobot.state import RigidBodyState, _trusted_state
 from cobot.vehicle import Vehicle
+from robot_agent.allocation import PlaneConstraint
 from robot_agent.autopilot import (
     Autopilot,
     AutopilotOutput,
@@ -160,6 +161,7 @@ class AgentOptions:
     sensor_timeout_s : no sensors for this long -> mode ``no_sensors``, health degraded, s.
     describe_timeout_s : longest wait at start for the simulator's describe reply, s.
     await_task : declare the liveliness token only once a first task is accepted.
+    planar : fly in planar mode (an air-bearing table: :class:`PlaneConstraint`).
     """
 
     robot_id: str
@@ -169,6 +171,7 @@ class AgentOptions:
     sensor_timeout_s: float = DEFAULT_SENSOR_TIMEOUT_S
     describe_timeout_s: float = DEFAULT_DESCRIBE_TIMEOUT_S
     await_task: bool = False
+    planar: bool = False
 
     def __post_init__(self) -> None:
         try:
@@ -716,7 +719,10 @@ class Agent:
         self.control_period_s = float(control_period_s)
         self.sensor_noise = sensor_noise
         self.stop = stop or threading.Event()
-        self.params = AutopilotParams(controller=options.controller)  # type: ignore[arg-type]
+        self.params = AutopilotParams(
+            controller=options.controller,  # type: ignore[arg-type]
+            plane=PlaneConstraint() if options.planar else None,
+        )
         self._lock = threading.Lock()  # the autopilot, the snapshot, the goal numbering
         self.autopilot = self._new_autopilot()
         self._seq_offset = 0  # goal numbers carried over a simulator restart
@@ -2048,6 +2054,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="declare the liveliness token (which the lockstep sim waits for before "
         "tick 0) only once a first task is accepted, so a scripted route starts at tick 0",
     )
+    parser.add_argument(
+        "--planar",
+        action="store_true",
+        help="planar mode: the robot floats on an air-bearing table (in-plane force and "
+        'yaw torque only; the simulator\'s [world] kind = "planar")',
+    )
     net.add_net_arguments(parser)
 
 
@@ -2060,6 +2072,7 @@ def options_from_args(args: argparse.Namespace) -> AgentOptions:
         sensor_timeout_s=args.sensor_timeout_s,
         describe_timeout_s=args.describe_timeout_s,
         await_task=bool(args.await_task),
+        planar=bool(args.planar),
     )
 
 

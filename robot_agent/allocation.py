@@ -72,7 +72,8 @@ from __future__ import annotations
 
 import itertools
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from math import comb, isfinite
 from typing import Literal
 
@@ -942,3 +943,61 @@ def allocate(
     else:
         _CACHE.move_to_end(key)
     return alloc.allocate(wrench, strategy)
+
+
+# ---------------------------------------------------------------------------
+# Planar mode: a body on an air-bearing table
+# ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PlaneConstraint:
+    """Planar mode: the body floats on a frictionless table (world z is up).
+
+    The table carries the force along the vertical and the roll and pitch moments;
+    only the in-plane force and the yaw torque move the body. Planar mode asks the
+    allocator for exactly those: :meth:`project` removes the out-of-plane components
+    of a body-frame wrench, so with the direction-preserving allocation (which only
+    scales a wrench) the rotors put no load on the bearing at all (``|F_up|`` and
+    ``|M_h|`` zero to rounding, well inside lift-off and tipping).
+
+    ``vertical_wall_m``: the safety filter's box is opened this far above and below
+    (the floor and ceiling are no walls on a table).
+    """
+
+    vertical_wall_m: float = 1.0e6
+
+    def project(self, wrench: ArrayLike, rot_rows: Sequence[Sequence[float]]) -> Array:
+        """The in-plane part of a body-frame wrench.
+
+        Parameters
+        ----------
+        wrench : (6,) ``[F; M]`` in the body frame, N and N m.
+        rot_rows : the body-to-world rotation's rows (3 x 3); its last row is the
+            world vertical in the body frame.
+
+        Returns
+        -------
+        (6,) ``[F - (F.u) u; (M.u) u]`` with ``u`` the body-frame vertical.
+        """
+        w = np.asarray(wrench, dtype=float)
+        u0, u1, u2 = rot_rows[2]
+        f0, f1, f2, m0, m1, m2 = w.tolist()
+        fu = f0 * u0 + f1 * u1 + f2 * u2
+        mu = m0 * u0 + m1 * u1 + m2 * u2
+        return np.array((f0 - fu * u0, f1 - fu * u1, f2 - fu * u2, mu * u0, mu * u1, mu * u2))
+
+    def goal_attitude(self, goal_rot: Array, current_rot: Array) -> Array:
+        """The attitude (3, 3) on the table nearest ``goal_rot`` (Frobenius): the current
+        one turned about the vertical, ``Rz(psi) R``, ``psi`` in closed form."""
+        m = current_rot @ goal_rot.T
+        psi = np.arctan2(m[0, 1] - m[1, 0], m[0, 0] + m[1, 1])
+        c, s = np.cos(psi), np.sin(psi)
+        rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        return rz @ current_rot
+
+    def filter_box(self, box: Array) -> Array:
+        """The module box (2, 3) for the safety filter: its floor and ceiling opened."""
+        out = np.array(box, dtype=float)
+        out[0, 2], out[1, 2] = -self.vertical_wall_m, self.vertical_wall_m
+        return out

@@ -37,6 +37,7 @@ current goal's target without counting a new goal (the docking phases).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass, field
@@ -52,7 +53,7 @@ from cobot.scenario import ModuleBox
 from cobot.state import Reference, RigidBodyState, _trusted_reference
 from cobot.vec3 import M3, V3, rows3
 from cobot.vehicle import Assembly, Vehicle
-from robot_agent.allocation import AllocationResult, Allocator
+from robot_agent.allocation import AllocationResult, Allocator, PlaneConstraint
 from robot_agent.control import (
     ControllerParams,
     IntegralState,
@@ -198,6 +199,9 @@ class AutopilotParams:
     # paper's 5 deg per axis can tilt it 15 deg), and holding that would turn the
     # robot by the reading's error.
     initial_hold_settle_s: float = 2.0
+    # Planar mode (an air-bearing table): goals on the table, wrenches in its plane,
+    # no floor or ceiling walls. None: free flight in 3-D.
+    plane: PlaneConstraint | None = None
 
     def __post_init__(self) -> None:
         if self.controller not in ("paper", "robust"):
@@ -371,6 +375,8 @@ class Autopilot:
         self._box = (
             None if self.module is None else np.array([self.module.min_m, self.module.max_m])
         )
+        if self._box is not None and p.plane is not None:
+            self._box = p.plane.filter_box(self._box)
         # The walls as the filter uses them (checked once, not every tick).
         self._walls = (
             None if self._box is None else wall_limits(self._box, self.safety.wall_margin_m)
@@ -522,6 +528,8 @@ class Autopilot:
             walls,
             obstacles,
         )
+        if self.params.plane is not None:  # the table carries the rest
+            wrench = self.params.plane.project(wrench, rot)
         result = self.allocator.allocate(wrench, self.params.allocation)
         if self.params.controller == "robust":
             # Anti-windup compares the controller's own request with what the rotors
@@ -624,6 +632,8 @@ class Autopilot:
         ready = tr.goal is None or tr.reached
         if ready and tr.queue and t_s >= tr.queue[0].not_before_s:
             goal = tr.queue.popleft()
+            if self.params.plane is not None:
+                goal = self._on_table(goal, state)
             start = (
                 self._trajectory.at(t_s)
                 if self._trajectory is not None
@@ -635,6 +645,21 @@ class Autopilot:
             tr.goal, tr.seq, tr.reached, tr.inside_since_s = goal, seq, False, None
             tr.retarget = False
             self._hold_goal = None
+
+    def _on_table(self, goal: Goal, state: RigidBodyState) -> Goal:
+        """Planar mode: the goal moved onto the body's plane (its origin's height now)
+        and its attitude to the nearest one the table allows (a turn about the vertical)."""
+        assert self.params.plane is not None
+        r = state.rotation
+        origin_z = float(state.position_m[2] - (0.0 if self._com is None else (r @ self._com)[2]))
+        rot = self.params.plane.goal_attitude(goal._rotation, r)
+        q = so3.rot_to_quat(rot)
+        position = (goal.position_m[0], goal.position_m[1], origin_z)
+        return dataclasses.replace(
+            goal,
+            position_m=position,
+            quat_wxyz=tuple(map(float, q)),  # type: ignore[arg-type]
+        )
 
     def _plan_hold(self, start: Reference, t_s: float) -> None:
         # Planned as if started a nanosecond ago: braking from a speed v aims at

@@ -19,7 +19,9 @@ module box is given, as in scenario files, by ``module_min_m`` / ``module_max_m`
      "battery_capacity_wh": 60.0, "avionics_w": 12.0, "max_charge_w": 60.0,
      "motor_efficiency": 0.8, "charge_efficiency": 1.0, "rotor_rated_power_w": 24.4,
      # the crew members a robot senses (sim.world.World.obstacles_batch)
-     "obstacle_range_m": 3.0, "max_obstacles": 8}
+     "obstacle_range_m": 3.0, "max_obstacles": 8,
+     # the planar air-bearing table (sim.planar) instead of the 3-D module
+     "kind": "planar", "gravity_m_s2": 9.81, "bearing_pad_radius_m": 0.1}
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any
 
-from cobot.scenario import ModuleBox
+from cobot.scenario import WORLD_KINDS, ModuleBox
 from cobot.wire import MAX_OBSTACLES
 from sim.battery import BatteryParams
 from sim.coupling import CouplingRule
@@ -153,6 +155,11 @@ class WorldConfig:
         this distance of its centre (:meth:`sim.world.World.obstacles_batch`), m.
     max_obstacles : at most this many of them, the nearest (the wire's bound is
         :data:`cobot.wire.MAX_OBSTACLES`).
+    kind : ``"module"`` (the 3-D MuJoCo world, :class:`sim.world.World`) or
+        ``"planar"`` (the air-bearing table on pymunk, :class:`sim.planar.PlanarWorld`).
+    gravity_m_s2 : planar only: the gravity the table's bearings carry (their load).
+    bearing_pad_radius_m : planar only: an air bearing's pad radius; the rotors'
+        roll/pitch moment may move the centre of pressure at most this far (tipping).
     """
 
     module: ModuleBox = field(default_factory=ModuleBox)
@@ -171,8 +178,15 @@ class WorldConfig:
     battery: BatteryParams = field(default_factory=BatteryParams)
     obstacle_range_m: float = 3.0
     max_obstacles: int = 8
+    kind: str = "module"
+    gravity_m_s2: float = 9.81
+    bearing_pad_radius_m: float = 0.1
 
     def __post_init__(self) -> None:
+        if self.kind not in WORLD_KINDS:
+            raise ValueError(f"kind: must be one of {WORLD_KINDS}, got {self.kind!r}")
+        _finite(self.gravity_m_s2, "gravity_m_s2", strict=True)
+        _finite(self.bearing_pad_radius_m, "bearing_pad_radius_m", strict=True)
         dt = _finite(self.physics_dt_s, "physics_dt_s", strict=True)
         if dt > 0.05:
             raise ValueError(f"physics_dt_s: must be <= 0.05 s, got {dt}")
@@ -241,6 +255,7 @@ class WorldConfig:
             *_BATTERY_KEYS,
             "obstacle_range_m",
             "max_obstacles",
+            *_PLANAR_KEYS,
         }
         unknown = sorted(set(table) - allowed)
         if unknown:
@@ -271,6 +286,11 @@ class WorldConfig:
                 kw[key] = _finite(table[key], f"world.{key}")
         if "max_obstacles" in table:
             kw["max_obstacles"] = table["max_obstacles"]
+        if "kind" in table:
+            kw["kind"] = table["kind"]
+        for key in ("gravity_m_s2", "bearing_pad_radius_m"):
+            if key in table:
+                kw[key] = _finite(table[key], f"world.{key}", strict=True)
         battery = {
             field_name: _finite(table[key], f"world.{key}")
             for key, field_name in _BATTERY_KEYS.items()
@@ -287,6 +307,7 @@ class WorldConfig:
             raise ValueError(f"world.{exc}") from None
 
 
+_PLANAR_KEYS = ("kind", "gravity_m_s2", "bearing_pad_radius_m")
 _COUPLING_KEYS = (
     "couple_distance_m",
     "couple_angle_deg",

@@ -157,6 +157,7 @@ def world_config_of(scenario: Scenario, seed: int | None = None) -> WorldConfig:
         "control_period_s": w.control_period_s,
         "seed": scenario.seed if seed is None else seed,
         "noise": w.noise,
+        "kind": getattr(w, "kind", "module"),
     }
     options = getattr(w, "sim_options", None)
     if options is not None:
@@ -199,6 +200,16 @@ def load_world_file(path: str | Path, seed: int | None = None) -> WorldSetup:
         raise UsageError(f"--world {p}: {exc}") from None
 
 
+def make_world(config: WorldConfig) -> World:
+    """An empty world of the configuration's kind: the 3-D module, or the planar
+    air-bearing table (:class:`sim.planar.PlanarWorld`, the same interface)."""
+    if config.kind == "planar":
+        from sim.planar import PlanarWorld  # pymunk only where it is used
+
+        return PlanarWorld(config)
+    return World(config)
+
+
 def build_world(setup: WorldSetup) -> World:
     """A :class:`World` with the setup's robots (their initial state of charge),
     payloads (port, declared mass; ``attach_to`` welded), docks and crew.
@@ -208,7 +219,7 @@ def build_world(setup: WorldSetup) -> World:
     ValueError
         Naming the body that cannot be placed (outside the module, overlapping).
     """
-    world = World(setup.config)
+    world = make_world(setup.config)
     for r in setup.robots:
         soc = getattr(r, "initial_soc", 1.0)
         world.add_robot(r.id, r.vehicle, r.position_m, r.quat_wxyz, battery_soc=soc)
