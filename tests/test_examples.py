@@ -144,7 +144,17 @@ def _check_busy_day(scenario, result) -> None:
     print("\n".join(f.lines()[:3]))  # the day's figures, in the test log
 
 
+def _check_planar_carry(scenario, result) -> None:
+    assert scenario.world.planar
+    assert _kinds(result) == ["coupled"] * 3  # b-puck, a-b, a-dock
+    assert {e["kind"] for e in result.battery_events} >= {"charging_started"}
+    dock = result.docks["dock1"]
+    assert dock["state"] == "charging" and dock["energy_stored_j"] > 0
+    assert abs(dock["balance_j"]) <= 1e-9 * dock["energy_supplied_j"]
+
+
 CHECKS = {
+    "planar_carry": _check_planar_carry,
     "dock_charge": _check_dock_charge,
     "stack_charge": _check_stack_charge,
     "stack_carry": _check_stack_carry,
