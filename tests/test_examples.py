@@ -153,7 +153,15 @@ def _check_planar_carry(scenario, result) -> None:
     assert abs(dock["balance_j"]) <= 1e-9 * dock["energy_supplied_j"]
 
 
+def _check_planar_fleet(scenario, result) -> None:
+    assert scenario.world.planar
+    assert [t.kind for t in result.fleet.tasks] == ["transport", "goto"]
+    assert result.fleet.tasks[0].position_error_m < 0.10  # the puck at its destination
+    assert _kinds(result) == ["coupled", "uncoupled"]
+
+
 CHECKS = {
+    "planar_fleet": _check_planar_fleet,
     "planar_carry": _check_planar_carry,
     "dock_charge": _check_dock_charge,
     "stack_charge": _check_stack_charge,
