@@ -871,6 +871,15 @@ def _sinks(args: argparse.Namespace) -> list[RerunSink]:
     return sinks
 
 
+def _recorder_params(args: argparse.Namespace) -> RecorderParams | None:
+    z = getattr(args, "table_z", None)
+    if z is None:
+        return None
+    if not math.isfinite(z):
+        raise UsageError(f"--table-z: expected a finite height in m, got {z}")
+    return RecorderParams(table_z_m=z)
+
+
 def params_from_args(args: argparse.Namespace) -> ObserverParams:
     """The :class:`ObserverParams` of the parsed flags (bad values raise UsageError)."""
     for flag, v, unit in (
@@ -936,6 +945,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="S",
         help="how long to wait at start for the simulator to describe the world "
         f"(default {ObserverParams.describe_timeout_s:g} s)",
+    )
+    o.add_argument(
+        "--table-z",
+        type=float,
+        metavar="M",
+        help="the planar testbed: draw the air-bearing table's surface at this height",
     )
     o.add_argument(
         "--stats",
@@ -1123,6 +1138,7 @@ def run(args: argparse.Namespace) -> int:
             sinks,
             params,
             stop,
+            recorder_params=_recorder_params(args),
             on_ready=ready,
             on_waiting=waiting,
             stats_path=args.stats,

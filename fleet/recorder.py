@@ -251,8 +251,12 @@ class RecorderParams:
     camera_plane_m: float = 0.3
     screen_arrow_m: float = 0.25
     telepresence_radius_m: float = 0.008
+    #: the planar testbed: draw the air-bearing table's surface at this height (m)
+    table_z_m: float | None = None
 
     def __post_init__(self) -> None:
+        if self.table_z_m is not None and not np.isfinite(self.table_z_m):
+            raise ValueError(f"RecorderParams.table_z_m must be finite, got {self.table_z_m!r}")
         for name in (
             "batch_period_s",
             "plot_batch_period_s",
@@ -532,6 +536,19 @@ class FleetRecorder:
             ),
             static=True,
         )
+        if self.params.table_z_m is not None:  # the planar testbed's table, 2 cm thick
+            z = float(self.params.table_z_m)
+            self._rec.log(
+                "world/table",
+                rr.Boxes3D(
+                    centers=[((lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, z - 0.01)],
+                    half_sizes=[((hi[0] - lo[0]) / 2, (hi[1] - lo[1]) / 2, 0.01)],
+                    colors=[(90, 90, 100, 255)],
+                    fill_mode=rr.components.FillMode.Solid,
+                    labels=["air-bearing table"],
+                ),
+                static=True,
+            )
 
     # -- sinks -------------------------------------------------------------
 

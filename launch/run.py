@@ -997,6 +997,8 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
                 cmd.append(f"--{opts.rerun}")
             else:
                 raise UsageError(f"--rerun: expected save:FILE, spawn or serve, got {opts.rerun!r}")
+            if scenario.world.kind == "planar":
+                cmd += ["--table-z", "0"]  # the table's surface (see sim/planar.py)
             sup.start("observer", cmd)
         client = NetConfig(mode="client", connect=(ep,))
         if scenario.uses_fleet:

@@ -10,7 +10,9 @@ from __future__ import annotations
 import importlib
 from pathlib import Path
 
+import numpy as np
 import pytest
+from rrd_read import column, read_rrd
 
 from cobot.scenario import load_scenario
 from robot_agent.autopilot import AutopilotParams, envelope_radius_m
@@ -144,6 +146,15 @@ def _check_busy_day(scenario, result) -> None:
     print("\n".join(f.lines()[:3]))  # the day's figures, in the test log
 
 
+def _check_planar_recording(scenario, rec: Path) -> None:
+    temporal, static = read_rrd(rec)
+    assert "/world/table" in static
+    for r in scenario.robots:
+        _, rows = column(temporal[f"/world/robots/{r.id}"], "Transform3D:translation")
+        z = np.array([np.ravel(x)[2] for x in rows])
+        assert np.abs(z - r.position_m[2]).max() < 1e-6  # floating at its bearing's height
+
+
 def _check_planar_carry(scenario, result) -> None:
     assert scenario.world.planar
     assert _kinds(result) == ["coupled"] * 3  # b-puck, a-b, a-dock
@@ -189,6 +200,8 @@ def test_example_runs_to_success(name, tmp_path, no_orphans):
             elif g.kind == "dock":  # the two ports, on the truth, when it was judged
                 assert g.position_error_m <= 0.03
     assert rec.stat().st_size > 10_000  # the observer recorded the run
+    if scenario.world.planar:  # the table drawn, the bodies at its height
+        _check_planar_recording(scenario, rec)
     if scenario.uses_fleet:
         _check_fleet(scenario, result)
     CHECKS.get(name, lambda _s, _r: None)(scenario, result)
