@@ -276,3 +276,25 @@ def planar_attainability(a: ArrayLike, up: ArrayLike) -> PlanarAttainability:
         f_held,
         m_held,  # type: ignore[arg-type]
     )
+
+
+def planar_report(a: ArrayLike, mountings: dict[str, ArrayLike]) -> str:
+    """A table of :func:`planar_attainability` for named body-frame verticals."""
+    lines = [
+        f"{'up':>5} {'F_plane N':>10} {'M_yaw N m':>10} {'F_held N':>9} {'M_held N m':>11}",
+    ]
+    for name, up in mountings.items():
+        p = planar_attainability(a, up)
+        lines.append(
+            f"{name:>5} {p.force_max_n:>10.3f} {p.yaw_torque_max_nm:>10.3f} "
+            f"{p.force_max_held_n:>9.3f} {p.yaw_torque_max_held_nm:>11.3f}"
+        )
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":  # the Space CoBot on the table in each mounting
+    from cobot.vehicle import space_cobot
+
+    axes = {"+z": (0, 0, 1), "-z": (0, 0, -1), "+x": (1, 0, 0), "-x": (-1, 0, 0)}
+    axes |= {"+y": (0, 1, 0), "-y": (0, -1, 0)}
+    print(planar_report(space_cobot().effectiveness(), axes))

@@ -440,3 +440,14 @@ def planar_autopilot(world: PlanarWorld, robot_id: str) -> Autopilot:
         control_period_s=world.config.control_period_s,
         sensor_noise=EstimatorParams(**dataclasses.asdict(world.config.noise)),
     )
+
+
+def test_both_worlds_have_the_interface_the_server_uses():
+    from sim.interface import SimWorld
+    from sim.server import make_world
+    from sim.world import World
+
+    planar = make_world(WorldConfig(kind="planar", module=TABLE))
+    module = make_world(WorldConfig())
+    assert isinstance(planar, PlanarWorld) and type(module) is World
+    assert isinstance(planar, SimWorld) and isinstance(module, SimWorld)
