@@ -67,6 +67,8 @@ _STATE_FIELDS = (
     | pb.BodyFields.ANGULAR_VELOCITY
 )
 _FORCE_FIELDS = pb.BodyFields.FORCE | pb.BodyFields.TORQUE
+#: Up to this many group bodies the forces are set one call each (cheaper than numpy).
+_FEW_BODIES = 8
 
 
 @dataclass(frozen=True)
@@ -335,6 +337,7 @@ class PlanarWorld(World):
         if not lagged:
             self._u_rotor = u_cmd
         wf = wm = None
+        loaded = False
         for _ in range(cfg.substeps):
             if lagged:
                 assert shaft is not None
@@ -343,8 +346,11 @@ class PlanarWorld(World):
                 shaft += a * np.sqrt(a)
             if wf is None or lagged:
                 wf, wm = self._rotor_world(self._u_rotor)
-            if len(self._g_bodies) and (wf.any() or wm.any()):
-                self._apply_forces(wf, wm)
+                loaded = bool(len(self._g_bodies)) and bool(wf.any() or wm.any())
+                if loaded:
+                    self._group_loads(wf, wm)
+            if loaded:
+                self._apply_forces()
             self._space.step(cfg.physics_dt_s)
         self._tick += 1
         self._sync()
@@ -368,24 +374,41 @@ class PlanarWorld(World):
         return (np.einsum("kij,kj->ki", self._g_rot0, w[:, :3]),
                 np.einsum("kij,kj->ki", self._g_rot0, w[:, 3:]))  # fmt: skip
 
-    def _apply_forces(self, wf: Array, wm: Array) -> None:
-        """Set every group body's force (at its centre of mass) and torque (hot path)."""
+    def _group_loads(self, wf: Array, wm: Array) -> None:
+        """Each group body's rotor force and torque in its own frame, in pymunk's record
+        order (the static body's rows zero): constant over a period, since a group's
+        frame was the world's at build and its members turn with it."""
+        n = len(self._g_bodies)
+        lx, ly = self._g_local[:, 0], self._g_local[:, 1]
+        local = self._force_rec[:n]
+        local[:, 0] = np.bincount(self._g_index, wf[:, 0], n)
+        local[:, 1] = np.bincount(self._g_index, wf[:, 1], n)
+        local[:, 2] = np.bincount(self._g_index, lx * wf[:, 1] - ly * wf[:, 0] + wm[:, 2], n)
+        self._local_native = self._force_rec[self._native]  # -1: the zero row
+        self._few = [
+            (self._g_bodies[g], (float(f[0]), float(f[1])), float(f[2]))
+            for g, f in zip(self._native.tolist(), self._local_native.tolist(), strict=True)
+            if g >= 0 and (f[0] or f[1] or f[2])
+        ] if n <= _FEW_BODIES else None  # fmt: skip
+
+    def _apply_forces(self) -> None:
+        """Set every group body's force (at its centre of mass) and torque for this
+        physics step, its own-frame load turned by its angle now (hot path: a few
+        bodies one call each, more through one batch read and one batch write)."""
+        if self._few is not None:
+            for body, f, t in self._few:
+                body.apply_force_at_local_point(f)
+                body.torque = t
+            return
         buf = self._buf
         buf.clear()
         pb.get_space_bodies(self._space, pb.BodyFields.ANGLE, buf)
-        theta = np.frombuffer(buf.float_buf(), dtype=np.float64)[self._to_group]
-        th = theta[self._g_index]
-        c, s = np.cos(th), np.sin(th)
-        fx = c * wf[:, 0] - s * wf[:, 1]
-        fy = s * wf[:, 0] + c * wf[:, 1]
-        lx, ly = self._g_local[:, 0], self._g_local[:, 1]
-        ax, ay = c * lx - s * ly, s * lx + c * ly
-        n = len(self._g_bodies)
-        rec = self._force_rec[:n]
-        rec[:, 0] = np.bincount(self._g_index, fx, n)
-        rec[:, 1] = np.bincount(self._g_index, fy, n)
-        rec[:, 2] = np.bincount(self._g_index, ax * fy - ay * fx + wm[:, 2], n)
-        np.take(self._force_rec, self._native, axis=0, out=self._force_out)  # -1: the zero row
+        theta = np.frombuffer(buf.float_buf(), dtype=np.float64)
+        c, s = np.cos(theta), np.sin(theta)
+        local, out = self._local_native, self._force_out
+        out[:, 0] = c * local[:, 0] - s * local[:, 1]
+        out[:, 1] = s * local[:, 0] + c * local[:, 1]
+        out[:, 2] = local[:, 2]
         pb.set_space_bodies(self._space, _FORCE_FIELDS, self._wbuf)
 
     def _sync(self) -> None:
