@@ -219,6 +219,24 @@ def test_coupling_keeps_planar_momentum_and_the_stack_moves_as_one_body():
     assert not np.allclose(ta2.position_m, ta.position_m)  # and it drifts on
     np.testing.assert_allclose(planar_momentum(w, ("a", "b"))[0], before[0], atol=1e-12)
     assert w.stack("a").members == ("a", "b")  # type: ignore[union-attr]
+    # uncoupling: equal and opposite impulses along the link's axis, momentum kept
+    held = planar_momentum(w, ("a", "b"))
+    (ev,) = w.uncouple("a", "b", separation_m_s=0.05)
+    assert ev.kind == "uncoupled" and w.stack("a") is None
+    _, axis = w.port_pose("a", "top")
+    va, vb = (
+        w._ports_world(np.array([w._port_index(b, p)]))[2][0]
+        for b, p in (("a", "top"), ("b", "bottom"))
+    )
+    # the two sides part at 0.05 m/s at the link point (the ports' midpoint); each
+    # port is off it by half their gap, at the sides' yaw rates
+    gap = float(np.linalg.norm(w.port_pose("a", "top")[0] - w.port_pose("b", "bottom")[0]))
+    spin = sum(float(np.linalg.norm(w.truth(b).omega_rad_s)) for b in "ab")
+    assert abs(float((vb - va) @ axis) - 0.05) <= spin * gap / 2 + 1e-12
+    w.step()
+    got = planar_momentum(w, ("a", "b"))
+    np.testing.assert_allclose(got[0], held[0], rtol=0, atol=1e-13)
+    assert got[1] == pytest.approx(held[1], abs=1e-13)
 
 
 def test_a_hard_hit_is_a_contact_not_a_coupling():
