@@ -82,6 +82,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import lapack
 from scipy.optimize import linprog
 
+from cobot import so3
 from cobot.attainable import RANK_TOL
 from cobot.attainable import facets as zonotope_facets
 
@@ -962,10 +963,30 @@ class PlaneConstraint:
     ``|M_h|`` zero to rounding, well inside lift-off and tipping).
 
     ``vertical_wall_m``: the safety filter's box is opened this far above and below
-    (the floor and ceiling are no walls on a table).
+    (the floor and ceiling are no walls on a table). ``snap_deg``: a body-frame
+    vertical this close to a body axis is taken as that axis (the mountings are
+    the principal axes: noisy attitude readings do not tilt the body on the table).
     """
 
     vertical_wall_m: float = 1.0e6
+    snap_deg: float = 30.0
+
+    def body_vertical(self, rot: Array) -> Array:
+        """The world vertical in the body frame (3,): ``R^T e_z``, snapped to the nearest
+        body axis within ``snap_deg``."""
+        up = np.asarray(rot, dtype=float)[2]
+        k = int(np.argmax(np.abs(up)))
+        if abs(up[k]) >= np.cos(np.radians(self.snap_deg)):
+            out = np.zeros(3)
+            out[k] = np.sign(up[k])
+            return out
+        return up / np.linalg.norm(up)
+
+    def table_rotation(self, rot: Array) -> Array:
+        """The attitude on the table (3, 3) nearest ``rot``: its body vertical
+        (:meth:`body_vertical`) up, turned about the vertical as ``rot`` is."""
+        r0 = so3.rot_between(self.body_vertical(rot), (0.0, 0.0, 1.0))  # any: up -> e_z
+        return self.goal_attitude(np.asarray(rot, dtype=float), r0)
 
     def project(self, wrench: ArrayLike, rot_rows: Sequence[Sequence[float]]) -> Array:
         """The in-plane part of a body-frame wrench.

@@ -303,6 +303,7 @@ class Autopilot:
         self._com: Array | None = None  # the body's centre of mass when not at the origin
         self._replan: Array | None = None  # vehicle changed in flight: move by this, re-plan
         self._t_last: float | None = None
+        self._table_z, self._table_n = 0.0, 0  # planar mode: the body's height, its samples
         self.set_vehicle(vehicle, self.radius_m)
 
     # -- configuration ------------------------------------------------------
@@ -442,6 +443,8 @@ class Autopilot:
             raise ValueError(f"t_s must be finite, got {t_s!r}")
         if self.estimator is not None:
             state = self.estimator.update(t_s, state, self._last_achieved)
+        if self.params.plane is not None:
+            state = self._table_state(state)
         self._t_last = float(t_s)
         return state
 
@@ -495,6 +498,8 @@ class Autopilot:
             raise ValueError(f"t_s must be finite, got {t_s!r}")
         if self.estimator is not None:
             state = self.estimator.update(t_s, state, self._last_achieved)
+        if self.params.plane is not None:
+            state = self._table_state(state)
         self._t_last = float(t_s)
         est = state
         state = self._at_com(est)  # what the controller flies: the centre of mass
@@ -646,15 +651,31 @@ class Autopilot:
             tr.retarget = False
             self._hold_goal = None
 
+    def _table_state(self, state: RigidBodyState) -> RigidBodyState:
+        """Planar mode: the estimate as the table constrains it: at the body's height
+        (the running mean of the estimated heights, the body's is constant), upright in
+        its mounting, no vertical velocity, turning about the vertical only."""
+        assert self.params.plane is not None
+        self._table_n += 1
+        self._table_z += (float(state.position_m[2]) - self._table_z) / self._table_n
+        rot = self.params.plane.table_rotation(state.rotation)
+        up = rot[2]
+        p, v, w = state.position_m, state.velocity_m_s, state.omega_rad_s
+        return RigidBodyState(
+            np.array((p[0], p[1], self._table_z)),
+            np.array((v[0], v[1], 0.0)),
+            so3.rot_to_quat(rot),
+            float(w @ up) * up,
+        )
+
     def _on_table(self, goal: Goal, state: RigidBodyState) -> Goal:
         """Planar mode: the goal moved onto the body's plane (its origin's height now)
         and its attitude to the nearest one the table allows (a turn about the vertical)."""
         assert self.params.plane is not None
-        r = state.rotation
-        origin_z = float(state.position_m[2] - (0.0 if self._com is None else (r @ self._com)[2]))
+        r = state.rotation  # on the table already (_table_state)
         rot = self.params.plane.goal_attitude(goal._rotation, r)
         q = so3.rot_to_quat(rot)
-        position = (goal.position_m[0], goal.position_m[1], origin_z)
+        position = (goal.position_m[0], goal.position_m[1], self._table_z)
         return dataclasses.replace(
             goal,
             position_m=position,
@@ -739,6 +760,8 @@ class Autopilot:
             return 0.0, 0.0
         g = goal.position_m
         d0, d1, d2 = pos[0] - g[0], pos[1] - g[1], pos[2] - g[2]
+        if self.params.plane is not None:
+            d2 = 0.0  # on the table: the height is the bearing's, not the controller's
         pe = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
         gr = goal._rotation_rows
         # trace(G^T R) = sum of the element-wise products
