@@ -125,8 +125,8 @@ class PlanarWorld(World):
         self._space = pymunk.Space()
         self._dirty = True
         self._buf = pb.Buffer()
-        self._loads: dict[str, BearingLoad] = {}
-        self._over: set[str] = set()  # robots past a bearing limit (the episode is open)
+        self._g_load: tuple[Array, ...] | None = None  # the last period's bearing loads
+        self._g_slot: dict[str, int] = {}
         self._shape_owner: dict[pymunk.Shape, str] = {}
         self._g_rows = np.zeros(0, dtype=np.intp)
 
@@ -180,13 +180,17 @@ class PlanarWorld(World):
     # ------------------------------------------------------------- bearings
 
     def bearing_load(self, body_id: str) -> BearingLoad:
-        """The table's load under a robot or payload over the last control period."""
+        """The table's load under a robot or payload over the last control period
+        (its weight alone before the first step, or in a group fixed to a dock)."""
         b = self._free(body_id)
-        load = self._loads.get(body_id)
-        if load is None:
+        k = self._g_slot.get(body_id) if self._g_load is not None else None
+        if k is None:
             n = b.mass.mass_kg * self.config.gravity_m_s2
             return BearingLoad(body_id, n, 0.0, n * self.config.bearing_pad_radius_m, False, False)
-        return load
+        normal, tilt, limit, lift, tip = self._g_load
+        return BearingLoad(
+            body_id, float(normal[k]), float(tilt[k]), float(limit[k]), bool(lift[k]), bool(tip[k])
+        )
 
     # ------------------------------------------------------------- the space
 
@@ -241,7 +245,6 @@ class PlanarWorld(World):
         # native record -> group (-1: the table's static body, which pymunk lists too)
         self._native = np.array([where.get(x, -1) for x in native], dtype=np.intp)
         self._to_group = np.argsort(self._native)[int((self._native < 0).sum()) :]
-        self._native_static = self._native < 0
         self._g_rows = np.array(rows, dtype=np.intp)
         self._g_index = np.array(gidx, dtype=np.intp)
         self._g_local = np.array(local, dtype=float).reshape(-1, 2)
@@ -249,6 +252,14 @@ class PlanarWorld(World):
         self._g_q0 = self._qpos7[self._g_rows, 3:].copy()
         self._g_rot0 = so3.quat_to_rot(self._g_q0).reshape(-1, 3, 3)
         self._g_up = self._g_rot0[:, 2, :].copy()  # R0^T e_z: the body-frame vertical
+        self._g_ids = [self._order[k] for k in rows]
+        self._g_mass = np.array([self._bodies[m].mass.mass_kg for m in self._g_ids])
+        old = self._g_slot
+        was = getattr(self, "_g_over", np.zeros(0, dtype=bool))
+        self._g_slot = {m: i for i, m in enumerate(self._g_ids)}
+        # bodies past a limit stay in their episode across a rebuild
+        self._g_over = np.array([m in old and bool(was[old[m]]) for m in self._g_ids], dtype=bool)
+        self._g_load = None
         self._force_rec = np.zeros((len(bodies) + 1, 3))  # the last row: zeros
         # the records pymunk reads forces from, in its native order (filled in place)
         self._force_out = np.zeros((len(native), 3))
@@ -434,31 +445,25 @@ class PlanarWorld(World):
         mujoco.mj_kinematics(self._model, self._data)
 
     def _bearings(self, wf: Array, wm: Array, events: list[WorldEvent]) -> None:
-        """Each member's bearing load from its rotors and weight; events at a new limit."""
+        """Each member's bearing load from its rotors and weight (kept as arrays, read
+        by :meth:`bearing_load`); one ``bearing_limit`` event when a body passes a limit."""
         g, pad = self.config.gravity_m_s2, self.config.bearing_pad_radius_m
-        ids = [self._order[k] for k in self._g_rows]
-        mass = np.array([self._bodies[m].mass.mass_kg for m in ids])
-        normal = mass * g - wf[:, 2]
+        normal = self._g_mass * g - wf[:, 2]
         tilt = np.hypot(wm[:, 0], wm[:, 1])  # unchanged by the yaw since the start
         limit = np.maximum(normal, 0.0) * pad
-        loads = {}
-        for i, m in enumerate(ids):
-            lift, tip = bool(normal[i] <= 0.0), bool(tilt[i] > limit[i] + 1e-12)
-            load = BearingLoad(m, float(normal[i]), float(tilt[i]), float(limit[i]), lift, tip)
-            loads[m] = load
-            if not load.ok and m not in self._over:
-                self._over.add(m)
-                detail: dict[str, object] = {
-                    "normal_n": load.normal_n,
-                    "tilt_moment_nm": load.tilt_moment_nm,
-                    "limit_nm": load.limit_nm,
-                    "lift_off": lift,
-                    "tipping": tip,
-                }
-                events.append(self._event("bearing_limit", (m,), detail))
-            elif load.ok:
-                self._over.discard(m)
-        self._loads = loads
+        lift, tip = normal <= 0.0, tilt > limit + 1e-12
+        over = lift | tip
+        for i in np.flatnonzero(over & ~self._g_over):
+            detail: dict[str, object] = {
+                "normal_n": float(normal[i]),
+                "tilt_moment_nm": float(tilt[i]),
+                "limit_nm": float(limit[i]),
+                "lift_off": bool(lift[i]),
+                "tipping": bool(tip[i]),
+            }
+            events.append(self._event("bearing_limit", (self._g_ids[i],), detail))
+        self._g_over = over
+        self._g_load = (normal, tilt, limit, lift, tip)
 
 
 def table_height_m(config: WorldConfig) -> float:
