@@ -64,8 +64,7 @@ def bare_space(world: PlanarWorld) -> tuple[pymunk.Space, pb.Buffer]:
     n = len(memoryview(buf.int_buf()).cast("P"))
     forces = np.tile([0.2, 0.1, 0.01], (n, 1))  # force x, y and torque per record
     out = pb.Buffer()
-    out.set_float_buf(forces.reshape(-1))
-    out._keep = forces  # type: ignore[attr-defined]  # the storage outlives the buffer
+    out.set_float_buf(forces.reshape(-1))  # the buffer keeps the array exported (alive)
     return space, out
 
 
