@@ -19,7 +19,7 @@ from cobot import so3
 from cobot.attainable import max_force_along_lp, planar_attainability, plane_basis
 from cobot.scenario import MOUNTINGS, ModuleBox, ScenarioError, mounting_rotation
 from cobot.scenario import scenario_from_table as scenario_of
-from cobot.vehicle import space_cobot
+from cobot.vehicle import combine, space_cobot
 from robot_agent.allocation import PlaneConstraint
 from robot_agent.autopilot import Autopilot, AutopilotParams, Goal
 from robot_agent.estimator import EstimatorParams
@@ -352,6 +352,42 @@ def test_an_autopilot_in_planar_mode_flies_on_the_table_without_loading_the_bear
     assert np.linalg.norm(t.position_m[:2] - (0.8, 0.5)) < 0.05
     assert t.rotation[2] @ so3.quat_to_rot(np.array(mounted("+x")))[2] > 1 - 1e-12
     assert worst < 1e-9  # the rotors put no load on the bearing
+
+
+def test_a_stack_of_two_on_the_table_flies_as_one_vehicle():
+    """Two robots on their sides welded port to port fly as one body (the assembly's
+    12 rotors, planar mode): they reach a goal turned by 60 deg, their relative pose
+    is held exactly, and the rotors' vertical forces cancel over the stack."""
+    w = table()
+    z = height("+x")
+    w.add_robot("a", space_cobot("a"), (0.2, -0.3, z), mounted("+x"))
+    w.add_robot("b", space_cobot("b"), (0.2 - space_cobot().height_m, -0.3, z), mounted("+x"))
+    w.attach("a", "b")
+    ident = (1.0, 0.0, 0.0, 0.0)
+    rel = so3.quat_to_rot(np.array(mounted("+x"))).T @ (
+        w.truth("b").position_m - w.truth("a").position_m
+    )
+    asm = combine([(space_cobot("a"), (0.0, 0.0, 0.0), ident), (space_cobot("b"), rel, ident)])
+    ap = Autopilot(asm, AutopilotParams(plane=PlaneConstraint()), TABLE, radius_m=0.6)
+    goal = Goal((0.6, 0.4, 0.0), mounted("+x", 60.0), hold_s=0.2)
+    ap.goto(goal)
+    lift = 0.0
+    for _ in range(3000):
+        s = w.sensors("a")
+        out = ap.update(s.time_s, s.state)
+        w.step({"a": out.commands[:6], "b": out.commands[6:]})
+        loads = [w.bearing_load(r) for r in "ab"]
+        assert all(x.ok for x in loads)
+        mg = 2 * space_cobot().mass.mass_kg * G
+        lift = max(lift, abs(mg - sum(x.normal_n for x in loads)))
+        if out.goal_state == "reached":
+            break
+    assert out.goal_state == "reached"
+    ta, tb = w.truth("a"), w.truth("b")
+    assert np.linalg.norm(ta.position_m[:2] - (0.6, 0.4)) < 0.05
+    np.testing.assert_allclose(ta.rotation, so3.quat_to_rot(np.array(goal.quat_wxyz)), atol=0.09)
+    np.testing.assert_allclose(ta.rotation.T @ (tb.position_m - ta.position_m), rel, atol=1e-12)
+    assert lift < 1e-9  # the stack's vertical forces cancel: the table carries no lift
 
 
 # ---------------------------------------------------------------------------
