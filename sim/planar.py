@@ -94,9 +94,9 @@ class BearingLoad:
         return not (self.lift_off or self.tipping)
 
 
-def yaw_of(quat_wxyz: ArrayLike) -> Array:
+def yaw_of(theta_rad: ArrayLike) -> Array:
     """``qz(theta) = (cos theta/2, 0, 0, sin theta/2)`` rows for angles (G,) -> (G, 4)."""
-    t = np.asarray(quat_wxyz, dtype=float) / 2.0
+    t = np.asarray(theta_rad, dtype=float) / 2.0
     out = np.zeros((len(t), 4))
     out[:, 0], out[:, 3] = np.cos(t), np.sin(t)
     return out
@@ -335,8 +335,9 @@ class PlanarWorld(World):
     def _period(self, u_cmd: Array, events: list[WorldEvent]) -> None:
         """One control period on the table: pymunk steps, then the world's bookkeeping.
 
-        Hot path: per physics step one batch read of the group bodies' angles, the
-        rotor forces in numpy, one batch write of forces and torques, the step.
+        Hot path: once per period (every step with motor lag) each group body's rotor
+        load in its own frame; per physics step that load turned by the body's angle
+        (:meth:`_apply_forces`), the step.
         """
         if self._dirty:
             self._build_space()
