@@ -107,6 +107,23 @@ def test_yaw_torque_turns_the_body_about_the_vertical(m):
     np.testing.assert_allclose(so3.quat_to_rot(s.quat_wxyz), want, atol=1e-9)
 
 
+def test_motor_lag_on_the_table_follows_the_discrete_first_order_response():
+    """With ``motor_time_constant_s`` the rotors follow ``u_k = u (1 - (1 - g)^k)`` per
+    physics step (``g`` the world's lag gain), so an in-plane force gives
+    ``v_n = F/m dt sum_k (1 - (1 - g)^k)`` exactly."""
+    w = table(motor_time_constant_s=0.05)
+    v = space_cobot("r")
+    w.add_robot("r", v, (0.0, 0.0, height("+z")))
+    u = np.linalg.solve(v.effectiveness(), [0.5, 0.0, 0.0, 0.0, 0.0, 0.0])
+    w.step({"r": u}, 30)
+    dt, n = w.config.physics_dt_s, 30 * w.config.substeps
+    g = w._lag_gain
+    k = np.arange(1, n + 1)
+    want = 0.5 / v.mass.mass_kg * dt * float((1.0 - (1.0 - g) ** k).sum())
+    assert w.truth("r").velocity_m_s[0] == pytest.approx(want, rel=1e-12)
+    assert 0.0 < want < 0.5 / v.mass.mass_kg * 30 * w.config.control_period_s
+
+
 def test_lift_off_and_tipping_are_reported_once_per_episode():
     """A low gravity (a testbed's weight relief, say) makes the limits reachable by the
     rotors: N = m g - F_up, tipping when |M_h| > N r_pad, lift-off when N <= 0."""
