@@ -90,6 +90,7 @@ from robot_agent.agent_core import (
     StackView,
 )
 from robot_agent.agent_status import JobReport, StatusInputs, status_of
+from robot_agent.allocation import PlaneConstraint
 from robot_agent.autopilot import (
     Autopilot,
     AutopilotParams,
@@ -155,6 +156,7 @@ class AgentOptions:
     sensor_timeout_s : no sensors for this long -> mode ``no_sensors``, health degraded, s.
     describe_timeout_s : longest wait at start for the simulator's describe reply, s.
     await_task : declare the liveliness token only once a first task is accepted.
+    planar : fly in planar mode (an air-bearing table: :class:`PlaneConstraint`).
     """
 
     robot_id: str
@@ -164,6 +166,7 @@ class AgentOptions:
     sensor_timeout_s: float = DEFAULT_SENSOR_TIMEOUT_S
     describe_timeout_s: float = DEFAULT_DESCRIBE_TIMEOUT_S
     await_task: bool = False
+    planar: bool = False
 
     def __post_init__(self) -> None:
         try:
@@ -265,7 +268,10 @@ class Agent:
         self.control_period_s = float(control_period_s)
         self.sensor_noise = sensor_noise
         self.stop = stop or threading.Event()
-        self.params = AutopilotParams(controller=options.controller)  # type: ignore[arg-type]
+        self.params = AutopilotParams(
+            controller=options.controller,  # type: ignore[arg-type]
+            plane=PlaneConstraint() if options.planar else None,
+        )
         self.flight = Flight(self._new_autopilot())
         self._last_reported: tuple[str, int] = ("none", 0)
         self._last_tick: int | None = None
@@ -851,6 +857,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="declare the liveliness token (which the lockstep sim waits for before "
         "tick 0) only once a first task is accepted, so a scripted route starts at tick 0",
     )
+    parser.add_argument(
+        "--planar",
+        action="store_true",
+        help="planar mode: the robot floats on an air-bearing table (in-plane force and "
+        'yaw torque only; the simulator\'s [world] kind = "planar")',
+    )
     net.add_net_arguments(parser)
 
 
@@ -863,6 +875,7 @@ def options_from_args(args: argparse.Namespace) -> AgentOptions:
         sensor_timeout_s=args.sensor_timeout_s,
         describe_timeout_s=args.describe_timeout_s,
         await_task=bool(args.await_task),
+        planar=bool(args.planar),
     )
 
 
