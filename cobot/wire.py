@@ -68,12 +68,27 @@ import dataclasses
 import itertools
 import math
 import re
-from collections.abc import Callable, Iterator, Mapping, Sequence
-from dataclasses import dataclass
-from typing import Any, ClassVar, NamedTuple, TypeVar
+import sys
+import types
+from collections.abc import Callable, Iterator, Sequence
+from typing import (
+    Annotated,
+    Any,
+    ClassVar,
+    Literal,
+    NamedTuple,
+    TypeVar,
+    Union,
+    get_args,
+    get_origin,
+    get_type_hints,
+)
 
 import msgpack
+import msgspec
+import msgspec.inspect
 import numpy as np
+from msgspec import Meta
 
 from cobot.conventions import DEFAULT_KEY_ROOT
 from cobot.vehicle import MassProperties, Port, Rotor, Vehicle
@@ -363,359 +378,623 @@ class Keys:
 
 
 # ---------------------------------------------------------------------------
-# Field specs: one check per field, shared by construction and decoding
+# Field types: msgspec constraints, checked by msgspec's decoder in C
 # ---------------------------------------------------------------------------
 
-_NO_DEFAULT: Any = dataclasses.MISSING
+_FMAX = sys.float_info.max
 
 
-def _tname(v: object) -> str:
-    return "nil" if v is None else type(v).__name__
+class _Mark:
+    """A check msgspec's constraints cannot express, run by :meth:`Struct.__post_init__`."""
+
+    __slots__ = ()
+
+    def __repr__(self) -> str:
+        return type(self).__name__
 
 
-def _number(x: object, name: str) -> float:
-    t = type(x)
-    if t is bool or t is np.bool_ or not isinstance(x, (int, float, np.integer, np.floating)):
-        raise WireError(f"{name}: expected a number, got {_tname(x)}")
-    try:
-        f = float(x)
-    except OverflowError:  # a Python int beyond float range
-        raise WireError(f"{name}: {x} is not finite as a float") from None
-    if not math.isfinite(f):
-        raise WireError(f"{name}: {f} is not finite")
-    return f
+class _Unit(_Mark):
+    """The vector has unit norm within :data:`QUAT_NORM_TOL`."""
 
 
-def _as_seq(v: object, name: str) -> Sequence[Any]:
-    if type(v) is tuple or type(v) is list:
-        return v  # type: ignore[return-value]
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    raise WireError(f"{name}: expected an array, got {_tname(v)}")
+class _Unique(_Mark):
+    """No item appears twice."""
 
 
-class Spec:
-    """How one field is checked and encoded.
+class _IsId(_Mark):
+    """An id (:data:`ID_PATTERN`): checked in Python, about 10x faster than msgspec's regex."""
 
-    ``check(value, name)`` returns the canonical Python value or raises
-    :class:`WireError` naming ``name``; ``encode(value)`` returns what msgpack packs.
+
+class _AsVehicle(_Mark):
+    """A :class:`VehicleMap` on the wire, held as a :class:`~cobot.vehicle.Vehicle`."""
+
+
+_UNIT, _UNIQUE, _AS_VEHICLE, _IS_ID = _Unit(), _Unique(), _AsVehicle(), _IsId()
+_ID_CHARS = "ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789_-"
+
+#: A finite float (the bounds refuse inf and nan).
+Finite = Annotated[float, Meta(ge=-_FMAX, le=_FMAX)]
+#: A finite float >= 0 (times, durations, errors, costs, energies).
+NonNeg = Annotated[float, Meta(ge=0.0, le=_FMAX)]
+#: A finite float > 0 (speeds, time steps, radii, tolerances).
+Positive = Annotated[float, Meta(gt=0.0, le=_FMAX)]
+#: A float in [0, 1] (state of charge, saturation, efficiency).
+Fraction = Annotated[float, Meta(ge=0.0, le=1.0)]
+#: A tick or a counter: an integer in [0, 2**63).
+Tick = Annotated[int, Meta(ge=0, le=_MAX_TICK)]
+# (?!\n)$: "$" alone would let a trailing newline through (Python and JSON Schema agree on this).
+_ID_RE = f"^{ID_PATTERN.pattern}(?!\\n)$"
+_TOKEN_RE = f"^{TOKEN_PATTERN.pattern}(?!\\n)$"
+#: An id (:data:`ID_PATTERN`), safe as one key-expression chunk.
+Id = Annotated[
+    str, Meta(max_length=64, extra_json_schema={"minLength": 1, "pattern": _ID_RE}), _IS_ID
+]
+#: A short lower-case word (:data:`TOKEN_PATTERN`) for open-ended modes and kinds.
+Token = Annotated[str, Meta(max_length=32, pattern=_TOKEN_RE)]
+#: Free text (reasons, names).
+Text = Annotated[str, Meta(max_length=MAX_STR_LEN)]
+ShortText = Annotated[str, Meta(max_length=128)]
+Vec3 = tuple[Finite, Finite, Finite]
+#: A unit quaternion ``(w, x, y, z)`` (norm within :data:`QUAT_NORM_TOL` of 1; not renormalised).
+Quat = Annotated[tuple[Finite, Finite, Finite, Finite], _UNIT]
+Vec = tuple[float, ...]
+Mat = tuple[tuple[float, ...], ...]
+
+
+def rows(item: Any, max_len: int = MAX_ARRAY_LEN, min_len: int = 0) -> Any:
+    """An array of up to ``max_len`` items of type ``item``, held as a tuple."""
+    return Annotated[tuple[item, ...], Meta(min_length=min_len, max_length=max_len)]
+
+
+def ids(max_len: int = MAX_ARRAY_LEN, min_len: int = 0) -> Any:
+    """Distinct ids."""
+    return Annotated[tuple[Id, ...], Meta(min_length=min_len, max_length=max_len), _UNIQUE]
+
+
+def integer(lo: int = 0, hi: int = _MAX_TICK) -> Any:
+    """An integer in ``[lo, hi]``."""
+    return Annotated[int, Meta(ge=lo, le=hi)]
+
+
+def number(lo: float = -_FMAX, hi: float = _FMAX) -> Any:
+    """A finite float in ``[lo, hi]``."""
+    return Annotated[float, Meta(ge=lo, le=hi)]
+
+
+def _detail() -> Any:
+    scalar = None | bool | int | Finite | Text
+    key = Annotated[str, Meta(min_length=1, max_length=64)]
+    return Annotated[dict[key, scalar | rows(scalar, MAX_MAP_LEN)], Meta(max_length=MAX_MAP_LEN)]
+
+
+#: A small map of string keys to scalars or flat lists of scalars (no nested maps).
+Detail = _detail()
+
+
+# ---------------------------------------------------------------------------
+# Structs and messages
+# ---------------------------------------------------------------------------
+
+
+class _Layout(NamedTuple):
+    """What :meth:`Struct.__post_init__` checks of one class, computed once."""
+
+    units: tuple[str, ...]  # unit-norm vectors
+    unit_rows: tuple[str, ...]  # arrays of unit-norm vectors
+    unique: tuple[str, ...]
+    vehicles: tuple[str, ...]
+    check: Callable[[Any], None] | None  # the decode-time checks
+    plain: bool  # encoded through _plain (it holds vehicles, maybe nested)
+    defaults: tuple[tuple[str, Any], ...]  # (field, default) for _plain's omissions
+
+
+_LAYOUTS: dict[type, _Layout] = {}
+
+
+class _Checks(dict[type, Callable[[Any], None] | None]):
+    def __missing__(self, cls: type) -> Callable[[Any], None] | None:
+        return _layout(cls).check
+
+
+_CHECKS = _Checks()
+_UNBUILT: Any = object()
+_NOTHING: Any = msgspec.NODEFAULT
+
+
+def _marks(hint: Any) -> tuple[set[type], set[type], Any]:
+    """(marks on the field, marks on its items, the bare type) of a field's type hint."""
+    if get_origin(hint) in (Union, types.UnionType):
+        hint = next(a for a in get_args(hint) if a is not type(None))
+    own: set[type] = set()
+    if get_origin(hint) is Annotated:
+        hint, *meta = get_args(hint)
+        own = {type(m) for m in meta if isinstance(m, _Mark)}
+    items: set[type] = set()
+    args = get_args(hint) if get_origin(hint) is tuple else ()
+    if len(args) == 2 and args[1] is Ellipsis and get_origin(args[0]) is Annotated:
+        items = {type(m) for m in get_args(args[0])[1:] if isinstance(m, _Mark)}
+    return own, items, hint
+
+
+def _layout(cls: type) -> _Layout:
+    lay = _LAYOUTS.get(cls)
+    if lay is not None:
+        return lay
+    hints = get_type_hints(cls, include_extras=True)
+    units, unit_rows, unique, vehicles, nested = [], [], [], [], []
+    idents, ident_rows = [], []
+    for name in cls.__struct_fields__:  # type: ignore[attr-defined]
+        own, items, bare = _marks(hints[name])
+        if _IsId in own:
+            idents.append(name)
+        if _IsId in items:
+            ident_rows.append(name)
+        if _Unit in own:
+            units.append(name)
+        if _Unit in items:
+            unit_rows.append(name)
+        if _Unique in own:
+            unique.append(name)
+        if _AsVehicle in own:
+            vehicles.append(name)
+        for t in (bare, *get_args(bare)):
+            if isinstance(t, type) and issubclass(t, Struct) and t is not cls:
+                nested.append(t)
+    plain = bool(vehicles) or any(_layout(t).plain for t in nested)
+    defaults = tuple(
+        (f.name, f.default if f.default is not _NOTHING else f.default_factory())
+        for f in msgspec.structs.fields(cls)
+        if not f.required
+    )
+    check = _checker(
+        cls,
+        tuple(idents),
+        tuple(ident_rows),
+        tuple(units),
+        tuple(unit_rows),
+        tuple(unique),
+        tuple(vehicles),
+        cls.validate is not Struct.validate,
+    )
+    lay = _LAYOUTS[cls] = _Layout(
+        tuple(units), tuple(unit_rows), tuple(unique), tuple(vehicles), check, plain, defaults
+    )
+    _CHECKS[cls] = check
+    _dataclass_shim(cls)
+    return lay
+
+
+def _dataclass_shim(cls: type) -> None:
+    # ``dataclasses.replace(msg, field=...)`` is used across the code on messages
+    # (they were dataclasses): give it the field table it reads. The replaced copy
+    # goes through __init__, so it is validated like any construction.
+    table = {}
+    for name in cls.__struct_fields__:  # type: ignore[attr-defined]
+        f = dataclasses.field()
+        f.name = name
+        f._field_type = dataclasses._FIELD  # type: ignore[attr-defined]
+        table[name] = f
+    cls.__dataclass_fields__ = table  # type: ignore[attr-defined]
+
+
+def _field_error(name: str, reason: str) -> WireError:
+    # The marker makes the error read "<struct>.<name>: reason" once msgspec has
+    # prefixed it with the struct's path (see _reason).
+    return WireError(f"\x1f{name}: {reason}")
+
+
+class _StructMeta(msgspec.StructMeta):
+    """Construction goes through :func:`_construct` (decoding does not call it)."""
+
+    def __call__(cls, *args: Any, **kwargs: Any) -> Any:
+        if args:  # positional values (pickle passes them): in field order
+            kwargs.update(zip(cls.__struct_fields__, args, strict=False))  # type: ignore[attr-defined]
+        return _construct(cls, kwargs)  # type: ignore[arg-type]
+
+
+class Struct(
+    msgspec.Struct,
+    metaclass=_StructMeta,
+    frozen=True,
+    kw_only=True,
+    forbid_unknown_fields=True,
+    omit_defaults=True,
+):
+    """Base of the frozen structs that travel in messages (maps on the wire).
+
+    Fields are typed with msgspec constraints (:data:`Finite`, :data:`Id`,
+    :data:`Quat`, :func:`rows`, ...); :meth:`validate` checks across fields.
+    Constructing one validates it like decoding does (and canonicalises numpy
+    values and lists into floats and tuples), so a struct that exists is valid.
     """
 
-    __slots__ = ()
+    def __post_init__(self) -> None:
+        """Hot path (every struct of every decoded message, and construction, which
+        decodes too): the checks msgspec's constraints cannot express."""
+        check = _CHECKS[type(self)]
+        if check is not None:
+            check(self)
 
-    def check(self, value: object, name: str) -> Any:
-        raise NotImplementedError
-
-    def encode(self, value: Any) -> Any:
-        return value
+    def validate(self) -> None:
+        """Checks across fields; raise :class:`WireError` with the reason."""
 
 
-class Int(Spec):
-    __slots__ = ("lo", "hi")
+def _unit_error(name: str, norm: float) -> WireError:
+    return _field_error(name, f"norm {norm:.6g} is not 1 (tolerance {QUAT_NORM_TOL})")
 
-    def __init__(self, lo: int = 0, hi: int = _MAX_TICK) -> None:
-        self.lo, self.hi = lo, hi
 
-    def check(self, value: object, name: str) -> int:
-        if type(value) is not int:
-            if isinstance(value, np.integer):
-                value = int(value)
+def _check_unit_rows(v: Mat, name: str) -> None:
+    norms = list(itertools.starmap(math.hypot, v))
+    if 1.0 - QUAT_NORM_TOL <= min(norms) and max(norms) <= 1.0 + QUAT_NORM_TOL:
+        return
+    for i, norm in enumerate(norms):  # only to name the bad row
+        if abs(norm - 1.0) > QUAT_NORM_TOL:
+            raise _unit_error(f"{name}[{i}]", norm)
+
+
+def _not_an_id(name: str, v: object) -> WireError:
+    return _field_error(name, f"{_short(v)} is not an id (1-64 characters of A-Z a-z 0-9 _ -)")
+
+
+def _check_id_rows(v: tuple[str, ...], name: str) -> None:
+    # strip() leaves something iff a character is not an id character
+    if "".join(v).strip(_ID_CHARS) or "" in v:
+        i = next(i for i, x in enumerate(v) if not x or x.strip(_ID_CHARS))
+        raise _not_an_id(f"{name}[{i}]", v[i])
+
+
+def _duplicate(name: str, v: tuple[Any, ...]) -> WireError:
+    dup = next(x for x in v if v.count(x) > 1)
+    return _field_error(name, f"{dup!r} appears more than once")
+
+
+def _checker(
+    cls: type,
+    idents: tuple[str, ...],
+    ident_rows: tuple[str, ...],
+    units: tuple[str, ...],
+    unit_rows: tuple[str, ...],
+    unique: tuple[str, ...],
+    vehicles: tuple[str, ...],
+    validate: bool,
+) -> Callable[[Any], None] | None:
+    """The decode-time checks of one struct class as one generated function (None:
+    nothing to check). Hot path: straight-line code per field, no loops over names,
+    measured 0.3 us less per message than a generic loop (benchmarks/wire.py)."""
+    body: list[str] = []
+    for n in idents:  # strip() leaves something iff a character is not an id character
+        body += [
+            f"v = obj.{n}",
+            f"if v is not None and (not v or v.strip(chars)): raise bad_id({n!r}, v)",
+        ]
+    for n in ident_rows:
+        body += [f"v = obj.{n}", f"if v: check_id_rows(v, {n!r})"]
+    for n in units:
+        body += [
+            f"v = obj.{n}",
+            "if v is not None:",
+            "    norm = hypot(*v)",
+            f"    if not lo <= norm <= hi: raise unit_error({n!r}, norm)",
+        ]
+    for n in unit_rows:
+        body += [f"v = obj.{n}", f"if v: check_unit_rows(v, {n!r})"]
+    for n in unique:
+        body += [f"v = obj.{n}", f"if v and len(set(v)) != len(v): raise duplicate({n!r}, v)"]
+    for n in vehicles:
+        body += [f"v = obj.{n}", f"if isinstance(v, VehicleMap): set_(obj, {n!r}, vehicle_of(v))"]
+    if validate:
+        body.append("validate(obj)")
+    if not body:
+        return None
+    scope: dict[str, Any] = {
+        "chars": _ID_CHARS,
+        "hypot": math.hypot,
+        "lo": 1.0 - QUAT_NORM_TOL,
+        "hi": 1.0 + QUAT_NORM_TOL,
+        "bad_id": _not_an_id,
+        "check_id_rows": _check_id_rows,
+        "unit_error": _unit_error,
+        "check_unit_rows": _check_unit_rows,
+        "duplicate": _duplicate,
+        "VehicleMap": VehicleMap,
+        "set_": msgspec.structs.force_setattr,
+        "vehicle_of": _vehicle_of,
+        "validate": cls.validate,
+    }
+    exec("def check(obj):\n" + "".join(f"    {line}\n" for line in body), scope)
+    return scope["check"]  # type: ignore[no-any-return]
+
+
+def _canon_hook(x: object) -> object:
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, Vehicle):
+        return vehicle_to_wire(x)
+    raise TypeError(f"cannot send a {type(x).__name__}")
+
+
+_CANON_ENC = msgspec.msgpack.Encoder(enc_hook=_canon_hook)
+_ENC = msgspec.msgpack.Encoder()
+_STRUCT_DECODERS: dict[type, msgspec.msgpack.Decoder[Any]] = {}
+
+
+def _struct_decoder(cls: type[S]) -> msgspec.msgpack.Decoder[S]:
+    dec = _STRUCT_DECODERS.get(cls)
+    if dec is None:
+        dec = _STRUCT_DECODERS[cls] = msgspec.msgpack.Decoder(cls)
+    return dec
+
+
+def _plain(x: Any) -> Any:
+    """What msgspec encodes for ``x``, with vehicles as :func:`vehicle_to_wire` maps."""
+    if isinstance(x, Struct):
+        cls = type(x)
+        cfg = cls.__struct_config__
+        out: dict[str, Any] = {} if cfg.tag is None else {cfg.tag_field: cfg.tag}
+        skip = dict(_layout(cls).defaults)
+        for name in cls.__struct_fields__:
+            v = getattr(x, name)
+            d = skip.get(name, _NOTHING)
+            if d is _NOTHING or not (v is d or (type(v) is type(d) and v == d)):
+                out[name] = _plain(v)
+        return out
+    if isinstance(x, Vehicle):
+        return vehicle_to_wire(x)
+    if isinstance(x, (tuple, list)):
+        return [_plain(y) for y in x]
+    if isinstance(x, dict):
+        return {k: _plain(y) for k, y in x.items()}
+    return x
+
+
+def _construct(cls: type[S], fields: dict[str, Any]) -> S:
+    """A struct built from keyword values, validated by a msgspec round trip:
+    numpy values and lists become floats and tuples, and every check of
+    decoding applies, with the same errors."""
+    lay = _layout(cls)
+    if lay.plain:
+        fields = {k: _plain(v) for k, v in fields.items()}
+    if issubclass(cls, Message):
+        fields["schema"] = cls.SCHEMA
+    try:
+        data = _CANON_ENC.encode(fields)
+    except (TypeError, OverflowError) as exc:
+        raise WireError(f"{_prefix(cls) or cls.__name__}: {exc}") from None
+    try:
+        return _struct_decoder(cls).decode(data)
+    except msgspec.ValidationError as exc:
+        raise _wire_error(cls, exc, data, msgspec.msgpack.decode) from None
+
+
+# ---------------------------------------------------------------------------
+# Errors: msgspec's reasons in the words of this protocol, naming the field path
+# ---------------------------------------------------------------------------
+
+_KINDS = {
+    "float": "a number",
+    "int": "an integer",
+    "str": "a string",
+    "bool": "a boolean",
+    "array": "an array",
+    "object": "a map",
+    "null": "nil",
+    "None": "nil",
+}
+_GOT_NAMES = {"object": "map", "None": "nil", "null": "nil"}
+_PATTERNS = {
+    _ID_RE: "an id (1-64 characters of A-Z a-z 0-9 _ -)",
+    _TOKEN_RE: "a lower-case word ([a-z][a-z0-9_]{0,31})",
+}
+_SEG = re.compile(r"\.([^.\[]+)|\[(\d+|\.\.\.)\]")
+_BOUND = re.compile(r"Expected `(?:float|int)` (>=|<=|>|<) (\S+)")
+_LENGTH = re.compile(r"Expected `(array|object|str)` of length (>=|<=)? ?(\d+)(?:, got (\d+))?")
+_GOT = re.compile(r"Expected `([^`]+)`, got `([^`]+)`")
+
+
+def _prefix(cls: type) -> str:
+    return getattr(cls, "TYPE", "")
+
+
+def _segments(path: str) -> list[str | int]:
+    return [
+        m[1] if m[1] is not None else (int(m[2]) if m[2] != "..." else -1)
+        for m in _SEG.finditer(path)
+    ]
+
+
+def _value_at(data: Any, loads: Callable[[Any], Any], segs: list[str | int]) -> Any:
+    """The raw value at a path of the payload (only on the error path), or _NOTHING."""
+    if data is None:
+        return _NOTHING
+    try:
+        v = loads(data)
+        for s in segs:
+            v = v[s] if s != -1 else _NOTHING
+            if v is _NOTHING:
+                break
+        return v
+    except Exception:
+        return _NOTHING
+
+
+def _type_at(cls: type, segs: list[str | int]) -> Any:
+    """msgspec's type info at a path (for the choices of an enumeration), or None."""
+    try:
+        t: Any = msgspec.inspect.type_info(cls)
+        for s in segs:
+            if isinstance(t, msgspec.inspect.UnionType):
+                t = next(a for a in t.types if not isinstance(a, msgspec.inspect.NoneType))
+            if isinstance(t, msgspec.inspect.DictType):
+                t = t.value_type
+            elif isinstance(s, str):
+                t = next(f.type for f in t.fields if f.encode_name == s)
+            elif isinstance(t, msgspec.inspect.TupleType):
+                t = t.item_types[s]
             else:
-                raise WireError(f"{name}: expected an integer, got {_tname(value)}")
-        if not self.lo <= value <= self.hi:  # type: ignore[operator]
-            raise WireError(f"{name}: {value} is outside [{self.lo}, {self.hi}]")
-        return value  # type: ignore[return-value]
+                t = t.item_type
+        if isinstance(t, msgspec.inspect.UnionType):
+            t = next(a for a in t.types if not isinstance(a, msgspec.inspect.NoneType))
+        return t
+    except Exception:
+        return None
 
 
-class Float(Spec):
-    """A finite float in ``[lo, hi]`` (``lo`` excluded when ``positive``)."""
-
-    __slots__ = ("lo", "hi", "positive")
-
-    def __init__(self, lo: float = -math.inf, hi: float = math.inf, positive: bool = False) -> None:
-        self.lo, self.hi, self.positive = lo, hi, positive
-
-    def check(self, value: object, name: str) -> float:
-        f = _number(value, name)
-        if not self.lo <= f <= self.hi:
-            raise WireError(f"{name}: {f} is outside [{self.lo}, {self.hi}]")
-        if self.positive and f <= 0:
-            raise WireError(f"{name}: {f} is not > 0")
-        return f
+def _bounds(value: Any, cls: type, segs: list[str | int], op: str, bound: str) -> str:
+    if isinstance(value, float) and not math.isfinite(value):
+        return f"{value} is not finite"
+    t = _type_at(cls, segs)
+    if value is _NOTHING or t is None:
+        return f"value is not {op} {bound}"
+    if t.gt is not None and value <= t.gt:
+        return f"{value} is not > {t.gt}"
+    lo = t.ge if t.ge is not None else t.gt
+    hi = t.le if t.le is not None else t.lt
+    lo = -math.inf if lo is None or lo == -_FMAX else lo
+    hi = math.inf if hi is None or hi == _FMAX else hi
+    return f"{value} is outside [{lo}, {hi}]"
 
 
-class Bool(Spec):
-    __slots__ = ()
-
-    def check(self, value: object, name: str) -> bool:
-        if type(value) is not bool:
-            raise WireError(f"{name}: expected a boolean, got {_tname(value)}")
-        return value
-
-
-class Str(Spec):
-    """A string, optionally matching a pattern or one of ``choices``."""
-
-    __slots__ = ("max_len", "pattern", "choices", "what")
-
-    def __init__(
-        self,
-        max_len: int = MAX_STR_LEN,
-        pattern: re.Pattern[str] | None = None,
-        choices: Sequence[str] | None = None,
-        what: str = "",
-    ) -> None:
-        self.max_len, self.pattern, self.what = max_len, pattern, what
-        self.choices = None if choices is None else tuple(choices)
-
-    def check(self, value: object, name: str) -> str:
-        if type(value) is not str:
-            raise WireError(f"{name}: expected a string, got {_tname(value)}")
-        if len(value) > self.max_len:
-            raise WireError(f"{name}: string of {len(value)} characters exceeds {self.max_len}")
-        if self.choices is not None and value not in self.choices:
-            raise WireError(f"{name}: {value!r} is not one of {', '.join(self.choices)}")
-        if self.pattern is not None and not self.pattern.fullmatch(value):
-            raise WireError(f"{name}: {value!r} is not {self.what or self.pattern.pattern}")
-        return value
-
-
-_ID = Str(64, ID_PATTERN, what="an id (1-64 characters of A-Z a-z 0-9 _ -)")
-_TOKEN = Str(32, TOKEN_PATTERN, what="a lower-case word ([a-z][a-z0-9_]{0,31})")
+def _reason(what: str, value: Any, cls: type, segs: list[str | int]) -> str:
+    m = _BOUND.fullmatch(what)
+    if m:
+        return _bounds(value, cls, segs, m[1], m[2])
+    m = _LENGTH.fullmatch(what)
+    if m:
+        kind = {"str": "characters", "object": "entries"}.get(m[1], "items")
+        got = m[4] if m[4] is not None else (len(value) if value is not _NOTHING else "?")
+        if m[1] == "str" and m[2] == "<=":
+            return f"string of {got} characters exceeds {m[3]}"
+        t = _type_at(cls, segs)
+        if m[2] and getattr(t, "max_length", None) is not None:
+            return f"expected {t.min_length or 0} to {t.max_length} {kind}, got {got}"
+        return f"expected {m[2] + ' ' if m[2] else ''}{m[3]} {kind}, got {got}"
+    if what.startswith("Expected `str` matching regex "):
+        regex = what[len("Expected `str` matching regex ") :].strip("'").replace("\\\\", "\\")
+        return f"{value!r} is not {_PATTERNS.get(regex, 'matching ' + regex)}"
+    m = _GOT.fullmatch(what)
+    if m:
+        want = " or ".join(_KINDS.get(k, k) for k in m[1].split(" | "))
+        return f"expected {want}, got {_GOT_NAMES.get(m[2], m[2])}"
+    if what.startswith("Invalid enum value "):
+        t = _type_at(cls, segs)
+        values = getattr(t, "values", None)
+        choices = f" one of {', '.join(map(str, values))}" if values else " an allowed value"
+        return f"{what[len('Invalid enum value ') :]} is not{choices}"
+    for start, say in (
+        ("Object missing required field ", "missing field"),
+        ("Object contains unknown field ", "unknown field"),
+    ):
+        if what.startswith(start):
+            return f"{say} '{what[len(start) :].strip('`')}'"
+    return what
 
 
-class Floats(Spec):
-    """A vector of ``n_min..n_max`` finite floats, optionally of unit norm."""
-
-    __slots__ = ("n_min", "n_max", "lo", "hi", "unit")
-
-    def __init__(
-        self,
-        n_min: int,
-        n_max: int | None = None,
-        lo: float = -math.inf,
-        hi: float = math.inf,
-        unit: bool = False,
-    ) -> None:
-        self.n_min, self.n_max = n_min, n_min if n_max is None else n_max
-        self.lo, self.hi, self.unit = lo, hi, unit
-
-    def _shape(self) -> str:
-        if self.n_min == self.n_max:
-            return f"{self.n_min} numbers"
-        return f"{self.n_min} to {self.n_max} numbers"
-
-    def check(self, value: object, name: str) -> tuple[float, ...]:
-        if (
-            type(value) is tuple
-            and self.n_min <= len(value) <= self.n_max
-            and set(map(type, value)) == {float}
-            # A finite sum means no inf or nan (an overflow just takes the slow path).
-            and math.isfinite(sum(value))
-        ):
-            out: tuple[float, ...] = value
-        else:  # slow path: converts ints and numpy values, and names the bad element
-            v = _as_seq(value, name)
-            if not self.n_min <= len(v) <= self.n_max:
-                raise WireError(f"{name}: expected {self._shape()}, got {len(v)}")
-            out = tuple(
-                x if type(x) is float and math.isfinite(x) else _number(x, f"{name}[{i}]")
-                for i, x in enumerate(v)
-            )
-        if out and (self.lo > -math.inf or self.hi < math.inf):
-            if min(out) < self.lo or max(out) > self.hi:
-                i, x = next((i, x) for i, x in enumerate(out) if not self.lo <= x <= self.hi)
-                raise WireError(f"{name}[{i}]: {x} is outside [{self.lo}, {self.hi}]")
-        if self.unit:
-            norm = math.hypot(*out)
-            if abs(norm - 1.0) > QUAT_NORM_TOL:
-                raise WireError(f"{name}: norm {norm:.6g} is not 1 (tolerance {QUAT_NORM_TOL})")
-        return out
+def _short(v: object) -> str:
+    r = repr(v)
+    return r if len(r) <= 80 else r[:77] + "..."
 
 
-class Matrix(Spec):
-    """An array of rows, each ``cols`` finite floats (unit norm rows if ``unit``)."""
-
-    __slots__ = ("row", "max_rows", "min_rows")
-
-    def __init__(
-        self, cols: int, max_rows: int = MAX_ARRAY_LEN, min_rows: int = 0, unit: bool = False
-    ) -> None:
-        self.row = Floats(cols, unit=unit)
-        self.max_rows, self.min_rows = max_rows, min_rows
-
-    def check(self, value: object, name: str) -> tuple[tuple[float, ...], ...]:
-        v = _as_seq(value, name)
-        if not self.min_rows <= len(v) <= self.max_rows:
-            raise WireError(
-                f"{name}: expected {self.min_rows} to {self.max_rows} rows, got {len(v)}"
-            )
-        if type(v) is tuple and self._fast_ok(v):
-            return v  # type: ignore[return-value]
-        # Slow path: converts ints and numpy values, and names the bad element.
-        row = self.row.check
-        return tuple(row(r, f"{name}[{i}]") for i, r in enumerate(v))
-
-    def _fast_ok(self, v: tuple[Any, ...]) -> bool:
-        """True when ``v`` is already canonical: tuples of ``cols`` finite floats."""
-        cols = self.row.n_min
-        if not v:
-            return True
-        # set(map(...)) iterates in C: a few microseconds for a hundred rows.
-        if set(map(type, v)) != {tuple} or set(map(len, v)) != {cols}:
-            return False
-        if set(map(type, itertools.chain.from_iterable(v))) != {float}:
-            return False
-        # A finite sum means no inf or nan (an overflow only sends us to the slow path).
-        if not math.isfinite(sum(itertools.chain.from_iterable(v))):
-            return False
-        if self.row.unit:
-            a = np.array(v)
-            norms = np.sqrt(np.einsum("ij,ij->i", a, a))
-            return bool(np.all(np.abs(norms - 1.0) <= QUAT_NORM_TOL))
-        return True
+def _flat_scalar(v: object) -> bool:
+    if isinstance(v, float):
+        return math.isfinite(v)
+    return v is None or isinstance(v, (bool, int, str))
 
 
-class Seq(Spec):
-    """An array of up to ``max_len`` items, each checked by ``item``."""
-
-    __slots__ = ("item", "max_len", "min_len", "unique")
-
-    def __init__(
-        self, item: Spec, max_len: int = MAX_ARRAY_LEN, min_len: int = 0, unique: bool = False
-    ) -> None:
-        self.item, self.max_len, self.min_len, self.unique = item, max_len, min_len, unique
-
-    def check(self, value: object, name: str) -> tuple[Any, ...]:
-        v = _as_seq(value, name)
-        if not self.min_len <= len(v) <= self.max_len:
-            raise WireError(
-                f"{name}: expected {self.min_len} to {self.max_len} items, got {len(v)}"
-            )
-        if type(v) is tuple and self._fast_ok(v):
-            out = v
-        else:  # slow path: converts, and names the bad item
-            out = tuple(self.item.check(x, f"{name}[{i}]") for i, x in enumerate(v))
-        if self.unique and len(set(out)) != len(out):
-            dup = next(x for x in out if out.count(x) > 1)
-            raise WireError(f"{name}: {dup!r} appears more than once")
-        return out
-
-    def _fast_ok(self, v: tuple[Any, ...]) -> bool:
-        """True when ``v`` is tuple of strings the item spec accepts as they are."""
-        item = self.item
-        if not v or type(item) is not Str or item.choices is not None:
-            return False
-        if set(map(type, v)) != {str} or max(map(len, v)) > item.max_len:
-            return False
-        return item.pattern is None or all(map(item.pattern.fullmatch, v))
-
-    def encode(self, value: Any) -> Any:
-        enc = self.item.encode
-        return [enc(x) for x in value]
+def _name_key(path: str, data: Any, loads: Callable[[Any], Any], cls: type) -> str:
+    """``detail[...]`` -> ``detail.<key>``: the first key whose value is not a scalar
+    or a flat list of scalars, or not a number in a map of numbers (msgspec does
+    not say which key it was)."""
+    head, _, tail = path.partition("[...]")
+    d = _value_at(data, loads, _segments(head))
+    t = _type_at(cls, _segments(head))
+    numbers = isinstance(getattr(t, "value_type", None), msgspec.inspect.FloatType)
+    if isinstance(d, dict):
+        for k, v in d.items():
+            if numbers:
+                ok = type(v) in (int, float) and math.isfinite(v)
+            else:
+                ok = _flat_scalar(v) or (isinstance(v, (list, tuple)) and all(map(_flat_scalar, v)))
+            if not ok:
+                return f"{head}.{k}{tail}"
+    return path
 
 
-def _detail_value(x: object, name: str, in_list: bool = False) -> object:
-    t = type(x)
-    if x is None or t is bool:
-        return x
-    if t is int or isinstance(x, np.integer):
-        if not -(2**63) <= x < 2**64:  # type: ignore[operator]
-            raise WireError(f"{name}: {x} does not fit in 64 bits")
-        return int(x)  # type: ignore[call-overload]
-    if t is str:
-        return Str().check(x, name)
-    if isinstance(x, (float, np.floating)):
-        return _number(x, name)
-    if t is list or t is tuple or isinstance(x, Mapping):
-        if in_list:
-            raise WireError(f"{name}: nested lists or maps are not allowed")
-        if isinstance(x, Mapping):
-            raise WireError(f"{name}: maps are not allowed in a detail map")
-        if len(x) > MAX_MAP_LEN:  # type: ignore[arg-type]
-            raise WireError(f"{name}: list of {len(x)} items exceeds {MAX_MAP_LEN}")  # type: ignore[arg-type]
-        return tuple(_detail_value(y, f"{name}[{i}]", True) for i, y in enumerate(x))  # type: ignore[arg-type]
-    raise WireError(f"{name}: expected nil, bool, int, float, string or list, got {_tname(x)}")
-
-
-class Detail(Spec):
-    """A small map of string keys to scalars (or flat lists of scalars)."""
-
-    __slots__ = ()
-
-    def check(self, value: object, name: str) -> dict[str, object]:
-        if not isinstance(value, Mapping):
-            raise WireError(f"{name}: expected a map, got {_tname(value)}")
-        if len(value) > MAX_MAP_LEN:
-            raise WireError(f"{name}: map of {len(value)} entries exceeds {MAX_MAP_LEN}")
-        out: dict[str, object] = {}
-        for k, x in value.items():
-            if type(k) is not str or not 0 < len(k) <= 64:
-                raise WireError(f"{name}: key {k!r} is not a string of 1-64 characters")
-            out[k] = _detail_value(x, f"{name}.{k}")
-        return out
-
-
-M = TypeVar("M", bound="Struct")
-
-
-class Nested(Spec):
-    """A nested :class:`Struct` (a map on the wire)."""
-
-    __slots__ = ("cls",)
-
-    def __init__(self, cls: type[Struct]) -> None:
-        self.cls = cls
-
-    def check(self, value: object, name: str) -> Struct:
-        if isinstance(value, self.cls):
-            return value
-        if not isinstance(value, dict):
-            raise WireError(f"{name}: expected a {self.cls.__name__} map, got {_tname(value)}")
-        try:
-            return self.cls._from_map(value)
-        except _StructError as exc:
-            raise WireError(f"{name}: {exc}") from None
-        except WireError as exc:
-            raise WireError(f"{name}.{exc}") from None
-
-    def encode(self, value: Any) -> Any:
-        return value._to_map()
+def _wire_error(
+    cls: type,
+    exc: msgspec.ValidationError,
+    data: Any,
+    loads: Callable[[Any], Any],
+    prefix: str | None = None,
+) -> WireError:
+    """A :class:`WireError` naming ``<type>.<field path>`` and the reason of ``exc``."""
+    text = str(exc)
+    what, sep, where = text.rpartition(" - at `")
+    if not sep:
+        what, where = text, "$`"
+    key = where.startswith("key` in `")
+    path = where.removeprefix("key` in `").rstrip("`")[1:]  # "$.a[0].b" -> ".a[0].b"
+    if what.startswith("\x1f"):  # a field's own check in __post_init__
+        path, what = f"{path}.{what[1:].split(': ', 1)[0]}", what[1:].split(": ", 1)[1]
+    prefix = _prefix(cls) if prefix is None else prefix
+    if "[...]" in path:  # a map's value: name its key
+        path = _name_key(path, data, loads, cls)
+    segs = _segments(path)
+    name = (prefix + path) if prefix else path.lstrip(".")
+    if key:
+        reason = f"map key: {_reason(what, _NOTHING, cls, segs)}"
+    else:
+        reason = _reason(what, _value_at(data, loads, segs), cls, segs)
+    return WireError(f"{name}: {reason}" if name else reason)
 
 
 # ---------------------------------------------------------------------------
 # Vehicles on the wire
 # ---------------------------------------------------------------------------
 
-_V3 = Floats(3)
-_POS = Float(positive=True)
-_VEHICLE_FIELDS = {
-    "name": Str(128),
-    "mass_kg": _POS,
-    "com_m": _V3,
-    "inertia_kg_m2": Matrix(3, 3, 3),
-    "rotor_position_m": Matrix(3, MAX_ROTORS),
-    "rotor_axis": Matrix(3, MAX_ROTORS),
-    "rotor_spin": Seq(Int(-1, 1), MAX_ROTORS),
-    "rotor_k1_n": Seq(_POS, MAX_ROTORS),
-    "rotor_k2_nm": Seq(Float(0.0), MAX_ROTORS),
-    "port_name": Seq(Str(64), 16, unique=True),
-    "port_position_m": Matrix(3, 16),
-    "port_axis": Matrix(3, 16),
-    "radius_m": _POS,
-    "height_m": _POS,
-    "screen_axis": _V3,
-    "camera_axis": _V3,
-    "extra": Detail(),
-}
+
+class VehicleMap(Struct, kw_only=True):
+    """A :class:`~cobot.vehicle.Vehicle` as columns: one array per rotor or port
+    attribute (one row per rotor or port) rather than a list of maps, about half the bytes."""
+
+    name: ShortText
+    mass_kg: Positive
+    com_m: Vec3
+    inertia_kg_m2: tuple[Vec3, Vec3, Vec3]
+    rotor_position_m: rows(Vec3, MAX_ROTORS)
+    rotor_axis: rows(Vec3, MAX_ROTORS)
+    rotor_spin: rows(integer(-1, 1), MAX_ROTORS)
+    rotor_k1_n: rows(Positive, MAX_ROTORS)
+    rotor_k2_nm: rows(NonNeg, MAX_ROTORS)
+    port_name: Annotated[
+        tuple[Annotated[str, Meta(max_length=64)], ...], Meta(max_length=16), _UNIQUE
+    ]
+    port_position_m: rows(Vec3, 16)
+    port_axis: rows(Vec3, 16)
+    radius_m: Positive
+    height_m: Positive
+    screen_axis: Vec3
+    camera_axis: Vec3
+    extra: Annotated[
+        dict[Annotated[str, Meta(min_length=1, max_length=64)], Finite],
+        Meta(max_length=MAX_MAP_LEN),
+    ] = {}
+
+    def validate(self) -> None:
+        n = len(self.rotor_position_m)
+        for k in ("rotor_axis", "rotor_spin", "rotor_k1_n", "rotor_k2_nm"):
+            if len(getattr(self, k)) != n:
+                raise _field_error(k, f"{len(getattr(self, k))} entries but {n} rotor positions")
+        n_ports = len(self.port_name)
+        for k in ("port_position_m", "port_axis"):
+            if len(getattr(self, k)) != n_ports:
+                raise _field_error(k, f"{len(getattr(self, k))} entries but {n_ports} port names")
+        _vehicle_of(self)  # the vehicle's own checks (inertia, unit axes, spins)
 
 
 def vehicle_to_wire(v: Vehicle) -> dict[str, Any]:
-    """Compact msgpack-ready map of a :class:`cobot.vehicle.Vehicle`.
-
-    Rotors and ports are stored as columns (one array per attribute, one row
-    per rotor or port) rather than as a list of maps: about half the bytes.
-    """
+    """Compact msgpack-ready map of a :class:`cobot.vehicle.Vehicle` (a :class:`VehicleMap`)."""
     return {
         "name": v.name,
         "mass_kg": float(v.mass.mass_kg),
@@ -737,6 +1016,39 @@ def vehicle_to_wire(v: Vehicle) -> dict[str, Any]:
     }
 
 
+def _vehicle_of(f: VehicleMap) -> Vehicle:
+    try:
+        mass = MassProperties(f.mass_kg, f.com_m, f.inertia_kg_m2)
+        rotors = tuple(
+            Rotor(p, a, s, k1, k2)
+            for p, a, s, k1, k2 in zip(
+                f.rotor_position_m,
+                f.rotor_axis,
+                f.rotor_spin,
+                f.rotor_k1_n,
+                f.rotor_k2_nm,
+                strict=True,
+            )
+        )
+        ports = tuple(
+            Port(nm, p, a)
+            for nm, p, a in zip(f.port_name, f.port_position_m, f.port_axis, strict=True)
+        )
+        return Vehicle(
+            f.name,
+            mass,
+            rotors,
+            ports,
+            f.radius_m,
+            f.height_m,
+            f.screen_axis,
+            f.camera_axis,
+            {k: float(x) for k, x in f.extra.items()},
+        )
+    except (ValueError, TypeError) as exc:
+        raise WireError(str(exc)) from None
+
+
 def vehicle_from_wire(d: object, name: str = "vehicle") -> Vehicle:
     """The :class:`~cobot.vehicle.Vehicle` of a map made by :func:`vehicle_to_wire`.
 
@@ -745,391 +1057,204 @@ def vehicle_from_wire(d: object, name: str = "vehicle") -> Vehicle:
     WireError
         Naming the field when the map is malformed or describes no valid vehicle.
     """
-    if not isinstance(d, dict):
-        raise WireError(f"{name}: expected a vehicle map, got {_tname(d)}")
-    extra = set(d) - set(_VEHICLE_FIELDS)
-    if extra:
-        raise WireError(f"{name}: unknown field {sorted(map(str, extra))[0]!r}")
-    missing = [k for k in _VEHICLE_FIELDS if k not in d]
-    if missing:
-        raise WireError(f"{name}: missing field {missing[0]!r}")
-    f = {k: spec.check(d[k], f"{name}.{k}") for k, spec in _VEHICLE_FIELDS.items()}
-    n = len(f["rotor_position_m"])
-    for k in ("rotor_axis", "rotor_spin", "rotor_k1_n", "rotor_k2_nm"):
-        if len(f[k]) != n:
-            raise WireError(f"{name}.{k}: {len(f[k])} entries but {n} rotor positions")
-    n_ports = len(f["port_name"])
-    for k in ("port_position_m", "port_axis"):
-        if len(f[k]) != n_ports:
-            raise WireError(f"{name}.{k}: {len(f[k])} entries but {n_ports} port names")
-    for k, x in f["extra"].items():
-        if type(x) is not float and type(x) is not int:
-            raise WireError(f"{name}.extra.{k}: expected a number, got {_tname(x)}")
     try:
-        mass = MassProperties(f["mass_kg"], f["com_m"], f["inertia_kg_m2"])
-        rotors = tuple(
-            Rotor(p, a, s, k1, k2)
-            for p, a, s, k1, k2 in zip(
-                f["rotor_position_m"],
-                f["rotor_axis"],
-                f["rotor_spin"],
-                f["rotor_k1_n"],
-                f["rotor_k2_nm"],
-                strict=True,
-            )
-        )
-        ports = tuple(
-            Port(nm, p, a)
-            for nm, p, a in zip(f["port_name"], f["port_position_m"], f["port_axis"], strict=True)
-        )
-        return Vehicle(
-            f["name"],
-            mass,
-            rotors,
-            ports,
-            f["radius_m"],
-            f["height_m"],
-            f["screen_axis"],
-            f["camera_axis"],
-            {k: float(x) for k, x in f["extra"].items()},
-        )
-    except (ValueError, TypeError) as exc:
-        raise WireError(f"{name}: {exc}") from None
+        vm = msgspec.convert(d, VehicleMap)
+    except msgspec.ValidationError as exc:
+        raise _wire_error(VehicleMap, exc, d, lambda x: x, name) from None
+    return _vehicle_of(vm)
 
 
-class VehicleSpec(Spec):
-    """A :class:`~cobot.vehicle.Vehicle`, as :func:`vehicle_to_wire` writes it."""
-
-    __slots__ = ()
-
-    def check(self, value: object, name: str) -> Vehicle:
-        if isinstance(value, Vehicle):
-            return value
-        return vehicle_from_wire(value, name)
-
-    def encode(self, value: Any) -> Any:
-        return vehicle_to_wire(value)
+#: A vehicle field's type: a :class:`VehicleMap` on the wire, a Vehicle in Python.
+VehicleField = Annotated[VehicleMap, _AS_VEHICLE]
 
 
-# ---------------------------------------------------------------------------
-# Field helpers (use as dataclass field defaults)
-# ---------------------------------------------------------------------------
+class Message(Struct, tag_field="type", kw_only=True):
+    """Base of the top-level message types: ``type`` (the tag) and ``schema`` on the wire.
 
-
-def _field(spec: Spec, default: Any) -> Any:
-    meta = {"wire": spec}
-    if default is _NO_DEFAULT:
-        return dataclasses.field(metadata=meta)
-    if isinstance(default, (dict, list)):
-        return dataclasses.field(default_factory=lambda: type(default)(default), metadata=meta)
-    return dataclasses.field(default=default, metadata=meta)
-
-
-def ident(default: Any = _NO_DEFAULT) -> Any:
-    """An id (:data:`ID_PATTERN`)."""
-    return _field(_ID, default)
-
-
-def ident_list(max_len: int = MAX_ARRAY_LEN, min_len: int = 0, default: Any = ()) -> Any:
-    """Distinct ids."""
-    return _field(Seq(_ID, max_len, min_len, unique=True), default)
-
-
-def token(default: Any = _NO_DEFAULT) -> Any:
-    """A lower-case word (:data:`TOKEN_PATTERN`), for open-ended modes and kinds."""
-    return _field(_TOKEN, default)
-
-
-def choice(*choices: str, default: Any = _NO_DEFAULT) -> Any:
-    """One of the given strings."""
-    return _field(Str(64, choices=choices), default)
-
-
-def text(max_len: int = MAX_STR_LEN, default: Any = _NO_DEFAULT) -> Any:
-    """Free text (reasons, names)."""
-    return _field(Str(max_len), default)
-
-
-def text_list(max_len: int = MAX_MAP_LEN, default: Any = ()) -> Any:
-    return _field(Seq(Str(), max_len), default)
-
-
-def integer(lo: int = 0, hi: int = _MAX_TICK, default: Any = _NO_DEFAULT) -> Any:
-    """An integer in ``[lo, hi]`` (default: a tick, ``[0, 2**63)``)."""
-    return _field(Int(lo, hi), default)
-
-
-def integer_list(
-    lo: int = 0, hi: int = _MAX_TICK, max_len: int = MAX_ROTORS, default: Any = ()
-) -> Any:
-    return _field(Seq(Int(lo, hi), max_len), default)
-
-
-def number(
-    lo: float = -math.inf, hi: float = math.inf, positive: bool = False, default: Any = _NO_DEFAULT
-) -> Any:
-    """A finite float in ``[lo, hi]``; ``positive`` also excludes 0."""
-    return _field(Float(lo, hi, positive), default)
-
-
-def flag(default: Any = _NO_DEFAULT) -> Any:
-    return _field(Bool(), default)
-
-
-def vector(
-    n: int,
-    n_max: int | None = None,
-    lo: float = -math.inf,
-    hi: float = math.inf,
-    default: Any = _NO_DEFAULT,
-) -> Any:
-    """``n`` finite floats (``n..n_max`` if ``n_max`` is given), held as a tuple."""
-    return _field(Floats(n, n_max, lo, hi), default)
-
-
-def quaternion(default: Any = _NO_DEFAULT) -> Any:
-    """A unit quaternion ``(w, x, y, z)`` (norm within :data:`QUAT_NORM_TOL` of 1)."""
-    return _field(Floats(4, unit=True), default)
-
-
-def matrix(
-    cols: int, max_rows: int = MAX_ARRAY_LEN, unit: bool = False, default: Any = _NO_DEFAULT
-) -> Any:
-    """Rows of ``cols`` finite floats, held as a tuple of tuples."""
-    return _field(Matrix(cols, max_rows, unit=unit), default)
-
-
-def detail_map(default: Any = None) -> Any:
-    """A small map of string keys to scalars or flat lists (default: empty)."""
-    return _field(Detail(), {} if default is None else default)
-
-
-def nested(cls: type[Struct], default: Any = _NO_DEFAULT) -> Any:
-    """A nested :class:`Struct`."""
-    return _field(Nested(cls), default)
-
-
-def nested_list(cls: type[Struct], max_len: int = MAX_ARRAY_LEN, default: Any = ()) -> Any:
-    return _field(Seq(Nested(cls), max_len), default)
-
-
-def vehicle_field(default: Any = _NO_DEFAULT) -> Any:
-    """A :class:`~cobot.vehicle.Vehicle` (see :func:`vehicle_to_wire`)."""
-    return _field(VehicleSpec(), default)
-
-
-# ---------------------------------------------------------------------------
-# Structs and messages
-# ---------------------------------------------------------------------------
-
-
-class _Layout(NamedTuple):
-    """A struct's fields as the codec needs them, computed once per class."""
-
-    fields: tuple[tuple[str, Spec], ...]
-    names: frozenset[str]
-    required: tuple[str, ...]
-    none_ok: frozenset[str]  # fields whose default is None: None means absent
-
-
-_LAYOUTS: dict[type, _Layout] = {}
-
-
-def _layout(cls: type) -> _Layout:
-    lay = _LAYOUTS.get(cls)
-    if lay is None:
-        fields, required, none_ok = [], [], []
-        for f in dataclasses.fields(cls):
-            spec = f.metadata.get("wire")
-            if spec is None:
-                raise TypeError(f"{cls.__name__}.{f.name} has no wire spec")
-            fields.append((f.name, spec))
-            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-                required.append(f.name)
-            if f.default is None:
-                none_ok.append(f.name)
-        lay = _LAYOUTS[cls] = _Layout(
-            tuple(fields),
-            frozenset(n for n, _ in fields),
-            tuple(required),
-            frozenset(none_ok),
-        )
-    return lay
-
-
-class _StructError(WireError):
-    """A reason about a nested struct as a whole (not about one of its fields)."""
-
-
-def _whole(cls: type, reason: str) -> WireError:
-    """An error about a struct as a whole: ``sensors: reason`` for a message."""
-    t = getattr(cls, "TYPE", "")
-    return WireError(f"{t}: {reason}") if t else _StructError(reason)
-
-
-def _within(cls: type, exc: WireError) -> WireError:
-    """A field's error seen from its struct: ``sensors.position_m: reason``."""
-    t = getattr(cls, "TYPE", "")
-    return WireError(f"{t}.{exc}") if t else exc
-
-
-class Struct:
-    """Base of the frozen dataclasses that travel in messages (maps on the wire).
-
-    Subclasses declare fields with the helpers above (:func:`ident`,
-    :func:`vector`, ...) and may override :meth:`validate` for checks that
-    involve several fields.
+    ``schema`` is set to the class's :attr:`SCHEMA` on construction; a decoded
+    message must carry it.
     """
 
-    def __post_init__(self) -> None:
-        cls = type(self)
-        lay = _layout(cls)
-        set_ = object.__setattr__
-        for name, spec in lay.fields:
-            v = getattr(self, name)
-            if v is None:
-                if name in lay.none_ok:
-                    continue
-                raise _within(cls, WireError(f"{name}: missing (nil)"))
-            try:
-                set_(self, name, spec.check(v, name))
-            except WireError as exc:
-                raise _within(cls, exc) from None
-        try:
-            self.validate()
-        except WireError as exc:
-            raise _whole(cls, str(exc)) from None
-
-    def validate(self) -> None:
-        """Checks across fields; raise :class:`WireError` with the reason."""
-
-    def _to_map(self) -> dict[str, Any]:
-        out: dict[str, Any] = {}
-        for name, spec in _layout(type(self)).fields:
-            v = getattr(self, name)
-            if v is not None:
-                out[name] = spec.encode(v)
-        return out
-
-    @classmethod
-    def _from_map(cls: type[M], d: Mapping[Any, Any], skip: frozenset[str] = frozenset()) -> M:
-        lay = _layout(cls)
-        extra = d.keys() - lay.names - skip
-        if extra:
-            raise _whole(cls, f"unknown field {sorted(map(repr, extra))[0]}")
-        for n in lay.required:
-            if d.get(n) is None:
-                raise _whole(cls, f"missing field {n!r}")
-        if skip:
-            d = {k: v for k, v in d.items() if k not in skip}
-        return cls(**d)
-
-
-class Message(Struct):
-    """Base of the top-level message types; see :func:`message`."""
-
     TYPE: ClassVar[str] = ""
-    SCHEMA: ClassVar[int] = 0
+    SCHEMA: ClassVar[int] = 1
     MAX_BYTES: ClassVar[int] = DEFAULT_MAX_MESSAGE_BYTES
+
+    schema: Literal[1] | None = None
 
 
 #: type name -> message class
 REGISTRY: dict[str, type[Message]] = {}
 
 T = TypeVar("T", bound=Message)
+S = TypeVar("S", bound=Struct)
 
 
-def message(
-    type_name: str, schema: int = 1, max_bytes: int = DEFAULT_MAX_MESSAGE_BYTES
-) -> Callable[[type[T]], type[T]]:
-    """Register a frozen, keyword-only dataclass as the message ``type_name``.
+def message(cls: type[T] | None = None, *, max_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> Any:
+    """Register a :class:`Message` subclass under its tag (its ``type`` on the wire).
 
     ``max_bytes`` (at most :data:`MAX_PAYLOAD_BYTES`) is the largest payload
-    :func:`decode` unpacks for this type: a flood of big payloads costs nothing.
+    :func:`decode` accepts for this type: a flood of big payloads costs nothing::
+
+        @message
+        class DockStatus(Message, tag="dock_status"):
+            dock_id: Id
+            power_on: bool
+            reserved_by: Id | None = None
     """
     if not 0 < max_bytes <= MAX_PAYLOAD_BYTES:
         raise ValueError(f"max_bytes must be in (0, {MAX_PAYLOAD_BYTES}], got {max_bytes}")
-    if not TOKEN_PATTERN.fullmatch(type_name):
-        raise ValueError(f"message type name {type_name!r} is not a lower-case word")
 
     def register(cls: type[T]) -> type[T]:
-        if not dataclasses.is_dataclass(cls) or not cls.__dataclass_params__.frozen:  # type: ignore[attr-defined]
-            raise TypeError(f"{cls.__name__} must be a frozen dataclass")
-        if type_name in REGISTRY and REGISTRY[type_name] is not cls:
-            raise ValueError(f"message type {type_name!r} is already {REGISTRY[type_name]}")
-        cls.TYPE = type_name
-        cls.SCHEMA = schema
+        if not (isinstance(cls, type) and issubclass(cls, Message)):
+            raise TypeError(f"{cls!r} is not a Message subclass")
+        tag = cls.__struct_config__.tag
+        if type(tag) is not str or not TOKEN_PATTERN.fullmatch(tag):
+            raise TypeError(f"{cls.__name__} needs a lower-case word as its tag, got {tag!r}")
+        if tag in REGISTRY and REGISTRY[tag] is not cls:
+            raise ValueError(f"message type {tag!r} is already {REGISTRY[tag]}")
+        cls.TYPE = tag
         cls.MAX_BYTES = max_bytes
-        _layout(cls)  # fail at import time if a field lacks a spec
-        REGISTRY[type_name] = cls
+        REGISTRY[tag] = cls
+        _ANY.clear()
+        _FAST.pop(tag, None)
         return cls
 
-    return register
+    return register if cls is None else register(cls)
+
+
+# ---------------------------------------------------------------------------
+# Encoding and decoding
+# ---------------------------------------------------------------------------
 
 
 def encode(msg: Message) -> bytes:
     """The msgpack bytes of a message."""
-    if not isinstance(msg, Message) or not msg.TYPE:
-        raise TypeError(f"encode expects a registered Message, got {type(msg).__name__}")
-    d = {"type": msg.TYPE, "schema": msg.SCHEMA}
-    d.update(msg._to_map())
-    return msgpack.packb(d, use_bin_type=True)
+    cls = type(msg)
+    if not cls.TYPE if isinstance(msg, Message) else True:
+        raise TypeError(f"encode expects a registered Message, got {cls.__name__}")
+    if (_LAYOUTS.get(cls) or _layout(cls)).plain:
+        return _ENC.encode(_plain(msg))
+    return _ENC.encode(msg)
 
 
-_ENVELOPE = frozenset(("type", "schema"))
+_JSON_ENC = msgspec.json.Encoder()
 
 
-def _unpack(payload: object, max_bytes: int = MAX_PAYLOAD_BYTES, what: str = "") -> dict[Any, Any]:
-    if isinstance(payload, memoryview):
-        payload = payload.tobytes()
-    if not isinstance(payload, (bytes, bytearray)):
-        raise WireError(f"payload: expected bytes, got {_tname(payload)}")
-    if len(payload) > max_bytes:
-        raise WireError(f"payload of {len(payload)} bytes exceeds {max_bytes}{what}")
+def encode_json(msg: Message) -> bytes:
+    """The JSON bytes of a message (the same fields as msgpack; what JSON clients get)."""
+    cls = type(msg)
+    if not cls.TYPE if isinstance(msg, Message) else True:
+        raise TypeError(f"encode_json expects a registered Message, got {cls.__name__}")
+    if _layout(cls).plain:
+        return _JSON_ENC.encode(_plain(msg))
+    return _JSON_ENC.encode(msg)
+
+
+class _Other(Message, tag="\x00", kw_only=True):
+    """Never sent: makes the decoders' ``type`` field required (a union needs its tag)."""
+
+
+_DECODERS: dict[tuple[type, bool], Any] = {}
+_ANY: dict[bool, Any] = {}
+
+
+def _decoder_for(cls: type[Message], json: bool) -> Any:
+    dec = _DECODERS.get((cls, json))
+    if dec is None:
+        mod = msgspec.json if json else msgspec.msgpack
+        dec = _DECODERS[(cls, json)] = mod.Decoder(cls | _Other)
+    return dec
+
+
+def _as_bytes(payload: object) -> bytes | bytearray | memoryview:
+    if isinstance(payload, (bytes, bytearray, memoryview)):
+        return payload
+    raise WireError(
+        f"payload: expected bytes, got {'nil' if payload is None else type(payload).__name__}"
+    )
+
+
+def _run(dec: Any, data: Any, cls: type, json: bool) -> Any:
+    """Decode with msgspec's decoder; every failure as a WireError."""
     try:
-        d = msgpack.unpackb(
-            payload,
-            raw=False,
-            use_list=False,
-            strict_map_key=True,
-            max_str_len=MAX_STR_LEN,
-            max_bin_len=MAX_BIN_LEN,
-            max_array_len=MAX_ARRAY_LEN,
-            max_map_len=MAX_MAP_LEN,
-            max_ext_len=0,
-        )
-    except Exception as exc:  # msgpack raises several unrelated types for bad bytes
-        why = str(exc) or {"FormatError": "reserved byte", "StackError": "nested too deep"}.get(
-            type(exc).__name__, type(exc).__name__
-        )
-        raise WireError(f"payload is not valid msgpack within limits: {why}") from None
-    if not isinstance(d, dict):
-        raise WireError(f"payload: expected a map, got {_tname(d)}")
-    return d
+        return dec.decode(data)
+    except msgspec.ValidationError as exc:
+        loads = _json_loads if json else _msgpack_loads
+        text = str(exc)
+        if text.endswith("- at `$.type`") or text.startswith(
+            "Object missing required field `type`"
+        ):
+            got = _value_at(bytes(data), loads, ["type"])
+            got = None if got is _NOTHING else got
+            if cls is Message:
+                raise WireError(f"unknown message type {_short(got)}") from None
+            raise WireError(f"expected a {cls.TYPE} message, got type {_short(got)}") from None
+        if text.endswith("- at `$.schema`"):
+            got = _value_at(bytes(data), loads, ["schema"])
+            raise WireError(
+                f"{_type_name(data, loads, cls)}: unknown schema version {got!r} (supported: 1)"
+            ) from None
+        if text.startswith("Expected `object`, got") and " - at " not in text:
+            raise WireError(
+                f"payload: expected a map, got {text.split('got `')[1].rstrip('`')}"
+            ) from None
+        real = REGISTRY.get(_type_name(data, loads, cls), cls)
+        raise _wire_error(real, exc, bytes(data), loads) from None
+    except msgspec.DecodeError as exc:
+        raise WireError(f"payload is not valid {'JSON' if json else 'msgpack'}: {exc}") from None
 
 
-def _message_class(d: Mapping[Any, Any]) -> type[Message]:
-    name = d.get("type")
-    cls = REGISTRY.get(name) if type(name) is str else None
-    if cls is None:
-        raise WireError(f"unknown message type {name!r}")
+def _type_name(data: Any, loads: Callable[[bytes], Any], cls: type) -> str:
+    if cls is not Message:
+        return cls.TYPE  # type: ignore[attr-defined]
+    got = _value_at(bytes(data), loads, ["type"])
+    return got if type(got) is str else ""
+
+
+def _msgpack_loads(data: bytes) -> Any:
+    return msgpack.unpackb(data, raw=False, strict_map_key=False, max_bin_len=0, max_ext_len=0)
+
+
+def _json_loads(data: bytes) -> Any:
+    return msgspec.json.decode(data)
+
+
+def _checked(msg: Any, cls: type, size: int) -> Any:
+    """The decoded ``msg`` if it is a ``cls`` (any registered type for Message)
+    with a schema version, within its type's size limit."""
+    t = type(msg)
+    if t is _Other or (cls is not Message and t is not cls):
+        raise WireError(f"expected a {cls.TYPE} message, got type {msg.TYPE!r}")
+    if msg.schema is None:
+        raise WireError(f"{t.TYPE}: unknown schema version None (supported: {t.SCHEMA})")
+    if size > t.MAX_BYTES:
+        raise WireError(f"payload of {size} bytes exceeds {t.MAX_BYTES} (the limit for {t.TYPE})")
+    return msg
+
+
+def _kind(kind: object) -> type[Message]:
+    cls = REGISTRY.get(kind) if isinstance(kind, str) else kind
+    if not (isinstance(cls, type) and issubclass(cls, Message) and cls.TYPE):
+        raise TypeError(f"decode: unknown message kind {kind!r}")
     return cls
 
 
-def _build(cls: type[T], d: Mapping[Any, Any]) -> T:
-    schema = d.get("schema")
-    if type(schema) is not int or schema != cls.SCHEMA:
-        raise WireError(f"{cls.TYPE}: unknown schema version {schema!r} (supported: {cls.SCHEMA})")
-    return cls._from_map(d, skip=_ENVELOPE)
+def _decode_slow(cls: type[T], payload: object, json: bool) -> T:
+    data = _as_bytes(payload)
+    if len(data) > cls.MAX_BYTES:
+        raise WireError(
+            f"payload of {len(data)} bytes exceeds {cls.MAX_BYTES} (the limit for {cls.TYPE})"
+        )
+    return _checked(_run(_decoder_for(cls, json), data, cls, json), cls, len(data))
 
 
-def decode(kind: type[T] | str, payload: object) -> T:
+def decode(kind: type[T] | str, payload: object, *, json: bool = False) -> T:
     """Decode and validate a message of the expected kind.
 
     Parameters
     ----------
     kind : message class (or its type name) the payload must hold.
-    payload : msgpack bytes (bytes, bytearray or memoryview).
+    payload : msgpack bytes (bytes, bytearray or memoryview); JSON text with ``json``.
 
     Raises
     ------
@@ -1137,38 +1262,76 @@ def decode(kind: type[T] | str, payload: object) -> T:
         For anything malformed, out of range, of another type or of an unknown
         schema version; the text names the field and the reason.
     """
-    cls = REGISTRY.get(kind) if isinstance(kind, str) else kind
-    if cls is None or not isinstance(cls, type) or not issubclass(cls, Message):
-        raise TypeError(f"decode: unknown message kind {kind!r}")
-    d = _unpack(payload, cls.MAX_BYTES, f" (the limit for {cls.TYPE})")
-    got = d.get("type")
-    if got != cls.TYPE:
-        raise WireError(f"expected a {cls.TYPE} message, got type {got!r}")
-    return _build(cls, d)  # type: ignore[return-value]
+    if json:
+        return _decode_slow(_kind(kind), payload, True)
+    return (_FAST.get(kind) or decoder(_kind(kind)))(payload)
 
 
-def decode_any(payload: object) -> Message:
+def decode_any(payload: object, *, json: bool = False) -> Message:
     """Decode a message of whatever registered type its ``type`` field names."""
-    d = _unpack(payload)
-    return _build(_message_class(d), d)
+    data = _as_bytes(payload)
+    if len(data) > MAX_PAYLOAD_BYTES:
+        raise WireError(f"payload of {len(data)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+    dec = _ANY.get(json)
+    if dec is None:
+        mod = msgspec.json if json else msgspec.msgpack
+        dec = _ANY[json] = mod.Decoder(Union[tuple(REGISTRY.values()) + (_Other,)])  # noqa: UP007
+    return _checked(_run(dec, data, Message, json), Message, len(data))
+
+
+_FAST: dict[object, Callable[[object], Any]] = {}
 
 
 def decoder(kind: type[T]) -> Callable[[object], T]:
-    """``payload -> message`` for one kind (what :func:`cobot.net.guarded` takes)."""
+    """``payload -> message`` for one kind (what :func:`cobot.net.guarded` takes).
+
+    Hot path: msgspec's decoder and the size limit; anything unusual (an error,
+    another payload type) goes the slow way, which names the reason.
+    """
+    fast = _FAST.get(kind)
+    if fast is not None:
+        return fast
+    cls = _kind(kind)
+    dec = _decoder_for(cls, False).decode
+    max_bytes = cls.MAX_BYTES
 
     def _decode(payload: object) -> T:
-        return decode(kind, payload)
+        if type(payload) is bytes and len(payload) <= max_bytes:
+            try:
+                msg = dec(payload)
+            except Exception:
+                msg = None
+            if msg.__class__ is cls and msg.schema is not None:  # type: ignore[union-attr]
+                return msg  # type: ignore[return-value]
+        return _decode_slow(cls, payload, False)
 
-    _decode.__name__ = f"decode_{kind.TYPE}"
+    _decode.__name__ = f"decode_{cls.TYPE}"
+    _FAST[cls] = _FAST[cls.TYPE] = _decode
     return _decode
+
+
+def json_schema() -> dict[str, Any]:
+    """The JSON Schema of every registered message (draft 2020-12, one ``$defs`` table).
+
+    JSON clients send and receive exactly these objects (``type`` and ``schema``
+    included); msgpack carries the same maps.
+    """
+    kinds = [REGISTRY[k] for k in sorted(REGISTRY)]
+    (refs,), defs = msgspec.json.schema_components([Union[tuple(kinds)]])  # noqa: UP007
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": "Space CoBot fleet wire messages",
+        "description": "Every message type on the wire, by its `type` field (see "
+        "docs/ARCHITECTURE.md). MessagePack between the project's processes; JSON for "
+        "queries sent with encoding application/json.",
+        **refs,
+        "$defs": defs,
+    }
 
 
 # ---------------------------------------------------------------------------
 # The messages
 # ---------------------------------------------------------------------------
-
-Vec = tuple[float, ...]
-Mat = tuple[tuple[float, ...], ...]
 
 CLOCK_MODES = ("lockstep", "realtime")
 #: Kinds of :class:`Event`. Add new ones here (receivers reject unknown kinds).
@@ -1200,30 +1363,65 @@ DOCK_OPS = ("reserve", "release", "power", "status")
 GOAL_STATES = ("none", "active", "reached", "failed")
 
 
-@message("clock")
-@dataclass(frozen=True, kw_only=True)
-class Clock(Message):
+ClockMode = Literal[CLOCK_MODES]
+EventKind = Literal[EVENT_KINDS]
+Health = Literal[HEALTH]
+MemberKind = Literal[MEMBER_KINDS]
+StackRole = Literal[STACK_ROLES]
+WorldOp = Literal[WORLD_OPS]
+BodyKind = Literal[BODY_KINDS]
+TaskOp = Literal[TASK_OPS]
+DockState = Literal[DOCK_STATES]
+DockOp = Literal[DOCK_OPS]
+GoalState = Literal[GOAL_STATES]
+#: What holds a robot up (:class:`Blocked`).
+BLOCKED_KINDS = ("robot", "obstacle", "wall", "dock_approach", "unknown")
+BlockedKind = Literal[BLOCKED_KINDS]
+
+# Field types of the messages below (arrays hold tuples; limits from the top of the module).
+Commands = rows(Finite, MAX_ROTORS, 1)
+RotorIndices = rows(integer(0, MAX_ROTORS - 1), MAX_ROTORS)
+Texts = rows(Text, MAX_MAP_LEN)
+PortIds = ids(8)
+MemberIds = ids(MAX_STACK_MEMBERS)
+StackMembers = ids(MAX_STACK_MEMBERS, 1)
+BodyIds = ids(MAX_BODIES)
+MemberKinds = rows(MemberKind, MAX_STACK_MEMBERS)
+MemberVec3s = rows(Vec3, MAX_STACK_MEMBERS)
+MemberQuats = rows(Quat, MAX_STACK_MEMBERS)
+BodyVec3s = rows(Vec3, MAX_BODIES)
+BodyQuats = rows(Quat, MAX_BODIES)
+RoutePoints = rows(Vec3, MAX_ROUTE_LEGS)
+LegColumn = rows(NonNeg, MAX_ROUTE_LEGS)
+Priority = integer(-1000, 1000)
+Depth = integer(1, MAX_STACK_MEMBERS)
+Retries = integer(0, 20)
+AttitudeError = number(0.0, math.pi + 1e-9)
+#: An id, or empty (a wall has no body).
+OptionalId = Annotated[str, Meta(max_length=64, pattern=f"^({ID_PATTERN.pattern})?(?!\\n)$")]
+
+
+@message
+class Clock(Message, tag="clock", kw_only=True):
     """``<root>/sim/clock``: the simulator's tick. In lockstep mode the sim waits
     for every live robot's :class:`Motors` of this tick before stepping."""
 
-    tick: int = integer()
-    time_s: float = number(0.0)
-    mode: str = choice(*CLOCK_MODES)
-    dt_s: float | None = number(positive=True, default=None)  # physics step per tick
+    tick: Tick
+    time_s: NonNeg
+    mode: ClockMode
+    dt_s: Positive | None = None  # physics step per tick
 
 
-@dataclass(frozen=True, kw_only=True)
-class CouplingLink(Struct):
+class CouplingLink(Struct, kw_only=True):
     """One coupled pair of ports: ``body_a``'s ``port_a`` to ``body_b``'s ``port_b``."""
 
-    body_a: str = ident()
-    port_a: str = ident()
-    body_b: str = ident()
-    port_b: str = ident()
+    body_a: Id
+    port_a: Id
+    body_b: Id
+    port_b: Id
 
 
-@dataclass(frozen=True, kw_only=True)
-class Coupling(Struct):
+class Coupling(Struct, kw_only=True):
     """Which stack a robot is part of, and where each member sits in it.
 
     ``members`` are sorted by id; ``member_kinds[i]`` is ``robot``, ``payload`` or
@@ -1232,12 +1430,12 @@ class Coupling(Struct):
     it fixed); ``links``: the coupled port pairs (a tree over the members).
     """
 
-    stack_id: str = ident()
-    members: tuple[str, ...] = ident_list(MAX_STACK_MEMBERS, min_len=1, default=_NO_DEFAULT)
-    member_kinds: tuple[str, ...] = text_list(MAX_STACK_MEMBERS)
-    member_position_m: Mat = matrix(3, MAX_STACK_MEMBERS)
-    member_quat_wxyz: Mat = matrix(4, MAX_STACK_MEMBERS, unit=True)
-    links: tuple[CouplingLink, ...] = nested_list(CouplingLink, MAX_STACK_MEMBERS)
+    stack_id: Id
+    members: StackMembers
+    member_kinds: MemberKinds = ()
+    member_position_m: MemberVec3s
+    member_quat_wxyz: MemberQuats
+    links: Annotated[tuple[CouplingLink, ...], Meta(max_length=MAX_STACK_MEMBERS)] = ()
 
     def validate(self) -> None:
         n = len(self.members)
@@ -1248,9 +1446,6 @@ class Coupling(Struct):
             )
         if self.member_kinds and len(self.member_kinds) != n:
             raise WireError(f"{n} members but {len(self.member_kinds)} member_kinds")
-        for k in self.member_kinds:
-            if k not in MEMBER_KINDS:
-                raise WireError(f"member_kinds: {k!r} is not one of {', '.join(MEMBER_KINDS)}")
         ids = set(self.members)
         for link in self.links:
             for b in (link.body_a, link.body_b):
@@ -1268,21 +1463,19 @@ class Coupling(Struct):
         return tuple(m for m in self.members if self.kind_of(m) == "robot")
 
 
-@dataclass(frozen=True, kw_only=True)
-class Obstacle(Struct):
+class Obstacle(Struct, kw_only=True):
     """A body the robot senses near it that is not a robot on the wire (a crew
     member): its centre's world position and velocity and the radius of the sphere
     that holds it, at the tick of the :class:`Sensors` that carries it."""
 
-    body_id: str = ident()
-    position_m: Vec = vector(3)
-    velocity_m_s: Vec = vector(3)
-    radius_m: float = number(positive=True)
+    body_id: Id
+    position_m: Vec3
+    velocity_m_s: Vec3
+    radius_m: Positive
 
 
-@message("sensors")
-@dataclass(frozen=True, kw_only=True)
-class Sensors(Message):
+@message
+class Sensors(Message, tag="sensors", kw_only=True):
     """``<root>/robot/<id>/sensors``: what the robot measures at ``tick`` (noisy).
 
     World-frame position and velocity, body-to-world quaternion, body-frame
@@ -1293,18 +1486,18 @@ class Sensors(Message):
     from before it still reads the messages of a robot with nobody near.
     """
 
-    robot_id: str = ident()
-    tick: int = integer()
-    time_s: float = number(0.0)
-    position_m: Vec = vector(3)
-    velocity_m_s: Vec = vector(3)
-    quat_wxyz: Vec = quaternion()
-    omega_rad_s: Vec = vector(3)
-    battery_soc: float | None = number(0.0, 1.0, default=None)
+    robot_id: Id
+    tick: Tick
+    time_s: NonNeg
+    position_m: Vec3
+    velocity_m_s: Vec3
+    quat_wxyz: Quat
+    omega_rad_s: Vec3
+    battery_soc: Fraction | None = None
     # power into the battery from a dock (through a chain), W; None: not charging
-    charge_power_w: float | None = number(0.0, default=None)
-    coupling: Coupling | None = nested(Coupling, default=None)
-    obstacles: tuple[Obstacle, ...] | None = nested_list(Obstacle, MAX_OBSTACLES, default=None)
+    charge_power_w: NonNeg | None = None
+    coupling: Coupling | None = None
+    obstacles: Annotated[tuple[Obstacle, ...], Meta(max_length=MAX_OBSTACLES)] | None = None
 
     def validate(self) -> None:
         if self.coupling is not None and self.robot_id not in self.coupling.members:
@@ -1316,91 +1509,106 @@ class Sensors(Message):
             seen.add(ob.body_id)
 
 
-@message("motors")
-@dataclass(frozen=True, kw_only=True)
-class Motors(Message):
+@message
+class Motors(Message, tag="motors", kw_only=True):
     """``<root>/robot/<id>/motors``: rotor commands ``u_i`` for ``tick`` (the sim clips
     to ``|u| <= 1``)."""
 
-    robot_id: str = ident()
-    tick: int = integer()
-    commands: Vec = vector(1, MAX_ROTORS)
+    robot_id: Id
+    tick: Tick
+    commands: Commands
     # the robot's ports that are armed (latch when they meet an armed port) from this tick
-    armed_ports: tuple[str, ...] = ident_list(8)
+    armed_ports: PortIds = ()
 
 
-@message("status")
-@dataclass(frozen=True, kw_only=True)
-class Status(Message):
-    """``<root>/robot/<id>/status``: what the agent is doing and how well."""
+class Blocked(Struct, kw_only=True):
+    """Why a robot makes no progress towards its goal (:attr:`Status.blocked`).
 
-    robot_id: str = ident()
-    time_s: float = number(0.0)
-    mode: str = token()  # e.g. idle, goto, hold, docking, charging, stacked, off
-    tick: int | None = integer(default=None)
-    task_id: str | None = ident(default=None)
-    goal_position_m: Vec | None = vector(3, default=None)
-    goal_quat_wxyz: Vec | None = quaternion(default=None)
-    position_error_m: float | None = number(0.0, default=None)
-    attitude_error_rad: float | None = number(0.0, math.pi + 1e-9, default=None)
-    saturation: float | None = number(0.0, 1.0, default=None)  # max |u_i| before clipping, capped
-    battery_soc: float | None = number(0.0, 1.0, default=None)
-    health: str = choice(*HEALTH, default="ok")
-    faults: tuple[str, ...] = text_list()
-    failed_rotors: tuple[int, ...] = integer_list(0, MAX_ROTORS - 1)
-    stack_role: str = choice(*STACK_ROLES, default="none")
-    stack_id: str | None = ident(default=None)
-    sensor_gap_s: float | None = number(0.0, default=None)  # age of the last sensor message
-    goal_state: str = choice(*GOAL_STATES, default="none")
-    goal_seq: int = integer(default=0)  # counts goals accepted, so a director can tell them apart
+    ``kind``: what holds it up (:data:`BLOCKED_KINDS`); ``body_id``: that body
+    (empty for a wall); ``distance_m``: how far it is; ``constraint``: the
+    safety-filter row that binds (short text); ``since_s``: how long without progress.
+    """
+
+    kind: BlockedKind
+    body_id: OptionalId = ""
+    distance_m: NonNeg
+    constraint: ShortText = ""
+    since_s: NonNeg
+
+
+@message
+class Status(Message, tag="status", kw_only=True):
+    """``<root>/robot/<id>/status``: what the agent is doing and how well.
+
+    ``blocked``: set while the robot makes no progress (None, left out on the
+    wire, otherwise; a receiver from before the field reads the others).
+    """
+
+    robot_id: Id
+    time_s: NonNeg
+    mode: Token  # e.g. idle, goto, hold, docking, charging, stacked, off
+    tick: Tick | None = None
+    task_id: Id | None = None
+    goal_position_m: Vec3 | None = None
+    goal_quat_wxyz: Quat | None = None
+    position_error_m: NonNeg | None = None
+    attitude_error_rad: AttitudeError | None = None
+    saturation: Fraction | None = None  # max |u_i| before clipping, capped
+    battery_soc: Fraction | None = None
+    health: Health = "ok"
+    faults: Texts = ()
+    failed_rotors: RotorIndices = ()
+    stack_role: StackRole = "none"
+    stack_id: Id | None = None
+    sensor_gap_s: NonNeg | None = None  # age of the last sensor message
+    goal_state: GoalState = "none"
+    goal_seq: Tick = 0  # counts goals accepted, so a director can tell them apart
+    blocked: Blocked | None = None
 
     def validate(self) -> None:
         if (self.stack_role == "none") != (self.stack_id is None):
             raise WireError(f"stack_role {self.stack_role!r} with stack_id {self.stack_id!r}")
 
 
-@message("robot_state")
-@dataclass(frozen=True, kw_only=True)
-class RobotState(Message):
+@message
+class RobotState(Message, tag="robot_state", kw_only=True):
     """``<root>/robot/<id>/state``: the robot's own estimate at ``tick``, for its
     neighbours' safety filters (published every tick, before its motors)."""
 
-    robot_id: str = ident()
-    tick: int = integer()
-    time_s: float = number(0.0)
-    position_m: Vec = vector(3)
-    velocity_m_s: Vec = vector(3)
-    radius_m: float = number(positive=True)
-    stack_id: str | None = ident(default=None)
+    robot_id: Id
+    tick: Tick
+    time_s: NonNeg
+    position_m: Vec3
+    velocity_m_s: Vec3
+    radius_m: Positive
+    stack_id: Id | None = None
 
 
-@message("truth")
-@dataclass(frozen=True, kw_only=True)
-class Truth(Message):
+@message
+class Truth(Message, tag="truth", kw_only=True):
     """``<root>/sim/truth/<body>``: exact pose and twist of one body."""
 
-    body_id: str = ident()
-    tick: int = integer()
-    time_s: float = number(0.0)
-    position_m: Vec = vector(3)
-    quat_wxyz: Vec = quaternion()
-    velocity_m_s: Vec = vector(3)
-    omega_rad_s: Vec = vector(3)
+    body_id: Id
+    tick: Tick
+    time_s: NonNeg
+    position_m: Vec3
+    quat_wxyz: Quat
+    velocity_m_s: Vec3
+    omega_rad_s: Vec3
 
 
-@message("truth_frame", max_bytes=MAX_PAYLOAD_BYTES)
-@dataclass(frozen=True, kw_only=True)
-class TruthFrame(Message):
+@message(max_bytes=MAX_PAYLOAD_BYTES)
+class TruthFrame(Message, tag="truth_frame", kw_only=True):
     """``<root>/sim/truth``: every body's :class:`Truth` at one tick, as columns
     (row ``i`` of each belongs to ``body_ids[i]``)."""
 
-    tick: int = integer()
-    time_s: float = number(0.0)
-    body_ids: tuple[str, ...] = ident_list(MAX_BODIES, default=_NO_DEFAULT)
-    position_m: Mat = matrix(3, MAX_BODIES)
-    quat_wxyz: Mat = matrix(4, MAX_BODIES, unit=True)
-    velocity_m_s: Mat = matrix(3, MAX_BODIES)
-    omega_rad_s: Mat = matrix(3, MAX_BODIES)
+    tick: Tick
+    time_s: NonNeg
+    body_ids: BodyIds
+    position_m: BodyVec3s
+    quat_wxyz: BodyQuats
+    velocity_m_s: BodyVec3s
+    omega_rad_s: BodyVec3s
 
     def validate(self) -> None:
         n = len(self.body_ids)
@@ -1438,41 +1646,38 @@ class TruthFrame(Message):
         )
 
 
-@message("event")
-@dataclass(frozen=True, kw_only=True)
-class Event(Message):
+@message
+class Event(Message, tag="event", kw_only=True):
     """``<root>/sim/events``: something happened to ``bodies`` (see :data:`EVENT_KINDS`).
 
     ``detail`` carries kind-specific facts, e.g. ``{"ports": ["top", "bottom"],
     "stack_id": "s1"}`` for ``coupled``.
     """
 
-    kind: str = choice(*EVENT_KINDS)
-    tick: int = integer()
-    time_s: float = number(0.0)
-    bodies: tuple[str, ...] = ident_list(MAX_BODIES)
-    detail: dict[str, object] = detail_map()
+    kind: EventKind
+    tick: Tick
+    time_s: NonNeg
+    bodies: BodyIds = ()
+    detail: Detail = {}
 
 
-@dataclass(frozen=True, kw_only=True)
-class BodyInfo(Struct):
+class BodyInfo(Struct, kw_only=True):
     """One body of the world, as ``describe`` reports it."""
 
-    body_id: str = ident()
-    kind: str = choice(*BODY_KINDS)
-    position_m: Vec = vector(3)
-    quat_wxyz: Vec = quaternion()
-    vehicle: Vehicle | None = vehicle_field(default=None)
-    stack_id: str | None = ident(default=None)
+    body_id: Id
+    kind: BodyKind
+    position_m: Vec3
+    quat_wxyz: Quat
+    vehicle: VehicleField | None = None
+    stack_id: Id | None = None
     # robots: battery state of charge; payloads: False when the mass is not declared
-    battery_soc: float | None = number(0.0, 1.0, default=None)
-    mass_declared: bool = flag(default=True)
-    armed_ports: tuple[str, ...] = ident_list(8)
+    battery_soc: Fraction | None = None
+    mass_declared: bool = True
+    armed_ports: PortIds = ()
 
 
-@message("world_request")
-@dataclass(frozen=True, kw_only=True)
-class WorldRequest(Message):
+@message
+class WorldRequest(Message, tag="world_request", kw_only=True):
     """Query on ``<root>/sim/world``.
 
     ``spawn_robot`` (a vehicle with rotors), ``spawn_payload`` (a vehicle without
@@ -1483,17 +1688,17 @@ class WorldRequest(Message):
     pushing the two apart at ``separation_m_s`` along the port axis.
     """
 
-    op: str = choice(*WORLD_OPS)
-    body_id: str | None = ident(default=None)
-    vehicle: Vehicle | None = vehicle_field(default=None)
-    position_m: Vec = vector(3, default=(0.0, 0.0, 0.0))
-    quat_wxyz: Vec = quaternion(default=(1.0, 0.0, 0.0, 0.0))
-    velocity_m_s: Vec = vector(3, default=(0.0, 0.0, 0.0))
-    omega_rad_s: Vec = vector(3, default=(0.0, 0.0, 0.0))
-    other_id: str | None = ident(default=None)  # uncouple: the other body
-    separation_m_s: float = number(0.0, 1.0, default=0.0)  # uncouple: relative speed apart
-    mass_declared: bool = flag(default=True)  # spawn_payload: controllers may know its mass
-    requester: str | None = ident(default=None)  # who asks (logged, named in events)
+    op: WorldOp
+    body_id: Id | None = None
+    vehicle: VehicleField | None = None
+    position_m: Vec3 = (0.0, 0.0, 0.0)
+    quat_wxyz: Quat = (1.0, 0.0, 0.0, 0.0)
+    velocity_m_s: Vec3 = (0.0, 0.0, 0.0)
+    omega_rad_s: Vec3 = (0.0, 0.0, 0.0)
+    other_id: Id | None = None  # uncouple: the other body
+    separation_m_s: Fraction = 0.0  # uncouple: relative speed apart
+    mass_declared: bool = True  # spawn_payload: controllers may know its mass
+    requester: Id | None = None  # who asks (logged, named in events)
 
     def validate(self) -> None:
         if self.op.startswith("spawn_") or self.op in ("remove", "uncouple"):
@@ -1512,27 +1717,25 @@ class WorldRequest(Message):
             raise WireError(f"op {self.op} takes no vehicle")
 
 
-@message("world_reply", max_bytes=MAX_PAYLOAD_BYTES)
-@dataclass(frozen=True, kw_only=True)
-class WorldReply(Message):
+@message(max_bytes=MAX_PAYLOAD_BYTES)
+class WorldReply(Message, tag="world_reply", kw_only=True):
     """Reply to a :class:`WorldRequest`; ``reason`` says why when not ``ok``."""
 
-    ok: bool = flag()
-    reason: str = text(default="")
-    body_id: str | None = ident(default=None)
-    tick: int | None = integer(default=None)
-    time_s: float | None = number(0.0, default=None)
-    bodies: tuple[BodyInfo, ...] = nested_list(BodyInfo, MAX_BODIES)
-    module_min_m: Vec | None = vector(3, default=None)  # the module's interior box
-    module_max_m: Vec | None = vector(3, default=None)
-    control_period_s: float | None = number(positive=True, default=None)
+    ok: bool
+    reason: Text = ""
+    body_id: Id | None = None
+    tick: Tick | None = None
+    time_s: NonNeg | None = None
+    bodies: Annotated[tuple[BodyInfo, ...], Meta(max_length=MAX_BODIES)] = ()
+    module_min_m: Vec3 | None = None  # the module's interior box
+    module_max_m: Vec3 | None = None
+    control_period_s: Positive | None = None
     # the robots' sensor noise std: position m, velocity m/s, attitude deg, omega deg/s
-    sensor_noise_std: Vec | None = vector(4, default=None)
-    links: tuple[CouplingLink, ...] = nested_list(CouplingLink, MAX_BODIES)  # coupling graph
+    sensor_noise_std: tuple[Finite, Finite, Finite, Finite] | None = None
+    links: Annotated[tuple[CouplingLink, ...], Meta(max_length=MAX_BODIES)] = ()  # coupling graph
 
 
-@dataclass(frozen=True, kw_only=True)
-class TaskSpec(Struct):
+class TaskSpec(Struct, kw_only=True):
     """A fleet task as robots bid on it and execute it.
 
     ``kind`` is open-ended (e.g. ``telepresence``: be at ``position_m`` facing
@@ -1540,28 +1743,28 @@ class TaskSpec(Struct):
     ``destination_m``); ``detail`` carries anything else.
     """
 
-    task_id: str = ident()
-    kind: str = token()
-    position_m: Vec | None = vector(3, default=None)
-    quat_wxyz: Vec | None = quaternion(default=None)
-    payload_id: str | None = ident(default=None)
-    destination_m: Vec | None = vector(3, default=None)
-    destination_quat_wxyz: Vec | None = quaternion(default=None)
-    duration_s: float | None = number(0.0, default=None)
-    max_speed_m_s: float | None = number(positive=True, default=None)
-    priority: int = integer(-1000, 1000, default=0)
-    detail: dict[str, object] = detail_map()
+    task_id: Id
+    kind: Token
+    position_m: Vec3 | None = None
+    quat_wxyz: Quat | None = None
+    payload_id: Id | None = None
+    destination_m: Vec3 | None = None
+    destination_quat_wxyz: Quat | None = None
+    duration_s: NonNeg | None = None
+    max_speed_m_s: Positive | None = None
+    priority: Priority = 0
+    detail: Detail = {}
     # The route the fleet planned for it (what a robot bids on): waypoints in order;
     # per leg (the leg that ends at route_m[i]) a speed cap (0: the robot's own), the
     # mass carried besides the robot's own, and the time spent at its end (docking,
     # confirming); then ``duration_s`` at the last waypoint.
-    route_m: Mat | None = matrix(3, MAX_ROUTE_LEGS, default=None)
-    leg_max_speed_m_s: Vec | None = vector(0, MAX_ROUTE_LEGS, lo=0.0, default=None)
-    leg_load_kg: Vec | None = vector(0, MAX_ROUTE_LEGS, lo=0.0, default=None)
-    leg_hold_s: Vec | None = vector(0, MAX_ROUTE_LEGS, lo=0.0, default=None)
+    route_m: RoutePoints | None = None
+    leg_max_speed_m_s: LegColumn | None = None
+    leg_load_kg: LegColumn | None = None
+    leg_hold_s: LegColumn | None = None
     # where the robot could charge once done (dock approach points): the nearest counts
-    docks_m: Mat | None = matrix(3, MAX_STACK_MEMBERS, default=None)
-    target_id: str | None = ident(default=None)  # telepresence: the body to face
+    docks_m: MemberVec3s | None = None
+    target_id: Id | None = None  # telepresence: the body to face
 
     def validate(self) -> None:
         n = 0 if self.route_m is None else len(self.route_m)
@@ -1571,9 +1774,8 @@ class TaskSpec(Struct):
                 raise WireError(f"{name}: {len(col)} legs but {n} route_m waypoints")
 
 
-@message("task_request")
-@dataclass(frozen=True, kw_only=True)
-class TaskRequest(Message):
+@message
+class TaskRequest(Message, tag="task_request", kw_only=True):
     """Query on ``<root>/robot/<id>/task``.
 
     ``goto`` needs ``position_m`` and ``quat_wxyz``; ``hold`` keeps the current
@@ -1581,27 +1783,27 @@ class TaskRequest(Message):
     what ``task`` would cost this robot; ``assign`` hands it ``task``.
     """
 
-    op: str = choice(*TASK_OPS)
-    task_id: str | None = ident(default=None)
-    position_m: Vec | None = vector(3, default=None)
-    quat_wxyz: Vec | None = quaternion(default=None)
-    max_speed_m_s: float | None = number(positive=True, default=None)
-    task: TaskSpec | None = nested(TaskSpec, default=None)
+    op: TaskOp
+    task_id: Id | None = None
+    position_m: Vec3 | None = None
+    quat_wxyz: Quat | None = None
+    max_speed_m_s: Positive | None = None
+    task: TaskSpec | None = None
     # goto only: when the goal counts as reached, and route scripting
-    tolerance_m: float | None = number(positive=True, default=None)
-    tolerance_rad: float | None = number(positive=True, default=None)
-    hold_s: float | None = number(0.0, default=None)  # inside tolerance this long
-    not_before_s: float | None = number(0.0, default=None)  # sim time it may start
-    queue: bool = flag(default=False)  # append after the current goals instead of replacing
+    tolerance_m: Positive | None = None
+    tolerance_rad: Positive | None = None
+    hold_s: NonNeg | None = None  # inside tolerance this long
+    not_before_s: NonNeg | None = None  # sim time it may start
+    queue: bool = False  # append after the current goals instead of replacing
     # dock / undock / arm: the target body's port, this robot's port
-    target_id: str | None = ident(default=None)
-    target_port: str | None = ident(default=None)
-    port: str | None = ident(default=None)
-    armed: bool | None = flag(default=None)  # arm: True arms ``port``, False disarms it
-    standoff_m: float | None = number(positive=True, default=None)  # dock: approach point
-    approach_speed_m_s: float | None = number(positive=True, default=None)  # dock: last leg
-    retries: int | None = integer(0, 20, default=None)  # dock: attempts after the first
-    separation_m_s: float | None = number(0.0, 1.0, default=None)  # undock: push apart
+    target_id: Id | None = None
+    target_port: Id | None = None
+    port: Id | None = None
+    armed: bool | None = None  # arm: True arms ``port``, False disarms it
+    standoff_m: Positive | None = None  # dock: approach point
+    approach_speed_m_s: Positive | None = None  # dock: last leg
+    retries: Retries | None = None  # dock: attempts after the first
+    separation_m_s: Fraction | None = None  # undock: push apart
 
     def validate(self) -> None:
         if self.op == "goto" and (self.position_m is None or self.quat_wxyz is None):
@@ -1614,56 +1816,52 @@ class TaskRequest(Message):
             raise WireError(f"op {self.op} needs a task")
 
 
-@message("task_reply")
-@dataclass(frozen=True, kw_only=True)
-class TaskReply(Message):
+@message
+class TaskReply(Message, tag="task_reply", kw_only=True):
     """Reply to a :class:`TaskRequest`; for a bid, ``cost`` (lower wins) and ``eta_s``."""
 
-    ok: bool = flag()
-    reason: str = text(default="")
-    robot_id: str | None = ident(default=None)
-    task_id: str | None = ident(default=None)
-    cost: float | None = number(0.0, default=None)
-    eta_s: float | None = number(0.0, default=None)
-    detail: dict[str, object] = detail_map()
+    ok: bool
+    reason: Text = ""
+    robot_id: Id | None = None
+    task_id: Id | None = None
+    cost: NonNeg | None = None
+    eta_s: NonNeg | None = None
+    detail: Detail = {}
 
 
-@dataclass(frozen=True, kw_only=True)
-class MemberCommands(Struct):
-    robot_id: str = ident()
-    commands: Vec = vector(1, MAX_ROTORS)
+class MemberCommands(Struct, kw_only=True):
+    robot_id: Id
+    commands: Commands
 
 
-@dataclass(frozen=True, kw_only=True)
-class StackGoal(Struct):
+class StackGoal(Struct, kw_only=True):
     """A stack's goal, in the world, for the pose of the body frame of ``frame_id``
     (the leader that planned it; a successor re-expresses it for its own frame)."""
 
-    frame_id: str = ident()
-    position_m: Vec = vector(3)
-    quat_wxyz: Vec = quaternion()
-    tolerance_m: float = number(positive=True)
-    tolerance_rad: float = number(positive=True)
-    hold_s: float = number(0.0)
-    max_speed_m_s: float | None = number(positive=True, default=None)
-    task_id: str | None = ident(default=None)
+    frame_id: Id
+    position_m: Vec3
+    quat_wxyz: Quat
+    tolerance_m: Positive
+    tolerance_rad: Positive
+    hold_s: NonNeg
+    max_speed_m_s: Positive | None = None
+    task_id: Id | None = None
 
 
-@message("stack_allocation")
-@dataclass(frozen=True, kw_only=True)
-class StackAllocation(Message):
+@message
+class StackAllocation(Message, tag="stack_allocation", kw_only=True):
     """``<root>/stack/<stack>/allocation``: the leader's share of rotor commands
     for every member at ``tick``."""
 
-    stack_id: str = ident()
-    tick: int = integer()
-    leader: str = ident()
-    members: tuple[MemberCommands, ...] = nested_list(MemberCommands, MAX_STACK_MEMBERS)
+    stack_id: Id
+    tick: Tick
+    leader: Id
+    members: Annotated[tuple[MemberCommands, ...], Meta(max_length=MAX_STACK_MEMBERS)] = ()
     # robots the leader left out (no liveliness): their rotors are not used
-    dropped: tuple[str, ...] = ident_list(MAX_STACK_MEMBERS)
+    dropped: MemberIds = ()
     # the current goal then the queued ones, so a successor carries on with them
-    goals: tuple[StackGoal, ...] = nested_list(StackGoal, 64)
-    goal_seq: int = integer(default=0)
+    goals: Annotated[tuple[StackGoal, ...], Meta(max_length=64)] = ()
+    goal_seq: Tick = 0
 
     def validate(self) -> None:
         ids = [m.robot_id for m in self.members]
@@ -1684,20 +1882,18 @@ class StackAllocation(Message):
 # ---------------------------------------------------------------------------
 
 
-@dataclass(frozen=True, kw_only=True)
-class ChargeShare(Struct):
+class ChargeShare(Struct, kw_only=True):
     """One robot charging through a dock: ``depth`` links from the dock (1: coupled
     to the dock itself), the power reaching its battery, its state of charge."""
 
-    robot_id: str = ident()
-    depth: int = integer(1, MAX_STACK_MEMBERS)
-    power_w: float = number(0.0)
-    battery_soc: float = number(0.0, 1.0)
+    robot_id: Id
+    depth: Depth
+    power_w: NonNeg
+    battery_soc: Fraction
 
 
-@message("dock_flow")
-@dataclass(frozen=True, kw_only=True)
-class DockFlow(Message):
+@message
+class DockFlow(Message, tag="dock_flow", kw_only=True):
     """``<root>/dock/<id>/flow``, sim -> dock station: what flows out of the dock.
 
     ``supplied_w`` leaves the dock; ``shares`` reach the batteries, ``consumed_w``
@@ -1706,49 +1902,47 @@ class DockFlow(Message):
     sim started.
     """
 
-    dock_id: str = ident()
-    tick: int = integer()
-    time_s: float = number(0.0)
-    power_on: bool = flag()
-    occupants: tuple[str, ...] = ident_list(MAX_STACK_MEMBERS)  # bodies coupled in its chain
-    supplied_w: float = number(0.0)
-    loss_w: float = number(0.0)
-    consumed_w: float = number(0.0, default=0.0)  # the docked robots' own use, paid by the dock
-    shares: tuple[ChargeShare, ...] = nested_list(ChargeShare, MAX_STACK_MEMBERS)
-    energy_supplied_j: float = number(0.0)
-    energy_stored_j: float = number(0.0)
-    energy_lost_j: float = number(0.0)
-    energy_consumed_j: float = number(0.0, default=0.0)
+    dock_id: Id
+    tick: Tick
+    time_s: NonNeg
+    power_on: bool
+    occupants: MemberIds = ()  # bodies coupled in its chain
+    supplied_w: NonNeg
+    loss_w: NonNeg
+    consumed_w: NonNeg = 0.0  # the docked robots' own use, paid by the dock
+    shares: Annotated[tuple[ChargeShare, ...], Meta(max_length=MAX_STACK_MEMBERS)] = ()
+    energy_supplied_j: NonNeg
+    energy_stored_j: NonNeg
+    energy_lost_j: NonNeg
+    energy_consumed_j: NonNeg = 0.0
 
 
-@message("dock_status")
-@dataclass(frozen=True, kw_only=True)
-class DockStatus(Message):
+@message
+class DockStatus(Message, tag="dock_status", kw_only=True):
     """``<root>/dock/<id>/status``: a dock station's state, port and power."""
 
-    dock_id: str = ident()
-    time_s: float = number(0.0)  # sim time of the last clock seen
-    state: str = choice(*DOCK_STATES)
-    power_on: bool = flag()
-    rated_power_w: float = number(0.0)
-    link_efficiency: float = number(0.0, 1.0)
-    port_position_m: Vec = vector(3)  # world frame
-    port_axis: Vec = vector(3)  # outward unit axis, world frame
-    reserved_by: str | None = ident(default=None)
-    reservation_expires_s: float | None = number(0.0, default=None)  # sim time
-    occupants: tuple[str, ...] = ident_list(MAX_STACK_MEMBERS)
-    power_w: float = number(0.0, default=0.0)  # leaving the dock now
-    loss_w: float = number(0.0, default=0.0)
-    shares: tuple[ChargeShare, ...] = nested_list(ChargeShare, MAX_STACK_MEMBERS)
-    energy_supplied_j: float = number(0.0, default=0.0)
-    energy_stored_j: float = number(0.0, default=0.0)
-    energy_lost_j: float = number(0.0, default=0.0)
-    energy_consumed_j: float = number(0.0, default=0.0)
+    dock_id: Id
+    time_s: NonNeg  # sim time of the last clock seen
+    state: DockState
+    power_on: bool
+    rated_power_w: NonNeg
+    link_efficiency: Fraction
+    port_position_m: Vec3  # world frame
+    port_axis: Vec3  # outward unit axis, world frame
+    reserved_by: Id | None = None
+    reservation_expires_s: NonNeg | None = None  # sim time
+    occupants: MemberIds = ()
+    power_w: NonNeg = 0.0  # leaving the dock now
+    loss_w: NonNeg = 0.0
+    shares: Annotated[tuple[ChargeShare, ...], Meta(max_length=MAX_STACK_MEMBERS)] = ()
+    energy_supplied_j: NonNeg = 0.0
+    energy_stored_j: NonNeg = 0.0
+    energy_lost_j: NonNeg = 0.0
+    energy_consumed_j: NonNeg = 0.0
 
 
-@message("dock_request")
-@dataclass(frozen=True, kw_only=True)
-class DockRequest(Message):
+@message
+class DockRequest(Message, tag="dock_request", kw_only=True):
     """Query on ``dock/<id>/reserve`` (op ``reserve``), ``release``, ``power``
     (``power_on``) or ``status``.
 
@@ -1756,10 +1950,10 @@ class DockRequest(Message):
     and is renewed by reserving again with the same ``owner``.
     """
 
-    op: str = choice(*DOCK_OPS)
-    owner: str | None = ident(default=None)
-    duration_s: float | None = number(positive=True, default=None)
-    power_on: bool | None = flag(default=None)
+    op: DockOp
+    owner: Id | None = None
+    duration_s: Positive | None = None
+    power_on: bool | None = None
 
     def validate(self) -> None:
         if self.op in ("reserve", "release") and self.owner is None:
@@ -1768,14 +1962,13 @@ class DockRequest(Message):
             raise WireError("op power needs power_on")
 
 
-@message("dock_reply")
-@dataclass(frozen=True, kw_only=True)
-class DockReply(Message):
+@message
+class DockReply(Message, tag="dock_reply", kw_only=True):
     """Reply to a :class:`DockRequest`: ``ok`` or the ``reason``, and the status after it."""
 
-    ok: bool = flag()
-    reason: str = text(default="")
-    status: DockStatus | None = nested(DockStatus, default=None)
+    ok: bool
+    reason: Text = ""
+    status: DockStatus | None = None
 
 
 # ---------------------------------------------------------------------------
@@ -1794,12 +1987,12 @@ MAX_FLEET_HISTORY = 256
 MAX_FLEET_LIST = 2048
 
 
-def _fleet_states(default: Any = ()) -> Any:
-    return _field(Seq(Str(16, choices=FLEET_TASK_STATES), 6, unique=True), default)
+FleetTaskState = Literal[FLEET_TASK_STATES]
+FleetStates = Annotated[tuple[FleetTaskState, ...], Meta(max_length=6), _UNIQUE]
+ListLimit = integer(1, MAX_FLEET_LIST)
 
 
-@dataclass(frozen=True, kw_only=True)
-class FleetTaskBody(Struct):
+class FleetTaskBody(Struct, kw_only=True):
     """A task as a client asks for it (``fleet/tasks/submit``).
 
     The wire checks only types (and unit quaternions); ranges, the kind, known
@@ -1815,37 +2008,35 @@ class FleetTaskBody(Struct):
     name its robot (``robot_id``); otherwise robots bid for it.
     """
 
-    kind: str = token()
-    robot_id: str | None = ident(default=None)
-    position_m: Vec | None = vector(3, default=None)
-    quat_wxyz: Vec | None = quaternion(default=None)
-    target_m: Vec | None = vector(3, default=None)
-    target_id: str | None = ident(default=None)
-    standoff_m: float | None = number(default=None)
-    duration_s: float | None = number(default=None)
-    payload_id: str | None = ident(default=None)
-    destination_m: Vec | None = vector(3, default=None)
-    destination_quat_wxyz: Vec | None = quaternion(default=None)
-    dock_id: str | None = ident(default=None)
-    charge_to_soc: float | None = number(default=None)
-    max_speed_m_s: float | None = number(default=None)
-    priority: int = integer(-1000, 1000, default=0)
+    kind: Token
+    robot_id: Id | None = None
+    position_m: Vec3 | None = None
+    quat_wxyz: Quat | None = None
+    target_m: Vec3 | None = None
+    target_id: Id | None = None
+    standoff_m: Finite | None = None
+    duration_s: Finite | None = None
+    payload_id: Id | None = None
+    destination_m: Vec3 | None = None
+    destination_quat_wxyz: Quat | None = None
+    dock_id: Id | None = None
+    charge_to_soc: Finite | None = None
+    max_speed_m_s: Finite | None = None
+    priority: Priority = 0
 
 
-@dataclass(frozen=True, kw_only=True)
-class FleetHistoryEntry(Struct):
+class FleetHistoryEntry(Struct, kw_only=True):
     """One state change of a task: wall time (Unix s), sim time if known, the new
     state, its robot and why."""
 
-    time_s: float = number(0.0)
-    state: str = choice(*FLEET_TASK_STATES)
-    sim_time_s: float | None = number(0.0, default=None)
-    robot_id: str | None = ident(default=None)
-    reason: str = text(default="")
+    time_s: NonNeg
+    state: FleetTaskState
+    sim_time_s: NonNeg | None = None
+    robot_id: Id | None = None
+    reason: Text = ""
 
 
-@dataclass(frozen=True, kw_only=True)
-class FleetTask(Struct):
+class FleetTask(Struct, kw_only=True):
     """A task as the fleet manager's ledger holds it.
 
     Times are wall-clock Unix seconds: ``created_s`` (submitted), ``assigned_s``,
@@ -1856,77 +2047,72 @@ class FleetTask(Struct):
     reply leaves it empty).
     """
 
-    task_id: str = ident()
-    kind: str = token()
-    state: str = choice(*FLEET_TASK_STATES)
-    body: FleetTaskBody = nested(FleetTaskBody)
-    robot_id: str | None = ident(default=None)
-    request_id: str | None = ident(default=None)
-    source: str = token(default="client")  # client | battery (the fleet's own charge task)
-    reason: str = text(default="")
-    step: str = text(128, default="")
-    created_s: float = number(0.0)
-    updated_s: float = number(0.0)
-    assigned_s: float | None = number(0.0, default=None)
-    started_s: float | None = number(0.0, default=None)
-    ended_s: float | None = number(0.0, default=None)
-    attempts: int = integer(default=0)  # times it was assigned
-    history: tuple[FleetHistoryEntry, ...] = nested_list(FleetHistoryEntry, MAX_FLEET_HISTORY)
-    history_total: int = integer(default=0)
+    task_id: Id
+    kind: Token
+    state: FleetTaskState
+    body: FleetTaskBody
+    robot_id: Id | None = None
+    request_id: Id | None = None
+    source: Token = "client"  # client | battery (the fleet's own charge task)
+    reason: Text = ""
+    step: ShortText = ""
+    created_s: NonNeg
+    updated_s: NonNeg
+    assigned_s: NonNeg | None = None
+    started_s: NonNeg | None = None
+    ended_s: NonNeg | None = None
+    attempts: Tick = 0  # times it was assigned
+    history: Annotated[tuple[FleetHistoryEntry, ...], Meta(max_length=MAX_FLEET_HISTORY)] = ()
+    history_total: Tick = 0
 
 
-@message("fleet_submit")
-@dataclass(frozen=True, kw_only=True)
-class FleetSubmit(Message):
+@message
+class FleetSubmit(Message, tag="fleet_submit", kw_only=True):
     """Query on ``fleet/tasks/submit``. A retried submit with the same
     ``request_id`` gets the same task id (never a second task)."""
 
-    request_id: str | None = ident(default=None)
-    task: FleetTaskBody = nested(FleetTaskBody)
+    request_id: Id | None = None
+    task: FleetTaskBody
 
 
-@message("fleet_query")
-@dataclass(frozen=True, kw_only=True)
-class FleetQuery(Message):
+@message
+class FleetQuery(Message, tag="fleet_query", kw_only=True):
     """Query on ``fleet/tasks`` (list: filters ``states``, ``robot_id``, ``kind``,
     newest ``limit``), ``fleet/tasks/<id>`` (get), ``fleet/tasks/<id>/cancel``
     (``reason``) or ``fleet/robots`` (the roster)."""
 
-    states: tuple[str, ...] = _fleet_states()
-    robot_id: str | None = ident(default=None)
-    kind: str | None = token(default=None)
-    limit: int = integer(1, MAX_FLEET_LIST, default=1000)
-    reason: str = text(default="")
+    states: FleetStates = ()
+    robot_id: Id | None = None
+    kind: Token | None = None
+    limit: ListLimit = 1000
+    reason: Text = ""
 
 
-@message("fleet_reply", max_bytes=MAX_PAYLOAD_BYTES)
-@dataclass(frozen=True, kw_only=True)
-class FleetReply(Message):
+@message(max_bytes=MAX_PAYLOAD_BYTES)
+class FleetReply(Message, tag="fleet_reply", kw_only=True):
     """Reply to submit, get and cancel: ``ok`` and the task, or ``reason`` and, for
     an invalid task, one entry per invalid field in ``errors``
     (``"duration_s: -1 is negative"``). ``created`` is False when a submit's
     request id was already known (the same task is returned)."""
 
-    ok: bool = flag()
-    reason: str = text(default="")
-    errors: tuple[str, ...] = text_list()
-    task_id: str | None = ident(default=None)
-    created: bool = flag(default=False)
-    task: FleetTask | None = nested(FleetTask, default=None)
+    ok: bool
+    reason: Text = ""
+    errors: Texts = ()
+    task_id: Id | None = None
+    created: bool = False
+    task: FleetTask | None = None
 
 
-@message("fleet_list", max_bytes=MAX_PAYLOAD_BYTES)
-@dataclass(frozen=True, kw_only=True)
-class FleetList(Message):
+@message(max_bytes=MAX_PAYLOAD_BYTES)
+class FleetList(Message, tag="fleet_list", kw_only=True):
     """Reply to a list query: the matching tasks (oldest first, without history);
     ``total`` counts every match (more than listed when over the limit)."""
 
-    tasks: tuple[FleetTask, ...] = nested_list(FleetTask, MAX_FLEET_LIST)
-    total: int = integer(default=0)
+    tasks: Annotated[tuple[FleetTask, ...], Meta(max_length=MAX_FLEET_LIST)] = ()
+    total: Tick = 0
 
 
-@dataclass(frozen=True, kw_only=True)
-class RobotEntry(Struct):
+class RobotEntry(Struct, kw_only=True):
     """One robot in the fleet's roster.
 
     ``present``: its liveliness token is there; ``mode``, ``battery_soc``,
@@ -1935,51 +2121,52 @@ class RobotEntry(Struct):
     now, else ``why`` not (busy, charging, battery low, gone, ...).
     """
 
-    robot_id: str = ident()
-    present: bool = flag()
-    mode: str | None = token(default=None)
-    battery_soc: float | None = number(0.0, 1.0, default=None)
-    goal_state: str | None = choice(*GOAL_STATES, default=None)
-    task_id: str | None = ident(default=None)
-    charging: bool = flag(default=False)
-    status_age_s: float | None = number(0.0, default=None)
-    available: bool = flag(default=False)
-    why: str = text(default="")
+    robot_id: Id
+    present: bool
+    mode: Token | None = None
+    battery_soc: Fraction | None = None
+    goal_state: GoalState | None = None
+    task_id: Id | None = None
+    charging: bool = False
+    status_age_s: NonNeg | None = None
+    available: bool = False
+    why: Text = ""
 
 
-@message("fleet_robots", max_bytes=MAX_PAYLOAD_BYTES)
-@dataclass(frozen=True, kw_only=True)
-class FleetRobots(Message):
+@message(max_bytes=MAX_PAYLOAD_BYTES)
+class FleetRobots(Message, tag="fleet_robots", kw_only=True):
     """Reply to a ``fleet/robots`` query: every robot the fleet knows of, by id."""
 
-    robots: tuple[RobotEntry, ...] = nested_list(RobotEntry, MAX_BODIES)
-    time_s: float = number(0.0)  # wall clock, Unix s
+    robots: Annotated[tuple[RobotEntry, ...], Meta(max_length=MAX_BODIES)] = ()
+    time_s: NonNeg  # wall clock, Unix s
 
 
-@message("fleet_event")
-@dataclass(frozen=True, kw_only=True)
-class FleetEvent(Message):
+@message
+class FleetEvent(Message, tag="fleet_event", kw_only=True):
     """``fleet/events``: a task changed state (published after the ledger committed it).
 
     ``seq`` increases by one per change across all tasks (the ledger's history
     row), so a watcher can tell whether it missed one.
     """
 
-    seq: int = integer()
-    task_id: str = ident()
-    kind: str = token()
-    state: str = choice(*FLEET_TASK_STATES)
-    previous: str | None = choice(*FLEET_TASK_STATES, default=None)
-    robot_id: str | None = ident(default=None)
-    time_s: float = number(0.0)
-    sim_time_s: float | None = number(0.0, default=None)
-    reason: str = text(default="")
+    seq: Tick
+    task_id: Id
+    kind: Token
+    state: FleetTaskState
+    previous: FleetTaskState | None = None
+    robot_id: Id | None = None
+    time_s: NonNeg
+    sim_time_s: NonNeg | None = None
+    reason: Text = ""
 
 
-@message("error")
-@dataclass(frozen=True, kw_only=True)
-class ErrorReply(Message):
+@message
+class ErrorReply(Message, tag="error", kw_only=True):
     """The payload of a Zenoh ``reply_err``: why a query was refused."""
 
-    reason: str = text()
-    key: str | None = text(default=None)  # the refusing queryable's key
+    reason: Text
+    key: Text | None = None  # the refusing queryable's key
+
+
+for _cls in (*REGISTRY.values(), _Other):
+    _layout(_cls)  # every struct's checks (and nested ones) at import time, not on first use

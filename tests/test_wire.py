@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import math
 import random
+from typing import Annotated
 
 import msgpack
+import msgspec
 import numpy as np
 import pytest
 import zenoh
@@ -372,7 +374,7 @@ def test_construction_validates_like_decoding():
             quat_wxyz=[1, 0, 0, 0],
             omega_rad_s=[0, 0, 0],
         )
-    with pytest.raises(WireError, match=r"clock.tick: missing \(nil\)"):
+    with pytest.raises(WireError, match=r"clock.tick: expected an integer, got nil"):
         wire.Clock(tick=None, time_s=0.0, mode="realtime")
 
 
@@ -431,9 +433,9 @@ def _vehicle_map(**changes):
         ({"rotor_spin": [0, -1, 1, -1, 1, -1]}, r"Rotor.spin must be -1 or 1"),
         ({"rotor_axis": [[0, 0, 2.0]] * 6}, r"Rotor.axis must be a finite unit 3-vector"),
         ({"inertia_kg_m2": [[1, 0, 0], [0, 1, 0], [0, 0, 5]]}, r"triangle inequality"),
-        ({"inertia_kg_m2": [[1, 0, 0], [0, 1, 0]]}, r"inertia_kg_m2: expected 3 to 3 rows"),
+        ({"inertia_kg_m2": [[1, 0, 0], [0, 1, 0]]}, r"inertia_kg_m2: expected 3 items, got 2"),
         ({"port_name": ["top", "top"]}, r"port_name: 'top' appears more than once"),
-        ({"extra": {"k": "x"}}, r"vehicle.extra.k: expected a number"),
+        ({"extra": {"k": "x"}}, r"vehicle.extra.k: expected a number, got str"),
         ({"colour": "red"}, r"vehicle: unknown field 'colour'"),
     ],
 )
@@ -471,18 +473,18 @@ _OBSTACLE = {"body_id": "a1", "position_m": [1, 0, 1], "velocity_m_s": [0, 0, 0]
 MALFORMED = [
     # (expected kind, payload, reason pattern)
     ("sensors", b"", r"not valid msgpack"),
-    ("sensors", b"\xc1", r"not valid msgpack within limits: reserved byte"),
+    ("sensors", b"\xc1", r"not valid msgpack: .*invalid opcode"),
     ("sensors", wire.encode(SAMPLES["sensors"])[:-3], r"not valid msgpack"),  # truncated
     ("sensors", wire.encode(SAMPLES["sensors"]) + b"\x00", r"not valid msgpack"),  # trailing
-    ("sensors", msgpack.packb([1, 2, 3]), r"payload: expected a map, got tuple"),
-    ("sensors", msgpack.packb({1: 2}), r"not valid msgpack"),  # non-string map key
+    ("sensors", msgpack.packb([1, 2, 3]), r"payload: expected a map, got array"),
+    ("sensors", msgpack.packb({1: 2}), r"map key: expected a string, got int"),
     ("sensors", wire.encode(SAMPLES["motors"]), r"expected a sensors message, got type 'motors'"),
     ("sensors", _mutated("sensors", type=_DELETE), r"expected a sensors message, got type None"),
     ("sensors", _mutated("sensors", schema=2), r"sensors: unknown schema version 2 \(supported"),
     ("sensors", _mutated("sensors", schema="1"), r"unknown schema version '1'"),
     ("sensors", _mutated("sensors", schema=_DELETE), r"unknown schema version None"),
     ("sensors", _mutated("sensors", tick=_DELETE), r"sensors: missing field 'tick'"),
-    ("sensors", _mutated("sensors", tick=None), r"sensors: missing field 'tick'"),
+    ("sensors", _mutated("sensors", tick=None), r"sensors.tick: expected an integer, got nil"),
     ("sensors", _mutated("sensors", colour="red"), r"sensors: unknown field 'colour'"),
     ("sensors", _mutated("sensors", tick="12"), r"sensors.tick: expected an integer, got str"),
     ("sensors", _mutated("sensors", tick=True), r"sensors.tick: expected an integer, got bool"),
@@ -494,13 +496,13 @@ MALFORMED = [
     ("sensors", _mutated("sensors", position_m=[0, NAN, 0]), r"position_m\[1\]: nan is not fin"),
     ("sensors", _mutated("sensors", velocity_m_s=[INF, 0, 0]), r"velocity_m_s\[0\]: inf is not"),
     ("sensors", _mutated("sensors", omega_rad_s=[0, 0, -INF]), r"omega_rad_s\[2\]: -inf is not"),
-    ("sensors", _mutated("sensors", position_m=[0, 0]), r"position_m: expected 3 numbers, got 2"),
-    ("sensors", _mutated("sensors", position_m=[0] * 4), r"position_m: expected 3 numbers, got 4"),
+    ("sensors", _mutated("sensors", position_m=[0, 0]), r"position_m: expected 3 items, got 2"),
+    ("sensors", _mutated("sensors", position_m=[0] * 4), r"position_m: expected 3 items, got 4"),
     ("sensors", _mutated("sensors", position_m=1.0), r"position_m: expected an array, got float"),
     ("sensors", _mutated("sensors", position_m=[0, "1", 0]), r"position_m\[1\]: expected a number"),
     ("sensors", _mutated("sensors", position_m=[0, None, 0]), r"position_m\[1\]: .* got nil"),
     ("sensors", _mutated("sensors", position_m=[0, True, 0]), r"position_m\[1\]: .* got bool"),
-    ("sensors", _mutated("sensors", position_m=[[0], 0, 0]), r"position_m\[0\]: .* got tuple"),
+    ("sensors", _mutated("sensors", position_m=[[0], 0, 0]), r"position_m\[0\]: .* got array"),
     ("sensors", _mutated("sensors", quat_wxyz=[0.5, 0, 0, 0]), r"quat_wxyz: norm 0.5 is not 1"),
     ("sensors", _mutated("sensors", quat_wxyz=[0, 0, 0, 0]), r"quat_wxyz: norm 0 is not 1"),
     ("sensors", _mutated("sensors", battery_soc=1.5), r"battery_soc: 1.5 is outside \[0.0, 1.0\]"),
@@ -556,7 +558,11 @@ MALFORMED = [
         ),
         r"coupling.members: 'r1' appears more than once",
     ),
-    ("sensors", _mutated("sensors", coupling=[1]), r"coupling: expected a Coupling map, got tuple"),
+    (
+        "sensors",
+        _mutated("sensors", coupling=[1]),
+        r"sensors.coupling: expected a map or nil, got array",
+    ),
     (
         "sensors",
         _mutated("sensors", obstacles=[{"body_id": "a1", "position_m": [0, 0, 0]}]),
@@ -591,21 +597,29 @@ MALFORMED = [
     (
         "motors",
         _mutated("motors", commands=[]),
-        r"motors.commands: expected 1 to 64 numbers, got 0",
+        r"motors.commands: expected 1 to 64 items, got 0",
     ),
-    ("motors", _mutated("motors", commands=[0.0] * 65), r"commands: expected 1 to 64 numbers"),
+    (
+        "motors",
+        _mutated("motors", commands=[0.0] * 65),
+        r"commands: expected 1 to 64 items, got 65",
+    ),
     ("motors", _mutated("motors", commands=[0.1, NAN]), r"motors.commands\[1\]: nan is not"),
     ("motors", _mutated("motors", commands=[0.1, INF]), r"motors.commands\[1\]: inf is not"),
     ("clock", _mutated("clock", mode="fast"), r"clock.mode: 'fast' is not one of lockstep, real"),
     ("clock", _mutated("clock", dt_s=0.0), r"clock.dt_s: 0.0 is not > 0"),
     ("event", _mutated("event", kind="exploded"), r"event.kind: 'exploded' is not one of"),
-    ("event", _mutated("event", detail={"a": {"b": 1}}), r"event.detail.a: maps are not allowed"),
-    ("event", _mutated("event", detail={"a": [[1]]}), r"detail.a\[0\]: nested lists or maps"),
+    ("event", _mutated("event", detail={"a": {"b": 1}}), r"event.detail.a: expected .*, got map"),
+    ("event", _mutated("event", detail={"a": [[1]]}), r"detail.a\[0\]: expected .*, got array"),
     ("event", _mutated("event", detail={"a": NAN}), r"event.detail.a: nan is not finite"),
-    ("event", _mutated("event", detail=[1]), r"event.detail: expected a map, got tuple"),
+    ("event", _mutated("event", detail=[1]), r"event.detail: expected a map, got array"),
     ("status", _mutated("status", mode="Flying"), r"status.mode: 'Flying' is not a lower-case"),
     ("status", _mutated("status", stack_id=_DELETE), r"status: stack_role 'leader' with stack_id"),
-    ("status", _mutated("status", health="sick"), r"status.health: 'sick' is not one of ok"),
+    (
+        "status",
+        _mutated("status", health="sick"),
+        r"status.health: 'sick' is not one of degraded, fault, ok",
+    ),
     ("status", _mutated("status", failed_rotors=[64]), r"failed_rotors\[0\]: 64 is outside"),
     ("status", _mutated("status", saturation=1.2), r"status.saturation: 1.2 is outside"),
     (
@@ -626,7 +640,7 @@ MALFORMED = [
     (
         "truth_frame",
         _mutated("truth_frame", omega_rad_s=[[0, 0, 0], [0, 0]]),
-        r"truth_frame.omega_rad_s\[1\]: expected 3 numbers, got 2",
+        r"truth_frame.omega_rad_s\[1\]: expected 3 items, got 2",
     ),
     (
         "truth_frame",
@@ -712,16 +726,17 @@ def test_payload_types():
     [
         # Size first: a payload over the type's limit is never unpacked.
         (b"\x00" * (wire.DEFAULT_MAX_MESSAGE_BYTES + 1), r"exceeds 65536 \(the limit for motors\)"),
-        # msgpack's own limits: an array, map, string or blob too long for any field.
+        # msgspec checks lengths and types while it parses (no generic objects are
+        # built): an array, string, blob or extension is refused where it stands.
         (
             msgpack.packb({"type": "motors", "commands": [0.0] * (wire.MAX_ARRAY_LEN + 1)}),
-            r"not valid msgpack within limits: 4097 exceeds max_array_len\(4096\)",
+            r"motors.commands: expected 1 to 64 items, got 4097",
         ),
-        (msgpack.packb({f"k{i}": 0 for i in range(wire.MAX_MAP_LEN + 1)}), r"within limits"),
-        (msgpack.packb({"type": "x" * (wire.MAX_STR_LEN + 1)}), r"within limits"),
-        (msgpack.packb({"type": b"motors"}, use_bin_type=True), r"within limits"),
-        (msgpack.packb({"type": msgpack.ExtType(1, b"ab")}), r"within limits"),
-        (b"\x91" * 5000, r"within limits: nested too deep"),
+        (msgpack.packb({f"k{i}": 0 for i in range(wire.MAX_MAP_LEN + 1)}), r"got type None"),
+        (msgpack.packb({"type": "x" * (wire.MAX_STR_LEN + 1)}), r"got type 'xxxx.*\.\.\.$"),
+        (msgpack.packb({"type": b"motors"}, use_bin_type=True), r"expected a motors message"),
+        (msgpack.packb({"type": msgpack.ExtType(1, b"ab")}), r"expected a motors message"),
+        (b"\x91" * 5000, r"payload: expected a map, got array"),
     ],
     ids=["size", "array", "map", "string", "bin", "ext", "deep"],
 )
@@ -778,45 +793,36 @@ def test_random_corruption_only_ever_raises_wire_error():
 # ---------------------------------------------------------------------------
 
 
-def test_registering_a_type_is_one_dataclass():
-    from dataclasses import dataclass
+class Ping(wire.Message, tag="ping_test", kw_only=True):
+    robot_id: wire.Id
+    seq: wire.Tick
+    note: Annotated[str, msgspec.Meta(max_length=64)] | None = None
 
-    @dataclass(frozen=True, kw_only=True)
-    class Ping(wire.Message):
-        robot_id: str = wire.ident()
-        seq: int = wire.integer()
-        note: str | None = wire.text(64, default=None)
 
+def test_registering_a_type_is_one_struct():
     try:
-        wire.message("ping_test")(Ping)
+        wire.message(Ping)
         m = Ping(robot_id="r1", seq=3)
         assert wire.decode(Ping, wire.encode(m)) == m
         assert wire.decode_any(wire.encode(m)) == m
+        assert wire.decode(Ping, wire.encode_json(m), json=True) == m
         with pytest.raises(WireError, match="ping_test.seq: expected an integer"):
             Ping(robot_id="r1", seq="3")
         with pytest.raises(ValueError, match="already"):
-            wire.message("ping_test")(type("Other", (Ping,), {}))
+            wire.message(type("Other", (Ping,), {}))  # inherits the tag
     finally:
         wire.REGISTRY.pop("ping_test", None)
 
 
-def test_message_must_be_frozen_and_fully_specified():
-    from dataclasses import dataclass
+def test_a_message_needs_a_tag():
+    class Untagged(wire.Message, kw_only=True):
+        x: int
 
-    @dataclass(kw_only=True)
-    class Loose(wire.Message):
-        x: int = wire.integer()
-
-    with pytest.raises(TypeError, match="frozen"):
-        wire.message("loose_test")(Loose)
-
-    @dataclass(frozen=True, kw_only=True)
-    class NoSpec(wire.Message):
-        x: int = 0
-
-    with pytest.raises(TypeError, match="NoSpec.x has no wire spec"):
-        wire.message("nospec_test")(NoSpec)
-    assert "loose_test" not in wire.REGISTRY and "nospec_test" not in wire.REGISTRY
+    with pytest.raises(TypeError, match="needs a lower-case word as its tag"):
+        wire.message(Untagged)
+    with pytest.raises(TypeError, match="not a Message subclass"):
+        wire.message(wire.Coupling)
+    assert all(c is not Untagged for c in wire.REGISTRY.values())
 
 
 # ---------------------------------------------------------------------------
