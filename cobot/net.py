@@ -491,6 +491,76 @@ def token_id(sample: zenoh.Sample, keys: wire.Keys, topic: str, counter: DropCou
         return None
 
 
+#: Encoding of every payload between the project's processes.
+MSGPACK = zenoh.Encoding("application/msgpack")
+#: Encoding of the replies to a JSON query.
+JSON = zenoh.Encoding.APPLICATION_JSON
+_JSON_ENCODINGS = ("application/json", "text/json")
+
+
+def query_is_json(query: zenoh.Query) -> bool:
+    """True when a query's payload is JSON: its encoding says so (``application/json``,
+    ``text/json``) or, as tools that set no encoding (e.g. zenoh-cli) send it, the
+    payload starts with ``{`` (never the first byte of a msgpack map)."""
+    enc = str(query.encoding)
+    if enc.startswith(_JSON_ENCODINGS):
+        return True
+    if enc.startswith("application/msgpack") or query.payload is None:
+        return False
+    return query.payload.to_bytes()[:64].lstrip()[:1] == b"{"
+
+
+def decode_query(query: zenoh.Query, decode: type[M] | Decode[M]) -> M:
+    """The request a query carries, decoded from msgpack or JSON (see :func:`query_is_json`).
+
+    Raises
+    ------
+    cobot.wire.WireError
+        No payload, or a malformed one (naming the field).
+    """
+    payload = query.payload
+    if payload is None:
+        raise wire.WireError("query has no payload")
+    if query_is_json(query):
+        return _json_decoder(decode)(payload.to_bytes())
+    return _decoder(decode)(payload.to_bytes())
+
+
+def _encoded(msg: wire.Message, json: bool) -> tuple[bytes, zenoh.Encoding]:
+    return (wire.encode_json(msg), JSON) if json else (wire.encode(msg), MSGPACK)
+
+
+def reply(query: zenoh.Query, key: Any, msg: wire.Message) -> None:
+    """Answer ``query`` with ``msg`` on ``key``, in JSON for a JSON query, else msgpack;
+    the reply carries its encoding. Raises what Zenoh raises (the querier may have gone)."""
+    data, encoding = _encoded(msg, query_is_json(query))
+    query.reply(key, data, encoding=encoding)
+
+
+def reply_error(query: zenoh.Query, reason: str, key: str) -> None:
+    """Refuse ``query`` with a :class:`cobot.wire.ErrorReply` (JSON for a JSON query).
+    Never raises: the querier may have gone."""
+    err = wire.ErrorReply(reason=reason[: wire.MAX_STR_LEN], key=key)
+    try:
+        data, encoding = _encoded(err, query_is_json(query))
+        query.reply_err(data, encoding=encoding)
+    except Exception as e:
+        log.debug("could not reply_err on %s: %r", key, e)
+
+
+def _json_decoder(decode: type[M] | Decode[M]) -> Decode[M]:
+    if isinstance(decode, type) and issubclass(decode, wire.Message):
+        kind = decode
+        return lambda data: wire.decode(kind, data, json=True)
+    if decode is wire.decode_any:
+        return lambda data: wire.decode_any(data, json=True)  # type: ignore[return-value]
+
+    def refuse(data: bytes) -> M:
+        raise wire.WireError("this queryable takes msgpack only")
+
+    return refuse
+
+
 def guarded_queryable(
     handler: Callable[[str, M], wire.Message],
     decode: type[M] | Decode[M],
@@ -501,19 +571,16 @@ def guarded_queryable(
 
     The reply goes out on ``reply_key`` (give the queryable's own concrete key so
     that a wildcard query over many robots gets one reply per robot), else on the
-    query's key. A malformed request, or a handler that raises, is counted and
-    answered with ``reply_err`` carrying a :class:`cobot.wire.ErrorReply`, so
-    the querier learns why instead of getting nothing. Never raises.
+    query's key. A query in JSON (see :func:`query_is_json`) is answered in JSON,
+    errors included; every reply carries its encoding. A malformed request, or a
+    handler that raises, is counted and answered with ``reply_err`` carrying a
+    :class:`cobot.wire.ErrorReply`, so the querier learns why instead of getting
+    nothing. The handler sees the same message either way. Never raises.
     """
-    dec = _decoder(decode)
 
     def refuse(query: zenoh.Query, key: str, reason: str, exc: BaseException | None) -> None:
         counter.drop(key, reason, exc)
-        err = wire.ErrorReply(reason=reason[: wire.MAX_STR_LEN], key=reply_key or key)
-        try:
-            query.reply_err(wire.encode(err))
-        except Exception as e:  # the querier may have gone
-            log.debug("could not reply_err on %s: %r", key, e)
+        reply_error(query, reason, reply_key or key)
 
     def callback(query: zenoh.Query) -> None:
         try:
@@ -530,10 +597,7 @@ def guarded_queryable(
         key = "?"
         try:
             key = str(query.key_expr)
-            payload = query.payload
-            if payload is None:
-                raise wire.WireError("query has no payload")
-            request = dec(payload.to_bytes())
+            request = decode_query(query, decode)
         except wire.WireError as exc:
             refuse(query, key, str(exc), None)
             return
@@ -541,13 +605,12 @@ def guarded_queryable(
             refuse(query, key, f"decoder failed: {exc!r}", exc)
             return
         try:
-            reply = handler(key, request)
-            data = wire.encode(reply)
+            data, encoding = _encoded(handler(key, request), query_is_json(query))
         except Exception as exc:
             refuse(query, key, f"handler failed: {exc!r}", exc)
             return
         try:
-            query.reply(reply_key or query.key_expr, data)
+            query.reply(reply_key or query.key_expr, data, encoding=encoding)
         except Exception as exc:
             counter.drop(key, f"reply failed: {exc!r}")
 
@@ -582,10 +645,10 @@ def request(
     cobot.wire.WireError
         The reply was malformed.
     """
-    for reply in session.get(key, payload=wire.encode(msg), timeout=timeout_s):
-        if reply.ok is not None:
-            return wire.decode(reply_kind, reply.ok.payload.to_bytes())
-        reason = _error_reason(reply.err)[0]
+    for r in session.get(key, payload=wire.encode(msg), encoding=MSGPACK, timeout=timeout_s):
+        if r.ok is not None:
+            return wire.decode(reply_kind, r.ok.payload.to_bytes())
+        reason = _error_reason(r.err)[0]
         if reason != "Timeout":  # Zenoh's own error when time is up
             raise RemoteError(reason)
     raise NoReplyError(f"no reply on {key} within {timeout_s} s")
@@ -608,19 +671,20 @@ def request_all(
     replies = session.get(
         key,
         payload=wire.encode(msg),
+        encoding=MSGPACK,
         timeout=timeout_s,
         target=zenoh.QueryTarget.ALL,
         consolidation=zenoh.ConsolidationMode.NONE,
     )
-    for reply in replies:
-        if reply.ok is not None:
-            k = str(reply.ok.key_expr)
+    for r in replies:
+        if r.ok is not None:
+            k = str(r.ok.key_expr)
             try:
-                out.append((k, wire.decode(reply_kind, reply.ok.payload.to_bytes())))
+                out.append((k, wire.decode(reply_kind, r.ok.payload.to_bytes())))
             except wire.WireError as exc:
                 out.append((k, exc))
         else:
-            reason, k = _error_reason(reply.err)
+            reason, k = _error_reason(r.err)
             if reason != "Timeout":
                 out.append((k, RemoteError(reason)))
     return out

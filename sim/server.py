@@ -678,10 +678,7 @@ class SimServer:
         key = "?"
         try:
             key = str(query.key_expr)
-            payload = query.payload
-            if payload is None:
-                raise wire.WireError("query has no payload")
-            request = wire.decode(wire.WorldRequest, payload.to_bytes())
+            request = net.decode_query(query, wire.WorldRequest)  # msgpack or JSON
         except Exception as exc:  # malformed: refused here, so the querier learns why
             reason = str(exc) if isinstance(exc, wire.WireError) else f"bad query: {exc!r}"
             self.drops.drop(key, reason)
@@ -713,7 +710,7 @@ class SimServer:
             log.exception("world request %s failed", q.request.op)
             reply = self._reply(False, f"internal error: {exc!r}")
         try:
-            q.query.reply(self.keys.world(), wire.encode(reply))
+            net.reply(q.query, self.keys.world(), reply)
         except Exception as exc:  # the querier may have gone
             log.debug("could not reply to %s: %r", q.request.op, exc)
         finally:
@@ -721,7 +718,7 @@ class SimServer:
 
     def _reply_refused(self, q: _Query, reason: str) -> None:
         try:
-            q.query.reply(self.keys.world(), wire.encode(self._reply(False, reason)))
+            net.reply(q.query, self.keys.world(), self._reply(False, reason))
         except Exception:
             pass
         finally:
@@ -1257,11 +1254,8 @@ def _drop_query(query: zenoh.Query) -> None:
 
 
 def _reply_err(query: zenoh.Query, reason: str, key: str) -> None:
-    err = wire.ErrorReply(reason=reason[: wire.MAX_STR_LEN], key=key)
     try:
-        query.reply_err(wire.encode(err))
-    except Exception as exc:
-        log.debug("could not reply_err: %r", exc)
+        net.reply_error(query, reason, key)
     finally:
         _drop_query(query)
 

@@ -474,6 +474,46 @@ def test_get_reply_between_clients(router):
     assert counter.total == 4 and counter.count(keys.task("r1")) == 4
 
 
+def test_json_queries_get_json_replies(router):
+    # The same queryable answers JSON in JSON (errors too), msgpack in msgpack, and
+    # every reply says which; a tool that sets no encoding is recognised by the "{".
+    keys = wire.Keys()
+    counter = DropCounter(logger=logging.getLogger("quiet"))
+    goto = json.loads(wire.encode_json(GOTO))
+    assert goto["type"] == "task_request" and goto["schema"] == 1
+    with open_session(client(router)) as a, open_session(client(router)) as b:
+        qa = task_server(a, keys, "r1", counter)
+        wait_until(lambda: net.request(b, keys.task("r1"), GOTO, wire.TaskReply, timeout_s=2.0))
+
+        def ask(payload: bytes, encoding: zenoh.Encoding | None) -> zenoh.Reply:
+            kw = {} if encoding is None else {"encoding": encoding}
+            (r,) = list(b.get(keys.task("r1"), payload=payload, timeout=2.0, **kw))
+            return r
+
+        for enc in (zenoh.Encoding.APPLICATION_JSON, None):
+            r = ask(json.dumps(goto).encode(), enc)
+            assert str(r.ok.encoding) == "application/json"
+            assert json.loads(r.ok.payload.to_bytes()) == {
+                "type": "task_reply",
+                "schema": 1,
+                "ok": True,
+                "robot_id": "r1",
+                "task_id": "t1",
+            }
+        bad = ask(json.dumps({**goto, "position_m": [1, "x", 3]}).encode(), None)
+        assert str(bad.err.encoding) == "application/json"
+        err = json.loads(bad.err.payload.to_bytes())
+        assert err["type"] == "error" and err["key"] == keys.task("r1")
+        assert err["reason"] == "task_request.position_m[1]: expected a number, got str"
+        garbage = ask(b'{"type": "task_request", ', zenoh.Encoding.APPLICATION_JSON)
+        assert "not valid JSON" in json.loads(garbage.err.payload.to_bytes())["reason"]
+        r = ask(wire.encode(GOTO), None)
+        assert str(r.ok.encoding) == "application/msgpack"
+        assert wire.decode(wire.TaskReply, r.ok.payload.to_bytes()).task_id == "t1"
+        qa.undeclare()
+    assert counter.total == 2
+
+
 def test_request_all_gathers_one_reply_per_robot(router):
     keys = wire.Keys()
     counter = DropCounter(logger=logging.getLogger("quiet"))
