@@ -436,7 +436,11 @@ Text = Annotated[str, Meta(max_length=MAX_STR_LEN)]
 ShortText = Annotated[str, Meta(max_length=128)]
 Vec3 = tuple[Finite, Finite, Finite]
 #: A unit quaternion ``(w, x, y, z)`` (norm within :data:`QUAT_NORM_TOL` of 1; not renormalised).
-Quat = Annotated[tuple[Finite, Finite, Finite, Finite], _UNIT]
+Quat = Annotated[
+    tuple[Finite, Finite, Finite, Finite],
+    Meta(description=f"unit quaternion (w, x, y, z): norm 1 within {QUAT_NORM_TOL}"),
+    _UNIT,
+]
 Vec = tuple[float, ...]
 Mat = tuple[tuple[float, ...], ...]
 
@@ -1310,6 +1314,19 @@ def decoder(kind: type[T]) -> Callable[[object], T]:
     return _decode
 
 
+def _tidy(node: Any) -> Any:
+    """Drop the float bounds that only say "finite" (every JSON number is)."""
+    if isinstance(node, dict):
+        out = {k: _tidy(v) for k, v in node.items()}
+        for k in ("minimum", "maximum"):
+            if out.get(k) in (-_FMAX, _FMAX):
+                del out[k]
+        return out
+    if isinstance(node, list):
+        return [_tidy(v) for v in node]
+    return node
+
+
 def json_schema() -> dict[str, Any]:
     """The JSON Schema of every registered message (draft 2020-12, one ``$defs`` table).
 
@@ -1318,12 +1335,19 @@ def json_schema() -> dict[str, Any]:
     """
     kinds = [REGISTRY[k] for k in sorted(REGISTRY)]
     (refs,), defs = msgspec.json.schema_components([Union[tuple(kinds)]])  # noqa: UP007
+    defs = _tidy(defs)
+    for cls in kinds:  # the schema version is required on the wire
+        d = defs[cls.__name__]
+        d["properties"]["schema"] = {"const": cls.SCHEMA}
+        d["required"] = sorted({*d.get("required", ()), "schema"})
     return {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         "title": "Space CoBot fleet wire messages",
-        "description": "Every message type on the wire, by its `type` field (see "
-        "docs/ARCHITECTURE.md). MessagePack between the project's processes; JSON for "
-        "queries sent with encoding application/json.",
+        "description": "Every message type on the wire, told apart by its `type` field "
+        "(see docs/ARCHITECTURE.md). MessagePack between the project's processes; JSON "
+        "for queries sent as JSON. Also checked, beyond this schema: quaternions "
+        f"(`quat_wxyz` fields) have unit norm within {QUAT_NORM_TOL}; lists of ids hold "
+        "no id twice; per-message rules across fields (the message descriptions).",
         **refs,
         "$defs": defs,
     }

@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "fleet": ("fleet.manager", "the fleet manager: task queries, auction, execution, ledger"),
     "task": ("fleet.dispatch_cli", "submit, list, get, cancel, watch fleet tasks"),
     "run": ("launch.run", "run a fleet scenario end to end and print its summary"),
+    "schema": ("launch.schema", "the JSON Schema of every wire message"),
 }
 
 

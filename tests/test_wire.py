@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import random
 from typing import Annotated
@@ -954,3 +955,79 @@ def test_fleet_submit_names_the_wrong_field(task, match):
     d = {"type": "fleet_submit", "schema": 1, "request_id": "r", "task": task}
     with pytest.raises(WireError, match=match):
         wire.decode(wire.FleetSubmit, msgpack.packb(d))
+
+
+# ---------------------------------------------------------------------------
+# Any MessagePack or JSON implementation reads the wire; the published schema
+# ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", sorted(SAMPLES))
+def test_every_message_is_plain_msgpack_and_the_same_json(name):
+    msg = SAMPLES[name]
+    raw = msgpack.unpackb(wire.encode(msg))  # a plain MessagePack reader, no schema
+    assert raw == json.loads(wire.encode_json(msg))  # the JSON form is the same map
+    assert raw["type"] == name and raw["schema"] == 1
+    assert wire.decode(name, wire.encode_json(msg), json=True) == msg
+    assert wire.decode_any(wire.encode_json(msg), json=True) == msg
+    schema = wire.json_schema()["$defs"][type(msg).__name__]
+    assert set(schema["required"]) <= set(raw) <= set(schema["properties"])
+
+
+def test_the_checked_in_schema_is_the_codes():
+    from launch import schema
+
+    assert schema.SCHEMA_PATH.read_text() == schema.render(), (
+        "docs/schema/wire.schema.json is stale: run `cobot schema --out "
+        "docs/schema/wire.schema.json`"
+    )
+    doc = json.loads(schema.render())
+    assert set(doc["discriminator"]["mapping"]) == set(wire.REGISTRY)
+    sensors = doc["$defs"]["Sensors"]["properties"]
+    assert sensors["battery_soc"]["anyOf"][0] == {"maximum": 1.0, "minimum": 0.0, "type": "number"}
+    assert sensors["robot_id"]["pattern"] == "^[A-Za-z0-9_-]{1,64}(?!\\n)$"
+    assert doc["$defs"]["Status"]["properties"]["blocked"]["anyOf"][0] == {
+        "$ref": "#/$defs/Blocked"
+    }
+
+
+def test_schema_command_checks_a_stale_file(tmp_path, capsys):
+    from launch.cli import main
+
+    out = tmp_path / "s.json"
+    assert main(["schema", "--out", str(out)]) == 0
+    assert main(["schema", "--check", str(out)]) == 0
+    out.write_text(out.read_text().replace('"const": 1', '"const": 2', 1))
+    assert main(["schema", "--check", str(out)]) == 1
+    assert "differs from the code" in capsys.readouterr().err
+
+
+def test_json_input_is_validated_like_msgpack():
+    d = json.loads(wire.encode_json(SAMPLES["sensors"]))
+    for change, reason in [
+        ({"position_m": [0, "1", 0]}, r"sensors.position_m\[1\]: expected a number, got str"),
+        ({"quat_wxyz": [0.5, 0, 0, 0]}, r"sensors.quat_wxyz: norm 0.5 is not 1"),
+        ({"schema": 2}, r"sensors: unknown schema version 2"),
+        ({"colour": "red"}, r"sensors: unknown field 'colour'"),
+    ]:
+        with pytest.raises(WireError, match=reason):
+            wire.decode(wire.Sensors, json.dumps(d | change).encode(), json=True)
+    with pytest.raises(WireError, match="not valid JSON"):
+        wire.decode(wire.Sensors, b'{"type": "sensors", ', json=True)
+    # JSON has no NaN: Python's json module writes it, the wire refuses it
+    with pytest.raises(WireError, match="not valid JSON"):
+        wire.decode(wire.Sensors, json.dumps(d | {"time_s": float("nan")}).encode(), json=True)
+
+
+def test_blocked_status_round_trips_and_is_checked():
+    blocked = wire.Blocked(
+        kind="robot", body_id="r2", distance_m=0.4, constraint="separation r2", since_s=3.0
+    )
+    s = wire.Status(robot_id="r1", time_s=1.0, mode="goto", blocked=blocked)
+    assert wire.decode(wire.Status, wire.encode(s)).blocked == blocked
+    wall = wire.Blocked(kind="wall", distance_m=0.1, constraint="module +x", since_s=0.0)
+    assert wall.body_id == ""
+    with pytest.raises(WireError, match=r"distance_m: -0.1 is outside \[0.0, inf\]"):
+        wire.Blocked(kind="robot", body_id="r2", distance_m=-0.1, since_s=0.0)
+    with pytest.raises(WireError, match=r"kind: 'stuck' is not one of"):
+        wire.Blocked(kind="stuck", distance_m=0.0, since_s=0.0)
