@@ -26,6 +26,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import linprog
 
+from cobot import validators
+
 Array = NDArray[np.float64]
 
 RANK_TOL = 1e-9
@@ -169,15 +171,8 @@ def max_torque_along(a: ArrayLike, direction: ArrayLike) -> float:
     return _max_along(a, direction, slice(3, 6))
 
 
-def _unit(direction: ArrayLike) -> Array:
-    e = np.asarray(direction, dtype=float)
-    if e.shape != (3,) or not np.all(np.isfinite(e)) or np.linalg.norm(e) == 0:
-        raise ValueError(f"direction must be a finite non-zero 3-vector, got {direction!r}")
-    return e / np.linalg.norm(e)
-
-
 def _max_along(a: ArrayLike, direction: ArrayLike, block: slice) -> float:
-    e = _unit(direction)
+    e = validators.direction(direction, "direction")
     normals, support = facets(a)
     proj = np.abs(normals[:, block] @ e)
     with np.errstate(divide="ignore"):
@@ -192,7 +187,7 @@ def max_force_along_lp(a: ArrayLike, direction: ArrayLike, torque: bool = False)
     be 0 along directions it cannot produce).
     """
     a = _matrix(a)
-    e = _unit(direction)
+    e = validators.direction(direction, "direction")
     n = a.shape[1]
     target = np.concatenate([np.zeros(3), e]) if torque else np.concatenate([e, np.zeros(3)])
     # variables: (u_1..u_N, s); minimise -s

@@ -479,6 +479,36 @@ def guarded(
     return callback
 
 
+def guarded_keyed(
+    handler: Callable[[str, M], object],
+    decode: type[M] | Decode[M],
+    counter: DropCounter,
+    keys: wire.Keys,
+    topic: str,
+    field: str,
+) -> Callable[[zenoh.Sample], None]:
+    """:func:`guarded` for a topic with an id in its key (``robot/<id>/status``, ...):
+    a message whose ``field`` is not the key's id is dropped and counted
+    (``robot_id 'r2' on the key of 'r1'``), so ``handler`` may trust ``msg.<field>``.
+
+    Hot path (every Sensors and RobotState): two string compares, no key parsing.
+    """
+    head, _, tail = keys.key(topic, "*").partition("*")
+    cut = len(tail)
+
+    def checked(key: str, msg: M) -> None:
+        got = getattr(msg, field)
+        if key.startswith(head) and key.endswith(tail) and key[len(head) : len(key) - cut] == got:
+            handler(key, msg)
+            return
+        if not (key.startswith(head) and key.endswith(tail)):
+            counter.drop(key, f"key {key!r} is not a {topic} key")
+        else:
+            counter.drop(key, f"{field} {got!r} on the key of {key[len(head) : len(key) - cut]!r}")
+
+    return guarded(checked, decode, counter)
+
+
 def token_id(sample: zenoh.Sample, keys: wire.Keys, topic: str, counter: DropCounter) -> str | None:
     """The id in a liveliness token's key (e.g. the robot of ``robot/<id>/alive``),
     or None, counted, for a key that is not one (never raises: for callbacks)."""

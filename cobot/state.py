@@ -9,17 +9,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cobot.so3 import quat_to_rot
+from cobot.validators import vector as _vec
 
 Array = NDArray[np.float64]
 _EYE3 = np.eye(3)
-
-
-def _vec(x: object, n: int, name: str) -> Array:
-    a = np.asarray(x, dtype=float).reshape(-1)
-    # a.dot(a) is finite iff every entry is: one cheap call on the 100 Hz path
-    if a.shape != (n,) or not math.isfinite(float(a.dot(a))):
-        raise ValueError(f"{name} must be {n} finite numbers, got {x!r}")
-    return a
 
 
 @dataclass(frozen=True)

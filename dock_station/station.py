@@ -359,7 +359,10 @@ class DockStation:
         self._subs = [
             session.declare_subscriber(keys.clock(), g(self._on_clock, wire.Clock, self.drops)),
             session.declare_subscriber(
-                keys.dock_flow(d), g(self._on_flow, wire.DockFlow, self.drops)
+                keys.dock_flow(d),
+                net.guarded_keyed(
+                    self._on_flow, wire.DockFlow, self.drops, keys, "dock_flow", "dock_id"
+                ),
             ),
             session.declare_subscriber(keys.events(), g(self._on_event, wire.Event, self.drops)),
         ]
@@ -391,9 +394,7 @@ class DockStation:
             self._changed(self.ledger.advance(msg.time_s))
 
     def _on_flow(self, key: str, msg: wire.DockFlow) -> None:
-        if msg.dock_id != self.dock_id:
-            self.drops.drop(key, f"dock_id {msg.dock_id!r} on the key of {self.dock_id!r}")
-            return
+        # for this dock: net.guarded_keyed checked the id
         with self._lock:
             self.counts["flows"] += 1
             self._changed(self.ledger.apply_flow(msg))

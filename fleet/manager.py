@@ -499,10 +499,21 @@ class FleetManager:
                 keys.dock_alive_all(), self._on_dock_token, history=True
             ),
             session.declare_subscriber(
-                keys.status_all(), g(self._on_status, wire.Status, self.drops)
+                keys.status_all(),
+                net.guarded_keyed(
+                    self._on_status, wire.Status, self.drops, keys, "status", "robot_id"
+                ),
             ),
             session.declare_subscriber(
-                keys.dock_status_all(), g(self._on_dock_status, wire.DockStatus, self.drops)
+                keys.dock_status_all(),
+                net.guarded_keyed(
+                    self._on_dock_status,
+                    wire.DockStatus,
+                    self.drops,
+                    keys,
+                    "dock_status",
+                    "dock_id",
+                ),
             ),
             session.declare_subscriber(keys.events(), g(self._on_event, wire.Event, self.drops)),
             session.declare_subscriber(keys.clock(), g(self._on_clock, wire.Clock, self.drops)),
@@ -579,10 +590,7 @@ class FleetManager:
             self._facts = replace(self._facts, docks=self._facts.docks | {d.dock_id})
 
     def _on_status(self, key: str, st: wire.Status) -> None:
-        rid = self.keys.id_of(key, "status")
-        if st.robot_id != rid:
-            self.drops.drop(key, f"robot_id {st.robot_id!r} on the key of {rid!r}")
-            return
+        rid = st.robot_id  # the key's: net.guarded_keyed
         self.roster.set_status(rid, st, self.clock())
         if st.battery_soc is not None and st.battery_soc > 0.0 and rid in self._battery_empty:
             with self._mu:
@@ -590,10 +598,7 @@ class FleetManager:
         self.wake()
 
     def _on_dock_status(self, key: str, st: wire.DockStatus) -> None:
-        did = self.keys.id_of(key, "dock_status")
-        if st.dock_id != did:
-            self.drops.drop(key, f"dock_id {st.dock_id!r} on the key of {did!r}")
-            return
+        did = st.dock_id  # the key's: net.guarded_keyed
         with self._mu:
             self._set_dock(
                 DockState(

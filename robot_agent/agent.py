@@ -776,7 +776,9 @@ class Agent:
         )
         g = net.guarded
         own_state = keys.state(self.robot_id)
-        on_state = g(self._on_state, wire.RobotState, self.drops)
+        on_state = net.guarded_keyed(
+            self._on_state, wire.RobotState, self.drops, keys, "state", "robot_id"
+        )
 
         self._own_state = b""
 
@@ -792,11 +794,21 @@ class Agent:
             session.declare_subscriber(keys.state_all(), on_state_of_others),
             session.declare_subscriber(keys.events(), g(self._on_event, wire.Event, self.drops)),
             session.declare_subscriber(
-                keys.sensors(self.robot_id), g(self._on_sensors, wire.Sensors, self.drops)
+                keys.sensors(self.robot_id),
+                net.guarded_keyed(
+                    self._on_sensors, wire.Sensors, self.drops, keys, "sensors", "robot_id"
+                ),
             ),
             session.declare_subscriber(
                 keys.stack_allocation_all(),
-                g(self._on_allocation, wire.StackAllocation, self.drops),
+                net.guarded_keyed(
+                    self._on_allocation,
+                    wire.StackAllocation,
+                    self.drops,
+                    keys,
+                    "stack_allocation",
+                    "stack_id",
+                ),
             ),
         ]
         # The world once before tasks can come (a dock task needs its target), here
@@ -894,17 +906,10 @@ class Agent:
     # ----------------------------------------------------------- callbacks
 
     def _on_sensors(self, key: str, msg: wire.Sensors) -> None:
-        if msg.robot_id != self.robot_id:
-            self.drops.drop(key, f"robot_id {msg.robot_id!r} on the key of {self.robot_id!r}")
-            return
-        self.inbox.put(msg)
+        self.inbox.put(msg)  # for this robot: net.guarded_keyed checked the id
 
     def _on_state(self, key: str, msg: wire.RobotState) -> None:
-        robot_id = self.keys.id_of(key, "state")  # WireError: counted by guarded
-        if msg.robot_id != robot_id:
-            self.drops.drop(key, f"robot_id {msg.robot_id!r} on the key of {robot_id!r}")
-            return
-        self.neighbours.offer(msg)
+        self.neighbours.offer(msg)  # on its own robot's key: net.guarded_keyed
 
     def _on_event(self, key: str, ev: wire.Event) -> None:
         if ev.kind == "removed":
@@ -922,11 +927,7 @@ class Agent:
             self.allocations.wake()  # a member waiting for its leader looks again
 
     def _on_allocation(self, key: str, msg: wire.StackAllocation) -> None:
-        stack_id = self.keys.id_of(key, "stack_allocation")  # WireError: counted by guarded
-        if msg.stack_id != stack_id:
-            self.drops.drop(key, f"stack_id {msg.stack_id!r} on the key of {stack_id!r}")
-            return
-        self.allocations.offer(msg)
+        self.allocations.offer(msg)  # on its own stack's key: net.guarded_keyed
 
     def _on_task(self, key: str, req: wire.TaskRequest) -> wire.TaskReply:
         def reply(

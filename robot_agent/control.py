@@ -161,6 +161,7 @@ from typing import Literal, Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from cobot import validators
 from cobot.so3 import rot_to_quat, vee
 from cobot.state import Reference, RigidBodyState
 from cobot.vec3 import M3, V3, cross3, mtm3, mtv3, mv3, rows3
@@ -180,10 +181,7 @@ SINGULARITY_GUARD = 1e-3
 
 
 def _positive(name: str, value: float) -> float:
-    v = float(value)
-    if not (math.isfinite(v) and v > 0):
-        raise ValueError(f"{name} must be finite and > 0, got {value!r}")
-    return v
+    return validators.positive(value, name)
 
 
 def _spd(name: str, m: ArrayLike) -> Array:

@@ -54,6 +54,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cobot import so3
+from cobot.validators import direction as _unit
 from cobot.vehicle import Port, Vehicle
 from robot_agent.autopilot import Goal
 
@@ -81,14 +82,6 @@ class PortPose:
     @property
     def normal(self) -> Array:
         return np.asarray(self.axis, dtype=float)
-
-
-def _unit(v: ArrayLike, name: str) -> Array:
-    a = np.asarray(v, dtype=float).reshape(-1)
-    n = float(np.linalg.norm(a)) if a.shape == (3,) else 0.0
-    if a.shape != (3,) or not math.isfinite(n) or n < 1e-9:
-        raise ValueError(f"{name} must be a finite non-zero 3-vector, got {v!r}")
-    return a / n
 
 
 def _quat(q: ArrayLike, name: str) -> Array:

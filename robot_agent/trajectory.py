@@ -58,9 +58,11 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from cobot import validators
 from cobot.attainable import analyse
 from cobot.so3 import hat, quat_to_rot, rot_to_quat, vee
 from cobot.state import Reference, RigidBodyState, _trusted_reference
+from cobot.validators import vec3 as _vec3
 from cobot.vec3 import M3, V3, hat3, mm3, mv3, rows3
 from cobot.vehicle import MassProperties
 
@@ -77,10 +79,7 @@ _EPS_DIST = 1e-12
 
 
 def _positive(name: str, value: float, allow_inf: bool) -> None:
-    if not isinstance(value, int | float) or math.isnan(value) or value <= 0:
-        raise ValueError(f"{name} must be a positive number, got {value!r}")
-    if math.isinf(value) and not allow_inf:
-        raise ValueError(f"{name} must be finite, got {value!r}")
+    validators.positive(value, name, allow_inf)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -236,13 +235,6 @@ class _Profile1D:
 # ---------------------------------------------------------------------------
 # Planar (2-axis) profile in R^3: translation, and rotation vectors
 # ---------------------------------------------------------------------------
-
-
-def _vec3(x: ArrayLike, name: str) -> Array:
-    a = np.asarray(x, dtype=float)
-    if a.shape != (3,) or not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} must be 3 finite numbers, got {x!r}")
-    return a
 
 
 def _any_perpendicular(e: Array) -> Array:

@@ -598,12 +598,22 @@ class SimServer:
         self._sync_robots()
         self._subs = [
             session.declare_subscriber(
-                keys.motors_all(), net.guarded(self._on_motors, wire.Motors, self.drops)
+                keys.motors_all(),
+                net.guarded_keyed(
+                    self._on_motors, wire.Motors, self.drops, keys, "motors", "robot_id"
+                ),
             ),
             session.liveliness().declare_subscriber(keys.alive_all(), self._on_token, history=True),
             session.declare_subscriber(
                 keys.dock_status_all(),
-                net.guarded(self._on_dock_status, wire.DockStatus, self.drops),
+                net.guarded_keyed(
+                    self._on_dock_status,
+                    wire.DockStatus,
+                    self.drops,
+                    keys,
+                    "dock_status",
+                    "dock_id",
+                ),
             ),
             session.liveliness().declare_subscriber(
                 keys.dock_alive_all(), self._on_dock_token, history=True
@@ -638,14 +648,7 @@ class SimServer:
     # ----------------------------------------------------------- callbacks
 
     def _on_motors(self, key: str, msg: wire.Motors) -> None:
-        try:
-            robot_id = self.keys.id_of(key, "motors")
-        except wire.WireError as exc:  # the wildcard also matches chunks that are not ids
-            self.drops.drop(key, str(exc))
-            return
-        if msg.robot_id != robot_id:
-            self.drops.drop(key, f"robot_id {msg.robot_id!r} on the key of robot {robot_id!r}")
-            return
+        robot_id = msg.robot_id  # the key's: net.guarded_keyed
         refused = self.gate.offer_motors(
             robot_id, msg.tick, np.asarray(msg.commands), msg.armed_ports
         )
@@ -659,14 +662,7 @@ class SimServer:
             self.gate.token(robot_id, sample.kind == zenoh.SampleKind.PUT)
 
     def _on_dock_status(self, key: str, msg: wire.DockStatus) -> None:
-        try:
-            dock_id = self.keys.id_of(key, "dock_status")
-        except wire.WireError as exc:
-            self.drops.drop(key, str(exc))
-            return
-        if msg.dock_id != dock_id:
-            self.drops.drop(key, f"dock_id {msg.dock_id!r} on the key of dock {dock_id!r}")
-            return
+        dock_id = msg.dock_id  # the key's: net.guarded_keyed
         self.gate.dock_status(dock_id, msg.power_on)
 
     def _on_dock_token(self, sample: zenoh.Sample) -> None:

@@ -71,6 +71,11 @@ from numpy.typing import ArrayLike, NDArray
 from cobot import so3
 from cobot.scenario import ID_RE
 from cobot.state import RigidBodyState
+from cobot.validators import fraction as _fraction
+from cobot.validators import nonneg as _nonneg
+from cobot.validators import positive as _positive
+from cobot.validators import unit as _unit
+from cobot.validators import vector as _vec
 from cobot.vehicle import MassProperties, Port, Vehicle
 from sim import battery, coupling, forces, mjcf
 from sim.config import WorldConfig
@@ -1805,51 +1810,6 @@ class World:
 
 def _link_order(x: Link) -> tuple[str, str]:
     return (x.body_a, x.body_b)
-
-
-def _positive(x: object, name: str) -> float:
-    try:
-        v = float(x)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {x!r}") from None
-    if isinstance(x, bool) or not (np.isfinite(v) and v > 0):
-        raise ValueError(f"{name} must be finite and > 0, got {x!r}")
-    return v
-
-
-def _nonneg(x: object, name: str) -> float:
-    try:
-        v = float(x)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {x!r}") from None
-    if isinstance(x, bool) or not (np.isfinite(v) and v >= 0):
-        raise ValueError(f"{name} must be finite and >= 0, got {x!r}")
-    return v
-
-
-def _fraction(x: object, name: str) -> float:
-    v = _nonneg(x, name)
-    if v > 1:
-        raise ValueError(f"{name} must be in [0, 1], got {x!r}")
-    return v
-
-
-def _vec(x: object, n: int, name: str) -> Array:
-    try:
-        a = np.asarray(x, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be {n} numbers, got {x!r}") from None
-    if a.shape != (n,) or not np.isfinite(a).all():
-        raise ValueError(f"{name} must be {n} finite numbers, got {x!r}")
-    return a
-
-
-def _unit(x: object, name: str) -> Array:
-    a = _vec(x, 3, name)
-    norm = float(np.linalg.norm(a))
-    if abs(norm - 1.0) > 1e-3:
-        raise ValueError(f"{name} must be a unit vector, got {x!r} (norm {norm:.6g})")
-    return a / norm
 
 
 def _checked_port(p: Port) -> Port:

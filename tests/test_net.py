@@ -399,6 +399,27 @@ def test_guarded_accepts_a_decode_function(lone_peer):
     assert got[0] == MOTORS and isinstance(got[1], wire.ErrorReply)
 
 
+def test_guarded_keyed_drops_a_message_for_another_id(lone_peer):
+    keys = wire.Keys("lab")
+    counter = DropCounter(logger=logging.getLogger("quiet"))
+    got: list[tuple[str, wire.Motors]] = []
+    sub = lone_peer.declare_subscriber(
+        "lab/**",
+        net.guarded_keyed(
+            lambda k, m: got.append((k, m)), wire.Motors, counter, keys, "motors", "robot_id"
+        ),
+    )
+    lone_peer.put(keys.motors("r1"), wire.encode(MOTORS))  # robot_id r1: passed on
+    lone_peer.put(keys.motors("r2"), wire.encode(MOTORS))  # r1's commands on r2's key
+    lone_peer.put(keys.status("r1"), wire.encode(MOTORS))  # not a motors key
+    lone_peer.put(keys.motors("r1"), b"\x00")  # malformed: guarded counts it as ever
+    assert wait_until(lambda: len(got) == 1 and counter.total == 3)
+    sub.undeclare()
+    assert got == [(keys.motors("r1"), MOTORS)]
+    assert counter.last_reason(keys.motors("r2")) == "robot_id 'r1' on the key of 'r2'"
+    assert counter.last_reason(keys.status("r1")) == "key 'lab/robot/r1/status' is not a motors key"
+
+
 # ---------------------------------------------------------------------------
 # Through the router
 # ---------------------------------------------------------------------------
