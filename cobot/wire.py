@@ -879,7 +879,10 @@ def _reason(what: str, value: Any, cls: type, segs: list[str | int]) -> str:
         return f"{value!r} is not {_PATTERNS.get(regex, 'matching ' + regex)}"
     m = _GOT.fullmatch(what)
     if m:
-        want = " or ".join(_KINDS.get(k, k) for k in m[1].split(" | "))
+        kinds = m[1].split(" | ")
+        if len(kinds) > 1 and "null" in kinds:  # optional: "absent" goes without saying
+            kinds.remove("null")
+        want = " or ".join(_KINDS.get(k, k) for k in kinds)
         return f"expected {want}, got {_GOT_NAMES.get(m[2], m[2])}"
     if what.startswith("Invalid enum value "):
         t = _type_at(cls, segs)

@@ -562,7 +562,7 @@ MALFORMED = [
     (
         "sensors",
         _mutated("sensors", coupling=[1]),
-        r"sensors.coupling: expected a map or nil, got array",
+        r"sensors.coupling: expected a map, got array",
     ),
     (
         "sensors",
