@@ -244,7 +244,7 @@ class PlanarAttainability:
 
 def plane_basis(up: ArrayLike) -> Array:
     """(3, 3) rows ``x_p, y_p, up``: an orthonormal body-frame basis with ``up`` last."""
-    u = _unit(up)
+    u = validators.direction(up, "up")
     seed = np.eye(3)[int(np.argmin(np.abs(u)))]
     x = np.cross(seed, u)
     x /= np.linalg.norm(x)
