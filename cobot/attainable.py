@@ -26,6 +26,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import linprog
 
+from cobot import validators
+
 Array = NDArray[np.float64]
 
 RANK_TOL = 1e-9
@@ -187,15 +189,8 @@ def max_torque_along(a: ArrayLike, direction: ArrayLike) -> float:
     return _max_along(a, direction, slice(3, 6))
 
 
-def _unit(direction: ArrayLike) -> Array:
-    e = np.asarray(direction, dtype=float)
-    if e.shape != (3,) or not np.all(np.isfinite(e)) or np.linalg.norm(e) == 0:
-        raise ValueError(f"direction must be a finite non-zero 3-vector, got {direction!r}")
-    return e / np.linalg.norm(e)
-
-
 def _max_along(a: ArrayLike, direction: ArrayLike, block: slice) -> float:
-    e = _unit(direction)
+    e = validators.direction(direction, "direction")
     normals, support = facets(a)
     proj = np.abs(normals[:, block] @ e)
     with np.errstate(divide="ignore"):
@@ -210,7 +205,7 @@ def max_force_along_lp(a: ArrayLike, direction: ArrayLike, torque: bool = False)
     be 0 along directions it cannot produce).
     """
     a = _matrix(a)
-    e = _unit(direction)
+    e = validators.direction(direction, "direction")
     n = a.shape[1]
     target = np.concatenate([np.zeros(3), e]) if torque else np.concatenate([e, np.zeros(3)])
     # variables: (u_1..u_N, s); minimise -s
@@ -222,3 +217,97 @@ def max_force_along_lp(a: ArrayLike, direction: ArrayLike, torque: bool = False)
     if res.status != 0:
         raise RuntimeError(f"linear programme failed: {res.message}")
     return float(res.x[-1])
+
+
+@dataclass(frozen=True)
+class PlanarAttainability:
+    """What a layout can do on a frictionless table (``|u_i| <= 1``, units of ``A``).
+
+    The plane is spanned by two body-frame directions ``x_p``, ``y_p`` with the
+    body-frame vertical ``up = x_p x y_p``; the projected matrix is
+    ``P A`` with ``P = [x_p 0; y_p 0; 0 up]`` (3 x 6): in-plane force and yaw torque.
+
+    ``force_max_n``, ``yaw_torque_max_nm``: the largest in-plane force in every
+    in-plane direction (zero yaw torque) and the largest yaw torque (zero
+    in-plane force) of the projected matrix, whatever the out-of-plane
+    components (the table carries them). ``force_max_held_n``,
+    ``yaw_torque_max_held_nm``: the same with the out-of-plane components held at
+    zero (what planar mode allocates: no load on the bearing from the rotors).
+    """
+
+    up: tuple[float, float, float]
+    force_max_n: float
+    yaw_torque_max_nm: float
+    force_max_held_n: float
+    yaw_torque_max_held_nm: float
+
+
+def plane_basis(up: ArrayLike) -> Array:
+    """(3, 3) rows ``x_p, y_p, up``: an orthonormal body-frame basis with ``up`` last."""
+    u = validators.direction(up, "up")
+    seed = np.eye(3)[int(np.argmin(np.abs(u)))]
+    x = np.cross(seed, u)
+    x /= np.linalg.norm(x)
+    return np.array([x, np.cross(u, x), u])
+
+
+def planar_attainability(a: ArrayLike, up: ArrayLike) -> PlanarAttainability:
+    """In-plane force and yaw torque attainable on a table with body axis ``up`` vertical.
+
+    Exact: the projected matrix's zonotope in (F_x, F_y, M_up) has facets spanned by
+    column pairs (normal = their cross product); the held figures use the 6-D facets
+    (:func:`facets`) restricted to the plane's directions.
+
+    Raises
+    ------
+    ValueError
+        For a bad matrix or ``up``; ``NotHolonomicError`` when ``A`` has rank < 6
+        (the held figures need the full zonotope).
+    """
+    a = require_holonomic(a)
+    b = plane_basis(up)
+    p = np.zeros((3, 6))
+    p[0, :3], p[1, :3], p[2, 3:] = b[0], b[1], b[2]
+    pa = p @ a
+    cols = pa.T
+    pairs = np.array(list(itertools.combinations(range(cols.shape[0]), 2)))
+    normals = np.cross(cols[pairs[:, 0]], cols[pairs[:, 1]])
+    norm = np.linalg.norm(normals, axis=1)
+    normals = normals[norm > 1e-9 * max(1.0, float(norm.max(initial=0.0)))]
+    normals /= np.linalg.norm(normals, axis=1)[:, None]
+    support = np.abs(normals @ pa).sum(axis=1)
+    f_proj, _ = _worst(normals, support, slice(0, 2))
+    m_proj, _ = _worst(normals, support, slice(2, 3))
+    n6, s6 = facets(a)
+    in_plane = n6[:, :3] @ b[:2].T  # (K, 2): each facet normal's in-plane force part
+    f_held, _ = _worst(in_plane, s6, slice(0, 2))
+    m_held = _max_along(a, b[2], slice(3, 6))
+    return PlanarAttainability(
+        tuple(map(float, b[2])),
+        f_proj,
+        m_proj,
+        f_held,
+        m_held,  # type: ignore[arg-type]
+    )
+
+
+def planar_report(a: ArrayLike, mountings: dict[str, ArrayLike]) -> str:
+    """A table of :func:`planar_attainability` for named body-frame verticals."""
+    lines = [
+        f"{'up':>5} {'F_plane N':>10} {'M_yaw N m':>10} {'F_held N':>9} {'M_held N m':>11}",
+    ]
+    for name, up in mountings.items():
+        p = planar_attainability(a, up)
+        lines.append(
+            f"{name:>5} {p.force_max_n:>10.3f} {p.yaw_torque_max_nm:>10.3f} "
+            f"{p.force_max_held_n:>9.3f} {p.yaw_torque_max_held_nm:>11.3f}"
+        )
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":  # the Space CoBot on the table in each mounting
+    from cobot.vehicle import space_cobot
+
+    axes = {"+z": (0, 0, 1), "-z": (0, 0, -1), "+x": (1, 0, 0), "-x": (-1, 0, 0)}
+    axes |= {"+y": (0, 1, 0), "-y": (0, -1, 0)}
+    print(planar_report(space_cobot().effectiveness(), axes))

@@ -200,9 +200,15 @@ def declare_inbox(
     subs = [
         live.declare_subscriber(keys.alive_all(), on_token, history=True),
         live.declare_subscriber(keys.dock_alive_all(), on_dock_token, history=True),
-        session.declare_subscriber(keys.status_all(), g(inbox.on_status, wire.Status, drops)),
         session.declare_subscriber(
-            keys.dock_status_all(), g(inbox.on_dock_status, wire.DockStatus, drops)
+            keys.status_all(),
+            net.guarded_keyed(inbox.on_status, wire.Status, drops, keys, "status", "robot_id"),
+        ),
+        session.declare_subscriber(
+            keys.dock_status_all(),
+            net.guarded_keyed(
+                inbox.on_dock_status, wire.DockStatus, drops, keys, "dock_status", "dock_id"
+            ),
         ),
         session.declare_subscriber(keys.events(), g(inbox.on_event, wire.Event, drops)),
         session.declare_subscriber(keys.clock(), g(inbox.on_clock, wire.Clock, drops)),

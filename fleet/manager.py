@@ -263,19 +263,13 @@ class FleetManager:
         self.wake()
 
     def on_status(self, key: str, st: wire.Status) -> None:
-        rid = self.keys.id_of(key, "status")
-        if st.robot_id != rid:
-            self.drops.drop(key, f"robot_id {st.robot_id!r} on the key of {rid!r}")
-            return
+        rid = st.robot_id  # the key's: net.guarded_keyed
         self.roster.set_status(rid, st, self.clock())
         self.world.robot_status(rid, st)
         self.wake()
 
     def on_dock_status(self, key: str, st: wire.DockStatus) -> None:
-        did = self.keys.id_of(key, "dock_status")
-        if st.dock_id != did:
-            self.drops.drop(key, f"dock_id {st.dock_id!r} on the key of {did!r}")
-            return
+        did = st.dock_id  # the key's: net.guarded_keyed
         self.world.dock_status(did, st)
         self.wake()
 

@@ -30,6 +30,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "task": ("fleet.dispatch_cli", "submit, list, get, cancel, watch fleet tasks"),
     "secure": ("launch.secure", "credentials, role configs and the router's access control"),
     "run": ("launch.run", "run a fleet scenario end to end and print its summary"),
+    "schema": ("launch.schema", "the JSON Schema of every wire message"),
 }
 
 

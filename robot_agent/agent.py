@@ -90,6 +90,7 @@ from robot_agent.agent_core import (
     StackView,
 )
 from robot_agent.agent_status import JobReport, StatusInputs, status_of
+from robot_agent.allocation import PlaneConstraint
 from robot_agent.autopilot import (
     Autopilot,
     AutopilotParams,
@@ -155,6 +156,7 @@ class AgentOptions:
     sensor_timeout_s : no sensors for this long -> mode ``no_sensors``, health degraded, s.
     describe_timeout_s : longest wait at start for the simulator's describe reply, s.
     await_task : declare the liveliness token only once a first task is accepted.
+    planar : fly in planar mode (an air-bearing table: :class:`PlaneConstraint`).
     """
 
     robot_id: str
@@ -164,6 +166,7 @@ class AgentOptions:
     sensor_timeout_s: float = DEFAULT_SENSOR_TIMEOUT_S
     describe_timeout_s: float = DEFAULT_DESCRIBE_TIMEOUT_S
     await_task: bool = False
+    planar: bool = False
 
     def __post_init__(self) -> None:
         try:
@@ -265,7 +268,10 @@ class Agent:
         self.control_period_s = float(control_period_s)
         self.sensor_noise = sensor_noise
         self.stop = stop or threading.Event()
-        self.params = AutopilotParams(controller=options.controller)  # type: ignore[arg-type]
+        self.params = AutopilotParams(
+            controller=options.controller,  # type: ignore[arg-type]
+            plane=PlaneConstraint() if options.planar else None,
+        )
         self.flight = Flight(self._new_autopilot())
         self._last_reported: tuple[str, int] = ("none", 0)
         self._last_tick: int | None = None
@@ -330,7 +336,9 @@ class Agent:
         )
         g = net.guarded
         own_state = keys.state(self.robot_id)
-        on_state = g(self._on_state, wire.RobotState, self.drops)
+        on_state = net.guarded_keyed(
+            self._on_state, wire.RobotState, self.drops, keys, "state", "robot_id"
+        )
 
         self._own_state = b""
 
@@ -346,11 +354,21 @@ class Agent:
             session.declare_subscriber(keys.state_all(), on_state_of_others),
             session.declare_subscriber(keys.events(), g(self._on_event, wire.Event, self.drops)),
             session.declare_subscriber(
-                keys.sensors(self.robot_id), g(self._on_sensors, wire.Sensors, self.drops)
+                keys.sensors(self.robot_id),
+                net.guarded_keyed(
+                    self._on_sensors, wire.Sensors, self.drops, keys, "sensors", "robot_id"
+                ),
             ),
             session.declare_subscriber(
                 keys.stack_allocation_all(),
-                g(self._on_allocation, wire.StackAllocation, self.drops),
+                net.guarded_keyed(
+                    self._on_allocation,
+                    wire.StackAllocation,
+                    self.drops,
+                    keys,
+                    "stack_allocation",
+                    "stack_id",
+                ),
             ),
         ]
         # The world once before tasks can come (a dock task needs its target), here
@@ -441,17 +459,10 @@ class Agent:
     # ----------------------------------------------------------- callbacks
 
     def _on_sensors(self, key: str, msg: wire.Sensors) -> None:
-        if msg.robot_id != self.robot_id:
-            self.drops.drop(key, f"robot_id {msg.robot_id!r} on the key of {self.robot_id!r}")
-            return
-        self.inbox.put(msg)
+        self.inbox.put(msg)  # for this robot: net.guarded_keyed checked the id
 
     def _on_state(self, key: str, msg: wire.RobotState) -> None:
-        robot_id = self.keys.id_of(key, "state")  # WireError: counted by guarded
-        if msg.robot_id != robot_id:
-            self.drops.drop(key, f"robot_id {msg.robot_id!r} on the key of {robot_id!r}")
-            return
-        self.neighbours.offer(msg)
+        self.neighbours.offer(msg)  # on its own robot's key: net.guarded_keyed
 
     def _on_event(self, key: str, ev: wire.Event) -> None:
         if ev.kind == "removed":
@@ -469,11 +480,7 @@ class Agent:
             self.allocations.wake()  # a member waiting for its leader looks again
 
     def _on_allocation(self, key: str, msg: wire.StackAllocation) -> None:
-        stack_id = self.keys.id_of(key, "stack_allocation")  # WireError: counted by guarded
-        if msg.stack_id != stack_id:
-            self.drops.drop(key, f"stack_id {msg.stack_id!r} on the key of {stack_id!r}")
-            return
-        self.allocations.offer(msg)
+        self.allocations.offer(msg)  # on its own stack's key: net.guarded_keyed
 
     def _on_task(self, key: str, req: wire.TaskRequest) -> wire.TaskReply:
         decision = self.desk.on_task(req)
@@ -851,6 +858,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="declare the liveliness token (which the lockstep sim waits for before "
         "tick 0) only once a first task is accepted, so a scripted route starts at tick 0",
     )
+    parser.add_argument(
+        "--planar",
+        action="store_true",
+        help="planar mode: the robot floats on an air-bearing table (in-plane force and "
+        'yaw torque only; the simulator\'s [world] kind = "planar")',
+    )
     net.add_net_arguments(parser)
 
 
@@ -863,6 +876,7 @@ def options_from_args(args: argparse.Namespace) -> AgentOptions:
         sensor_timeout_s=args.sensor_timeout_s,
         describe_timeout_s=args.describe_timeout_s,
         await_task=bool(args.await_task),
+        planar=bool(args.planar),
     )
 
 

@@ -37,6 +37,7 @@ current goal's target without counting a new goal (the docking phases).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
 from collections.abc import Iterable, Mapping
@@ -53,7 +54,7 @@ from cobot.scenario import ModuleBox
 from cobot.state import Reference, RigidBodyState, _trusted_reference
 from cobot.vec3 import M3, V3, rows3
 from cobot.vehicle import Assembly, Vehicle
-from robot_agent.allocation import AllocationResult, Allocator
+from robot_agent.allocation import AllocationResult, Allocator, PlaneConstraint
 from robot_agent.control import (
     ControllerParams,
     IntegralState,
@@ -199,6 +200,9 @@ class AutopilotParams:
     # paper's 5 deg per axis can tilt it 15 deg), and holding that would turn the
     # robot by the reading's error.
     initial_hold_settle_s: float = 2.0
+    # Planar mode (an air-bearing table): goals on the table, wrenches in its plane,
+    # no floor or ceiling walls. None: free flight in 3-D.
+    plane: PlaneConstraint | None = None
 
     def __post_init__(self) -> None:
         if self.controller not in ("paper", "robust"):
@@ -306,6 +310,7 @@ class Autopilot:
         self._replan: Array | None = None  # vehicle changed in flight: move by this, re-plan
         self._t_last: float | None = None
         self._stuck_wrench: Array | None = None  # what failed rotors push regardless (6,)
+        self._table_z, self._table_n = 0.0, 0  # planar mode: the body's height, its samples
         self.set_vehicle(vehicle, self.radius_m)
 
     # -- configuration ------------------------------------------------------
@@ -379,6 +384,8 @@ class Autopilot:
         self._box = (
             None if self.module is None else np.array([self.module.min_m, self.module.max_m])
         )
+        if self._box is not None and p.plane is not None:
+            self._box = p.plane.filter_box(self._box)
         # The walls as the filter uses them (checked once, not every tick).
         self._walls = (
             None if self._box is None else wall_limits(self._box, self.safety.wall_margin_m)
@@ -466,6 +473,8 @@ class Autopilot:
             raise ValueError(f"t_s must be finite, got {t_s!r}")
         if self.estimator is not None:
             state = self.estimator.update(t_s, state, self._last_achieved)
+        if self.params.plane is not None:
+            state = self._table_state(state)
         self._t_last = float(t_s)
         return state
 
@@ -519,6 +528,8 @@ class Autopilot:
             raise ValueError(f"t_s must be finite, got {t_s!r}")
         if self.estimator is not None:
             state = self.estimator.update(t_s, state, self._last_achieved)
+        if self.params.plane is not None:
+            state = self._table_state(state)
         self._t_last = float(t_s)
         est = state
         state = self._at_com(est)  # what the controller flies: the centre of mass
@@ -552,6 +563,8 @@ class Autopilot:
             walls,
             obstacles,
         )
+        if self.params.plane is not None:  # the table carries the rest
+            wrench = self.params.plane.project(wrench, rot)
         stuck = self._stuck_wrench
         if stuck is None:
             result = self.allocator.allocate(wrench, self.params.allocation)
@@ -660,6 +673,8 @@ class Autopilot:
         ready = tr.goal is None or tr.reached
         if ready and tr.queue and t_s >= tr.queue[0].not_before_s:
             goal = tr.queue.popleft()
+            if self.params.plane is not None:
+                goal = self._on_table(goal, state)
             start = (
                 self._trajectory.at(t_s)
                 if self._trajectory is not None
@@ -671,6 +686,37 @@ class Autopilot:
             tr.goal, tr.seq, tr.reached, tr.inside_since_s = goal, seq, False, None
             tr.retarget = False
             self._hold_goal = None
+
+    def _table_state(self, state: RigidBodyState) -> RigidBodyState:
+        """Planar mode: the estimate as the table constrains it: at the body's height
+        (the running mean of the estimated heights, the body's is constant), upright in
+        its mounting, no vertical velocity, turning about the vertical only."""
+        assert self.params.plane is not None
+        self._table_n += 1
+        self._table_z += (float(state.position_m[2]) - self._table_z) / self._table_n
+        rot = self.params.plane.table_rotation(state.rotation)
+        up = rot[2]
+        p, v, w = state.position_m, state.velocity_m_s, state.omega_rad_s
+        return RigidBodyState(
+            np.array((p[0], p[1], self._table_z)),
+            np.array((v[0], v[1], 0.0)),
+            so3.rot_to_quat(rot),
+            float(w @ up) * up,
+        )
+
+    def _on_table(self, goal: Goal, state: RigidBodyState) -> Goal:
+        """Planar mode: the goal moved onto the body's plane (its origin's height now)
+        and its attitude to the nearest one the table allows (a turn about the vertical)."""
+        assert self.params.plane is not None
+        r = state.rotation  # on the table already (_table_state)
+        rot = self.params.plane.goal_attitude(goal._rotation, r)
+        q = so3.rot_to_quat(rot)
+        position = (goal.position_m[0], goal.position_m[1], self._table_z)
+        return dataclasses.replace(
+            goal,
+            position_m=position,
+            quat_wxyz=tuple(map(float, q)),  # type: ignore[arg-type]
+        )
 
     def _plan_hold(self, start: Reference, t_s: float) -> None:
         # Planned as if started a nanosecond ago: braking from a speed v aims at
@@ -752,6 +798,8 @@ class Autopilot:
             return 0.0, 0.0
         g = goal.position_m
         d0, d1, d2 = pos[0] - g[0], pos[1] - g[1], pos[2] - g[2]
+        if self.params.plane is not None:
+            d2 = 0.0  # on the table: the height is the bearing's, not the controller's
         pe = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
         gr = goal._rotation_rows
         # trace(G^T R) = sum of the element-wise products

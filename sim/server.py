@@ -158,6 +158,7 @@ def world_config_of(scenario: Scenario, seed: int | None = None) -> WorldConfig:
         "control_period_s": w.control_period_s,
         "seed": scenario.seed if seed is None else seed,
         "noise": w.noise,
+        "kind": getattr(w, "kind", "module"),
     }
     options = getattr(w, "sim_options", None)
     if options is not None:
@@ -201,6 +202,16 @@ def load_world_file(path: str | Path, seed: int | None = None) -> WorldSetup:
         raise UsageError(f"--world {p}: {exc}") from None
 
 
+def make_world(config: WorldConfig) -> World:
+    """An empty world of the configuration's kind: the 3-D module, or the planar
+    air-bearing table (:class:`sim.planar.PlanarWorld`, the same interface)."""
+    if config.kind == "planar":
+        from sim.planar import PlanarWorld  # pymunk only where it is used
+
+        return PlanarWorld(config)
+    return World(config)
+
+
 def build_world(setup: WorldSetup) -> World:
     """A :class:`World` with the setup's robots (their initial state of charge),
     payloads (port, declared mass; ``attach_to`` welded), docks and crew.
@@ -210,7 +221,7 @@ def build_world(setup: WorldSetup) -> World:
     ValueError
         Naming the body that cannot be placed (outside the module, overlapping).
     """
-    world = World(setup.config)
+    world = make_world(setup.config)
     for r in setup.robots:
         soc = getattr(r, "initial_soc", 1.0)
         world.add_robot(r.id, r.vehicle, r.position_m, r.quat_wxyz, battery_soc=soc)
@@ -602,12 +613,22 @@ class SimServer:
         self._sync_robots()
         self._subs = [
             session.declare_subscriber(
-                keys.motors_all(), net.guarded(self._on_motors, wire.Motors, self.drops)
+                keys.motors_all(),
+                net.guarded_keyed(
+                    self._on_motors, wire.Motors, self.drops, keys, "motors", "robot_id"
+                ),
             ),
             session.liveliness().declare_subscriber(keys.alive_all(), self._on_token, history=True),
             session.declare_subscriber(
                 keys.dock_status_all(),
-                net.guarded(self._on_dock_status, wire.DockStatus, self.drops),
+                net.guarded_keyed(
+                    self._on_dock_status,
+                    wire.DockStatus,
+                    self.drops,
+                    keys,
+                    "dock_status",
+                    "dock_id",
+                ),
             ),
             session.liveliness().declare_subscriber(
                 keys.dock_alive_all(), self._on_dock_token, history=True
@@ -648,14 +669,7 @@ class SimServer:
     # ----------------------------------------------------------- callbacks
 
     def _on_motors(self, key: str, msg: wire.Motors) -> None:
-        try:
-            robot_id = self.keys.id_of(key, "motors")
-        except wire.WireError as exc:  # the wildcard also matches chunks that are not ids
-            self.drops.drop(key, str(exc))
-            return
-        if msg.robot_id != robot_id:
-            self.drops.drop(key, f"robot_id {msg.robot_id!r} on the key of robot {robot_id!r}")
-            return
+        robot_id = msg.robot_id  # the key's: net.guarded_keyed
         refused = self.gate.offer_motors(
             robot_id, msg.tick, np.asarray(msg.commands), msg.armed_ports
         )
@@ -669,14 +683,7 @@ class SimServer:
             self.gate.token(robot_id, sample.kind == zenoh.SampleKind.PUT)
 
     def _on_dock_status(self, key: str, msg: wire.DockStatus) -> None:
-        try:
-            dock_id = self.keys.id_of(key, "dock_status")
-        except wire.WireError as exc:
-            self.drops.drop(key, str(exc))
-            return
-        if msg.dock_id != dock_id:
-            self.drops.drop(key, f"dock_id {msg.dock_id!r} on the key of dock {dock_id!r}")
-            return
+        dock_id = msg.dock_id  # the key's: net.guarded_keyed
         self.gate.dock_status(dock_id, msg.power_on)
 
     def _on_dock_token(self, sample: zenoh.Sample) -> None:
@@ -688,10 +695,7 @@ class SimServer:
         key = "?"
         try:
             key = str(query.key_expr)
-            payload = query.payload
-            if payload is None:
-                raise wire.WireError("query has no payload")
-            request = wire.decode(wire.WorldRequest, payload.to_bytes())
+            request = net.decode_query(query, wire.WorldRequest)  # msgpack or JSON
             if describe_only and request.op != "describe":
                 raise wire.WireError(f"op: {key} answers describe only, not {request.op!r}")
         except Exception as exc:  # malformed: refused here, so the querier learns why
@@ -725,7 +729,7 @@ class SimServer:
             log.exception("world request %s failed", q.request.op)
             reply = self._reply(False, f"internal error: {exc!r}")
         try:
-            q.query.reply(q.query.key_expr, wire.encode(reply))
+            net.reply(q.query, q.query.key_expr, reply)
         except Exception as exc:  # the querier may have gone
             log.debug("could not reply to %s: %r", q.request.op, exc)
         finally:
@@ -733,7 +737,7 @@ class SimServer:
 
     def _reply_refused(self, q: _Query, reason: str) -> None:
         try:
-            q.query.reply(q.query.key_expr, wire.encode(self._reply(False, reason)))
+            net.reply(q.query, q.query.key_expr, self._reply(False, reason))
         except Exception:
             pass
         finally:
@@ -1269,11 +1273,8 @@ def _drop_query(query: zenoh.Query) -> None:
 
 
 def _reply_err(query: zenoh.Query, reason: str, key: str) -> None:
-    err = wire.ErrorReply(reason=reason[: wire.MAX_STR_LEN], key=key)
     try:
-        query.reply_err(wire.encode(err))
-    except Exception as exc:
-        log.debug("could not reply_err: %r", exc)
+        net.reply_error(query, reason, key)
     finally:
         _drop_query(query)
 
