@@ -16,6 +16,7 @@ class RunOptions:
     wall_timeout_s: float | None = None  # default: generous, from the duration
     start_timeout_s: float = 60.0
     port: int | None = None  # the router's loopback TCP port; default a free one
+    secure: bool = False  # every process with its role's credentials, the router's ACL
     keep_truth: bool = False  # keep every truth frame in RunResult.truth
     # The sim's lockstep wait for a live agent's motors, and an agent's wait for its
     # neighbours' states. Wall time enters a lockstep run only through these two, so

@@ -10,17 +10,19 @@ from cobot.errors import UsageError
 from cobot.scenario import load_scenario
 from launch.commands import child_commands
 from launch.options import RunOptions
+from launch.secure import SecureSet
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 EP = "tcp/127.0.0.1:7999"
 PY = ("py", "-m", "launch.cli")
 
 
-def commands(name: str, duration_s: float = 20.0, **opts: object):
+def commands(name: str, duration_s: float = 20.0, secure: SecureSet | None = None, **opts: object):
     path = EXAMPLES / f"{name}.toml"
     return child_commands(
-        load_scenario(path), path, RunOptions(**opts), EP, "/logs", duration_s, python=PY
-    )
+        load_scenario(path), path, RunOptions(**opts), EP, "/logs", duration_s, python=PY,
+        secure=secure,
+    )  # fmt: skip
 
 
 def test_a_scripted_scenario_starts_router_sim_and_agents_awaiting_their_routes():
@@ -71,3 +73,40 @@ def test_realtime_and_an_endless_run_drop_the_lockstep_flags_and_the_duration():
 def test_a_bad_rerun_option_is_refused_before_anything_starts():
     with pytest.raises(UsageError, match="--rerun: expected save:FILE, spawn or serve"):
         commands("paper_waypoints", rerun="nowhere")
+
+
+def test_secure_gives_every_child_its_own_roles_config_and_the_router_the_acl():
+    users = ["router", "sim", "fleet", "observer", "operator", "admin"]
+    users += [f"dock-dock{i}" for i in (1, 2)] + [f"agent-cobot{i}" for i in range(1, 6)]
+    sec = SecureSet(Path("/logs"), {u: Path(f"/logs/{u}.json5") for u in users}, (EP,))
+    c = commands("busy_day", secure=sec, rerun="save:/tmp/x.rrd")
+    assert c.router == [*PY, "router", "--listen", EP, "--zenoh-config", "/logs/router.json5"]
+
+    def config_of(argv: list[str]) -> str:
+        i = argv.index("--connect")
+        assert argv[i + 1] == EP and argv[i + 2] == "--zenoh-config"
+        return argv[i + 3]
+
+    assert config_of(c.sim) == "/logs/sim.json5"
+    assert {d: config_of(a) for d, a in c.docks.items()} == {
+        "dock1": "/logs/dock-dock1.json5",
+        "dock2": "/logs/dock-dock2.json5",
+    }
+    assert c.fleet is not None and c.fleet_first is not None
+    assert config_of(c.fleet) == config_of(c.fleet_first) == "/logs/fleet.json5"
+    assert {r: config_of(a) for r, a in c.agents.items()} == {
+        f"cobot{i}": f"/logs/agent-cobot{i}.json5" for i in range(1, 6)
+    }
+    assert c.observer is not None and config_of(c.observer) == "/logs/observer.json5"
+    # without --secure no child names a config
+    plain = commands("busy_day", rerun="save:/tmp/x.rrd")
+    assert all("--zenoh-config" not in a for a in [plain.router, plain.sim, *plain.agents.values()])
+
+
+def test_secure_without_the_roles_configs_or_with_a_role_missing_is_refused():
+    path = EXAMPLES / "paper_waypoints.toml"
+    with pytest.raises(UsageError, match="--secure: child_commands needs the roles' configs"):
+        child_commands(load_scenario(path), path, RunOptions(secure=True), EP, "/logs", 20.0)
+    partial = SecureSet(Path("/logs"), {"router": Path("/logs/router.json5")}, (EP,))
+    with pytest.raises(UsageError, match=r"no role '[a-z0-9-]+' in /logs \(have \['router'\]\)"):
+        commands("paper_waypoints", secure=partial)
