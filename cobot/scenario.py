@@ -87,6 +87,8 @@ A scenario file::
     charge_to = 0.9            # and charge them to this
     queueing = false           # bid on busy robots too
     bid_timeout_s = 1.0        # also: request_timeout_s, reconcile_grace_s, status_stale_s
+    lost_after_s = 3.0         # a robot silent this long is gone (also every process's lease)
+    named_wait_s = 60.0        # a task naming a gone robot fails after this long
 
     [[tasks]]
     at_s = 5.0                 # sim time to submit it (default 0)
@@ -613,6 +615,8 @@ FLEET_OPTIONS: dict[str, tuple[str, bool]] = {
     "request_timeout_s": ("--request-timeout-s", False),
     "reconcile_grace_s": ("--reconcile-grace-s", False),
     "status_stale_s": ("--status-stale-s", False),
+    "lost_after_s": ("--lost-after-s", False),
+    "named_wait_s": ("--named-wait-s", False),
 }
 
 
@@ -626,6 +630,7 @@ class FleetSpec:
 
     ``min_acceleration_m_s2`` (a payload needs two robots when one cannot reach
     it) is read by the manager from the file; the others become its flags.
+    ``lost_after_s`` also sets the Zenoh lease of every process the launcher starts.
     """
 
     charge_below: float | None = None
@@ -635,6 +640,8 @@ class FleetSpec:
     request_timeout_s: float | None = None
     reconcile_grace_s: float | None = None
     status_stale_s: float | None = None
+    lost_after_s: float | None = None
+    named_wait_s: float | None = None
     min_acceleration_m_s2: float | None = None
 
     def argv(self) -> list[str]:
@@ -710,6 +717,8 @@ class TrafficSpec:
 
     def kind(self, name: str) -> TrafficKind | None:
         return next((k for k in self.kinds if k.kind == name), None)
+
+
 #: What a broken rotor does (``[[faults]] mode``; :mod:`sim.faults` applies them).
 FAULT_MODES = ("stuck_zero", "stuck", "scaled")
 

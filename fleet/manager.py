@@ -56,9 +56,12 @@ dock task (``source = battery``: the nearest free station, reserved through
 ``dock/<id>/reserve``, charge to ``--charge-to``, undock, release); it is not
 bid on meanwhile.
 
-**Presence.** A robot whose liveliness token goes (or whose battery empties)
-has its task put back (queued, the history says why) and re-auctioned; it is
-told to cancel the task if it comes back.
+**Presence** (:mod:`fleet.presence`). A robot whose liveliness token goes, or
+whose status falls ``--lost-after-s`` behind the other robots' (a hung agent),
+or whose battery empties, has its task put back (queued, the history says why)
+and re-auctioned; it is told to cancel the task when it comes back, then
+rejoins. A queued task naming a robot that is gone fails after
+``--named-wait-s``, naming it.
 """
 
 from __future__ import annotations
@@ -87,6 +90,7 @@ from fleet.ledger import Ledger, LedgerError, RequestIdConflict
 from fleet.link import FleetLink, Robots, ZenohLink, declare_inbox, reason_of
 from fleet.options import FleetOptions, RobotInfo, Roster
 from fleet.plan import Picture
+from fleet.presence import Presence
 from fleet.tasks import IN_FLIGHT, NEAREST, TERMINAL, TaskError, validate
 from fleet.world_view import (
     MOTION_MAX_DT_S,
@@ -195,7 +199,7 @@ class FleetManager:
         self._exec: dict[str, Execution] = {}
         # (task, robot to tell to cancel it, dock to release, its owner): done by the dispatcher
         self._cleanup: list[tuple[str, str | None, str | None, str | None]] = []
-        self._orphans: dict[str, set[str]] = {}  # robot that vanished -> tasks it had
+        self.presence = Presence(self.roster, o.lost_after_s, o.named_wait_s, monotonic)
         self._notes: dict[str, str] = {}  # task -> why it is still queued
         self._next_auction: dict[str, float] = {}
         self._battery_care_due = 0.0
@@ -420,6 +424,8 @@ class FleetManager:
         elif state == "queued":
             self.counters["requeued"] += 1
         self._notes.pop(task_id, None)
+        if state != "queued":
+            self.presence.forget(task_id)
         self._publish(ev)
         log.info(
             "task %s %s%s%s",
@@ -486,7 +492,7 @@ class FleetManager:
             self._next_auction.pop(task_id, None)
             for i, rid in enumerate(robots):
                 if rid in gone:
-                    self._orphans.setdefault(rid, set()).add(task_id)
+                    self.presence.orphan(rid, task_id)
                 dock = None if ex is None or i else ex.dock_id
                 self._cleanup.append((task_id, None if rid in gone else rid, dock, rid))
 
@@ -509,11 +515,10 @@ class FleetManager:
     def _run_cleanups(self) -> None:
         with self._mu:
             todo, self._cleanup = self._cleanup, []
-            for rid in list(self._orphans):
-                if self.roster.get(rid).present:  # back: it must not fly what it had
-                    todo += [(t, rid, None, None) for t in sorted(self._orphans.pop(rid))]
+            # back: it must not fly what it had
+            todo += [(t, rid, None, None) for rid, t in self.presence.returned()]
         for task_id, robot, dock, owner in todo:
-            if robot is not None and self.roster.get(robot).present:
+            if robot is not None and self.presence.why_gone(robot) is None:
                 rep = self.robots_link.ask(robot, wire.TaskRequest(op="cancel", task_id=task_id))
                 log.info(
                     "robot %s told to drop %s: %s",
@@ -528,13 +533,16 @@ class FleetManager:
 
     def _unavailable(self, robot_id: str, task: wire.FleetTask | None) -> str | None:
         """Why ``robot_id`` cannot be bid on for ``task`` (None: it can)."""
+        hung = self.presence.why_gone(robot_id)
+        if hung is not None and self.roster.get(robot_id).present:
+            return hung
         return unavailable(
             self.roster.get(robot_id),
             task,
             now_s=self.clock(),
             options=self.options,
             busy_with=self._task_of(robot_id),
-            orphan=robot_id in self._orphans,
+            orphan=self.presence.is_orphan(robot_id),
             battery_empty=robot_id in self.world.battery_empty,
             freed_at_s=self.auctioneer.freed_at.get(robot_id, -math.inf),
             picture=self.picture(),
@@ -558,7 +566,7 @@ class FleetManager:
         for rid in self.roster.ids():
             info = self.roster.get(rid)
             st = info.status
-            if not info.present or st is None or st.battery_soc is None:
+            if st is None or st.battery_soc is None or self.presence.why_gone(rid) is not None:
                 continue
             if st.battery_soc >= self.options.charge_below_soc or st.mode in ("docked", "charging"):
                 continue
@@ -614,6 +622,12 @@ class FleetManager:
             ids = self.roster.ids()  # a pair may be needed: the named robot and another
         else:
             ids = (named,) if named is not None else self.roster.ids()
+        if named is not None and (overdue := self.presence.named_overdue(task.task_id, named)):
+            with self._mu:
+                cur = self.ledger.get(task.task_id)
+                if cur is not None and cur.state == "queued":
+                    self._change(task.task_id, "failed", reason=overdue)
+            return
         why: dict[str, str] = {}
         candidates = []
         for rid in ids:
@@ -635,7 +649,7 @@ class FleetManager:
         """What freeing a transport's payload did (None: the task waits, noted)."""
         tid = task.task_id
         prog = self.ledger.progress(tid)
-        present = {r for r in self.roster.ids() if self.roster.get(r).present}
+        present = {r for r in self.roster.ids() if self.presence.why_gone(r) is None}
         busy = {r: t for r in present if (t := self._task_of(r)) is not None and t != tid}
         got = self.auctioneer.free_payload(task, prog, present, busy)
         if isinstance(got, Note):
@@ -681,7 +695,7 @@ class FleetManager:
             self._exec.pop(task_id, None)
             return
         robots = robots_of(task, ex)
-        gone = [r for r in robots if not self.roster.get(r).present]
+        gone = self.presence.gone(robots)
         if ex.resumed:
             if not grace:
                 return
@@ -693,7 +707,7 @@ class FleetManager:
             self.counters["resumed"] += 1
             self.executor.resume(task, ex, self.roster.get(step_robot(task, ex)).status)
         if gone:
-            reason = f"robot {', '.join(gone)} vanished (liveliness token gone)"
+            reason = "; ".join(f"robot {r} vanished ({w})" for r, w in gone.items())
             note = self.world.payload_note(task.kind, task.body.payload_id, gone)
             self._put_back(task_id, reason + note, gone=gone)
             return
@@ -791,6 +805,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"robots with an older status are not bid on (default {d.status_stale_s:g})",
     )
     parser.add_argument(
+        "--lost-after-s",
+        type=float,
+        default=d.lost_after_s,
+        metavar="S",
+        help="a robot whose status is this much older than the newest robot's is gone "
+        f"(hung): its tasks are put back (default {d.lost_after_s:g}; set the Zenoh "
+        "lease to match)",
+    )
+    parser.add_argument(
+        "--named-wait-s",
+        type=float,
+        default=d.named_wait_s,
+        metavar="S",
+        help="a task naming a robot that is gone fails after this long "
+        f"(default {d.named_wait_s:g})",
+    )
+    parser.add_argument(
         "--queueing",
         action="store_true",
         help="bid on busy robots too (their bids count their queue)",
@@ -806,6 +837,8 @@ def options_from_args(args: argparse.Namespace) -> FleetOptions:
         request_timeout_s=args.request_timeout_s,
         reconcile_grace_s=args.reconcile_grace_s,
         status_stale_s=args.status_stale_s,
+        lost_after_s=args.lost_after_s,
+        named_wait_s=args.named_wait_s,
         queueing=bool(args.queueing),
     )
 

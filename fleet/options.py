@@ -20,6 +20,11 @@ class FleetOptions:
     bid_timeout_s : longest wait for the bids of one auction (they run in parallel), s.
     request_timeout_s : longest wait for a robot's or a dock's answer to a primitive, s.
     status_stale_s : a robot whose last status is older is not bid on (wall s).
+    lost_after_s : a robot whose status is this much older than the newest robot's
+        counts as gone (hung): its tasks are put back (wall s; the launcher sets the
+        Zenoh lease of every process to it, so a hung process's token goes too).
+    named_wait_s : a queued task naming a robot that is gone waits this long for it,
+        then fails naming it (wall s).
     reconcile_grace_s : after a start, time given to robots' tokens and statuses
         before in-flight tasks are judged (wall s).
     auction_retry_s : a task nobody took is auctioned again after this long (wall s).
@@ -36,6 +41,8 @@ class FleetOptions:
     bid_timeout_s: float = 1.0
     request_timeout_s: float = 2.0
     status_stale_s: float = 5.0
+    lost_after_s: float = 3.0
+    named_wait_s: float = 60.0
     reconcile_grace_s: float = 3.0
     auction_retry_s: float = 1.0
     describe_every_s: float = 1.0
@@ -59,6 +66,8 @@ class FleetOptions:
             "bid_timeout_s",
             "request_timeout_s",
             "status_stale_s",
+            "lost_after_s",
+            "named_wait_s",
             "auction_retry_s",
             "describe_every_s",
             "reservation_s",
@@ -99,6 +108,12 @@ class Roster:
         with self._lock:
             info = self._robots.setdefault(robot_id, RobotInfo(robot_id))
             info.status, info.status_wall_s = status, wall_s
+
+    def newest_status_wall_s(self) -> float | None:
+        """When the newest status of any robot came (wall s; None: none yet)."""
+        with self._lock:
+            walls = [i.status_wall_s for i in self._robots.values() if i.status_wall_s is not None]
+            return max(walls) if walls else None
 
     def get(self, robot_id: str) -> RobotInfo:
         with self._lock:

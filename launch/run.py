@@ -70,6 +70,7 @@ from cobot.net import (
     undeclare,
 )
 from cobot.scenario import GoalSpec, RobotSpec, Scenario, ScenarioError, load_scenario
+from fleet.options import FleetOptions
 from launch.fleet_run import (
     FleetSummary,
     FleetWatch,
@@ -94,6 +95,8 @@ COUPLING_EVENTS = ("coupled", "uncoupled")
 BATTERY_EVENTS = ("battery_empty", "battery_full", "charging_started", "charging_stopped")
 #: Port distance at which the simulator couples, unless the scenario's [world] says.
 DEFAULT_COUPLE_DISTANCE_M = 0.03
+#: The fleet's bound on a silent robot, and every process's Zenoh lease (s).
+LOST_AFTER_S = FleetOptions().lost_after_s
 
 
 @dataclass
@@ -918,7 +921,9 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
     log_dir = opts.log_dir or Path("out") / "runs" / f"{scenario.name}-{stamp}"
     port = opts.port if opts.port is not None else free_tcp_port()
     ep = tcp_endpoint(port)
-    net = ["--connect", ep]
+    # Every process's lease matches the fleet's bound: a hung one's token goes then.
+    lost_after_s = (scenario.fleet.lost_after_s if scenario.fleet else None) or LOST_AFTER_S
+    net = ["--connect", ep, "--lease-ms", f"{round(1000 * lost_after_s)}"]
     t0 = time.monotonic()
     keys = wire.Keys()
     wall_timeout = opts.wall_timeout_s or (
