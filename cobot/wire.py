@@ -1353,8 +1353,18 @@ class Status(Message):
     sensor_gap_s: float | None = number(0.0, default=None)  # age of the last sensor message
     goal_state: str = choice(*GOAL_STATES, default="none")
     goal_seq: int = integer(default=0)  # counts goals accepted, so a director can tell them apart
+    # rotor faults (issue 17): the rank of its working actuation (6: holonomic; None:
+    # not known), the unit wrench directions [F; M] it can no longer push (body
+    # frame, 6 - rank rows), and whether it asks the fleet for a rescue dock
+    actuation_rank: int | None = integer(0, 6, default=None)
+    lost_wrench: Mat = matrix(6, 6, default=())
+    rescue: bool = flag(default=False)
 
     def validate(self) -> None:
+        if self.actuation_rank is not None and len(self.lost_wrench) > 6 - self.actuation_rank:
+            raise WireError(
+                f"lost_wrench: {len(self.lost_wrench)} directions for rank {self.actuation_rank}"
+            )
         if (self.stack_role == "none") != (self.stack_id is None):
             raise WireError(f"stack_role {self.stack_role!r} with stack_id {self.stack_id!r}")
 

@@ -23,7 +23,8 @@ from fleet.client import FleetClient
 
 pytestmark = pytest.mark.timeout(300)
 KEYS = wire.Keys()
-STOPPED_WALL_S = 10.0  # how long r1 stays stopped once its task went to r2 (wall)
+STOPPED_WALL_S = 3.0  # how long r1 stays stopped once its task went to r2 (wall)
+RUNNING_WALL_S = 5.0  # the window of the world's rate before the stop (wall)
 
 
 class ClockRate:
@@ -43,7 +44,7 @@ class ClockRate:
 
 
 def test_a_stopped_agents_task_goes_to_another_and_it_drops_it_when_continued(tmp_path, no_orphans):
-    path = write(tmp_path, KILL_AGENT.replace("duration_s = 15.0", "duration_s = 25.0"))
+    path = write(tmp_path, KILL_AGENT.replace("duration_s = 15.0", "duration_s = 90.0"))
     port = net.free_tcp_port()
     endpoint = net.tcp_endpoint(port)
     with cobot_run(tmp_path, path, "--port", str(port), "--json", str(tmp_path / "r.json")) as p:
@@ -74,7 +75,7 @@ def test_a_stopped_agents_task_goes_to_another_and_it_drops_it_when_continued(tm
             assert pid is not None, [cmdline(x) for x in descendants(p.pid)]
             # the world's rate with everyone answering, over as long as the stop lasts
             w0, k0 = rate.read()
-            time.sleep(STOPPED_WALL_S / 2)
+            time.sleep(RUNNING_WALL_S)
             w1, k1 = rate.read()
             os.kill(pid, signal.SIGSTOP)
             try:
@@ -85,7 +86,12 @@ def test_a_stopped_agents_task_goes_to_another_and_it_drops_it_when_continued(tm
                 os.kill(pid, signal.SIGCONT)
             running = (k1 - k0) / (w1 - w0)
             stopped = (k2 - k1) / (w2 - w1)
-            print(f"world rate: {running:.1f} ticks/s running, {stopped:.1f} stopped")
+            print(
+                f"world rate: {running:.1f} ticks/s running, {stopped:.1f} while r1 was "
+                f"stopped ({w2 - w1:.1f} s)"
+            )
+            # r2 still flies it: r1 comes back to a task that is no longer its own
+            assert fc.get(tid).state == "active", fc.get(tid)
             assert stopped > 0.3 * running, (running, stopped)
             fleet_log = tmp_path / "logs" / "fleet.log"
             assert wait_until(lambda: f"robot r1 told to drop {tid}" in fleet_log.read_text(), 60.0)
