@@ -58,6 +58,9 @@ def unavailable(
         return "back after vanishing: dropping its old tasks first"
     if st.health == "fault":
         return "health fault"
+    crippled = rotor_fault(st)
+    if crippled is not None:
+        return crippled
     if battery_empty and kind != "dock":
         return "battery empty"
     if st.mode in BUSY_MODES and not (own and kind in ("undock", "dock")):
@@ -78,6 +81,17 @@ def unavailable(
     if kind != "dock" and charge_task() is not None:
         return "waiting to charge"
     return None
+
+
+def rotor_fault(st: wire.Status) -> str | None:
+    """What a robot's status says it lost to failed rotors (None: nothing): such a
+    robot takes no work; in flight, its task is put back. Rotors are named 1-based,
+    as the paper numbers them (``failed_rotors`` holds 0-based indices)."""
+    if not st.failed_rotors and (st.actuation_rank is None or st.actuation_rank >= 6):
+        return None
+    rotors = ", ".join(str(i + 1) for i in st.failed_rotors) or "?"
+    rank = "" if st.actuation_rank is None else f", rank {st.actuation_rank}"
+    return f"rotor {rotors} failed{rank}" + (": asks for rescue" if st.rescue else "")
 
 
 def roster_entry(

@@ -84,7 +84,7 @@ import zenoh
 from cobot import net, wire
 from cobot.errors import UsageError
 from fleet.auction import Auctioneer, Award, Note, summary
-from fleet.availability import roster_entry, unavailable
+from fleet.availability import roster_entry, rotor_fault, unavailable
 from fleet.execution import Execution, Executor, Phase, PutBack, StepFailed, robots_of, step_robot
 from fleet.ledger import Ledger, LedgerError, RequestIdConflict
 from fleet.link import FleetLink, Robots, ZenohLink, declare_inbox, reason_of
@@ -549,6 +549,10 @@ class FleetManager:
             charge_task=lambda: self._open_charge_task(robot_id),
         )
 
+    def _rotor_fault(self, robot_id: str) -> str | None:
+        st = self.roster.get(robot_id).status
+        return None if st is None else rotor_fault(st)
+
     def _open_charge_task(self, robot_id: str) -> str | None:
         for t in self.ledger.list(("queued", "assigned", "active"), kind="dock")[0]:
             if t.body.robot_id == robot_id:
@@ -710,6 +714,12 @@ class FleetManager:
             reason = "; ".join(f"robot {r} vanished ({w})" for r, w in gone.items())
             note = self.world.payload_note(task.kind, task.body.payload_id, gone)
             self._put_back(task_id, reason + note, gone=gone)
+            return
+        crippled = {r: w for r in robots if (w := self._rotor_fault(r)) is not None}
+        if crippled and task.kind != "dock":
+            reason = "; ".join(f"robot {r}: {w}" for r, w in crippled.items())
+            note = self.world.payload_note(task.kind, task.body.payload_id, list(crippled))
+            self._put_back(task_id, reason + note)
             return
         empty = [r for r in robots if r in self.world.battery_empty]
         if empty and task.kind != "dock":

@@ -123,3 +123,26 @@ def test_a_task_naming_a_gone_robot_waits_the_bound_then_fails_naming_it(fleet):
     m._next_auction.clear()
     m.tick()
     assert (m.ledger.get(later).state, m.ledger.get(later).robot_id) == ("active", "r1")
+
+
+def test_a_robot_that_reports_a_failed_rotor_has_its_task_put_back_and_takes_no_work(fleet):
+    m, _link, clock, keys = fleet
+    all_present(m, keys)
+    tid = submit(m, kind="goto", position_m=(2.5, 0.0, 1.0))
+    m.tick()
+    assert m.ledger.get(tid).robot_id == "r2"
+    clock.t += 0.5
+    lost = ((0.0, 0.0, 0.0, 0.0, 0.0, 1.0),)
+    m.on_status(
+        keys.status("r2"),
+        wire.Status(
+            robot_id="r2", time_s=11.0, mode="hold", battery_soc=0.9, task_id=tid, goal_seq=1,
+            goal_state="active", health="degraded", failed_rotors=(1,), actuation_rank=5,
+            lost_wrench=lost, rescue=True,
+        ),
+    )  # fmt: skip
+    m.tick()
+    t = m.ledger.get(tid)
+    assert "robot r2: rotor 2 failed, rank 5: asks for rescue" in t.history[3].reason
+    assert (t.state, t.robot_id) == ("active", "r3")
+    assert m._unavailable("r2", None) == "rotor 2 failed, rank 5: asks for rescue"
