@@ -258,6 +258,7 @@ class FleetManager:
 
     def robot_token(self, robot_id: str, alive: bool) -> None:
         """A robot's liveliness token came or went."""
+        self.presence.token(robot_id, alive)
         if self.roster.set_present(robot_id, alive):
             self._next_auction.clear()  # a robot came or went: auction the queue again
             self.wake()

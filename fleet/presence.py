@@ -10,6 +10,10 @@ publish their status on a wall-clock timer, so a silent one is hung, while a
 manager that was itself stopped (or a network that stalled) sees every status
 equally old and blames nobody. A lone robot is caught by its lease only.
 
+When *every* robot's token goes at once, the manager's own link is the likelier
+cause (its session dropped and reconnects): nobody is gone until that has lasted
+``lost_after_s``.
+
 A robot that was gone with tasks is an **orphan** until it is back (token there,
 status fresh): then it is told to drop each of them (the dispatcher's cleanup)
 before it rejoins the auctions.
@@ -71,11 +75,31 @@ class Presence:
         self._lock = threading.Lock()
         self._orphans: dict[str, set[str]] = {}  # robot that was gone -> tasks it had
         self._named_since: dict[str, float] = {}  # queued task -> since when its robot is gone
+        self._token_lost_at: dict[str, float] = {}  # robot -> when its token last went
 
     # -- gone or there
 
+    def token(self, robot_id: str, alive: bool) -> None:
+        """A robot's liveliness token came or went (the roster records it too)."""
+        with self._lock:
+            if alive:
+                self._token_lost_at.pop(robot_id, None)
+            else:
+                self._token_lost_at[robot_id] = self.monotonic()
+
+    def _link_outage(self) -> bool:
+        """Every robot's token went, the last less than ``lost_after_s`` ago."""
+        ids = self.roster.ids()
+        with self._lock:
+            lost = [self._token_lost_at.get(r) for r in ids]
+        if not ids or any(t is None for t in lost):
+            return False
+        return self.monotonic() - max(t for t in lost if t is not None) < self.lost_after_s
+
     def why_gone(self, robot_id: str) -> str | None:
         """Why ``robot_id`` counts as gone now (None: it is there)."""
+        if not self.roster.get(robot_id).present and self._link_outage():
+            return None
         return absence(
             self.roster.get(robot_id), self.roster.newest_status_wall_s(), self.lost_after_s
         )
@@ -103,8 +127,10 @@ class Presence:
     def returned(self) -> list[tuple[str, str]]:
         """(robot, task) pairs to tell "drop it" now: orphans that are back (each once)."""
         with self._lock:
-            back = [r for r in self._orphans if self.why_gone(r) is None]
-            return [(r, t) for r in sorted(back) for t in sorted(self._orphans.pop(r))]
+            orphans = list(self._orphans)
+        back = [r for r in orphans if self.why_gone(r) is None]
+        with self._lock:
+            return [(r, t) for r in sorted(back) for t in sorted(self._orphans.pop(r, ()))]
 
     # -- a task that names a robot
 

@@ -95,7 +95,7 @@ COUPLING_EVENTS = ("coupled", "uncoupled")
 BATTERY_EVENTS = ("battery_empty", "battery_full", "charging_started", "charging_stopped")
 #: Port distance at which the simulator couples, unless the scenario's [world] says.
 DEFAULT_COUPLE_DISTANCE_M = 0.03
-#: The fleet's bound on a silent robot, and every process's Zenoh lease (s).
+#: The fleet's bound on a silent robot, and every agent's Zenoh lease (s).
 LOST_AFTER_S = FleetOptions().lost_after_s
 
 
@@ -921,9 +921,12 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
     log_dir = opts.log_dir or Path("out") / "runs" / f"{scenario.name}-{stamp}"
     port = opts.port if opts.port is not None else free_tcp_port()
     ep = tcp_endpoint(port)
-    # Every process's lease matches the fleet's bound: a hung one's token goes then.
+    # The agents' lease matches the fleet's bound: a hung agent's token goes then (the
+    # others keep Zenoh's: a manager stopped for a few seconds keeps its session, so
+    # it does not see every robot's token go and come back).
     lost_after_s = (scenario.fleet.lost_after_s if scenario.fleet else None) or LOST_AFTER_S
-    net = ["--connect", ep, "--lease-ms", f"{round(1000 * lost_after_s)}"]
+    net = ["--connect", ep]
+    agent_lease = ["--lease-ms", f"{round(1000 * lost_after_s)}"]
     t0 = time.monotonic()
     keys = wire.Keys()
     wall_timeout = opts.wall_timeout_s or (
@@ -982,7 +985,7 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
             sup.start("fleet", first).wait_for_line("cobot fleet: ready", 30.0)
         agents: dict[str, Child] = {}
         for r in scenario.robots:
-            cmd = [*PY, "agent", "--id", r.id, *net, "--controller", opts.controller]
+            cmd = [*PY, "agent", "--id", r.id, *net, *agent_lease, "--controller", opts.controller]
             if not scenario.uses_fleet:
                 # tick 0 waits for the routes: deterministic start. Under the fleet the
                 # agents' tokens come at once (tasks arrive from the manager, at any tick).

@@ -146,3 +146,25 @@ def test_a_robot_that_reports_a_failed_rotor_has_its_task_put_back_and_takes_no_
     assert "robot r2: rotor 2 failed, rank 5: asks for rescue" in t.history[3].reason
     assert (t.state, t.robot_id) == ("active", "r3")
     assert m._unavailable("r2", None) == "rotor 2 failed, rank 5: asks for rescue"
+
+
+def test_every_token_going_at_once_is_the_managers_link_until_it_lasts_the_bound(fleet):
+    m, _link, clock, keys = fleet
+    all_present(m, keys)
+    tid = submit(m, kind="goto", position_m=(2.5, 0.0, 1.0))
+    m.tick()
+    for rid in ("r1", "r2", "r3"):  # the manager's session dropped: every token goes
+        m.robot_token(rid, False)
+    clock.t += 2.0
+    m.tick()
+    assert (m.ledger.get(tid).state, m.ledger.get(tid).robot_id) == ("active", "r2")
+    for rid in ("r1", "r2", "r3"):  # reconnected
+        m.robot_token(rid, True)
+    m.tick()
+    assert (m.ledger.get(tid).state, m.ledger.get(tid).robot_id) == ("active", "r2")
+    for rid in ("r1", "r2", "r3"):  # gone for good (3 s and more): the task goes back
+        m.robot_token(rid, False)
+    clock.t += 3.5
+    m.tick()
+    t = m.ledger.get(tid)
+    assert t.state == "queued" and "robot r2 vanished (liveliness token gone)" in t.reason
