@@ -105,6 +105,7 @@ from robot_agent.inboxes import (
     StackInbox,
     without,
 )
+from robot_agent.rotor_watch import RotorWatch
 from robot_agent.stack import split_commands
 from robot_agent.stack_follower import StackFollower, member_share, stack_allocation, with_stack
 from robot_agent.task_desk import TaskDesk, goal_from_request
@@ -267,6 +268,7 @@ class Agent:
         self.stop = stop or threading.Event()
         self.params = AutopilotParams(controller=options.controller)  # type: ignore[arg-type]
         self.flight = Flight(self._new_autopilot())
+        self.rotors = RotorWatch(vehicle, self.control_period_s, sensor_noise)
         self._last_reported: tuple[str, int] = ("none", 0)
         self._last_tick: int | None = None
         self._started_s = time.monotonic()
@@ -581,7 +583,34 @@ class Agent:
         else:
             commands = tuple(out.commands.tolist())
         self._publish(msg, out.estimate, commands, armed, view)
+        if view is None:
+            self._watch_rotors(msg.time_s, state, out.estimate, commands)
+        else:
+            self.rotors.reset()  # one body with others: no evidence about our rotors
         self._after_publish(reported)
+
+    def _watch_rotors(
+        self,
+        t_s: float,
+        state: RigidBodyState,
+        estimate: RigidBodyState,
+        commands: tuple[float, ...],
+    ) -> None:
+        """After the motors are out: feed the rotor-fault detector; a rotor declared
+        failed leaves the allocation (a stuck one's push is compensated as the
+        detector refits it) and the status says so at once."""
+        try:
+            loss, apply = self.rotors.feed(t_s, state, estimate, commands)
+        except Exception as exc:  # the detector must never take the loop down
+            self.drops.drop(self.keys.sensors(self.robot_id), f"rotor watch: {exc!r}", exc)
+            return
+        if apply is not None:
+            with self.flight.lock:
+                self.flight.autopilot.set_rotor_faults(*apply)
+        if loss is not None:
+            for line in loss.faults():
+                log.warning("%s", line)
+            self._publish_status()
 
     def _step_member(
         self,
@@ -731,6 +760,7 @@ class Agent:
             goals = ([ap.goal] if ap.goal is not None else []) + list(ap.queued)
             first = ap.goal_seq + (0 if ap.goal is not None else 1) + self.desk.seq_offset
             new = self.flight.autopilot = self._new_autopilot()
+            self.rotors = RotorWatch(self.vehicle, self.control_period_s, self.sensor_noise)
             for i, g in enumerate(goals):
                 new.goto(g, queue=i > 0)
             self._last_reported = ("none", 0)
@@ -781,6 +811,7 @@ class Agent:
                 sensor_gap_s=gap,
                 sensor_timeout_s=self.options.sensor_timeout_s,
                 mode=mode,
+                rotors=self.rotors.loss,
             )
         return status_of(inputs)
 

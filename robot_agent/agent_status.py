@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from cobot import wire
 from robot_agent.agent_core import Job, JobKind, JobState, Mode, Snapshot
 from robot_agent.autopilot import Goal
+from robot_agent.rotor_watch import RotorLoss
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -62,6 +63,7 @@ class StatusInputs:
     sensor_gap_s : wall seconds since the last sensors, s.
     sensor_timeout_s : a gap above this is ``no_sensors``, s.
     mode : overrides the computed mode (e.g. ``off`` at close); None: computed.
+    rotors : what failed rotors cost it (None: none failed).
     """
 
     robot_id: str
@@ -74,6 +76,7 @@ class StatusInputs:
     sensor_gap_s: float
     sensor_timeout_s: float
     mode: Mode | None = None
+    rotors: RotorLoss | None = None
 
 
 def mode_of(s: StatusInputs) -> tuple[Mode, list[str]]:
@@ -110,6 +113,9 @@ def status_of(s: StatusInputs) -> wire.Status:
         goal_state, goal_seq, task_id, goal = s.job.state, s.job.seq, s.job.task_id, s.job.goal
         if s.job.fault is not None:
             faults.append(s.job.fault)
+    lost = s.rotors
+    if lost is not None:
+        faults += lost.faults()
     return wire.Status(
         robot_id=s.robot_id,
         time_s=snap.time_s,
@@ -129,4 +135,8 @@ def status_of(s: StatusInputs) -> wire.Status:
         sensor_gap_s=s.sensor_gap_s,
         goal_state=goal_state,
         goal_seq=goal_seq,
+        failed_rotors=() if lost is None else lost.failed,
+        actuation_rank=None if lost is None else lost.rank,
+        lost_wrench=() if lost is None else lost.lost_wrench,
+        rescue=lost is not None and lost.rank < 6,
     )
