@@ -548,6 +548,15 @@ class FleetManager:
             charge_task=lambda: self._open_charge_task(robot_id),
         )
 
+    def _stranded(self, robot_id: str) -> bool:
+        """Its battery is empty and it is not on a dock: it cannot fly anywhere."""
+        st = self.roster.get(robot_id).status
+        docked = st is not None and st.mode in ("docked", "charging")
+        return robot_id in self.world.battery_empty and not docked
+
+    def _named_overdue(self, task_id: str, robot_id: str) -> str | None:
+        return self.presence.named_overdue(task_id, robot_id, self._stranded(robot_id))
+
     def _rotor_fault(self, robot_id: str) -> str | None:
         st = self.roster.get(robot_id).status
         return None if st is None else rotor_fault(st)
@@ -571,6 +580,8 @@ class FleetManager:
             st = info.status
             if st is None or st.battery_soc is None or self.presence.why_gone(rid) is not None:
                 continue
+            if self._stranded(rid):
+                continue  # empty away from a dock: a hulk to tow, not a charge task
             if st.battery_soc >= self.options.charge_below_soc or st.mode in ("docked", "charging"):
                 continue
             if self._task_of(rid) is not None or self._open_charge_task(rid) is not None:
@@ -625,7 +636,7 @@ class FleetManager:
             ids = self.roster.ids()  # a pair may be needed: the named robot and another
         else:
             ids = (named,) if named is not None else self.roster.ids()
-        if named is not None and (overdue := self.presence.named_overdue(task.task_id, named)):
+        if named is not None and (overdue := self._named_overdue(task.task_id, named)):
             with self._mu:
                 cur = self.ledger.get(task.task_id)
                 if cur is not None and cur.state == "queued":

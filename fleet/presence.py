@@ -18,8 +18,9 @@ A robot that was gone with tasks is an **orphan** until it is back (token there,
 status fresh): then it is told to drop each of them (the dispatcher's cleanup)
 before it rejoins the auctions.
 
-A queued task that **names** a gone robot waits at most ``named_wait_s`` (the
-manager's monotonic clock) for it, then fails naming it.
+A queued task that **names** a gone robot (or one whose battery is empty away
+from a dock) waits at most ``named_wait_s`` (the manager's monotonic clock) for
+it, then fails naming it.
 """
 
 from __future__ import annotations
@@ -134,11 +135,12 @@ class Presence:
 
     # -- a task that names a robot
 
-    def named_overdue(self, task_id: str, robot_id: str) -> str | None:
-        """For a queued task naming ``robot_id``: why it fails now (its robot gone for
-        longer than ``named_wait_s``), else None (the wait starts or goes on, or the
-        robot is there and the wait is forgotten)."""
-        why = self.why_gone(robot_id)
+    def named_overdue(self, task_id: str, robot_id: str, battery_empty: bool = False) -> str | None:
+        """For a queued task naming ``robot_id``: why it fails now (its robot gone, or
+        its battery empty away from a dock, for longer than ``named_wait_s``), else
+        None (the wait starts or goes on, or the robot is there and the wait is
+        forgotten). A robot with an empty battery is a hulk until it is towed."""
+        why = self.why_gone(robot_id) or ("battery empty" if battery_empty else None)
         now = self.monotonic()
         with self._lock:
             if why is None:

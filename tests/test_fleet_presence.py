@@ -168,3 +168,25 @@ def test_every_token_going_at_once_is_the_managers_link_until_it_lasts_the_bound
     m.tick()
     t = m.ledger.get(tid)
     assert t.state == "queued" and "robot r2 vanished (liveliness token gone)" in t.reason
+
+
+def test_a_task_naming_a_robot_stranded_with_an_empty_battery_fails_after_the_bound(fleet):
+    m, _link, clock, keys = fleet
+    all_present(m, keys)
+    status(m, keys, "r1", soc=0.0)
+    m.world.battery_empty.add("r1")  # the simulator's battery_empty event
+    tid = submit(m, kind="dock", dock_id="nearest", robot_id="r1")
+    m.tick()
+    assert m.ledger.get(tid).state == "queued"
+    clock.t += 21.0
+    for rid in ("r1", "r2", "r3"):
+        status(m, keys, rid, soc=0.0 if rid == "r1" else 0.9)
+    m._next_auction.clear()
+    m.tick()
+    t = m.ledger.get(tid)
+    assert (t.state, t.reason) == ("failed", "robot r1 gone (battery empty) for 21 s")
+    # and no new charge task is made for it: it is a hulk to tow
+    clock.t += 2.0
+    m._battery_care_due = 0.0
+    m.tick()
+    assert m._open_charge_task("r1") is None
