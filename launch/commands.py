@@ -20,11 +20,14 @@ from pathlib import Path
 
 from cobot.errors import UsageError
 from cobot.scenario import RobotSpec, Scenario
+from fleet.options import FleetOptions
 from launch.options import RunOptions
 from launch.secure import SecureSet
 
 #: How the launcher starts a ``cobot`` subcommand: this interpreter, this package.
 PY: tuple[str, ...] = (sys.executable, "-m", "launch.cli")
+#: The fleet's bound on a silent robot, and every agent's Zenoh lease (s).
+LOST_AFTER_S = FleetOptions().lost_after_s
 
 
 @dataclass(frozen=True)
@@ -82,7 +85,11 @@ def _sim_argv(
 def _agent_argv(
     py: list[str], net: list[str], scenario: Scenario, robot: RobotSpec, opts: RunOptions
 ) -> list[str]:
-    cmd = [*py, "agent", "--id", robot.id, *net, "--controller", opts.controller]
+    # The agent's lease matches the fleet's bound: a hung agent's token goes then (the
+    # others keep Zenoh's 10 s: a manager stopped for a few seconds keeps its session).
+    lost_after_s = (scenario.fleet.lost_after_s if scenario.fleet else None) or LOST_AFTER_S
+    cmd = [*py, "agent", "--id", robot.id, *net, "--lease-ms", f"{round(1000 * lost_after_s)}"]
+    cmd += ["--controller", opts.controller]
     if not scenario.uses_fleet:
         # tick 0 waits for the routes: deterministic start. Under the fleet the agents'
         # tokens come at once (tasks arrive from the manager, at any tick).

@@ -35,8 +35,8 @@ def test_a_scripted_scenario_starts_router_sim_and_agents_awaiting_their_routes(
     ]  # fmt: skip
     assert list(c.agents) == ["cobot1"]
     assert c.agents["cobot1"] == [
-        *PY, "agent", "--id", "cobot1", "--connect", EP, "--controller", "paper",
-        "--await-task", "--neighbour-wait-ms", "500.0",
+        *PY, "agent", "--id", "cobot1", "--connect", EP, "--lease-ms", "3000",
+        "--controller", "paper", "--await-task", "--neighbour-wait-ms", "500.0",
     ]  # fmt: skip
     assert c.docks == {} and c.fleet is None and c.fleet_first is None and c.observer is None
 
@@ -53,6 +53,9 @@ def test_a_fleet_scenario_adds_its_docks_and_the_manager_with_a_fresh_ledger():
     # the first start has nothing in flight to reconcile; a restart keeps the grace
     assert c.fleet_first == [*c.fleet, "--reconcile-grace-s", "0"]
     assert all("--await-task" not in a for a in c.agents.values())
+    # the agents' lease is the fleet's bound on a silent robot; the others keep Zenoh's
+    assert all(a[a.index("--lease-ms") + 1] == "3000" for a in c.agents.values())
+    assert "--lease-ms" not in c.fleet and "--lease-ms" not in c.sim
     assert len(c.agents) == 5
     # a truth frame every 20 ms for the observer (50 Hz): busy_day ticks at 20 ms;
     # without the observer every 50 ms is enough
