@@ -60,6 +60,7 @@ import uuid
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+import os
 from pathlib import Path
 from typing import Literal
 
@@ -67,6 +68,7 @@ import numpy as np
 import pyarrow as pa
 import rerun as rr
 from numpy.typing import ArrayLike, NDArray
+from rerun.chunk import OptimizationProfile, RrdReader
 
 from cobot.so3 import rot_to_quat
 from cobot.vehicle import Vehicle
@@ -167,6 +169,48 @@ def _hull_distance_m(
         return min(side, cap)
 
 
+def compact_rrd(path: str | Path) -> tuple[int, int]:
+    """Rewrite the recording at ``path`` with its chunks merged, atomically.
+
+    Reads the file back, compacts it with Rerun's ``object-store`` profile (the
+    one ``rerun rrd optimize`` uses by default: chunks up to 2 MiB, merged per
+    entity and component set) and replaces ``path`` by the result only once it is
+    written whole, so a reader sees the old file or the new one, never half.
+    The data are the same (rows, times, values); only their grouping changes.
+
+    Parameters
+    ----------
+    path : a complete ``.rrd`` file holding one recording (as a closed
+        :class:`FleetRecorder` leaves it).
+
+    Returns
+    -------
+    (size_before_bytes, size_after_bytes)
+
+    Raises
+    ------
+    ValueError
+        The file does not hold exactly one recording.
+    OSError
+        It cannot be read or the result cannot be written.
+    """
+    p = Path(path)
+    before = p.stat().st_size
+    reader = RrdReader(p)
+    recordings = reader.recordings()
+    if len(recordings) != 1:
+        raise ValueError(f"compact_rrd: {p} holds {len(recordings)} recordings, expected one")
+    entry = recordings[0]
+    store = reader.stream().collect(optimize=OptimizationProfile.OBJECT_STORE)
+    tmp = p.with_name(f".{p.name}.{os.getpid()}.compacting")
+    try:
+        store.write_rrd(tmp, application_id=entry.application_id, recording_id=entry.recording_id)
+        os.replace(tmp, p)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return before, p.stat().st_size
+
+
 # ---------------------------------------------------------------------------
 # Sinks and parameters
 # ---------------------------------------------------------------------------
@@ -236,6 +280,10 @@ class RecorderParams:
     ``camera_plane_m``: how far the frustum reaches (drawing only).
     ``screen_arrow_m``: length of the screen-axis arrow, from the hull.
     ``telepresence_radius_m``: line radius of the robot-to-target lines.
+    ``compact_on_close``: a saved file is rewritten at close with its small
+    batches merged into few large chunks (a 90 s busy day: about 21,000
+    chunks -> a few hundred), so it loads and queries fast; the batches stay
+    small while recording, for a live viewer's latency.
     """
 
     batch_period_s: float = 0.1
@@ -253,6 +301,9 @@ class RecorderParams:
     telepresence_radius_m: float = 0.008
     #: the planar testbed: draw the air-bearing table's surface at this height (m)
     table_z_m: float | None = None
+    #: rewrite a saved ``.rrd`` at :meth:`FleetRecorder.close` with its chunks
+    #: merged (see :func:`compact_rrd`); live sinks are not affected
+    compact_on_close: bool = True
 
     def __post_init__(self) -> None:
         if self.table_z_m is not None and not np.isfinite(self.table_z_m):
@@ -502,6 +553,7 @@ class FleetRecorder:
         self._rec.set_log_tick_enabled(False)
         #: URI of the gRPC server when a ``serve`` sink is used, for viewers to open.
         self.serve_uri: str | None = self._open_sinks(sink_list)
+        self._saved = [s.path for s in sink_list if s.kind == "save" and s.path]
 
         self._bodies: dict[str, _Body] = {}
         self._by_index: list[_Body | None] = []
@@ -1190,7 +1242,8 @@ class FleetRecorder:
 
     def close(self, timeout_s: float = 30.0) -> None:
         """Flush, wait for the sinks to take everything (the file is complete
-        afterwards), and disconnect. Calling it twice is harmless."""
+        afterwards), disconnect, and compact saved files (``compact_on_close``).
+        Calling it twice is harmless."""
         with self._lock:
             if self._closed:
                 return
@@ -1198,6 +1251,14 @@ class FleetRecorder:
             self._closed = True
             self._rec.flush(timeout_sec=timeout_s)
             self._rec.disconnect()
+            if self.params.compact_on_close:
+                for path in self._saved:
+                    try:
+                        before, after = compact_rrd(path)
+                        log.info("compacted %s: %d -> %d bytes", path, before, after)
+                    except (OSError, ValueError, RuntimeError) as exc:
+                        # The file as written is complete: keep it rather than fail the run.
+                        log.warning("recording %s kept uncompacted: %s", path, exc)
 
     def __enter__(self) -> FleetRecorder:
         return self

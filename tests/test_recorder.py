@@ -10,6 +10,7 @@ import numpy as np
 import pyarrow as pa
 import pytest
 import rerun as rr
+import rrd_cli
 from rrd_read import column as _column
 from rrd_read import read_rrd as _read
 
@@ -288,7 +289,8 @@ def test_samples_are_batched(recording):
 
 def test_stalled_time_is_bounded_by_max_buffered_rows(tmp_path):
     path = tmp_path / "stall.rrd"
-    params = RecorderParams(max_buffered_rows=10)
+    # The batches as streamed (a live viewer's), so the file is not compacted at close.
+    params = RecorderParams(max_buffered_rows=10, compact_on_close=False)
     with FleetRecorder(BOX_MIN, BOX_MAX, RerunSink.save(path), params=params) as rec:
         rec.add_body("a", "payload", radius_m=0.1, height_m=0.1)
         for k in range(25):  # simulation paused: the time does not move
@@ -609,3 +611,29 @@ def test_bad_sinks_and_box(tmp_path):
         FleetRecorder(BOX_MIN, BOX_MAX, [])
     with pytest.raises(ValueError, match="kind must be"):
         RerunSink("print")
+
+
+def test_saved_recording_is_compact_and_verifies(recording):
+    # 500 samples in 0.1 s / 0.5 s batches stream as about 50 chunks per entity; the
+    # file is compacted at close, to within 10x of what `rrd stats` calls the bound.
+    done = rrd_cli.verify(recording["path"])
+    assert done.returncode == 0, done.stdout + done.stderr
+    effective, bound = rrd_cli.chunk_figures(recording["path"])
+    assert 1 <= bound <= effective <= 10 * bound
+
+
+def test_compacting_keeps_the_data(tmp_path):
+    kept = {}
+    for compact in (False, True):
+        path = tmp_path / f"c{compact}.rrd"
+        params = RecorderParams(compact_on_close=compact)
+        with FleetRecorder(BOX_MIN, BOX_MAX, RerunSink.save(path), params=params) as rec:
+            rec.add_body("a", "payload", radius_m=0.1, height_m=0.1)
+            for k in range(300):
+                rec.log_truth(k * 0.01, ["a"], [[0.0, k * 1e-3, 1.0]], [[1.0, 0, 0, 0]])
+        temporal, _ = _read(path)
+        kept[compact] = _column(temporal["/world/payloads/a"], "Transform3D:translation")
+        chunks = _row_chunks(temporal["/world/payloads/a"], "Transform3D:translation")
+        assert (len(chunks) == 1) == compact  # 30 batches streamed, one chunk compacted
+    np.testing.assert_array_equal(kept[False][0], kept[True][0])
+    assert kept[False][1] == kept[True][1]
