@@ -54,13 +54,13 @@ from __future__ import annotations
 import functools
 import logging
 import math
+import os
 import re
 import threading
 import uuid
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-import os
 from pathlib import Path
 from typing import Literal
 
