@@ -40,6 +40,8 @@ class Child:
     log_path: Path
     _log: IO[bytes]
     stop_last: bool = False
+    #: how long :meth:`Supervisor.stop_all` waits for it after SIGTERM (None: its default)
+    stop_timeout_s: float | None = None
 
     @property
     def pid(self) -> int:
@@ -88,12 +90,16 @@ class Supervisor:
         argv: Sequence[str],
         env: Mapping[str, str] | None = None,
         stop_last: bool = False,
+        stop_timeout_s: float | None = None,
     ) -> Child:
         """Start ``argv`` with its output in ``<log_dir>/<name>.log``.
 
         ``stop_last``: :meth:`stop_all` stops this child only once the others have
         exited (the router: stopped with everyone else, its clients would see every
         liveliness token vanish, and count or report that, while shutting down).
+        ``stop_timeout_s``: how long :meth:`stop_all` waits for this child after
+        SIGTERM before killing it (default its own ``timeout_s``), for a child that
+        has work to finish (the observer compacting its recording).
         """
         log_path = self.log_dir / f"{name}.log"
         log = open(log_path, "wb")  # noqa: SIM115 - closed in stop_all
@@ -109,7 +115,7 @@ class Supervisor:
             env=full_env,
             preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
         )
-        child = Child(name, list(argv), proc, log_path, log, stop_last)
+        child = Child(name, list(argv), proc, log_path, log, stop_last, stop_timeout_s)
         self.children.append(child)
         return child
 
@@ -143,10 +149,11 @@ class Supervisor:
                     c.process.send_signal(signal.SIGTERM)
                 except ProcessLookupError:
                     pass
-            deadline = time.monotonic() + timeout_s
+            t0 = time.monotonic()
             for c in alive:
+                wait_s = timeout_s if c.stop_timeout_s is None else c.stop_timeout_s
                 try:
-                    c.process.wait(max(0.0, deadline - time.monotonic()))
+                    c.process.wait(max(0.0, t0 + wait_s - time.monotonic()))
                 except subprocess.TimeoutExpired:
                     c.process.kill()
                     c.process.wait(5.0)

@@ -92,6 +92,9 @@ from launch.results import (  # noqa: F401 - GoalResult: launch.run's API
 )
 from launch.stopping import Stopped, StopSignals
 
+#: how long the observer may take to close (flush and compact) its recording at the end
+OBSERVER_STOP_S = 120.0
+
 HELP = "run a fleet scenario: router, simulator, agents, observer; print a summary"
 log = logging.getLogger("cobot.run")
 
@@ -196,7 +199,8 @@ def _start_children(sup: Supervisor, cmds: ChildCommands, log_dir: Path) -> dict
         sup.start("fleet", cmds.fleet_first).wait_for_line("cobot fleet: ready", 30.0)
     agents = {rid: sup.start(f"agent-{rid}", cmd) for rid, cmd in cmds.agents.items()}
     if cmds.observer is not None:
-        sup.start("observer", cmds.observer)
+        # It compacts a saved recording after SIGTERM (seconds for a long day).
+        sup.start("observer", cmds.observer, stop_timeout_s=OBSERVER_STOP_S)
     return agents
 
 

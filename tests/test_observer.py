@@ -22,6 +22,7 @@ from pathlib import Path
 import cobot_procs
 import numpy as np
 import pytest
+import rrd_cli
 import zenoh
 from rrd_read import column as _column
 from rrd_read import read_rrd as _read
@@ -390,6 +391,7 @@ def run(router, tmp_path_factory):
         describes = sim.describes
     temporal, static = _read(rrd)
     return dict(
+        rrd=rrd,
         rc=rc,
         stdout=stdout,
         stderr=proc.stderr,
@@ -405,6 +407,16 @@ def test_exits_cleanly_on_sigterm(run):
     assert run["rc"] == 0, run["stderr"]
     assert "logged/received truth 50/100" in run["stdout"], run["stdout"]
     assert run["stats"]["queue_overflow"] == 0
+
+
+def test_recording_verifies_and_is_compact(run):
+    # The observer's batches stream as many small chunks; the saved file is compacted
+    # at close to within 10x of the lower bound `rerun rrd stats` reports.
+    done = rrd_cli.verify(run["rrd"])
+    assert done.returncode == 0, done.stdout + done.stderr
+    effective, bound = rrd_cli.chunk_figures(run["rrd"])
+    assert 1 <= bound <= effective <= 10 * bound
+    assert not list(run["rrd"].parent.glob(".*.compacting"))  # no temporary file left
 
 
 def test_entities_exist(run):
