@@ -132,8 +132,7 @@ class Supervisor:
             try:
                 child.process.wait(timeout_s)
             except subprocess.TimeoutExpired:
-                child.process.kill()
-                child.process.wait(5.0)
+                _kill(child.process)
         child._log.close()
         return child.returncode()
 
@@ -155,8 +154,7 @@ class Supervisor:
                 try:
                     c.process.wait(max(0.0, t0 + wait_s - time.monotonic()))
                 except subprocess.TimeoutExpired:
-                    c.process.kill()
-                    c.process.wait(5.0)
+                    _kill(c.process)
         for c in self.children:
             if not c._log.closed:
                 c._log.close()
@@ -166,3 +164,22 @@ class Supervisor:
 
     def __exit__(self, *exc: object) -> None:
         self.stop_all()
+
+
+#: how long a SIGKILLed child may take to be reaped before the launcher gives up on it
+KILL_REAP_S = 30.0
+
+
+def _kill(process: subprocess.Popen[bytes]) -> None:
+    """SIGKILL ``process`` and reap it; on a loaded machine that can take seconds, and
+    a child that is still not reaped after :data:`KILL_REAP_S` is left to init (the
+    run's summary must still be written, not lost to a ``TimeoutExpired``)."""
+    try:
+        process.kill()
+    except ProcessLookupError:
+        pass
+    try:
+        process.wait(KILL_REAP_S)
+    except subprocess.TimeoutExpired:
+        pid, limit = process.pid, KILL_REAP_S
+        sys.stderr.write(f"cobot run: child {pid} not reaped {limit:.0f} s after SIGKILL\n")
