@@ -129,6 +129,7 @@ from typing import Any
 import numpy as np
 
 from cobot import so3, wire
+from cobot.path import path_state
 from cobot.vehicle import PROPELLER_4IN, MassProperties, Port, Vehicle, space_cobot
 
 ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
@@ -445,33 +446,18 @@ class CrewSpec:
     loop: bool = False
 
     def position_at(self, t_s: float) -> tuple[float, float, float]:
-        """Position (m, world frame) at sim time ``t_s`` (s)."""
-        pts = self.path
-        t0, tn = pts[0][0], pts[-1][0]
-        if self.loop and tn > t0 and t_s > tn:
-            t_s = t0 + (t_s - t0) % (tn - t0)
-        if t_s <= t0:
-            return pts[0][1:]
-        if t_s >= tn:
-            return pts[-1][1:]
-        for a, b in zip(pts, pts[1:], strict=False):
-            if t_s <= b[0]:
-                f = (t_s - a[0]) / (b[0] - a[0])
-                return tuple(a[i] + f * (b[i] - a[i]) for i in (1, 2, 3))
-        return pts[-1][1:]  # pragma: no cover - the loop always returns
+        """Position (m, world frame) at sim time ``t_s`` (s): :func:`cobot.path.path_state`."""
+        return path_state(*self._path(), t_s)[0]
 
     def velocity_at(self, t_s: float) -> tuple[float, float, float]:
-        """Velocity (m/s, world frame) at ``t_s``: the slope of the segment it is on."""
-        pts = self.path
-        t0, tn = pts[0][0], pts[-1][0]
-        if self.loop and tn > t0 and t_s >= tn:
-            t_s = t0 + (t_s - t0) % (tn - t0)
-        if t_s < t0 or t_s >= tn:
-            return (0.0, 0.0, 0.0)
-        for a, b in zip(pts, pts[1:], strict=False):
-            if t_s < b[0]:
-                return tuple((b[i] - a[i]) / (b[0] - a[0]) for i in (1, 2, 3))
-        return (0.0, 0.0, 0.0)  # pragma: no cover
+        """Velocity (m/s, world frame) at ``t_s``: the slope of the segment it is on
+        (:func:`cobot.path.path_state`)."""
+        return path_state(*self._path(), t_s)[1]
+
+    def _path(self) -> tuple[tuple[float, ...], tuple[tuple[float, float, float], ...], bool]:
+        times = tuple(float(p[0]) for p in self.path)
+        points = tuple((float(p[1]), float(p[2]), float(p[3])) for p in self.path)
+        return times, points, self.loop
 
 
 @dataclass(frozen=True)

@@ -59,10 +59,7 @@ origin) the two coincide and the state is the free joint's ``qpos`` / ``qvel``.
 
 from __future__ import annotations
 
-import dataclasses
-import math
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -71,215 +68,75 @@ from numpy.typing import ArrayLike, NDArray
 from cobot import so3
 from cobot.scenario import ID_RE
 from cobot.state import RigidBodyState
-from cobot.vehicle import MassProperties, Port, Vehicle
+from cobot.vehicle import Port, Vehicle
 from sim import battery, coupling, forces, mjcf
+from sim.api import (
+    DOCK_PORT,
+    FREE_KINDS,
+    PAYLOAD_PORT,
+    BodyInfo,
+    ChargeShare,
+    DockState,
+    Link,
+    SensedObstacle,
+    Stack,
+    WorldAPI,
+    WorldEvent,
+)
+from sim.bodies import (
+    BATTERY_EXTRA_KEYS,
+    DOCK_DEPTH_M,
+    DOCK_HALF_WIDTH_M,
+    DOCK_NOMINAL_MASS_KG,
+    SPAWN_PENETRATION_TOL_M,
+    Body,
+    Crew,
+    DockFrame,
+    check_crew_path,
+    check_dock_box,
+    crew_body,
+    dock_spec,
+    fraction,
+    nonneg,
+    payload_body,
+    robot_body,
+)
 from sim.config import WorldConfig
+from sim.contacts import ContactEpisodes
+from sim.energy import DockAccount, EnergyAccounts
+from sim.ports import PortOwner, PortTable
 from sim.sensors import NoiseDraws, SensorReading, StateBatch, apply_noise, robot_key
+
+__all__ = [
+    "BATTERY_EXTRA_KEYS",
+    "DOCK_DEPTH_M",
+    "DOCK_HALF_WIDTH_M",
+    "DOCK_NOMINAL_MASS_KG",
+    "DOCK_PORT",
+    "FREE_KINDS",
+    "PAYLOAD_PORT",
+    "SPAWN_PENETRATION_TOL_M",
+    "BodyInfo",
+    "ChargeShare",
+    "DockState",
+    "Link",
+    "SensedObstacle",
+    "Stack",
+    "World",
+    "WorldAPI",
+    "WorldEvent",
+]
 
 Array = NDArray[np.float64]
 
-#: A body may start at most this far inside another body or a wall (m).
-SPAWN_PENETRATION_TOL_M = 1e-6
-#: Kinds of body that move freely (have a free joint).
-FREE_KINDS = ("robot", "payload")
-#: The port of every payload and of every dock.
-PAYLOAD_PORT = "grip"
-DOCK_PORT = "dock"
-#: A dock's box: half its side across the port axis, and its depth behind the port (m).
-DOCK_HALF_WIDTH_M = 0.15
-DOCK_DEPTH_M = 0.1
-#: The mass a dock's description carries (it never moves; only for its Vehicle).
-DOCK_NOMINAL_MASS_KG = 20.0
-#: Vehicle ``extra`` keys that override the world's battery parameters for one robot.
-BATTERY_EXTRA_KEYS = {
-    "battery_capacity_wh": "capacity_wh",
-    "avionics_w": "avionics_w",
-    "motor_efficiency": "motor_efficiency",
-    "max_charge_w": "max_charge_w",
-    "charge_efficiency": "charge_efficiency",
-    "rotor_rated_power_w": "rotor_rated_power_w",
-}
-#: A state of charge this close to 1 counts as full.
-_FULL_TOL = 1e-12
-#: Extra reach of the coupling check's broad phase (m): it uses attitudes up to one
-#: physics step old (a port 0.2 m out turning at 5 rad/s moves 2 mm in 2 ms).
-_BROAD_MARGIN_M = 0.01
-
-
-@dataclass(frozen=True)
-class BodyInfo:
-    """Description of one body in the world (what ``sim/world`` queries answer)."""
-
-    body_id: str
-    kind: str  # "robot", "payload", "dock" or "crew"
-    mass_kg: float
-    shape: str  # "cylinder", "sphere" or "box"
-    radius_m: float  # a box's half width across its port axis
-    height_m: float  # the cylinder's height; the diameter for a sphere; a box's depth
-    n_rotors: int
-    attached_to: tuple[str, ...]
-    ports: tuple[str, ...] = ()
-    mass_declared: bool = True
-
-
-@dataclass(frozen=True)
-class SensedObstacle:
-    """A crew member a robot senses (:meth:`World.obstacles_batch`): ground truth."""
-
-    body_id: str
-    position_m: Array  # (3,) centre, world frame
-    velocity_m_s: Array  # (3,) world frame
-    radius_m: float  # the sphere's radius
-    distance_m: float  # from the robot's centre to the sphere's surface
-
-
-@dataclass(frozen=True)
-class WorldEvent:
-    """Something that happened at ``tick`` (the tick after the step that caused it)."""
-
-    kind: str
-    tick: int
-    time_s: float
-    bodies: tuple[str, ...]
-    detail: dict[str, object]
-
-
-@dataclass(frozen=True)
-class Link:
-    """A coupled port pair, ``body_a < body_b`` by id, and ``body_b``'s body frame in
-    ``body_a``'s at the moment of coupling (held by the weld)."""
-
-    body_a: str
-    port_a: str
-    body_b: str
-    port_b: str
-    position_m: tuple[float, float, float]
-    quat_wxyz: tuple[float, float, float, float]
-
-
-@dataclass(frozen=True)
-class Stack:
-    """A connected component of the coupling graph.
-
-    ``members`` sorted by id with their ``kinds``; ``position_m`` (N, 3) and
-    ``quat_wxyz`` (N, 4): each member's body frame in the body frame of
-    ``members[0]``, composed from the links' poses at coupling (constant while
-    the stack lasts). ``anchored``: a dock is a member.
-    """
-
-    stack_id: str
-    members: tuple[str, ...]
-    kinds: tuple[str, ...]
-    position_m: Array
-    quat_wxyz: Array
-    links: tuple[Link, ...]
-    anchored: bool
-
-
-@dataclass(frozen=True)
-class ChargeShare:
-    """One robot in a dock's chain: links from the dock, power into its battery (W),
-    power covering its own consumption (W), its state of charge."""
-
-    robot_id: str
-    depth: int
-    power_w: float
-    powering_w: float
-    battery_soc: float
-
-
-@dataclass(frozen=True)
-class DockState:
-    """A dock's port, power and what flowed out of it in the last control period.
-
-    Powers in W over the last period; energies in J since the dock was added.
-    ``supplied = stored + lost + consumed`` (batteries, links and charging
-    losses, robots' own consumption paid by the dock), to float rounding.
-    """
-
-    dock_id: str
-    port_position_m: tuple[float, float, float]
-    port_axis: tuple[float, float, float]
-    rated_power_w: float
-    link_efficiency: float
-    power_on: bool
-    armed: bool
-    occupants: tuple[str, ...]
-    supplied_w: float
-    loss_w: float
-    consumed_w: float
-    shares: tuple[ChargeShare, ...]
-    energy_supplied_j: float
-    energy_stored_j: float
-    energy_lost_j: float
-    energy_consumed_j: float
-
-
-@dataclass
-class _Body:
-    body_id: str
-    kind: str
-    mass: MassProperties
-    shape: str
-    radius_m: float
-    height_m: float
-    vehicle: Vehicle | None = None
-    com_m: Array = dataclasses.field(default_factory=lambda: np.zeros(3))  # in the body frame
-    ports: tuple[Port, ...] = ()
-    mass_declared: bool = True
-    battery: battery.BatteryParams | None = None
-    initial_soc: float = 1.0
-    # MuJoCo addresses, refreshed after every recompile
-    bid: int = -1
-    qadr: int = -1
-    dadr: int = -1
-
-
-@dataclass
-class _Dock:
-    position_m: Array  # the port: the dock frame's origin (world)
-    quat_wxyz: Array  # the dock frame: z along the port's outward axis
-    axis: Array
-    rated_power_w: float
-    link_efficiency: float
-    power_on: bool = True
-    armed: bool = True
-    supplied_j: float = 0.0
-    stored_j: float = 0.0
-    lost_j: float = 0.0
-    consumed_j: float = 0.0
-    # the last control period's flow, W
-    supplied_w: float = 0.0
-    loss_w: float = 0.0
-    consumed_w: float = 0.0
-    shares: tuple[ChargeShare, ...] = ()
-
-
-@dataclass
-class _Crew:
-    times_s: Array  # (K,)
-    points_m: Array  # (K, 3)
-    loop: bool
-    mocap: int = -1
-
-    def at(self, t_s: float) -> tuple[Array, Array]:
-        """Position (3,) and velocity (3,) at sim time ``t_s`` (piecewise linear)."""
-        t, p = self.times_s, self.points_m
-        t0, tn = float(t[0]), float(t[-1])
-        if self.loop and tn > t0 and t_s >= tn:
-            t_s = t0 + math.fmod(t_s - t0, tn - t0)
-        if t_s <= t0 or len(t) == 1:
-            return p[0].copy(), np.zeros(3)
-        if t_s >= tn:
-            return p[-1].copy(), np.zeros(3)
-        k = int(np.searchsorted(t, t_s, side="right")) - 1
-        f = (t_s - t[k]) / (t[k + 1] - t[k])
-        vel = (p[k + 1] - p[k]) / (t[k + 1] - t[k])
-        return p[k] + f * (p[k + 1] - p[k]), vel
-
 
 class World:
-    """The simulated module, its robots, payloads, docks and crew.
+    """The simulated module, its robots, payloads, docks and crew (:class:`sim.api.WorldAPI`).
+
+    A composition: MuJoCo holds the physics; the port table (:mod:`sim.ports`),
+    the contact episodes (:mod:`sim.contacts`) and the energy accounts
+    (:mod:`sim.energy`) are handed what they need and return decisions, which
+    this class applies.
 
     Parameters
     ----------
@@ -304,26 +161,21 @@ class World:
         self._spec = mjcf.module_spec(self._config)
         self._model = self._spec.compile()
         self._data = mujoco.MjData(self._model)
-        self._bodies: dict[str, _Body] = {}
-        self._docks: dict[str, _Dock] = {}
-        self._crew: dict[str, _Crew] = {}
+        self._bodies: dict[str, Body] = {}
+        self._docks: dict[str, DockFrame] = {}
+        self._crew: dict[str, Crew] = {}
         self._robots: list[str] = []
         self._welds: dict[frozenset[str], str] = {}
         self._links: dict[frozenset[str], Link] = {}
         self._armed: dict[str, frozenset[str]] = {}
-        # body pairs just uncoupled or in a failed contact: they do not couple before
-        # their ports have been farther apart than the capture range
-        self._blocked: set[frozenset[str]] = set()
-        self._contact_last: dict[frozenset[str], int] = {}  # pair -> last tick touching
-        self._touch: set[frozenset[str]] = set()  # pairs touching in this period
-        self._touch_new: dict[frozenset[str], dict[str, object]] = {}  # new episodes
+        self._contacts = ContactEpisodes(self._gap_ticks)
+        self._energy = EnergyAccounts(self._config.control_period_s)
         self._stacks: dict[str, Stack] | None = None
         self._tick = 0
         self._lag_gain = forces.lag_gain(
             self._config.physics_dt_s, self._config.motor_time_constant_s
         )
         self._u_rotor = np.zeros((0, 0))  # rotor state after clip and lag, (B, N_max)
-        self._row_state: dict[str, Array] = {}
         self._draws = NoiseDraws()
         self._noise_keys: dict[str, int] = {}
         self._reindex()
@@ -404,7 +256,8 @@ class World:
     def port_pose(self, body_id: str, port: str) -> tuple[Array, Array]:
         """A port's world position (3,) m and outward unit axis (3,) now."""
         k = self._port_index(body_id, port)
-        pos, axis, _, _ = self._ports_world(np.array([k], dtype=np.intp))
+        idx = np.array([k], dtype=np.intp)
+        pos, axis, _, _ = self._ports.world_states(idx, self._qpos7, self._qvel6)
         return pos[0], axis[0]
 
     def attached_to(self, body_id: str) -> tuple[str, ...]:
@@ -456,27 +309,7 @@ class World:
         ValueError naming the robot: bad id, bad pose, bad battery settings,
         envelope outside the module or inside another body.
         """
-        if not isinstance(vehicle, Vehicle):
-            raise ValueError(f"robot {robot_id!r}: vehicle must be a cobot.vehicle.Vehicle")
-        soc = _fraction(battery_soc, f"robot {robot_id!r}: battery_soc")
-        try:
-            params = _battery_of(self._config.battery, vehicle)
-            ports = tuple(_checked_port(p) for p in vehicle.ports)
-        except ValueError as exc:
-            raise ValueError(f"robot {robot_id!r}: {exc}") from None
-        body = _Body(
-            robot_id,
-            "robot",
-            vehicle.mass,
-            "cylinder",
-            vehicle.radius_m,
-            vehicle.height_m,
-            vehicle,
-            vehicle.mass.com,
-            ports,
-            battery=params,
-            initial_soc=soc,
-        )
+        body = robot_body(robot_id, vehicle, self._config.battery, battery_soc)
         self._add(body, position_m, quat_wxyz, velocity_m_s, omega_rad_s)
 
     def add_payload(
@@ -499,25 +332,7 @@ class World:
         unit axis ``port_axis``; it is always armed. ``mass_declared``: whether
         controllers may be told its mass (the server's describe).
         """
-        try:
-            r = _positive(radius_m, "radius_m")
-            mass = MassProperties.solid_sphere(float(mass_kg), r)
-            pos = (0.0, 0.0, r) if port_position_m is None else port_position_m
-            port = _checked_port(Port(PAYLOAD_PORT, pos, port_axis))  # type: ignore[arg-type]
-            if not isinstance(mass_declared, bool):
-                raise ValueError(f"mass_declared must be true or false, got {mass_declared!r}")
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"payload {body_id!r}: {exc}") from None
-        body = _Body(
-            body_id,
-            "payload",
-            mass,
-            "sphere",
-            r,
-            2.0 * r,
-            ports=(port,),
-            mass_declared=mass_declared,
-        )
+        body = payload_body(body_id, mass_kg, radius_m, port_position_m, port_axis, mass_declared)
         self._add(body, position_m, quat_wxyz, velocity_m_s, omega_rad_s)
 
     def add_dock(
@@ -550,45 +365,28 @@ class World:
         ValueError naming the dock: bad id or numbers, a box outside the module or
         overlapping a body.
         """
-        what = f"dock {dock_id!r}"
-        try:
-            pos = _vec(port_position_m, 3, "port_position_m")
-            axis = _unit(port_axis, "port_axis")
-            rated = _nonneg(rated_power_w, "rated_power_w")
-            eff = _positive(link_efficiency, "link_efficiency")
-            if eff > 1:
-                raise ValueError(f"link_efficiency must be in (0, 1], got {link_efficiency!r}")
-            hw = _positive(half_width_m, "half_width_m")
-            depth = _positive(depth_m, "depth_m")
-            if not isinstance(power_on, bool):
-                raise ValueError(f"power_on must be true or false, got {power_on!r}")
-        except ValueError as exc:
-            raise ValueError(f"{what}: {exc}") from None
-        self._check_new_id(dock_id, what)
-        quat = coupling.axis_quat(axis)
-        rot = so3.quat_to_rot(quat)
-        corners = np.array([[x, y, z] for x in (-hw, hw) for y in (-hw, hw) for z in (0, -depth)])
-        world_corners = pos + corners @ rot.T
-        lo, hi = np.asarray(self._config.module.min_m), np.asarray(self._config.module.max_m)
-        tol = SPAWN_PENETRATION_TOL_M
-        if np.any(world_corners < lo - tol) or np.any(world_corners > hi + tol):
-            raise ValueError(
-                f"{what}: its box behind the port at {pos.tolist()} reaches outside the module "
-                f"{list(self._config.module.min_m)}..{list(self._config.module.max_m)}"
-            )
-        mass = MassProperties(
-            DOCK_NOMINAL_MASS_KG,
-            (0.0, 0.0, -depth / 2.0),
-            _box_inertia(DOCK_NOMINAL_MASS_KG, hw, depth),
+        spec = dock_spec(
+            dock_id,
+            port_position_m,
+            port_axis,
+            rated_power_w,
+            link_efficiency,
+            power_on,
+            half_width_m,
+            depth_m,
         )
-        body = _Body(
-            dock_id, "dock", mass, "box", hw, depth, ports=(Port(DOCK_PORT, (0, 0, 0), (0, 0, 1)),)
+        self._check_new_id(dock_id, f"dock {dock_id!r}")
+        check_dock_box(spec, self._config.module)
+        f, hw, depth = spec.frame, spec.half_width_m, spec.depth_m
+        box = (hw, hw, depth / 2)
+        mjcf.add_static_box(self._spec, dock_id, f.position_m, f.quat_wxyz, box, (0, 0, -depth / 2))
+        self._bodies[dock_id] = spec.body
+        self._docks[dock_id] = f
+        self._energy.docks[dock_id] = DockAccount(
+            spec.rated_power_w, spec.link_efficiency, spec.power_on
         )
-        mjcf.add_static_box(self._spec, dock_id, pos, quat, (hw, hw, depth / 2), (0, 0, -depth / 2))
-        self._bodies[dock_id] = body
-        self._docks[dock_id] = _Dock(pos, quat, axis, rated, eff, power_on)
         self._recompile()
-        self._reject_overlap(body, what, pos)
+        self._reject_overlap(spec.body, f"dock {dock_id!r}", f.position_m)
 
     def add_crew(
         self, body_id: str, radius_m: float, path: Sequence[Sequence[object]], loop: bool = False
@@ -611,42 +409,26 @@ class World:
         is outside the module, or overlapping a body now.
         """
         what = f"crew {body_id!r}"
-        try:
-            r = _positive(radius_m, "radius_m")
-            times, points = _path(path)
-            if not isinstance(loop, bool):
-                raise ValueError(f"loop must be true or false, got {loop!r}")
-            if loop and (len(times) < 2 or times[-1] <= times[0]):
-                raise ValueError("loop needs at least two points at different times")
-        except ValueError as exc:
-            raise ValueError(f"{what}: {exc}") from None
+        body, crew = crew_body(body_id, radius_m, path, loop)
         self._check_new_id(body_id, what)
-        lo, hi = np.asarray(self._config.module.min_m), np.asarray(self._config.module.max_m)
-        bad = np.flatnonzero(np.any((points - r < lo) | (points + r > hi), axis=1))
-        if len(bad):
-            raise ValueError(
-                f"{what}: path[{int(bad[0])}] at {points[bad[0]].tolist()} puts its sphere "
-                f"(radius {r} m) outside the module"
-            )
-        crew = _Crew(times, points, loop)
+        check_crew_path(body, crew, self._config.module)
         start, _ = crew.at(self.time_s)
-        mjcf.add_mocap_sphere(self._spec, body_id, r, start)
-        mass = MassProperties.solid_sphere(1.0, r)  # nominal: it is moved, never pushed
-        self._bodies[body_id] = _Body(body_id, "crew", mass, "sphere", r, 2.0 * r)
+        mjcf.add_mocap_sphere(self._spec, body_id, body.radius_m, start)
+        self._bodies[body_id] = body
         self._crew[body_id] = crew
         self._recompile()
-        self._reject_overlap(self._bodies[body_id], what, start)
+        self._reject_overlap(body, what, np.array(start))
 
     def remove(self, body_id: str) -> None:
         """Take a body out of the world, with its welds and links."""
         self._body(body_id)
         for key in [k for k in self._welds if body_id in k]:
             self._delete_weld(key)
-        self._blocked = {k for k in self._blocked if body_id not in k}
-        self._contact_last = {k: t for k, t in self._contact_last.items() if body_id not in k}
+        self._contacts.forget(body_id)
         self._spec.delete(self._spec.body(body_id))
         del self._bodies[body_id]
         self._docks.pop(body_id, None)
+        self._energy.docks.pop(body_id, None)
         self._crew.pop(body_id, None)
         self._armed.pop(body_id, None)
         self._recompile()
@@ -726,30 +508,32 @@ class World:
 
     def set_dock_power(self, dock_id: str, power_on: bool) -> None:
         """Switch a dock's power (from the next control period on)."""
-        self._dock(dock_id).power_on = bool(power_on)
+        self._dock(dock_id)
+        self._energy.docks[dock_id].power_on = bool(power_on)
 
     def dock(self, dock_id: str) -> DockState:
         """A dock's configuration, the last period's flow and its energy accounts."""
         d = self._dock(dock_id)
+        e = self._energy.docks[dock_id]
         st = self._stack_map().get(dock_id)
         occupants = () if st is None else tuple(m for m in st.members if m != dock_id)
         return DockState(
             dock_id,
             tuple(map(float, d.position_m)),  # type: ignore[arg-type]
             tuple(map(float, d.axis)),  # type: ignore[arg-type]
-            d.rated_power_w,
-            d.link_efficiency,
-            d.power_on,
+            e.rated_power_w,
+            e.link_efficiency,
+            e.power_on,
             d.armed,
             occupants,
-            d.supplied_w,
-            d.loss_w,
-            d.consumed_w,
-            d.shares,
-            d.supplied_j,
-            d.stored_j,
-            d.lost_j,
-            d.consumed_j,
+            e.supplied_w,
+            e.loss_w,
+            e.consumed_w,
+            e.shares,
+            e.supplied_j,
+            e.stored_j,
+            e.lost_j,
+            e.consumed_j,
         )
 
     # ------------------------------------------------------- the coupling graph
@@ -798,7 +582,7 @@ class World:
         """
         self._body(body_id)
         try:
-            sep = _nonneg(separation_m_s, "separation_m_s")
+            sep = nonneg(separation_m_s, "separation_m_s")
         except ValueError as exc:
             raise ValueError(f"uncouple {body_id!r}: {exc}") from None
         if other_id is not None:
@@ -815,6 +599,37 @@ class World:
                 raise ValueError(f"body {body_id!r} is not coupled to anything")
         old = self._stack_map()[body_id]
         released = [self._links[k] for k in keys]
+        velocities = self._separation_velocities(old, keys, released, sep)
+        for k in keys:
+            self._delete_weld(k)
+        self._recompile()
+        for m, (v, w) in velocities.items():
+            k = self._row[m]
+            self._qvel6[k, :3] = v
+            self._qvel6[k, 3:] = w
+        events = []
+        for k, x in zip(keys, released, strict=True):
+            self._contacts.released(k, self._tick)
+            other = x.body_b if x.body_a == body_id else x.body_a
+            ports = [x.port_a, x.port_b] if x.body_a == body_id else [x.port_b, x.port_a]
+            detail: dict[str, object] = {
+                "ports": ports,
+                "stack_id": old.stack_id,
+                "separation_m_s": sep,
+                "requester": requester,
+            }
+            events.append(self._event("uncoupled", (body_id, other), detail))
+        return tuple(events)
+
+    def _separation_velocities(
+        self,
+        old: Stack,
+        keys: Sequence[frozenset[str]],
+        released: Sequence[Link],
+        sep: float,
+    ) -> dict[str, tuple[Array, Array]]:
+        """Each free member's velocity and body angular velocity once the ``released``
+        links of stack ``old`` open at ``sep`` m/s (:func:`sim.coupling.separation_impulses`)."""
         kept = [(x.body_a, x.body_b) for k, x in self._links.items() if k not in set(keys)]
         # the parts the stack falls into
         groups = coupling.components(old.members, [e for e in kept if e[0] in old.members])
@@ -835,56 +650,35 @@ class World:
         for i, (g, part) in enumerate(zip(groups, parts, strict=True)):
             dv, dw = coupling.impulse_response(part, i, releases, impulses)
             for m in g:
-                b = self._bodies[m]
-                if b.kind not in FREE_KINDS:
+                if self._bodies[m].kind not in FREE_KINDS:
                     continue
                 k = self._row[m]
                 c = self._qpos7[k, :3]
                 r = so3.quat_to_rot(self._qpos7[k, 3:])
                 v = self._qvel6[k, :3] + dv + np.cross(dw, c - part.com_m)
                 velocities[m] = (v, self._qvel6[k, 3:] + r.T @ dw)
-        for k in keys:
-            self._delete_weld(k)
-        self._recompile()
-        for m, (v, w) in velocities.items():
-            k = self._row[m]
-            self._qvel6[k, :3] = v
-            self._qvel6[k, 3:] = w
-        events = []
-        for k, x in zip(keys, released, strict=True):
-            self._blocked.add(k)
-            self._contact_last[k] = self._tick  # a lingering touch is the same episode
-            other = x.body_b if x.body_a == body_id else x.body_a
-            ports = [x.port_a, x.port_b] if x.body_a == body_id else [x.port_b, x.port_a]
-            detail: dict[str, object] = {
-                "ports": ports,
-                "stack_id": old.stack_id,
-                "separation_m_s": sep,
-                "requester": requester,
-            }
-            events.append(self._event("uncoupled", (body_id, other), detail))
-        return tuple(events)
+        return velocities
 
     # --------------------------------------------------------------- batteries
 
     def battery_soc(self, robot_id: str) -> float:
         """A robot's state of charge in [0, 1]."""
-        return float(self._row_state["soc"][self._row[self._robot(robot_id).body_id]])
+        return float(self._energy.soc[self._row[self._robot(robot_id).body_id]])
 
     def charge_power_w(self, robot_id: str) -> float:
         """Power into a robot's battery from a dock over the last period (W; 0: not charging)."""
-        return float(self._row_state["charge_w"][self._row[self._robot(robot_id).body_id]])
+        return float(self._energy.charge_w[self._row[self._robot(robot_id).body_id]])
 
     def power_draw_w(self, robot_id: str) -> float:
         """A robot's own consumption (avionics and rotors) over the last period (W)."""
-        return float(self._row_state["consumption_w"][self._row[self._robot(robot_id).body_id]])
+        return float(self._energy.consumption_w[self._row[self._robot(robot_id).body_id]])
 
     def battery_batch(self, robot_ids: Sequence[str] | None = None) -> tuple[Array, Array]:
         """States of charge (R,) and charge powers (R,) W of several robots
         (default: all, in the order they were added)."""
         ids = tuple(self._robots) if robot_ids is None else tuple(robot_ids)
         rows = np.array([self._row[self._robot(r).body_id] for r in ids], dtype=np.intp)
-        return self._row_state["soc"][rows].copy(), self._row_state["charge_w"][rows].copy()
+        return self._energy.soc[rows].copy(), self._energy.charge_w[rows].copy()
 
     def battery_params(self, robot_id: str) -> battery.BatteryParams:
         """The battery parameters a robot flies with."""
@@ -895,8 +689,7 @@ class World:
     def set_battery_soc(self, robot_id: str, soc: float) -> None:
         """Set a robot's state of charge (tests, scenarios that start mid-mission)."""
         k = self._row[self._robot(robot_id).body_id]
-        self._row_state["soc"][k] = _fraction(soc, f"robot {robot_id!r}: battery_soc")
-        self._any_empty = bool(self._row_state["soc"].min(initial=1.0) <= 0.0)
+        self._energy.set_soc(k, fraction(soc, f"robot {robot_id!r}: battery_soc"))
 
     # ------------------------------------------------------------------- step
 
@@ -934,8 +727,8 @@ class World:
 
     def _period(self, u_cmd: Array, events: list[WorldEvent]) -> None:
         """One control period: physics, then the bookkeeping after it."""
-        if self._any_empty:  # empty batteries: motors off
-            u_cmd = np.where((self._row_state["soc"] <= 0.0)[:, None], 0.0, u_cmd)
+        if self._energy.any_empty:  # empty batteries: motors off
+            u_cmd = np.where((self._energy.soc <= 0.0)[:, None], 0.0, u_cmd)
         m, d = self._model, self._data
         n = len(self._order)
         gen, xfrc = self._qfrc, self._xfrc
@@ -985,183 +778,40 @@ class World:
             shaft = a * np.sqrt(a)  # |u|^1.5, cheaper than a power
         else:
             shaft /= substeps
-        self._update_batteries(shaft, events)
+        self._account_energy(shaft, events)
         self._check_couplings(events)
         self._finish_contacts(events)
 
     # -------------------------------------------------- after-period bookkeeping
 
-    def _update_batteries(self, shaft: Array, events: list[WorldEvent]) -> None:
-        """Integrate every robot's battery over the period and charge from docks.
-
-        ``shaft``: (B, N) mean ``|u|^1.5`` of each rotor over the period. Payload
-        rows have no avionics and no rated power: they stay at 1.
-        """
-        if not self._robots:
-            return
-        rs = self._row_state
-        dt = self._config.control_period_s
-        consumption = self._avionics_w + self._rotor_w * shaft.sum(axis=1)
-        old = rs["soc"]
-        if self._docks and (self._stack_map().keys() & self._docks.keys() or rs["charging"].any()):
-            powering = np.zeros_like(consumption)
-            charging = np.zeros_like(consumption)
-            self._charge(consumption, powering, charging, dt)
-            gain_j = (charging * self._charge_eff - (consumption - powering)) * dt
-            new = np.clip(old + gain_j / self._capacity_j, 0.0, 1.0)
-            full = (charging > 0.0) & (new >= 1.0 - _FULL_TOL)
-            new[full] = 1.0
-            charging_now = charging > 0.0
-            was = rs["charging"]
-            for k in np.flatnonzero(charging_now & ~was):
-                detail = {"power_w": float(charging[k]), "battery_soc": float(new[k])}
-                events.append(self._event("charging_started", (self._order[k],), detail))
-            for k in np.flatnonzero(full & (old < 1.0)):
-                events.append(self._event("battery_full", (self._order[k],), {"battery_soc": 1.0}))
-            for k in np.flatnonzero(~charging_now & was):
-                detail = {"power_w": 0.0, "battery_soc": float(new[k])}
-                events.append(self._event("charging_stopped", (self._order[k],), detail))
-            rs["charging"] = charging_now
-            rs["charge_w"] = charging
-            for d in self._docks.values():  # report the state of charge after the period
-                d.shares = tuple(
-                    dataclasses.replace(x, battery_soc=float(new[self._row[x.robot_id]]))
-                    for x in d.shares
-                )
-        else:  # nothing to charge from: the common case, kept cheap
-            new = old - consumption * self._dt_over_capacity
-        self._any_empty = bool(new.min() <= 0.0)
-        if self._any_empty:
-            np.maximum(new, 0.0, out=new)
-            for k in np.flatnonzero((new <= 0.0) & (old > 0.0)):
-                events.append(self._event("battery_empty", (self._order[k],), {"battery_soc": 0.0}))
-        rs["soc"] = new
-        rs["consumption_w"] = consumption
-
-    def _charge(self, consumption: Array, powering: Array, charging: Array, dt: float) -> None:
-        """Share every powered dock's output along its stack (docks in id order).
-
-        Fills ``powering`` (the part of each robot's consumption the docks cover)
-        and ``charging`` (power into its battery) in place; books each dock's energy.
-        """
-        stacks = self._stack_map()
-        soc = self._row_state["soc"]
-        for dock_id in sorted(self._docks):
-            d = self._docks[dock_id]
-            st = stacks.get(dock_id)
-            d.supplied_w = d.loss_w = d.consumed_w = 0.0
-            d.shares = ()
-            if st is None:
-                continue
-            adj: dict[str, list[str]] = {m: [] for m in st.members}
-            for x in st.links:
-                adj[x.body_a].append(x.body_b)
-                adj[x.body_b].append(x.body_a)
-            depth = coupling.depths(dock_id, adj)
-            nodes = []
-            for r in st.members:
-                if self._bodies[r].kind != "robot":
-                    continue
-                k = self._row[r]
-                params = self._bodies[r].battery
-                assert params is not None
-                limit = battery.charge_limit_w(float(soc[k]), params, dt) - float(charging[k])
-                nodes.append(
-                    battery.ChainNode(
-                        r, depth[r], float(consumption[k] - powering[k]), max(0.0, limit)
-                    )
-                )
-            if not d.power_on or not nodes:
-                d.shares = tuple(
-                    ChargeShare(n.body_id, n.depth, 0.0, 0.0, float(soc[self._row[n.body_id]]))
-                    for n in sorted(nodes, key=lambda n: (n.depth, n.body_id))
-                )
-                continue
-            flow = battery.share_chain(d.rated_power_w, d.link_efficiency, nodes)
-            shares = []
-            charge_loss = stored = consumed = 0.0
-            for f in flow.nodes:
-                k = self._row[f.body_id]
-                powering[k] += f.powering_w
-                charging[k] += f.charging_w
-                ceff = float(self._charge_eff[k])
-                stored += f.charging_w * ceff
-                charge_loss += f.charging_w * (1.0 - ceff)
-                consumed += f.powering_w
-                shares.append(
-                    ChargeShare(f.body_id, f.depth, f.charging_w, f.powering_w, float(soc[k]))
-                )
-            d.supplied_w = flow.supplied_w
-            d.loss_w = flow.lost_w + charge_loss
-            d.consumed_w = consumed
-            d.shares = tuple(shares)
-            d.supplied_j += flow.supplied_w * dt
-            d.stored_j += stored * dt
-            d.lost_j += d.loss_w * dt
-            d.consumed_j += consumed * dt
+    def _account_energy(self, shaft: Array, events: list[WorldEvent]) -> None:
+        """Batteries and docks over the period (``shaft``: (B, N) mean ``|u|^1.5``)."""
+        stacks = self._stack_map() if self._docks else {}
+        dock_stacks = {d: stacks[d] for d in self._docks if d in stacks}
+        for kind, body, detail in self._energy.update(
+            shaft, bool(self._robots), dock_stacks, self._kind_of
+        ):
+            events.append(self._event(kind, (body,), detail))
 
     def _check_couplings(self, events: list[WorldEvent]) -> None:
         """Couple every port pair that meets the rule now (nearest pairs first)."""
-        if self._blocked:
-            self._expire_blocks()
-        cand = self._pt_cand
-        if cand.size < 2:
+        if self._contacts.blocked:
+            self._contacts.expire(self._ports_near)
+        if self._ports.cand.size < 2:
             return
-        # Broad phase on the attitudes of the last physics step (MuJoCo's xmat: at
-        # most one step old, well under the margin), then exact states of the few.
-        rows = self._pt_row[cand]
-        free = rows >= 0
-        rough = self._pt_wpos[cand]
         rot = self._xmat if self._body_view else self._data.xmat[self._body_sel]
-        rot = rot.reshape(-1, 3, 3)[rows[free]]
-        local = self._pt_local[cand[free]]
-        rough[free] = self._qpos7[rows[free], :3] + np.einsum("pij,pj->pi", rot, local)
-        near = coupling.near_pairs(rough, self._rule.distance_m + _BROAD_MARGIN_M)
-        if not len(near):
-            return
-        cand = cand[np.unique(near)]
-        pos, axis, vel, om = self._ports_world(cand)
-        pairs = coupling.near_pairs(pos, self._rule.distance_m)
-        if not len(pairs):
-            return
-        bi, bj = self._pt_owner[cand[pairs[:, 0]]], self._pt_owner[cand[pairs[:, 1]]]
-        static = self._pt_row[cand[pairs[:, 0]]] < 0
-        static &= self._pt_row[cand[pairs[:, 1]]] < 0
-        pairs = pairs[(bi != bj) & ~static]
-        if not len(pairs):
-            return
-        metrics = coupling.pair_metrics(pos, axis, vel, om, pairs)
-        ok = np.flatnonzero(coupling.rule_holds(self._rule, metrics))
-        order = sorted(
-            ok.tolist(),
-            key=lambda k: (
-                float(metrics.distance_m[k]),
-                self._pt_key[cand[pairs[k, 0]]],
-                self._pt_key[cand[pairs[k, 1]]],
-            ),
-        )
-        for k in order:
-            i, j = int(cand[pairs[k, 0]]), int(cand[pairs[k, 1]])
-            if self._pt_busy[i] or self._pt_busy[j]:
+        for p in self._ports.proposals(self._qpos7, self._qvel6, rot, self._rule):
+            ports = self._ports  # rebuilt by every coupling; the rows stay
+            if ports.busy[p.i] or ports.busy[p.j]:
                 continue
-            (a, pa), (b, pb) = self._pt_key[i], self._pt_key[j]
-            key = frozenset((a, b))
-            if key in self._welds or self._same_stack(a, b):
+            key = frozenset((p.port_1[0], p.port_2[0]))
+            if self._coupled(*key):
                 continue
-            if key in self._blocked:
+            if key in self._contacts.blocked:
                 continue  # uncoupled or a failed contact: apart first
-            impact = self._touch_new.get(key)
-            if impact is not None and impact["reason"] != "":
+            if self._contacts.failed_at_impact(key):
                 continue  # hit this period and failed the rule at impact
-            events.append(
-                self._couple(
-                    (a, pa),
-                    (b, pb),
-                    float(metrics.distance_m[k]),
-                    float(metrics.angle_deg[k]),
-                    float(metrics.speed_m_s[k]),
-                )
-            )
+            events.append(self._couple(p.port_1, p.port_2, p.distance_m, p.angle_deg, p.speed_m_s))
 
     def _couple(
         self,
@@ -1209,20 +859,12 @@ class World:
         }
         return self._event("coupled", (a, b), detail)
 
-    def _expire_blocks(self) -> None:
-        """Unblock body pairs not touching whose ports are all beyond the capture range."""
-        for key in sorted(self._blocked, key=sorted):
-            if key in self._touch:
-                continue
-            a, b = sorted(key)
-            ia = [self._pt_index[(a, p.name)] for p in self._bodies[a].ports]
-            ib = [self._pt_index[(b, p.name)] for p in self._bodies[b].ports]
-            if ia and ib:
-                pos, _, _, _ = self._ports_world(np.array(ia + ib, dtype=np.intp))
-                gap = np.linalg.norm(pos[: len(ia), None] - pos[None, len(ia) :], axis=2)
-                if gap.min() <= self._rule.distance_m:
-                    continue
-            self._blocked.discard(key)
+    def _ports_near(self, a: str, b: str) -> bool:
+        """Whether some port of ``a`` is within the capture range of one of ``b``."""
+        return self._ports.within(a, b, self._rule.distance_m, self._qpos7, self._qvel6)
+
+    def _coupled(self, a: str, b: str) -> bool:
+        return frozenset((a, b)) in self._welds or self._same_stack(a, b)
 
     def _collect_contacts(self, m: mujoco.MjModel, d: mujoco.MjData) -> None:
         """Note the body pairs touching in this physics step (walls aside)."""
@@ -1233,66 +875,20 @@ class World:
         if not keep.any():
             return
         names = self._bid_name
-        end = self._tick + 1  # the tick this period ends at
-        for x, y in set(zip(b1[keep].tolist(), b2[keep].tolist(), strict=True)):
-            key = frozenset((names[x], names[y]))
-            if key in self._touch:
-                continue
-            self._touch.add(key)
-            last = self._contact_last.get(key)
-            if last is None or end - last > self._gap_ticks:
-                # a new episode: judge the ports at the moment of impact
-                self._touch_new.setdefault(key, self._contact_detail(*sorted(key)))
+        pairs = set(zip(b1[keep].tolist(), b2[keep].tolist(), strict=True))
+        self._contacts.touching(
+            ((names[x], names[y]) for x, y in pairs), self._tick + 1, self._contact_detail
+        )
 
     def _finish_contacts(self, events: list[WorldEvent]) -> None:
         """Publish new contact episodes that did not end in a coupling."""
-        for key in sorted(self._touch_new, key=sorted):
-            a, b = sorted(key)
-            if key in self._welds or self._same_stack(a, b):
-                continue
-            detail = self._touch_new[key]
-            if detail["reason"] == "":  # fine at impact, yet not coupled: say why now
-                detail = self._contact_detail(a, b)
-                if detail["reason"] == "":
-                    detail["reason"] = "not_coupled"
+        for a, b, detail in self._contacts.finish(self._tick, self._coupled, self._contact_detail):
             events.append(self._event("contact", (a, b), detail))
-            self._blocked.add(key)
-        for key in self._touch:
-            self._contact_last[key] = self._tick
-        self._touch.clear()
-        self._touch_new.clear()
-        if self._contact_last:
-            old = self._tick - self._gap_ticks
-            self._contact_last = {k: t for k, t in self._contact_last.items() if t >= old}
 
     def _contact_detail(self, a: str, b: str) -> dict[str, object]:
         """Why bodies a and b touching do not couple, judged on their nearest port pair."""
-        ia = [self._pt_index[(a, p.name)] for p in self._bodies[a].ports]
-        ib = [self._pt_index[(b, p.name)] for p in self._bodies[b].ports]
-        if not ia or not ib:
-            return {"reason": "no_port"}
-        idx = np.array(ia + ib, dtype=np.intp)
-        pos, axis, vel, om = self._ports_world(idx)
-        pairs = np.array([(i, len(ia) + j) for i in range(len(ia)) for j in range(len(ib))])
-        m = coupling.pair_metrics(pos, axis, vel, om, pairs)
-        k = int(np.argmin(m.distance_m))
-        pi, pj = int(idx[pairs[k, 0]]), int(idx[pairs[k, 1]])
-        if self._pt_busy[pi] or self._pt_busy[pj]:
-            reason = "port_busy"
-        elif not (self._pt_armed[pi] and self._pt_armed[pj]):
-            reason = "unarmed"
-        else:
-            reason = coupling.rule_failure(self._rule, m, k)
-            if reason == "" and frozenset((a, b)) in self._blocked:
-                reason = "blocked"  # fine now, but not apart since a failed contact
-        return {
-            "reason": reason,
-            "ports": [self._pt_key[pi][1], self._pt_key[pj][1]],
-            "distance_m": float(m.distance_m[k]),
-            "angle_deg": float(m.angle_deg[k]),
-            "relative_speed_m_s": float(m.speed_m_s[k]),
-            "relative_omega_rad_s": float(m.omega_rad_s[k]),
-        }
+        blocked = frozenset((a, b)) in self._contacts.blocked
+        return self._ports.contact_detail(a, b, self._qpos7, self._qvel6, self._rule, blocked)
 
     # ---------------------------------------------------------------- reading
 
@@ -1381,7 +977,11 @@ class World:
             order = near[np.argsort(gap[i, near], kind="stable")][: cfg.max_obstacles]
             out[ids[i]] = tuple(
                 SensedObstacle(
-                    crew[j], at[j][0].copy(), at[j][1].copy(), float(radius[j]), float(gap[i, j])
+                    crew[j],
+                    np.array(at[j][0]),
+                    np.array(at[j][1]),
+                    float(radius[j]),
+                    float(gap[i, j]),
                 )
                 for j in order
             )
@@ -1428,13 +1028,13 @@ class World:
 
     # ------------------------------------------------------------ internals
 
-    def _body(self, body_id: str) -> _Body:
+    def _body(self, body_id: str) -> Body:
         try:
             return self._bodies[body_id]
         except (KeyError, TypeError):
             raise ValueError(f"unknown body {body_id!r} (bodies: {sorted(self._bodies)})") from None
 
-    def _robot(self, robot_id: str) -> _Body:
+    def _robot(self, robot_id: str) -> Body:
         b = self._bodies.get(robot_id) if isinstance(robot_id, str) else None
         if b is None:
             raise ValueError(f"unknown robot {robot_id!r} (robots: {self._robots})")
@@ -1442,13 +1042,13 @@ class World:
             raise ValueError(f"{robot_id!r} is a {b.kind}, not a robot")
         return b
 
-    def _free(self, body_id: str) -> _Body:
+    def _free(self, body_id: str) -> Body:
         b = self._body(body_id)
         if b.kind not in FREE_KINDS:
             raise ValueError(f"{body_id!r} is a {b.kind}, not a robot or payload")
         return b
 
-    def _dock(self, dock_id: str) -> _Dock:
+    def _dock(self, dock_id: str) -> DockFrame:
         d = self._docks.get(dock_id) if isinstance(dock_id, str) else None
         if d is None:
             raise ValueError(f"unknown dock {dock_id!r} (docks: {sorted(self._docks)})")
@@ -1456,7 +1056,7 @@ class World:
 
     def _port_index(self, body_id: str, port: str) -> int:
         b = self._body(body_id)
-        k = self._pt_index.get((body_id, port)) if isinstance(port, str) else None
+        k = self._ports.index.get((body_id, port)) if isinstance(port, str) else None
         if k is None:
             names = [p.name for p in b.ports]
             raise ValueError(f"body {body_id!r} has no port {port!r} (ports: {names})")
@@ -1470,7 +1070,7 @@ class World:
 
     def _add(
         self,
-        body: _Body,
+        body: Body,
         position_m: ArrayLike,
         quat_wxyz: ArrayLike,
         velocity_m_s: ArrayLike,
@@ -1512,7 +1112,7 @@ class World:
         d.qvel[body.dadr + 3 : body.dadr + 6] = state.omega_rad_s
         self._reject_overlap(body, what, state.position_m)
 
-    def _reject_overlap(self, body: _Body, what: str, where: Array) -> None:
+    def _reject_overlap(self, body: Body, what: str, where: Array) -> None:
         """Undo the add of ``body`` and raise if it starts inside something."""
         other = self._penetrated_by(body)
         if other is None:
@@ -1520,11 +1120,12 @@ class World:
         self._spec.delete(self._spec.body(body.body_id))
         del self._bodies[body.body_id]
         self._docks.pop(body.body_id, None)
+        self._energy.docks.pop(body.body_id, None)
         self._crew.pop(body.body_id, None)
         self._recompile()
         raise ValueError(f"{what}: its envelope at {np.asarray(where).tolist()} overlaps {other}")
 
-    def _penetrated_by(self, body: _Body) -> str | None:
+    def _penetrated_by(self, body: Body) -> str | None:
         """What the new body starts inside of, if anything (a description), else None."""
         m, d = self._model, self._data
         mujoco.mj_kinematics(m, d)
@@ -1563,9 +1164,9 @@ class World:
         self._spec.delete(self._spec.exclude(name))
 
     def _recompile(self) -> None:
-        old_row, old_u, old_state = dict(self._row), self._u_rotor, self._row_state
+        old_row, old_u = dict(self._row), self._u_rotor
         self._model, self._data = self._spec.recompile(self._model, self._data)
-        self._reindex()
+        self._reindex(keep_from=old_row)
         for bid, k in self._row.items():
             ko = old_row.get(bid)
             if ko is None:
@@ -1573,19 +1174,17 @@ class World:
             # The widest rotor count may have shrunk (the last robot left).
             w = min(old_u.shape[1], self._u_rotor.shape[1])
             self._u_rotor[k, :w] = old_u[ko, :w]
-            for name, arr in self._row_state.items():
-                arr[k] = old_state[name][ko]
         for c in self._crew.values():
             self._data.mocap_pos[c.mocap] = c.at(self.time_s)[0]
-        self._any_empty = bool(self._row_state["soc"].min(initial=1.0) <= 0.0)
 
-    def _reindex(self) -> None:
+    def _reindex(self, keep_from: Mapping[str, int] | None = None) -> None:
         """Refresh MuJoCo addresses and the per-body arrays after a (re)compile.
 
         Free bodies own the joints: the ``k``-th in body order owns qpos
         ``7k .. 7k + 6`` and dofs ``6k .. 6k + 5``, so the hot path works on
         contiguous slices. Their body ids are contiguous too unless a dock or crew
         member was added between them (then body arrays are gathered per step).
+        ``keep_from``: the rows before, whose battery states carry over.
         """
         m, d = self._model, self._data
         for b in self._bodies.values():
@@ -1602,6 +1201,7 @@ class World:
         self._order = [b.body_id for b in order]
         self._row = {bid: k for k, bid in enumerate(self._order)}
         self._robots = [b.body_id for b in self._bodies.values() if b.kind == "robot"]
+        self._kind_of = {b.body_id: b.kind for b in self._bodies.values()}
         bids = np.array([b.bid for b in order], dtype=np.intp)
         self._body_view = n == 0 or bool(np.all(bids == np.arange(bids[0], bids[0] + n)))
         b0 = int(bids[0]) if n else 1
@@ -1625,102 +1225,35 @@ class World:
         self._cvel = d.cvel[self._body_sel]
         d.qfrc_applied[:] = 0.0
         d.xfrc_applied[:] = 0.0
-        # batteries: parameters per row, and a fresh state (_recompile restores the old)
-        params = [b.battery or battery.BatteryParams() for b in order]
-        self._is_robot = np.array([b.kind == "robot" for b in order], dtype=bool)
-        self._capacity_j = np.array([p.capacity_j for p in params])
-        self._avionics_w = np.array([p.avionics_w for p in params]) * self._is_robot
-        self._charge_eff = np.array([p.charge_efficiency for p in params])
-        # electric power of one rotor at |u| = 1 (padded rotor columns have u = 0)
-        self._rotor_w = np.array([p.rotor_rated_power_w / p.motor_efficiency for p in params])
-        self._rotor_w *= self._is_robot
-        soc = np.array([b.initial_soc if b.kind == "robot" else 1.0 for b in order])
-        self._dt_over_capacity = self._config.control_period_s / self._capacity_j
-        self._any_empty = bool(soc.min(initial=1.0) <= 0.0)
-        self._row_state = {
-            "soc": soc,
-            "charging": np.zeros(n, dtype=bool),
-            "charge_w": np.zeros(n),
-            "consumption_w": np.zeros(n),
-        }
+        self._energy.layout(
+            self._order,
+            [b.battery or battery.BatteryParams() for b in order],
+            [b.kind == "robot" for b in order],
+            [b.initial_soc if b.kind == "robot" else 1.0 for b in order],
+            keep_from,
+        )
         self._bid_name = [""] * m.nbody
         for b in self._bodies.values():
             self._bid_name[b.bid] = b.body_id
         for cid, c in self._crew.items():
             c.mocap = int(m.body_mocapid[self._bodies[cid].bid])
         self._stacks = None
-        self._build_ports()
-
-    def _build_ports(self) -> None:
-        """The table of every port: owner, MuJoCo row (-1: a dock's), local geometry."""
-        keys: list[tuple[str, str]] = []
-        owner, row, local, axis, wpos, waxis = [], [], [], [], [], []
-        for i, b in enumerate(self._bodies.values()):
-            for p in b.ports:
-                keys.append((b.body_id, p.name))
-                owner.append(i)
-                pp, pa = np.asarray(p.position_m, float), np.asarray(p.axis, float)
-                if b.kind in FREE_KINDS:
-                    row.append(self._row[b.body_id])
-                    local.append(pp - b.com_m)
-                    axis.append(pa)
-                    wpos.append(np.zeros(3))
-                    waxis.append(np.zeros(3))
-                else:  # a dock: fixed in the world
-                    d = self._docks[b.body_id]
-                    r = so3.quat_to_rot(d.quat_wxyz)
-                    row.append(-1)
-                    local.append(np.zeros(3))
-                    axis.append(np.zeros(3))
-                    wpos.append(d.position_m + r @ pp)
-                    waxis.append(r @ pa)
-        n = len(keys)
-        self._pt_key = keys
-        self._pt_index = {k: i for i, k in enumerate(keys)}
-        self._pt_owner = np.array(owner, dtype=np.intp)
-        self._pt_row = np.array(row, dtype=np.intp)
-        self._pt_local = np.array(local, dtype=float).reshape(n, 3)
-        self._pt_axis = np.array(axis, dtype=float).reshape(n, 3)
-        self._pt_wpos = np.array(wpos, dtype=float).reshape(n, 3)
-        self._pt_waxis = np.array(waxis, dtype=float).reshape(n, 3)
-        self._pt_busy = np.zeros(n, dtype=bool)
-        for x in self._links.values():
-            self._pt_busy[self._pt_index[(x.body_a, x.port_a)]] = True
-            self._pt_busy[self._pt_index[(x.body_b, x.port_b)]] = True
+        owners = [
+            PortOwner(
+                b.body_id,
+                b.kind,
+                b.ports,
+                b.com_m,
+                self._docks[b.body_id].position_m if b.kind == "dock" else None,
+                self._docks[b.body_id].quat_wxyz if b.kind == "dock" else None,
+            )
+            for b in self._bodies.values()
+        ]
+        self._ports = PortTable(owners, self._row, self._links.values())
         self._refresh_armed()
 
     def _refresh_armed(self) -> None:
-        armed = np.zeros(len(self._pt_key), dtype=bool)
-        for i, (bid, port) in enumerate(self._pt_key):
-            kind = self._bodies[bid].kind
-            if kind == "robot":
-                armed[i] = port in self._armed.get(bid, ())
-            elif kind == "dock":
-                armed[i] = self._docks[bid].armed
-            else:
-                armed[i] = True
-        self._pt_armed = armed
-        self._pt_cand = np.flatnonzero(armed & ~self._pt_busy)  # may couple
-
-    def _ports_world(self, idx: NDArray[np.intp]) -> tuple[Array, Array, Array, Array]:
-        """World position, axis, point velocity and body angular velocity of ports (each (P, 3))."""
-        rows = self._pt_row[idx]
-        pos, axis = self._pt_wpos[idx].copy(), self._pt_waxis[idx].copy()
-        vel, om = np.zeros_like(pos), np.zeros_like(pos)
-        free = rows >= 0
-        if free.any():
-            r = rows[free]
-            q7, v6 = self._qpos7[r], self._qvel6[r]
-            rot = so3.quat_to_rot(q7[:, 3:]).reshape(len(r), 3, 3)
-            pos[free], axis[free], vel[free], om[free] = coupling.port_states(
-                q7[:, :3],
-                rot,
-                v6[:, :3],
-                v6[:, 3:],
-                self._pt_local[idx][free],
-                self._pt_axis[idx][free],
-            )
-        return pos, axis, vel, om
+        self._ports.refresh_armed(self._armed, {k: d.armed for k, d in self._docks.items()})
 
     def _stack_map(self) -> dict[str, Stack]:
         """Body id -> its stack, for coupled bodies (cached until the links change)."""
@@ -1805,95 +1338,3 @@ class World:
 
 def _link_order(x: Link) -> tuple[str, str]:
     return (x.body_a, x.body_b)
-
-
-def _positive(x: object, name: str) -> float:
-    try:
-        v = float(x)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {x!r}") from None
-    if isinstance(x, bool) or not (np.isfinite(v) and v > 0):
-        raise ValueError(f"{name} must be finite and > 0, got {x!r}")
-    return v
-
-
-def _nonneg(x: object, name: str) -> float:
-    try:
-        v = float(x)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {x!r}") from None
-    if isinstance(x, bool) or not (np.isfinite(v) and v >= 0):
-        raise ValueError(f"{name} must be finite and >= 0, got {x!r}")
-    return v
-
-
-def _fraction(x: object, name: str) -> float:
-    v = _nonneg(x, name)
-    if v > 1:
-        raise ValueError(f"{name} must be in [0, 1], got {x!r}")
-    return v
-
-
-def _vec(x: object, n: int, name: str) -> Array:
-    try:
-        a = np.asarray(x, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be {n} numbers, got {x!r}") from None
-    if a.shape != (n,) or not np.isfinite(a).all():
-        raise ValueError(f"{name} must be {n} finite numbers, got {x!r}")
-    return a
-
-
-def _unit(x: object, name: str) -> Array:
-    a = _vec(x, 3, name)
-    norm = float(np.linalg.norm(a))
-    if abs(norm - 1.0) > 1e-3:
-        raise ValueError(f"{name} must be a unit vector, got {x!r} (norm {norm:.6g})")
-    return a / norm
-
-
-def _checked_port(p: Port) -> Port:
-    """A port with a finite position and a unit axis (normalised), else a ValueError."""
-    if not isinstance(p, Port) or not isinstance(p.name, str) or not ID_RE.match(p.name):
-        raise ValueError(f"port {getattr(p, 'name', p)!r}: name must be an id")
-    pos = _vec(p.position_m, 3, f"port {p.name!r} position_m")
-    axis = _unit(p.axis, f"port {p.name!r} axis")
-    return Port(p.name, tuple(map(float, pos)), tuple(map(float, axis)))  # type: ignore[arg-type]
-
-
-def _battery_of(base: battery.BatteryParams, vehicle: Vehicle) -> battery.BatteryParams:
-    """The world's battery parameters with the vehicle's ``extra`` overrides."""
-    over = {f: vehicle.extra[k] for k, f in BATTERY_EXTRA_KEYS.items() if k in vehicle.extra}
-    return dataclasses.replace(base, **over) if over else base
-
-
-def _box_inertia(
-    mass_kg: float, half_width_m: float, depth_m: float
-) -> tuple[tuple[float, ...], ...]:
-    """Inertia of a uniform box ``2w x 2w x depth`` about its centre (kg m^2)."""
-    a, c = 2.0 * half_width_m, depth_m
-    ixx = mass_kg * (a * a + c * c) / 12.0
-    izz = mass_kg * (2.0 * a * a) / 12.0
-    return ((ixx, 0.0, 0.0), (0.0, ixx, 0.0), (0.0, 0.0, izz))
-
-
-def _path(path: object) -> tuple[Array, Array]:
-    """Times (K,) and points (K, 3) of a crew path (see :meth:`World.add_crew`)."""
-    if isinstance(path, (str, bytes)) or not isinstance(path, Sequence) or not path:
-        raise ValueError(f"path must be a non-empty list of points, got {path!r}")
-    times, points = [], []
-    for i, item in enumerate(path):
-        if isinstance(item, Sequence) and len(item) == 2:
-            t, p = item[0], _vec(item[1], 3, f"path[{i}] position")
-        elif isinstance(item, Sequence) and len(item) == 4:
-            t, p = item[0], _vec(item[1:], 3, f"path[{i}] position")
-        else:
-            raise ValueError(
-                f"path[{i}]: expected (t_s, x, y, z) or (t_s, (x, y, z)), got {item!r}"
-            )
-        tv = _nonneg(t, f"path[{i}] t_s")
-        if times and tv <= times[-1]:
-            raise ValueError(f"path[{i}] t_s: times must increase, got {tv} after {times[-1]}")
-        times.append(tv)
-        points.append(p)
-    return np.array(times), np.array(points)
