@@ -39,7 +39,6 @@ input is counted per key (:class:`cobot.net.DropCounter`), never raised.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import logging
 import math
@@ -47,9 +46,8 @@ import signal
 import sys
 import threading
 import time
-from collections import deque
-from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -58,7 +56,7 @@ import numpy as np
 import zenoh
 from numpy.typing import NDArray
 
-from cobot import net, so3, wire
+from cobot import net, wire
 from cobot.errors import UsageError, check_number_flag
 from cobot.scenario import (
     PayloadSpec,
@@ -68,9 +66,12 @@ from cobot.scenario import (
     read_toml,
     scenario_from_table,
 )
-from cobot.vehicle import MassProperties, Vehicle
+from sim.api import WorldAPI
 from sim.config import SensorNoise, WorldConfig
-from sim.world import DOCK_PORT, PAYLOAD_PORT, Link, SensedObstacle, World, WorldEvent
+from sim.gate import MAX_PENDING_QUERIES, CommandGate, DockInputs, TickResult
+from sim.publish import DOCK_FLOW_EVERY_S, Publishers
+from sim.queries import WorldQueries
+from sim.world import World
 
 HELP = "the simulator server: the shared MuJoCo world over Zenoh"
 
@@ -81,10 +82,19 @@ DEFAULT_START_TIMEOUT_S = 30.0
 DEFAULT_COMMAND_TIMEOUT_MS = 100.0
 #: Wall seconds between two progress lines on stderr.
 PROGRESS_INTERVAL_S = 10.0
-#: Most ``sim/world`` requests queued at once; more are refused at once.
-MAX_PENDING_QUERIES = 256
-#: Sim seconds between two ``DockFlow`` of a dock through which nothing flows.
-DOCK_FLOW_EVERY_S = 1.0
+__all__ = [
+    "DOCK_FLOW_EVERY_S",
+    "MAX_PENDING_QUERIES",
+    "CommandGate",
+    "DockInputs",
+    "SimOptions",
+    "SimServer",
+    "TickResult",
+    "WorldSetup",
+    "build_world",
+    "load_world_file",
+    "world_config_of",
+]
 
 Array = NDArray[np.float64]
 
@@ -234,300 +244,6 @@ def build_world(setup: WorldSetup) -> World:
 
 
 # ---------------------------------------------------------------------------
-# The gate between Zenoh's threads and the main loop
-# ---------------------------------------------------------------------------
-
-
-@dataclass
-class TickResult:
-    """What the lockstep wait for one tick ended with.
-
-    ``commands``: robot id -> (N,) commands received for the tick; ``missed``:
-    robots waited for that sent nothing in time (token still present);
-    ``gone``: robots waited for whose token went away during the wait; ``armed``:
-    robot id -> the ports its motors message armed (for the robots in ``commands``).
-    """
-
-    commands: dict[str, Array]
-    missed: tuple[str, ...] = ()
-    gone: tuple[str, ...] = ()
-    armed: dict[str, tuple[str, ...]] = field(default_factory=dict)
-
-
-@dataclass
-class _Held:
-    commands: Array
-    received_s: float
-    armed: tuple[str, ...] = ()
-
-
-@dataclass
-class DockInputs:
-    """What the dock stations said since the last look: the newest ``power_on`` per
-    dock, the docks whose station token is present now, and every dock whose station
-    has ever been seen."""
-
-    power_on: dict[str, bool]
-    alive: frozenset[str]
-    seen: frozenset[str]
-
-
-@dataclass
-class _GateState:
-    rotor_counts: dict[str, int] = field(default_factory=dict)
-    ports: dict[str, frozenset[str]] = field(default_factory=dict)
-    alive: set[str] = field(default_factory=set)
-    tick: int = -1
-    waited: frozenset[str] = frozenset()
-    received: dict[str, Array] = field(default_factory=dict)
-    received_armed: dict[str, tuple[str, ...]] = field(default_factory=dict)
-    held: dict[str, _Held] = field(default_factory=dict)
-    queries: deque[Any] = field(default_factory=deque)
-    dock_power: dict[str, bool] = field(default_factory=dict)
-    dock_alive: set[str] = field(default_factory=set)
-    dock_seen: set[str] = field(default_factory=set)
-    stopped: bool = False
-
-
-#: Longest single condition wait. A signal handler runs on the main thread and may
-#: set ``stopped`` between the check and the wait (its notify is then lost), so
-#: every wait re-checks at least this often.
-_STOP_POLL_S = 0.1
-
-
-class CommandGate:
-    """Thread-safe meeting point of the Zenoh callbacks and the main loop.
-
-    Callbacks call :meth:`offer_motors`, :meth:`token`, :meth:`push_query`; the
-    main loop opens a tick, waits on a :class:`threading.Condition` (no busy
-    loop) and collects. Holds no Zenoh objects, so it is tested on its own.
-
-    Parameters
-    ----------
-    realtime : hold the latest command per robot instead of collecting one tick's.
-    clock : monotonic seconds (receive times of real-time commands).
-    """
-
-    def __init__(self, realtime: bool = False, clock: Callable[[], float] = time.monotonic):
-        self._realtime = realtime
-        self._clock = clock
-        # Re-entrant: a signal handler on the main thread may wake() while it holds the lock.
-        self._cond = threading.Condition(threading.RLock())
-        self._s = _GateState()
-
-    # ----------------------------------------------------------- callbacks
-
-    def offer_motors(
-        self, robot_id: str, tick: int, commands: Array, armed_ports: tuple[str, ...] = ()
-    ) -> tuple[str, str] | None:
-        """Take one robot's commands and armed ports; return None, or why they were refused.
-
-        The refusal is ``(category, reason)``: category ``"malformed"`` (unknown
-        robot, wrong number of commands, a port the robot does not have) or
-        ``"stale"`` (not the current tick, or a second message for it; lockstep only).
-        """
-        with self._cond:
-            s = self._s
-            n = s.rotor_counts.get(robot_id)
-            if n is None:
-                return "malformed", f"unknown robot {robot_id!r} (robots: {sorted(s.rotor_counts)})"
-            if commands.shape != (n,):
-                return "malformed", (
-                    f"robot {robot_id!r} has {n} rotors, got {commands.shape[0]} commands"
-                )
-            ports = s.ports.get(robot_id)
-            if ports is not None:
-                bad = sorted(set(armed_ports) - ports)
-                if bad:
-                    return "malformed", (
-                        f"robot {robot_id!r} has no port {bad[0]!r} (ports: {sorted(ports)})"
-                    )
-            if self._realtime:
-                s.held[robot_id] = _Held(commands, self._clock(), tuple(armed_ports))
-                return None
-            if tick != s.tick:
-                return "stale", f"motors for tick {tick} at tick {s.tick}"
-            if robot_id in s.received:
-                return "stale", f"second motors message for tick {tick}"
-            s.received[robot_id] = commands
-            s.received_armed[robot_id] = tuple(armed_ports)
-            if robot_id in s.waited:
-                self._cond.notify_all()
-            return None
-
-    def dock_status(self, dock_id: str, power_on: bool) -> None:
-        """A dock station reported its power state."""
-        with self._cond:
-            self._s.dock_power[dock_id] = power_on
-
-    def dock_token(self, dock_id: str, present: bool) -> None:
-        """A dock station's liveliness token appeared (``present``) or went away."""
-        with self._cond:
-            if present:
-                self._s.dock_alive.add(dock_id)
-                self._s.dock_seen.add(dock_id)
-            else:
-                self._s.dock_alive.discard(dock_id)
-
-    def dock_inputs(self) -> DockInputs:
-        """The dock stations' news since the last call (power states are taken once)."""
-        with self._cond:
-            s = self._s
-            out = DockInputs(dict(s.dock_power), frozenset(s.dock_alive), frozenset(s.dock_seen))
-            s.dock_power.clear()
-            return out
-
-    def token(self, robot_id: str, present: bool) -> None:
-        """A liveliness token appeared (``present``) or went away."""
-        with self._cond:
-            if present:
-                self._s.alive.add(robot_id)
-            else:
-                self._s.alive.discard(robot_id)
-            self._cond.notify_all()
-
-    def push_query(self, item: object) -> bool:
-        """Queue a world request for the main loop; False if the queue is full."""
-        with self._cond:
-            if len(self._s.queries) >= MAX_PENDING_QUERIES:
-                return False
-            self._s.queries.append(item)
-            self._cond.notify_all()
-            return True
-
-    def wake(self, stop: bool = False) -> None:
-        """Wake the main loop; with ``stop``, every later wait returns at once."""
-        with self._cond:
-            self._s.stopped = self._s.stopped or stop
-            self._cond.notify_all()
-
-    # ----------------------------------------------------------- main loop
-
-    @property
-    def stopped(self) -> bool:
-        with self._cond:
-            return self._s.stopped
-
-    def set_robots(
-        self, rotor_counts: Mapping[str, int], ports: Mapping[str, Iterable[str]] | None = None
-    ) -> None:
-        """The robots in the world, their rotor counts and port names (after every
-        spawn or remove; without ``ports`` any port name is taken)."""
-        with self._cond:
-            s = self._s
-            s.rotor_counts = dict(rotor_counts)
-            s.ports = {} if ports is None else {r: frozenset(p) for r, p in ports.items()}
-            for gone in set(s.held) - set(rotor_counts):
-                del s.held[gone]
-            for gone in set(s.received) - set(rotor_counts):
-                del s.received[gone]
-                s.received_armed.pop(gone, None)
-            s.waited = frozenset(r for r in s.waited if r in rotor_counts)
-            self._cond.notify_all()
-
-    def alive(self) -> frozenset[str]:
-        """Robots (in the world or not) whose agent's token is present."""
-        with self._cond:
-            return frozenset(self._s.alive)
-
-    def open_tick(self, tick: int) -> frozenset[str]:
-        """Start collecting tick ``tick``; return the robots it will wait for.
-
-        Those are the robots in the world whose token is present now, before
-        ``Sensors(tick)`` go out: an agent that appears later is waited for from
-        the next tick on (it may have missed this tick's sensors).
-        """
-        with self._cond:
-            s = self._s
-            s.tick = tick
-            s.received = {}
-            s.received_armed = {}
-            s.waited = frozenset(r for r in s.rotor_counts if r in s.alive)
-            return s.waited
-
-    def pop_queries(self) -> list[Any]:
-        with self._cond:
-            out = list(self._s.queries)
-            self._s.queries.clear()
-            return out
-
-    def wait_queries_or_start(self, required: Iterable[str], deadline_s: float) -> bool:
-        """Wait until every robot in ``required`` has a token, a query is queued,
-        the deadline passes or a stop; True when all are present."""
-        req = set(required)
-        with self._cond:
-            while True:
-                s = self._s
-                if req <= s.alive:
-                    return True
-                if s.queries or s.stopped:
-                    return False
-                remaining = deadline_s - time.monotonic()
-                if remaining <= 0:
-                    return False
-                self._cond.wait(min(remaining, _STOP_POLL_S))
-
-    def wait_tick(self, deadline_s: float) -> TickResult | None:
-        """Wait for the open tick's commands.
-
-        Returns None early when a query is queued (handle it, then call again)
-        and a :class:`TickResult` when every live waited-for robot has sent its
-        commands, at the deadline, or on a stop.
-        """
-        with self._cond:
-            while True:
-                s = self._s
-                pending = [r for r in s.waited if r not in s.received and r in s.alive]
-                timed_out = time.monotonic() >= deadline_s
-                if not pending or timed_out or s.stopped:
-                    gone = [r for r in s.waited if r not in s.received and r not in s.alive]
-                    return TickResult(
-                        dict(s.received),
-                        tuple(sorted(pending)),
-                        tuple(sorted(gone)),
-                        dict(s.received_armed),
-                    )
-                if s.queries:
-                    return None
-                self._cond.wait(min(deadline_s - time.monotonic(), _STOP_POLL_S))
-
-    def wait_until(self, deadline_s: float) -> bool:
-        """Sleep until the deadline or a stop, returning early (False) for a query;
-        True at the deadline."""
-        with self._cond:
-            while True:
-                if self._s.stopped:
-                    return True
-                if self._s.queries:
-                    return False
-                remaining = deadline_s - time.monotonic()
-                if remaining <= 0:
-                    return True
-                self._cond.wait(min(remaining, _STOP_POLL_S))
-
-    def held_commands(self, max_age_s: float) -> tuple[dict[str, Array], tuple[str, ...]]:
-        """Real time: each robot's last command if younger than ``max_age_s``.
-
-        Returns the fresh commands and the robots whose last command is too old.
-        """
-        now = self._clock()
-        with self._cond:
-            fresh: dict[str, Array] = {}
-            old: list[str] = []
-            for r, h in self._s.held.items():
-                if now - h.received_s <= max_age_s:
-                    fresh[r] = h.commands
-                else:
-                    old.append(r)
-            return fresh, tuple(sorted(old))
-
-    def held_armed(self) -> dict[str, tuple[str, ...]]:
-        """Real time: the ports each robot's last motors message armed (however old)."""
-        with self._cond:
-            return {r: h.armed for r, h in self._s.held.items()}
-
-
-# ---------------------------------------------------------------------------
 # The server
 # ---------------------------------------------------------------------------
 
@@ -538,16 +254,13 @@ class _Query:
     request: wire.WorldRequest
 
 
-def _rows(a: Array) -> tuple[tuple[float, ...], ...]:
-    return tuple(map(tuple, a.tolist()))
-
-
 class SimServer:
     """The world on the wire: declares everything on ``session`` and runs the clock.
 
     Parameters
     ----------
-    world : the world to serve (the server owns it from now on: one thread only).
+    world : the world to serve (a :class:`sim.api.WorldAPI`; the server owns it from now
+        on: one thread only).
     session : an open Zenoh session (the caller closes it after :meth:`close`).
     keys : the fleet's key expressions.
     options : clock mode, timeouts, duration.
@@ -556,7 +269,7 @@ class SimServer:
 
     def __init__(
         self,
-        world: World,
+        world: WorldAPI,
         session: zenoh.Session,
         keys: wire.Keys,
         options: SimOptions,
@@ -572,7 +285,6 @@ class SimServer:
         self.gate = CommandGate(options.realtime)
         self.mode = "realtime" if options.realtime else "lockstep"
         self.timed_out_ticks: dict[str, int] = {}
-        self.events_published = 0
         self.step_timeouts = 0
         self._outage: set[str] = set()
         self._had_agent: set[str] = set()
@@ -580,21 +292,10 @@ class SimServer:
         self._deferred: list[_Query] = []
         self._last_progress = time.monotonic()
         self._ticks_since_progress = 0
-        self._links_seen: tuple[Link, ...] | None = None
-        self._coupling_of: dict[str, wire.Coupling] = {}
-        self._flow_tick: dict[str, int] = {}  # tick of each dock's last DockFlow
-        # what each dock's last DockFlow said: (supplying, occupants, power on)
-        self._flow_said: dict[str, tuple[bool, tuple[str, ...], bool]] = {}
-
-        # Lockstep must not lose a message (a lost Sensors is a timeout); real time
-        # must not be slowed by a slow observer of the ground truth.
-        block = zenoh.CongestionControl.BLOCK
-        truth_cc = zenoh.CongestionControl.DROP if options.realtime else block
-        self._pub_clock = session.declare_publisher(keys.clock(), congestion_control=block)
-        self._pub_events = session.declare_publisher(keys.events(), congestion_control=block)
-        self._pub_truth = session.declare_publisher(keys.truth_frame(), congestion_control=truth_cc)
-        self._pub_sensors: dict[str, zenoh.Publisher] = {}
-        self._pub_flow: dict[str, zenoh.Publisher] = {}
+        self.pub = Publishers(session, keys, options.realtime, options.truth_every)
+        self.queries = WorldQueries(
+            world, _noise_std(world.config.noise), self.pub, self._sync_robots, self.stats_json
+        )
         self._sync_robots()
         self._subs = [
             session.declare_subscriber(
@@ -619,17 +320,10 @@ class SimServer:
         for q in self._deferred + self.gate.pop_queries():
             self._reply_refused(q, "the simulator is stopping")
         self._deferred = []
-        for d in [
-            self._token,
-            *self._subs,
-            self._queryable,
-            *self._pub_sensors.values(),
-            *self._pub_flow.values(),
-        ]:
+        for d in [self._token, *self._subs, self._queryable]:
             net.undeclare(d)
-        for p in (self._pub_clock, self._pub_events, self._pub_truth):
-            net.undeclare(p)
-        self._subs, self._pub_sensors, self._pub_flow = [], {}, {}
+        self.pub.close()
+        self._subs = []
 
     def wake(self) -> None:
         """Make a waiting :meth:`run` look at :attr:`stop` (safe from a signal handler)."""
@@ -708,10 +402,10 @@ class SimServer:
 
     def _answer(self, q: _Query) -> None:
         try:
-            reply = self._apply(q.request)
+            reply = self.queries.apply(q.request)
         except Exception as exc:  # a bug here must not take the world down
             log.exception("world request %s failed", q.request.op)
-            reply = self._reply(False, f"internal error: {exc!r}")
+            reply = self.queries.reply(False, f"internal error: {exc!r}")
         try:
             q.query.reply(self.keys.world(), wire.encode(reply))
         except Exception as exc:  # the querier may have gone
@@ -721,153 +415,19 @@ class SimServer:
 
     def _reply_refused(self, q: _Query, reason: str) -> None:
         try:
-            q.query.reply(self.keys.world(), wire.encode(self._reply(False, reason)))
+            q.query.reply(self.keys.world(), wire.encode(self.queries.reply(False, reason)))
         except Exception:
             pass
         finally:
             _drop_query(q.query)
 
-    def _reply(self, ok: bool, reason: str = "", **kw: Any) -> wire.WorldReply:
-        module = self.world.config.module
-        return wire.WorldReply(
-            ok=ok,
-            reason=reason[: wire.MAX_STR_LEN],
-            tick=self.world.tick,
-            time_s=self.world.time_s,
-            module_min_m=module.min_m,
-            module_max_m=module.max_m,
-            control_period_s=self.world.config.control_period_s,
-            sensor_noise_std=_noise_std(self.world.config.noise),
-            **kw,
-        )
-
-    def _links(self) -> tuple[wire.CouplingLink, ...]:
-        return tuple(_wire_link(x) for x in self.world.links())
-
-    def _apply(self, req: wire.WorldRequest) -> wire.WorldReply:
-        w = self.world
-        if req.op == "describe":
-            if req.body_id is not None and req.body_id not in w.body_ids:
-                return self._reply(False, f"describe: unknown body {req.body_id!r}")
-            ids = w.body_ids if req.body_id is None else (req.body_id,)
-            return self._reply(
-                True,
-                self.stats_json(),
-                body_id=req.body_id,
-                bodies=self._infos(ids),
-                links=self._links(),
-            )
-        body_id = req.body_id
-        assert body_id is not None  # WorldRequest.validate: spawn_*, remove, uncouple need one
-        if req.op == "uncouple":
-            try:
-                events = w.uncouple(body_id, req.other_id, req.separation_m_s, req.requester)
-            except ValueError as exc:  # the world is unchanged
-                return self._reply(False, f"uncouple: {exc}", body_id=body_id)
-            self._publish_world_events(events)
-            return self._reply(True, body_id=body_id, links=self._links())
-        try:
-            if req.op == "spawn_robot":
-                assert req.vehicle is not None
-                pose = (req.position_m, req.quat_wxyz, req.velocity_m_s, req.omega_rad_s)
-                w.add_robot(body_id, req.vehicle, *pose)
-            elif req.op == "spawn_payload":
-                assert req.vehicle is not None
-                # A payload is a sphere of the vehicle's mass and envelope radius; its
-                # port the vehicle's "grip" if it has one, else on top.
-                grips = [x for x in req.vehicle.ports if x.name == PAYLOAD_PORT]
-                port = grips[0] if grips else None
-                w.add_payload(
-                    body_id,
-                    req.vehicle.mass.mass_kg,
-                    req.vehicle.radius_m,
-                    req.position_m,
-                    req.quat_wxyz,
-                    req.velocity_m_s,
-                    req.omega_rad_s,
-                    port_position_m=None if port is None else port.position_m,
-                    port_axis=(0.0, 0.0, 1.0) if port is None else port.axis,
-                    mass_declared=req.mass_declared,
-                )
-            elif req.op == "spawn_dock":
-                assert req.vehicle is not None
-                pos, axis = _dock_port_of(req.vehicle, req.position_m, req.quat_wxyz)
-                w.add_dock(
-                    body_id,
-                    pos,
-                    axis,
-                    half_width_m=req.vehicle.radius_m,
-                    depth_m=req.vehicle.height_m,
-                )
-            else:  # remove
-                w.remove(body_id)
-        except ValueError as exc:  # the world is unchanged; its message names what is wrong
-            return self._reply(False, f"{req.op}: {exc}", body_id=body_id)
-        finally:
-            # Even after a failure: the bookkeeping must follow whatever the world holds.
-            self._sync_robots()
-        if req.op == "remove":
-            self._publish_event("removed", (body_id,))
-            return self._reply(True, body_id=body_id)
-        self._publish_event("spawned", (body_id,), {"kind": w.kind(body_id)})
-        return self._reply(True, body_id=body_id, bodies=self._infos((body_id,)))
-
-    def _infos(self, ids: tuple[str, ...]) -> tuple[wire.BodyInfo, ...]:
-        """``BodyInfo`` of the bodies (crew members with their sphere; they move on
-        their scenario path). A payload whose mass is not declared gets a geometry-only vehicle
-        (its port and envelope, a placeholder mass of 1 kg): agents need its port,
-        and ``mass_declared = false`` tells them the mass is not its own."""
-        w = self.world
-        if not ids:
-            return ()
-        kinds = {b.body_id: b for b in w.bodies()}
-        batch = w.truth_batch(ids)
-        p, q = batch.position_m.tolist(), batch.quat_wxyz.tolist()
-        out = []
-        for i, b in enumerate(ids):
-            info = kinds[b]
-            vehicle = w.body_vehicle(b)
-            if info.kind == "payload" and not info.mass_declared and vehicle is not None:
-                vehicle = _geometry_only(vehicle)
-            st = w.stack(b)
-            out.append(
-                wire.BodyInfo(
-                    body_id=b,
-                    kind=info.kind,
-                    position_m=tuple(p[i]),
-                    quat_wxyz=tuple(q[i]),
-                    vehicle=vehicle,
-                    stack_id=None if st is None else st.stack_id,
-                    battery_soc=w.battery_soc(b) if info.kind == "robot" else None,
-                    mass_declared=info.mass_declared,
-                    armed_ports=w.armed_ports(b),
-                )
-            )
-        return tuple(out)
-
     def _sync_robots(self) -> None:
         """Match sensors and flow publishers, the gate and the bookkeeping to the world."""
         robots = self.world.robot_ids
-        for r in robots:
-            if r not in self._pub_sensors:
-                self._pub_sensors[r] = self.session.declare_publisher(
-                    self.keys.sensors(r), congestion_control=zenoh.CongestionControl.BLOCK
-                )
-        for r in set(self._pub_sensors) - set(robots):
-            net.undeclare(self._pub_sensors.pop(r))
+        for r in self.pub.sync(robots, self.world.dock_ids):
             self._outage.discard(r)
             self._had_agent.discard(r)
             self._no_agent_at_start.discard(r)
-        docks = self.world.dock_ids
-        for d in docks:
-            if d not in self._pub_flow:
-                self._pub_flow[d] = self.session.declare_publisher(
-                    self.keys.dock_flow(d), congestion_control=zenoh.CongestionControl.BLOCK
-                )
-        for d in set(self._pub_flow) - set(docks):
-            net.undeclare(self._pub_flow.pop(d))
-            self._flow_tick.pop(d, None)
-            self._flow_said.pop(d, None)
         self.gate.set_robots(
             {r: self.world.vehicle(r).n_rotors for r in robots},
             {r: [p.name for p in self.world.ports(r)] for r in robots},
@@ -890,147 +450,6 @@ class SimServer:
                 self.world.set_dock_power(d, inputs.power_on[d])
             self.world.set_dock_armed(d, d not in inputs.seen or d in inputs.alive)
 
-    # ----------------------------------------------------------- publishing
-
-    def _publish_event(
-        self, kind: str, bodies: tuple[str, ...], detail: dict[str, object] | None = None
-    ) -> None:
-        ev = wire.Event(
-            kind=kind,
-            tick=self.world.tick,
-            time_s=self.world.time_s,
-            bodies=bodies,
-            detail=detail or {},
-        )
-        self._pub_events.put(wire.encode(ev))
-        self.events_published += 1
-        log.info("event %s %s %s", kind, ",".join(bodies), detail or "")
-
-    def _publish_world_events(self, events: Iterable[WorldEvent]) -> None:
-        for e in events:
-            msg = wire.Event(
-                kind=e.kind, tick=e.tick, time_s=e.time_s, bodies=e.bodies, detail=e.detail
-            )
-            self._pub_events.put(wire.encode(msg))
-            self.events_published += 1
-            log.info("event %s %s %s", e.kind, ",".join(e.bodies), e.detail)
-
-    def _couplings(self) -> dict[str, wire.Coupling]:
-        """Robot id -> its stack's ``Coupling`` (rebuilt only when the links change)."""
-        links = self.world.links()
-        if links != self._links_seen:
-            self._links_seen = links
-            out: dict[str, wire.Coupling] = {}
-            for st in self.world.stacks():
-                msg = wire.Coupling(
-                    stack_id=st.stack_id,
-                    members=st.members,
-                    member_kinds=st.kinds,
-                    member_position_m=_rows(st.position_m),
-                    member_quat_wxyz=_rows(st.quat_wxyz),
-                    links=tuple(_wire_link(x) for x in st.links),
-                )
-                for m, kind in zip(st.members, st.kinds, strict=True):
-                    if kind == "robot":
-                        out[m] = msg
-            self._coupling_of = out
-        return self._coupling_of
-
-    def _publish_tick(self) -> None:
-        """Sensors of every robot, the truth (every ``truth_every`` ticks), dock flows,
-        the clock."""
-        w = self.world
-        tick, t = w.tick, w.time_s
-        if w.robot_ids:
-            b = w.sensors_batch()
-            p, v = b.position_m.tolist(), b.velocity_m_s.tolist()
-            q, om = b.quat_wxyz.tolist(), b.omega_rad_s.tolist()
-            soc, charge = (x.tolist() for x in w.battery_batch(b.ids))
-            coupling = self._couplings()
-            sensed = w.obstacles_batch(b.ids)
-            for i, r in enumerate(b.ids):
-                msg = wire.Sensors(
-                    robot_id=r,
-                    tick=tick,
-                    time_s=t,
-                    position_m=tuple(p[i]),
-                    velocity_m_s=tuple(v[i]),
-                    quat_wxyz=tuple(q[i]),
-                    omega_rad_s=tuple(om[i]),
-                    battery_soc=soc[i],
-                    charge_power_w=charge[i] if charge[i] > 0.0 else None,
-                    coupling=coupling.get(r),
-                    obstacles=_wire_obstacles(sensed.get(r)),
-                )
-                self._pub_sensors[r].put(wire.encode(msg))
-        if tick % self.options.truth_every == 0:
-            self._publish_truth()
-        if w.dock_ids:
-            self._publish_flows()
-        self._pub_clock.put(
-            wire.encode(
-                wire.Clock(tick=tick, time_s=t, mode=self.mode, dt_s=w.config.control_period_s)
-            )
-        )
-
-    def _publish_flows(self) -> None:
-        """``DockFlow`` of every dock that supplied power in the last period, of every
-        dock whose supply stopped, occupants or switch changed (the tick it happens: a
-        station must not report charging after the robot left), and of every dock at
-        least once per second of sim time."""
-        w = self.world
-        every = max(1, round(DOCK_FLOW_EVERY_S / w.config.control_period_s))
-        for d in w.dock_ids:
-            st = w.dock(d)
-            last = self._flow_tick.get(d)
-            said = (st.supplied_w > 0.0, tuple(st.occupants), bool(st.power_on))
-            if (
-                st.supplied_w <= 0.0
-                and last is not None
-                and w.tick - last < every
-                and self._flow_said.get(d) == said
-            ):
-                continue
-            msg = wire.DockFlow(
-                dock_id=d,
-                tick=w.tick,
-                time_s=w.time_s,
-                power_on=st.power_on,
-                occupants=st.occupants,
-                supplied_w=st.supplied_w,
-                loss_w=st.loss_w,
-                shares=tuple(
-                    wire.ChargeShare(
-                        robot_id=x.robot_id,
-                        depth=x.depth,
-                        power_w=x.power_w,
-                        battery_soc=x.battery_soc,
-                    )
-                    for x in st.shares
-                ),
-                energy_supplied_j=st.energy_supplied_j,
-                energy_stored_j=st.energy_stored_j,
-                energy_lost_j=st.energy_lost_j,
-                consumed_w=st.consumed_w,
-                energy_consumed_j=st.energy_consumed_j,
-            )
-            self._pub_flow[d].put(wire.encode(msg))
-            self._flow_tick[d] = w.tick
-            self._flow_said[d] = said
-
-    def _publish_truth(self) -> None:
-        tb = self.world.truth_batch()
-        frame = wire.TruthFrame(
-            tick=tb.tick,
-            time_s=tb.time_s,
-            body_ids=tb.ids,
-            position_m=_rows(tb.position_m),
-            quat_wxyz=_rows(tb.quat_wxyz),
-            velocity_m_s=_rows(tb.velocity_m_s),
-            omega_rad_s=_rows(tb.omega_rad_s),
-        )
-        self._pub_truth.put(wire.encode(frame))
-
     # ----------------------------------------------------------- bookkeeping
 
     def stats(self) -> dict[str, object]:
@@ -1045,7 +464,7 @@ class SimServer:
             "stale_motors": self.stale.total,
             "timed_out_ticks": dict(self.timed_out_ticks),
             "step_timeouts": self.step_timeouts,
-            "events": self.events_published,
+            "events": self.pub.events_published,
         }
 
     def stats_json(self) -> str:
@@ -1079,7 +498,7 @@ class SimServer:
                     detail["command_timeout_ms"] = self.options.command_timeout_ms
                 else:
                     detail["step_timeout_ms"] = self.options.step_timeout_ms
-                self._publish_event("robot_timeout", (r,), detail)
+                self.pub.event(self.world, "robot_timeout", (r,), detail)
 
     def _progress(self) -> None:
         self._ticks_since_progress += 1
@@ -1106,10 +525,10 @@ class SimServer:
     def run(self) -> int:
         """Serve until the duration is reached (0), a stop (0) or the physics fails (1)."""
         for r in self.world.robot_ids:
-            self._publish_event("spawned", (r,), {"kind": "robot"})
+            self.pub.event(self.world, "spawned", (r,), {"kind": "robot"})
         for b in self.world.body_ids:
             if b not in self.world.robot_ids:
-                self._publish_event("spawned", (b,), {"kind": self.world.kind(b)})
+                self.pub.event(self.world, "spawned", (b,), {"kind": self.world.kind(b)})
         if not self.options.realtime:
             self._wait_for_agents()
         end = self._end_tick()
@@ -1123,7 +542,7 @@ class SimServer:
             return 1
         if not self.stop.is_set():
             self._handle_queries(boundary=True)
-            self._publish_tick()  # the final state, for observers
+            self.pub.tick(self.world)  # the final state, for observers
         return 0
 
     def _wait_for_agents(self) -> None:
@@ -1151,7 +570,7 @@ class SimServer:
             self._handle_queries(boundary=True)
             waited = self.gate.open_tick(self.world.tick)
             self._had_agent |= waited
-            self._publish_tick()
+            self.pub.tick(self.world)
             deadline = time.monotonic() + timeout_s
             while (result := self.gate.wait_tick(deadline)) is None:
                 self._handle_queries(boundary=False)
@@ -1170,7 +589,7 @@ class SimServer:
             self._account(result.commands, off)
             self._apply_armed(result.armed)
             self._apply_dock_inputs()  # just before the step: the next flow shows its effect
-            self._publish_world_events(self.world.step(result.commands))
+            self.pub.world_events(self.world.step(result.commands))
             self._progress()
 
     def _run_realtime(self, end: int | None) -> None:
@@ -1181,7 +600,7 @@ class SimServer:
         had_command: set[str] = set()
         while not self.stop.is_set() and (end is None or self.world.tick < end):
             self._handle_queries(boundary=True)
-            self._publish_tick()
+            self.pub.tick(self.world)
             next_t += period
             while not self.gate.wait_until(next_t):
                 self._handle_queries(boundary=False)
@@ -1194,7 +613,7 @@ class SimServer:
             self._account(commands, off)
             self._apply_armed(self.gate.held_armed())
             self._apply_dock_inputs()
-            self._publish_world_events(self.world.step(commands))
+            self.pub.world_events(self.world.step(commands))
             self._progress()
             now = time.monotonic()
             if now - next_t > period:  # behind: say so, start afresh from now
@@ -1206,47 +625,6 @@ class SimServer:
                     )
                     last_behind_log = now
                 next_t = now
-
-
-def _wire_link(x: Link) -> wire.CouplingLink:
-    return wire.CouplingLink(body_a=x.body_a, port_a=x.port_a, body_b=x.body_b, port_b=x.port_b)
-
-
-def _wire_obstacles(sensed: Sequence[SensedObstacle] | None) -> tuple[wire.Obstacle, ...] | None:
-    """The sensed crew members as the wire's obstacles (None: nobody in range)."""
-    if not sensed:
-        return None
-    return tuple(
-        wire.Obstacle(
-            body_id=o.body_id,
-            position_m=tuple(o.position_m.tolist()),
-            velocity_m_s=tuple(o.velocity_m_s.tolist()),
-            radius_m=o.radius_m,
-        )
-        for o in sensed
-    )
-
-
-def _geometry_only(v: Vehicle) -> Vehicle:
-    """A payload's vehicle without its mass: ports and envelope, a placeholder 1 kg."""
-    return dataclasses.replace(
-        v, name="undeclared", mass=MassProperties.solid_sphere(1.0, v.radius_m)
-    )
-
-
-def _dock_port_of(
-    vehicle: Vehicle, position_m: Sequence[float], quat_wxyz: Sequence[float]
-) -> tuple[Array, Array]:
-    """A spawned dock's port in the world: the vehicle's port ``dock`` at the pose (none:
-    the pose's origin and body +z)."""
-    r = so3.quat_to_rot(quat_wxyz)
-    ports = [x for x in vehicle.ports if x.name == DOCK_PORT]
-    if ports:
-        local, axis = np.asarray(ports[0].position_m, float), np.asarray(ports[0].axis, float)
-    else:
-        local, axis = np.zeros(3), np.array([0.0, 0.0, 1.0])
-    a = r @ axis
-    return np.asarray(position_m, float) + r @ local, a / np.linalg.norm(a)
 
 
 def _drop_query(query: zenoh.Query) -> None:
