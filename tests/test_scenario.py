@@ -414,3 +414,32 @@ after = "{after}"
         p.write_text(base.replace("{after}", bad))
         with pytest.raises(ScenarioError, match=r"robots\[1\]\.goals\[0\]\.after: .*" + msg):
             load_scenario(p)
+
+
+def test_one_crew_path_for_the_scenario_and_the_simulator():
+    """cobot.path.path_state's boundaries, and CrewSpec and the World give its values."""
+    from cobot.path import path_state
+    from sim.world import World
+
+    times, points = (1.0, 3.0, 5.0), ((0.0, 0.0, 1.0), (2.0, 0.0, 1.0), (2.0, 4.0, 1.0))
+    at = [path_state(times, points, False, t) for t in (0.5, 1.0, 2.0, 3.0, 5.0, 9.0)]
+    assert at[0] == ((0.0, 0.0, 1.0), (0.0, 0.0, 0.0))  # before the first time: at rest
+    assert at[1] == ((0.0, 0.0, 1.0), (1.0, 0.0, 0.0))  # at it: moving off already
+    assert at[2] == ((1.0, 0.0, 1.0), (1.0, 0.0, 0.0))
+    assert at[3] == ((2.0, 0.0, 1.0), (0.0, 2.0, 0.0))  # a waypoint: the next segment's slope
+    assert at[4] == at[5] == ((2.0, 4.0, 1.0), (0.0, 0.0, 0.0))  # the end: at rest
+    ring = (0.0, 1.0, 2.0), ((0.0, 0.0, 1.0), (1.0, 0.0, 1.0), (0.0, 0.0, 1.0))
+    assert path_state(*ring, True, 2.0) == ((0.0, 0.0, 1.0), (1.0, 0.0, 0.0))  # next lap
+    assert path_state(*ring, True, 3.5) == ((0.5, 0.0, 1.0), (-1.0, 0.0, 0.0))
+    assert path_state(*ring, False, 2.0) == ((0.0, 0.0, 1.0), (0.0, 0.0, 0.0))
+    assert path_state((1.0,), ((1.0, 2.0, 3.0),), True, 5.0) == ((1.0, 2.0, 3.0), (0.0, 0.0, 0.0))
+    spec = scenario_from_table(
+        {"crew": [{"id": "c", "path": [[0, 0, 0, 1], [1, 1, 0, 1], [2, 0, 0, 1]], "loop": True}]}
+    ).crew[0]
+    world = World()
+    world.add_crew("c", spec.radius_m, spec.path, spec.loop)
+    for _ in range(100):  # 70 ticks of 10 ms apart: three laps and a half
+        truth = world.truth("c")
+        assert tuple(truth.position_m) == spec.position_at(world.time_s)
+        assert tuple(truth.velocity_m_s) == spec.velocity_at(world.time_s)
+        world.step(n_periods=7)
