@@ -173,7 +173,13 @@ class WorldAPI(Protocol):
     def kind(self, body_id: str) -> str: ...
     def bodies(self) -> tuple[BodyInfo, ...]: ...
     def vehicle(self, robot_id: str) -> Vehicle: ...
-    def body_vehicle(self, body_id: str) -> Vehicle | None: ...
+    def body_vehicle(self, body_id: str) -> Vehicle | None:
+        """A body's description as a :class:`Vehicle`: a robot's own; for a payload
+        and a dock a rotor-less one with their mass properties, port and envelope
+        (a dock's mass is nominal: it never moves); for crew their sphere (a nominal
+        mass: they move on their path whatever pushes them)."""
+        ...
+
     def ports(self, body_id: str) -> tuple[Port, ...]: ...
 
     # bodies joining and leaving
@@ -186,7 +192,27 @@ class WorldAPI(Protocol):
         velocity_m_s: ArrayLike = (0.0, 0.0, 0.0),
         omega_rad_s: ArrayLike = (0.0, 0.0, 0.0),
         battery_soc: float = 1.0,
-    ) -> None: ...
+    ) -> None:
+        """Add a robot at run time; the others' state is kept.
+
+        Parameters
+        ----------
+        robot_id : 1-64 characters of ``A-Z a-z 0-9 _ -``, unique among bodies.
+        vehicle : its mass properties, rotors, ports and envelope.
+        position_m : (3,) world position of the body frame's origin (m).
+        quat_wxyz : (4,) body-to-world attitude.
+        velocity_m_s : (3,) world velocity of the origin (m/s).
+        omega_rad_s : (3,) body-frame angular velocity (rad/s).
+        battery_soc : initial state of charge in [0, 1] (0: its motors are off from the
+            start; ``battery_empty`` is reported only when a battery runs down).
+
+        Raises
+        ------
+        ValueError naming the robot: bad id, bad pose, bad battery settings,
+        envelope outside the module or inside another body.
+        """
+        ...
+
     def add_payload(
         self,
         body_id: str,
@@ -199,7 +225,16 @@ class WorldAPI(Protocol):
         port_position_m: ArrayLike | None = None,
         port_axis: ArrayLike = (0.0, 0.0, 1.0),
         mass_declared: bool = True,
-    ) -> None: ...
+    ) -> None:
+        """Add a payload: a uniform solid sphere (inertia ``2/5 m r^2``) with one port.
+
+        Same pose arguments and errors as :meth:`add_robot`. The port ``grip`` sits at
+        ``port_position_m`` (body frame; default ``(0, 0, radius_m)``) with outward
+        unit axis ``port_axis``; it is always armed. ``mass_declared``: whether
+        controllers may be told its mass (the server's describe).
+        """
+        ...
+
     def add_dock(
         self,
         dock_id: str,
@@ -210,15 +245,72 @@ class WorldAPI(Protocol):
         power_on: bool = True,
         half_width_m: float = ...,
         depth_m: float = ...,
-    ) -> None: ...
+    ) -> None:
+        """Add a charging dock fixed in the module.
+
+        Parameters
+        ----------
+        dock_id : unique body id.
+        port_position_m : (3,) world position of its port ``dock`` (m).
+        port_axis : (3,) unit axis of the port, pointing into the module (away from
+            the wall the dock sits on).
+        rated_power_w : most power it delivers (W).
+        link_efficiency : share of the power that crosses each link, in (0, 1].
+        power_on : whether it delivers power.
+        half_width_m, depth_m : its box: ``2 half_width_m`` square across the axis,
+            ``depth_m`` deep behind the port.
+
+        Raises
+        ------
+        ValueError naming the dock: bad id or numbers, a box outside the module or
+        overlapping a body.
+        """
+        ...
+
     def add_crew(
         self, body_id: str, radius_m: float, path: Sequence[Sequence[object]], loop: bool = False
-    ) -> None: ...
+    ) -> None:
+        """Add a crew member: a kinematic sphere moving along a piecewise-linear path.
+
+        Parameters
+        ----------
+        body_id : unique body id.
+        radius_m : the sphere's radius (m).
+        path : points ``(t_s, x, y, z)`` or ``(t_s, (x, y, z))`` (s, m, world frame)
+            with increasing times; before the first time it is at the first point,
+            after the last at the last one.
+        loop : after the last point, start the path again from the first (period
+            ``t_last - t_first``; the last point should equal the first).
+
+        Raises
+        ------
+        ValueError naming the body: bad id, radius or path, a point whose sphere
+        is outside the module, or overlapping a body now.
+        """
+        ...
+
     def remove(self, body_id: str) -> None: ...
-    def attach(self, a: str, b: str) -> None: ...
+    def attach(self, a: str, b: str) -> None:
+        """Weld body ``b`` to body ``a`` at their current relative pose.
+
+        A weld without a port link (a payload fixed to a robot from the start, say):
+        it is no coupling and forms no stack. The bodies keep their velocities
+        (the weld's solver then brings them to a common motion, conserving momentum
+        to its compliance).
+
+        Raises ValueError naming the bodies if either is unknown or crew, they are
+        the same body, both are docks or they are already attached.
+        """
+        ...
 
     # ports, docks, stacks
-    def set_armed(self, robot_id: str, ports: Iterable[str]) -> None: ...
+    def set_armed(self, robot_id: str, ports: Iterable[str]) -> None:
+        """Arm exactly these ports of a robot (the others are disarmed).
+
+        Raises ValueError naming the robot and port for a port its vehicle lacks.
+        """
+        ...
+
     def armed_ports(self, body_id: str) -> tuple[str, ...]: ...
     def set_dock_armed(self, dock_id: str, armed: bool) -> None: ...
     def set_dock_power(self, dock_id: str, power_on: bool) -> None: ...
@@ -232,7 +324,27 @@ class WorldAPI(Protocol):
         other_id: str | None = None,
         separation_m_s: float = 0.0,
         requester: str | None = None,
-    ) -> tuple[WorldEvent, ...]: ...
+    ) -> tuple[WorldEvent, ...]:
+        """Release ``body_id`` from ``other_id`` (from every body coupled to it when None).
+
+        At each released link, equal and opposite impulses along the link's axis
+        (``body_a``'s port axis) through the link point make the two sides' port
+        points separate at ``separation_m_s`` along it (all released links at once:
+        :func:`sim.coupling.separation_impulses`); linear and angular momentum are
+        conserved unless a side is anchored to a dock (then only the other side
+        moves). The pair is not coupled again before its ports have been more
+        than ``couple_distance_m`` apart.
+
+        Returns
+        -------
+        One ``uncoupled`` event per released link (sorted by the other body's id).
+
+        Raises
+        ------
+        ValueError naming the problem, the world unchanged: unknown body, a body
+        coupled to nothing, ``other_id`` not coupled to ``body_id``, a bad speed.
+        """
+        ...
 
     # batteries
     def battery_soc(self, robot_id: str) -> float: ...
@@ -246,11 +358,53 @@ class WorldAPI(Protocol):
     def step(
         self, commands: Mapping[str, ArrayLike] | None = None, n_periods: int = 1
     ) -> tuple[WorldEvent, ...]:
-        """Advance control periods holding the rotor commands (robot id -> (N,) ``u``)."""
+        """Advance ``n_periods`` control periods holding the rotor commands.
+
+        After each period: batteries, then couplings, then contact episodes.
+
+        Parameters
+        ----------
+        commands : robot id -> (N,) rotor commands ``u`` (dimensionless). Clipped
+            to ``|u| <= 1``; a robot left out has its motors off (``u = 0``), and so
+            has a robot whose battery is empty.
+        n_periods : control periods to advance (each ``control_period_s``).
+
+        Returns
+        -------
+        The events of these periods, in order.
+
+        Raises
+        ------
+        ValueError naming the robot for an unknown id, a payload's id, a wrong
+        number of commands or non-finite commands; nothing is stepped then.
+        RuntimeError if the physics diverged (MuJoCo's bad-acceleration warning).
+        """
         ...
 
-    def truth_batch(self, body_ids: Sequence[str] | None = None) -> StateBatch: ...
+    def truth_batch(self, body_ids: Sequence[str] | None = None) -> StateBatch:
+        """True states of several bodies (default: all, in the order they were added).
+
+        A dock is at rest at its port's pose; a crew member at its path's point
+        now, moving with its segment's velocity, attitude the identity.
+        """
+        ...
+
     def sensors_batch(self, robot_ids: Sequence[str] | None = None) -> StateBatch: ...
     def obstacles_batch(
         self, robot_ids: Sequence[str] | None = None
-    ) -> dict[str, tuple[SensedObstacle, ...]]: ...
+    ) -> dict[str, tuple[SensedObstacle, ...]]:
+        """The crew members each robot senses now (a proximity sensor's stand-in).
+
+        A crew member is sensed when its sphere comes within ``obstacle_range_m``
+        of the robot's centre (the body frame's origin): distance from the centre
+        to the sphere's surface, nearest first (ties by id), at most
+        ``max_obstacles`` (both :class:`sim.config.WorldConfig`). Ground truth, no
+        noise: the crew's centre, its path's velocity and its radius at this tick,
+        so a lockstep run stays deterministic (the robot's own reading is noisy;
+        the relative position inherits that noise through the robot's estimate).
+
+        Returns
+        -------
+        robot id -> its obstacles (only robots that sense any).
+        """
+        ...

@@ -20,8 +20,8 @@ from cobot.scenario import ID_RE
 from cobot.vec3 import V3
 from cobot.vehicle import MassProperties, Port, Vehicle
 from sim import battery, coupling
-from sim.api import DOCK_PORT, PAYLOAD_PORT
-from sim.config import ModuleBox
+from sim.api import DOCK_PORT, PAYLOAD_PORT, SensedObstacle
+from sim.config import ModuleBox, WorldConfig
 
 Array = NDArray[np.float64]
 
@@ -101,6 +101,41 @@ class Crew:
     def at(self, t_s: float) -> tuple[V3, V3]:
         """Position (3,) m and velocity (3,) m/s at sim time ``t_s``."""
         return path_state(self.times_s, self.points_m, self.loop, t_s)
+
+
+def sense_crew(
+    ids: Sequence[str],
+    p_robots: Array,
+    crew_ids: Sequence[str],
+    crew: Sequence[Crew],
+    radius_m: Sequence[float],
+    t_s: float,
+    cfg: WorldConfig,
+) -> dict[str, tuple[SensedObstacle, ...]]:
+    """The crew members each robot senses at ``t_s``: those whose sphere comes within
+    ``cfg.obstacle_range_m`` of the robot's centre ``p_robots`` (R, 3), nearest first
+    (ties in ``crew_ids`` order), at most ``cfg.max_obstacles``; only robots that
+    sense any. Ground truth of the crew (path point and velocity)."""
+    at = [c.at(t_s) for c in crew]
+    p_c = np.array([a[0] for a in at])
+    radius = np.array(radius_m)
+    rel = p_c[None, :, :] - p_robots[:, None, :]
+    gap = np.sqrt((rel * rel).sum(axis=2)) - radius[None, :]  # (R, C)
+    out: dict[str, tuple[SensedObstacle, ...]] = {}
+    for i in np.flatnonzero(gap.min(axis=1) <= cfg.obstacle_range_m):
+        near = np.flatnonzero(gap[i] <= cfg.obstacle_range_m)
+        order = near[np.argsort(gap[i, near], kind="stable")][: cfg.max_obstacles]
+        out[ids[i]] = tuple(
+            SensedObstacle(
+                crew_ids[j],
+                np.array(at[j][0]),
+                np.array(at[j][1]),
+                float(radius[j]),
+                float(gap[i, j]),
+            )
+            for j in order
+        )
+    return out
 
 
 def robot_body(

@@ -100,10 +100,13 @@ from sim.bodies import (
     nonneg,
     payload_body,
     robot_body,
+    sense_crew,
 )
 from sim.config import WorldConfig
 from sim.contacts import ContactEpisodes
 from sim.energy import DockAccount, EnergyAccounts
+from sim.graph import split_stack, stack_map
+from sim.physics import Physics
 from sim.ports import PortOwner, PortTable
 from sim.sensors import NoiseDraws, SensorReading, StateBatch, apply_noise, robot_key
 
@@ -158,27 +161,20 @@ class World:
             raise ValueError(f"config must be a WorldConfig, got {type(config).__name__}")
         self._rule = self._config.coupling_rule
         self._gap_ticks = round(self._config.contact_gap_s / self._config.control_period_s)
-        self._spec = mjcf.module_spec(self._config)
-        self._model = self._spec.compile()
-        self._data = mujoco.MjData(self._model)
+        self._ph = Physics(self._config)
         self._bodies: dict[str, Body] = {}
         self._docks: dict[str, DockFrame] = {}
         self._crew: dict[str, Crew] = {}
         self._robots: list[str] = []
-        self._welds: dict[frozenset[str], str] = {}
         self._links: dict[frozenset[str], Link] = {}
         self._armed: dict[str, frozenset[str]] = {}
         self._contacts = ContactEpisodes(self._gap_ticks)
         self._energy = EnergyAccounts(self._config.control_period_s)
         self._stacks: dict[str, Stack] | None = None
         self._tick = 0
-        self._lag_gain = forces.lag_gain(
-            self._config.physics_dt_s, self._config.motor_time_constant_s
-        )
-        self._u_rotor = np.zeros((0, 0))  # rotor state after clip and lag, (B, N_max)
         self._draws = NoiseDraws()
         self._noise_keys: dict[str, int] = {}
-        self._reindex()
+        self._relayout()
 
     # ------------------------------------------------------------------ clock
 
@@ -240,10 +236,13 @@ class World:
         return v
 
     def body_vehicle(self, body_id: str) -> Vehicle | None:
-        """A body's description as a :class:`Vehicle`: a robot's own; for a payload
-        and a dock a rotor-less one with their mass properties, port and envelope
-        (a dock's mass is nominal: it never moves); for crew their sphere (a nominal
-        mass: they move on their path whatever pushes them)."""
+        """A body's description as a :class:`Vehicle`: a robot's own; for a payload and a
+        dock a rotor-less one with their mass properties, port and envelope (a dock's mass
+        is nominal: it never moves); for crew their sphere (a nominal mass: they move on
+        their path whatever pushes them).
+
+        The contract: :meth:`sim.api.WorldAPI.body_vehicle`.
+        """
         b = self._body(body_id)
         if b.kind == "robot":
             return b.vehicle
@@ -257,13 +256,13 @@ class World:
         """A port's world position (3,) m and outward unit axis (3,) now."""
         k = self._port_index(body_id, port)
         idx = np.array([k], dtype=np.intp)
-        pos, axis, _, _ = self._ports.world_states(idx, self._qpos7, self._qvel6)
+        pos, axis, _, _ = self._ports.world_states(idx, self._ph.qpos7, self._ph.qvel6)
         return pos[0], axis[0]
 
     def attached_to(self, body_id: str) -> tuple[str, ...]:
         """Ids of the bodies welded to ``body_id`` (sorted), by attach or coupling."""
         self._body(body_id)
-        return tuple(sorted(next(iter(k - {body_id})) for k in self._welds if body_id in k))
+        return tuple(sorted(next(iter(k - {body_id})) for k in self._ph.welds if body_id in k))
 
     @property
     def mj_model(self) -> mujoco.MjModel:
@@ -272,12 +271,12 @@ class World:
         A new object after every structural change (add, remove, attach, detach,
         coupling, uncoupling).
         """
-        return self._model
+        return self._ph.model
 
     @property
     def mj_data(self) -> mujoco.MjData:
         """The simulation data, for read-only inspection; replaced like :attr:`mj_model`."""
-        return self._data
+        return self._ph.data
 
     # ------------------------------------------------------------- add/remove
 
@@ -293,21 +292,7 @@ class World:
     ) -> None:
         """Add a robot at run time; the others' state is kept.
 
-        Parameters
-        ----------
-        robot_id : 1-64 characters of ``A-Z a-z 0-9 _ -``, unique among bodies.
-        vehicle : its mass properties, rotors, ports and envelope.
-        position_m : (3,) world position of the body frame's origin (m).
-        quat_wxyz : (4,) body-to-world attitude.
-        velocity_m_s : (3,) world velocity of the origin (m/s).
-        omega_rad_s : (3,) body-frame angular velocity (rad/s).
-        battery_soc : initial state of charge in [0, 1] (0: its motors are off from the
-            start; ``battery_empty`` is reported only when a battery runs down).
-
-        Raises
-        ------
-        ValueError naming the robot: bad id, bad pose, bad battery settings,
-        envelope outside the module or inside another body.
+        The contract: :meth:`sim.api.WorldAPI.add_robot`.
         """
         body = robot_body(robot_id, vehicle, self._config.battery, battery_soc)
         self._add(body, position_m, quat_wxyz, velocity_m_s, omega_rad_s)
@@ -327,10 +312,7 @@ class World:
     ) -> None:
         """Add a payload: a uniform solid sphere (inertia ``2/5 m r^2``) with one port.
 
-        Same pose arguments and errors as :meth:`add_robot`. The port ``grip`` sits at
-        ``port_position_m`` (body frame; default ``(0, 0, radius_m)``) with outward
-        unit axis ``port_axis``; it is always armed. ``mass_declared``: whether
-        controllers may be told its mass (the server's describe).
+        The contract: :meth:`sim.api.WorldAPI.add_payload`.
         """
         body = payload_body(body_id, mass_kg, radius_m, port_position_m, port_axis, mass_declared)
         self._add(body, position_m, quat_wxyz, velocity_m_s, omega_rad_s)
@@ -346,25 +328,7 @@ class World:
         half_width_m: float = DOCK_HALF_WIDTH_M,
         depth_m: float = DOCK_DEPTH_M,
     ) -> None:
-        """Add a charging dock fixed in the module.
-
-        Parameters
-        ----------
-        dock_id : unique body id.
-        port_position_m : (3,) world position of its port ``dock`` (m).
-        port_axis : (3,) unit axis of the port, pointing into the module (away from
-            the wall the dock sits on).
-        rated_power_w : most power it delivers (W).
-        link_efficiency : share of the power that crosses each link, in (0, 1].
-        power_on : whether it delivers power.
-        half_width_m, depth_m : its box: ``2 half_width_m`` square across the axis,
-            ``depth_m`` deep behind the port.
-
-        Raises
-        ------
-        ValueError naming the dock: bad id or numbers, a box outside the module or
-        overlapping a body.
-        """
+        """Add a charging dock fixed in the module (:meth:`sim.api.WorldAPI.add_dock`)."""
         spec = dock_spec(
             dock_id,
             port_position_m,
@@ -379,7 +343,9 @@ class World:
         check_dock_box(spec, self._config.module)
         f, hw, depth = spec.frame, spec.half_width_m, spec.depth_m
         box = (hw, hw, depth / 2)
-        mjcf.add_static_box(self._spec, dock_id, f.position_m, f.quat_wxyz, box, (0, 0, -depth / 2))
+        mjcf.add_static_box(
+            self._ph.spec, dock_id, f.position_m, f.quat_wxyz, box, (0, 0, -depth / 2)
+        )
         self._bodies[dock_id] = spec.body
         self._docks[dock_id] = f
         self._energy.docks[dock_id] = DockAccount(
@@ -393,27 +359,14 @@ class World:
     ) -> None:
         """Add a crew member: a kinematic sphere moving along a piecewise-linear path.
 
-        Parameters
-        ----------
-        body_id : unique body id.
-        radius_m : the sphere's radius (m).
-        path : points ``(t_s, x, y, z)`` or ``(t_s, (x, y, z))`` (s, m, world frame)
-            with increasing times; before the first time it is at the first point,
-            after the last at the last one.
-        loop : after the last point, start the path again from the first (period
-            ``t_last - t_first``; the last point should equal the first).
-
-        Raises
-        ------
-        ValueError naming the body: bad id, radius or path, a point whose sphere
-        is outside the module, or overlapping a body now.
+        The contract: :meth:`sim.api.WorldAPI.add_crew`.
         """
         what = f"crew {body_id!r}"
         body, crew = crew_body(body_id, radius_m, path, loop)
         self._check_new_id(body_id, what)
         check_crew_path(body, crew, self._config.module)
         start, _ = crew.at(self.time_s)
-        mjcf.add_mocap_sphere(self._spec, body_id, body.radius_m, start)
+        mjcf.add_mocap_sphere(self._ph.spec, body_id, body.radius_m, start)
         self._bodies[body_id] = body
         self._crew[body_id] = crew
         self._recompile()
@@ -422,10 +375,10 @@ class World:
     def remove(self, body_id: str) -> None:
         """Take a body out of the world, with its welds and links."""
         self._body(body_id)
-        for key in [k for k in self._welds if body_id in k]:
+        for key in [k for k in self._ph.welds if body_id in k]:
             self._delete_weld(key)
         self._contacts.forget(body_id)
-        self._spec.delete(self._spec.body(body_id))
+        self._ph.delete_body(body_id)
         del self._bodies[body_id]
         self._docks.pop(body_id, None)
         self._energy.docks.pop(body_id, None)
@@ -438,13 +391,7 @@ class World:
     def attach(self, a: str, b: str) -> None:
         """Weld body ``b`` to body ``a`` at their current relative pose.
 
-        A weld without a port link (a payload fixed to a robot from the start, say):
-        it is no coupling and forms no stack. The bodies keep their velocities
-        (the weld's solver then brings them to a common motion, conserving momentum
-        to its compliance).
-
-        Raises ValueError naming the bodies if either is unknown or crew, they are
-        the same body, both are docks or they are already attached.
+        The contract: :meth:`sim.api.WorldAPI.attach`.
         """
         ba, bb = self._body(a), self._body(b)
         if a == b:
@@ -455,7 +402,7 @@ class World:
         if ba.kind == "dock" and bb.kind == "dock":
             raise ValueError(f"cannot attach dock {a!r} to dock {b!r}: both are fixed")
         key = frozenset((a, b))
-        if key in self._welds:
+        if key in self._ph.welds:
             raise ValueError(f"bodies {a!r} and {b!r} are already attached")
         self._add_weld(a, b)
         self._recompile()
@@ -465,7 +412,7 @@ class World:
         self._body(a)
         self._body(b)
         key = frozenset((a, b))
-        if key not in self._welds:
+        if key not in self._ph.welds:
             raise ValueError(f"bodies {a!r} and {b!r} are not attached")
         self._delete_weld(key)
         self._recompile()
@@ -475,7 +422,7 @@ class World:
     def set_armed(self, robot_id: str, ports: Iterable[str]) -> None:
         """Arm exactly these ports of a robot (the others are disarmed).
 
-        Raises ValueError naming the robot and port for a port its vehicle lacks.
+        The contract: :meth:`sim.api.WorldAPI.set_armed`.
         """
         b = self._robot(robot_id)
         if isinstance(ports, str):
@@ -563,22 +510,7 @@ class World:
     ) -> tuple[WorldEvent, ...]:
         """Release ``body_id`` from ``other_id`` (from every body coupled to it when None).
 
-        At each released link, equal and opposite impulses along the link's axis
-        (``body_a``'s port axis) through the link point make the two sides' port
-        points separate at ``separation_m_s`` along it (all released links at once:
-        :func:`sim.coupling.separation_impulses`); linear and angular momentum are
-        conserved unless a side is anchored to a dock (then only the other side
-        moves). The pair is not coupled again before its ports have been more
-        than ``couple_distance_m`` apart.
-
-        Returns
-        -------
-        One ``uncoupled`` event per released link (sorted by the other body's id).
-
-        Raises
-        ------
-        ValueError naming the problem, the world unchanged: unknown body, a body
-        coupled to nothing, ``other_id`` not coupled to ``body_id``, a bad speed.
+        The contract: :meth:`sim.api.WorldAPI.uncouple`.
         """
         self._body(body_id)
         try:
@@ -604,9 +536,9 @@ class World:
             self._delete_weld(k)
         self._recompile()
         for m, (v, w) in velocities.items():
-            k = self._row[m]
-            self._qvel6[k, :3] = v
-            self._qvel6[k, 3:] = w
+            k = self._ph.row[m]
+            self._ph.qvel6[k, :3] = v
+            self._ph.qvel6[k, 3:] = w
         events = []
         for k, x in zip(keys, released, strict=True):
             self._contacts.released(k, self._tick)
@@ -631,13 +563,7 @@ class World:
         """Each free member's velocity and body angular velocity once the ``released``
         links of stack ``old`` open at ``sep`` m/s (:func:`sim.coupling.separation_impulses`)."""
         kept = [(x.body_a, x.body_b) for k, x in self._links.items() if k not in set(keys)]
-        # the parts the stack falls into
-        groups = coupling.components(old.members, [e for e in kept if e[0] in old.members])
-        part_of_body = {m: i for i, g in enumerate(groups) for m in g}
-        for m in old.members:
-            if m not in part_of_body:
-                part_of_body[m] = len(groups)
-                groups.append((m,))
+        groups, part_of_body = split_stack(old.members, kept)
         parts = [self._part(g) for g in groups]
         releases = []
         for x in released:
@@ -652,32 +578,32 @@ class World:
             for m in g:
                 if self._bodies[m].kind not in FREE_KINDS:
                     continue
-                k = self._row[m]
-                c = self._qpos7[k, :3]
-                r = so3.quat_to_rot(self._qpos7[k, 3:])
-                v = self._qvel6[k, :3] + dv + np.cross(dw, c - part.com_m)
-                velocities[m] = (v, self._qvel6[k, 3:] + r.T @ dw)
+                k = self._ph.row[m]
+                c = self._ph.qpos7[k, :3]
+                r = so3.quat_to_rot(self._ph.qpos7[k, 3:])
+                v = self._ph.qvel6[k, :3] + dv + np.cross(dw, c - part.com_m)
+                velocities[m] = (v, self._ph.qvel6[k, 3:] + r.T @ dw)
         return velocities
 
     # --------------------------------------------------------------- batteries
 
     def battery_soc(self, robot_id: str) -> float:
         """A robot's state of charge in [0, 1]."""
-        return float(self._energy.soc[self._row[self._robot(robot_id).body_id]])
+        return float(self._energy.soc[self._ph.row[self._robot(robot_id).body_id]])
 
     def charge_power_w(self, robot_id: str) -> float:
         """Power into a robot's battery from a dock over the last period (W; 0: not charging)."""
-        return float(self._energy.charge_w[self._row[self._robot(robot_id).body_id]])
+        return float(self._energy.charge_w[self._ph.row[self._robot(robot_id).body_id]])
 
     def power_draw_w(self, robot_id: str) -> float:
         """A robot's own consumption (avionics and rotors) over the last period (W)."""
-        return float(self._energy.consumption_w[self._row[self._robot(robot_id).body_id]])
+        return float(self._energy.consumption_w[self._ph.row[self._robot(robot_id).body_id]])
 
     def battery_batch(self, robot_ids: Sequence[str] | None = None) -> tuple[Array, Array]:
         """States of charge (R,) and charge powers (R,) W of several robots
         (default: all, in the order they were added)."""
         ids = tuple(self._robots) if robot_ids is None else tuple(robot_ids)
-        rows = np.array([self._row[self._robot(r).body_id] for r in ids], dtype=np.intp)
+        rows = np.array([self._ph.row[self._robot(r).body_id] for r in ids], dtype=np.intp)
         return self._energy.soc[rows].copy(), self._energy.charge_w[rows].copy()
 
     def battery_params(self, robot_id: str) -> battery.BatteryParams:
@@ -688,7 +614,7 @@ class World:
 
     def set_battery_soc(self, robot_id: str, soc: float) -> None:
         """Set a robot's state of charge (tests, scenarios that start mid-mission)."""
-        k = self._row[self._robot(robot_id).body_id]
+        k = self._ph.row[self._robot(robot_id).body_id]
         self._energy.set_soc(k, fraction(soc, f"robot {robot_id!r}: battery_soc"))
 
     # ------------------------------------------------------------------- step
@@ -698,28 +624,11 @@ class World:
     ) -> tuple[WorldEvent, ...]:
         """Advance ``n_periods`` control periods holding the rotor commands.
 
-        After each period: batteries, then couplings, then contact episodes.
-
-        Parameters
-        ----------
-        commands : robot id -> (N,) rotor commands ``u`` (dimensionless). Clipped
-            to ``|u| <= 1``; a robot left out has its motors off (``u = 0``), and so
-            has a robot whose battery is empty.
-        n_periods : control periods to advance (each ``control_period_s``).
-
-        Returns
-        -------
-        The events of these periods, in order.
-
-        Raises
-        ------
-        ValueError naming the robot for an unknown id, a payload's id, a wrong
-        number of commands or non-finite commands; nothing is stepped then.
-        RuntimeError if the physics diverged (MuJoCo's bad-acceleration warning).
+        The contract: :meth:`sim.api.WorldAPI.step`.
         """
         if isinstance(n_periods, bool) or not isinstance(n_periods, int) or n_periods < 1:
             raise ValueError(f"n_periods must be an integer >= 1, got {n_periods!r}")
-        u_cmd = self._command_array({} if commands is None else commands)
+        u_cmd = self._ph.command_array({} if commands is None else commands, self._robot)
         events: list[WorldEvent] = []
         for _ in range(n_periods):
             self._period(u_cmd, events)
@@ -729,55 +638,14 @@ class World:
         """One control period: physics, then the bookkeeping after it."""
         if self._energy.any_empty:  # empty batteries: motors off
             u_cmd = np.where((self._energy.soc <= 0.0)[:, None], 0.0, u_cmd)
-        m, d = self._model, self._data
-        n = len(self._order)
-        gen, xfrc = self._qfrc, self._xfrc
-        sel, view = self._body_sel, self._body_view
-        rot = self._xmat
-        a_com = self._a_com
-        drag = self._config.cabin_drag
-        lagged = self._lag_gain < 1.0
-        substeps = self._config.substeps
-        shaft = None
-        if not lagged:
-            self._u_rotor = u_cmd
-            wrench = forces.body_wrenches(a_com, u_cmd)
-            gen[:, 3:] = wrench[:, 3:]  # body-frame moment: constant over the period
-        else:
-            shaft = np.zeros_like(u_cmd)
         crew = tuple(self._crew.values())
-        dt, t0 = self._config.physics_dt_s, self.time_s
-        warnings_before = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
-        for s in range(substeps):
-            for c in crew:
-                d.mocap_pos[c.mocap] = c.at(t0 + s * dt)[0]
-            mujoco.mj_step1(m, d)  # poses and velocities of this step, and its contacts
-            if d.ncon:  # judged on the velocities before the contact acts on them
-                self._collect_contacts(m, d)
-            if not view:
-                rot = d.xmat[sel].reshape(n, 3, 3)
-            if lagged:
-                self._u_rotor = self._u_rotor + self._lag_gain * (u_cmd - self._u_rotor)
-                wrench = forces.body_wrenches(a_com, self._u_rotor)
-                gen[:, 3:] = wrench[:, 3:]
-                a = np.abs(self._u_rotor)
-                shaft += a * np.sqrt(a)
-            np.einsum("bij,bj->bi", rot, wrench[:, :3], out=gen[:, :3])
-            if drag is not None:
-                cvel = self._cvel if view else d.cvel[sel]
-                xfrc[sel] = forces.drag_wrenches(cvel, drag)
-            mujoco.mj_step2(m, d)
+        shaft, diverged = self._ph.period(u_cmd, crew, self.time_s, self._collect_contacts)
         self._tick += 1
-        if d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > warnings_before:
+        if diverged:
             raise RuntimeError(
                 f"physics diverged before tick {self._tick} (t = {self.time_s:.3f} s): "
                 "MuJoCo reset the state"
             )
-        if shaft is None:
-            a = np.abs(u_cmd)
-            shaft = a * np.sqrt(a)  # |u|^1.5, cheaper than a power
-        else:
-            shaft /= substeps
         self._account_energy(shaft, events)
         self._check_couplings(events)
         self._finish_contacts(events)
@@ -799,8 +667,8 @@ class World:
             self._contacts.expire(self._ports_near)
         if self._ports.cand.size < 2:
             return
-        rot = self._xmat if self._body_view else self._data.xmat[self._body_sel]
-        for p in self._ports.proposals(self._qpos7, self._qvel6, rot, self._rule):
+        rot = self._ph.rotations()
+        for p in self._ports.proposals(self._ph.qpos7, self._ph.qvel6, rot, self._rule):
             ports = self._ports  # rebuilt by every coupling; the rows stay
             if ports.busy[p.i] or ports.busy[p.j]:
                 continue
@@ -827,8 +695,8 @@ class World:
         members = sorted({*(sa.members if sa else (a,)), *(sb.members if sb else (b,))})
         anchored = any(self._bodies[x].kind == "dock" for x in members)
         free = [x for x in members if self._bodies[x].kind in FREE_KINDS]
-        rows = np.array([self._row[x] for x in free], dtype=np.intp)
-        q7, v6 = self._qpos7[rows], self._qvel6[rows]
+        rows = np.array([self._ph.row[x] for x in free], dtype=np.intp)
+        q7, v6 = self._ph.qpos7[rows], self._ph.qvel6[rows]
         rot = so3.quat_to_rot(q7[:, 3:])
         masses = np.array([self._bodies[x].mass.mass_kg for x in free])
         inertia = np.array([self._bodies[x].mass.inertia for x in free])
@@ -844,9 +712,9 @@ class World:
         self._links[frozenset((a, b))] = link
         self._recompile()
         for x, vi, wi in zip(free, v, w, strict=True):
-            k = self._row[x]
-            self._qvel6[k, :3] = vi
-            self._qvel6[k, 3:] = wi
+            k = self._ph.row[x]
+            self._ph.qvel6[k, :3] = vi
+            self._ph.qvel6[k, 3:] = wi
         st = self._stack_map()[a]
         detail: dict[str, object] = {
             "ports": [pa, pb],
@@ -861,10 +729,10 @@ class World:
 
     def _ports_near(self, a: str, b: str) -> bool:
         """Whether some port of ``a`` is within the capture range of one of ``b``."""
-        return self._ports.within(a, b, self._rule.distance_m, self._qpos7, self._qvel6)
+        return self._ports.within(a, b, self._rule.distance_m, self._ph.qpos7, self._ph.qvel6)
 
     def _coupled(self, a: str, b: str) -> bool:
-        return frozenset((a, b)) in self._welds or self._same_stack(a, b)
+        return frozenset((a, b)) in self._ph.welds or self._same_stack(a, b)
 
     def _collect_contacts(self, m: mujoco.MjModel, d: mujoco.MjData) -> None:
         """Note the body pairs touching in this physics step (walls aside)."""
@@ -874,7 +742,7 @@ class World:
         keep = (b1 > 0) & (b2 > 0) & (b1 != b2)
         if not keep.any():
             return
-        names = self._bid_name
+        names = self._ph.bid_name
         pairs = set(zip(b1[keep].tolist(), b2[keep].tolist(), strict=True))
         self._contacts.touching(
             ((names[x], names[y]) for x, y in pairs), self._tick + 1, self._contact_detail
@@ -888,7 +756,7 @@ class World:
     def _contact_detail(self, a: str, b: str) -> dict[str, object]:
         """Why bodies a and b touching do not couple, judged on their nearest port pair."""
         blocked = frozenset((a, b)) in self._contacts.blocked
-        return self._ports.contact_detail(a, b, self._qpos7, self._qvel6, self._rule, blocked)
+        return self._ports.contact_detail(a, b, self._ph.qpos7, self._ph.qvel6, self._rule, blocked)
 
     # ---------------------------------------------------------------- reading
 
@@ -908,21 +776,20 @@ class World:
     def truth_batch(self, body_ids: Sequence[str] | None = None) -> StateBatch:
         """True states of several bodies (default: all, in the order they were added).
 
-        A dock is at rest at its port's pose; a crew member at its path's point
-        now, moving with its segment's velocity, attitude the identity.
+        The contract: :meth:`sim.api.WorldAPI.truth_batch`.
         """
         ids = tuple(self._bodies) if body_ids is None else tuple(body_ids)
-        row = self._row
+        row = self._ph.row
         if not self._docks and not self._crew:
             rows = np.array([row[self._body(b).body_id] for b in ids], dtype=np.intp)
-            return StateBatch(ids, self._tick, self.time_s, *self._states(rows))
+            return StateBatch(ids, self._tick, self.time_s, *self._ph.states(rows))
         n = len(ids)
         p, v, w = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
         q = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
         free = [i for i, b in enumerate(ids) if self._body(b).kind in FREE_KINDS]
         if free:
             rows = np.array([row[ids[i]] for i in free], dtype=np.intp)
-            p[free], v[free], q[free], w[free] = self._states(rows)
+            p[free], v[free], q[free], w[free] = self._ph.states(rows)
         for i, b in enumerate(ids):
             if b in self._docks:
                 p[i], q[i] = self._docks[b].position_m, self._docks[b].quat_wxyz
@@ -933,8 +800,8 @@ class World:
     def sensors_batch(self, robot_ids: Sequence[str] | None = None) -> StateBatch:
         """Sensor readings of several robots (default: all, in the order they were added)."""
         ids = tuple(self._robots) if robot_ids is None else tuple(robot_ids)
-        rows = np.array([self._row[self._robot(r).body_id] for r in ids], dtype=np.intp)
-        p, v, q, w = self._states(rows)
+        rows = np.array([self._ph.row[self._robot(r).body_id] for r in ids], dtype=np.intp)
+        p, v, q, w = self._ph.states(rows)
         noise = self._config.noise
         if not noise.is_zero and len(ids):
             keys = [self._noise_keys[r] for r in ids]
@@ -947,63 +814,22 @@ class World:
     ) -> dict[str, tuple[SensedObstacle, ...]]:
         """The crew members each robot senses now (a proximity sensor's stand-in).
 
-        A crew member is sensed when its sphere comes within ``obstacle_range_m``
-        of the robot's centre (the body frame's origin): distance from the centre
-        to the sphere's surface, nearest first (ties by id), at most
-        ``max_obstacles`` (both :class:`sim.config.WorldConfig`). Ground truth, no
-        noise: the crew's centre, its path's velocity and its radius at this tick,
-        so a lockstep run stays deterministic (the robot's own reading is noisy;
-        the relative position inherits that noise through the robot's estimate).
-
-        Returns
-        -------
-        robot id -> its obstacles (only robots that sense any).
+        The contract: :meth:`sim.api.WorldAPI.obstacles_batch`.
         """
         ids = tuple(self._robots) if robot_ids is None else tuple(robot_ids)
         cfg = self._config
         if not self._crew or not ids or cfg.max_obstacles == 0:
             return {}
-        rows = np.array([self._row[self._robot(r).body_id] for r in ids], dtype=np.intp)
-        p_r = self._states(rows)[0]
+        rows = np.array([self._ph.row[self._robot(r).body_id] for r in ids], dtype=np.intp)
+        p_r = self._ph.states(rows)[0]
         crew = sorted(self._crew)  # by id: ties between equal distances break by id
-        at = [self._crew[c].at(self.time_s) for c in crew]
-        p_c = np.array([a[0] for a in at])
-        radius = np.array([self._bodies[c].radius_m for c in crew])
-        rel = p_c[None, :, :] - p_r[:, None, :]
-        gap = np.sqrt((rel * rel).sum(axis=2)) - radius[None, :]  # (R, C)
-        out: dict[str, tuple[SensedObstacle, ...]] = {}
-        for i in np.flatnonzero(gap.min(axis=1) <= cfg.obstacle_range_m):
-            near = np.flatnonzero(gap[i] <= cfg.obstacle_range_m)
-            order = near[np.argsort(gap[i, near], kind="stable")][: cfg.max_obstacles]
-            out[ids[i]] = tuple(
-                SensedObstacle(
-                    crew[j],
-                    np.array(at[j][0]),
-                    np.array(at[j][1]),
-                    float(radius[j]),
-                    float(gap[i, j]),
-                )
-                for j in order
-            )
-        return out
-
-    def _states(self, rows: NDArray[np.intp]) -> tuple[Array, Array, Array, Array]:
-        """Positions, velocities, attitudes, angular velocities of body rows (copies)."""
-        q7, v6 = self._qpos7[rows], self._qvel6[rows]
-        p, q, v, w = q7[:, :3], q7[:, 3:], v6[:, :3], v6[:, 3:]
-        c = self._com[rows]
-        off = c.any(axis=1)
-        if off.any():
-            # the model's frame is at the centre of mass c: p_o = p_c - R c, v_o = v_c - R (w x c)
-            r = so3.quat_to_rot(q[off])
-            p[off] -= np.einsum("bij,bj->bi", r, c[off])
-            v[off] -= np.einsum("bij,bj->bi", r, np.cross(w[off], c[off]))
-        return p, v, q, w
+        radius = [self._bodies[c].radius_m for c in crew]
+        return sense_crew(ids, p_r, crew, [self._crew[c] for c in crew], radius, self.time_s, cfg)
 
     def rotor_commands(self, robot_id: str) -> Array:
         """The rotors' commands over the last physics step, after clipping and lag, (N,)."""
-        k = self._row[self._robot(robot_id).body_id]
-        return self._u_rotor[k, : self.vehicle(robot_id).n_rotors].copy()
+        k = self._ph.row[self._robot(robot_id).body_id]
+        return self._ph.u_rotor[k, : self.vehicle(robot_id).n_rotors].copy()
 
     def rotor_forces_world(self, robot_id: str) -> tuple[Array, Array]:
         """Each rotor's thrust now, in the world: points (N, 3) in m and forces (N, 3) in N."""
@@ -1016,15 +842,11 @@ class World:
     def momentum(self, body_ids: Sequence[str] | None = None) -> tuple[Array, Array]:
         """Linear momentum (3,) kg m/s and angular momentum about the world origin (3,)
         kg m^2/s of free bodies (default: all robots and payloads)."""
-        ids = self._order if body_ids is None else list(body_ids)
-        rows = np.array([self._row[self._free(b).body_id] for b in ids], dtype=np.intp)
-        q7, v6 = self._qpos7[rows], self._qvel6[rows]
+        ids = self._ph.order if body_ids is None else list(body_ids)
+        rows = np.array([self._ph.row[self._free(b).body_id] for b in ids], dtype=np.intp)
         m = np.array([self._bodies[b].mass.mass_kg for b in ids])
         j = np.array([self._bodies[b].mass.inertia for b in ids]).reshape(len(ids), 3, 3)
-        r = so3.quat_to_rot(q7[:, 3:]).reshape(len(ids), 3, 3)
-        lin = m[:, None] * v6[:, :3]
-        spin = np.einsum("bij,bjk,bk->bi", r, j, v6[:, 3:])
-        return lin.sum(axis=0), (np.cross(q7[:, :3], lin) + spin).sum(axis=0)
+        return self._ph.momentum(rows, m, j)
 
     # ------------------------------------------------------------ internals
 
@@ -1093,53 +915,24 @@ class World:
         r, c = state.rotation, body.com_m
         com_position = state.position_m + r @ c
         com_velocity = state.velocity_m_s + r @ np.cross(state.omega_rad_s, c)
-        mjcf.add_free_body(
-            self._spec,
-            body.body_id,
-            body.mass,
-            body.shape,
-            body.radius_m,
-            body.height_m,
-            com_position,
-            state.quat_wxyz,
-        )
+        self._ph.add_free_body(body, com_position, state.quat_wxyz)
         self._bodies[body.body_id] = body
         self._recompile()
-        d = self._data
-        d.qpos[body.qadr : body.qadr + 3] = com_position
-        d.qpos[body.qadr + 3 : body.qadr + 7] = state.quat_wxyz
-        d.qvel[body.dadr : body.dadr + 3] = com_velocity
-        d.qvel[body.dadr + 3 : body.dadr + 6] = state.omega_rad_s
+        self._ph.place(body, com_position, state.quat_wxyz, com_velocity, state.omega_rad_s)
         self._reject_overlap(body, what, state.position_m)
 
     def _reject_overlap(self, body: Body, what: str, where: Array) -> None:
         """Undo the add of ``body`` and raise if it starts inside something."""
-        other = self._penetrated_by(body)
+        other = self._ph.penetrated_by(body)
         if other is None:
             return
-        self._spec.delete(self._spec.body(body.body_id))
+        self._ph.delete_body(body.body_id)
         del self._bodies[body.body_id]
         self._docks.pop(body.body_id, None)
         self._energy.docks.pop(body.body_id, None)
         self._crew.pop(body.body_id, None)
         self._recompile()
         raise ValueError(f"{what}: its envelope at {np.asarray(where).tolist()} overlaps {other}")
-
-    def _penetrated_by(self, body: Body) -> str | None:
-        """What the new body starts inside of, if anything (a description), else None."""
-        m, d = self._model, self._data
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_collision(m, d)
-        geoms = set(np.flatnonzero(m.geom_bodyid == body.bid).tolist())
-        for i in range(d.ncon):
-            g1, g2 = int(d.contact.geom1[i]), int(d.contact.geom2[i])
-            if d.contact.dist[i] < -SPAWN_PENETRATION_TOL_M and (g1 in geoms or g2 in geoms):
-                g = g2 if g1 in geoms else g1
-                owner = int(m.geom_bodyid[g])
-                if owner == 0:
-                    return f"the module wall {m.geom(g).name!r}"
-                return f"body {m.body(owner).name!r}"
-        return None
 
     def _frame_pose(self, body_id: str) -> Array:
         """The MuJoCo frame's pose as (7,) ``[p; q_wxyz]``: a free body's centre of mass
@@ -1148,95 +941,35 @@ class World:
         if b.kind == "dock":
             d = self._docks[body_id]
             return np.concatenate([d.position_m, d.quat_wxyz])
-        return self._data.qpos[b.qadr : b.qadr + 7].copy()
+        return self._ph.data.qpos[b.qadr : b.qadr + 7].copy()
 
     def _add_weld(self, a: str, b: str) -> None:
-        qa, qb = self._frame_pose(a), self._frame_pose(b)
-        name = f"weld:{a}:{b}"
-        data = mjcf.weld_data(qa[:3], qa[3:], qb[:3], qb[3:])
-        mjcf.add_weld(self._spec, name, a, b, data, self._config.physics_dt_s)
-        self._welds[frozenset((a, b))] = name
+        self._ph.add_weld(a, b, self._frame_pose(a), self._frame_pose(b))
 
     def _delete_weld(self, key: frozenset[str]) -> None:
-        name = self._welds.pop(key)
+        self._ph.delete_weld(key)
         self._links.pop(key, None)
-        self._spec.delete(self._spec.equality(name))
-        self._spec.delete(self._spec.exclude(name))
 
     def _recompile(self) -> None:
-        old_row, old_u = dict(self._row), self._u_rotor
-        self._model, self._data = self._spec.recompile(self._model, self._data)
-        self._reindex(keep_from=old_row)
-        for bid, k in self._row.items():
-            ko = old_row.get(bid)
-            if ko is None:
-                continue
-            # The widest rotor count may have shrunk (the last robot left).
-            w = min(old_u.shape[1], self._u_rotor.shape[1])
-            self._u_rotor[k, :w] = old_u[ko, :w]
-        for c in self._crew.values():
-            self._data.mocap_pos[c.mocap] = c.at(self.time_s)[0]
+        old_row = self._ph.recompile(self._bodies, self._crew, self.time_s)
+        self._relayout(keep_from=old_row)
 
-    def _reindex(self, keep_from: Mapping[str, int] | None = None) -> None:
-        """Refresh MuJoCo addresses and the per-body arrays after a (re)compile.
-
-        Free bodies own the joints: the ``k``-th in body order owns qpos
-        ``7k .. 7k + 6`` and dofs ``6k .. 6k + 5``, so the hot path works on
-        contiguous slices. Their body ids are contiguous too unless a dock or crew
-        member was added between them (then body arrays are gathered per step).
-        ``keep_from``: the rows before, whose battery states carry over.
-        """
-        m, d = self._model, self._data
-        for b in self._bodies.values():
-            b.bid = int(m.body(b.body_id).id)
-            if b.kind in FREE_KINDS:
-                jnt = int(m.body_jntadr[b.bid])
-                b.qadr = int(m.jnt_qposadr[jnt])
-                b.dadr = int(m.jnt_dofadr[jnt])
-        free = (b for b in self._bodies.values() if b.kind in FREE_KINDS)
-        order = sorted(free, key=lambda b: b.bid)
-        n = len(order)
-        if [(b.qadr, b.dadr) for b in order] != [(7 * k, 6 * k) for k in range(n)]:
-            raise RuntimeError("internal: free bodies are not laid out contiguously in the model")
-        self._order = [b.body_id for b in order]
-        self._row = {bid: k for k, bid in enumerate(self._order)}
+    def _relayout(self, keep_from: Mapping[str, int] | None = None) -> None:
+        """After a (re)compile: the rooms' rows and tables (``keep_from``: the rows
+        before, whose battery states carry over)."""
+        if keep_from is None:
+            self._ph.layout(self._bodies, self._crew)
+        order = [self._bodies[b] for b in self._ph.order]
         self._robots = [b.body_id for b in self._bodies.values() if b.kind == "robot"]
         self._kind_of = {b.body_id: b.kind for b in self._bodies.values()}
-        bids = np.array([b.bid for b in order], dtype=np.intp)
-        self._body_view = n == 0 or bool(np.all(bids == np.arange(bids[0], bids[0] + n)))
-        b0 = int(bids[0]) if n else 1
-        self._body_sel: slice | NDArray[np.intp] = slice(b0, b0 + n) if self._body_view else bids
-        self._n_rotors = np.array(
-            [0 if b.vehicle is None else b.vehicle.n_rotors for b in order], dtype=np.intp
-        )
-        self._command_slots = {
-            b.body_id: (k, int(self._n_rotors[k])) for k, b in enumerate(order) if b.kind == "robot"
-        }
-        self._a_com = forces.pad_effectiveness([b.vehicle for b in order])
-        n_max = self._a_com.shape[2]
-        self._u_rotor = np.zeros((n, n_max))
-        self._com = np.array([b.com_m for b in order], dtype=float).reshape(n, 3)
         self._noise_keys = {b.body_id: robot_key(b.body_id) for b in order if b.kind == "robot"}
-        self._qpos7 = d.qpos.reshape(n, 7)
-        self._qvel6 = d.qvel.reshape(n, 6)
-        self._xmat = d.xmat[self._body_sel].reshape(n, 3, 3)
-        self._qfrc = d.qfrc_applied.reshape(n, 6)
-        self._xfrc = d.xfrc_applied
-        self._cvel = d.cvel[self._body_sel]
-        d.qfrc_applied[:] = 0.0
-        d.xfrc_applied[:] = 0.0
         self._energy.layout(
-            self._order,
+            self._ph.order,
             [b.battery or battery.BatteryParams() for b in order],
             [b.kind == "robot" for b in order],
             [b.initial_soc if b.kind == "robot" else 1.0 for b in order],
             keep_from,
         )
-        self._bid_name = [""] * m.nbody
-        for b in self._bodies.values():
-            self._bid_name[b.bid] = b.body_id
-        for cid, c in self._crew.items():
-            c.mocap = int(m.body_mocapid[self._bodies[cid].bid])
         self._stacks = None
         owners = [
             PortOwner(
@@ -1249,7 +982,7 @@ class World:
             )
             for b in self._bodies.values()
         ]
-        self._ports = PortTable(owners, self._row, self._links.values())
+        self._ports = PortTable(owners, self._ph.row, self._links.values())
         self._refresh_armed()
 
     def _refresh_armed(self) -> None:
@@ -1257,26 +990,9 @@ class World:
 
     def _stack_map(self) -> dict[str, Stack]:
         """Body id -> its stack, for coupled bodies (cached until the links change)."""
-        if self._stacks is not None:
-            return self._stacks
-        edges = [(x.body_a, x.body_b) for x in self._links.values()]
-        out: dict[str, Stack] = {}
-        for members in coupling.components(self._bodies, edges):
-            ms = set(members)
-            links = tuple(
-                sorted((x for x in self._links.values() if x.body_a in ms), key=_link_order)
-            )
-            pos, quat = coupling.member_poses(
-                members, [(x.body_a, x.body_b, x.position_m, x.quat_wxyz) for x in links]
-            )
-            kinds = tuple(self._bodies[x].kind for x in members)
-            st = Stack(
-                coupling.stack_id(members), members, kinds, pos, quat, links, "dock" in kinds
-            )
-            for x in members:
-                out[x] = st
-        self._stacks = out
-        return out
+        if self._stacks is None:
+            self._stacks = stack_map(self._kind_of, self._links.values())
+        return self._stacks
 
     def _same_stack(self, a: str, b: str) -> bool:
         st = self._stack_map().get(a)
@@ -1289,8 +1005,8 @@ class World:
         if not free:
             d = self._docks[members[0]]
             return coupling.Part(1.0, d.position_m.copy(), np.eye(3), True)
-        rows = np.array([self._row[x] for x in free], dtype=np.intp)
-        q7 = self._qpos7[rows]
+        rows = np.array([self._ph.row[x] for x in free], dtype=np.intp)
+        q7 = self._ph.qpos7[rows]
         return coupling.part_of(
             np.array([self._bodies[x].mass.mass_kg for x in free]),
             q7[:, :3],
@@ -1301,40 +1017,3 @@ class World:
 
     def _event(self, kind: str, bodies: tuple[str, ...], detail: dict[str, object]) -> WorldEvent:
         return WorldEvent(kind, self._tick, self.time_s, bodies, detail)
-
-    def _command_array(self, commands: Mapping[str, ArrayLike]) -> Array:
-        """Validated, clipped commands as a (B, N_max) array in body order (zeros if left out)."""
-        if not isinstance(commands, Mapping):
-            kind = type(commands).__name__
-            raise ValueError(f"commands must map robot ids to arrays, got {kind}")
-        u = np.zeros_like(self._u_rotor)
-        slots = self._command_slots
-        for rid, cmd in commands.items():
-            slot = slots.get(rid) if isinstance(rid, str) else None
-            if slot is None:
-                self._robot(rid)  # raises, naming it: an unknown id or a payload
-                raise AssertionError  # pragma: no cover - _robot raised
-            k, n = slot
-            try:
-                a = np.asarray(cmd, dtype=float)
-            except (TypeError, ValueError):
-                raise ValueError(f"commands for robot {rid!r}: not numbers: {cmd!r}") from None
-            if a.shape != (n,):
-                raise ValueError(
-                    f"commands for robot {rid!r}: expected {n} rotor commands, got shape {a.shape}"
-                )
-            u[k, :n] = a
-        if not np.isfinite(u).all():  # one check for all robots; then find whom to name
-            k = int(np.flatnonzero(~np.isfinite(u).all(axis=1))[0])
-            rid = self._order[k]
-            raise ValueError(f"commands for robot {rid!r}: non-finite values {u[k].tolist()}")
-        return forces.clip_commands(u)
-
-
-# ---------------------------------------------------------------------------
-# helpers
-# ---------------------------------------------------------------------------
-
-
-def _link_order(x: Link) -> tuple[str, str]:
-    return (x.body_a, x.body_b)
