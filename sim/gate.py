@@ -67,6 +67,7 @@ class _GateState:
     waited: frozenset[str] = frozenset()
     received: dict[str, Array] = field(default_factory=dict)
     received_armed: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    heard: set[str] = field(default_factory=set)
     held: dict[str, _Held] = field(default_factory=dict)
     queries: deque[Any] = field(default_factory=deque)
     dock_power: dict[str, bool] = field(default_factory=dict)
@@ -131,6 +132,7 @@ class CommandGate:
             if self._realtime:
                 s.held[robot_id] = _Held(commands, self._clock(), tuple(armed_ports))
                 return None
+            s.heard.add(robot_id)  # late or not: its agent answers again
             if tick != s.tick:
                 return "stale", f"motors for tick {tick} at tick {s.tick}"
             if robot_id in s.received:
@@ -216,20 +218,31 @@ class CommandGate:
         with self._cond:
             return frozenset(self._s.alive)
 
-    def open_tick(self, tick: int) -> frozenset[str]:
+    def open_tick(self, tick: int, skip: Iterable[str] = ()) -> frozenset[str]:
         """Start collecting tick ``tick``; return the robots it will wait for.
 
         Those are the robots in the world whose token is present now, before
-        ``Sensors(tick)`` go out: an agent that appears later is waited for from
-        the next tick on (it may have missed this tick's sensors).
+        ``Sensors(tick)`` go out (an agent that appears later is waited for from
+        the next tick on: it may have missed this tick's sensors), less ``skip``
+        (robots in an outage: not waited for until they answer; their motors for
+        this tick still count if they arrive before the step).
         """
         with self._cond:
             s = self._s
             s.tick = tick
             s.received = {}
             s.received_armed = {}
-            s.waited = frozenset(r for r in s.rotor_counts if r in s.alive)
+            skipped = frozenset(skip)
+            s.waited = frozenset(r for r in s.rotor_counts if r in s.alive and r not in skipped)
             return s.waited
+
+    def take_heard(self) -> frozenset[str]:
+        """Lockstep: the robots that sent any motors message (for any tick) since the
+        last call."""
+        with self._cond:
+            out = frozenset(self._s.heard)
+            self._s.heard.clear()
+            return out
 
     def pop_queries(self) -> list[Any]:
         with self._cond:

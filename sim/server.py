@@ -17,7 +17,10 @@ Clock modes
 Lockstep (default): tick ``k`` is published, then the server waits until it holds
 ``Motors(k)`` from every *live* robot (its token ``robot/<id>/alive`` was present
 when ``Sensors(k)`` went out and still is), or until ``--step-timeout-ms`` has
-passed; a missing robot flies that tick with its motors off. Only complete
+passed; a missing robot flies that tick with its motors off and is not waited
+for again until it answers (any motors message, even a late one: one timeout per
+outage, not one per tick, so a hung agent does not freeze the others; its motors
+for the open tick still count when they arrive before the step). Only complete
 command sets (or timeouts) decide when to step, and the physics sees only the
 commands, so the same scenario, seed and agents give identical trajectories.
 
@@ -287,6 +290,9 @@ class SimServer:
         self.timed_out_ticks: dict[str, int] = {}
         self.step_timeouts = 0
         self._outage: set[str] = set()
+        # lockstep: robots that missed a deadline and have not answered since, not
+        # waited for (one timeout per outage, not one per tick)
+        self._stalled: set[str] = set()
         self._had_agent: set[str] = set()
         self._no_agent_at_start: set[str] = set()
         self._deferred: list[_Query] = []
@@ -426,6 +432,7 @@ class SimServer:
         robots = self.world.robot_ids
         for r in self.pub.sync(robots, self.world.dock_ids):
             self._outage.discard(r)
+            self._stalled.discard(r)
             self._had_agent.discard(r)
             self._no_agent_at_start.discard(r)
         self.gate.set_robots(
@@ -568,7 +575,8 @@ class SimServer:
         timeout_s = self.options.step_timeout_ms / 1000.0
         while not self.stop.is_set() and (end is None or self.world.tick < end):
             self._handle_queries(boundary=True)
-            waited = self.gate.open_tick(self.world.tick)
+            self._stalled -= self.gate.take_heard()  # it answers again: wait for it
+            waited = self.gate.open_tick(self.world.tick, self._stalled)
             self._had_agent |= waited
             self.pub.tick(self.world)
             deadline = time.monotonic() + timeout_s
@@ -578,11 +586,15 @@ class SimServer:
                 return
             if result.missed:  # the wait ran to its deadline
                 self.step_timeouts += 1
+            self._stalled |= set(result.missed)
+            self._stalled -= result.commands.keys()
             off = {r: "no_motors" for r in result.missed}
             off.update({r: "agent_gone" for r in result.gone})
             for r in self.world.robot_ids:
                 if r not in result.commands and r not in off:
-                    if r in self._no_agent_at_start:
+                    if r in self._stalled:
+                        off[r] = "no_motors"
+                    elif r in self._no_agent_at_start:
                         off[r] = "no_agent"
                     elif r in self._had_agent and r not in waited:
                         off[r] = "agent_gone"

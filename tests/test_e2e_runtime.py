@@ -304,7 +304,8 @@ STEP_TIMEOUT_MS = 2000.0
 
 def launch(tmp_path: Path, scenario: Path, **kw: object) -> tuple[RunResult, Path]:
     log_dir = tmp_path / "logs"
-    opts = RunOptions(log_dir=log_dir, step_timeout_ms=STEP_TIMEOUT_MS, **kw)  # type: ignore[arg-type]
+    kw.setdefault("step_timeout_ms", STEP_TIMEOUT_MS)
+    opts = RunOptions(log_dir=log_dir, **kw)  # type: ignore[arg-type]
     return run_scenario(scenario, opts), log_dir
 
 
@@ -599,6 +600,68 @@ def test_sigkilled_agent_motors_off_event_published_others_finish(tmp_path, no_o
     cosines = v[k0:] @ v[k0] / (speed[k0:] * speed[k0])
     assert np.all(cosines > 1 - 1e-9)  # straight on: no force but drag
     assert np.any(np.diff(speed[: k0 - 1]) > 1e-6)  # ... while before it accelerated
+    assert_clean_logs(log_dir)
+
+
+def test_a_stopped_agent_costs_one_timeout_the_world_steps_on_and_it_rejoins(tmp_path, no_orphans):
+    """cobotB's agent is SIGSTOPped mid-flight for a few seconds, then continued.
+
+    The lockstep sim waits for it once (one robot_timeout), then steps on at its
+    rate without it (B drifts with its motors off): the ticks during the stop are
+    compared with the ticks in an equally long window just before it (a ratio of
+    tick counts in one run, not a wall-time figure; the old sim, which waited the
+    full step timeout every tick, managed a handful). After SIGCONT its next
+    motors are used again and B flies on to its goal (a slow 2.5 m leg: about
+    25 s of sim time, longer than the windows at any rate this machine gets)."""
+    slow = {"max_speed_m_s": 0.1, "tolerance_m": 0.05}
+    sc = Scenario(
+        "stall",
+        60.0,
+        3,
+        WorldSpec(),
+        (
+            RobotSpec("cobotA", (-2.0, -1.0, 2.0), goals=(goal((-2.0, -1.0, 2.3)),)),
+            RobotSpec("cobotB", (2.0, 1.5, 2.0), goals=(goal((-0.5, 1.5, 2.0), **slow),)),
+        ),
+    )
+    path = write_scenario(tmp_path / "stall.toml", sc)
+    port = net.free_tcp_port()
+    endpoint = net.tcp_endpoint(port)
+    window_s = 3.0
+    seen: dict[str, int] = {}
+
+    def stall_b(s: zenoh.Session, tick: int) -> None:
+        pid = find_child(os.getpid(), "agent", "cobotB", endpoint)
+        assert pid is not None, [cmdline(p) for p in descendants(os.getpid())]
+        seen["start"] = w.tick
+        time.sleep(window_s)
+        seen["stop"] = w.tick
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            time.sleep(window_s)
+            seen["cont"] = w.tick
+        finally:
+            os.kill(pid, signal.SIGCONT)
+
+    with Watcher(endpoint) as w:
+        w.at(50, stall_b)
+        result, log_dir = launch(tmp_path, path, port=port, step_timeout_ms=1000.0)
+    assert "cont" in seen, (seen, result.reason)
+    before, during = seen["stop"] - seen["start"], seen["cont"] - seen["stop"]
+    assert before > 20, seen  # the window saw the world stepping at all
+    assert during > 0.3 * before, seen  # it stepped on without the stopped robot
+    b_timeouts = [
+        e for e in result.events if e["kind"] == "robot_timeout" and e["bodies"] == ["cobotB"]
+    ]
+    assert len(b_timeouts) == 1, b_timeouts  # one per outage, not one per tick
+    (ev,) = b_timeouts
+    assert ev["detail"]["reason"] == "no_motors" and seen["stop"] <= ev["tick"] <= seen["cont"]
+    # It flies again: the sim used its motors after the outage, and it reached its goal.
+    a, b = result.robots
+    assert result.ok and a.alive_at_end and b.alive_at_end, result.table()
+    assert b.goals[0].reached_at_s > seen["cont"] * sc.world.control_period_s, result.table()
+    sim = stopped_stats(log_dir / "sim.log", "cobot sim: stopped")
+    assert 1 <= sim["timed_out_ticks"]["cobotB"] < sim["tick"] - ev["tick"], sim
     assert_clean_logs(log_dir)
 
 

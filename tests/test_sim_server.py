@@ -526,9 +526,11 @@ THREE_ROBOTS = """
 
 
 def test_lockstep_steps_without_a_silent_or_vanished_agent(tmp_path, router, session):
-    """b stays silent for ticks 5-7 (token kept): after each bounded wait it flies
-    with motors off, one robot_timeout. c's agent dies by SIGKILL at tick 10: its
-    token goes, and nobody waits for it again."""
+    """b stays silent for ticks 5-7 (token kept): after one bounded wait (tick 5) it
+    is not waited for until it answers, flying with motors off, one robot_timeout.
+    Its answer to tick 8 counts if it comes before the step (a's answer ends the
+    wait now), else it is late and b is waited for again from tick 9. c's agent
+    dies by SIGKILL at tick 10: its token goes, and nobody waits for it again."""
     f = write(tmp_path, "three.toml", THREE_ROBOTS)
     listener = Listener(session)
     sim = Sim(session, f, router, "--duration", "0.4", "--step-timeout-ms", "150")
@@ -552,8 +554,10 @@ def test_lockstep_steps_without_a_silent_or_vanished_agent(tmp_path, router, ses
     assert set(timeouts) == {("b",), ("c",)}  # once per outage
     assert (timeouts[("b",)].tick, timeouts[("b",)].detail["reason"]) == (5, "no_motors")
     assert (timeouts[("c",)].tick, timeouts[("c",)].detail["reason"]) == (10, "agent_gone")
-    assert stats["timed_out_ticks"] == {"b": 3, "c": 30}  # ticks 5-7; ticks 10-39
-    assert stats["step_timeouts"] == 3  # only b's: c's token went before its deadline
+    b_off = stats["timed_out_ticks"]["b"]
+    assert b_off in (3, 4)  # ticks 5-7, and 8 if its answer came after a's
+    assert stats["timed_out_ticks"] == {"b": b_off, "c": 30}  # c: ticks 10-39
+    assert stats["step_timeouts"] == 1  # only b's first: c's token went before its deadline
 
     world = World(WorldConfig(seed=2))
     for r, x in (("a", -2.0), ("b", 0.0), ("c", 2.0)):
@@ -561,7 +565,7 @@ def test_lockstep_steps_without_a_silent_or_vanished_agent(tmp_path, router, ses
     for k in range(40):
         frames_equal(listener.truth[k], world)
         cmds = {"a": command(0, k)}
-        if not 5 <= k <= 7:
+        if not 5 <= k < 5 + b_off:
             cmds["b"] = command(1, k)
         if k < 10:
             cmds["c"] = command(2, k)
