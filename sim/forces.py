@@ -52,12 +52,12 @@ def body_wrenches(effectiveness: Array, u: Array) -> Array:
     -------
     (R, 6) array ``[F; M]`` in each body frame (N, N m).
     """
-    return np.einsum("rij,rj->ri", effectiveness, u)
+    return np.matmul(effectiveness, u[:, :, None])[:, :, 0]  # einsum's dispatch costs more
 
 
 def clip_commands(u: Array) -> Array:
     """Rotor commands bounded to ``|u| <= 1`` (the world enforces it, not the caller)."""
-    return np.clip(u, -1.0, 1.0)
+    return np.minimum(np.maximum(u, -1.0), 1.0)  # np.clip's dispatch costs more
 
 
 def lag_gain(dt_s: float, time_constant_s: float | None) -> float:

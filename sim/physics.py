@@ -4,12 +4,27 @@ and the physics of one control period.
 :class:`Physics` knows bodies only as :class:`sim.bodies.Body` records and rows:
 the ``k``-th free body in MuJoCo's body order owns ``qpos[7k : 7k + 7]`` and
 ``qvel[6k : 6k + 6]`` (views :attr:`Physics.qpos7`, :attr:`Physics.qvel6`,
-refreshed after every recompile). Rotor forces enter as the free joint's
-generalised force (:mod:`sim.forces`).
+refreshed after every recompile).
+
+Rotor forces: each robot's wrench ``A u`` enters as its free joint's generalised
+force, the moment in body axes (exact: a free joint's rotational dofs are in the
+body frame), the force rotated into the world and held over the control period
+at the attitude the robot has at the period's middle step (the period's start
+turned by ``omega (k - 1) dt / 2``, to first order). Against rotating it at
+every physics step (what this world did before), a robot spinning up to 6 rad/s
+while flying 0.7 m in 5 s ends 7 um apart (2 mm without the mid-period turn);
+see benchmarks/README.md. With a held force a period is ``mj_step1``,
+``mj_step2`` and one ``mj_step(..., nstep=k - 1)`` call (bit-identical to
+``k - 1`` split steps) when no bodies may touch in it (their bounding spheres
+farther apart than they can close in one period); otherwise every step is
+split to note the contacts on the velocities before they act. Motor lag and
+cabin drag change the wrench within the period: then every step is split and
+the force rotated at each.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
 
 import mujoco
@@ -17,12 +32,30 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cobot import so3
-from sim import forces, mjcf
+from sim import coupling, forces, mjcf
 from sim.api import FREE_KINDS
-from sim.bodies import SPAWN_PENETRATION_TOL_M, Body, Crew
+from sim.bodies import SPAWN_PENETRATION_TOL_M, Body, Crew, DockFrame
 from sim.config import WorldConfig
 
 Array = NDArray[np.float64]
+
+#: Acceleration bound of any body outside contacts for the touch test (m/s^2): rotors
+#: give a Space CoBot about 1.3 m/s^2, a stack turning at 3 rad/s its members 4.5 m/s^2
+#: 0.5 m out. Only the contact episodes' bookkeeping relies on it (a touch it missed
+#: is still simulated, and noted at the next period's first step).
+TOUCH_ACCEL_M_S2 = 10.0
+#: Periods the touch test looks ahead at once.
+TOUCH_LOOKAHEAD = 5
+#: Extra distance the touch test keeps (m).
+TOUCH_MARGIN_M = 0.01
+#: Below this many bodies the touch test compares every pair (cheaper than a sweep).
+_DENSE_TOUCH = 24
+# the cross product w x f as the outer products w_j f_k (B, 9) times Levi-Civita's
+# symbol (cheaper than np.cross for a few rows)
+_EPS = np.zeros((3, 3, 3))
+_EPS[0, 1, 2] = _EPS[1, 2, 0] = _EPS[2, 0, 1] = 1.0
+_EPS[0, 2, 1] = _EPS[2, 1, 0] = _EPS[1, 0, 2] = -1.0
+_EPS9T = np.ascontiguousarray(_EPS.reshape(3, 9).T)
 
 
 class Physics:
@@ -40,12 +73,18 @@ class Physics:
         self.data = mujoco.MjData(self.model)
         self.welds: dict[frozenset[str], str] = {}  # body pair -> weld name
         self.lag_gain = forces.lag_gain(config.physics_dt_s, config.motor_time_constant_s)
+        self._substeps, self._dt = config.substeps, config.physics_dt_s
+        # the mid-period step's start: the held force turns by omega times this
+        self._tau = 0.5 * (self._substeps - 1) * self._dt
+        self._stepwise_only = self.lag_gain < 1.0 or config.cabin_drag is not None
         self.u_rotor = np.zeros((0, 0))  # rotor state after clip and lag, (B, N_max)
-        self.layout({}, {})
+        self.layout({}, {}, {})
 
     # ------------------------------------------------------------------ layout
 
-    def layout(self, bodies: Mapping[str, Body], crew: Mapping[str, Crew]) -> None:
+    def layout(
+        self, bodies: Mapping[str, Body], crew: Mapping[str, Crew], docks: Mapping[str, DockFrame]
+    ) -> None:
         """Refresh MuJoCo addresses and the per-row arrays after a (re)compile.
 
         Free bodies own the joints: the ``k``-th in body order owns qpos
@@ -80,7 +119,6 @@ class Physics:
         self.qpos7 = d.qpos.reshape(n, 7)
         self.qvel6 = d.qvel.reshape(n, 6)
         self.xmat = d.xmat[self.body_sel].reshape(n, 3, 3)
-        self.qfrc = d.qfrc_applied.reshape(n, 6)
         self.cvel = d.cvel[self.body_sel]
         d.qfrc_applied[:] = 0.0
         d.xfrc_applied[:] = 0.0
@@ -89,14 +127,102 @@ class Physics:
             self.bid_name[b.bid] = b.body_id
         for cid, c in crew.items():
             c.mocap = int(m.body_mocapid[bodies[cid].bid])
+        self.qfrc = d.qfrc_applied.reshape(n, 6)
+        self._badqacc = d.warning[mujoco.mjtWarning.mjWARN_BADQACC]  # a live view
+        self._touch_layout(order, bodies, crew, docks)
+
+    def _touch_layout(
+        self,
+        order: Sequence[Body],
+        bodies: Mapping[str, Body],
+        crew: Mapping[str, Crew],
+        docks: Mapping[str, DockFrame],
+    ) -> None:
+        """Bounding spheres of every body that can touch another: free rows first
+        (about the centre of mass), then crew, then docks; the pairs that cannot."""
+        radius = [
+            math.hypot(b.radius_m, b.height_m / 2 if b.shape == "cylinder" else 0.0)
+            + float(np.linalg.norm(b.com_m))
+            for b in order
+        ]
+        self._crew_order = list(crew.values())
+        radius += [bodies[c].radius_m for c in crew]
+        self._crew_speed = np.array([c.max_speed_m_s for c in crew.values()])
+        dock_centre = []
+        for dock_id, f in docks.items():
+            b = bodies[dock_id]
+            radius.append(math.sqrt(2 * b.radius_m**2 + (b.height_m / 2) ** 2))
+            dock_centre.append(f.position_m - so3.quat_to_rot(f.quat_wxyz)[:, 2] * b.height_m / 2)
+        n_free, n = len(order), len(radius)
+        self._touch_r = np.array(radius)
+        self._dock_centre = np.array(dock_centre).reshape(-1, 3)
+        index = {b.body_id: k for k, b in enumerate(order)}
+        index.update({c: n_free + i for i, c in enumerate(crew)})
+        index.update({d: n_free + len(crew) + i for i, d in enumerate(docks)})
+        never = np.eye(n, dtype=bool)
+        never[n_free:, n_free:] = True  # crew and docks never touch each other
+        for pair in self.welds:  # welded: MuJoCo excludes their contacts
+            i, j = (index[x] for x in pair)
+            never[i, j] = never[j, i] = True
+        self._touch_never = never
+        self._touch_free = 0  # periods known free of touches
+
+    def may_touch(self, period_s: float) -> bool:
+        """Whether two bodies might touch within the next ``period_s``: some pair's
+        bounding spheres are within what they can close in that time (speeds now,
+        crew at their path's fastest, :data:`TOUCH_ACCEL_M_S2`, :data:`TOUCH_MARGIN_M`).
+
+        Looks :data:`TOUCH_LOOKAHEAD` periods ahead at once: when nobody can touch
+        in that time, the next calls answer False without looking (until a
+        recompile, which every coupling, uncoupling, add and remove makes).
+        """
+        if self._touch_free > 0:
+            self._touch_free -= 1
+            return False
+        n = len(self._touch_r)
+        if n < 2:
+            return False
+        n_free = len(self.order)
+        centre = np.empty((n, 3))
+        centre[:n_free] = self.qpos7[:, :3]
+        speed = np.zeros(n)
+        speed[:n_free] = np.sqrt((self.qvel6[:, :3] ** 2).sum(axis=1))
+        n_crew = len(self._crew_order)
+        for i, c in enumerate(self._crew_order):
+            centre[n_free + i] = self.data.mocap_pos[c.mocap]
+        speed[n_free : n_free + n_crew] = self._crew_speed
+        centre[n_free + n_crew :] = self._dock_centre
+        if not self._within(centre, speed, TOUCH_LOOKAHEAD * period_s):
+            self._touch_free = TOUCH_LOOKAHEAD - 1
+            return False
+        return self._within(centre, speed, period_s)
+
+    def _within(self, centre: Array, speed: Array, horizon_s: float) -> bool:
+        """Whether some pair that may touch is within what it can close in ``horizon_s``."""
+        grown = self._touch_r + speed * horizon_s  # each sphere grown by its travel
+        extra = TOUCH_ACCEL_M_S2 * horizon_s * horizon_s + TOUCH_MARGIN_M
+        if len(centre) < _DENSE_TOUCH:
+            rel = centre[:, None, :] - centre[None, :, :]
+            gap = np.sqrt((rel * rel).sum(axis=2)) - (grown[:, None] + grown[None, :])
+            return bool(((gap <= extra) & ~self._touch_never).any())
+        pairs = coupling.near_pairs(centre, 2.0 * float(grown.max()) + extra)
+        if not len(pairs):  # the common case: one sweep, nobody near
+            return False
+        i, j = pairs[:, 0], pairs[:, 1]
+        gap = np.sqrt(((centre[i] - centre[j]) ** 2).sum(axis=1)) - grown[i] - grown[j]
+        return bool(((gap <= extra) & ~self._touch_never[i, j]).any())
 
     def recompile(
-        self, bodies: Mapping[str, Body], crew: Mapping[str, Crew], t_s: float
+        self,
+        bodies: Mapping[str, Body],
+        crew: Mapping[str, Crew],
+        docks: Mapping[str, DockFrame],
+        t_s: float,
     ) -> dict[str, int]:
         """Recompile the spec keeping every body's state; returns the rows before."""
         old_row, old_u = dict(self.row), self.u_rotor
         self.model, self.data = self.spec.recompile(self.model, self.data)
-        self.layout(bodies, crew)
+        self.layout(bodies, crew, docks)
         for bid, k in self.row.items():
             ko = old_row.get(bid)
             if ko is None:
@@ -246,58 +372,90 @@ class Physics:
     ) -> tuple[Array, bool]:
         """The physics of one control period holding ``u_cmd`` (B, N_max). Hot path.
 
-        Per physics step: crew to their path's point, ``mj_step1`` (poses, velocities
-        and contacts of this step; ``on_contact`` is called when there are any, judged
-        on the velocities before the contact acts), the rotor wrenches (force rotated
-        into the world with this step's attitude, moment in body axes), drag,
-        ``mj_step2``.
+        Per split physics step: crew to their path's point, ``mj_step1`` (poses,
+        velocities and contacts of this step; ``on_contact`` is called when there
+        are any, judged on the velocities before the contact acts), the wrenches,
+        drag, ``mj_step2``. Without lag and drag the force is held at the
+        mid-period attitude, and when no bodies may touch, the steps after the
+        first are one ``mj_step(..., nstep=k - 1)`` call.
 
         Returns
         -------
         ``(shaft, diverged)``: (B, N) mean ``|u|^1.5`` of each rotor over the period,
         and whether MuJoCo warned of a bad acceleration (it reset the state).
         """
+        warnings_before = self._badqacc.number
+        if self._stepwise_only:
+            shaft = self._stepwise(u_cmd, crew, t0_s, on_contact)
+            return shaft, self._badqacc.number > warnings_before
         m, d = self.model, self.data
-        n = len(self.order)
-        gen, xfrc = self.qfrc, self.data.xfrc_applied
-        sel, view = self.body_sel, self.body_view
-        rot = self.xmat
-        a_com = self.a_com
+        substeps, dt = self._substeps, self._dt
+        self.u_rotor = u_cmd
+        wrench = forces.body_wrenches(self.a_com, u_cmd)
+        gen = self.qfrc
+        gen[:, 3:] = wrench[:, 3:]  # body-frame moment: constant over the period
+        f = wrench[:, :3]
+        w = self.qvel6[:, 3:]
+        # the force turned by omega tau, tau the mid-period step's start (first order)
+        f_mid = np.matmul((w[:, :, None] * f[:, None, :]).reshape(-1, 9), _EPS9T)
+        f_mid *= self._tau
+        f_mid += f
+        fast = not self.may_touch(self.config.control_period_s)
+        for s in range(1 if fast else substeps):
+            for c in crew:
+                # nothing can touch on the fast path: the crew's path only matters
+                # where the period ends
+                t = t0_s + ((substeps - 1) if fast else s) * dt
+                d.mocap_pos[c.mocap] = c.at(t)[0]
+            mujoco.mj_step1(m, d)
+            if d.ncon:
+                on_contact(m, d)
+            if s == 0:  # the attitude at the period's start
+                np.matmul(self.rotations(), f_mid[:, :, None], out=gen[:, :3, None])
+            mujoco.mj_step2(m, d)
+        if fast and substeps > 1:
+            mujoco.mj_step(m, d, nstep=substeps - 1)
+        a = np.abs(u_cmd)
+        return a * np.sqrt(a), self._badqacc.number > warnings_before  # |u|^1.5
+
+    def _stepwise(
+        self,
+        u_cmd: Array,
+        crew: Sequence[Crew],
+        t0_s: float,
+        on_contact: Callable[[mujoco.MjModel, mujoco.MjData], None],
+    ) -> Array:
+        """The period one physics step at a time with the wrench of every step (motor
+        lag, cabin drag), the force rotated with each step's attitude. Hot path.
+        Returns the mean ``|u|^1.5`` of the rotors over the period."""
+        m, d = self.model, self.data
+        gen, xfrc, sel, view = self.qfrc, d.xfrc_applied, self.body_sel, self.body_view
         drag = self.config.cabin_drag
         lagged = self.lag_gain < 1.0
-        substeps = self.config.substeps
-        shaft = None
-        if not lagged:
-            self.u_rotor = u_cmd
-            wrench = forces.body_wrenches(a_com, u_cmd)
-            gen[:, 3:] = wrench[:, 3:]  # body-frame moment: constant over the period
-        else:
+        substeps, dt = self.config.substeps, self.config.physics_dt_s
+        if lagged:
             shaft = np.zeros_like(u_cmd)
-        dt = self.config.physics_dt_s
-        warnings_before = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
+        else:
+            self.u_rotor = u_cmd
+            wrench = forces.body_wrenches(self.a_com, u_cmd)
+            gen[:, 3:] = wrench[:, 3:]
+            a = np.abs(u_cmd)
+            shaft = a * np.sqrt(a)
         for s in range(substeps):
             for c in crew:
                 d.mocap_pos[c.mocap] = c.at(t0_s + s * dt)[0]
             mujoco.mj_step1(m, d)
             if d.ncon:
                 on_contact(m, d)
-            if not view:
-                rot = d.xmat[sel].reshape(n, 3, 3)
             if lagged:
                 self.u_rotor = self.u_rotor + self.lag_gain * (u_cmd - self.u_rotor)
-                wrench = forces.body_wrenches(a_com, self.u_rotor)
+                wrench = forces.body_wrenches(self.a_com, self.u_rotor)
                 gen[:, 3:] = wrench[:, 3:]
                 a = np.abs(self.u_rotor)
                 shaft += a * np.sqrt(a)
-            np.einsum("bij,bj->bi", rot, wrench[:, :3], out=gen[:, :3])
+            np.matmul(self.rotations(), wrench[:, :3, None], out=gen[:, :3, None])
             if drag is not None:
                 cvel = self.cvel if view else d.cvel[sel]
                 xfrc[sel] = forces.drag_wrenches(cvel, drag)
             mujoco.mj_step2(m, d)
-        diverged = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > warnings_before
-        if shaft is None:
-            a = np.abs(u_cmd)
-            shaft = a * np.sqrt(a)  # |u|^1.5, cheaper than a power
-        else:
-            shaft /= substeps
-        return shaft, diverged
+        return shaft / substeps if lagged else shaft

@@ -951,14 +951,14 @@ class World:
         self._links.pop(key, None)
 
     def _recompile(self) -> None:
-        old_row = self._ph.recompile(self._bodies, self._crew, self.time_s)
+        old_row = self._ph.recompile(self._bodies, self._crew, self._docks, self.time_s)
         self._relayout(keep_from=old_row)
 
     def _relayout(self, keep_from: Mapping[str, int] | None = None) -> None:
         """After a (re)compile: the rooms' rows and tables (``keep_from``: the rows
         before, whose battery states carry over)."""
         if keep_from is None:
-            self._ph.layout(self._bodies, self._crew)
+            self._ph.layout(self._bodies, self._crew, self._docks)
         order = [self._bodies[b] for b in self._ph.order]
         self._robots = [b.body_id for b in self._bodies.values() if b.kind == "robot"]
         self._kind_of = {b.body_id: b.kind for b in self._bodies.values()}
