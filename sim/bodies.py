@@ -17,10 +17,11 @@ from numpy.typing import ArrayLike, NDArray
 from cobot import so3
 from cobot.path import path_state
 from cobot.scenario import ID_RE
+from cobot.state import RigidBodyState
 from cobot.vec3 import V3
 from cobot.vehicle import MassProperties, Port, Vehicle
-from sim import battery, coupling
-from sim.api import DOCK_PORT, PAYLOAD_PORT, SensedObstacle
+from sim import battery, coupling, mjcf
+from sim.api import DOCK_PORT, PAYLOAD_PORT, BodyInfo, SensedObstacle
 from sim.config import ModuleBox, WorldConfig
 
 Array = NDArray[np.float64]
@@ -136,6 +137,43 @@ def sense_crew(
             for j in order
         )
     return out
+
+
+def body_info(b: Body, attached_to: tuple[str, ...]) -> BodyInfo:
+    """The description of a body (``attached_to``: the bodies welded to it)."""
+    return BodyInfo(
+        b.body_id,
+        b.kind,
+        b.mass.mass_kg,
+        b.shape,
+        b.radius_m,
+        b.height_m,
+        0 if b.vehicle is None else b.vehicle.n_rotors,
+        attached_to,
+        tuple(p.name for p in b.ports),
+        b.mass_declared,
+    )
+
+
+def start_state(
+    body: Body, state: tuple[ArrayLike, ArrayLike, ArrayLike, ArrayLike], module: ModuleBox
+) -> RigidBodyState:
+    """A new free body's checked start state from ``(position, velocity, quat, omega)``:
+    a ValueError naming the body for a bad pose or an envelope outside ``module``."""
+    what = f"{body.kind} {body.body_id!r}"
+    try:
+        s = RigidBodyState(*state)
+    except ValueError as exc:
+        raise ValueError(f"{what}: {exc}") from None
+    ext = mjcf.envelope_half_extents(body.shape, body.radius_m, body.height_m, s.rotation)
+    lo, hi = np.asarray(module.min_m), np.asarray(module.max_m)
+    if np.any(s.position_m - ext < lo) or np.any(s.position_m + ext > hi):
+        raise ValueError(
+            f"{what}: its envelope at {s.position_m.tolist()} (half-extents "
+            f"{np.round(ext, 3).tolist()} m) reaches outside the module "
+            f"{list(module.min_m)}..{list(module.max_m)}"
+        )
+    return s
 
 
 def robot_body(

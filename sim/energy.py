@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sim import battery, coupling
-from sim.api import ChargeShare, Stack
+from sim.api import ChargeShare, DockState, Stack
 
 Array = NDArray[np.float64]
 
@@ -44,6 +44,34 @@ class DockAccount:
     loss_w: float = 0.0
     consumed_w: float = 0.0
     shares: tuple[ChargeShare, ...] = ()
+
+    def state(
+        self,
+        dock_id: str,
+        port_position_m: Array,
+        port_axis: Array,
+        armed: bool,
+        occupants: tuple[str, ...],
+    ) -> DockState:
+        """The dock's :class:`sim.api.DockState` with its port, armed flag and occupants."""
+        return DockState(
+            dock_id,
+            tuple(map(float, port_position_m)),  # type: ignore[arg-type]
+            tuple(map(float, port_axis)),  # type: ignore[arg-type]
+            self.rated_power_w,
+            self.link_efficiency,
+            self.power_on,
+            armed,
+            occupants,
+            self.supplied_w,
+            self.loss_w,
+            self.consumed_w,
+            self.shares,
+            self.supplied_j,
+            self.stored_j,
+            self.lost_j,
+            self.consumed_j,
+        )
 
 
 class EnergyAccounts:

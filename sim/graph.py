@@ -10,12 +10,28 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
 
+import numpy as np
+
+from cobot import so3
+from cobot.state import RigidBodyState
 from sim import coupling
 from sim.api import Link, Stack
 
 
 def _link_order(x: Link) -> tuple[str, str]:
     return (x.body_a, x.body_b)
+
+
+def link_of(
+    port_a: tuple[str, str], port_b: tuple[str, str], a: RigidBodyState, b: RigidBodyState
+) -> Link:
+    """The link of two ports ``(body, port)`` (``body_a < body_b``), from the bodies'
+    states now: ``b``'s body frame in ``a``'s, which the weld then holds."""
+    rel_pos = a.rotation.T @ (b.position_m - a.position_m)
+    rel_q = so3.quat_mul(a.quat_wxyz * np.array([1.0, -1.0, -1.0, -1.0]), b.quat_wxyz)
+    rel_q = rel_q / np.linalg.norm(rel_q)
+    pos, quat = tuple(map(float, rel_pos)), tuple(map(float, rel_q))
+    return Link(*port_a, *port_b, pos, quat)  # type: ignore[arg-type]
 
 
 def stack_map(kind_of: Mapping[str, str], links: Iterable[Link]) -> dict[str, Stack]:

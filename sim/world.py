@@ -92,6 +92,7 @@ from sim.bodies import (
     Body,
     Crew,
     DockFrame,
+    body_info,
     check_crew_path,
     check_dock_box,
     crew_body,
@@ -101,11 +102,12 @@ from sim.bodies import (
     payload_body,
     robot_body,
     sense_crew,
+    start_state,
 )
 from sim.config import WorldConfig
 from sim.contacts import ContactEpisodes
 from sim.energy import DockAccount, EnergyAccounts
-from sim.graph import split_stack, stack_map
+from sim.graph import link_of, split_stack, stack_map
 from sim.physics import Physics
 from sim.ports import PortOwner, PortTable
 from sim.sensors import NoiseDraws, SensorReading, StateBatch, apply_noise, robot_key
@@ -212,21 +214,7 @@ class World:
 
     def bodies(self) -> tuple[BodyInfo, ...]:
         """Every body in the world, in the order they were added."""
-        return tuple(
-            BodyInfo(
-                b.body_id,
-                b.kind,
-                b.mass.mass_kg,
-                b.shape,
-                b.radius_m,
-                b.height_m,
-                0 if b.vehicle is None else b.vehicle.n_rotors,
-                self.attached_to(b.body_id),
-                tuple(p.name for p in b.ports),
-                b.mass_declared,
-            )
-            for b in self._bodies.values()
-        )
+        return tuple(body_info(b, self.attached_to(b.body_id)) for b in self._bodies.values())
 
     def vehicle(self, robot_id: str) -> Vehicle:
         """The vehicle model a robot was added with."""
@@ -461,27 +449,9 @@ class World:
     def dock(self, dock_id: str) -> DockState:
         """A dock's configuration, the last period's flow and its energy accounts."""
         d = self._dock(dock_id)
-        e = self._energy.docks[dock_id]
         st = self._stack_map().get(dock_id)
         occupants = () if st is None else tuple(m for m in st.members if m != dock_id)
-        return DockState(
-            dock_id,
-            tuple(map(float, d.position_m)),  # type: ignore[arg-type]
-            tuple(map(float, d.axis)),  # type: ignore[arg-type]
-            e.rated_power_w,
-            e.link_efficiency,
-            e.power_on,
-            d.armed,
-            occupants,
-            e.supplied_w,
-            e.loss_w,
-            e.consumed_w,
-            e.shares,
-            e.supplied_j,
-            e.stored_j,
-            e.lost_j,
-            e.consumed_j,
-        )
+        return self._energy.docks[dock_id].state(dock_id, d.position_m, d.axis, d.armed, occupants)
 
     # ------------------------------------------------------- the coupling graph
 
@@ -703,11 +673,7 @@ class World:
         v, w = coupling.inelastic_join(
             masses, q7[:, :3], rot, inertia, v6[:, :3], v6[:, 3:], fixed=anchored
         )
-        ta, tb = self.truth(a), self.truth(b)
-        rel_pos = ta.rotation.T @ (tb.position_m - ta.position_m)
-        rel_q = so3.quat_mul(ta.quat_wxyz * np.array([1.0, -1.0, -1.0, -1.0]), tb.quat_wxyz)
-        rel_q = rel_q / np.linalg.norm(rel_q)
-        link = Link(a, pa, b, pb, tuple(map(float, rel_pos)), tuple(map(float, rel_q)))  # type: ignore[arg-type]
+        link = link_of((a, pa), (b, pb), self.truth(a), self.truth(b))
         self._add_weld(a, b)
         self._links[frozenset((a, b))] = link
         self._recompile()
@@ -900,18 +866,8 @@ class World:
     ) -> None:
         what = f"{body.kind} {body.body_id!r}"
         self._check_new_id(body.body_id, what)
-        try:
-            state = RigidBodyState(position_m, velocity_m_s, quat_wxyz, omega_rad_s)
-        except ValueError as exc:
-            raise ValueError(f"{what}: {exc}") from None
-        ext = mjcf.envelope_half_extents(body.shape, body.radius_m, body.height_m, state.rotation)
-        lo, hi = np.asarray(self._config.module.min_m), np.asarray(self._config.module.max_m)
-        if np.any(state.position_m - ext < lo) or np.any(state.position_m + ext > hi):
-            raise ValueError(
-                f"{what}: its envelope at {state.position_m.tolist()} (half-extents "
-                f"{np.round(ext, 3).tolist()} m) reaches outside the module "
-                f"{list(self._config.module.min_m)}..{list(self._config.module.max_m)}"
-            )
+        pose = (position_m, velocity_m_s, quat_wxyz, omega_rad_s)
+        state = start_state(body, pose, self._config.module)
         r, c = state.rotation, body.com_m
         com_position = state.position_m + r @ c
         com_velocity = state.velocity_m_s + r @ np.cross(state.omega_rad_s, c)
