@@ -69,8 +69,9 @@ class StackFollower:
     vehicle : its own vehicle (flown again when uncoupled).
     vehicles : the member vehicles as the world describes them (robots, and
         payloads whose mass is declared).
-    latest_allocation : the newest allocation heard for a stack id (a successor
-        takes over its goals).
+    latest_allocation : ``(stack_id, leader)`` -> the newest allocation heard for
+        that stack from that leader (a successor takes over the old leader's goals
+        only: another agent's allocation for the stack does not count).
     """
 
     def __init__(
@@ -78,7 +79,7 @@ class StackFollower:
         robot_id: str,
         vehicle: Vehicle,
         vehicles: Callable[[], dict[str, Vehicle | None]],
-        latest_allocation: Callable[[str], wire.StackAllocation | None],
+        latest_allocation: Callable[[str, str], wire.StackAllocation | None],
     ) -> None:
         self.robot_id = robot_id
         self.vehicle = vehicle
@@ -149,11 +150,11 @@ class StackFollower:
         return FollowOutcome(flight.view, took_over=took_over, seq_offset=offset)
 
     def _take_over(self, ap: Autopilot, coupling: wire.Coupling, old: str) -> int | None:
-        """Lead the stack: carry on with the last allocation's goals in our own frame.
-        Returns the goal-number offset that carries on the old leader's (None: no
-        allocation heard)."""
+        """Lead the stack: carry on with the old leader's last allocation's goals in our
+        own frame. Returns the goal-number offset that carries on the old leader's
+        (None: no allocation of it heard)."""
         self.takeovers += 1
-        last = self._latest(coupling.stack_id)
+        last = self._latest(coupling.stack_id, old)
         ap.hold()
         goals = [] if last is None else self._goals_of(coupling, last)
         for i, goal in enumerate(goals):

@@ -287,7 +287,10 @@ def test_the_follower_flies_a_stack_elects_and_takes_over_with_the_goal_numbers(
         ),
         goal_seq=5,
     )
-    follower = StackFollower("r2", own, lambda: vehicles, {"s1": last}.get)
+    # keyed by stack and the leader it claims: a successor asks for the old leader's
+    follower = StackFollower(
+        "r2", own, lambda: vehicles, lambda sid, leader: {("s1", "r1"): last}.get((sid, leader))
+    )
     both = frozenset({"r1", "r2"})
     out = follower.follow(flight, pair(), both, both)
     assert out.new_stack and out.view is flight.view and out.view is not None
