@@ -51,8 +51,10 @@ from numpy.typing import ArrayLike, NDArray
 
 from cobot import so3
 from sim import coupling, forces
+from sim.api import FREE_KINDS, WorldEvent
+from sim.bodies import Body
 from sim.config import WorldConfig
-from sim.world import FREE_KINDS, World, WorldEvent, _Body
+from sim.world import World
 
 Array = NDArray[np.float64]
 
@@ -148,7 +150,7 @@ class PlanarWorld(World):
 
     def _add(
         self,
-        body: _Body,
+        body: Body,
         position_m: ArrayLike,
         quat_wxyz: ArrayLike,
         velocity_m_s: ArrayLike,
@@ -214,7 +216,7 @@ class PlanarWorld(World):
             wall = pymunk.Segment(space.static_body, a, b, t)
             wall.friction, wall.elasticity = 0.0, 0.0
             space.add(wall)
-        edges = [tuple(sorted(k)) for k in self._welds]
+        edges = [tuple(sorted(k)) for k in self._ph.welds]
         grouped = coupling.components(self._bodies, edges)  # type: ignore[arg-type]
         in_group = {m for g in grouped for m in g}
         groups = grouped + [(b,) for b in self._bodies if b not in in_group]
@@ -224,16 +226,16 @@ class PlanarWorld(World):
                 for m in g:
                     self._add_shapes(space, space.static_body, m, np.zeros(2))
                     if self._bodies[m].kind in FREE_KINDS:
-                        self._qvel6[self._row[m]] = 0.0
+                        self._ph.qvel6[self._ph.row[m]] = 0.0
                 continue
             free = [m for m in g if self._bodies[m].kind in FREE_KINDS]
             body, centre = self._group_body(free)
             space.add(body)
             for m in free:
                 self._add_shapes(space, body, m, centre)
-                rows.append(self._row[m])
+                rows.append(self._ph.row[m])
                 gidx.append(len(bodies))
-                local.append(self._qpos7[self._row[m], :2] - centre)
+                local.append(self._ph.qpos7[self._ph.row[m], :2] - centre)
             bodies.append(body)
         space.on_collision(_BODY_SHAPES, _BODY_SHAPES, pre_solve=self._on_touch)
         self._space = space
@@ -248,11 +250,11 @@ class PlanarWorld(World):
         self._g_rows = np.array(rows, dtype=np.intp)
         self._g_index = np.array(gidx, dtype=np.intp)
         self._g_local = np.array(local, dtype=float).reshape(-1, 2)
-        self._g_z = self._qpos7[self._g_rows, 2].copy()
-        self._g_q0 = self._qpos7[self._g_rows, 3:].copy()
+        self._g_z = self._ph.qpos7[self._g_rows, 2].copy()
+        self._g_q0 = self._ph.qpos7[self._g_rows, 3:].copy()
         self._g_rot0 = so3.quat_to_rot(self._g_q0).reshape(-1, 3, 3)
         self._g_up = self._g_rot0[:, 2, :].copy()  # R0^T e_z: the body-frame vertical
-        self._g_ids = [self._order[k] for k in rows]
+        self._g_ids = [self._ph.order[k] for k in rows]
         self._g_mass = np.array([self._bodies[m].mass.mass_kg for m in self._g_ids])
         old = self._g_slot
         was = getattr(self, "_g_over", np.zeros(0, dtype=bool))
@@ -269,17 +271,17 @@ class PlanarWorld(World):
 
     def _group_body(self, free: list[str]) -> tuple[pymunk.Body, Array]:
         """A merged pymunk body for these free bodies, and its centre (2,) in the world."""
-        k = np.array([self._row[m] for m in free], dtype=np.intp)
+        k = np.array([self._ph.row[m] for m in free], dtype=np.intp)
         mass = np.array([self._bodies[m].mass.mass_kg for m in free])
-        c, v = self._qpos7[k, :3], self._qvel6[k, :3]
-        rot = so3.quat_to_rot(self._qpos7[k, 3:]).reshape(-1, 3, 3)
+        c, v = self._ph.qpos7[k, :3], self._ph.qvel6[k, :3]
+        rot = so3.quat_to_rot(self._ph.qpos7[k, 3:]).reshape(-1, 3, 3)
         inertia = np.array([self._bodies[m].mass.inertia for m in free]).reshape(-1, 3, 3)
         j_world = np.einsum("bij,bjk,blk->bil", rot, inertia, rot)
         total = float(mass.sum())
         centre = (mass[:, None] * c[:, :2]).sum(axis=0) / total
         arm = c[:, :2] - centre
         moment = float((j_world[:, 2, 2] + mass * (arm * arm).sum(axis=1)).sum())
-        spin = np.einsum("bij,bj->bi", j_world, np.einsum("bij,bj->bi", rot, self._qvel6[k, 3:]))
+        spin = np.einsum("bij,bj->bi", j_world, np.einsum("bij,bj->bi", rot, self._ph.qvel6[k, 3:]))
         lz = float((mass * (arm[:, 0] * v[:, 1] - arm[:, 1] * v[:, 0]) + spin[:, 2]).sum())
         body = pymunk.Body(total, moment)
         body.position = (float(centre[0]), float(centre[1]))
@@ -299,9 +301,9 @@ class PlanarWorld(World):
             pts = [p + across, p - across, p - across + back, p + across + back]
             shape: pymunk.Shape = pymunk.Poly(body, [tuple(x - centre) for x in pts])
         else:
-            k = self._row[m]
-            rot = so3.quat_to_rot(self._qpos7[k, 3:])
-            origin = (self._qpos7[k, :3] - rot @ b.com_m)[:2] - centre
+            k = self._ph.row[m]
+            rot = so3.quat_to_rot(self._ph.qpos7[k, 3:])
+            origin = (self._ph.qpos7[k, :3] - rot @ b.com_m)[:2] - centre
             axis = rot[:2, 2]
             if b.shape == "sphere" or np.linalg.norm(axis) < _AXIS_TOL:
                 shape = pymunk.Circle(body, b.radius_m, tuple(origin))
@@ -321,14 +323,8 @@ class PlanarWorld(World):
         a, b = (self._shape_owner.get(s) for s in arbiter.shapes)
         if a is None or b is None or a == b:
             return
-        key = frozenset((a, b))
-        if key in self._touch:
-            return
-        self._touch.add(key)
-        last = self._contact_last.get(key)
-        if last is None or self._tick + 1 - last > self._gap_ticks:
-            # a new episode: judged on the state at the start of the period
-            self._touch_new.setdefault(key, self._contact_detail(*sorted(key)))
+        # a new episode is judged on the state at the start of the period
+        self._contacts.touching(((a, b),), self._tick + 1, self._contact_detail)
 
     # ------------------------------------------------------------- stepping
 
@@ -341,23 +337,23 @@ class PlanarWorld(World):
         """
         if self._dirty:
             self._build_space()
-        if self._any_empty:  # empty batteries: motors off
-            u_cmd = np.where((self._row_state["soc"] <= 0.0)[:, None], 0.0, u_cmd)
+        if self._energy.any_empty:  # empty batteries: motors off
+            u_cmd = np.where((self._energy.soc <= 0.0)[:, None], 0.0, u_cmd)
         cfg = self.config
-        lagged = self._lag_gain < 1.0
+        lagged = self._ph.lag_gain < 1.0
         shaft = np.zeros_like(u_cmd) if lagged else None
         if not lagged:
-            self._u_rotor = u_cmd
+            self._ph.u_rotor = u_cmd
         wf = wm = None
         loaded = False
         for _ in range(cfg.substeps):
             if lagged:
                 assert shaft is not None
-                self._u_rotor = self._u_rotor + self._lag_gain * (u_cmd - self._u_rotor)
-                a = np.abs(self._u_rotor)
+                self._ph.u_rotor = self._ph.u_rotor + self._ph.lag_gain * (u_cmd - self._ph.u_rotor)
+                a = np.abs(self._ph.u_rotor)
                 shaft += a * np.sqrt(a)
             if wf is None or lagged:
-                wf, wm = self._rotor_world(self._u_rotor)
+                wf, wm = self._rotor_world(self._ph.u_rotor)
                 loaded = bool(len(self._g_bodies)) and bool(wf.any() or wm.any())
                 if loaded:
                     self._group_loads(wf, wm)
@@ -367,7 +363,7 @@ class PlanarWorld(World):
         self._tick += 1
         self._sync()
         if wf is None:
-            wf, wm = self._rotor_world(self._u_rotor)
+            wf, wm = self._rotor_world(self._ph.u_rotor)
         assert wm is not None
         self._bearings(wf, wm, events)
         if shaft is None:
@@ -375,14 +371,14 @@ class PlanarWorld(World):
             shaft = a * np.sqrt(a)
         else:
             shaft /= cfg.substeps
-        self._update_batteries(shaft, events)
+        self._account_energy(shaft, events)
         self._check_couplings(events)
         self._finish_contacts(events)
 
     def _rotor_world(self, u: Array) -> tuple[Array, Array]:
         """Each free member's rotor force and moment in the world at its start yaw, (K, 3)
         each: the table turns them by the group's yaw since (z parts do not change)."""
-        w = forces.body_wrenches(self._a_com, u)[self._g_rows]
+        w = forces.body_wrenches(self._ph.a_com, u)[self._g_rows]
         return (np.einsum("kij,kj->ki", self._g_rot0, w[:, :3]),
                 np.einsum("kij,kj->ki", self._g_rot0, w[:, 3:]))  # fmt: skip
 
@@ -437,13 +433,13 @@ class PlanarWorld(World):
         lx, ly = self._g_local[:, 0], self._g_local[:, 1]
         ax, ay = c * lx - s * ly, s * lx + c * ly
         k = self._g_rows
-        q7, v6 = self._qpos7, self._qvel6
+        q7, v6 = self._ph.qpos7, self._ph.qvel6
         q7[k, 0], q7[k, 1], q7[k, 2] = rec[:, 1] + ax, rec[:, 2] + ay, self._g_z
         q7[k, 3:] = so3.quat_mul(yaw_of(th), self._g_q0)
         v6[k, 0], v6[k, 1], v6[k, 2] = rec[:, 3] - w * ay, rec[:, 4] + w * ax, 0.0
         v6[k, 3:] = w[:, None] * self._g_up
         # the mirror's frames for the coupling check's broad phase
-        mujoco.mj_kinematics(self._model, self._data)
+        mujoco.mj_kinematics(self._ph.model, self._ph.data)
 
     def _bearings(self, wf: Array, wm: Array, events: list[WorldEvent]) -> None:
         """Each member's bearing load from its rotors and weight (kept as arrays, read
