@@ -923,12 +923,20 @@ def test_every_process_of_a_fleet_run_stops_cleanly_on_sigterm(tmp_path, no_orph
     args = ("--json", str(out_json), "--rerun", f"save:{rrd}")
     with cobot_run(tmp_path, scenario, *args, preexec_fn=_ignore_sigint) as proc:
         agent_log = tmp_path / "logs" / "agent-cobot1.log"
+        observer_log = tmp_path / "logs" / "observer.log"
 
         def working() -> bool:
             assert proc.poll() is None, (tmp_path / "run.out").read_text()
-            return agent_log.exists() and "accepted" in agent_log.read_text()
+            # the observer starts last: a SIGTERM before its ready line finds it still
+            # importing Rerun, before its shell holds the signal (nothing to stop cleanly)
+            return (
+                agent_log.exists()
+                and "accepted" in agent_log.read_text()
+                and observer_log.exists()
+                and "cobot observe: ready" in observer_log.read_text()
+            )
 
-        wait_for(working, 120.0, "the robot to accept the fleet's task")
+        wait_for(working, 120.0, "the robot to accept the fleet's task and the observer")
         kids = descendants(proc.pid)
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(60) == 143, (tmp_path / "run.out").read_text()
