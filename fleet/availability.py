@@ -25,6 +25,7 @@ def unavailable(
     freed_at_s: float,
     picture: Picture,
     charge_task: Callable[[], str | None],
+    energy: str | None = None,
 ) -> str | None:
     """Why the robot of ``info`` cannot be bid on for ``task`` (None: it can).
 
@@ -40,6 +41,8 @@ def unavailable(
     freed_at_s : when the fleet last uncoupled it (wall s; -inf: never).
     picture : the world (its couplings, for a transport).
     charge_task : its open charge task, if any (asked last: a ledger query).
+    energy : why its battery keeps it from client work (the keep-alive's level:
+        charge, alarm, stranded; None: it may work).
     """
     robot_id = info.robot_id
     if not info.present:
@@ -75,6 +78,8 @@ def unavailable(
     soc = st.battery_soc
     if kind != "dock" and soc is not None and soc < options.charge_below_soc:
         return f"battery low ({soc:.2f} < {options.charge_below_soc:.2f})"
+    if kind != "dock" and energy is not None:
+        return energy
     if kind != "dock" and charge_task() is not None:
         return "waiting to charge"
     return None

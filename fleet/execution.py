@@ -14,10 +14,10 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
-from typing import Any
+from typing import Any, Protocol
 
 from cobot import net, wire
 from fleet import plan
@@ -65,6 +65,8 @@ class Execution:
     started: bool = False  # a primitive was accepted (the task is active)
     helper: str | None = None  # a two-robot transport's second robot (the task's is the leader)
     seqs: dict[str, int] = field(default_factory=dict)  # robot -> newest goal number of ours
+    limit_s: float | None = None  # the current goal's time limit (its planned time), sim s
+    overruns: int = 0  # goals of this task that went over their limit and were sent again
     # not persisted
     next_try_wall_s: float = 0.0
     last_track_s: float | None = None  # sim time of the last re-aim check (robot's clock)
@@ -97,6 +99,8 @@ class Execution:
             "started": self.started,
             "helper": self.helper,
             "seqs": dict(self.seqs),
+            "limit_s": self.limit_s,
+            "overruns": self.overruns,
         }
 
     @staticmethod
@@ -114,6 +118,8 @@ class Execution:
             started=bool(d.get("started", False)),
             helper=d.get("helper"),
             seqs={str(k): int(v) for k, v in dict(d.get("seqs") or {}).items()},
+            limit_s=d.get("limit_s"),
+            overruns=int(d.get("overruns", 0)),
         )
 
 
@@ -127,6 +133,27 @@ class PutBack(Exception):
 
 class Retry(Exception):
     """Nothing decided yet (no answer, no free dock): try the step again shortly."""
+
+
+class LegLimits(Protocol):
+    """Time limits of legs from their planned time (:class:`fleet.keepalive.KeepAlive`)."""
+
+    def leg_limit_s(
+        self,
+        robot_id: str,
+        from_m: Sequence[float],
+        to_m: Sequence[float],
+        max_speed_m_s: float | None = None,
+        load_kg: float = 0.0,
+        extra_s: float = 0.0,
+    ) -> float | None: ...
+
+
+#: A goal over its time limit is sent again this many times, then the task fails (a
+#: charge goes back to the queue: re-planned, maybe at the other dock).
+MAX_OVERRUNS = 2
+#: What a dock or undock primitive takes besides its leg: align, last leg, confirm (s).
+DOCKING_EXTRA_S = 40.0
 
 
 def robots_of(task: wire.FleetTask, ex: Execution | None) -> list[str]:
@@ -217,6 +244,8 @@ class Executor:
         self.save = save
         self.counters = counters
         self.monotonic = monotonic
+        #: step limits from the planned leg time (None: ``step_timeout_s`` for all)
+        self.limits: LegLimits | None = None
         self.SEND: dict[str, Callable[[_Turn], None]] = {
             "goto": self._send_goal,
             "carry": self._send_goal,
@@ -299,17 +328,18 @@ class Executor:
     def _step(self, task: wire.FleetTask, ex: Execution, st: wire.Status | None) -> None:
         step = ex.step
         assert step is not None
-        o = self.options
         sim_now = None if st is None else st.time_s
-        if ex.phase != Phase.SEND and ex.t0_s is not None and sim_now is not None:
-            if step.op != "charge" and sim_now - ex.t0_s > o.step_timeout_s:
-                raise StepFailed(f"{ex.label()} took more than {o.step_timeout_s:g} s")
         turn = _Turn(task, ex, st, step, step_robot(task, ex), sim_now, self.save)
+        if ex.phase != Phase.SEND and ex.t0_s is not None and sim_now is not None:
+            if step.op != "charge" and self._over_limit(turn, sim_now - ex.t0_s):
+                return
         if ex.phase == Phase.SEND:
             send = self.SEND.get(step.op)
             if send is None:
                 raise StepFailed(f"unknown step {step.op!r}")
             send(turn)
+            if ex.phase in GOAL_PHASES and ex.step is step:
+                ex.limit_s = self._limit_s(turn)
             return
         if st is None:
             return
@@ -324,6 +354,46 @@ class Executor:
         follow = self.FOLLOW.get(ex.phase)
         if follow is not None:
             follow(turn, st)
+
+    def _over_limit(self, t: _Turn, elapsed_s: float) -> bool:
+        """A goal past its planned time limit is sent again (True: it was), up to
+        :data:`MAX_OVERRUNS` times; then a charge goes back to the queue and any other
+        task fails. ``step_timeout_s`` bounds every primitive."""
+        ex, o = t.ex, self.options
+        limit = o.step_timeout_s if ex.limit_s is None else min(ex.limit_s, o.step_timeout_s)
+        if elapsed_s <= limit:
+            return False
+        if ex.limit_s is not None and ex.overruns < MAX_OVERRUNS and ex.phase in GOAL_PHASES:
+            ex.overruns += 1
+            ex.phase, ex.limit_s = Phase.SEND, None
+            self.save(t.tid, ex, False)
+            log.warning(
+                "task %s: %s on %s over its %.0f s limit: sent again (%d of %d)",
+                t.tid, ex.label(), t.rid, limit, ex.overruns, MAX_OVERRUNS,
+            )  # fmt: skip
+            return True
+        why = f"{ex.label()} took more than {limit:.0f} s"
+        if t.task.kind == "dock" and t.task.source != "client":
+            raise PutBack(why)
+        raise StepFailed(why)
+
+    def _limit_s(self, t: _Turn) -> float | None:
+        """The sent goal's time limit from its planned leg (None: unknown)."""
+        if self.limits is None:
+            return None
+        step, pic = t.step, self.world.picture()
+        here = pic.robot(t.rid).position_m
+        if step.op in ("goto", "carry") and step.position_m is not None:
+            pay = pic.bodies.get(step.target_id or "") if step.op == "carry" else None
+            load = (pay.mass_kg or 0.0) if pay is not None else 0.0
+            return self.limits.leg_limit_s(t.rid, here, step.position_m, step.max_speed_m_s, load)
+        if step.op in ("dock", "undock"):
+            d = pic.docks.get(step.target_id or "")
+            b = pic.bodies.get(step.target_id or "")
+            to = d.port_position_m if d is not None else (b.position_m if b else here)
+            to = to if step.op == "dock" else here
+            return self.limits.leg_limit_s(t.rid, here, to, extra_s=DOCKING_EXTRA_S)
+        return None
 
     def _goal_reply(self, rid: str, req: wire.TaskRequest, what: str) -> wire.TaskReply:
         rep = self.robots.ask(rid, req)

@@ -81,8 +81,10 @@ import zenoh
 from cobot import net, wire
 from cobot.errors import UsageError
 from fleet.auction import Auctioneer, Award, Note, summary
-from fleet.availability import roster_entry, unavailable
+from fleet.availability import BUSY_MODES, roster_entry, unavailable
+from fleet.charging import ChargeParams
 from fleet.execution import Execution, Executor, Phase, PutBack, StepFailed, robots_of, step_robot
+from fleet.keepalive import PARK_PREFIX, Caretaker, KeepAlive
 from fleet.ledger import Ledger, LedgerError, RequestIdConflict
 from fleet.link import FleetLink, Robots, ZenohLink, declare_inbox, reason_of
 from fleet.options import FleetOptions, RobotInfo, Roster
@@ -193,6 +195,12 @@ class FleetManager:
             self.robots_link, self.world, o, self._save, self.counters, monotonic
         )
         self._exec: dict[str, Execution] = {}
+        # battery care, parking, the responsive wait, step limits (issue 11)
+        self.caretaker: Caretaker | None = None
+        if world.scenario is not None and world.picture.docks:  # nothing to keep clear else
+            keep = KeepAlive(world.scenario, ChargeParams(charge_to_soc=o.charge_to_soc))
+            self.caretaker = Caretaker(keep, self, monotonic, self.counters)
+            self.executor.limits = keep
         # (task, robot to tell to cancel it, dock to release, its owner): done by the dispatcher
         self._cleanup: list[tuple[str, str | None, str | None, str | None]] = []
         self._orphans: dict[str, set[str]] = {}  # robot that vanished -> tasks it had
@@ -430,6 +438,36 @@ class FleetManager:
         )
         return t
 
+    def execution_of(self, task_id: str) -> Execution | None:
+        with self._mu:
+            return self._exec.get(task_id)
+
+    def submit_own(self, body: wire.FleetTaskBody, source: str) -> wire.FleetTask:
+        """Store and publish one of the fleet's own tasks (a charge)."""
+        with self._mu:
+            t, _, ev = self.ledger.submit(
+                body, self.clock(), None, source=source, sim_time_s=self.world.sim_time_s
+            )
+            self._publish(ev)
+        self.wake()
+        return t
+
+    def robot_idle(self, robot_id: str) -> bool:
+        """Present, free of fleet work, not docked, stacked, faulty or empty; holding or
+        flying a parking move (it may be parked or moved aside)."""
+        info = self.roster.get(robot_id)
+        st = info.status
+        if not info.present or st is None or self._task_of(robot_id) is not None:
+            return False
+        if robot_id in self.world.battery_empty or robot_id in self._orphans:
+            return False
+        if st.mode in BUSY_MODES or st.stack_role != "none" or st.health == "fault":
+            return False
+        return st.goal_state != "active" or (st.task_id or "").startswith(PARK_PREFIX)
+
+    def task_of(self, robot_id: str) -> str | None:
+        return self._task_of(robot_id)
+
     def _task_of(self, robot_id: str) -> str | None:
         """The in-flight task of a robot (the leader's or the helper's of a pair)."""
         with self._mu:
@@ -539,6 +577,7 @@ class FleetManager:
             freed_at_s=self.auctioneer.freed_at.get(robot_id, -math.inf),
             picture=self.picture(),
             charge_task=lambda: self._open_charge_task(robot_id),
+            energy=None if self.caretaker is None else self.caretaker.keep.no_work(robot_id),
         )
 
     def _open_charge_task(self, robot_id: str) -> str | None:
@@ -550,11 +589,19 @@ class FleetManager:
     # -- charging
 
     def _battery_care(self) -> None:
+        """The keep-alive's battery care and parking (:class:`fleet.keepalive.Caretaker`),
+        and the operator's floor: an idle robot under ``--charge-below`` with no charge
+        task goes to the nearest free dock."""
         if self.monotonic() < self._battery_care_due:
             return
         self._battery_care_due = self.monotonic() + 1.0
-        if not any(d.alive for d in self.picture().docks.values()):
-            return  # no station to charge at: low robots just take no work
+        if any(d.alive for d in self.picture().docks.values()):
+            self._charge_floor()  # else no station to charge at: low robots take no work
+        if self.caretaker is not None:
+            self.caretaker.tick()
+
+    def _charge_floor(self) -> None:
+        """An idle robot under ``--charge-below`` with no charge task: to the nearest dock."""
         for rid in self.roster.ids():
             info = self.roster.get(rid)
             st = info.status
@@ -573,11 +620,7 @@ class FleetManager:
                 robot_id=rid,
                 charge_to_soc=self.options.charge_to_soc,
             )
-            with self._mu:
-                t, _, ev = self.ledger.submit(
-                    body, self.clock(), None, source="battery", sim_time_s=self.world.sim_time_s
-                )
-                self._publish(ev)
+            t = self.submit_own(body, "battery")
             self.counters["charge_tasks"] += 1
             log.info("robot %s at soc %.2f: charge task %s", rid, st.battery_soc, t.task_id)
 

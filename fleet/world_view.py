@@ -52,6 +52,8 @@ class ScenarioWorld:
     facts: WorldFacts
     crew: dict[str, Any] = field(default_factory=dict)  # id -> cobot.scenario.CrewSpec
     rule: plan.TransportRule = field(default_factory=plan.TransportRule)
+    #: the loaded scenario (parking, dock power, batteries: the keep-alive's facts)
+    scenario: Any = field(default=None, compare=False)
 
 
 def picture_from_scenario(path: str | Path) -> ScenarioWorld:
@@ -114,7 +116,7 @@ def picture_from_scenario(path: str | Path) -> ScenarioWorld:
         others=frozenset(crew),
         margin_m=margin or plan.robot_margin_m(BodyState("x", "robot", (0.0, 0.0, 0.0))),
     )
-    return ScenarioWorld(picture, facts, crew, rule)
+    return ScenarioWorld(picture, facts, crew, rule, scn)
 
 
 def body_from_info(b: wire.BodyInfo) -> BodyState:

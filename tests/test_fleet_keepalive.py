@@ -1,0 +1,275 @@
+"""The fleet's keep-alive in-process (issue 11): battery care from the charging plan,
+parking, the responsive wait (an idle robot in a dock's approach is moved and the
+docking robot gets in) and step limits from the planned leg time.
+
+The manager runs with a stand-in link whose robots fly a goto at once (the next
+describe shows them at its goal), and whose docking robot gets in only while no
+other robot's centre is inside the dock's approach (:mod:`fleet.parking`): the
+blocked approach of the issue's day."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from cobot import net, wire
+from fleet.charging import PRIORITY
+from fleet.execution import Phase
+from fleet.keepalive import PARK_PREFIX, remaining_route
+from fleet.ledger import Ledger
+from fleet.manager import FleetManager, FleetOptions, picture_from_scenario
+from fleet.plan import Step
+
+# dock1 on the floor at x=-3, y=-2 (axis +z): its approach runs up from the port
+SCENARIO = """
+name = "keepalive"
+[world]
+module_min_m = [-4.0, -3.5, -1.0]
+module_max_m = [4.0, 3.5, 2.5]
+battery_capacity_wh = 2.0
+[[docks]]
+id = "dock1"
+port_position_m = [-3.0, -2.0, -0.70]
+port_axis = [0.0, 0.0, 1.0]
+rated_power_w = 200.0
+[[robots]]
+id = "r1"
+position_m = [2.0, 1.0, 1.0]
+[[robots]]
+id = "r2"
+position_m = [-3.0, -2.0, 0.2]
+"""
+
+
+class MovingLink:
+    """Robots that bid, accept and fly gotos at once; a dock that reserves; a world
+    that describes the robots where they are. A robot's dock goal is reached only
+    while nobody else is inside that dock's approach."""
+
+    def __init__(self, positions: dict[str, tuple[float, float, float]]) -> None:
+        self.pos = dict(positions)
+        self.goals: dict[str, tuple[int, str | None, tuple[float, float, float] | None]] = {}
+        self.seq = dict.fromkeys(positions, 0)
+        self.sent: list[tuple[str, wire.TaskRequest]] = []
+        self.docks: list[tuple[str, str, str]] = []
+        self.holder: str | None = None
+        self.time_s = 10.0
+
+    def ask_many(self, reqs, timeout_s):
+        return [self._answer(rid, req) for rid, req in reqs]
+
+    def _answer(self, rid: str, req: wire.TaskRequest):
+        self.sent.append((rid, req))
+        if req.op in ("bid", "assign"):
+            return wire.TaskReply(ok=True, robot_id=rid, task_id=req.task_id, cost=5.0)
+        if req.op in ("goto", "dock", "undock", "hold"):
+            self.seq[rid] += 1
+            if req.op == "goto":
+                self.pos[rid] = tuple(req.position_m)
+            self.goals[rid] = (self.seq[rid], req.op, None)
+            return wire.TaskReply(
+                ok=True, robot_id=rid, detail={"goal_seq": self.seq[rid], "time_s": self.time_s}
+            )
+        return wire.TaskReply(ok=True, robot_id=rid, task_id=req.task_id)
+
+    def dock(self, dock_id, req, timeout_s):
+        self.docks.append((dock_id, req.op, req.owner))
+        if req.op == "reserve":
+            if self.holder not in (None, req.owner):
+                return wire.DockReply(ok=False, reason=f"reserved by {self.holder}")
+            self.holder = req.owner
+        elif req.op == "release" and self.holder == req.owner:
+            self.holder = None
+        return wire.DockReply(ok=True)
+
+    def world(self, req, timeout_s):
+        if req.op != "describe":
+            raise net.NoReplyError("describe only")
+        bodies = tuple(
+            wire.BodyInfo(body_id=r, kind="robot", position_m=p, quat_wxyz=(1.0, 0.0, 0.0, 0.0))
+            for r, p in sorted(self.pos.items())
+        )
+        return wire.WorldReply(ok=True, time_s=self.time_s, bodies=bodies)
+
+    def publish(self, ev):
+        pass
+
+    def ops(self, rid: str) -> list[tuple[str, str | None]]:
+        return [(q.op, q.task_id) for who, q in self.sent if who == rid]
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 1000.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+@pytest.fixture
+def day(tmp_path):
+    scn = tmp_path / "scn.toml"
+    scn.write_text(SCENARIO)
+    world = picture_from_scenario(scn)
+    link = MovingLink({r: b.position_m for r, b in world.picture.bodies.items()})
+    ledger = Ledger(tmp_path / "fleet.db")
+    clock = Clock()
+    keys = wire.Keys("keepalive")
+    m = FleetManager(
+        None,
+        keys,
+        ledger,
+        world,
+        FleetOptions(reconcile_grace_s=0.0, describe_every_s=0.1, charge_below_soc=0.1),
+        clock=clock,
+        link=link,
+        monotonic=clock,
+    )
+    m.robot_token("r1", True)
+    m.robot_token("r2", True)
+    m.dock_token("dock1", True)
+    yield m, link, clock, keys
+    m.close()
+    ledger.close()
+
+
+def status(m, keys, rid, link, *, soc, mode="idle", goal="none", task=None, seq=None):
+    m.on_status(
+        keys.status(rid),
+        wire.Status(
+            robot_id=rid,
+            time_s=link.time_s,
+            mode=mode,
+            battery_soc=soc,
+            task_id=task,
+            goal_seq=link.seq[rid] if seq is None else seq,
+            goal_state=goal,
+        ),
+    )
+
+
+def dock_status(m, link):
+    m.on_dock_status(
+        m.keys.dock_status("dock1"),
+        wire.DockStatus(
+            dock_id="dock1",
+            state="free" if link.holder is None else "reserved",
+            reserved_by=link.holder,
+            port_position_m=(-3.0, -2.0, -0.70),
+            port_axis=(0.0, 0.0, 1.0),
+            time_s=link.time_s,
+            power_on=True,
+            rated_power_w=200.0,
+            link_efficiency=0.95,
+        ),
+    )
+
+
+def round_(m, link, clock, dt=1.1):
+    clock.t += dt
+    link.time_s += dt
+    dock_status(m, link)
+    m.tick()
+
+
+def approach(m):
+    return m.caretaker.keep.approaches[0]
+
+
+def test_an_idle_robot_in_a_docks_approach_is_moved_and_the_docking_robot_gets_in(day):
+    m, link, clock, keys = day
+    env = m.caretaker.keep.envelope_m
+    assert approach(m).intrudes(link.pos["r2"], env)  # r2 idles right above the port
+    # r1 is low: the charging plan sends it to dock1 (its only dock), at high priority
+    status(m, keys, "r1", link, soc=0.22)
+    status(m, keys, "r2", link, soc=0.8, goal="reached")
+    round_(m, link, clock)
+    charge = m.ledger.list(("queued", "assigned", "active"), kind="dock")[0]
+    assert [t.body.robot_id for t in charge] == ["r1"] and charge[0].source == "battery"
+    assert charge[0].body.dock_id in ("dock1", "nearest")
+    # the responsive wait: r2 is idle in an approach it does not hold: moved to a spot
+    park = [q for r, q in link.sent if r == "r2" and q.op == "goto"]
+    assert len(park) == 1 and park[0].task_id == PARK_PREFIX + "r2"
+    assert not approach(m).intrudes(park[0].position_m, env)
+    spot = m.caretaker.keep.claims["r2"]
+    assert m.counters["moved_aside"] == 1
+    # r1 reserves dock1 and is sent to dock; it gets in: nobody is in the approach now
+    for _ in range(3):
+        status(m, keys, "r2", link, soc=0.8, goal="reached", task=PARK_PREFIX + "r2")
+        status(m, keys, "r1", link, soc=0.22, goal="active", task=charge[0].task_id)
+        round_(m, link, clock)
+    ex = m._exec[charge[0].task_id]
+    assert ex.step.op == "dock" and ex.phase is Phase.WAIT and link.holder == "r1"
+    assert not any(
+        approach(m).intrudes(p, env) for r, p in link.pos.items() if r != "r1"
+    )  # what lets the dock goal be reached
+    assert ex.limit_s is not None and ex.limit_s < 120.0  # from the planned leg, not 120 s
+    status(m, keys, "r1", link, soc=0.22, mode="docked", goal="reached", task=charge[0].task_id)
+    round_(m, link, clock)
+    status(m, keys, "r1", link, soc=0.91, mode="charging", goal="reached", task=charge[0].task_id)
+    round_(m, link, clock)
+    status(m, keys, "r1", link, soc=0.91, goal="reached", task=charge[0].task_id)
+    for _ in range(3):
+        round_(m, link, clock)
+    done = m.ledger.get(charge[0].task_id)
+    assert done.state == "done", done.history
+    assert link.holder is None
+    # r2 stayed at its spot (claimed, not sent again); r1, released, goes to park too
+    assert m.caretaker.keep.claims["r2"] == spot
+    assert len([q for r, q in link.sent if r == "r2" and q.op == "goto"]) == 1
+    r1_moves = [q for r, q in link.sent if r == "r1" and q.task_id == PARK_PREFIX + "r1"]
+    assert len(r1_moves) == 1 and not approach(m).intrudes(r1_moves[0].position_m, env)
+    assert m.caretaker.keep.claims["r1"] != spot
+
+
+def test_a_robot_at_its_charge_level_takes_no_client_work_and_a_full_one_does(day):
+    m, link, clock, keys = day
+    status(m, keys, "r1", link, soc=0.9, goal="reached")
+    status(m, keys, "r2", link, soc=0.9, goal="reached")
+    round_(m, link, clock)
+    assert m.caretaker.keep.level("r1") == "ok" and m._unavailable("r1", None) is None
+    status(m, keys, "r1", link, soc=0.26, goal="reached")  # above --charge-below 0.1
+    round_(m, link, clock)
+    lv = m.caretaker.keep.levels["r1"]
+    assert lv.level in ("charge", "alarm"), lv
+    assert (m.caretaker.keep.no_work("r1") or "").startswith(f"battery: {lv.level}")
+    # it is sent to charge at once, before client work (the level's priority)
+    t = m.ledger.list(kind="dock")[0][0]
+    assert (t.body.robot_id, t.source, t.body.priority) == ("r1", "battery", PRIORITY[lv.level])
+    assert m.caretaker.keep.level("r2") == "ok"
+
+
+def test_a_goal_over_its_planned_time_is_sent_again_then_a_client_task_fails(day):
+    m, link, clock, keys = day
+    status(m, keys, "r1", link, soc=0.9, goal="reached")
+    status(m, keys, "r2", link, soc=0.9, goal="reached")
+    tid = m.submit(
+        wire.FleetSubmit(
+            request_id=None,
+            task=wire.FleetTaskBody(kind="goto", position_m=(1.0, 1.0, 1.0), robot_id="r1"),
+        )
+    ).task_id
+    round_(m, link, clock)
+    ex = m._exec[tid]
+    limit = ex.limit_s
+    # 1 m from r1's 2.0, 1.0, 1.0 (moved there at once: planned from where it was)
+    assert limit is not None and 10.0 < limit < 30.0
+    for sends in (2, 3, 3):
+        link.time_s += limit + 0.5  # the robot's clock: still flying it
+        status(m, keys, "r1", link, soc=0.9, goal="active", task=tid)
+        round_(m, link, clock, dt=0.0)
+        assert [op for op, t in link.ops("r1") if t == tid].count("goto") == sends
+    t = m.ledger.get(tid)
+    assert t.state == "failed" and "took more than" in t.reason
+
+
+def test_the_remaining_route_of_a_task_counts_its_legs_and_dwells():
+    steps = [
+        Step("goto", (1.0, 0.0, 0.0)),
+        Step("hold", duration_s=5.0),
+        Step("track", target_id="x", duration_s=7.0),
+        Step("reserve", target_id="dock1"),
+    ]
+    legs, dwell = remaining_route(steps)
+    assert [leg.end_m for leg in legs] == [(1.0, 0.0, 0.0)] and math.isclose(dwell, 12.0)
