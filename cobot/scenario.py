@@ -613,7 +613,11 @@ FLEET_OPTIONS: dict[str, tuple[str, bool]] = {
     "request_timeout_s": ("--request-timeout-s", False),
     "reconcile_grace_s": ("--reconcile-grace-s", False),
     "status_stale_s": ("--status-stale-s", False),
+    "policy": ("--policy", False),
 }
+#: ``[fleet] policy``: the fleet's own allocation and charging, or the simple baseline
+#: (nearest idle robot, charge below a fixed threshold; benchmarks/long_day.py).
+FLEET_POLICIES = ("fleet", "baseline")
 
 
 #: ``[fleet]`` keys the fleet manager reads from the scenario file itself (not flags).
@@ -636,6 +640,7 @@ class FleetSpec:
     reconcile_grace_s: float | None = None
     status_stale_s: float | None = None
     min_acceleration_m_s2: float | None = None
+    policy: str | None = None
 
     def argv(self) -> list[str]:
         """The ``cobot fleet`` flags of the options given."""
@@ -710,6 +715,8 @@ class TrafficSpec:
 
     def kind(self, name: str) -> TrafficKind | None:
         return next((k for k in self.kinds if k.kind == name), None)
+
+
 #: What a broken rotor does (``[[faults]] mode``; :mod:`sim.faults` applies them).
 FAULT_MODES = ("stuck_zero", "stuck", "scaled")
 
@@ -1144,6 +1151,12 @@ def _fleet(f: Any) -> FleetSpec:
             continue
         if switch:
             kw[key] = _flag(f[key], f"fleet.{key}")
+        elif key == "policy":
+            if f[key] not in FLEET_POLICIES:
+                raise ScenarioError(
+                    f"fleet.policy: {f[key]!r} is not one of {', '.join(FLEET_POLICIES)}"
+                )
+            kw[key] = f[key]
         elif key in ("charge_below", "charge_to"):
             kw[key] = _num(f[key], f"fleet.{key}", 0.0, 1.0)
         else:

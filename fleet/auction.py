@@ -66,6 +66,10 @@ def choose_dock(body: wire.FleetTaskBody, robot_id: str, pic: Picture) -> str | 
     return None if d is None else d.dock_id
 
 
+def _by_cost(_task: wire.FleetTask, _spec: wire.TaskSpec, robot_id: str, cost: float) -> Any:
+    return (cost, robot_id)
+
+
 class Auctioneer:
     """Auctions tasks to robots (see the module's docstring).
 
@@ -92,6 +96,8 @@ class Auctioneer:
         self.counters = counters
         self.clock = clock
         self.freed_at: dict[str, float] = {}  # robot -> when the fleet uncoupled it (wall)
+        #: the order accepting bids are tried in (default: the lowest cost, ties by id)
+        self.rank: Callable[[wire.FleetTask, wire.TaskSpec, str, float], Any] = _by_cost
 
     # -- freeing a payload
 
@@ -242,7 +248,7 @@ class Auctioneer:
             else:
                 why[rid] = "declined: " + reason_of(rep)
         self.counters["bids"] += len(bids)
-        bids.sort()
+        bids.sort(key=lambda b: self.rank(task, specs[b[1]], b[1], b[0]))
         for cost, rid in bids:
             rep = self.robots.ask(
                 rid, wire.TaskRequest(op="assign", task_id=task.task_id, task=specs[rid])

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 from cobot import wire
-from cobot.energy import Capability, EnergyModel, Leg, estimate_route
+from cobot.energy import Capability, EnergyModel, Leg, estimate_route, legs_of
 from cobot.motion import REFERENCE_MAX_SPEED_M_S, leg_time_limit_s
 from fleet import plan
 from fleet.charging import (
@@ -62,7 +62,7 @@ from fleet.parking import (
     react_to_block,
     spots_for,
 )
-from fleet.policies import FLEET, ChargeOrder, Policy
+from fleet.policies import FLEET, ChargeOrder, Policy, nearest_idle_assign, threshold_charge
 from fleet.tasks import NEAREST
 from fleet.world_view import WorldView
 
@@ -164,6 +164,7 @@ class KeepAlive:
     policy: Policy = FLEET
     period_s: float = 1.0
     on_stranded: Callable[[EnergyState], None] | None = None
+    park: bool = True  # parking and the responsive wait (False: the baseline's none)
     levels: dict[str, EnergyState] = field(default_factory=dict)
     claims: dict[str, str] = field(default_factory=dict)  # robot -> spot id
     stranded: set[str] = field(default_factory=set)
@@ -262,8 +263,11 @@ class KeepAlive:
         return None if s is None else s.level
 
     def no_work(self, robot_id: str) -> str | None:
-        """Why the robot must not take client work for its battery (None: it may)."""
+        """Why the robot must not take client work for its battery (None: it may; the
+        baseline has only its fixed threshold)."""
         s = self.levels.get(robot_id)
+        if self.policy is not FLEET:
+            return None
         if s is None or s.level not in NO_WORK_LEVELS:
             return None
         return f"battery: {s.level} ({s.reason})"
@@ -276,6 +280,8 @@ class KeepAlive:
         """Where idle robots go: out of approaches they do not hold (always), and to a
         parking spot when nothing waits for them (``work_waiting``: a client task is
         queued). A robot that is not idle loses its claim."""
+        if not self.park:
+            return ()
         for v in views:
             if not v.idle and v.robot_id in self.claims and v.task_kind is not None:
                 self.claims.pop(v.robot_id)  # it took work: the new goal replaced the move
@@ -353,6 +359,29 @@ class KeepAlive:
         a = m[0].acceleration_m_s2(load_kg)
         v = min(REFERENCE_MAX_SPEED_M_S, max_speed_m_s or REFERENCE_MAX_SPEED_M_S)
         return leg_time_limit_s(math.dist(from_m, to_m), a, v) + extra_s
+
+
+def baseline(charge_below_soc: float) -> Policy:
+    """The simple baseline's charging (:func:`fleet.policies.threshold_charge` at
+    ``charge_below_soc``) with the nearest idle robot's allocation."""
+    return Policy(
+        "baseline",
+        lambda snap, offers: nearest_idle_assign(snap, offers, charge_below_soc),
+        lambda snap: threshold_charge(snap, charge_below_soc),
+    )
+
+
+def nearest_first(world: WorldView) -> Callable[[object, wire.TaskSpec, str, float], float]:
+    """The baseline's auction order: the robot nearest the task's first point first
+    (its bid only says it accepts)."""
+
+    def rank(_task: object, spec: wire.TaskSpec, robot_id: str, _cost: float) -> float:
+        legs = legs_of(spec)
+        if not legs:
+            return 0.0
+        return math.dist(world.picture().robot(robot_id).position_m, legs[0].end_m)
+
+    return rank
 
 
 def _log_stranded(s: EnergyState) -> None:
@@ -508,6 +537,8 @@ __all__ = [
     "GotoOrder",
     "KeepAlive",
     "RobotView",
+    "baseline",
     "dock_energies",
+    "nearest_first",
     "remaining_route",
 ]

@@ -84,7 +84,7 @@ from fleet.auction import Auctioneer, Award, Note, summary
 from fleet.availability import BUSY_MODES, roster_entry, unavailable
 from fleet.charging import ChargeParams
 from fleet.execution import Execution, Executor, Phase, PutBack, StepFailed, robots_of, step_robot
-from fleet.keepalive import PARK_PREFIX, Caretaker, KeepAlive
+from fleet.keepalive import PARK_PREFIX, Caretaker, KeepAlive, baseline, nearest_first
 from fleet.ledger import Ledger, LedgerError, RequestIdConflict
 from fleet.link import FleetLink, Robots, ZenohLink, declare_inbox, reason_of
 from fleet.options import FleetOptions, RobotInfo, Roster
@@ -198,9 +198,14 @@ class FleetManager:
         # battery care, parking, the responsive wait, step limits (issue 11)
         self.caretaker: Caretaker | None = None
         if world.scenario is not None and world.picture.docks:  # nothing to keep clear else
-            keep = KeepAlive(world.scenario, ChargeParams(charge_to_soc=o.charge_to_soc))
+            params = ChargeParams(charge_to_soc=o.charge_to_soc)
+            if o.policy == "baseline":
+                keep = KeepAlive(world.scenario, params, baseline(o.charge_below_soc), park=False)
+                self.auctioneer.rank = nearest_first(self.world)
+            else:
+                keep = KeepAlive(world.scenario, params)
+                self.executor.limits = keep
             self.caretaker = Caretaker(keep, self, monotonic, self.counters)
-            self.executor.limits = keep
         # (task, robot to tell to cancel it, dock to release, its owner): done by the dispatcher
         self._cleanup: list[tuple[str, str | None, str | None, str | None]] = []
         self._orphans: dict[str, set[str]] = {}  # robot that vanished -> tasks it had
@@ -834,6 +839,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"robots with an older status are not bid on (default {d.status_stale_s:g})",
     )
     parser.add_argument(
+        "--policy",
+        choices=("fleet", "baseline"),
+        default=d.policy,
+        help="allocation and charging: the fleet's own, or the simple baseline (nearest "
+        f"idle robot, charge below --charge-below; default {d.policy})",
+    )
+    parser.add_argument(
         "--queueing",
         action="store_true",
         help="bid on busy robots too (their bids count their queue)",
@@ -850,6 +862,7 @@ def options_from_args(args: argparse.Namespace) -> FleetOptions:
         reconcile_grace_s=args.reconcile_grace_s,
         status_stale_s=args.status_stale_s,
         queueing=bool(args.queueing),
+        policy=args.policy,
     )
 
 

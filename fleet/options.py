@@ -27,6 +27,9 @@ class FleetOptions:
     reservation_s : dock reservations last this long (sim s; renewed at half).
     step_timeout_s : a primitive that takes longer (robot sim time) fails the task.
     queueing : bid on busy robots too (their bid counts their queue).
+    policy : ``fleet`` (the charging plan, parking, the responsive wait, leg limits,
+        the lowest bid) or ``baseline`` (charge below ``charge_below_soc`` at the
+        nearest free dock, no parking, fixed step timeout, the nearest idle robot).
     track_every_s, track_moved_m : a telepresence re-aim is checked this often (robot
         sim s) and sent when its aim, predicted at the robot's arrival, moved this far (m).
     """
@@ -44,8 +47,11 @@ class FleetOptions:
     track_every_s: float = 0.5
     track_moved_m: float = 0.1
     queueing: bool = False
+    policy: str = "fleet"
 
     def __post_init__(self) -> None:
+        if self.policy not in ("fleet", "baseline"):
+            raise UsageError(f"--policy: {self.policy!r} is not fleet or baseline")
         for name in ("charge_below_soc", "charge_to_soc"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):

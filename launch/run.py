@@ -974,7 +974,8 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
                 # A fresh ledger has nothing in flight to reconcile: auction from the
                 # start (a restarted manager keeps the grace, for the robots to show up).
                 first += ["--reconcile-grace-s", "0"]
-            sup.start("fleet", first).wait_for_line("cobot fleet: ready", 30.0)
+            # its imports alone take 10-20 s on a loaded machine
+            sup.start("fleet", first).wait_for_line("cobot fleet: ready", 90.0)
         agents: dict[str, Child] = {}
         for r in scenario.robots:
             cmd = [*PY, "agent", "--id", r.id, *net, "--controller", opts.controller]
