@@ -16,17 +16,25 @@ robot waits out the fixed 120 s standoff timeout (the charge fails) and robots s
 where they finish (the issue's day). The figures are :func:`launch.day_metrics.day_metrics`
 over the model's task records and one status sample per robot per second.
 
-``--mode processes`` / ``--mode inprocess`` (the real day: ``cobot run`` with the
-policy chosen in the manager) are wired once the fleet manager's rooms take a
-:class:`fleet.policies.Policy` (see the integration plan); today they say so and exit 2.
+``--mode processes`` runs the real day twice, one after the other in the same
+run: ``cobot run`` (router, simulator in lockstep, agents, docks, the manager)
+on a copy of the scenario whose ``[fleet] policy`` is ``fleet``, then
+``baseline`` (``cobot fleet --policy``: nearest idle robot, charge below the
+fixed ``charge_below``, no parking, the fixed step timeout), arrivals cut to
+``--hours`` and the run to ``--tail-s`` after them; the figures are the run's own
+(:func:`launch.day_metrics.day_metrics` of its FleetWatch). Two hours of sim take
+hours of wall on a loaded machine: give ``--hours 0.1`` for a quick look.
+(``--mode inprocess`` is not built: the stack has no in-process runner.)
 
     .venv/bin/python benchmarks/long_day.py [--scenario examples/long_day.toml] [--hours 2]
+    .venv/bin/python benchmarks/long_day.py --mode processes --hours 0.1 --tail-s 600
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import re
 import sys
 import time
 from dataclasses import dataclass, replace
@@ -35,7 +43,8 @@ from pathlib import Path
 from cobot.energy import Capability, EnergyModel, Leg, estimate_route, legs_of
 from cobot.scenario import Scenario, load_scenario
 from fleet import plan
-from fleet.charging import ChargeParams, DockEnergy, FleetSnapshot, RobotEnergy, dock_charge_w
+from fleet.charging import ChargeParams, FleetSnapshot, RobotEnergy
+from fleet.keepalive import dock_energies
 from fleet.manager import picture_from_scenario
 from fleet.parking import approach_volumes, choose_spot, docks_of, intrusions, spots_for
 from fleet.policies import BASELINE, FLEET, Offer, Policy
@@ -83,20 +92,7 @@ class DayModel:
         vols = approach_volumes(docks_of(scenario.docks))
         self.vols = {v.dock_id: v for v in vols}
         avionics = next(iter(self.bots.values())).energy.avionics_w
-        self.docks = {
-            d.id: DockEnergy(
-                d.id,
-                self.vols[d.id].standoff_m,
-                dock_charge_w(
-                    d.rated_power_w,
-                    d.link_efficiency,
-                    w.max_charge_w or 60.0,
-                    w.charge_efficiency or 1.0,
-                    avionics,
-                ),
-            )
-            for d in scenario.docks
-        }
+        self.docks = dock_energies(scenario, avionics)
         self.holder: dict[str, str | None] = {d: None for d in self.docks}
         self.env = max(r.envelope_m for r in scenario.robots)
         self.spots = spots_for(
@@ -335,16 +331,72 @@ def _ratio(a: float | None, b: float | None) -> str:
     return f"{a / b:.2f}"
 
 
+def scenario_copy(path: Path, policy: str, hours: float, tail_s: float, out: Path) -> Path:
+    """A copy of the scenario with ``[fleet] policy``, arrivals until ``hours`` and the
+    run ``tail_s`` after them (text edits of the keys: the copy reads as the original)."""
+    text = path.read_text()
+    scn = load_scenario(path)
+    if scn.traffic is None:
+        raise SystemExit(f"{path}: no [traffic] table")
+    end = min(scn.traffic.end_s, scn.traffic.start_s + hours * 3600.0)
+    text, n_end = re.subn(r"(?m)^end_s\s*=.*$", f"end_s = {end}", text, count=1)
+    text, n_dur = re.subn(r"(?m)^duration_s\s*=.*$", f"duration_s = {end + tail_s}", text, count=1)
+    text, n_pol = re.subn(r"(?m)^\[fleet\]$", f'[fleet]\npolicy = "{policy}"', text, count=1)
+    if not (n_end and n_dur and n_pol):
+        raise SystemExit(f"{path}: needs top-level duration_s, [traffic] end_s and [fleet]")
+    dest = out / f"{path.stem}-{policy}.toml"
+    dest.write_text(text)
+    return dest
+
+
+def run_processes(args: argparse.Namespace, path: Path) -> dict[str, DayMetrics]:
+    """The real day under each policy, one after the other (module docstring)."""
+    from launch.run import RunOptions, run_scenario
+
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    got: dict[str, DayMetrics] = {}
+    for pol in ("fleet", "baseline"):
+        copy = scenario_copy(path, pol, args.hours, args.tail_s, out_dir)
+        t0 = time.perf_counter()
+        res = run_scenario(copy, RunOptions(log_dir=out_dir / f"logs-{pol}"))
+        wall = time.perf_counter() - t0
+        day = None if res.fleet is None else res.fleet.day
+        print(f"--- {pol} (processes, {wall:.0f} s wall, {res.sim_time_s:.0f} s sim): {res.reason}")
+        if day is None:
+            print("no day figures (not a [traffic] run?)")
+            continue
+        print("\n".join(day.lines()))
+        got[pol] = day
+    return got
+
+
+def print_ratios(f: DayMetrics, b: DayMetrics) -> None:
+    print(
+        "ratios fleet/baseline: throughput "
+        f"{_ratio(f.throughput_per_h, b.throughput_per_h)}, "
+        f"wait p95 {_ratio(f.wait_p95_s, b.wait_p95_s)}, "
+        f"energy per task {_ratio(f.energy_per_task_j, b.energy_per_task_j)}, lowest battery "
+        f"{_ratio(f.lowest_soc, b.lowest_soc)}, tasks done {f.client_done}/{b.client_done}, "
+        f"batteries emptied {len(f.emptied)}/{len(b.emptied)}, charges failed "
+        f"{len(f.charge_failed)}/{len(b.charge_failed)}"
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default=str(ROOT / "examples" / "long_day.toml"))
     ap.add_argument("--hours", type=float, default=2.0, help="hours of arrivals (default 2)")
-    ap.add_argument("--mode", choices=("model", "inprocess", "processes"), default="model")
+    ap.add_argument("--mode", choices=("model", "processes"), default="model")
+    ap.add_argument("--tail-s", type=float, default=900.0, help="processes: sim s after arrivals")
+    ap.add_argument("--out", default="out/long_day_bench", help="processes: copies and logs")
     args = ap.parse_args(argv)
-    if args.mode != "model":
-        print(f"--mode {args.mode}: not wired yet (needs the manager's rooms to take a Policy)")
-        return 2
     path = Path(args.scenario)
+    if args.mode == "processes":
+        got = run_processes(args, path)
+        if len(got) == 2:
+            print_ratios(got["fleet"], got["baseline"])
+        return 0 if len(got) == 2 else 1
     scenario = load_scenario(path)
     if scenario.traffic is None:
         print(f"{path}: no [traffic] table")
@@ -360,16 +412,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{'PASS' if ok else 'FAIL'}: {why}"
         )
         print("\n".join(m.lines()))
-    f, b = out["fleet"], out["baseline"]
-    print(
-        "ratios fleet/baseline: throughput "
-        f"{_ratio(f.throughput_per_h, b.throughput_per_h)}, "
-        f"wait p95 {_ratio(f.wait_p95_s, b.wait_p95_s)}, "
-        f"energy per task {_ratio(f.energy_per_task_j, b.energy_per_task_j)}, lowest battery "
-        f"{_ratio(f.lowest_soc, b.lowest_soc)}, tasks done {f.client_done}/{b.client_done}, "
-        f"batteries emptied {len(f.emptied)}/{len(b.emptied)}, charges failed "
-        f"{len(f.charge_failed)}/{len(b.charge_failed)}"
-    )
+    print_ratios(out["fleet"], out["baseline"])
     return 0
 
 
