@@ -81,3 +81,22 @@ def test_the_day_model_reproduces_the_issue_and_the_fleet_avoids_it() -> None:
     assert fleet.emptied == () and fleet.charge_failed == () and not fleet.not_done
     assert fleet.lowest_soc is not None and fleet.lowest_soc > 0.05
     assert base.emptied and base.client_done < fleet.client_done
+
+
+def test_the_real_days_scenario_copies_name_the_policy_and_cut_the_stream(tmp_path) -> None:
+    """benchmarks/long_day.py --mode processes runs copies of the scenario: [fleet]
+    policy set, arrivals cut to the hours asked, the run that long after them."""
+    bench = _model()
+    path = ROOT / "examples" / "long_day.toml"
+    s = load_scenario(path)
+    for pol in ("fleet", "baseline"):
+        c = load_scenario(bench.scenario_copy(path, pol, 0.05, 120.0, tmp_path))
+        assert c.fleet.policy == pol and c.fleet.argv()[-2:] == ["--policy", pol]
+        assert c.traffic.end_s == pytest.approx(s.traffic.start_s + 180.0)
+        assert c.duration_s == pytest.approx(c.traffic.end_s + 120.0)
+        assert c.robots == s.robots and c.docks == s.docks and c.fleet.charge_below == 0.3
+    with pytest.raises(Exception, match="fleet.policy"):
+        (tmp_path / "bad.toml").write_text(
+            path.read_text().replace("[fleet]", '[fleet]\npolicy = "x"')
+        )
+        load_scenario(tmp_path / "bad.toml")
