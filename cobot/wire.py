@@ -1329,6 +1329,25 @@ class Motors(Message):
     armed_ports: tuple[str, ...] = ident_list(8)
 
 
+#: What binds a blocked leg (``robot_agent.blocked``); ``stalled``: nothing binds.
+BLOCK_KINDS = ("robot", "obstacle", "wall", "stalled")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Blocked(Struct):
+    """What blocks the leg a robot flies (its ``Status.blocked``): the binding
+    constraint's ``kind``, the body (a robot's or crew member's id, a wall's name
+    like ``-z``; empty when stalled with nothing binding), how far (centre to centre,
+    or to the wall; 0 when nothing binds), the constraint in words, and the sim time
+    the leg stopped making progress."""
+
+    kind: str = choice(*BLOCK_KINDS)
+    body_id: str = text(default="")
+    distance_m: float = number(0.0, default=0.0)
+    constraint: str = text(default="")
+    since_s: float = number(0.0, default=0.0)
+
+
 @message("status")
 @dataclass(frozen=True, kw_only=True)
 class Status(Message):
@@ -1353,6 +1372,7 @@ class Status(Message):
     sensor_gap_s: float | None = number(0.0, default=None)  # age of the last sensor message
     goal_state: str = choice(*GOAL_STATES, default="none")
     goal_seq: int = integer(default=0)  # counts goals accepted, so a director can tell them apart
+    blocked: Blocked | None = nested(Blocked, default=None)  # the leg makes no progress: why
 
     def validate(self) -> None:
         if (self.stack_role == "none") != (self.stack_id is None):

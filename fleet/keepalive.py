@@ -333,13 +333,33 @@ class KeepAlive:
     # -- blocked legs and time limits ------------------------------------------------
 
     def react(
-        self, robot_id: str, blocked: object, idle: Iterable[str], other_docks: Sequence[str] = ()
+        self,
+        robot_id: str,
+        blocked: object,
+        idle: Iterable[str],
+        other_docks: Sequence[str] = (),
+        blocked_for_s: float = 0.0,
     ) -> Reaction:
-        """The fleet's answer to a robot's ``Status.blocked`` (kind, body_id, since_s...)."""
+        """The fleet's answer to a robot's ``Status.blocked`` (its ``kind``, ``body_id``),
+        blocked for ``blocked_for_s`` (s)."""
         kind = str(getattr(blocked, "kind", "stalled"))
         body = getattr(blocked, "body_id", None) or None
-        since = float(getattr(blocked, "since_s", 0.0) or 0.0)
-        return react_to_block(kind, body, since, idle, other_docks)
+        return react_to_block(kind, body, blocked_for_s, idle, other_docks)
+
+    def spot_for(self, v: RobotView, views: Sequence[RobotView]) -> ParkingSpot | None:
+        """A free spot for blocker ``v`` at least two envelopes from where it is (it
+        must move; claimed for it), or None."""
+        claimed = {s: r for r, s in self.claims.items() if r != v.robot_id}
+        others = {o.robot_id: o.position_m for o in views if o.present}
+        away = 2.0 * self.envelope_m
+        spots = [s for s in self.spots if math.dist(s.position_m, v.position_m) >= away]
+        pick = choose_spot(
+            v.robot_id, v.position_m, spots, claimed, others, self.approaches, self.envelope_m
+        )
+        if pick is None:
+            return None
+        self.claims[v.robot_id] = pick.spot.spot_id
+        return pick.spot
 
     def leg_limit_s(
         self,
@@ -426,7 +446,9 @@ class Caretaker:
         self.counters = counters
         counters.setdefault("parking_moves", 0)
         counters.setdefault("moved_aside", 0)
+        counters.setdefault("blocked_reactions", 0)
         self._due = 0.0
+        self._reacted: dict[str, float] = {}  # robot -> since_s of the diagnosis answered
 
     def views(self) -> list[RobotView]:
         h = self.host
@@ -485,6 +507,33 @@ class Caretaker:
         holders = {d: s.reserved_by for d, s in pic.docks.items()}
         for g in self.keep.parking(views, holders, waiting):
             self._goto(g, pic)
+        self._blocked(views, holders)
+
+    def _blocked(self, views: Sequence[RobotView], holders: Mapping[str, str | None]) -> None:
+        """A robot flying fleet work whose ``Status.blocked`` names an idle robot: that
+        one is moved to a spot (once per diagnosis); the other reactions are logged (a
+        leg over its time limit is sent again by the executor)."""
+        if not self.keep.park:
+            return
+        idle = {v.robot_id: v for v in views if v.idle}
+        for v in views:
+            b = None if v.status is None else getattr(v.status, "blocked", None)
+            if b is None or v.task_kind is None:
+                continue
+            since = float(getattr(b, "since_s", 0.0) or 0.0)
+            if self._reacted.get(v.robot_id) == since:
+                continue
+            self._reacted[v.robot_id] = since
+            now = v.status.time_s if v.status is not None else since
+            r = self.keep.react(v.robot_id, b, idle, blocked_for_s=max(0.0, now - since))
+            self.counters["blocked_reactions"] += 1
+            log.info("robot %s blocked (%s): %s", v.robot_id, r.reason, r.action)
+            if r.action != "move_blocker" or r.blocker not in idle:
+                continue
+            blocker = idle[r.blocker]
+            spot = self.keep.spot_for(blocker, views)
+            if spot is not None:
+                self._goto(GotoOrder(r.blocker, spot, f"blocking {v.robot_id}", "blocked"), None)
 
     def _charge(self, o: ChargeOrder) -> None:
         st = self.keep.levels.get(o.robot_id)
@@ -506,7 +555,8 @@ class Caretaker:
             t.task_id,
         )
 
-    def _goto(self, g: GotoOrder, pic: plan.Picture) -> None:
+    def _goto(self, g: GotoOrder, pic: plan.Picture | None) -> None:
+        pic = pic or self.host.world.picture()
         req = wire.TaskRequest(
             op="goto",
             task_id=PARK_PREFIX + g.robot_id,

@@ -273,3 +273,42 @@ def test_the_remaining_route_of_a_task_counts_its_legs_and_dwells():
     ]
     legs, dwell = remaining_route(steps)
     assert [leg.end_m for leg in legs] == [(1.0, 0.0, 0.0)] and math.isclose(dwell, 12.0)
+
+
+def test_a_leg_blocked_by_an_idle_robot_has_the_blocker_moved_once_per_diagnosis(day):
+    m, link, clock, keys = day
+    status(m, keys, "r1", link, soc=0.9, goal="reached")
+    status(m, keys, "r2", link, soc=0.9, goal="reached")
+    round_(m, link, clock)  # r2 leaves dock1's approach (moved aside), r1 parks
+    tid = m.submit(
+        wire.FleetSubmit(
+            request_id=None,
+            task=wire.FleetTaskBody(kind="goto", position_m=(1.0, -2.0, 0.5), robot_id="r1"),
+        )
+    ).task_id
+    round_(m, link, clock)
+    moves = len([q for r, q in link.sent if r == "r2" and q.op == "goto"])
+    status(m, keys, "r2", link, soc=0.9, goal="reached", task=PARK_PREFIX + "r2")
+    # r1's agent: no progress for 4 s, the pair constraint with r2 binds at 0.61 m
+    blocked = wire.Blocked(
+        kind="robot", body_id="r2", distance_m=0.61, constraint="pair", since_s=link.time_s
+    )
+    for _ in range(3):
+        m.on_status(
+            keys.status("r1"),
+            wire.Status(
+                robot_id="r1",
+                time_s=link.time_s + 4.0,
+                mode="goto",
+                battery_soc=0.9,
+                task_id=tid,
+                goal_seq=link.seq["r1"],
+                goal_state="active",
+                blocked=blocked,
+            ),
+        )
+        round_(m, link, clock)
+    sent = [q for r, q in link.sent if r == "r2" and q.op == "goto"]
+    assert len(sent) == moves + 1, [q.position_m for q in sent]  # once for this diagnosis
+    assert math.dist(sent[-1].position_m, sent[-2].position_m) >= 2 * m.caretaker.keep.envelope_m
+    assert m.counters["blocked_reactions"] == 1 and m.ledger.get(tid).state == "active"
