@@ -219,3 +219,55 @@ def diagnosis(progress: Progress) -> Diagnosis | None:
             "stalled", None, math.nan, "no progress, no constraint binds", progress.stalled_since_s
         )
     return Diagnosis(b.kind, b.body_id, b.distance_m, b.constraint, progress.stalled_since_s)
+
+
+class BlockedWatch:
+    """The agent's blocked monitor of the leg it flies, fed once per tick: restarts on
+    every new goal (``goal_key``), reads the safety filter's binding rows only when
+    some bind (hot path: a distance and a comparison otherwise) and keeps the
+    :class:`Diagnosis` (None while the leg progresses, or with no active goal)."""
+
+    def __init__(self, params: ProgressParams | None = None) -> None:
+        self.params = params or ProgressParams()
+        self._key: object = None
+        self._progress: Progress | None = None
+        self.diagnosis: Diagnosis | None = None
+
+    def step(
+        self,
+        t_s: float,
+        position_m: Sequence[float],
+        goal_m: Sequence[float] | None,
+        goal_key: object,
+        result: SafetyResult | None,
+        neighbour_ids: Sequence[str] = (),
+        neighbour_positions_m: ArrayLike = (),
+        safety_distance_m: float = 0.0,
+        obstacle_ids: Sequence[str] = (),
+        obstacle_positions_m: ArrayLike = (),
+        obstacle_distances_m: ArrayLike = (),
+        box_m: ArrayLike | None = None,
+        wall_margin_m: float = 0.0,
+    ) -> Diagnosis | None:
+        """One tick (sim time ``t_s``): the diagnosis of the leg to ``goal_m`` (None: no
+        active goal, a new one, or it makes progress). Arguments as
+        :func:`binding_constraints`'s."""
+        if goal_m is None:
+            self._key, self._progress, self.diagnosis = None, None, None
+            return None
+        d = math.dist(position_m, goal_m)
+        if goal_key != self._key or self._progress is None:
+            self._key, self._progress, self.diagnosis = goal_key, progress_start(t_s, d), None
+            return None
+        bindings: tuple[Binding, ...] = ()
+        if result is not None and (
+            result.active_neighbours or result.active_obstacles or result.active_walls
+        ):
+            bindings = binding_constraints(
+                result, position_m, goal_m, neighbour_ids, neighbour_positions_m,
+                safety_distance_m, obstacle_ids, obstacle_positions_m, obstacle_distances_m,
+                box_m, wall_margin_m,
+            )  # fmt: skip
+        self._progress = progress_step(self._progress, t_s, d, bindings, self.params)
+        self.diagnosis = diagnosis(self._progress)
+        return self.diagnosis

@@ -174,3 +174,24 @@ def test_the_autopilot_keeps_its_filter_result_for_the_diagnosis() -> None:
     ]
     assert b.body_id == "r2" and b.distance_m == pytest.approx(0.65)
     assert b.gap_m == pytest.approx(0.65 - ap.safety.safety_distance_m) and b.in_way == 1.0
+
+
+def test_the_agents_watch_restarts_on_a_new_goal_and_names_the_blocker() -> None:
+    """BlockedWatch (what the agent feeds per tick): the parked robot's leg is named
+    as _fly's monitor names it; a new goal (another key) starts clean; no goal: None."""
+    goal = np.array([2.0, 0.0, 0.0])
+    parked = (goal + np.array([0.2, 0.0, 0.0])).reshape(1, 3)
+    w = blocked.BlockedWatch()
+    p, v, dt, first = np.zeros(3), np.zeros(3), 0.02, None
+    for k in range(1, 1501):
+        t = k * dt
+        res = safe_acceleration(p, v, (goal - p) - 2.0 * v, parked, np.zeros((1, 3)), BOX, SAFETY)
+        d = w.step(t, p, goal, 7, res, ("cobot2",), parked, SAFETY.safety_distance_m, box_m=BOX)
+        v = v + res.acceleration_m_s2 * dt
+        p = p + v * dt
+        if first is None and d is not None:
+            first = (t, d)
+    assert first is not None and (first[1].kind, first[1].body_id) == ("robot", "cobot2")
+    assert first[0] <= 20.0 and w.diagnosis is not None
+    assert w.step(30.1, p, goal + 1.0, 8, None) is None and w.diagnosis is None  # new goal
+    assert w.step(30.2, p, None, None, None) is None
