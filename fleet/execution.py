@@ -350,7 +350,11 @@ class Executor:
                 )
             if st.goal_seq == ex.goal_seq and st.goal_state == "failed":
                 faults = "; ".join(st.faults) or "no reason given"
-                raise StepFailed(f"{ex.label()} failed on {turn.rid}: {faults}")
+                why = f"{ex.label()} failed on {turn.rid}: {faults}"
+                if task.kind == "dock" and task.source != "client":
+                    self._again(turn, why)  # a charge is tried again, never failed
+                    return
+                raise StepFailed(why)
         follow = self.FOLLOW.get(ex.phase)
         if follow is not None:
             follow(turn, st)
@@ -363,19 +367,24 @@ class Executor:
         limit = o.step_timeout_s if ex.limit_s is None else min(ex.limit_s, o.step_timeout_s)
         if elapsed_s <= limit:
             return False
-        if ex.limit_s is not None and ex.overruns < MAX_OVERRUNS and ex.phase in GOAL_PHASES:
-            ex.overruns += 1
-            ex.phase, ex.limit_s = Phase.SEND, None
-            self.save(t.tid, ex, False)
-            log.warning(
-                "task %s: %s on %s over its %.0f s limit: sent again (%d of %d)",
-                t.tid, ex.label(), t.rid, limit, ex.overruns, MAX_OVERRUNS,
-            )  # fmt: skip
-            return True
         why = f"{ex.label()} took more than {limit:.0f} s"
+        if ex.limit_s is not None and ex.overruns < MAX_OVERRUNS and ex.phase in GOAL_PHASES:
+            self._again(t, why)
+            return True
         if t.task.kind == "dock" and t.task.source != "client":
             raise PutBack(why)
         raise StepFailed(why)
+
+    def _again(self, t: _Turn, why: str) -> None:
+        """Send the current goal again (up to :data:`MAX_OVERRUNS` times), then put the
+        task back in the queue (re-planned, maybe at the other dock)."""
+        ex = t.ex
+        if ex.overruns >= MAX_OVERRUNS:
+            raise PutBack(why)
+        ex.overruns += 1
+        ex.phase, ex.limit_s = Phase.SEND, None
+        self.save(t.tid, ex, False)
+        log.warning("task %s: %s: sent again (%d of %d)", t.tid, why, ex.overruns, MAX_OVERRUNS)
 
     def _limit_s(self, t: _Turn) -> float | None:
         """The sent goal's time limit from its planned leg (None: unknown)."""

@@ -92,10 +92,12 @@ from robot_agent.agent_core import (
 from robot_agent.agent_status import JobReport, StatusInputs, status_of
 from robot_agent.autopilot import (
     Autopilot,
+    AutopilotOutput,
     AutopilotParams,
     Obstacles,
     envelope_radius_m,
 )
+from robot_agent.blocked import Diagnosis
 from robot_agent.estimator import EstimatorParams
 from robot_agent.inboxes import (
     EventInbox,
@@ -213,6 +215,54 @@ def obstacles_from_sensors(msg: wire.Sensors) -> Obstacles | None:
         np.array([o.position_m for o in msg.obstacles], dtype=float),
         np.array([o.velocity_m_s for o in msg.obstacles], dtype=float),
         np.array([o.radius_m for o in msg.obstacles], dtype=float),
+    )
+
+
+def _watch(
+    f: Flight,
+    ap: Autopilot,
+    out: AutopilotOutput,
+    msg: wire.Sensors,
+    nb: Gathered,
+    ignore: set[str],
+) -> Diagnosis | None:
+    """One tick of the blocked diagnosis of the goal flown (issue 11): the distance to
+    it and, when some bind, the safety filter's rows named (the neighbours it was
+    given, the crew it senses, the walls). Hot path: a distance when nothing binds."""
+    goal = out.goal if out.goal_state == "active" else None
+    res = ap.last_safety
+    if (
+        goal is None
+        or res is None
+        or not (res.active_neighbours or res.active_obstacles or res.active_walls)
+    ):
+        return f.watch.step(
+            msg.time_s, out.estimate.position_m, None if goal is None else goal.position_m,
+            out.goal_seq, None,
+        )  # fmt: skip
+    ids = [r for r in nb.ids if r not in ignore]
+    q = (
+        ()
+        if nb.positions_m is None
+        else nb.positions_m[[i for i, r in enumerate(nb.ids) if r not in ignore]]
+    )
+    obs = msg.obstacles or ()
+    reach = ap.radius_m + ap.params.obstacle_clearance_m
+    box = None if ap.module is None else np.array([ap.module.min_m, ap.module.max_m])
+    return f.watch.step(
+        msg.time_s,
+        out.estimate.position_m,
+        goal.position_m,
+        out.goal_seq,
+        res,
+        ids,
+        q,
+        ap.safety.safety_distance_m,
+        [o.body_id for o in obs],
+        [o.position_m for o in obs],
+        [o.radius_m + reach for o in obs],
+        box,
+        ap.safety.wall_margin_m,
     )
 
 
@@ -550,6 +600,7 @@ class Agent:
                     obstacles=obstacles_from_sensors(msg),
                 )
                 work = desk.dock_step(ap, msg, out, events)
+                blocked = _watch(f, ap, out, msg, nb, ignore)
                 seq = out.goal_seq + desk.seq_offset
                 if view is not None:
                     shares = split_commands(view.model, out.commands)
@@ -563,6 +614,7 @@ class Agent:
                     stack_role="none" if view is None else "leader",
                     stack_id=None if view is None else view.coupling.stack_id,
                     estimate=out.estimate,
+                    blocked=blocked,
                 )
                 reported = desk.reported(out.goal_state, seq)
                 armed = desk.armed_now()

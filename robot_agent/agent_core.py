@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 from cobot import wire
 from cobot.state import RigidBodyState
 from robot_agent.autopilot import Autopilot, AutopilotOutput
+from robot_agent.blocked import BlockedWatch, Diagnosis
 from robot_agent.docking import Docking, DockingParams, PortPose
 from robot_agent.stack import StackModel
 
@@ -76,6 +77,7 @@ class Snapshot:
     stack_id: str | None = None
     mode: StackMode | None = None
     estimate: RigidBodyState | None = None
+    blocked: Diagnosis | None = None  # the leg flown makes no progress: what binds
 
 
 @dataclass
@@ -123,7 +125,7 @@ class Flight:
     step's snapshot, and the stack as last followed (its view and the coupling of
     the last sensors)."""
 
-    __slots__ = ("lock", "autopilot", "snap", "view", "coupling")
+    __slots__ = ("lock", "autopilot", "snap", "view", "coupling", "watch")
 
     def __init__(self, autopilot: Autopilot) -> None:
         self.lock = threading.Lock()
@@ -131,6 +133,7 @@ class Flight:
         self.snap = Snapshot()
         self.view: StackView | None = None
         self.coupling: wire.Coupling | None = None
+        self.watch = BlockedWatch()  # the blocked diagnosis of the leg flown (issue 11)
 
 
 def own_ports_in(c: wire.Coupling | None, robot_id: str) -> tuple[str, ...]:

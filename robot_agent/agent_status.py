@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from cobot import wire
 from robot_agent.agent_core import Job, JobKind, JobState, Mode, Snapshot
 from robot_agent.autopilot import Goal
+from robot_agent.blocked import Diagnosis
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -129,4 +130,20 @@ def status_of(s: StatusInputs) -> wire.Status:
         sensor_gap_s=s.sensor_gap_s,
         goal_state=goal_state,
         goal_seq=goal_seq,
+        blocked=blocked_of(snap.blocked),
+    )
+
+
+def blocked_of(d: Diagnosis | None) -> wire.Blocked | None:
+    """The wire's ``Status.blocked`` of a diagnosis (no body: ``""``; a distance that
+    is not finite, when nothing binds: 0)."""
+    if d is None:
+        return None
+    dist = d.distance_m if math.isfinite(d.distance_m) and d.distance_m >= 0 else 0.0
+    return wire.Blocked(
+        kind=d.kind,
+        body_id=(d.body_id or "")[: wire.MAX_STR_LEN],
+        distance_m=dist,
+        constraint=d.constraint[: wire.MAX_STR_LEN],
+        since_s=max(0.0, d.since_s),
     )

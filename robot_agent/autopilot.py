@@ -575,9 +575,7 @@ class Autopilot:
         if self.params.controller == "robust":
             # The estimator models the nominal body: give it the wrench under which
             # that body moves as the adapted model (m_hat, c_hat) predicts.
-            self._last_achieved = nominal_equivalent_wrench(
-                achieved, self._integral, self.robust
-            )
+            self._last_achieved = nominal_equivalent_wrench(achieved, self._integral, self.robust)
         if self._tracker.goal is not None:
             pe, ae = self._errors(est.position_m.tolist(), rot, self._tracker.goal)
         else:  # the hold is of the centre of mass

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from cobot import so3, wire
+from cobot.motion import leg_time_limit_s
 from cobot.scenario import ModuleBox
 from cobot.vehicle import Vehicle
 from robot_agent.agent_core import (
@@ -140,6 +141,24 @@ def bid_refusal(
     if job is not None and job.state == "active":
         return f"a {job.kind} task is under way"
     return None
+
+
+#: Allowance on top of twice the standoff leg's planned time: the settle within the
+#: approach tolerance under sensor noise (s).
+APPROACH_SLACK_S = 20.0
+
+
+def approach_limit_s(ap: Autopilot, from_m: np.ndarray, standoff_m: np.ndarray) -> float:
+    """The docking approach's time limit from the planned standoff leg
+    (:func:`cobot.motion.leg_time_limit_s` of the autopilot's reference bounds)
+    instead of a fixed 120 s (s)."""
+    p = ap.params
+    return leg_time_limit_s(
+        float(np.linalg.norm(np.asarray(standoff_m) - np.asarray(from_m))),
+        p.trajectory_margin * ap.max_acceleration_m_s2,
+        p.max_speed_m_s,
+        slack_s=APPROACH_SLACK_S,
+    )
 
 
 def _dock_params(req: wire.TaskRequest) -> DockingParams:
@@ -480,6 +499,8 @@ class TaskDesk:
                 params,
                 req.task_id,
             )
+            limit = approach_limit_s(f.autopilot, own_p, docking.standoff_position_m)
+            docking.params = replace(docking.params, approach_timeout_s=limit)
             work = self.end_job()
             seq = f.autopilot.goto(docking.first_goal) + self.seq_offset
             job = Job(

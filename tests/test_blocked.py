@@ -195,3 +195,21 @@ def test_the_agents_watch_restarts_on_a_new_goal_and_names_the_blocker() -> None
     assert first[0] <= 20.0 and w.diagnosis is not None
     assert w.step(30.1, p, goal + 1.0, 8, None) is None and w.diagnosis is None  # new goal
     assert w.step(30.2, p, None, None, None) is None
+
+
+def test_the_status_carries_the_diagnosis_with_finite_fields() -> None:
+    """agent_status.blocked_of: a named body as is; stalled with nothing binding: body
+    "" and distance 0 (the wire takes no NaN); None while the leg progresses."""
+    from cobot import wire
+    from robot_agent.agent_status import blocked_of
+
+    b = blocked_of(blocked.Diagnosis("robot", "cobot2", 0.61, "pair braking barrier", 3.96))
+    assert b == wire.Blocked(
+        kind="robot", body_id="cobot2", distance_m=0.61, constraint="pair braking barrier",
+        since_s=3.96,
+    )  # fmt: skip
+    s = blocked_of(blocked.Diagnosis("stalled", None, math.nan, "no progress", 1.0))
+    assert (s.kind, s.body_id, s.distance_m) == ("stalled", "", 0.0)
+    st = wire.Status(robot_id="r1", time_s=5.0, mode="goto", blocked=s)
+    assert wire.decode(wire.Status, wire.encode(st)).blocked == s
+    assert blocked_of(None) is None
