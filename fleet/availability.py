@@ -85,6 +85,22 @@ def unavailable(
     return None
 
 
+#: Task id of the fleet's parking moves (a goto outside any task of the ledger).
+PARK_PREFIX = "park-"
+
+
+def idle(info: RobotInfo, busy: bool, battery_empty: bool) -> bool:
+    """Whether the robot idles (it may be parked or moved aside): present, free of
+    fleet work (``busy``: it has a task or old tasks to drop), not docked, stacked,
+    faulty or empty, and holding or flying a parking move."""
+    st = info.status
+    if not info.present or st is None or busy or battery_empty:
+        return False
+    if st.mode in BUSY_MODES or st.stack_role != "none" or st.health == "fault":
+        return False
+    return st.goal_state != "active" or (st.task_id or "").startswith(PARK_PREFIX)
+
+
 def roster_entry(
     info: RobotInfo, task_id: str | None, why: str | None, now_s: float
 ) -> wire.RobotEntry:

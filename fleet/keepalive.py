@@ -37,6 +37,7 @@ from cobot import wire
 from cobot.energy import Capability, EnergyModel, Leg, estimate_route, legs_of
 from cobot.motion import REFERENCE_MAX_SPEED_M_S, leg_time_limit_s
 from fleet import plan
+from fleet.availability import PARK_PREFIX
 from fleet.charging import (
     LEVELS,
     ChargeParams,
@@ -44,6 +45,7 @@ from fleet.charging import (
     EnergyState,
     FleetSnapshot,
     RobotEnergy,
+    charge_priority,
     dock_charge_w,
     energy_state,
 )
@@ -72,8 +74,6 @@ Vec3 = tuple[float, float, float]
 
 #: Levels at which a robot takes no client work (it must charge first).
 NO_WORK_LEVELS = frozenset(("charge", "alarm", "stranded"))
-#: Task id of the fleet's parking moves (a goto outside any task of the ledger).
-PARK_PREFIX = "park-"
 #: A parked robot this close to its spot stays (m).
 AT_SPOT_M = 0.15
 
@@ -177,17 +177,19 @@ class KeepAlive:
             e = EnergyModel.from_vehicle(r.vehicle)
             self.models[r.id] = (Capability.of(r.vehicle, e), e)
         avionics = next((e.avionics_w for _, e in self.models.values()), 12.0)
-        self.docks = dock_energies(scn, avionics)
+        self.docks = dock_energies(scn, avionics) if getattr(scn, "docks", ()) else {}
         ds = docks_of(getattr(scn, "docks", ()))
         self.approaches: tuple[ApproachVolume, ...] = approach_volumes(ds)
         self.envelope_m = max((r.envelope_m for r in robots), default=0.3)
-        self.spots: tuple[ParkingSpot, ...] = spots_for(
-            scn.world.module,  # type: ignore[attr-defined]
-            ds,
-            getattr(scn, "parking", ()),
-            self.envelope_m,
-            crew=getattr(scn, "crew", ()),
-        )
+        self.spots: tuple[ParkingSpot, ...] = ()
+        if scn is not None and ds:  # spots only matter with approaches to keep clear
+            self.spots = spots_for(
+                scn.world.module,  # type: ignore[attr-defined]
+                ds,
+                getattr(scn, "parking", ()),
+                self.envelope_m,
+                crew=getattr(scn, "crew", ()),
+            )
         self._spot = {s.spot_id: s for s in self.spots}
 
     # -- battery care ------------------------------------------------------------
@@ -250,10 +252,13 @@ class KeepAlive:
             elif s.level != "stranded":
                 self.stranded.discard(rid)
         orders = []
+        socs = {r.robot_id: r.soc for r in snap.robots}
         for o in self.policy.charge(snap):
             v = by_id.get(o.robot_id)
             if v is None or v.charge_open:
                 continue
+            if socs.get(o.robot_id, 0.0) >= self.params.charge_to_soc - 0.01:
+                continue  # a charge would not raise it: the budget is more than charge_to
             orders.append(o)
         return tuple(orders)
 
@@ -423,6 +428,8 @@ class CareHost(Protocol):
 
     def submit_own(self, body: wire.FleetTaskBody, source: str) -> wire.FleetTask: ...
 
+    def open_charge_task(self, robot_id: str) -> str | None: ...
+
     def robot_idle(self, robot_id: str) -> bool: ...
 
 
@@ -439,8 +446,13 @@ class Caretaker:
         host: CareHost,
         monotonic: Callable[[], float],
         counters: dict[str, int],
+        charge_below_soc: float = 0.3,
+        charge_to_soc: float = 0.9,
     ) -> None:
         self.keep = keep
+        self.charge_below_soc = charge_below_soc
+        self.charge_to_soc = charge_to_soc
+        self._backoff: dict[str, float] = {}  # robot -> no floor charge before (monotonic)
         self.host = host
         self.monotonic = monotonic
         self.counters = counters
@@ -487,16 +499,47 @@ class Caretaker:
             )
         return out
 
+    def floor(self) -> None:
+        """The operator's floor: a present robot under ``--charge-below`` with no fleet
+        task and no charge task goes to the nearest free dock (every 30 s at most)."""
+        h = self.host
+        for rid in h.roster.ids():
+            info = h.roster.get(rid)
+            st = info.status
+            if not info.present or st is None or st.battery_soc is None:
+                continue
+            if st.battery_soc >= self.charge_below_soc or st.mode in ("docked", "charging"):
+                continue
+            if h.task_of(rid) is not None or h.open_charge_task(rid) is not None:
+                continue
+            if self.monotonic() < self._backoff.get(rid, 0.0):
+                continue
+            self._backoff[rid] = self.monotonic() + 30.0
+            level = self.keep.level(rid)
+            body = wire.FleetTaskBody(
+                kind="dock",
+                dock_id=NEAREST,
+                robot_id=rid,
+                charge_to_soc=self.charge_to_soc,
+                priority=charge_priority(level) if level is not None else 0,
+            )
+            t = h.submit_own(body, "battery")
+            self.counters["charge_tasks"] += 1
+            log.info("robot %s at soc %.2f: charge task %s", rid, st.battery_soc, t.task_id)
+
     def tick(self) -> None:
-        """Battery care and parking, at most every ``period_s``."""
+        """The floor, battery care and parking, at most every ``period_s``."""
         now = self.monotonic()
         if now < self._due:
             return
         self._due = now + self.keep.period_s
         h = self.host
-        views = self.views()
         pic = h.world.picture()
-        if any(d.alive for d in pic.docks.values()):
+        alive = any(d.alive for d in pic.docks.values())
+        if alive:
+            self.floor()  # else no station to charge at: low robots take no work
+        views = self.views()
+        if alive and self.keep.docks:
             snap = self.keep.snapshot(h.world.sim_time_s or 0.0, views, pic.docks)
             for o in self.keep.care(snap, views):
                 if h.stop.is_set():

@@ -79,15 +79,15 @@ from cobot import net, wire
 from cobot.errors import UsageError
 from cobot.service import Service, Shell, counters, serve
 from fleet.auction import Auctioneer, Award, Note, summary
-from fleet.availability import BUSY_MODES, roster_entry, unavailable
+from fleet.availability import idle, roster_entry, unavailable
 from fleet.charging import ChargeParams
 from fleet.execution import Execution, Executor, Phase, PutBack, StepFailed, robots_of, step_robot
-from fleet.keepalive import PARK_PREFIX, Caretaker, KeepAlive, baseline, nearest_first
+from fleet.keepalive import Caretaker, KeepAlive, baseline, nearest_first
 from fleet.ledger import Ledger, LedgerError, RequestIdConflict
 from fleet.link import FleetLink, Robots, ZenohLink, declare_inbox, reason_of
 from fleet.options import FleetOptions, RobotInfo, Roster
 from fleet.plan import Picture
-from fleet.tasks import IN_FLIGHT, NEAREST, TERMINAL, TaskError, validate
+from fleet.tasks import IN_FLIGHT, TERMINAL, TaskError, validate
 from fleet.world_view import (
     MOTION_MAX_DT_S,
     MOTION_MIN_DT_S,
@@ -194,23 +194,24 @@ class FleetManager:
         )
         self._exec: dict[str, Execution] = {}
         # battery care, parking, the responsive wait, step limits (issue 11)
-        self.caretaker: Caretaker | None = None
-        if world.scenario is not None and world.picture.docks:  # nothing to keep clear else
-            params = ChargeParams(charge_to_soc=o.charge_to_soc)
-            if o.policy == "baseline":
-                keep = KeepAlive(world.scenario, params, baseline(o.charge_below_soc), park=False)
-                self.auctioneer.rank = nearest_first(self.world)
-            else:
-                keep = KeepAlive(world.scenario, params)
-                self.executor.limits = keep
-            self.caretaker = Caretaker(keep, self, monotonic, self.counters)
+        # (no docks in the scenario: no plan, no parking; the floor still charges)
+        params = ChargeParams(charge_to_soc=o.charge_to_soc)
+        docks = bool(world.picture.docks)
+        if o.policy == "baseline":
+            keep = KeepAlive(world.scenario, params, baseline(o.charge_below_soc), park=False)
+            self.auctioneer.rank = nearest_first(self.world)
+        else:
+            keep = KeepAlive(world.scenario, params, park=docks)
+            self.executor.limits = keep if docks else None
+        self.caretaker = Caretaker(
+            keep, self, monotonic, self.counters, o.charge_below_soc, o.charge_to_soc
+        )
         # (task, robot to tell to cancel it, dock to release, its owner): done by the dispatcher
         self._cleanup: list[tuple[str, str | None, str | None, str | None]] = []
         self._orphans: dict[str, set[str]] = {}  # robot that vanished -> tasks it had
         self._notes: dict[str, str] = {}  # task -> why it is still queued
         self._next_auction: dict[str, float] = {}
         self._battery_care_due = 0.0
-        self._charge_backoff: dict[str, float] = {}
         self._started_wall = monotonic()
         for t in ledger.list(IN_FLIGHT)[0]:
             ex = Execution.from_json(ledger.progress(t.task_id))
@@ -456,17 +457,8 @@ class FleetManager:
         return t
 
     def robot_idle(self, robot_id: str) -> bool:
-        """Present, free of fleet work, not docked, stacked, faulty or empty; holding or
-        flying a parking move (it may be parked or moved aside)."""
-        info = self.roster.get(robot_id)
-        st = info.status
-        if not info.present or st is None or self._task_of(robot_id) is not None:
-            return False
-        if robot_id in self.world.battery_empty or robot_id in self._orphans:
-            return False
-        if st.mode in BUSY_MODES or st.stack_role != "none" or st.health == "fault":
-            return False
-        return st.goal_state != "active" or (st.task_id or "").startswith(PARK_PREFIX)
+        busy = self._task_of(robot_id) is not None or robot_id in self._orphans
+        return idle(self.roster.get(robot_id), busy, robot_id in self.world.battery_empty)
 
     def task_of(self, robot_id: str) -> str | None:
         return self._task_of(robot_id)
@@ -579,11 +571,11 @@ class FleetManager:
             battery_empty=robot_id in self.world.battery_empty,
             freed_at_s=self.auctioneer.freed_at.get(robot_id, -math.inf),
             picture=self.picture(),
-            charge_task=lambda: self._open_charge_task(robot_id),
-            energy=None if self.caretaker is None else self.caretaker.keep.no_work(robot_id),
+            charge_task=lambda: self.open_charge_task(robot_id),
+            energy=self.caretaker.keep.no_work(robot_id),
         )
 
-    def _open_charge_task(self, robot_id: str) -> str | None:
+    def open_charge_task(self, robot_id: str) -> str | None:
         for t in self.ledger.list(("queued", "assigned", "active"), kind="dock")[0]:
             if t.body.robot_id == robot_id:
                 return t.task_id
@@ -592,40 +584,12 @@ class FleetManager:
     # -- charging
 
     def _battery_care(self) -> None:
-        """The keep-alive's battery care and parking (:class:`fleet.keepalive.Caretaker`),
-        and the operator's floor: an idle robot under ``--charge-below`` with no charge
-        task goes to the nearest free dock."""
+        """The keep-alive (:class:`fleet.keepalive.Caretaker`): the operator's floor,
+        battery care from the charging plan, parking, blocked reactions."""
         if self.monotonic() < self._battery_care_due:
             return
         self._battery_care_due = self.monotonic() + 1.0
-        if any(d.alive for d in self.picture().docks.values()):
-            self._charge_floor()  # else no station to charge at: low robots take no work
-        if self.caretaker is not None:
-            self.caretaker.tick()
-
-    def _charge_floor(self) -> None:
-        """An idle robot under ``--charge-below`` with no charge task: to the nearest dock."""
-        for rid in self.roster.ids():
-            info = self.roster.get(rid)
-            st = info.status
-            if not info.present or st is None or st.battery_soc is None:
-                continue
-            if st.battery_soc >= self.options.charge_below_soc or st.mode in ("docked", "charging"):
-                continue
-            if self._task_of(rid) is not None or self._open_charge_task(rid) is not None:
-                continue
-            if self.monotonic() < self._charge_backoff.get(rid, 0.0):
-                continue
-            self._charge_backoff[rid] = self.monotonic() + 30.0
-            body = wire.FleetTaskBody(
-                kind="dock",
-                dock_id=NEAREST,
-                robot_id=rid,
-                charge_to_soc=self.options.charge_to_soc,
-            )
-            t = self.submit_own(body, "battery")
-            self.counters["charge_tasks"] += 1
-            log.info("robot %s at soc %.2f: charge task %s", rid, st.battery_soc, t.task_id)
+        self.caretaker.tick()
 
     # -- auctions
 
