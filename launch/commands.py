@@ -87,6 +87,8 @@ def _agent_argv(
         cmd += ["--neighbour-wait-ms", f"{opts.neighbour_wait_ms}"]
     if robot.vehicle_path:
         cmd += ["--vehicle", robot.vehicle_path]
+    if scenario.world.kind == "planar":
+        cmd.append("--planar")
     return cmd
 
 
@@ -144,6 +146,8 @@ def child_commands(
             observer.append(f"--{opts.rerun}")
         else:
             raise UsageError(f"--rerun: expected save:FILE, spawn or serve, got {opts.rerun!r}")
+        if scenario.world.kind == "planar":
+            observer += ["--table-z", "0"]  # the table's surface (see sim/planar.py)
     return ChildCommands(
         router=[*py, "router", *_router_args(endpoint, opts)],
         sim=_sim_argv(py, net, scenario, world, opts, duration_s),

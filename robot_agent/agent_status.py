@@ -135,15 +135,18 @@ def status_of(s: StatusInputs) -> wire.Status:
 
 
 def blocked_of(d: Diagnosis | None) -> wire.Blocked | None:
-    """The wire's ``Status.blocked`` of a diagnosis (no body: ``""``; a distance that
-    is not finite, when nothing binds: 0)."""
+    """The wire's ``Status.blocked`` of a diagnosis: a wall's name goes into the
+    constraint (the body id is empty for a wall), ``stalled`` (nothing binds) is
+    ``unknown`` with no body and distance 0 (never NaN)."""
     if d is None:
         return None
     dist = d.distance_m if math.isfinite(d.distance_m) and d.distance_m >= 0 else 0.0
+    kind = d.kind if d.kind in ("robot", "obstacle", "wall") else "unknown"
+    body = d.body_id if kind in ("robot", "obstacle") and d.body_id else ""
     return wire.Blocked(
-        kind=d.kind,
-        body_id=(d.body_id or "")[: wire.MAX_STR_LEN],
+        kind=kind,  # type: ignore[arg-type]
+        body_id=body,
         distance_m=dist,
-        constraint=d.constraint[: wire.MAX_STR_LEN],
+        constraint=d.constraint[:128],
         since_s=max(0.0, d.since_s),
     )

@@ -198,8 +198,9 @@ def test_the_agents_watch_restarts_on_a_new_goal_and_names_the_blocker() -> None
 
 
 def test_the_status_carries_the_diagnosis_with_finite_fields() -> None:
-    """agent_status.blocked_of: a named body as is; stalled with nothing binding: body
-    "" and distance 0 (the wire takes no NaN); None while the leg progresses."""
+    """agent_status.blocked_of: a named body as is; a wall's name in the constraint
+    (no body); stalled with nothing binding: ``unknown``, no body, distance 0 (the wire
+    takes no NaN); None while the leg progresses."""
     from cobot import wire
     from robot_agent.agent_status import blocked_of
 
@@ -208,8 +209,11 @@ def test_the_status_carries_the_diagnosis_with_finite_fields() -> None:
         kind="robot", body_id="cobot2", distance_m=0.61, constraint="pair braking barrier",
         since_s=3.96,
     )  # fmt: skip
+    w = blocked_of(blocked.Diagnosis("wall", "-z", 0.3, "wall braking barrier -z", 2.0))
+    assert (w.kind, w.body_id, w.constraint) == ("wall", "", "wall braking barrier -z")
     s = blocked_of(blocked.Diagnosis("stalled", None, math.nan, "no progress", 1.0))
-    assert (s.kind, s.body_id, s.distance_m) == ("stalled", "", 0.0)
-    st = wire.Status(robot_id="r1", time_s=5.0, mode="goto", blocked=s)
-    assert wire.decode(wire.Status, wire.encode(st)).blocked == s
+    assert (s.kind, s.body_id, s.distance_m) == ("unknown", "", 0.0)
+    for x in (b, w, s):
+        st = wire.Status(robot_id="r1", time_s=5.0, mode="goto", blocked=x)
+        assert wire.decode(wire.Status, wire.encode(st)).blocked == x
     assert blocked_of(None) is None
