@@ -589,7 +589,7 @@ class TaskDesk:
                 d.own_port,
                 so3.rot_to_quat(d.rotation),
                 self.flight.snap.time_s,
-                job.params,
+                d.params,  # with the approach limit planned at the start
                 job.task_id,
             )
             job.ready = True
