@@ -627,7 +627,11 @@ FLEET_OPTIONS: dict[str, tuple[str, bool]] = {
     "status_stale_s": ("--status-stale-s", False),
     "lost_after_s": ("--lost-after-s", False),
     "named_wait_s": ("--named-wait-s", False),
+    "policy": ("--policy", False),
 }
+#: ``[fleet] policy``: the fleet's own allocation and charging, or the simple baseline
+#: (nearest idle robot, charge below a fixed threshold; benchmarks/long_day.py).
+FLEET_POLICIES = ("fleet", "baseline")
 
 
 #: ``[fleet]`` keys the fleet manager reads from the scenario file itself (not flags).
@@ -653,6 +657,7 @@ class FleetSpec:
     lost_after_s: float | None = None
     named_wait_s: float | None = None
     min_acceleration_m_s2: float | None = None
+    policy: str | None = None
 
     def argv(self) -> list[str]:
         """The ``cobot fleet`` flags of the options given."""
@@ -1201,6 +1206,12 @@ def _fleet(f: Any) -> FleetSpec:
             continue
         if switch:
             kw[key] = _flag(f[key], f"fleet.{key}")
+        elif key == "policy":
+            if f[key] not in FLEET_POLICIES:
+                raise ScenarioError(
+                    f"fleet.policy: {f[key]!r} is not one of {', '.join(FLEET_POLICIES)}"
+                )
+            kw[key] = f[key]
         elif key in ("charge_below", "charge_to"):
             kw[key] = _num(f[key], f"fleet.{key}", 0.0, 1.0)
         else:

@@ -25,6 +25,7 @@ def unavailable(
     freed_at_s: float,
     picture: Picture,
     charge_task: Callable[[], str | None],
+    energy: str | None = None,
 ) -> str | None:
     """Why the robot of ``info`` cannot be bid on for ``task`` (None: it can).
 
@@ -40,6 +41,8 @@ def unavailable(
     freed_at_s : when the fleet last uncoupled it (wall s; -inf: never).
     picture : the world (its couplings, for a transport).
     charge_task : its open charge task, if any (asked last: a ledger query).
+    energy : why its battery keeps it from client work (the keep-alive's level:
+        charge, alarm, stranded; None: it may work).
     """
     robot_id = info.robot_id
     if not info.present:
@@ -78,6 +81,8 @@ def unavailable(
     soc = st.battery_soc
     if kind != "dock" and soc is not None and soc < options.charge_below_soc:
         return f"battery low ({soc:.2f} < {options.charge_below_soc:.2f})"
+    if kind != "dock" and energy is not None:
+        return energy
     if kind != "dock" and charge_task() is not None:
         return "waiting to charge"
     return None
@@ -92,6 +97,22 @@ def rotor_fault(st: wire.Status) -> str | None:
     rotors = ", ".join(str(i + 1) for i in st.failed_rotors) or "?"
     rank = "" if st.actuation_rank is None else f", rank {st.actuation_rank}"
     return f"rotor {rotors} failed{rank}" + (": asks for rescue" if st.rescue else "")
+
+
+#: Task id of the fleet's parking moves (a goto outside any task of the ledger).
+PARK_PREFIX = "park-"
+
+
+def idle(info: RobotInfo, busy: bool, battery_empty: bool) -> bool:
+    """Whether the robot idles (it may be parked or moved aside): present, free of
+    fleet work (``busy``: it has a task or old tasks to drop), not docked, stacked,
+    faulty or empty, and holding or flying a parking move."""
+    st = info.status
+    if not info.present or st is None or busy or battery_empty:
+        return False
+    if st.mode in BUSY_MODES or st.stack_role != "none" or st.health == "fault":
+        return False
+    return st.goal_state != "active" or (st.task_id or "").startswith(PARK_PREFIX)
 
 
 def roster_entry(

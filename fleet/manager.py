@@ -82,14 +82,16 @@ from cobot import net, wire
 from cobot.errors import UsageError
 from cobot.service import Service, Shell, counters, serve
 from fleet.auction import Auctioneer, Award, Note, summary
-from fleet.availability import roster_entry, rotor_fault, unavailable
+from fleet.availability import idle, roster_entry, rotor_fault, unavailable
+from fleet.charging import ChargeParams
 from fleet.execution import Execution, Executor, Phase, PutBack, StepFailed, robots_of, step_robot
+from fleet.keepalive import Caretaker, KeepAlive, baseline, nearest_first
 from fleet.ledger import Ledger, LedgerError, RequestIdConflict
 from fleet.link import FleetLink, Robots, ZenohLink, declare_inbox, reason_of
 from fleet.options import FleetOptions, RobotInfo, Roster
 from fleet.plan import Picture
 from fleet.presence import Presence
-from fleet.tasks import IN_FLIGHT, NEAREST, TERMINAL, TaskError, validate
+from fleet.tasks import IN_FLIGHT, TERMINAL, TaskError, validate
 from fleet.world_view import (
     MOTION_MAX_DT_S,
     MOTION_MIN_DT_S,
@@ -195,13 +197,25 @@ class FleetManager:
             self.robots_link, self.world, o, self._save, self.counters, monotonic
         )
         self._exec: dict[str, Execution] = {}
+        # battery care, parking, the responsive wait, step limits (issue 11)
+        # (no docks in the scenario: no plan, no parking; the floor still charges)
+        params = ChargeParams(charge_to_soc=o.charge_to_soc)
+        docks = bool(world.picture.docks)
+        if o.policy == "baseline":
+            keep = KeepAlive(world.scenario, params, baseline(o.charge_below_soc), park=False)
+            self.auctioneer.rank = nearest_first(self.world)
+        else:
+            keep = KeepAlive(world.scenario, params, park=docks)
+            self.executor.limits = keep if docks else None
+        self.caretaker = Caretaker(
+            keep, self, monotonic, self.counters, o.charge_below_soc, o.charge_to_soc
+        )
         # (task, robot to tell to cancel it, dock to release, its owner): done by the dispatcher
         self._cleanup: list[tuple[str, str | None, str | None, str | None]] = []
         self.presence = Presence(self.roster, o.lost_after_s, o.named_wait_s, monotonic)
         self._notes: dict[str, str] = {}  # task -> why it is still queued
         self._next_auction: dict[str, float] = {}
         self._battery_care_due = 0.0
-        self._charge_backoff: dict[str, float] = {}
         self._started_wall = monotonic()
         for t in ledger.list(IN_FLIGHT)[0]:
             ex = Execution.from_json(ledger.progress(t.task_id))
@@ -429,6 +443,32 @@ class FleetManager:
         )
         return t
 
+    def execution_of(self, task_id: str) -> Execution | None:
+        with self._mu:
+            return self._exec.get(task_id)
+
+    def submit_own(self, body: wire.FleetTaskBody, source: str) -> wire.FleetTask:
+        """Store and publish one of the fleet's own tasks (a charge)."""
+        with self._mu:
+            t, _, ev = self.ledger.submit(
+                body, self.clock(), None, source=source, sim_time_s=self.world.sim_time_s
+            )
+            self._publish(ev)
+        self.wake()
+        return t
+
+    def robot_gone(self, robot_id: str) -> bool:
+        """Gone (token, stale status) or stranded (empty away from a dock): no charge
+        task, no parking move (a hulk is for recovery, not for battery care)."""
+        return self.presence.why_gone(robot_id) is not None or self._stranded(robot_id)
+
+    def robot_idle(self, robot_id: str) -> bool:
+        busy = self._task_of(robot_id) is not None or self.presence.is_orphan(robot_id)
+        return idle(self.roster.get(robot_id), busy, robot_id in self.world.battery_empty)
+
+    def task_of(self, robot_id: str) -> str | None:
+        return self._task_of(robot_id)
+
     def _task_of(self, robot_id: str) -> str | None:
         """The in-flight task of a robot (the leader's or the helper's of a pair)."""
         with self._mu:
@@ -539,7 +579,8 @@ class FleetManager:
             battery_empty=robot_id in self.world.battery_empty,
             freed_at_s=self.auctioneer.freed_at.get(robot_id, -math.inf),
             picture=self.picture(),
-            charge_task=lambda: self._open_charge_task(robot_id),
+            charge_task=lambda: self.open_charge_task(robot_id),
+            energy=self.caretaker.keep.no_work(robot_id),
         )
 
     def _stranded(self, robot_id: str) -> bool:
@@ -555,7 +596,7 @@ class FleetManager:
         st = self.roster.get(robot_id).status
         return None if st is None else rotor_fault(st)
 
-    def _open_charge_task(self, robot_id: str) -> str | None:
+    def open_charge_task(self, robot_id: str) -> str | None:
         for t in self.ledger.list(("queued", "assigned", "active"), kind="dock")[0]:
             if t.body.robot_id == robot_id:
                 return t.task_id
@@ -564,38 +605,12 @@ class FleetManager:
     # -- charging
 
     def _battery_care(self) -> None:
+        """The keep-alive (:class:`fleet.keepalive.Caretaker`): the operator's floor,
+        battery care from the charging plan, parking, blocked reactions."""
         if self.monotonic() < self._battery_care_due:
             return
         self._battery_care_due = self.monotonic() + 1.0
-        if not any(d.alive for d in self.picture().docks.values()):
-            return  # no station to charge at: low robots just take no work
-        for rid in self.roster.ids():
-            info = self.roster.get(rid)
-            st = info.status
-            if st is None or st.battery_soc is None or self.presence.why_gone(rid) is not None:
-                continue
-            if self._stranded(rid):
-                continue  # empty away from a dock: a hulk to tow, not a charge task
-            if st.battery_soc >= self.options.charge_below_soc or st.mode in ("docked", "charging"):
-                continue
-            if self._task_of(rid) is not None or self._open_charge_task(rid) is not None:
-                continue
-            if self.monotonic() < self._charge_backoff.get(rid, 0.0):
-                continue
-            self._charge_backoff[rid] = self.monotonic() + 30.0
-            body = wire.FleetTaskBody(
-                kind="dock",
-                dock_id=NEAREST,
-                robot_id=rid,
-                charge_to_soc=self.options.charge_to_soc,
-            )
-            with self._mu:
-                t, _, ev = self.ledger.submit(
-                    body, self.clock(), None, source="battery", sim_time_s=self.world.sim_time_s
-                )
-                self._publish(ev)
-            self.counters["charge_tasks"] += 1
-            log.info("robot %s at soc %.2f: charge task %s", rid, st.battery_soc, t.task_id)
+        self.caretaker.tick()
 
     # -- auctions
 
@@ -836,6 +851,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         f"(default {d.named_wait_s:g})",
     )
     parser.add_argument(
+        "--policy",
+        choices=("fleet", "baseline"),
+        default=d.policy,
+        help="allocation and charging: the fleet's own, or the simple baseline (nearest "
+        f"idle robot, charge below --charge-below; default {d.policy})",
+    )
+    parser.add_argument(
         "--queueing",
         action="store_true",
         help="bid on busy robots too (their bids count their queue)",
@@ -854,6 +876,7 @@ def options_from_args(args: argparse.Namespace) -> FleetOptions:
         lost_after_s=args.lost_after_s,
         named_wait_s=args.named_wait_s,
         queueing=bool(args.queueing),
+        policy=args.policy,
     )
 
 

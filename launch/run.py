@@ -202,7 +202,8 @@ def _start_children(sup: Supervisor, cmds: ChildCommands, log_dir: Path) -> dict
         for f in log_dir.glob("fleet.db*"):
             f.unlink()
         # After the docks, before the agents: it takes tasks from tick 0 on.
-        sup.start("fleet", cmds.fleet_first).wait_for_line("cobot fleet: ready", 30.0)
+        # its imports alone take 10-20 s on a loaded machine
+        sup.start("fleet", cmds.fleet_first).wait_for_line("cobot fleet: ready", 90.0)
     agents = {rid: sup.start(f"agent-{rid}", cmd) for rid, cmd in cmds.agents.items()}
     if cmds.observer is not None:
         # It compacts a saved recording after SIGTERM (seconds for a long day).

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from cobot import wire
 from robot_agent.agent_core import Job, JobKind, JobState, Mode, Snapshot
 from robot_agent.autopilot import Goal
+from robot_agent.blocked import Diagnosis
 from robot_agent.rotor_watch import RotorLoss
 
 
@@ -139,4 +140,23 @@ def status_of(s: StatusInputs) -> wire.Status:
         actuation_rank=None if lost is None else lost.rank,
         lost_wrench=() if lost is None else lost.lost_wrench,
         rescue=lost is not None and lost.rank < 6,
+        blocked=blocked_of(snap.blocked),
+    )
+
+
+def blocked_of(d: Diagnosis | None) -> wire.Blocked | None:
+    """The wire's ``Status.blocked`` of a diagnosis: a wall's name goes into the
+    constraint (the body id is empty for a wall), ``stalled`` (nothing binds) is
+    ``unknown`` with no body and distance 0 (never NaN)."""
+    if d is None:
+        return None
+    dist = d.distance_m if math.isfinite(d.distance_m) and d.distance_m >= 0 else 0.0
+    kind = d.kind if d.kind in ("robot", "obstacle", "wall") else "unknown"
+    body = d.body_id if kind in ("robot", "obstacle") and d.body_id else ""
+    return wire.Blocked(
+        kind=kind,  # type: ignore[arg-type]
+        body_id=body,
+        distance_m=dist,
+        constraint=d.constraint[:128],
+        since_s=max(0.0, d.since_s),
     )
