@@ -189,4 +189,4 @@ def test_a_task_naming_a_robot_stranded_with_an_empty_battery_fails_after_the_bo
     clock.t += 2.0
     m._battery_care_due = 0.0
     m.tick()
-    assert m._open_charge_task("r1") is None
+    assert m.open_charge_task("r1") is None
