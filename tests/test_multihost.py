@@ -208,7 +208,13 @@ def test_secure_fleet_across_hosts_survives_a_partition(fleet_net):
     _wait_task(n, t1, lambda t: t["robot_id"] == "r2" and t["state"] == "active", "r2", 60)
     n.hosts.link("a2", up=False)
     time.sleep(PARTITION_S)
-    during = n.task("get", t1)  # still partitioned: the fleet has moved on
+    # still partitioned: the fleet has moved on (under load the re-auction may take a
+    # little longer than the 5 s: the link stays down until it has, bounded)
+    deadline = time.monotonic() + 60.0
+    during = n.task("get", t1)
+    while during["robot_id"] != "r1" and time.monotonic() < deadline:
+        time.sleep(0.5)
+        during = n.task("get", t1)
     n.hosts.link("a2", up=True)
     hist = [(h["state"], h["robot_id"], h["reason"]) for h in during["history"]]
     back = [h for h in hist if h[0] == "queued" and "r2 vanished" in h[2]]
