@@ -119,7 +119,17 @@ class Net:
         return res.stdout
 
     def task(self, *args: str) -> object:
-        return json.loads(self.hub("operator", *cobot_argv("task", *args, "--json-out")))
+        # a query across the veths may go unanswered within the client's 3 s on a loaded
+        # machine (the manager's queryable runs one query at a time): ask again, 3 times
+        for attempt in range(3):
+            try:
+                out = self.hub("operator", *cobot_argv("task", *args, "--json-out"))
+            except AssertionError as exc:
+                if attempt == 2 or "no reply" not in str(exc):
+                    raise
+                continue
+            return json.loads(out)
+        raise AssertionError("unreachable")  # pragma: no cover
 
     def describe(self) -> dict:
         out = self.hub("admin", sys.executable, "-c", DESCRIBE).strip().splitlines()[-1]
