@@ -120,12 +120,14 @@ class Net:
 
     def task(self, *args: str) -> object:
         # a query across the veths may go unanswered within the client's 3 s on a loaded
-        # machine (the manager's queryable runs one query at a time): ask again, 3 times
-        for attempt in range(3):
+        # machine (the manager's queryable runs one query at a time): a read asks again,
+        # 3 times (a submit or cancel does not: it may have been taken)
+        tries = 3 if args and args[0] in ("get", "list") else 1
+        for attempt in range(tries):
             try:
                 out = self.hub("operator", *cobot_argv("task", *args, "--json-out"))
             except AssertionError as exc:
-                if attempt == 2 or "no reply" not in str(exc):
+                if attempt == tries - 1 or "no reply" not in str(exc):
                     raise
                 continue
             return json.loads(out)
