@@ -39,6 +39,10 @@ _WHY = why_not()
 pytestmark = [
     pytest.mark.skipif(_WHY is not None, reason=f"multi-host test: {_WHY}"),
     pytest.mark.timeout(600),
+    # out of the 10-minute suite (`pytest -m slow tests/test_multihost.py`): four hosts and a
+    # partition take 130 s of one worker, and in three clean-clone runs at load it failed on
+    # wall-clock bounds (a reply, the fleet's token within 10 s) each time at another place
+    pytest.mark.slow,
 ]
 
 PORT = 7447  # a fresh namespace: nothing else listens there
