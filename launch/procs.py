@@ -123,6 +123,11 @@ class Supervisor:
         """Children that have exited (any status) while they should be running."""
         return [c for c in self.children if c.returncode() is not None]
 
+    def forget(self, child: Child) -> None:
+        """Stop ``child`` and drop it from the children (a start that is retried)."""
+        self.stop(child)
+        self.children.remove(child)
+
     def stop(self, child: Child, timeout_s: float = 5.0) -> int | None:
         if child.returncode() is None:
             try:

@@ -90,11 +90,16 @@ from launch.results import (  # noqa: F401 - GoalResult: launch.run's API
     RobotResult,
     RunResult,
 )
+from launch.secure import SecureSet
 from launch.secure import for_run as secure_run
 from launch.stopping import Stopped, StopSignals
 
 #: how long the observer may take to close (flush and compact) its recording at the end
 OBSERVER_STOP_S = 120.0
+#: the router's ready line (not just "ready": "Address already in use" contains it)
+ROUTER_READY = "cobot router: ready"
+#: how many free ports the launcher tries for its router
+ROUTER_ATTEMPTS = 5
 
 HELP = "run a fleet scenario: router, simulator, agents, observer; print a summary"
 log = logging.getLogger("cobot.run")
@@ -153,17 +158,13 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
         duration = math.inf  # until Ctrl-C: the fleet serves whoever dispatches to it
     stamp = time.strftime("%Y%m%d-%H%M%S")
     log_dir = opts.log_dir or Path("out") / "runs" / f"{scenario.name}-{stamp}"
-    port = opts.port if opts.port is not None else free_tcp_port()
-    ep = tcp_endpoint(port)
-    # --secure: every role's credentials and the router's ACL in the log folder
-    sec = secure_run(log_dir, path, ep) if opts.secure else None
-    cmds = child_commands(scenario, path, opts, ep, log_dir, duration, secure=sec)
     t0 = time.monotonic()
     keys = wire.Keys()
     wall_timeout = opts.wall_timeout_s or (
         60.0 + (4.0 if not opts.realtime else 1.5) * duration + 2.0 * len(scenario.robots)
     )
     with StopSignals(opts.stop_signals) as stops, Supervisor(log_dir) as sup:
+        ep, sec, cmds = _start_router(sup, scenario, path, opts, Path(log_dir), duration)
         agents = _start_children(sup, cmds, Path(log_dir))
         # The launcher's own session (routes, tasks, truth) is the admin's when secure.
         admin = str(sec.config("admin")) if sec is not None else None
@@ -190,9 +191,42 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
         )  # fmt: skip
 
 
+def _start_router(
+    sup: Supervisor,
+    scenario: Scenario,
+    path: Path,
+    opts: RunOptions,
+    log_dir: Path,
+    duration: float,
+) -> tuple[str, SecureSet | None, ChildCommands]:
+    """Start the router on the given port, or on a free one; ``(endpoint, secure set,
+    every child's command)``, all made for the port it listens on.
+
+    A free port is only free until somebody binds it (another run starting at the same
+    moment, e.g. the other test worker): a router that cannot listen exits, and is
+    started again on another port, up to :data:`ROUTER_ATTEMPTS` times.
+    """
+    attempts = 1 if opts.port is not None else ROUTER_ATTEMPTS
+    for attempt in range(1, attempts + 1):
+        port = opts.port if opts.port is not None else free_tcp_port()
+        ep = tcp_endpoint(port)
+        # --secure: every role's credentials and the router's ACL in the log folder
+        sec = secure_run(log_dir, path, ep) if opts.secure else None
+        cmds = child_commands(scenario, path, opts, ep, log_dir, duration, secure=sec)
+        router = sup.start("router", cmds.router, stop_last=True)
+        try:
+            router.wait_for_line(ROUTER_READY, 20.0)
+            return ep, sec, cmds
+        except RuntimeError:
+            if attempt == attempts or router.returncode() is None:
+                raise
+            log.warning("router could not listen on %s: trying another port", ep)
+            sup.forget(router)
+    raise AssertionError("unreachable")
+
+
 def _start_children(sup: Supervisor, cmds: ChildCommands, log_dir: Path) -> dict[str, Child]:
-    """Start the children in their order; the agents' children by robot id."""
-    sup.start("router", cmds.router, stop_last=True).wait_for_line("ready", 20.0)
+    """Start the children after the router in their order; the agents by robot id."""
     sup.start("sim", cmds.sim)
     # Dock stations after the sim (which holds the dock bodies), before the agents.
     for d, cmd in cmds.docks.items():

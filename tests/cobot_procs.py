@@ -106,3 +106,24 @@ class Proc:
         stopped = [ln for ln in self.seen if ": stopped, " in ln]
         assert stopped, (self.seen, self.stderr)
         return json.loads(stopped[-1].split(": stopped, ", 1)[1])
+
+
+ROUTER_READY = "cobot router: ready"
+
+
+def start_router(attempts: int = 5) -> tuple[Proc, str]:
+    """A ``cobot router`` on a free loopback port: ``(process, endpoint)``. A port free a
+    moment ago may be bound by the other test worker first: the router then exits, and
+    another port is tried (up to ``attempts``)."""
+    for _ in range(attempts):
+        endpoint = net.tcp_endpoint(net.free_tcp_port())
+        r = Proc(cobot_argv("router", "--listen", endpoint))
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline:
+            line = r.next_line(0.2)
+            if ROUTER_READY in line:
+                return r, endpoint
+            if not line and r.proc.poll() is not None:
+                break
+        r.stop(signal.SIGKILL)
+    pytest.fail(f"no router started in {attempts} attempts: {r.stderr}")

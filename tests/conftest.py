@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from cobot_procs import Proc, cobot_argv
+from cobot_procs import start_router
 
 from cobot import net
 from cobot.net import NetConfig, open_session
@@ -152,8 +152,7 @@ def supervisor(
 def router() -> Iterator[str]:
     """A ``cobot router`` on a free loopback port for a test module; yields its endpoint
     (process tests of the sim and the agent share it)."""
-    endpoint = net.tcp_endpoint(net.free_tcp_port())
-    r = Proc(cobot_argv("router", "--listen", endpoint), "ready")
+    r, endpoint = start_router()
     yield endpoint
     assert r.stop() == 0
 

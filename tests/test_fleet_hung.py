@@ -44,7 +44,11 @@ class ClockRate:
 
 
 def test_a_stopped_agents_task_goes_to_another_and_it_drops_it_when_continued(tmp_path, no_orphans):
-    path = write(tmp_path, KILL_AGENT.replace("duration_s = 15.0", "duration_s = 90.0"))
+    # the task lasts long enough that r2 still flies it when r1 comes back (the world runs
+    # several times real time while the test waits in wall time), and the run is long
+    # enough for r2 to finish it whenever the stop came; it ends when the task is done
+    scenario = KILL_AGENT.replace("duration_s = 120.0", "duration_s = 600.0")
+    path = write(tmp_path, scenario.replace("duration_s = 15.0", "duration_s = 60.0"))
     port = net.free_tcp_port()
     endpoint = net.tcp_endpoint(port)
     with cobot_run(tmp_path, path, "--port", str(port), "--json", str(tmp_path / "r.json")) as p:

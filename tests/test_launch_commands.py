@@ -113,3 +113,33 @@ def test_secure_without_the_roles_configs_or_with_a_role_missing_is_refused():
     partial = SecureSet(Path("/logs"), {"router": Path("/logs/router.json5")}, (EP,))
     with pytest.raises(UsageError, match=r"no role '[a-z0-9-]+' in /logs \(have \['router'\]\)"):
         commands("paper_waypoints", secure=partial)
+
+
+def test_a_router_whose_free_port_was_taken_meanwhile_is_started_on_another(
+    tmp_path, monkeypatch, no_orphans
+):
+    """The launcher's router, given a port somebody bound after it was picked (the other
+    test worker's run), exits; the launcher starts it again on the next free port and
+    builds every child's command for that one."""
+    import socket
+
+    from cobot import net
+    from launch import run
+    from launch.procs import Supervisor
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        taken = busy.getsockname()[1]
+        free = net.free_tcp_port()
+        ports = iter([taken, free])
+        monkeypatch.setattr(run, "free_tcp_port", lambda: next(ports))
+        path = EXAMPLES / "paper_waypoints.toml"
+        with Supervisor(tmp_path / "logs") as sup:
+            ep, sec, cmds = run._start_router(
+                sup, load_scenario(path), path, RunOptions(), tmp_path / "logs", 5.0
+            )
+            (router,) = sup.children
+            assert router.returncode() is None
+        assert ep == net.tcp_endpoint(free) and sec is None
+        assert cmds.router[-1] == ep and ep in cmds.sim

@@ -375,7 +375,9 @@ def test_tls_option_is_mutual(tmp_path):
     s = init_dir(tmp_path / "sec", scn, connect=[ep], tls=True)
     op = json.loads(s.config("operator").read_text())
     assert op["connect"]["endpoints"] == [ep.replace("tcp/", "tls/")]
-    router = Proc(cobot_argv("router", "--zenoh-config", str(s.config("router"))), "ready")
+    router = Proc(
+        cobot_argv("router", "--zenoh-config", str(s.config("router"))), "cobot router: ready"
+    )
     try:
         with net.open_session(net.NetConfig(config_file=str(s.config("operator")))) as ok:
             assert ok.zid() is not None
