@@ -24,7 +24,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import linprog
 
 from cobot import validators
 
@@ -213,6 +212,9 @@ def max_force_along_lp(a: ArrayLike, direction: ArrayLike, torque: bool = False)
     c[-1] = -1.0
     a_eq = np.hstack([a, -target[:, None]])
     bounds = [(-1.0, 1.0)] * n + [(0.0, None)]
+    # imported here: scipy.optimize costs every process ~0.4 s of CPU at start-up
+    from scipy.optimize import linprog
+
     res = linprog(c, A_eq=a_eq, b_eq=np.zeros(6), bounds=bounds, method="highs")
     if res.status != 0:
         raise RuntimeError(f"linear programme failed: {res.message}")

@@ -80,7 +80,6 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import lapack
-from scipy.optimize import linprog
 
 from cobot import so3
 from cobot.attainable import RANK_TOL
@@ -886,6 +885,9 @@ class Allocator:
         k = a.shape[1]
         c = np.zeros(k + 1)
         c[-1] = -1.0
+        # imported here: scipy.optimize costs every process ~0.4 s of CPU at start-up
+        from scipy.optimize import linprog
+
         res = linprog(
             c,
             A_eq=np.hstack([a, -d[:, None]]),
