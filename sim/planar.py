@@ -125,7 +125,7 @@ class PlanarWorld(World):
         if self.config.cabin_drag is not None:
             raise ValueError("planar world: cabin_drag is not modelled on the table")
         self._space = pymunk.Space()
-        self._dirty = True
+        self._built = -1  # the tables' structure the space was built from
         self._buf = pb.Buffer()
         self._g_load: tuple[Array, ...] | None = None  # the last period's bearing loads
         self._g_slot: dict[str, int] = {}
@@ -175,16 +175,12 @@ class PlanarWorld(World):
             )
         super()._add(body, position_m, quat_wxyz, velocity_m_s, omega_rad_s)
 
-    def _recompile(self) -> None:
-        super()._recompile()
-        self._dirty = True  # the space follows at the next period, from the state arrays
-
     # ------------------------------------------------------------- bearings
 
     def bearing_load(self, body_id: str) -> BearingLoad:
         """The table's load under a robot or payload over the last control period
         (its weight alone before the first step, or in a group fixed to a dock)."""
-        b = self._free(body_id)
+        b = self.tables.free(body_id)
         k = self._g_slot.get(body_id) if self._g_load is not None else None
         if k is None:
             n = b.mass.mass_kg * self.config.gravity_m_s2
@@ -216,26 +212,26 @@ class PlanarWorld(World):
             wall = pymunk.Segment(space.static_body, a, b, t)
             wall.friction, wall.elasticity = 0.0, 0.0
             space.add(wall)
-        edges = [tuple(sorted(k)) for k in self._ph.welds]
-        grouped = coupling.components(self._bodies, edges)  # type: ignore[arg-type]
+        edges = [tuple(sorted(k)) for k in self.tables.ph.welds]
+        grouped = coupling.components(self.tables.bodies, edges)  # type: ignore[arg-type]
         in_group = {m for g in grouped for m in g}
-        groups = grouped + [(b,) for b in self._bodies if b not in in_group]
+        groups = grouped + [(b,) for b in self.tables.bodies if b not in in_group]
         rows, gidx, local, bodies = [], [], [], []
         for g in groups:
-            if any(self._bodies[m].kind == "dock" for m in g):
+            if any(self.tables.bodies[m].kind == "dock" for m in g):
                 for m in g:
                     self._add_shapes(space, space.static_body, m, np.zeros(2))
-                    if self._bodies[m].kind in FREE_KINDS:
-                        self._ph.qvel6[self._ph.row[m]] = 0.0
+                    if self.tables.bodies[m].kind in FREE_KINDS:
+                        self.tables.ph.qvel6[self.tables.ph.row[m]] = 0.0
                 continue
-            free = [m for m in g if self._bodies[m].kind in FREE_KINDS]
+            free = [m for m in g if self.tables.bodies[m].kind in FREE_KINDS]
             body, centre = self._group_body(free)
             space.add(body)
             for m in free:
                 self._add_shapes(space, body, m, centre)
-                rows.append(self._ph.row[m])
+                rows.append(self.tables.ph.row[m])
                 gidx.append(len(bodies))
-                local.append(self._ph.qpos7[self._ph.row[m], :2] - centre)
+                local.append(self.tables.ph.qpos7[self.tables.ph.row[m], :2] - centre)
             bodies.append(body)
         space.on_collision(_BODY_SHAPES, _BODY_SHAPES, pre_solve=self._on_touch)
         self._space = space
@@ -250,12 +246,12 @@ class PlanarWorld(World):
         self._g_rows = np.array(rows, dtype=np.intp)
         self._g_index = np.array(gidx, dtype=np.intp)
         self._g_local = np.array(local, dtype=float).reshape(-1, 2)
-        self._g_z = self._ph.qpos7[self._g_rows, 2].copy()
-        self._g_q0 = self._ph.qpos7[self._g_rows, 3:].copy()
+        self._g_z = self.tables.ph.qpos7[self._g_rows, 2].copy()
+        self._g_q0 = self.tables.ph.qpos7[self._g_rows, 3:].copy()
         self._g_rot0 = so3.quat_to_rot(self._g_q0).reshape(-1, 3, 3)
         self._g_up = self._g_rot0[:, 2, :].copy()  # R0^T e_z: the body-frame vertical
-        self._g_ids = [self._ph.order[k] for k in rows]
-        self._g_mass = np.array([self._bodies[m].mass.mass_kg for m in self._g_ids])
+        self._g_ids = [self.tables.ph.order[k] for k in rows]
+        self._g_mass = np.array([self.tables.bodies[m].mass.mass_kg for m in self._g_ids])
         old = self._g_slot
         was = getattr(self, "_g_over", np.zeros(0, dtype=bool))
         self._g_slot = {m: i for i, m in enumerate(self._g_ids)}
@@ -267,21 +263,23 @@ class PlanarWorld(World):
         self._force_out = np.zeros((len(native), 3))
         self._wbuf = pb.Buffer()
         self._wbuf.set_float_buf(self._force_out.reshape(-1))
-        self._dirty = False
+        self._built = self.tables.structure  # rebuilt after every recompile
 
     def _group_body(self, free: list[str]) -> tuple[pymunk.Body, Array]:
         """A merged pymunk body for these free bodies, and its centre (2,) in the world."""
-        k = np.array([self._ph.row[m] for m in free], dtype=np.intp)
-        mass = np.array([self._bodies[m].mass.mass_kg for m in free])
-        c, v = self._ph.qpos7[k, :3], self._ph.qvel6[k, :3]
-        rot = so3.quat_to_rot(self._ph.qpos7[k, 3:]).reshape(-1, 3, 3)
-        inertia = np.array([self._bodies[m].mass.inertia for m in free]).reshape(-1, 3, 3)
+        k = np.array([self.tables.ph.row[m] for m in free], dtype=np.intp)
+        mass = np.array([self.tables.bodies[m].mass.mass_kg for m in free])
+        c, v = self.tables.ph.qpos7[k, :3], self.tables.ph.qvel6[k, :3]
+        rot = so3.quat_to_rot(self.tables.ph.qpos7[k, 3:]).reshape(-1, 3, 3)
+        inertia = np.array([self.tables.bodies[m].mass.inertia for m in free]).reshape(-1, 3, 3)
         j_world = np.einsum("bij,bjk,blk->bil", rot, inertia, rot)
         total = float(mass.sum())
         centre = (mass[:, None] * c[:, :2]).sum(axis=0) / total
         arm = c[:, :2] - centre
         moment = float((j_world[:, 2, 2] + mass * (arm * arm).sum(axis=1)).sum())
-        spin = np.einsum("bij,bj->bi", j_world, np.einsum("bij,bj->bi", rot, self._ph.qvel6[k, 3:]))
+        spin = np.einsum(
+            "bij,bj->bi", j_world, np.einsum("bij,bj->bi", rot, self.tables.ph.qvel6[k, 3:])
+        )
         lz = float((mass * (arm[:, 0] * v[:, 1] - arm[:, 1] * v[:, 0]) + spin[:, 2]).sum())
         body = pymunk.Body(total, moment)
         body.position = (float(centre[0]), float(centre[1]))
@@ -291,9 +289,9 @@ class PlanarWorld(World):
 
     def _add_shapes(self, space: pymunk.Space, body: pymunk.Body, m: str, centre: Array) -> None:
         """The footprint of body ``m`` on ``body`` (``centre``: its origin in the world)."""
-        b = self._bodies[m]
+        b = self.tables.bodies[m]
         if b.kind == "dock":
-            d = self._docks[m]
+            d = self.tables.docks[m]
             axis = d.axis[:2] / np.linalg.norm(d.axis[:2])
             across = np.array([-axis[1], axis[0]]) * b.radius_m
             back = -axis * b.height_m
@@ -301,9 +299,9 @@ class PlanarWorld(World):
             pts = [p + across, p - across, p - across + back, p + across + back]
             shape: pymunk.Shape = pymunk.Poly(body, [tuple(x - centre) for x in pts])
         else:
-            k = self._ph.row[m]
-            rot = so3.quat_to_rot(self._ph.qpos7[k, 3:])
-            origin = (self._ph.qpos7[k, :3] - rot @ b.com_m)[:2] - centre
+            k = self.tables.ph.row[m]
+            rot = so3.quat_to_rot(self.tables.ph.qpos7[k, 3:])
+            origin = (self.tables.ph.qpos7[k, :3] - rot @ b.com_m)[:2] - centre
             axis = rot[:2, 2]
             if b.shape == "sphere" or np.linalg.norm(axis) < _AXIS_TOL:
                 shape = pymunk.Circle(body, b.radius_m, tuple(origin))
@@ -324,7 +322,9 @@ class PlanarWorld(World):
         if a is None or b is None or a == b:
             return
         # a new episode is judged on the state at the start of the period
-        self._contacts.touching(((a, b),), self._tick + 1, self._contact_detail)
+        self.tables.contacts.touching(
+            ((a, b),), self.tables.tick + 1, self.couplings.contact_detail
+        )
 
     # ------------------------------------------------------------- stepping
 
@@ -335,35 +335,35 @@ class PlanarWorld(World):
         load in its own frame; per physics step that load turned by the body's angle
         (:meth:`_apply_forces`), the step.
         """
-        if self._dirty:
+        ph = self.tables.ph
+        if self._built != self.tables.structure:
             self._build_space()
-        if self._energy.any_empty:  # empty batteries: motors off
-            u_cmd = np.where((self._energy.soc <= 0.0)[:, None], 0.0, u_cmd)
+        u_cmd = self._motors(u_cmd)
         cfg = self.config
-        lagged = self._ph.lag_gain < 1.0
+        lagged = ph.lag_gain < 1.0
         shaft = np.zeros_like(u_cmd) if lagged else None
         if not lagged:
-            self._ph.u_rotor = u_cmd
+            ph.u_rotor = u_cmd
         wf = wm = None
         loaded = False
         for _ in range(cfg.substeps):
             if lagged:
                 assert shaft is not None
-                self._ph.u_rotor = self._ph.u_rotor + self._ph.lag_gain * (u_cmd - self._ph.u_rotor)
-                a = np.abs(self._ph.u_rotor)
+                ph.u_rotor = ph.u_rotor + ph.lag_gain * (u_cmd - ph.u_rotor)
+                a = np.abs(ph.u_rotor)
                 shaft += a * np.sqrt(a)
             if wf is None or lagged:
-                wf, wm = self._rotor_world(self._ph.u_rotor)
+                wf, wm = self._rotor_world(ph.u_rotor)
                 loaded = bool(len(self._g_bodies)) and bool(wf.any() or wm.any())
                 if loaded:
                     self._group_loads(wf, wm)
             if loaded:
                 self._apply_forces()
             self._space.step(cfg.physics_dt_s)
-        self._tick += 1
+        self.tables.tick += 1
         self._sync()
         if wf is None:
-            wf, wm = self._rotor_world(self._ph.u_rotor)
+            wf, wm = self._rotor_world(ph.u_rotor)
         assert wm is not None
         self._bearings(wf, wm, events)
         if shaft is None:
@@ -371,14 +371,12 @@ class PlanarWorld(World):
             shaft = a * np.sqrt(a)
         else:
             shaft /= cfg.substeps
-        self._account_energy(shaft, events)
-        self._check_couplings(events)
-        self._finish_contacts(events)
+        self._after_period(shaft, events)
 
     def _rotor_world(self, u: Array) -> tuple[Array, Array]:
         """Each free member's rotor force and moment in the world at its start yaw, (K, 3)
         each: the table turns them by the group's yaw since (z parts do not change)."""
-        w = forces.body_wrenches(self._ph.a_com, u)[self._g_rows]
+        w = forces.body_wrenches(self.tables.ph.a_com, u)[self._g_rows]
         return (np.einsum("kij,kj->ki", self._g_rot0, w[:, :3]),
                 np.einsum("kij,kj->ki", self._g_rot0, w[:, 3:]))  # fmt: skip
 
@@ -433,13 +431,13 @@ class PlanarWorld(World):
         lx, ly = self._g_local[:, 0], self._g_local[:, 1]
         ax, ay = c * lx - s * ly, s * lx + c * ly
         k = self._g_rows
-        q7, v6 = self._ph.qpos7, self._ph.qvel6
+        q7, v6 = self.tables.ph.qpos7, self.tables.ph.qvel6
         q7[k, 0], q7[k, 1], q7[k, 2] = rec[:, 1] + ax, rec[:, 2] + ay, self._g_z
         q7[k, 3:] = so3.quat_mul(yaw_of(th), self._g_q0)
         v6[k, 0], v6[k, 1], v6[k, 2] = rec[:, 3] - w * ay, rec[:, 4] + w * ax, 0.0
         v6[k, 3:] = w[:, None] * self._g_up
         # the mirror's frames for the coupling check's broad phase
-        mujoco.mj_kinematics(self._ph.model, self._ph.data)
+        mujoco.mj_kinematics(self.tables.ph.model, self.tables.ph.data)
 
     def _bearings(self, wf: Array, wm: Array, events: list[WorldEvent]) -> None:
         """Each member's bearing load from its rotors and weight (kept as arrays, read
@@ -458,7 +456,7 @@ class PlanarWorld(World):
                 "lift_off": bool(lift[i]),
                 "tipping": bool(tip[i]),
             }
-            events.append(self._event("bearing_limit", (self._g_ids[i],), detail))
+            events.append(self.tables.event("bearing_limit", (self._g_ids[i],), detail))
         self._g_over = over
         self._g_load = (normal, tilt, limit, lift, tip)
 

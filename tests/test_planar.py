@@ -117,7 +117,7 @@ def test_motor_lag_on_the_table_follows_the_discrete_first_order_response():
     u = np.linalg.solve(v.effectiveness(), [0.5, 0.0, 0.0, 0.0, 0.0, 0.0])
     w.step({"r": u}, 30)
     dt, n = w.config.physics_dt_s, 30 * w.config.substeps
-    g = w._ph.lag_gain  # sim.physics.Physics: the split World's MuJoCo side
+    g = w.tables.ph.lag_gain  # sim.physics.Physics: the World tables' MuJoCo side
     k = np.arange(1, n + 1)
     want = 0.5 / v.mass.mass_kg * dt * float((1.0 - (1.0 - g) ** k).sum())
     assert w.truth("r").velocity_m_s[0] == pytest.approx(want, rel=1e-12)
@@ -242,7 +242,9 @@ def test_coupling_keeps_planar_momentum_and_the_stack_moves_as_one_body():
     assert ev.kind == "uncoupled" and w.stack("a") is None
     _, axis = w.port_pose("a", "top")
     va, vb = (
-        w._ports.world_states(np.array([w._port_index(b, p)]), w._ph.qpos7, w._ph.qvel6)[2][0]
+        w.tables.ports.world_states(
+            np.array([w.tables.port_index(b, p)]), w.tables.ph.qpos7, w.tables.ph.qvel6
+        )[2][0]
         for b, p in (("a", "top"), ("b", "bottom"))
     )
     # the two sides part at 0.05 m/s at the link point (the ports' midpoint); each

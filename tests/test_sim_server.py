@@ -721,7 +721,7 @@ def test_world_queries_and_a_robot_joining(tmp_path, router, session):
         assert stats_of(query(session, wire.WorldRequest(op="describe")))["step_timeouts"] >= 1
 
         # Removing the payload first: sim.world's remove of the last robot while a
-        # payload remains fails in World._recompile (reported, not ours to fix).
+        # payload remains fails in WorldTables.recompile (reported, not ours to fix).
         for body, left in (("d1", ["r1", "p1"]), ("p1", ["r1"]), ("r1", [])):
             r = query(session, wire.WorldRequest(op="remove", body_id=body))
             assert r.ok and r.body_id == body
