@@ -1229,7 +1229,7 @@ def _euler_quat(x: Any, where: str) -> tuple[float, float, float, float]:
     return tuple(map(float, so3.rot_to_quat(so3.euler_xyz_to_rot(deg))))  # type: ignore[return-value]
 
 
-_BODY_FIELDS = frozenset(wire.FleetTaskBody.__dataclass_fields__)
+_BODY_FIELDS = frozenset(wire.FleetTaskBody.__struct_fields__)
 
 
 def _task(t: Mapping[str, Any], i: int, kinds: Mapping[str, str]) -> TaskEntry:

@@ -11,12 +11,13 @@ the table :data:`TOPICS` is the single source of both.
 
 Messages
 --------
-A message is a frozen dataclass registered under a type name with a schema
-version (:func:`message`). On the wire it is one msgpack map::
+A message is a frozen :class:`msgspec.Struct` (a :class:`Message`) registered
+under its tag, the type name, with a schema version (:func:`message`). On the
+wire it is one msgpack map::
 
     {"type": "sensors", "schema": 1, "robot_id": "r1", "tick": 12, ...}
 
-whose other keys are the dataclass's field names (units in the names). A field
+whose other keys are the struct's field names (units in the names). A field
 that holds ``None`` is left out; a field with a default may be left out by the
 sender. Unknown fields are rejected (a misspelt optional field would otherwise be
 ignored silently), and so is any schema version this code does not know.
@@ -48,23 +49,23 @@ Rotor commands only need to be finite: the
 simulator clips them to ``|u| <= 1`` as real motor drivers do, so an allocator's
 rounding (``1.0000001``) does not cost a whole command.
 
-Adding a type is one dataclass::
+Adding a type is one struct::
 
-    @message("dock_status")
-    @dataclass(frozen=True, kw_only=True)
-    class DockStatus(Message):
-        dock_id: str = ident()
-        power_on: bool = flag()
-        reserved_by: str | None = ident(default=None)
+    @message
+    class DockStatus(Message, tag="dock_status"):
+        dock_id: Id
+        power_on: bool
+        reserved_by: Id | None = None
 
-Fields are declared with the helpers :func:`ident`, :func:`number`,
-:func:`vector`, :func:`quaternion`, :func:`matrix`, :func:`nested`, ...; a
+Fields are typed with msgspec constraints (:data:`Finite`, :data:`Id`,
+:data:`Vec3`, :data:`Quat`, :func:`rows`, :func:`number`, ...), checked by
+msgspec's decoder, and marks for the checks it cannot express; a
 :class:`Struct` is a nested map; :meth:`Struct.validate` checks across fields.
+A changed copy is :func:`replace` (validated like any construction).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import math
 import re
@@ -569,21 +570,7 @@ def _layout(cls: type) -> _Layout:
         tuple(units), tuple(unit_rows), tuple(unique), tuple(vehicles), check, plain, defaults
     )
     _CHECKS[cls] = check
-    _dataclass_shim(cls)
     return lay
-
-
-def _dataclass_shim(cls: type) -> None:
-    # ``dataclasses.replace(msg, field=...)`` is used across the code on messages
-    # (they were dataclasses): give it the field table it reads. The replaced copy
-    # goes through __init__, so it is validated like any construction.
-    table = {}
-    for name in cls.__struct_fields__:  # type: ignore[attr-defined]
-        f = dataclasses.field()
-        f.name = name
-        f._field_type = dataclasses._FIELD  # type: ignore[attr-defined]
-        table[name] = f
-    cls.__dataclass_fields__ = table  # type: ignore[attr-defined]
 
 
 def _field_error(name: str, reason: str) -> WireError:
@@ -775,6 +762,23 @@ def _construct(cls: type[S], fields: dict[str, Any]) -> S:
         return _struct_decoder(cls).decode(data)
     except msgspec.ValidationError as exc:
         raise _wire_error(cls, exc, data, msgspec.msgpack.decode) from None
+
+
+def replace(struct: S, /, **changes: Any) -> S:
+    """A copy of a message or struct with ``changes``, validated like a construction.
+
+    Not :func:`msgspec.structs.replace`, which skips the decoder's checks (ranges,
+    lengths, patterns) and the canonicalisation of numpy values and lists: a copy
+    that exists is valid, like every other struct.
+
+    Raises
+    ------
+    WireError naming the field, as for a construction.
+    """
+    cls = type(struct)
+    fields = {f: getattr(struct, f) for f in cls.__struct_fields__}  # type: ignore[attr-defined]
+    fields.update(changes)
+    return cls(**fields)
 
 
 # ---------------------------------------------------------------------------

@@ -53,7 +53,7 @@ def body_of(task: wire.FleetTaskBody | Mapping[str, Any]) -> wire.FleetTaskBody:
         return task
     if not isinstance(task, Mapping):
         raise wire.WireError(f"task: expected a map of fields, got {type(task).__name__}")
-    unknown = set(task) - set(wire.FleetTaskBody.__dataclass_fields__)
+    unknown = set(task) - set(wire.FleetTaskBody.__struct_fields__)
     if unknown:
         raise wire.WireError(f"task: unknown field {sorted(unknown)[0]!r}")
     return wire.FleetTaskBody(**task)

@@ -158,7 +158,7 @@ def _task_json(t: wire.FleetTask) -> dict[str, Any]:
         "attempts": t.attempts,
         "body": {
             k: getattr(t.body, k)
-            for k in type(t.body).__dataclass_fields__
+            for k in type(t.body).__struct_fields__
             if getattr(t.body, k) is not None
         },
     }
@@ -239,7 +239,7 @@ def _act(args: argparse.Namespace, fc: FleetClient, body: wire.FleetTaskBody | N
     if a == "watch":
         n = 0
         for ev in fc.watch(args.task_id, args.timeout):
-            d = {k: getattr(ev, k) for k in type(ev).__dataclass_fields__}
+            d = {k: getattr(ev, k) for k in type(ev).__struct_fields__}
             _print(
                 args,
                 d,
@@ -260,7 +260,7 @@ def _act(args: argparse.Namespace, fc: FleetClient, body: wire.FleetTaskBody | N
         ]
         _print(
             args,
-            [{k: getattr(r, k) for k in type(r).__dataclass_fields__} for r in rs],
+            [{k: getattr(r, k) for k in type(r).__struct_fields__} for r in rs],
             "\n".join(rows) or "(none)",
         )
         return 0

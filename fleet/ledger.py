@@ -34,7 +34,6 @@ import os
 import sqlite3
 import threading
 from collections.abc import Iterable, Sequence
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -89,14 +88,16 @@ def canonical_body(body: wire.FleetTaskBody) -> str:
     d = wire.decode_any(wire.encode(msg))  # the wire's canonical values
     fields = {
         k: getattr(d.task, k)  # type: ignore[attr-defined]
-        for k in type(body).__dataclass_fields__
+        for k in type(body).__struct_fields__
         if getattr(d.task, k) is not None  # type: ignore[attr-defined]
     }
     return json.dumps(fields, sort_keys=True, separators=(",", ":"))
 
 
 def _pack(task: wire.FleetTask) -> bytes:
-    return wire.encode(wire.FleetReply(ok=True, task=replace(task, history=(), history_total=0)))
+    return wire.encode(
+        wire.FleetReply(ok=True, task=wire.replace(task, history=(), history_total=0))
+    )
 
 
 def _unpack(data: bytes, task_id: str) -> wire.FleetTask:
@@ -185,7 +186,7 @@ class Ledger:
         ):
             t = _unpack(record, task_id)
             h = tuple(hist.get(task_id, ())[-wire.MAX_FLEET_HISTORY :])
-            self._tasks[task_id] = replace(t, history=h, history_total=counts.get(task_id, 0))
+            self._tasks[task_id] = wire.replace(t, history=h, history_total=counts.get(task_id, 0))
             self._progress[task_id] = json.loads(progress)
             self._order.append(task_id)
             if request_id is not None:
@@ -330,7 +331,7 @@ class Ledger:
         with self._lock:
             task = self._tasks[task_id]
             if step is not None and step != task.step:
-                task = replace(task, step=step)
+                task = wire.replace(task, step=step)
             self._db.execute(
                 "UPDATE tasks SET record = ?, progress = ? WHERE task_id = ?",
                 (_pack(task), json.dumps(progress), task_id),

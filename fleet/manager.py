@@ -350,7 +350,7 @@ class FleetManager:
 
     def _with_note(self, t: wire.FleetTask) -> wire.FleetTask:
         note = self._notes.get(t.task_id)
-        return t if note is None or t.state != "queued" else replace(t, reason=note)
+        return t if note is None or t.state != "queued" else wire.replace(t, reason=note)
 
     def get_task(self, task_id: str) -> wire.FleetReply:
         t = self.ledger.get(task_id)
@@ -361,7 +361,7 @@ class FleetManager:
     def list_tasks(self, q: wire.FleetQuery) -> wire.FleetList:
         tasks, total = self.ledger.list(q.states, q.robot_id, q.kind, q.limit)
         return wire.FleetList(
-            tasks=tuple(replace(self._with_note(t), history=()) for t in tasks), total=total
+            tasks=tuple(wire.replace(self._with_note(t), history=()) for t in tasks), total=total
         )
 
     def cancel(self, task_id: str, reason: str) -> wire.FleetReply:

@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 from cobot import wire
 from cobot.scenario import ModuleBox
@@ -158,7 +158,7 @@ def validate(body: wire.FleetTaskBody, world: WorldFacts) -> wire.FleetTaskBody:
         raise TaskError(errors)
     given = {
         name
-        for name in type(body).__dataclass_fields__
+        for name in type(body).__struct_fields__
         if name not in _COMMON and getattr(body, name) is not None
     }
     for name in sorted(given - USES[kind]):
@@ -306,7 +306,7 @@ def advance(
         kw["started_s"] = now_s
     elif state in TERMINAL:
         kw["ended_s"] = now_s
-    return replace(
+    return wire.replace(
         task,
         state=state,
         robot_id=robot,

@@ -340,9 +340,9 @@ class TaskDesk:
             queue = QueueState.of(cap, energy, start, legs, params)
             b = bid(cap, energy, spec, start, snap.battery_soc, queue, params)
         out = bid_reply(self.robot_id, req.task_id, b)
-        out = replace(out, detail={**out.detail, **detail})
+        out = wire.replace(out, detail={**out.detail, **detail})
         if not b.ok:
-            return replace(out, reason=f"{req.op}: {out.reason}"[: wire.MAX_STR_LEN])
+            return wire.replace(out, reason=f"{req.op}: {out.reason}"[: wire.MAX_STR_LEN])
         if req.op == "assign":
             log.info("task %s assigned (%s, eta %.1f s)", req.task_id, spec.kind, b.eta_s)
         return out

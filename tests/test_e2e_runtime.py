@@ -31,7 +31,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import msgpack
@@ -422,7 +422,7 @@ def garbage_plan(rid: str) -> tuple[dict[str, list[bytes]], dict[str, list[bytes
     task = wire.TaskRequest(op="goto", task_id="junk", position_m=far, quat_wxyz=(1.0, 0, 0, 0))
     puts = {
         KEYS.sensors(rid): variants(sensors, clock)
-        + [wire.encode(replace(sensors, robot_id="ghost"))],
+        + [wire.encode(wire.replace(sensors, robot_id="ghost"))],
         KEYS.motors(rid): variants(motors, clock)
         + [
             wire.encode(wire.Motors(robot_id="ghost", tick=1, commands=(0.0,) * 6)),

@@ -7,7 +7,6 @@ Every subprocess is stopped and reaped; every session is closed by a ``with``.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import queue
@@ -805,7 +804,7 @@ def test_dock_status_becomes_plots_and_state_events(tmp_path):
         obs.apply_world(wire.WorldReply(ok=True, bodies=(info,)))
         for k, (state, who, p) in enumerate(seq):
             obs.handle("dock", "", status(k, state, who, p))
-        ghost = dataclasses.replace(status(20, "free", None, 0.0), dock_id="ghost")
+        ghost = wire.replace(status(20, "free", None, 0.0), dock_id="ghost")
         obs.handle("dock", "", ghost)
         assert obs.counts["dock"].unknown == 1
         assert obs.counts["dock"].logged == len(seq)
@@ -959,7 +958,7 @@ def test_a_telepresence_target_that_leaves_hides_the_line(tmp_path):
         for k in range(30):
             f = _crew_frame(k)
             if 10 <= k < 20:  # the crew member is out of the module
-                f = dataclasses.replace(
+                f = wire.replace(
                     f,
                     body_ids=f.body_ids[:2],
                     position_m=f.position_m[:2],

@@ -666,10 +666,10 @@ def test_world_queries_and_a_robot_joining(tmp_path, router, session):
 
         assert "already exists" in refused(spawn)
         assert "outside the module" in refused(
-            dataclasses.replace(spawn, body_id="r2", position_m=(9.0, 0.0, 1.0))
+            wire.replace(spawn, body_id="r2", position_m=(9.0, 0.0, 1.0))
         )
         assert "overlaps body 'r1'" in refused(
-            dataclasses.replace(spawn, body_id="r3", position_m=(0.1, 0.0, 1.0))
+            wire.replace(spawn, body_id="r3", position_m=(0.1, 0.0, 1.0))
         )
         parcel = dataclasses.replace(space_cobot("p1", mass_kg=2.0, radius_m=0.1), rotors=())
         p = query(
@@ -687,7 +687,7 @@ def test_world_queries_and_a_robot_joining(tmp_path, router, session):
         dock = wire.WorldRequest(
             op="spawn_dock", body_id="d1", vehicle=parcel, position_m=(1.0, 1.0, 0.28)
         )
-        assert "d1" in refused(dataclasses.replace(dock, position_m=(1.0, 1.0, 0.2)))
+        assert "d1" in refused(wire.replace(dock, position_m=(1.0, 1.0, 0.2)))
         r = query(session, dock)
         assert r.ok and r.bodies[0].kind == "dock"
         assert r.bodies[0].position_m == (1.0, 1.0, 0.28)
