@@ -6,37 +6,14 @@ and a real SQLite ledger. No Zenoh session, no subprocess."""
 from __future__ import annotations
 
 import pytest
+from fleet_scenarios import fleet_scenario
 
 from cobot import net, wire
 from fleet.execution import Executor, Phase
 from fleet.ledger import Ledger
 from fleet.manager import FleetManager, FleetOptions, picture_from_scenario
 
-SCENARIO = """
-name = "inprocess"
-[world]
-module_min_m = [-4.0, -3.0, -1.0]
-module_max_m = [4.0, 3.0, 5.0]
-[[robots]]
-id = "r1"
-position_m = [0.0, 0.0, 1.0]
-[[robots]]
-id = "r2"
-position_m = [2.0, 0.0, 1.0]
-[[robots]]
-id = "r3"
-position_m = [-2.0, 0.0, 1.0]
-[[payloads]]
-id = "box1"
-mass_kg = 2.0
-radius_m = 0.15
-position_m = [1.0, 1.5, 1.0]
-[[payloads]]
-id = "crate"
-mass_kg = 12.0
-radius_m = 0.15
-position_m = [1.0, -1.5, 1.0]
-"""
+SCENARIO = fleet_scenario("inprocess")
 
 
 class StandInLink:

@@ -13,16 +13,9 @@ from pathlib import Path
 
 import pytest
 from cobot_procs import REPO, Proc, child_env, cobot_argv, wait_until
+from fleet_scenarios import fleet_scenario
 
-SCENARIO = """
-name = "fleet-json"
-[world]
-module_min_m = [-4.0, -3.0, -1.0]
-module_max_m = [4.0, 3.0, 5.0]
-[[robots]]
-id = "r1"
-position_m = [0.0, 0.0, 1.0]
-"""
+SCENARIO = fleet_scenario("fleet-json", robots=1, payloads=False)
 
 ZENOH = shutil.which("zenoh", path=str(Path(sys.executable).parent))
 

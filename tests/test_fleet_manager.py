@@ -15,41 +15,21 @@ import msgpack
 import numpy as np
 import pytest
 from cobot_procs import REPO, Proc, child_env, cobot_argv, wait_until
+from fleet_scenarios import fleet_scenario
 
 from cobot import net, so3, wire
 from fleet import plan
 from fleet.client import FleetClient, FleetError, TaskNotFound, TaskRejected
 
-SCENARIO = """
-name = "fleet-test"
-[world]
-module_min_m = [-4.0, -3.0, -1.0]
-module_max_m = [4.0, 3.0, 5.0]
-[[robots]]
-id = "r1"
-position_m = [0.0, 0.0, 1.0]
-[[robots]]
-id = "r2"
-position_m = [2.0, 0.0, 1.0]
-[[robots]]
-id = "r3"
-position_m = [-2.0, 0.0, 1.0]
-[[payloads]]
-id = "box1"
-mass_kg = 2.0
-radius_m = 0.15
-position_m = [1.0, 1.5, 1.0]
-[[payloads]]
-id = "crate"
-mass_kg = 12.0
-radius_m = 0.15
-position_m = [1.0, -1.5, 1.0]
-[[payloads]]
+SCENARIO = (
+    fleet_scenario("fleet-test")
+    + """[[payloads]]
 id = "anvil"
 mass_kg = 40.0
 radius_m = 0.15
 position_m = [-1.0, -1.5, 1.0]
 """
+)
 #: The payloads as the stand-in simulator (tests/fleet_robots.py --world) has them.
 PAYLOADS = ("--payload", "box1:1,1.5,1:2", "--payload", "crate:1,-1.5,1:12")
 
