@@ -98,7 +98,7 @@ from robot_agent.autopilot import (
     Obstacles,
     envelope_radius_m,
 )
-from robot_agent.blocked import Diagnosis
+from robot_agent.blocked import Around, Diagnosis
 from robot_agent.estimator import EstimatorParams
 from robot_agent.inboxes import (
     EventInbox,
@@ -259,14 +259,16 @@ def _watch(
         goal.position_m,
         out.goal_seq,
         res,
-        ids,
-        q,
-        ap.safety.safety_distance_m,
-        [o.body_id for o in obs],
-        [o.position_m for o in obs],
-        [o.radius_m + reach for o in obs],
-        box,
-        ap.safety.wall_margin_m,
+        Around(
+            ids,
+            q,
+            ap.safety.safety_distance_m,
+            [o.body_id for o in obs],
+            [o.position_m for o in obs],
+            [o.radius_m + reach for o in obs],
+            box,
+            ap.safety.wall_margin_m,
+        ),
     )
 
 

@@ -65,18 +65,37 @@ def _cos(a: np.ndarray, b: np.ndarray) -> float:
     return 0.0 if na < 1e-12 or nb < 1e-12 else float(a @ b) / (na * nb)
 
 
+@dataclass(frozen=True)
+class Around:
+    """What the safety filter was given besides the robot: its rows' bodies.
+
+    ``neighbour_ids``, ``neighbour_positions_m``: (K,) ids and (K, 3) positions (m)
+    in the order given to the filter; ``safety_distance_m`` the pair distance it
+    keeps. ``obstacle_ids``, ``obstacle_positions_m``, ``obstacle_distances_m``:
+    (J,), (J, 3), (J,) the same for the obstacle rows (crew members). ``box_m``:
+    (2, 3) the module box given to the filter (for the walls), m; ``wall_margin_m``
+    the margin it keeps.
+    """
+
+    neighbour_ids: Sequence[str] = ()
+    neighbour_positions_m: ArrayLike = ()
+    safety_distance_m: float = 0.0
+    obstacle_ids: Sequence[str] = ()
+    obstacle_positions_m: ArrayLike = ()
+    obstacle_distances_m: ArrayLike = ()
+    box_m: ArrayLike | None = None
+    wall_margin_m: float = 0.0
+
+
+#: Nothing around (no neighbours, no obstacles, no box).
+NOTHING_AROUND = Around()
+
+
 def binding_constraints(
     result: SafetyResult,
     position_m: ArrayLike,
     goal_m: ArrayLike | None,
-    neighbour_ids: Sequence[str] = (),
-    neighbour_positions_m: ArrayLike = (),
-    safety_distance_m: float = 0.0,
-    obstacle_ids: Sequence[str] = (),
-    obstacle_positions_m: ArrayLike = (),
-    obstacle_distances_m: ArrayLike = (),
-    box_m: ArrayLike | None = None,
-    wall_margin_m: float = 0.0,
+    around: Around = NOTHING_AROUND,
 ) -> tuple[Binding, ...]:
     """What binds in ``result``, the most in the way first (ties: the smaller gap, id).
 
@@ -84,20 +103,18 @@ def binding_constraints(
     ----------
     result : the safety filter's result at this tick.
     position_m : (3,) own position, m; ``goal_m`` (3,) the leg's goal (None: unknown).
-    neighbour_ids, neighbour_positions_m : (K,) ids and (K, 3) positions (m) in the
-        order given to the filter; ``safety_distance_m`` the pair distance it keeps.
-    obstacle_ids, obstacle_positions_m, obstacle_distances_m : (J,), (J, 3), (J,) the
-        same for the obstacle rows (crew members).
-    box_m : (2, 3) the module box given to the filter (for the walls), m;
-        ``wall_margin_m`` the margin it keeps.
+    around : the bodies and the box of the filter's rows (:class:`Around`).
     """
+    a = around
+    neighbour_ids, safety_distance_m = a.neighbour_ids, a.safety_distance_m
+    obstacle_ids, box_m, wall_margin_m = a.obstacle_ids, a.box_m, a.wall_margin_m
     p = np.asarray(position_m, dtype=float).reshape(3)
     ahead = np.zeros(3) if goal_m is None else np.asarray(goal_m, dtype=float) - p
     tags = (" (relaxed)" if result.relaxed else "") + (" (tie-break)" if result.tie_break else "")
     out: list[Binding] = []
-    nbr = np.asarray(neighbour_positions_m, dtype=float).reshape(-1, 3)
-    obs = np.asarray(obstacle_positions_m, dtype=float).reshape(-1, 3)
-    keeps = np.asarray(obstacle_distances_m, dtype=float).reshape(-1)
+    nbr = np.asarray(a.neighbour_positions_m, dtype=float).reshape(-1, 3)
+    obs = np.asarray(a.obstacle_positions_m, dtype=float).reshape(-1, 3)
+    keeps = np.asarray(a.obstacle_distances_m, dtype=float).reshape(-1)
     # the bodies' rows: (kind, binding row indices, ids, positions, distance each keeps)
     rows = (
         ("robot", result.active_neighbours, neighbour_ids, nbr, None, "pair"),
@@ -240,14 +257,7 @@ class BlockedWatch:
         goal_m: Sequence[float] | None,
         goal_key: object,
         result: SafetyResult | None,
-        neighbour_ids: Sequence[str] = (),
-        neighbour_positions_m: ArrayLike = (),
-        safety_distance_m: float = 0.0,
-        obstacle_ids: Sequence[str] = (),
-        obstacle_positions_m: ArrayLike = (),
-        obstacle_distances_m: ArrayLike = (),
-        box_m: ArrayLike | None = None,
-        wall_margin_m: float = 0.0,
+        around: Around = NOTHING_AROUND,
     ) -> Diagnosis | None:
         """One tick (sim time ``t_s``): the diagnosis of the leg to ``goal_m`` (None: no
         active goal, a new one, or it makes progress). Arguments as
@@ -263,11 +273,7 @@ class BlockedWatch:
         if result is not None and (
             result.active_neighbours or result.active_obstacles or result.active_walls
         ):
-            bindings = binding_constraints(
-                result, position_m, goal_m, neighbour_ids, neighbour_positions_m,
-                safety_distance_m, obstacle_ids, obstacle_positions_m, obstacle_distances_m,
-                box_m, wall_margin_m,
-            )  # fmt: skip
+            bindings = binding_constraints(result, position_m, goal_m, around)
         self._progress = progress_step(self._progress, t_s, d, bindings, self.params)
         self.diagnosis = diagnosis(self._progress)
         return self.diagnosis

@@ -40,14 +40,16 @@ def test_binding_constraints_name_the_body_and_order_by_the_way() -> None:
         res,
         (0.0, 0.0, 0.0),
         (2.0, 0.0, 0.0),  # the goal: +x
-        ("cobot2", "cobot3"),
-        [(0.0, 3.0, 0.0), (0.7, 0.0, 0.0)],
-        0.6,
-        ("astronaut1",),
-        [(0.0, 0.9, 0.0)],
-        [0.6],
-        BOX,
-        0.3,
+        blocked.Around(
+            ("cobot2", "cobot3"),
+            [(0.0, 3.0, 0.0), (0.7, 0.0, 0.0)],
+            0.6,
+            ("astronaut1",),
+            [(0.0, 0.9, 0.0)],
+            [0.6],
+            BOX,
+            0.3,
+        ),
     )
     assert [(b.kind, b.body_id) for b in got] == [
         ("robot", "cobot3"),  # straight ahead (cos 1)
@@ -111,7 +113,12 @@ def _fly(goal: np.ndarray, parked: np.ndarray | None, seconds: float) -> tuple:
         nominal = 1.0 * (goal - p) - 2.0 * v
         res = safe_acceleration(p, v, nominal, nbr, np.zeros_like(nbr), BOX, SAFETY)
         binds = blocked.binding_constraints(
-            res, p, goal, ("cobot2",), nbr, SAFETY.safety_distance_m, box_m=BOX, wall_margin_m=0.3
+            res,
+            p,
+            goal,
+            blocked.Around(
+                ("cobot2",), nbr, SAFETY.safety_distance_m, box_m=BOX, wall_margin_m=0.3
+            ),
         )
         v = v + res.acceleration_m_s2 * dt
         p = p + v * dt
@@ -168,7 +175,10 @@ def test_the_autopilot_keeps_its_filter_result_for_the_diagnosis() -> None:
     (b,) = [
         x
         for x in blocked.binding_constraints(
-            res, st.position_m, (2.0, 0.0, 1.0), ("r2",), nbr, ap.safety.safety_distance_m
+            res,
+            st.position_m,
+            (2.0, 0.0, 1.0),
+            blocked.Around(("r2",), nbr, ap.safety.safety_distance_m),
         )
         if x.kind == "robot"
     ]
@@ -186,7 +196,8 @@ def test_the_agents_watch_restarts_on_a_new_goal_and_names_the_blocker() -> None
     for k in range(1, 1501):
         t = k * dt
         res = safe_acceleration(p, v, (goal - p) - 2.0 * v, parked, np.zeros((1, 3)), BOX, SAFETY)
-        d = w.step(t, p, goal, 7, res, ("cobot2",), parked, SAFETY.safety_distance_m, box_m=BOX)
+        around = blocked.Around(("cobot2",), parked, SAFETY.safety_distance_m, box_m=BOX)
+        d = w.step(t, p, goal, 7, res, around)
         v = v + res.acceleration_m_s2 * dt
         p = p + v * dt
         if first is None and d is not None:
