@@ -27,14 +27,12 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
-import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parent.parent
+from _baseline import alternate
+
 ROBOT = "r0"
 #: Per step: all of it (median, mean), and the agent's own part (step less the
 #: autopilot update and the two puts; its 10th percentile is the least disturbed).
@@ -155,19 +153,6 @@ def worker(repeats: int, ticks: int) -> None:
     print(json.dumps(out))
 
 
-def run_variant(pythonpath: str, repeats: int, ticks: int) -> dict[str, float]:
-    env = dict(os.environ, PYTHONPATH=pythonpath)
-    res = subprocess.run(
-        [sys.executable, __file__, "--worker", "--repeats", str(repeats), "--ticks", str(ticks)],
-        env=env,
-        check=True,
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-    )
-    return json.loads(res.stdout.strip().splitlines()[-1])
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=5, help="alternating rounds per variant")
@@ -181,22 +166,9 @@ def main() -> None:
         return
     if a.rounds < 1 or a.repeats < 1 or a.ticks < 10:
         ap.error("--rounds and --repeats must be >= 1, --ticks >= 10")
-    with tempfile.TemporaryDirectory(prefix="agent-step-baseline-") as tmp:
-        archive = subprocess.run(
-            ["git", "archive", a.baseline, "cobot", "robot_agent", "sim"],
-            cwd=ROOT,
-            check=True,
-            capture_output=True,
-        ).stdout
-        subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
-        runs: dict[str, list[dict[str, float]]] = {"baseline": [], "new": []}
-        for r in range(a.rounds):
-            order = ("baseline", "new") if r % 2 == 0 else ("new", "baseline")
-            for v in order:
-                path = tmp if v == "baseline" else str(ROOT)
-                runs[v].append(run_variant(path, a.repeats, a.ticks))
-    for v in runs:
-        print(f"{v:8} code from {runs[v][0]['_from']}")
+    args = ("--repeats", str(a.repeats), "--ticks", str(a.ticks))
+    packages = ("cobot", "robot_agent", "sim")
+    runs = alternate(__file__, a.baseline, packages, a.rounds, args, "agent-step-baseline-")
     load = os.getloadavg()[0]
     print(
         f"Agent._step per tick (held robot, paper noise, no neighbours), median over "

@@ -30,11 +30,11 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
+
+from _baseline import alternate
 
 ROOT = Path(__file__).resolve().parent.parent
 NAMES = ("settle", "hold", "turn", "saturate", "stack")
@@ -97,19 +97,6 @@ def worker(repeats: int) -> None:
     print(json.dumps(out))
 
 
-def run_variant(pythonpath: str, repeats: int) -> dict[str, float]:
-    env = dict(os.environ, PYTHONPATH=pythonpath)
-    res = subprocess.run(
-        [sys.executable, __file__, "--worker", "--repeats", str(repeats)],
-        env=env,
-        check=True,
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-    )
-    return json.loads(res.stdout.strip().splitlines()[-1])
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=5, help="alternating rounds per variant")
@@ -122,21 +109,10 @@ def main() -> None:
         return
     if a.rounds < 1 or a.repeats < 1:
         ap.error("--rounds and --repeats must be >= 1")
-    with tempfile.TemporaryDirectory(prefix="autopilot-baseline-") as tmp:
-        archive = subprocess.run(
-            ["git", "archive", a.baseline, "cobot", "robot_agent"],
-            cwd=ROOT,
-            check=True,
-            capture_output=True,
-        ).stdout
-        subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
-        runs: dict[str, list[dict[str, float]]] = {"baseline": [], "new": []}
-        for r in range(a.rounds):
-            order = ("baseline", "new") if r % 2 == 0 else ("new", "baseline")
-            for v in order:
-                runs[v].append(run_variant(tmp if v == "baseline" else str(ROOT), a.repeats))
-    for v in runs:
-        print(f"{v:8} code from {runs[v][0]['_from']}")
+    args = ("--repeats", str(a.repeats))
+    runs = alternate(
+        __file__, a.baseline, ("cobot", "robot_agent"), a.rounds, args, "autopilot-baseline-"
+    )
     load = os.getloadavg()[0]
     print(
         f"Autopilot.update per tick, median over {a.rounds} alternating rounds "

@@ -24,17 +24,14 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
-import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 import mujoco
 import numpy as np
+from _baseline import alternate
 
-ROOT = Path(__file__).resolve().parents[1]
 SIZES = (1, 10, 100)
 
 
@@ -119,32 +116,9 @@ def worker(seconds: float, repeats: int) -> None:
     print(json.dumps(out))
 
 
-def run_variant(pythonpath: str, seconds: float, repeats: int) -> dict[str, list[float]]:
-    argv = [sys.executable, __file__, "--worker", "--seconds", str(seconds)]
-    res = subprocess.run(
-        [*argv, "--repeats", str(repeats)],
-        env=dict(os.environ, PYTHONPATH=pythonpath),
-        check=True,
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-    )
-    return json.loads(res.stdout.strip().splitlines()[-1])
-
-
 def against_baseline(rev: str, rounds: int, seconds: float, repeats: int) -> None:
-    with tempfile.TemporaryDirectory(prefix="world-baseline-") as tmp:
-        archive = subprocess.run(
-            ["git", "archive", rev, "cobot", "sim"], cwd=ROOT, check=True, capture_output=True
-        ).stdout
-        subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
-        runs: dict[str, list[dict[str, list[float]]]] = {"baseline": [], "new": []}
-        for r in range(rounds):
-            for v in ("baseline", "new") if r % 2 == 0 else ("new", "baseline"):
-                path = tmp if v == "baseline" else str(ROOT)
-                runs[v].append(run_variant(path, seconds, repeats))
-    for v, rs in runs.items():
-        print(f"{v:8} code from {rs[0]['_from']}")
+    args = ("--seconds", str(seconds), "--repeats", str(repeats))
+    runs = alternate(__file__, rev, ("cobot", "sim"), rounds, args, "world-baseline-")
     print(f"World.step against {rev}, median of {rounds} alternating rounds")
     print(f"{'robots':>6} {'baseline steps/s':>17} {'new steps/s':>12} {'new/baseline':>13}")
     for n in SIZES:

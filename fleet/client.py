@@ -4,6 +4,17 @@ subscriptions (the same a user's own code would make).
 Example::
 
     from cobot import net, wire
+from cobot.task_queries import FleetError, TaskNotFound, TaskQueries
+
+__all__ = [
+    "TERMINAL",
+    "EventStream",
+    "FleetClient",
+    "FleetError",
+    "TaskNotFound",
+    "TaskRejected",
+    "body_of",
+]
     from fleet.client import FleetClient
 
     with net.open_session(net.NetConfig()) as session:
@@ -27,12 +38,19 @@ from typing import Any
 import zenoh
 
 from cobot import net, wire
+from cobot.task_queries import FleetError, TaskNotFound, TaskQueries
+
+__all__ = [
+    "TERMINAL",
+    "EventStream",
+    "FleetClient",
+    "FleetError",
+    "TaskNotFound",
+    "TaskRejected",
+    "body_of",
+]
 
 TERMINAL = ("done", "failed", "cancelled")
-
-
-class FleetError(RuntimeError):
-    """The fleet refused a request; ``str()`` is its reason."""
 
 
 class TaskRejected(FleetError, ValueError):
@@ -41,10 +59,6 @@ class TaskRejected(FleetError, ValueError):
     def __init__(self, reason: str, errors: Iterable[str] = ()) -> None:
         self.errors = tuple(errors)
         super().__init__(reason + ("".join(f"\n  - {e}" for e in self.errors)))
-
-
-class TaskNotFound(FleetError, LookupError):
-    """No task with that id."""
 
 
 def body_of(task: wire.FleetTaskBody | Mapping[str, Any]) -> wire.FleetTaskBody:
@@ -59,8 +73,10 @@ def body_of(task: wire.FleetTaskBody | Mapping[str, Any]) -> wire.FleetTaskBody:
     return wire.FleetTaskBody(**task)
 
 
-class FleetClient:
-    """Talks to the fleet manager on ``session`` under ``keys``.
+class FleetClient(TaskQueries):
+    """Talks to the fleet manager on ``session`` under ``keys``: the task queries of
+    :class:`cobot.task_queries.TaskQueries` (``get``, ``list``), and submitting,
+    cancelling, the roster and watching.
 
     Parameters
     ----------
@@ -68,11 +84,6 @@ class FleetClient:
     keys : the fleet's key expressions (its ``--key-root``).
     timeout_s : how long one query waits for the manager, s.
     """
-
-    def __init__(self, session: zenoh.Session, keys: wire.Keys, timeout_s: float = 3.0) -> None:
-        self.session = session
-        self.keys = keys
-        self.timeout_s = timeout_s
 
     def wait_ready(self, timeout_s: float = 10.0) -> bool:
         """Wait until the manager's liveliness token ``fleet/alive`` is seen (it is
@@ -88,9 +99,6 @@ class FleetClient:
             if left <= 0:
                 return False
             time.sleep(min(0.05, max(left, 0.0)))
-
-    def _reply(self, key: str, msg: wire.Message) -> wire.FleetReply:
-        return net.request(self.session, key, msg, wire.FleetReply, self.timeout_s)
 
     def submit(
         self,
@@ -121,26 +129,6 @@ class FleetClient:
         if not rep.ok or rep.task_id is None:
             raise TaskRejected(rep.reason or "refused", rep.errors)
         return rep.task_id
-
-    def get(self, task_id: str) -> wire.FleetTask:
-        """The task with its state and history (:class:`TaskNotFound` if unknown)."""
-        rep = self._reply(self.keys.fleet_task(task_id), wire.FleetQuery())
-        if not rep.ok or rep.task is None:
-            raise TaskNotFound(rep.reason or f"unknown task {task_id!r}")
-        return rep.task
-
-    def list(
-        self,
-        state: str | Iterable[str] | None = None,
-        robot: str | None = None,
-        kind: str | None = None,
-        limit: int = 1000,
-    ) -> list[wire.FleetTask]:
-        """Tasks (oldest first, without history) matching every filter given."""
-        states = () if state is None else ((state,) if isinstance(state, str) else tuple(state))
-        q = wire.FleetQuery(states=states, robot_id=robot, kind=kind, limit=limit)
-        rep = net.request(self.session, self.keys.fleet_list(), q, wire.FleetList, self.timeout_s)
-        return list(rep.tasks)
 
     def cancel(self, task_id: str, reason: str = "") -> wire.FleetTask:
         """Cancel a task; :class:`FleetError` if it already ended (or is unknown)."""

@@ -92,7 +92,7 @@ from cobot.net import (
     request,
 )
 from cobot.service import Service, Shell, serve
-from observer.fleet_link import FleetClient, FleetError
+from cobot.task_queries import FleetError, TaskQueries
 from observer.recorder import FleetRecorder, RecorderParams, RerunSink
 
 log = logging.getLogger("cobot.observe")
@@ -326,7 +326,7 @@ class Observer:
     describe : returns a fresh ``describe`` reply (raises on failure); used when
         bodies appear. ``None``: never re-describe.
     clock : monotonic seconds, for rate-limiting re-describes.
-    fleet_task : returns a fleet task by id (``FleetClient.get``; raises on
+    fleet_task : returns a fleet task by id (``TaskQueries.get``; raises on
         failure), for a telepresence task's target. ``None``: no lines.
     """
 
@@ -991,7 +991,7 @@ def _describe_until(
     return None
 
 
-def _active_telepresence(fleet: FleetClient) -> list[wire.FleetTask]:
+def _active_telepresence(fleet: TaskQueries) -> list[wire.FleetTask]:
     """The fleet's active telepresence tasks; none when no fleet manager answers."""
     try:
         return fleet.list(state="active", kind="telepresence")
@@ -1067,7 +1067,7 @@ def observe(
                     1.0,
                 )
 
-            fleet = FleetClient(session, keys, timeout_s=params.describe_retry_s)
+            fleet = TaskQueries(session, keys, timeout_s=params.describe_retry_s)
             observer = Observer(recorder, params, describe, fleet_task=fleet.get)
             observer.apply_world(reply)
             observer.start_tasks(_active_telepresence(fleet), reply.time_s or 0.0)
