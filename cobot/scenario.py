@@ -143,7 +143,7 @@ from __future__ import annotations
 import math
 import re
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -1443,31 +1443,82 @@ def _check_goal_refs(
                 )
 
 
+_TOP_KEYS = {
+    "name",
+    "duration_s",
+    "seed",
+    "world",
+    "robots",
+    "payloads",
+    "docks",
+    "crew",
+    "tasks",
+    "fleet",
+    "parking",
+    "traffic",
+    "faults",
+}
+
+
 def scenario_from_table(
     t: Mapping[str, Any], base_dir: Path | None = None, source: str | None = None
 ) -> Scenario:
     """A :class:`Scenario` from a parsed TOML table."""
-    _check_keys(
-        t,
-        {
-            "name",
-            "duration_s",
-            "seed",
-            "world",
-            "robots",
-            "payloads",
-            "docks",
-            "crew",
-            "tasks",
-            "fleet",
-            "parking",
-            "traffic",
-            "faults",
-        },
-        "",
-    )
+    _check_keys(t, _TOP_KEYS, "")
     world = _world(t.get("world", {}))
     module = world.module
+    robots, payloads, docks, crew, envelopes = _bodies(t, module, base_dir)
+    _check_goal_refs(robots, payloads, docks)
+
+    kinds = {r.id: "robot" for r in robots}
+    kinds.update({p.id: "payload" for p in payloads})
+    kinds.update({d.id: "dock" for d in docks})
+    kinds.update({c.id: "crew" for c in crew})
+    tasks = tuple(_task(x, i, kinds) for i, x in enumerate(_array_of_tables(t, "tasks")))
+    fleet = _fleet(t["fleet"]) if "fleet" in t else None
+    parking = _parking(_array_of_tables(t, "parking"), module, max(e[1] for e in envelopes))
+    traffic = (
+        _traffic(t["traffic"], {c.id for c in crew}, {p.id for p in payloads})
+        if "traffic" in t
+        else None
+    )
+    by_id = {r.id: r for r in robots}
+    faults = tuple(
+        _fault(f, f"faults[{i}]", by_id) for i, f in enumerate(_array_of_tables(t, "faults"))
+    )
+    if tasks or fleet is not None or traffic is not None:
+        _check_no_scripted_goals(robots)
+    _check_request_ids(tasks)
+    return Scenario(
+        name=str(t.get("name", "scenario")),
+        duration_s=_num(t.get("duration_s", 60.0), "duration_s", 0.0, strict_lo=True),
+        seed=int(_num(t.get("seed", 0), "seed", 0)),
+        world=world,
+        robots=tuple(_with_world_battery(robots, world)),
+        payloads=tuple(payloads),
+        source=source,
+        docks=tuple(docks),
+        crew=tuple(crew),
+        tasks=tasks,
+        fleet=fleet,
+        parking=parking,
+        traffic=traffic,
+        faults=faults,
+    )
+
+
+def _bodies(
+    t: Mapping[str, Any], module: ModuleBox, base_dir: Path | None
+) -> tuple[
+    list[RobotSpec],
+    list[PayloadSpec],
+    list[DockSpec],
+    list[CrewSpec],
+    list[tuple[str, float, float]],
+]:
+    """The robots, payloads, docks and crew of a scenario table (ids unique across
+    all), and each robot's envelope ``(name, radius_m, height_m)`` (the paper's
+    robot's when there is none) that a dock must leave room for."""
     seen: set[str] = set()
 
     def unique(body_id: str, where: str) -> None:
@@ -1504,32 +1555,21 @@ def scenario_from_table(
         spec = _crew(c, f"crew[{i}]", module)
         unique(spec.id, f"crew[{i}]")
         crew.append(spec)
+    return robots, payloads, docks, crew, envelopes
 
-    _check_goal_refs(robots, payloads, docks)
 
-    kinds = {r.id: "robot" for r in robots}
-    kinds.update({p.id: "payload" for p in payloads})
-    kinds.update({d.id: "dock" for d in docks})
-    kinds.update({c.id: "crew" for c in crew})
-    tasks = tuple(_task(x, i, kinds) for i, x in enumerate(_array_of_tables(t, "tasks")))
-    fleet = _fleet(t["fleet"]) if "fleet" in t else None
-    parking = _parking(_array_of_tables(t, "parking"), module, max(e[1] for e in envelopes))
-    traffic = (
-        _traffic(t["traffic"], {c.id for c in crew}, {p.id for p in payloads})
-        if "traffic" in t
-        else None
-    )
-    by_id = {r.id: r for r in robots}
-    faults = tuple(
-        _fault(f, f"faults[{i}]", by_id) for i, f in enumerate(_array_of_tables(t, "faults"))
-    )
-    if tasks or fleet is not None or traffic is not None:
-        for i, r in enumerate(robots):
-            if r.goals:
-                raise ScenarioError(
-                    f"robots[{i}].goals: a scenario with [[tasks]], [fleet] or [traffic] has "
-                    "no scripted goals (the fleet manager dispatches the tasks)"
-                )
+def _check_no_scripted_goals(robots: Sequence[RobotSpec]) -> None:
+    """A scenario the fleet manager dispatches has no robot's scripted goals."""
+    for i, r in enumerate(robots):
+        if r.goals:
+            raise ScenarioError(
+                f"robots[{i}].goals: a scenario with [[tasks]], [fleet] or [traffic] has "
+                "no scripted goals (the fleet manager dispatches the tasks)"
+            )
+
+
+def _check_request_ids(tasks: Sequence[TaskEntry]) -> None:
+    """No two tasks submit with one request id."""
     seen_rid: dict[str, int] = {}
     for k in tasks:
         prev = seen_rid.setdefault(k.submit_request_id, k.index)
@@ -1537,31 +1577,18 @@ def scenario_from_table(
             raise ScenarioError(
                 f"tasks[{k.index}].request_id: {k.submit_request_id!r} is tasks[{prev}]'s too"
             )
-    # The world's battery figures travel with each robot's vehicle (its ``extra``): the
-    # simulator reads them there and describes them, so an agent's bids use the same.
-    battery = {k: v for k, v in world.sim_options().items() if k in _VEHICLE_BATTERY_KEYS}
-    if battery:
-        robots = [
-            replace(r, vehicle=replace(r.vehicle, extra={**battery, **r.vehicle.extra}))
-            for r in robots
-        ]
 
-    return Scenario(
-        name=str(t.get("name", "scenario")),
-        duration_s=_num(t.get("duration_s", 60.0), "duration_s", 0.0, strict_lo=True),
-        seed=int(_num(t.get("seed", 0), "seed", 0)),
-        world=world,
-        robots=tuple(robots),
-        payloads=tuple(payloads),
-        source=source,
-        docks=tuple(docks),
-        crew=tuple(crew),
-        tasks=tasks,
-        fleet=fleet,
-        parking=parking,
-        traffic=traffic,
-        faults=faults,
-    )
+
+def _with_world_battery(robots: list[RobotSpec], world: WorldSpec) -> list[RobotSpec]:
+    """The robots with the world's battery figures in their vehicles' ``extra`` (a
+    vehicle's own win): the simulator reads them there and describes them, so an
+    agent's bids use the same."""
+    battery = {k: v for k, v in world.sim_options().items() if k in _VEHICLE_BATTERY_KEYS}
+    if not battery:
+        return robots
+    return [
+        replace(r, vehicle=replace(r.vehicle, extra={**battery, **r.vehicle.extra})) for r in robots
+    ]
 
 
 def load_scenario(path: str | Path) -> Scenario:
