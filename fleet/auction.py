@@ -11,9 +11,11 @@ still waits.
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass
 from typing import Any
+
+import numpy as np
 
 from cobot import net, wire
 from fleet import plan
@@ -56,14 +58,32 @@ def summary(why: Mapping[str, str]) -> str:
     return "; ".join(f"{r}: {w}" for r, w in sorted(why.items()))
 
 
-def choose_dock(body: wire.FleetTaskBody, robot_id: str, pic: Picture) -> str | None:
+def choose_dock(
+    body: wire.FleetTaskBody, robot_id: str, pic: Picture, avoid: Collection[str] = ()
+) -> str | None:
     """The station a dock task of ``robot_id`` goes to: the named one if usable, else
-    the nearest free one with a live station (None: none)."""
-    if body.dock_id not in (None, NEAREST):
+    the nearest free one with a live station (None: none). A charge for a robot that
+    sits in a usable dock's chain already (its agent restarted there) is done in
+    place, whatever dock it named. ``avoid``: docks whose approach was found blocked
+    by something that does not move; the nearest other usable dock is taken instead
+    (an avoided one only when no other is usable)."""
+    if body.charge_to_soc is not None:
+        here = [d for d in pic.docks.values() if robot_id in d.occupants]
+        if here and plan.dock_usable(here[0], robot_id):
+            return here[0].dock_id
+    if body.dock_id not in (None, NEAREST) and body.dock_id not in avoid:
         d = pic.docks.get(body.dock_id or "")
         return body.dock_id if d is not None and plan.dock_usable(d, robot_id) else None
-    d = plan.nearest_dock(pic, robot_id, pic.robot(robot_id).position_m)
-    return None if d is None else d.dock_id
+    at = np.asarray(pic.robot(robot_id).position_m)
+    usable = sorted(
+        (d for d in pic.docks.values() if plan.dock_usable(d, robot_id)),
+        key=lambda d: (
+            d.dock_id in avoid,
+            float(np.linalg.norm(np.asarray(d.port_position_m) - at)),
+            d.dock_id,
+        ),
+    )
+    return usable[0].dock_id if usable else None
 
 
 def _by_cost(_task: wire.FleetTask, _spec: wire.TaskSpec, robot_id: str, cost: float) -> Any:
@@ -174,11 +194,17 @@ class Auctioneer:
     # -- the auction
 
     def auction(
-        self, task: wire.FleetTask, candidates: list[str], why: dict[str, str], freed: list[str]
+        self,
+        task: wire.FleetTask,
+        candidates: list[str],
+        why: dict[str, str],
+        freed: list[str],
+        avoid: Collection[str] = (),
     ) -> Award | Note:
         """Auction ``task`` among ``candidates`` (available robots; ``why`` says why
         the others are not, and gets what the auction learns). ``freed``: what was
-        uncoupled for it (said in the assignment's reason)."""
+        uncoupled for it (said in the assignment's reason); ``avoid``: a charge's
+        docks found blocked (:func:`choose_dock`)."""
         named = task.body.robot_id
         pic = self.world.picture()
         prefix = ""
@@ -211,7 +237,7 @@ class Auctioneer:
         docks: dict[str, str | None] = {}
         if task.kind == "dock":
             for rid in list(candidates):
-                d = choose_dock(task.body, rid, pic)
+                d = choose_dock(task.body, rid, pic, avoid)
                 if d is None:
                     candidates.remove(rid)
                     why[rid] = "no free dock with a live station"

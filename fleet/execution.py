@@ -152,8 +152,15 @@ class LegLimits(Protocol):
 #: A goal over its time limit is sent again this many times, then the task fails (a
 #: charge goes back to the queue: re-planned, maybe at the other dock).
 MAX_OVERRUNS = 2
-#: What a dock or undock primitive takes besides its leg: align, last leg, confirm (s).
-DOCKING_EXTRA_S = 40.0
+#: What one docking attempt takes besides the leg to the standoff (s): align (the
+#: agent's ``align_timeout_s`` 20 s at most), the last leg (0.5 m at 0.05 m/s: 10 s),
+#: confirm (3 s), the back-off after a failed contact (10 s) and slack.
+DOCK_ATTEMPT_S = 45.0
+#: Attempts an agent makes before it fails a dock goal itself (``1 + retries``, the
+#: agents' default 2): the fleet does not cut its retries short by sending it again.
+DOCK_ATTEMPTS = 3
+#: What a dock or undock primitive takes besides its leg (s).
+DOCKING_EXTRA_S = DOCK_ATTEMPT_S * DOCK_ATTEMPTS
 
 
 def robots_of(task: wire.FleetTask, ex: Execution | None) -> list[str]:
@@ -308,6 +315,21 @@ class Executor:
             log.info(
                 "task %s resumed on %s at %s, phase %s", task_id, rid, ex.label(), ex.phase.value
             )
+
+    def detour(
+        self, task_id: str, ex: Execution, via_m: tuple[float, float, float], reason: str
+    ) -> None:
+        """Re-plan the current leg (goto or carry) round a blocker: the same primitive
+        to ``via_m`` (same payload, speed cap and robot) goes in before it and is sent
+        now; the leg follows it (sent again)."""
+        step = ex.step
+        if step is None or step.op not in ("goto", "carry"):
+            return
+        via = replace(step, position_m=via_m, quat_wxyz=None)
+        ex.steps.insert(ex.index, via)
+        ex.phase, ex.goal_seq, ex.limit_s = Phase.SEND, None, None
+        self.save(task_id, ex, False)
+        log.info("task %s: %s: %s", task_id, ex.label(), reason)
 
     # -- one primitive
 

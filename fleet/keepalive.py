@@ -59,6 +59,7 @@ from fleet.parking import (
     Reaction,
     approach_volumes,
     choose_spot,
+    detour_point,
     docks_of,
     move_aside,
     react_to_block,
@@ -76,6 +77,10 @@ Vec3 = tuple[float, float, float]
 NO_WORK_LEVELS = frozenset(("charge", "alarm", "stranded"))
 #: A parked robot this close to its spot stays (m).
 AT_SPOT_M = 0.15
+#: Free space kept between the envelopes when a leg is re-planned round a blocker (m).
+DETOUR_GAP_M = 0.3
+#: A robot on a dock without any task for this long gets a charge task there (wall s).
+DOCKED_IDLE_GRACE_S = 10.0
 
 
 @dataclass(frozen=True)
@@ -434,6 +439,12 @@ class CareHost(Protocol):
 
     def robot_gone(self, robot_id: str) -> bool: ...
 
+    def is_orphan(self, robot_id: str) -> bool: ...
+
+    def redirect_charge(self, task_id: str, avoid_dock: str, reason: str) -> None: ...
+
+    def detour(self, task_id: str, via_m: tuple[float, float, float], reason: str) -> None: ...
+
 
 class Caretaker:
     """Runs :class:`KeepAlive` on the manager's state each round: builds the robots'
@@ -455,12 +466,14 @@ class Caretaker:
         self.charge_below_soc = charge_below_soc
         self.charge_to_soc = charge_to_soc
         self._backoff: dict[str, float] = {}  # robot -> no floor charge before (monotonic)
+        self._docked_since: dict[str, float] = {}  # robot -> seen docked and idle since
         self.host = host
         self.monotonic = monotonic
         self.counters = counters
         counters.setdefault("parking_moves", 0)
         counters.setdefault("moved_aside", 0)
         counters.setdefault("blocked_reactions", 0)
+        counters.setdefault("docked_idle", 0)
         self._due = 0.0
         self._reacted: dict[str, float] = {}  # robot -> since_s of the diagnosis answered
 
@@ -529,6 +542,42 @@ class Caretaker:
             self.counters["charge_tasks"] += 1
             log.info("robot %s at soc %.2f: charge task %s", rid, st.battery_soc, t.task_id)
 
+    def docked_idle(self) -> None:
+        """A present robot on a dock with no task and no charge task (its agent was
+        restarted there, or its charge ended without undocking) holds a dock nobody
+        else can use: after :data:`DOCKED_IDLE_GRACE_S` it gets a charge task at that
+        dock (:func:`fleet.auction.choose_dock` keeps it in place), which tops it up
+        to ``charge_to`` and undocks it."""
+        h = self.host
+        now = self.monotonic()
+        pic = h.world.picture()
+        on_dock = {r for d in pic.docks.values() for r in d.occupants}
+        for rid in h.roster.ids():
+            info = h.roster.get(rid)
+            st = info.status
+            docked = st is not None and st.mode in ("docked", "charging")
+            if (
+                not info.present
+                or not (docked and rid in on_dock)
+                or h.robot_gone(rid)
+                or h.task_of(rid) is not None
+                or h.open_charge_task(rid) is not None
+                or h.is_orphan(rid)
+            ):
+                self._docked_since.pop(rid, None)
+                continue
+            since = self._docked_since.setdefault(rid, now)
+            if now - since < DOCKED_IDLE_GRACE_S:
+                continue
+            self._docked_since.pop(rid, None)
+            body = wire.FleetTaskBody(
+                kind="dock", dock_id=NEAREST, robot_id=rid, charge_to_soc=self.charge_to_soc
+            )
+            t = h.submit_own(body, "battery")
+            self.counters["charge_tasks"] += 1
+            self.counters["docked_idle"] += 1
+            log.info("robot %s idle on a dock: charge in place and undock: task %s", rid, t.task_id)
+
     def tick(self) -> None:
         """The floor, battery care and parking, at most every ``period_s``."""
         now = self.monotonic()
@@ -540,6 +589,8 @@ class Caretaker:
         alive = any(d.alive for d in pic.docks.values())
         if alive:
             self.floor()  # else no station to charge at: low robots take no work
+            if self.keep.park:
+                self.docked_idle()
         views = self.views()
         if alive and self.keep.docks:
             snap = self.keep.snapshot(h.world.sim_time_s or 0.0, views, pic.docks)
@@ -555,12 +606,17 @@ class Caretaker:
         self._blocked(views, holders)
 
     def _blocked(self, views: Sequence[RobotView], holders: Mapping[str, str | None]) -> None:
-        """A robot flying fleet work whose ``Status.blocked`` names an idle robot: that
-        one is moved to a spot (once per diagnosis); the other reactions are logged (a
-        leg over its time limit is sent again by the executor)."""
+        """A robot flying fleet work whose ``Status.blocked`` says what holds it up
+        (:func:`fleet.parking.react_to_block`): an idle blocker is moved to a spot; a
+        blocker that does not move (busy, gone, crew standing) is waited for, then a
+        dock leg is sent to another dock (the charge goes back to the queue, that
+        dock avoided) and any other leg is re-planned round the blocker (a way point
+        beside it, :func:`fleet.parking.detour_point`). Once per diagnosis (its
+        ``since_s``) unless the answer was to wait."""
         if not self.keep.park:
             return
         idle = {v.robot_id: v for v in views if v.idle}
+        pic = self.host.world.picture()
         for v in views:
             b = None if v.status is None else getattr(v.status, "blocked", None)
             if b is None or v.task_kind is None:
@@ -568,17 +624,60 @@ class Caretaker:
             since = float(getattr(b, "since_s", 0.0) or 0.0)
             if self._reacted.get(v.robot_id) == since:
                 continue
-            self._reacted[v.robot_id] = since
+            step = v.steps_left[0] if v.steps_left else None
+            dock_leg = step is not None and step.op == "dock" and step.target_id in pic.docks
+            others = self._other_docks(v, pic, step.target_id if dock_leg else None)
             now = v.status.time_s if v.status is not None else since
-            r = self.keep.react(v.robot_id, b, idle, blocked_for_s=max(0.0, now - since))
+            r = self.keep.react(
+                v.robot_id, b, idle, others if dock_leg else (), max(0.0, now - since)
+            )
+            if r.action == "wait":
+                continue  # asked again with the next status: the blocker may move yet
+            self._reacted[v.robot_id] = since
             self.counters["blocked_reactions"] += 1
             log.info("robot %s blocked (%s): %s", v.robot_id, r.reason, r.action)
-            if r.action != "move_blocker" or r.blocker not in idle:
-                continue
-            blocker = idle[r.blocker]
-            spot = self.keep.spot_for(blocker, views)
-            if spot is not None:
-                self._goto(GotoOrder(r.blocker, spot, f"blocking {v.robot_id}", "blocked"), None)
+            tid = self.host.task_of(v.robot_id)
+            if r.action == "move_blocker" and r.blocker in idle:
+                spot = self.keep.spot_for(idle[r.blocker], views)
+                if spot is not None:
+                    self._goto(
+                        GotoOrder(r.blocker, spot, f"blocking {v.robot_id}", "blocked"), None
+                    )
+            elif r.action == "other_dock" and tid is not None and dock_leg:
+                self.host.redirect_charge(tid, str(step.target_id), r.reason)  # type: ignore[union-attr]
+            elif r.action == "replan" and tid is not None and step is not None:
+                self._detour(v, tid, step, b, pic)
+
+    def _other_docks(self, v: RobotView, pic: plan.Picture, current: str | None) -> list[str]:
+        """The usable docks but ``current`` for robot ``v``, nearest first."""
+        usable = [
+            d
+            for d in pic.docks.values()
+            if d.dock_id != current and plan.dock_usable(d, v.robot_id)
+        ]
+        usable.sort(key=lambda d: (math.dist(d.port_position_m, v.position_m), d.dock_id))
+        return [d.dock_id for d in usable]
+
+    def _detour(
+        self, v: RobotView, task_id: str, step: plan.Step, b: object, pic: plan.Picture
+    ) -> None:
+        """Re-plan a blocked goto or carry round its blocker (a way point beside it);
+        with no blocker's position or no way round, nothing (the leg's time limit
+        sends it again or ends it)."""
+        body = pic.bodies.get(str(getattr(b, "body_id", "") or ""))
+        if step.op not in ("goto", "carry") or step.position_m is None or body is None:
+            log.info("robot %s: no way round %s: left to the leg's limit", v.robot_id, body)
+            return
+        # the blocker's envelope, ours and the safety filter's buffer between them
+        clearance = self.keep.envelope_m + plan.robot_margin_m(body) + DETOUR_GAP_M
+        mod = self.keep.scenario.world.module  # type: ignore[attr-defined]
+        via = detour_point(
+            v.position_m, step.position_m, body.position_m, clearance, mod, self.keep.envelope_m
+        )
+        if via is None:
+            log.info("robot %s: no way round %s", v.robot_id, body.body_id)
+            return
+        self.host.detour(task_id, via, f"blocked by {body.body_id}: round it via {via}")
 
     def _charge(self, o: ChargeOrder) -> None:
         st = self.keep.levels.get(o.robot_id)

@@ -183,7 +183,7 @@ class FleetManager:
             (
                 "submitted", "duplicates", "rejected", "events", "auctions", "bids",
                 "assigned", "requeued", "done", "failed", "cancelled", "charge_tasks",
-                "resumed", "pairs", "uncoupled", "dock_already",
+                "resumed", "pairs", "uncoupled", "dock_already", "redirected", "detours",
             ),
             0,
         )  # fmt: skip
@@ -462,6 +462,10 @@ class FleetManager:
         task, no parking move (a hulk is for recovery, not for battery care)."""
         return self.presence.why_gone(robot_id) is not None or self._stranded(robot_id)
 
+    def is_orphan(self, robot_id: str) -> bool:
+        """Back after vanishing, still to be told to drop its old tasks."""
+        return self.presence.is_orphan(robot_id)
+
     def robot_idle(self, robot_id: str) -> bool:
         busy = self._task_of(robot_id) is not None or self.presence.is_orphan(robot_id)
         return idle(self.roster.get(robot_id), busy, robot_id in self.world.battery_empty)
@@ -508,11 +512,43 @@ class FleetManager:
                 dock = None if ex is None or i else ex.dock_id
                 self._cleanup.append((task_id, rid, dock, rid))
 
-    def _put_back(self, task_id: str, reason: str, gone: Iterable[str] = ()) -> None:
+    def redirect_charge(self, task_id: str, avoid_dock: str, reason: str) -> None:
+        """A charge whose dock approach is blocked by something that does not move goes
+        back to the queue with that dock avoided (:func:`fleet.auction.choose_dock`):
+        its robot drops the dock goal, the reservation is released, and it is
+        auctioned again at once (to the nearest other usable dock)."""
+        t = self.ledger.get(task_id)
+        if t is None or t.kind != "dock":
+            return
+        self.counters["redirected"] = self.counters.get("redirected", 0) + 1
+        self._put_back(
+            task_id, f"{avoid_dock} blocked ({reason}): another dock", keep={"avoid": [avoid_dock]}
+        )
+        self.wake()
+
+    def detour(self, task_id: str, via_m: tuple[float, float, float], reason: str) -> None:
+        """Re-plan the current leg of a task in flight round a blocker: a goto to
+        ``via_m`` first, then the leg again (:meth:`fleet.execution.Executor.detour`)."""
+        with self._mu:
+            ex = self._exec.get(task_id)
+            if ex is None or not self._still(task_id):
+                return
+            self.executor.detour(task_id, ex, via_m, reason)
+        self.counters["detours"] = self.counters.get("detours", 0) + 1
+        self.wake()
+
+    def _put_back(
+        self,
+        task_id: str,
+        reason: str,
+        gone: Iterable[str] = (),
+        keep: dict[str, Any] | None = None,
+    ) -> None:
         """Back to the queue (re-auctioned). Robots that are ``gone`` are told to drop
         the task when they come back, the others now; its dock reservation is
         released. A transport keeps its robots (``previous_robots``) for the next
-        attempt's look at what they left coupled."""
+        attempt's look at what they left coupled; ``keep``: more to keep in its
+        progress for the next auction (a charge's ``avoid``: docks found blocked)."""
         gone = set(gone)
         with self._mu:
             t = self.ledger.get(task_id)
@@ -520,8 +556,10 @@ class FleetManager:
             if t is None or t.state not in IN_FLIGHT:
                 return
             robots = robots_of(t, ex)
-            keep = {"previous_robots": robots} if t.kind == "transport" else None
-            self._change(task_id, "queued", reason=reason, progress=keep)
+            kept = dict(keep or {})
+            if t.kind == "transport":
+                kept["previous_robots"] = robots
+            self._change(task_id, "queued", reason=reason, progress=kept or None)
             self._next_auction.pop(task_id, None)
             for i, rid in enumerate(robots):
                 if rid in gone:
@@ -662,7 +700,10 @@ class FleetManager:
         if not candidates:
             self._note(task.task_id, "no robot available: " + summary(why))
             return
-        decision = self.auctioneer.auction(task, candidates, why, freed)
+        avoid = ()
+        if task.kind == "dock":
+            avoid = tuple(str(d) for d in self.ledger.progress(task.task_id).get("avoid", ()))
+        decision = self.auctioneer.auction(task, candidates, why, freed, avoid)
         if isinstance(decision, Note):
             self._note(task.task_id, decision.text)
         else:

@@ -419,3 +419,51 @@ def react_to_block(
             "other_dock", None, other_docks[0], f"{kind} {body_id}: try {other_docks[0]}"
         )
     return Reaction("replan", None, None, f"{kind} {body_id or ''}: plan the leg again".strip())
+
+
+def detour_point(
+    from_m: ArrayLike,
+    to_m: ArrayLike,
+    blocker_m: ArrayLike,
+    clearance_m: float,
+    module: ModuleBox,
+    wall_margin_m: float = 0.0,
+) -> Vec3 | None:
+    """A way point that takes a leg from ``from_m`` to ``to_m`` round a body that
+    does not move at ``blocker_m`` (the re-planned route: the robot flies there,
+    then on to its goal).
+
+    The point lies beside the blocker, ``clearance_m`` from its centre, square to
+    the leg, on the side away from it (the side the leg already passes it on;
+    with the blocker dead ahead, the horizontal sides first, then up and down),
+    inside the module with ``wall_margin_m``. Of those four sides the first that
+    keeps the clearance after being pulled inside the walls wins; None if none
+    does, or the goal itself is within ``clearance_m`` of the blocker (no route
+    round it reaches the goal).
+    """
+    a, b, c = (np.asarray(v, dtype=float) for v in (from_m, to_m, blocker_m))
+    if float(np.linalg.norm(b - c)) < clearance_m:
+        return None
+    d = b - a
+    n_d = float(np.linalg.norm(d))
+    d = d / n_d if n_d > 1e-9 else np.array([1.0, 0.0, 0.0])
+    off = (a - c) - float((a - c) @ d) * d  # from the blocker to the leg's line, square to it
+    sides = []
+    if float(np.linalg.norm(off)) > 1e-6:
+        sides.append(off / float(np.linalg.norm(off)))
+    for ref in ((0.0, 0.0, 1.0), (0.0, 1.0, 0.0), (1.0, 0.0, 0.0)):
+        h = np.cross(d, ref)
+        if float(np.linalg.norm(h)) > 1e-6:
+            h = h / float(np.linalg.norm(h))
+            sides += [h, -h]
+            break
+    up = np.cross(d, sides[-1]) if sides else np.array([0.0, 0.0, 1.0])
+    up = up / max(float(np.linalg.norm(up)), 1e-12)
+    sides += [up, -up]
+    lo = np.asarray(module.min_m) + wall_margin_m
+    hi = np.asarray(module.max_m) - wall_margin_m
+    for n in sides:
+        p = np.clip(c + clearance_m * n, lo, hi)
+        if float(np.linalg.norm(p - c)) >= clearance_m - 1e-9:
+            return (float(p[0]), float(p[1]), float(p[2]))
+    return None

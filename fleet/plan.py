@@ -116,7 +116,8 @@ class BodyState:
 @dataclass(frozen=True)
 class DockState:
     """A dock: its port (world frame, axis pointing into the module), whether its
-    station is alive, and what it last said (state, reservation holder)."""
+    station is alive, and what it last said (state, reservation holder, the bodies
+    coupled in its chain)."""
 
     dock_id: str
     port_position_m: Vec3
@@ -124,6 +125,7 @@ class DockState:
     alive: bool = False
     state: str = "free"
     reserved_by: str | None = None
+    occupants: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -505,12 +507,14 @@ def too_heavy(picture: Picture, rule: TransportRule) -> dict[str, str]:
 
 
 def dock_usable(dock: DockState, robot_id: str) -> bool:
-    """A dock a robot may go to: its station alive, free or reserved by this robot."""
+    """A dock a robot may go to: its station alive, free or reserved by this robot, or
+    holding it already (in its chain: a robot whose agent was restarted on the dock
+    charges where it is; any other dock would be refused "undock first")."""
     if not dock.alive:
         return False
     if dock.reserved_by is not None:
         return dock.reserved_by == robot_id
-    return dock.state == "free"
+    return dock.state == "free" or robot_id in dock.occupants
 
 
 def nearest_dock(picture: Picture, robot_id: str, from_m: ArrayLike) -> DockState | None:

@@ -219,6 +219,7 @@ class WorldView:
                     alive=self._dock_tokens.get(dock_id, True),
                     state=st.state,
                     reserved_by=st.reserved_by,
+                    occupants=tuple(st.occupants),
                 )
             )
 

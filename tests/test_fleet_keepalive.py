@@ -15,7 +15,7 @@ import pytest
 
 from cobot import net, wire
 from fleet.charging import PRIORITY
-from fleet.execution import Phase
+from fleet.execution import DOCKING_EXTRA_S, Phase
 from fleet.keepalive import PARK_PREFIX, remaining_route
 from fleet.ledger import Ledger
 from fleet.manager import FleetManager, FleetOptions, picture_from_scenario
@@ -53,8 +53,13 @@ class MovingLink:
         self.seq = dict.fromkeys(positions, 0)
         self.sent: list[tuple[str, wire.TaskRequest]] = []
         self.docks: list[tuple[str, str, str]] = []
-        self.holder: str | None = None
+        self.holders: dict[str, str | None] = {}
+        self.links: tuple[wire.CouplingLink, ...] = ()  # what the describe says is coupled
         self.time_s = 10.0
+
+    @property
+    def holder(self) -> str | None:
+        return self.holders.get("dock1")
 
     def ask_many(self, reqs, timeout_s):
         return [self._answer(rid, req) for rid, req in reqs]
@@ -75,12 +80,13 @@ class MovingLink:
 
     def dock(self, dock_id, req, timeout_s):
         self.docks.append((dock_id, req.op, req.owner))
+        held = self.holders.get(dock_id)
         if req.op == "reserve":
-            if self.holder not in (None, req.owner):
-                return wire.DockReply(ok=False, reason=f"reserved by {self.holder}")
-            self.holder = req.owner
-        elif req.op == "release" and self.holder == req.owner:
-            self.holder = None
+            if held not in (None, req.owner):
+                return wire.DockReply(ok=False, reason=f"reserved by {held}")
+            self.holders[dock_id] = req.owner
+        elif req.op == "release" and held == req.owner:
+            self.holders[dock_id] = None
         return wire.DockReply(ok=True)
 
     def world(self, req, timeout_s):
@@ -90,7 +96,7 @@ class MovingLink:
             wire.BodyInfo(body_id=r, kind="robot", position_m=p, quat_wxyz=(1.0, 0.0, 0.0, 0.0))
             for r, p in sorted(self.pos.items())
         )
-        return wire.WorldReply(ok=True, time_s=self.time_s, bodies=bodies)
+        return wire.WorldReply(ok=True, time_s=self.time_s, bodies=bodies, links=self.links)
 
     def publish(self, ev):
         pass
@@ -204,7 +210,8 @@ def test_an_idle_robot_in_a_docks_approach_is_moved_and_the_docking_robot_gets_i
     assert not any(
         approach(m).intrudes(p, env) for r, p in link.pos.items() if r != "r1"
     )  # what lets the dock goal be reached
-    assert ex.limit_s is not None and ex.limit_s < 120.0  # from the planned leg, not 120 s
+    # from the planned leg (about 6 m) and the agent's docking attempts, not a fixed 120 s
+    assert ex.limit_s is not None and DOCKING_EXTRA_S < ex.limit_s < DOCKING_EXTRA_S + 60.0
     status(m, keys, "r1", link, soc=0.22, mode="docked", goal="reached", task=charge[0].task_id)
     round_(m, link, clock)
     status(m, keys, "r1", link, soc=0.91, mode="charging", goal="reached", task=charge[0].task_id)
@@ -312,3 +319,225 @@ def test_a_leg_blocked_by_an_idle_robot_has_the_blocker_moved_once_per_diagnosis
     assert len(sent) == moves + 1, [q.position_m for q in sent]  # once for this diagnosis
     assert math.dist(sent[-1].position_m, sent[-2].position_m) >= 2 * m.caretaker.keep.envelope_m
     assert m.counters["blocked_reactions"] == 1 and m.ledger.get(tid).state == "active"
+
+
+# two docks; r2 holds a client task (busy: not moved aside) right above dock1's port
+TWO_DOCKS = """
+name = "keepalive-two-docks"
+[world]
+module_min_m = [-4.0, -3.5, -1.0]
+module_max_m = [4.0, 3.5, 2.5]
+battery_capacity_wh = 2.0
+[[docks]]
+id = "dock1"
+port_position_m = [-3.0, -2.0, -0.70]
+port_axis = [0.0, 0.0, 1.0]
+rated_power_w = 200.0
+[[docks]]
+id = "dock2"
+port_position_m = [3.0, 2.0, -0.70]
+port_axis = [0.0, 0.0, 1.0]
+rated_power_w = 200.0
+[[robots]]
+id = "r1"
+position_m = [-2.0, -0.5, 1.0]
+[[robots]]
+id = "r2"
+position_m = [-3.0, -2.0, 0.2]
+"""
+
+
+@pytest.fixture
+def two(tmp_path):
+    scn = tmp_path / "two.toml"
+    scn.write_text(TWO_DOCKS)
+    world = picture_from_scenario(scn)
+    link = MovingLink({r: b.position_m for r, b in world.picture.bodies.items()})
+    ledger = Ledger(tmp_path / "fleet.db")
+    clock = Clock()
+    keys = wire.Keys("keepalive2")
+    m = FleetManager(
+        None,
+        keys,
+        ledger,
+        world,
+        FleetOptions(reconcile_grace_s=0.0, describe_every_s=0.1, charge_below_soc=0.1),
+        clock=clock,
+        link=link,
+        monotonic=clock,
+    )
+    for r in ("r1", "r2"):
+        m.robot_token(r, True)
+    for d in ("dock1", "dock2"):
+        m.dock_token(d, True)
+    yield m, link, clock, keys
+    m.close()
+    ledger.close()
+
+
+def docks_round(m, link, clock, dt=1.1, occupants=None):
+    clock.t += dt
+    link.time_s += dt
+    for d, port in (("dock1", (-3.0, -2.0, -0.70)), ("dock2", (3.0, 2.0, -0.70))):
+        held = link.holders.get(d)
+        occ = tuple((occupants or {}).get(d, ()))
+        m.on_dock_status(
+            m.keys.dock_status(d),
+            wire.DockStatus(
+                dock_id=d,
+                state="occupied" if occ else ("free" if held is None else "reserved"),
+                reserved_by=held,
+                occupants=occ,
+                port_position_m=port,
+                port_axis=(0.0, 0.0, 1.0),
+                time_s=link.time_s,
+                power_on=True,
+                rated_power_w=200.0,
+                link_efficiency=0.95,
+            ),
+        )
+    m.tick()
+
+
+def blocked_status(m, keys, link, rid, tid, body, since_s, *, mode="goto", soc=0.9):
+    m.on_status(
+        keys.status(rid),
+        wire.Status(
+            robot_id=rid,
+            time_s=link.time_s,
+            mode=mode,
+            battery_soc=soc,
+            task_id=tid,
+            goal_seq=link.seq[rid],
+            goal_state="active",
+            blocked=wire.Blocked(
+                kind="robot", body_id=body, distance_m=0.61, constraint="pair", since_s=since_s
+            ),
+        ),
+    )
+
+
+def hold_r2(m, keys, link, clock):
+    """r2 takes a long client hold where it is (in dock1's approach): busy, not idle."""
+    tid = m.submit(
+        wire.FleetSubmit(
+            request_id=None,
+            task=wire.FleetTaskBody(kind="hold", robot_id="r2", duration_s=120.0),
+        )
+    ).task_id
+    status(m, keys, "r1", link, soc=0.9, goal="reached")
+    status(m, keys, "r2", link, soc=0.9, goal="reached")
+    docks_round(m, link, clock)
+    assert m._task_of("r2") == tid and m.ledger.get(tid).state == "active"
+    return tid
+
+
+def test_a_charge_whose_dock_approach_a_robot_that_does_not_move_blocks_goes_to_another_dock(two):
+    m, link, clock, keys = two
+    hold = hold_r2(m, keys, link, clock)
+    r2_moves = len([q for r, q in link.sent if r == "r2" and q.op == "goto"])
+    # r1 low: the plan sends it to dock1 (the nearer); it reserves it and flies the dock goal
+    status(m, keys, "r1", link, soc=0.22, goal="reached")
+    docks_round(m, link, clock)
+    (charge,) = m.ledger.list(("queued", "assigned", "active"), kind="dock")[0]
+    for _ in range(3):
+        status(m, keys, "r1", link, soc=0.22, goal="active", task=charge.task_id)
+        status(m, keys, "r2", link, soc=0.9, goal="active", task=hold)
+        docks_round(m, link, clock)
+    ex = m._exec[charge.task_id]
+    assert (ex.step.op, ex.dock_id, link.holders["dock1"]) == ("dock", "dock1", "r1")
+    # r1's agent: no progress, the pair row with r2 (busy, holding: never idle) binds
+    since = link.time_s
+    for _ in range(5):  # 5 s: a robot may move yet, the fleet waits
+        blocked_status(m, keys, link, "r1", charge.task_id, "r2", since, mode="docking", soc=0.22)
+        status(m, keys, "r2", link, soc=0.9, goal="active", task=hold)
+        docks_round(m, link, clock)
+    assert m._exec[charge.task_id].dock_id == "dock1" and m.counters["redirected"] == 0
+    link.time_s = since + 25.0  # past the wait: r2 does not move
+    blocked_status(m, keys, link, "r1", charge.task_id, "r2", since, mode="docking", soc=0.22)
+    status(m, keys, "r2", link, soc=0.9, goal="active", task=hold)
+    docks_round(m, link, clock)
+    for _ in range(3):
+        status(m, keys, "r1", link, soc=0.22, goal="active", task=charge.task_id)
+        status(m, keys, "r2", link, soc=0.9, goal="active", task=hold)
+        docks_round(m, link, clock)
+    t = m.ledger.get(charge.task_id)
+    back = [h for h in t.history if h.state == "queued"][1:]
+    assert back and "dock1 blocked" in back[0].reason, t.history
+    assert ("dock1", "release", "r1") in link.docks and link.holders["dock1"] is None
+    assert ("cancel", charge.task_id) in link.ops("r1")  # it dropped the dock1 goal
+    ex = m._exec[charge.task_id]
+    assert ex.dock_id == "dock2" and link.holders["dock2"] == "r1"
+    assert ex.step.op == "dock" and ex.step.target_id == "dock2"
+    assert m.counters["redirected"] == 1
+    # the busy blocker was left alone: no move asked of it, its hold goes on
+    assert len([q for r, q in link.sent if r == "r2" and q.op == "goto"]) == r2_moves
+    assert m.ledger.get(hold).state == "active", m.ledger.get(hold).history
+
+
+def test_a_goto_blocked_by_a_robot_that_does_not_move_is_replanned_round_it(two):
+    m, link, clock, keys = two
+    hold = hold_r2(m, keys, link, clock)
+    for _ in range(2):
+        status(m, keys, "r1", link, soc=0.9, goal="reached", task=PARK_PREFIX + "r1")
+        docks_round(m, link, clock)
+    # r2 holds its task mid-module; r1's goal lies beyond it: the straight leg runs into it
+    start, r2, goal = (-2.0, 0.0, 1.0), (0.0, 0.0, 1.0), (2.0, 0.0, 1.0)
+    link.pos.update(r1=start, r2=r2)
+    docks_round(m, link, clock)
+    tid = m.submit(
+        wire.FleetSubmit(
+            request_id=None, task=wire.FleetTaskBody(kind="goto", position_m=goal, robot_id="r1")
+        )
+    ).task_id
+    link.pos["r1"] = start  # still where it was: it is blocked on the way
+    docks_round(m, link, clock)
+    assert m.ledger.get(tid).state == "active"
+    since = link.time_s
+    link.time_s += 25.0
+    blocked_status(m, keys, link, "r1", tid, "r2", since)
+    status(m, keys, "r2", link, soc=0.9, goal="active", task=hold)
+    docks_round(m, link, clock)  # the leg is re-planned: a way point goes in before it
+    status(m, keys, "r2", link, soc=0.9, goal="active", task=hold)
+    docks_round(m, link, clock)  # and is sent
+    gotos = [q for r, q in link.sent if r == "r1" and q.op == "goto" and q.task_id == tid]
+    assert len(gotos) == 2, [q.position_m for q in gotos]
+    via = gotos[1].position_m
+    keep = m.caretaker.keep
+    clearance = keep.envelope_m + 0.5 * math.hypot(2 * 0.21, 0.28)
+    assert math.dist(via, r2) >= clearance  # beside r2, both envelopes and a gap apart
+    assert math.dist(via, goal) < math.dist(start, goal) + clearance  # not a way back
+    assert m.counters["detours"] == 1 and m.counters["blocked_reactions"] == 1
+    # at the way point: the leg to the goal is sent again, then the task is done
+    status(m, keys, "r1", link, soc=0.9, goal="reached", task=tid)
+    status(m, keys, "r2", link, soc=0.9, goal="active", task=hold)
+    docks_round(m, link, clock)
+    gotos = [q for r, q in link.sent if r == "r1" and q.op == "goto" and q.task_id == tid]
+    assert len(gotos) == 3 and tuple(gotos[2].position_m) == tuple(goal)
+    status(m, keys, "r1", link, soc=0.9, goal="reached", task=tid)
+    status(m, keys, "r2", link, soc=0.9, goal="active", task=hold)
+    docks_round(m, link, clock)
+    assert m.ledger.get(tid).state == "done"
+    assert m.ledger.get(hold).state == "active", m.ledger.get(hold).history
+
+
+def test_a_robot_left_on_a_dock_without_a_task_charges_there_and_undocks(two):
+    m, link, clock, keys = two
+    # r1's agent was restarted on dock2: docked, no task; its old charge task ended
+    link.pos["r1"] = (3.0, 2.0, -0.55)
+    link.links = (wire.CouplingLink(body_a="dock2", port_a="dock", body_b="r1", port_b="bottom"),)
+    occ = {"dock2": ("r1",)}
+    for _ in range(4):  # 12 s idle on the dock: over the grace
+        status(m, keys, "r1", link, soc=0.5, mode="docked", goal="none")
+        status(m, keys, "r2", link, soc=0.9, goal="reached")
+        docks_round(m, link, clock, dt=4.0, occupants=occ)
+    (t,) = m.ledger.list(kind="dock")[0]
+    assert (t.body.robot_id, t.source, m.counters["docked_idle"]) == ("r1", "battery", 1)
+    for _ in range(3):
+        status(m, keys, "r1", link, soc=0.5, mode="docked", goal="none", task=t.task_id)
+        docks_round(m, link, clock, occupants=occ)
+    ex = m._exec[t.task_id]
+    # charged in place (dock2, where it sits; not the nearest free dock1), no dock goal sent
+    assert ex.dock_id == "dock2" and ex.step.op == "charge", ex.steps
+    assert "dock" not in [op for op, _ in link.ops("r1")]
+    assert ("dock2", "reserve", "r1") in link.docks

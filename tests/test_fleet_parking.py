@@ -274,3 +274,23 @@ def test_react_to_block() -> None:
     assert r("robot", "cobot3", 25.0, ()).action == "replan"
     assert r("wall", "-z", 0.5, ()).action == "replan"
     assert r("stalled", None, 0.5, (), ("dock2",)).action == "other_dock"
+
+
+def test_a_detour_passes_a_blocker_at_the_clearance_on_the_side_the_leg_already_passes_it():
+    from cobot.scenario import ModuleBox
+    from fleet.parking import detour_point
+
+    box = ModuleBox((-4.0, -3.0, -1.0), (4.0, 3.0, 3.0))
+    # dead ahead on a leg along x: beside it, square to the leg, horizontal first
+    via = detour_point((-2.0, 0.0, 1.0), (2.0, 0.0, 1.0), (0.0, 0.0, 1.0), 0.8, box, 0.3)
+    assert via is not None and math.isclose(math.dist(via, (0.0, 0.0, 1.0)), 0.8)
+    assert math.isclose(via[0], 0.0, abs_tol=1e-12) and math.isclose(via[2], 1.0)
+    # the blocker a little to +y of the leg: the way point goes to -y
+    via = detour_point((-2.0, 0.0, 1.0), (2.0, 0.0, 1.0), (0.0, 0.2, 1.0), 0.8, box, 0.3)
+    assert via is not None and via[1] < 0.0 and math.isclose(math.dist(via, (0.0, 0.2, 1.0)), 0.8)
+    # against a wall (y = -3): the wall side cannot keep the clearance, the other one does
+    via = detour_point((-2.0, -2.5, 1.0), (2.0, -2.5, 1.0), (0.0, -2.4, 1.0), 0.8, box, 0.3)
+    assert via is not None and math.isclose(via[1], -2.4 + 0.8) and math.isclose(via[2], 1.0)
+    assert math.dist(via, (0.0, -2.4, 1.0)) >= 0.8 - 1e-9 and box.contains(via, 0.3)
+    # the goal inside the blocker's clearance: no way round reaches it
+    assert detour_point((-2.0, 0.0, 1.0), (0.5, 0.0, 1.0), (0.0, 0.0, 1.0), 0.8, box) is None
