@@ -118,6 +118,9 @@ class Auctioneer:
         self.freed_at: dict[str, float] = {}  # robot -> when the fleet uncoupled it (wall)
         #: the order accepting bids are tried in (default: the lowest cost, ties by id)
         self.rank: Callable[[wire.FleetTask, wire.TaskSpec, str, float], Any] = _by_cost
+        #: why a bidder cannot afford the task and a dock after it (None: it can;
+        #: :meth:`fleet.keepalive.KeepAlive.afford`); None: no such check
+        self.afford: Callable[[wire.FleetTask, wire.TaskSpec, str], str | None] | None = None
 
     # -- freeing a payload
 
@@ -268,6 +271,10 @@ class Auctioneer:
         for rid in candidates:
             rep = replies.get(rid)
             if isinstance(rep, wire.TaskReply) and rep.ok and rep.cost is not None:
+                poor = None if self.afford is None else self.afford(task, specs[rid], rid)
+                if poor is not None:
+                    why[rid] = poor
+                    continue
                 bids.append((rep.cost, rid))
                 if rep.reason:
                     notes[rid] = rep.reason

@@ -65,7 +65,15 @@ from fleet.parking import (
     react_to_block,
     spots_for,
 )
-from fleet.policies import FLEET, ChargeOrder, Policy, nearest_idle_assign, threshold_charge
+from fleet.policies import (
+    FLEET,
+    ChargeOrder,
+    Offer,
+    Policy,
+    nearest_idle_assign,
+    threshold_charge,
+    unaffordable,
+)
 from fleet.tasks import NEAREST
 from fleet.world_view import WorldView
 
@@ -173,6 +181,7 @@ class KeepAlive:
     levels: dict[str, EnergyState] = field(default_factory=dict)
     claims: dict[str, str] = field(default_factory=dict)  # robot -> spot id
     stranded: set[str] = field(default_factory=set)
+    last_snapshot: FleetSnapshot | None = None  # battery care's, for the auction's check
 
     def __post_init__(self) -> None:
         scn = self.scenario
@@ -249,6 +258,7 @@ class KeepAlive:
         """Levels of every robot (kept), the stranded handed on, and the policy's charge
         orders for robots without an open charge task."""
         by_id = {v.robot_id: v for v in views}
+        self.last_snapshot = snap
         self.levels = {r.robot_id: energy_state(r, snap, self.params) for r in snap.robots}
         for rid, s in self.levels.items():
             if s.level == "stranded" and rid not in self.stranded:
@@ -266,6 +276,21 @@ class KeepAlive:
                 continue  # a charge would not raise it: the budget is more than charge_to
             orders.append(o)
         return tuple(orders)
+
+    def afford(self, task: wire.FleetTask, spec: wire.TaskSpec, robot_id: str) -> str | None:
+        """Why ``robot_id`` cannot afford ``task`` (its route ``spec``) and still reach
+        a dock after it (:func:`fleet.policies.unaffordable` on the last battery
+        care's snapshot); None: it can, or it is a charge, or nothing is known yet."""
+        snap = self.last_snapshot
+        if task.kind == "dock" or snap is None or self.policy is not FLEET:
+            return None
+        try:
+            r = snap.robot(robot_id)
+        except KeyError:
+            return None
+        legs = tuple(legs_of(spec))
+        offer = Offer(robot_id, legs, float(spec.duration_s or 0.0), r.position_m)
+        return unaffordable(snap, offer, self.params)[0]
 
     def level(self, robot_id: str) -> str | None:
         """The robot's last energy level (:data:`fleet.charging.LEVELS`; None: unknown)."""

@@ -207,6 +207,8 @@ class FleetManager:
         else:
             keep = KeepAlive(world.scenario, params, park=docks)
             self.executor.limits = keep if docks else None
+            if docks:  # a bidder must afford the task and a dock after it
+                self.auctioneer.afford = keep.afford
         self.caretaker = Caretaker(
             keep, self, monotonic, self.counters, o.charge_below_soc, o.charge_to_soc
         )

@@ -61,27 +61,45 @@ class Policy:
     charge: Callable[[FleetSnapshot], tuple[ChargeOrder, ...]]
 
 
+def unaffordable(
+    snap: FleetSnapshot, offer: Offer, params: ChargeParams | None = None
+) -> tuple[str | None, float]:
+    """Why ``offer``'s robot cannot afford the task and still reach a dock after it
+    with a blocked approach (:func:`fleet.charging.dock_need`, the task as committed
+    work; None: it can), and its estimated finish (s from now).
+
+    Raises
+    ------
+    KeyError
+        The robot is not in the snapshot.
+    """
+    p = params or ChargeParams()
+    r = snap.robot(offer.robot_id)
+    est = estimate_route(r.capability, r.energy, r.start_m, offer.legs, offer.dwell_s)
+    eta = r.committed_s + est.time_s
+    after = replace(r, committed_j=r.committed_j + est.energy_j, committed_s=eta, end_m=est.end_m)
+    live = [d for d in snap.docks if d.alive]
+    if not live:
+        return None, eta
+    need = min((dock_need(after, d, 0.0, p) for d in live), key=lambda n: n.threshold_soc)
+    if r.soc < need.threshold_soc:
+        why = (
+            f"cannot afford it: soc {r.soc:.3f} < {need.threshold_soc:.3f} for the task "
+            f"({est.energy_j:.0f} J) and {need.dock_id} after it"
+        )
+        return why, eta
+    return None, eta
+
+
 def fleet_assign(
     snap: FleetSnapshot, offers: Mapping[str, Offer], params: ChargeParams | None = None
 ) -> str | None:
     """The earliest finish among the robots that can afford the task and a dock after."""
-    p = params or ChargeParams()
     best: tuple[float, str] | None = None
     for rid, o in sorted(offers.items()):
-        r = snap.robot(rid)
-        est = estimate_route(r.capability, r.energy, r.start_m, o.legs, o.dwell_s)
-        after = replace(
-            r,
-            committed_j=r.committed_j + est.energy_j,
-            committed_s=r.committed_s + est.time_s,
-            end_m=est.end_m,
-        )
-        live = [d for d in snap.docks if d.alive]
-        if live:
-            need = min(dock_need(after, d, 0.0, p).threshold_soc for d in live)
-            if r.soc < need:
-                continue
-        eta = r.committed_s + est.time_s
+        why, eta = unaffordable(snap, o, params)
+        if why is not None:
+            continue
         if best is None or (eta, rid) < best:
             best = (eta, rid)
     return None if best is None else best[1]

@@ -541,3 +541,30 @@ def test_a_robot_left_on_a_dock_without_a_task_charges_there_and_undocks(two):
     assert ex.dock_id == "dock2" and ex.step.op == "charge", ex.steps
     assert "dock" not in [op for op, _ in link.ops("r1")]
     assert ("dock2", "reserve", "r1") in link.docks
+
+
+def test_a_robot_that_cannot_afford_a_task_and_a_dock_after_it_does_not_win_it(day):
+    m, link, clock, keys = day
+    # r1 bids as low as r2 and wins ties by id, but a 200 s hold (2400 J of avionics
+    # on a 7200 J battery) and the way to dock1 after it are more than its 0.45 holds
+    status(m, keys, "r1", link, soc=0.45, goal="reached")
+    status(m, keys, "r2", link, soc=0.9, goal="reached")
+    round_(m, link, clock)
+    assert m.caretaker.keep.no_work("r1") is None  # no charge due: it may work
+    tid = m.submit(
+        wire.FleetSubmit(request_id=None, task=wire.FleetTaskBody(kind="hold", duration_s=200.0))
+    ).task_id
+    status(m, keys, "r1", link, soc=0.45, goal="reached")
+    status(m, keys, "r2", link, soc=0.9, goal="reached")
+    round_(m, link, clock)
+    t = m.ledger.get(tid)
+    assert t.robot_id == "r2", t.history
+    assigned = next(h for h in t.history if h.state == "assigned")
+    assert "r1: cannot afford it: soc 0.450 <" in assigned.reason, assigned.reason
+    # a short hold it can afford goes to it (ties by id)
+    short = m.submit(
+        wire.FleetSubmit(request_id=None, task=wire.FleetTaskBody(kind="hold", duration_s=5.0))
+    ).task_id
+    status(m, keys, "r1", link, soc=0.45, goal="reached")
+    round_(m, link, clock)
+    assert m.ledger.get(short).robot_id == "r1", m.ledger.get(short).history
