@@ -50,6 +50,8 @@ KEYS = wire.Keys()
 BOX_MIN_M = (-2.5, -1.8, 0.0)
 BOX_MAX_M = (2.5, 1.8, 3.0)
 ROBOTS = ("cobot1", "cobot2", "cobot3", "cobot4", "cobot5")
+#: Sim seconds between two RSS samples of every process.
+RSS_EVERY_S = 100.0
 
 
 # ---------------------------------------------------------------------------
@@ -232,6 +234,7 @@ class Soak:
                 print(f"  agent {robot} started again (pid {self.restarted[robot].pid})")
 
     log_dir: str = "."
+    rss: list[tuple[float, dict[str, int]]] = field(default_factory=list)  # (sim s, KiB by process)
 
 
 def _rss(roots: list[int]) -> dict[str, int]:
@@ -263,13 +266,40 @@ def check(client: FleetClient, submitted: dict[str, dict[str, object]]) -> list[
     return broke
 
 
-def _print_rss(start: dict[str, int], end: dict[str, int]) -> None:
-    print("RSS (MiB): process, at start, at end")
-    for name in sorted(set(start) | set(end)):
-        a, b = start.get(name), end.get(name)
-        fa = "-" if a is None else f"{a / 1024:.1f}"
-        fb = "-" if b is None else f"{b / 1024:.1f}"
-        print(f"  {name:<28} {fa:>8} {fb:>8}")
+#: A process whose RSS grows more than this share (or :data:`RSS_SLACK_MIB`) from the
+#: middle of the soak to its end grows without bound (the invariant's test).
+RSS_GROWTH = 0.25
+RSS_SLACK_MIB = 32.0
+
+
+def _print_rss(samples: list[tuple[float, dict[str, int]]]) -> None:
+    """Every process's RSS at each sample (start, every ``RSS_EVERY_S`` of sim, end)."""
+    names = sorted({n for _, r in samples for n in r})
+    print("RSS (MiB) by process at sim s: " + " ".join(f"{t:>6.0f}" for t, _ in samples))
+    for name in names:
+        cells = " ".join(
+            f"{r[name] / 1024:>6.1f}" if name in r else f"{'-':>6}" for _, r in samples
+        )
+        print(f"  {name:<30} {cells}")
+
+
+def rss_bounded(samples: list[tuple[float, dict[str, int]]]) -> list[str]:
+    """What grew without bound: a process alive at the soak's middle sample and at its
+    end whose RSS grew more than :data:`RSS_GROWTH` (and :data:`RSS_SLACK_MIB`) between."""
+    if len(samples) < 3:
+        return []
+    end_t, end = samples[-1]
+    mid_t, mid = min(samples[1:-1], key=lambda s: abs(s[0] - end_t / 2))
+    out = []
+    for name, kb in sorted(end.items()):
+        if name not in mid:
+            continue
+        a, b = mid[name] / 1024, kb / 1024
+        if b - a > max(RSS_GROWTH * a, RSS_SLACK_MIB):
+            out.append(
+                f"RSS of {name} grew {a:.0f} -> {b:.0f} MiB from sim {mid_t:.0f} s to the end"
+            )
+    return out
 
 
 def _wait_sim(soak: Soak, until_s: float, task_every_s: float, fault_every_s: float,
@@ -288,6 +318,8 @@ def _wait_sim(soak: Soak, until_s: float, task_every_s: float, fault_every_s: fl
             soak.fault(manager_kills)
             next_fault = t + fault_every_s * soak.rng.uniform(0.5, 1.5)
         soak.housekeeping()
+        if t >= soak.rss[-1][0] + RSS_EVERY_S:
+            soak.rss.append((t, _rss(soak.roots())))
         if time.monotonic() - last_print > 30.0:
             last_print = time.monotonic()
             print(f"  sim {t:.0f} s, {len(soak.submitted)} submitted", flush=True)
@@ -342,17 +374,18 @@ def main(argv: list[str] | None = None) -> int:
         )
         while soak.now_sim() <= 0.0:
             time.sleep(0.2)
-        rss_start = _rss(soak.roots())
+        soak.rss.append((soak.now_sim(), _rss(soak.roots())))
         print(f"soak: seed {args.seed}, {args.sim_s:.0f} s of sim time under faults", flush=True)
         _wait_sim(soak, args.sim_s, args.task_every_s, args.fault_every_s, args.manager_kills)
         sim_end = soak.now_sim()
         drained = _drain(soak, args.drain_s)
-        rss_end = _rss(soak.roots())
+        soak.rss.append((soak.now_sim(), _rss(soak.roots())))
         broke = [] if drained else ["tasks still open after the drain"]
         broke += check(client, soak.submitted)
+        broke += rss_bounded(soak.rss)
         sub.undeclare()
         tasks = client.list(limit=wire.MAX_FLEET_LIST)
-        _report(soak, tasks, sim_end, time.monotonic() - t0, rss_start, rss_end, broke)
+        _report(soak, tasks, sim_end, time.monotonic() - t0, broke)
         (log_dir / "soak.json").write_text(json.dumps({"faults": soak.faults, "broke": broke}))
         return 1 if broke else 0
     finally:
@@ -386,7 +419,7 @@ def _open(endpoint: str, launcher: subprocess.Popen[bytes]):  # noqa: ANN202 - z
             time.sleep(0.2)
 
 
-def _report(soak, tasks, sim_end, wall_s, rss_start, rss_end, broke) -> None:  # noqa: ANN001
+def _report(soak, tasks, sim_end, wall_s, broke) -> None:  # noqa: ANN001
     states = Counter(t.state for t in tasks)
     print(f"sim time under faults: {sim_end:.1f} s, wall {wall_s:.0f} s")
     kinds = Counter(" ".join(f.split()[2:4]) for f in soak.faults)
@@ -398,7 +431,7 @@ def _report(soak, tasks, sim_end, wall_s, rss_start, rss_end, broke) -> None:  #
     for t in tasks:
         if t.state != "done":
             print(f"  {t.task_id} {t.kind} {t.state}: {t.reason}")
-    _print_rss(rss_start, rss_end)
+    _print_rss(soak.rss)
     print("invariants: " + ("all held" if not broke else f"{len(broke)} broken"))
     for b in broke:
         print(f"  {b}")

@@ -59,6 +59,14 @@ log = logging.getLogger("cobot.run")
 
 #: Sim seconds between two truth frames kept for judging (the latest is always kept).
 TRUTH_KEEP_EVERY_S = 0.05
+#: Sim seconds of truth frames kept behind the newest (older ones are dropped in
+#: batches of :data:`TRUTH_DROP_S`). A task is judged when a listing shows it ended,
+#: within a second or two of wall time (more while a manager restarts), on the frames
+#: of its last ``duration_s`` at most (tens of s): 300 s covers that with room, and
+#: bounds the launcher's memory (20 frames per sim s of some 10 KiB each: the soak's
+#: launcher grew 62 -> 315 MiB in 600 s of sim when every frame was kept).
+TRUTH_WINDOW_S = 300.0
+TRUTH_DROP_S = 30.0
 #: Wall seconds between two task listings.
 LIST_EVERY_S = 0.5
 #: A task assigned within this many sim seconds of its submit found a robot free.
@@ -280,6 +288,9 @@ class FleetWatch:
             if not self._times or frame.time_s >= self._times[-1] + TRUTH_KEEP_EVERY_S - 1e-9:
                 self._times.append(frame.time_s)
                 self._frames.append(frame)
+                if frame.time_s - self._times[0] > TRUTH_WINDOW_S + TRUTH_DROP_S:
+                    cut = bisect.bisect_left(self._times, frame.time_s - TRUTH_WINDOW_S)
+                    del self._times[:cut], self._frames[:cut]
             elif frame.time_s < self._times[-1]:  # a restarted simulator: a new history
                 self._times, self._frames = [frame.time_s], [frame]
             self.min_sep = min(self.min_sep, closest_pair_m(frame, self._robots))
