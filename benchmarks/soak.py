@@ -21,6 +21,12 @@ the RSS of every process at the start and at the end.
 Run::
 
     python benchmarks/soak.py --seed 1 --sim-s 600
+
+The busy day kept alive with nothing added (issue 11's check: no task failed, no
+robot under the charging plan's reserve, for ten minutes of wall at least)::
+
+    python benchmarks/soak.py --fault-every-s 0 --task-every-s 0 --sim-s 900 \
+        --min-wall-s 600 --keep-alive-check
 """
 
 from __future__ import annotations
@@ -151,6 +157,12 @@ class Soak:
         with self.lock:
             self.sim_s = max(self.sim_s, c.time_s)
 
+    def on_status(self, _key: str, st: wire.Status) -> None:
+        if st.battery_soc is None:
+            return
+        with self.lock:
+            self.lowest[st.robot_id] = min(self.lowest.get(st.robot_id, 1.0), st.battery_soc)
+
     def now_sim(self) -> float:
         with self.lock:
             return self.sim_s
@@ -235,6 +247,9 @@ class Soak:
 
     log_dir: str = "."
     rss: list[tuple[float, dict[str, int]]] = field(default_factory=list)  # (sim s, KiB by process)
+    lowest: dict[str, float] = field(default_factory=dict)  # robot -> lowest soc its status said
+    t0: float = 0.0  # wall (monotonic) at the start
+    min_wall_s: float = 0.0  # run on until this much wall time has passed too
 
 
 def _rss(roots: list[int]) -> dict[str, int]:
@@ -307,14 +322,14 @@ def _wait_sim(soak: Soak, until_s: float, task_every_s: float, fault_every_s: fl
     next_task = soak.now_sim() + task_every_s
     next_fault = soak.now_sim() + fault_every_s * soak.rng.uniform(0.5, 1.5)
     last_print = 0.0
-    while soak.now_sim() < until_s:
+    while soak.now_sim() < until_s or time.monotonic() - soak.t0 < soak.min_wall_s:
         if soak.launcher.poll() is not None:
             raise RuntimeError(f"cobot run exited {soak.launcher.returncode}")
         t = soak.now_sim()
-        if t >= next_task:
+        if task_every_s > 0 and t >= next_task:
             soak.submit()
             next_task += task_every_s
-        if t >= next_fault:
+        if fault_every_s > 0 and t >= next_fault:
             soak.fault(manager_kills)
             next_fault = t + fault_every_s * soak.rng.uniform(0.5, 1.5)
         soak.housekeeping()
@@ -351,6 +366,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--manager-kills", type=int, default=2, help="at most this many (<= 3)")
     p.add_argument("--drain-s", type=float, default=900.0, help="wall s for the tasks to end")
     p.add_argument("--log-dir", default="out/soak")
+    p.add_argument(
+        "--min-wall-s", type=float, default=0.0, help="and at least this much wall time (s)"
+    )
+    p.add_argument(
+        "--keep-alive-check",
+        action="store_true",
+        help="the issue-11 check (with --fault-every-s 0 --task-every-s 0: the busy day "
+        "kept alive, nothing added): no task failed, no battery under the charging "
+        "plan's reserve",
+    )
     args = p.parse_args(argv)
     log_dir = Path(args.log_dir)
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -369,8 +394,12 @@ def main(argv: list[str] | None = None) -> int:
         if not client.wait_ready(120.0):
             raise RuntimeError("no fleet manager")
         soak = Soak(random.Random(args.seed), launcher, client, log_dir=str(log_dir))
+        soak.t0, soak.min_wall_s = t0, args.min_wall_s
         sub = session.declare_subscriber(
             KEYS.clock(), net.guarded(soak.on_clock, wire.Clock, net.DropCounter())
+        )
+        sub_status = session.declare_subscriber(
+            KEYS.status_all(), net.guarded(soak.on_status, wire.Status, net.DropCounter())
         )
         while soak.now_sim() <= 0.0:
             time.sleep(0.2)
@@ -384,7 +413,10 @@ def main(argv: list[str] | None = None) -> int:
         broke += check(client, soak.submitted)
         broke += rss_bounded(soak.rss)
         sub.undeclare()
+        sub_status.undeclare()
         tasks = client.list(limit=wire.MAX_FLEET_LIST)
+        if args.keep_alive_check:
+            broke += keep_alive_broken(tasks, soak.lowest)
         _report(soak, tasks, sim_end, time.monotonic() - t0, broke)
         (log_dir / "soak.json").write_text(json.dumps({"faults": soak.faults, "broke": broke}))
         return 1 if broke else 0
@@ -419,6 +451,19 @@ def _open(endpoint: str, launcher: subprocess.Popen[bytes]):  # noqa: ANN202 - z
             time.sleep(0.2)
 
 
+def keep_alive_broken(tasks: list[wire.FleetTask], lowest: dict[str, float]) -> list[str]:
+    """Issue 11's busy day kept alive: no task failed, every robot stayed above the
+    charging plan's reserve (:attr:`fleet.charging.ChargeParams.reserve_soc`)."""
+    from fleet.charging import ChargeParams
+
+    reserve = ChargeParams().reserve_soc
+    out = [f"task {t.task_id} failed: {t.reason}" for t in tasks if t.state == "failed"]
+    out += [
+        f"{r} fell to soc {s:.3f} <= reserve {reserve}" for r, s in lowest.items() if s <= reserve
+    ]
+    return out
+
+
 def _report(soak, tasks, sim_end, wall_s, broke) -> None:  # noqa: ANN001
     states = Counter(t.state for t in tasks)
     print(f"sim time under faults: {sim_end:.1f} s, wall {wall_s:.0f} s")
@@ -432,6 +477,8 @@ def _report(soak, tasks, sim_end, wall_s, broke) -> None:  # noqa: ANN001
         if t.state != "done":
             print(f"  {t.task_id} {t.kind} {t.state}: {t.reason}")
     _print_rss(soak.rss)
+    low = ", ".join(f"{r} {v:.3f}" for r, v in sorted(soak.lowest.items()))
+    print(f"lowest battery seen (Status): {low}")
     print("invariants: " + ("all held" if not broke else f"{len(broke)} broken"))
     for b in broke:
         print(f"  {b}")
