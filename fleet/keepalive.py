@@ -633,10 +633,11 @@ class Caretaker:
     def _blocked(self, views: Sequence[RobotView], holders: Mapping[str, str | None]) -> None:
         """A robot flying fleet work whose ``Status.blocked`` says what holds it up
         (:func:`fleet.parking.react_to_block`): an idle blocker is moved to a spot; a
-        blocker that does not move (busy, gone, crew standing) is waited for, then a
-        dock leg is sent to another dock (the charge goes back to the queue, that
-        dock avoided) and any other leg is re-planned round the blocker (a way point
-        beside it, :func:`fleet.parking.detour_point`). Once per diagnosis (its
+        robot or crew member that does not move (busy, gone, standing) is waited for,
+        then a dock leg is sent to another dock (the charge goes back to the queue,
+        that dock avoided) and a goto or carry is re-planned round the blocker (a way
+        point beside it, :func:`fleet.parking.detour_point`); a wall or nothing named
+        is left to the agent and the leg's time limit. Once per diagnosis (its
         ``since_s``) unless the answer was to wait."""
         if not self.keep.park:
             return
@@ -658,6 +659,15 @@ class Caretaker:
             )
             if r.action == "wait":
                 continue  # asked again with the next status: the blocker may move yet
+            if r.action in ("other_dock", "replan") and str(getattr(b, "kind", "")) not in (
+                "robot",
+                "obstacle",
+            ):
+                # a wall or nothing named (the docking's own align, final leg, confirm):
+                # the agent's attempts and the leg's time limit decide, not the fleet
+                self._reacted[v.robot_id] = since
+                log.info("robot %s blocked (%s): left to the leg's limit", v.robot_id, r.reason)
+                continue
             self._reacted[v.robot_id] = since
             self.counters["blocked_reactions"] += 1
             log.info("robot %s blocked (%s): %s", v.robot_id, r.reason, r.action)

@@ -446,7 +446,26 @@ def test_a_charge_whose_dock_approach_a_robot_that_does_not_move_blocks_goes_to_
         docks_round(m, link, clock)
     ex = m._exec[charge.task_id]
     assert (ex.step.op, ex.dock_id, link.holders["dock1"]) == ("dock", "dock1", "r1")
+    # no progress for 30 s with nothing named (the docking's own align or confirm): the
+    # agent's attempts and the leg's limit decide, the fleet does not send it elsewhere
+    m.on_status(
+        keys.status("r1"),
+        wire.Status(
+            robot_id="r1",
+            time_s=link.time_s + 30.0,
+            mode="docking",
+            battery_soc=0.22,
+            task_id=charge.task_id,
+            goal_seq=link.seq["r1"],
+            goal_state="active",
+            blocked=wire.Blocked(kind="unknown", distance_m=0.0, since_s=link.time_s),
+        ),
+    )
+    status(m, keys, "r2", link, soc=0.9, goal="active", task=hold)
+    docks_round(m, link, clock)
+    assert m._exec[charge.task_id].dock_id == "dock1" and m.counters["redirected"] == 0
     # r1's agent: no progress, the pair row with r2 (busy, holding: never idle) binds
+    link.time_s += 31.0
     since = link.time_s
     for _ in range(5):  # 5 s: a robot may move yet, the fleet waits
         blocked_status(m, keys, link, "r1", charge.task_id, "r2", since, mode="docking", soc=0.22)
