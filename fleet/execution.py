@@ -159,6 +159,9 @@ DOCK_ATTEMPT_S = 45.0
 #: Attempts an agent makes before it fails a dock goal itself (``1 + retries``, the
 #: agents' default 2): the fleet does not cut its retries short by sending it again.
 DOCK_ATTEMPTS = 3
+#: What a telepresence takes besides its approach leg and its duration: the
+#: settle at the standoff and the re-aims at a moving target (s).
+TRACK_EXTRA_S = 30.0
 #: What a dock or undock primitive takes besides its leg (s).
 DOCKING_EXTRA_S = DOCK_ATTEMPT_S * DOCK_ATTEMPTS
 
@@ -418,6 +421,12 @@ class Executor:
             pay = pic.bodies.get(step.target_id or "") if step.op == "carry" else None
             load = (pay.mass_kg or 0.0) if pay is not None else 0.0
             return self.limits.leg_limit_s(t.rid, here, step.position_m, step.max_speed_m_s, load)
+        if step.op == "track" and t.ex.last_target_m is not None:
+            # the approach to the standoff the track was aimed at, then its duration
+            robot = pic.robot(t.rid)
+            to, _ = plan.telepresence_pose(pic, robot, t.ex.last_target_m, step.standoff_m or 1.0)
+            extra = float(step.duration_s or 0.0) + TRACK_EXTRA_S
+            return self.limits.leg_limit_s(t.rid, here, to, step.max_speed_m_s, extra_s=extra)
         if step.op in ("dock", "undock"):
             d = pic.docks.get(step.target_id or "")
             b = pic.bodies.get(step.target_id or "")

@@ -546,8 +546,8 @@ class Caretaker:
         for rid in h.roster.ids():
             info = h.roster.get(rid)
             st = info.status
-            if not info.present or st is None or st.battery_soc is None:
-                continue
+            if not info.present or st is None or st.battery_soc is None or h.robot_gone(rid):
+                continue  # a stranded robot is a hulk for recovery, not for charge tasks
             if st.battery_soc >= self.charge_below_soc or st.mode in ("docked", "charging"):
                 continue
             if h.task_of(rid) is not None or h.open_charge_task(rid) is not None:

@@ -104,6 +104,11 @@ from fleet.world_view import (
 HELP = "the fleet manager: task queries, auction, execution, battery care, SQLite ledger"
 log = logging.getLogger("cobot.fleet")
 
+#: Battery levels at which a robot's task in flight (any but a charge) goes back to the
+#: queue so that it charges first (:func:`fleet.charging.energy_state`: the rest of the
+#: task and the way to a dock no longer fit its battery).
+PREEMPT = frozenset(("alarm", "stranded"))
+
 #: How often the dispatcher looks at everything even when nothing woke it.
 _POLL_S = 0.1
 _MIN_TICK_S = 0.02
@@ -789,6 +794,17 @@ class FleetManager:
             note = self.world.payload_note(task.kind, task.body.payload_id, empty)
             self._put_back(task_id, reason + note)
             return
+        if task.kind != "dock":
+            low = {r: lv for r in robots if (lv := self.caretaker.keep.level(r)) in PREEMPT}
+            if low and self.options.policy == "fleet":
+                # it would not reach a dock after the rest of this task: charge first
+                reason = "; ".join(
+                    f"robot {r} must charge first (battery {v})" for r, v in low.items()
+                )
+                note = self.world.payload_note(task.kind, task.body.payload_id, list(low))
+                self.counters["preempted"] = self.counters.get("preempted", 0) + 1
+                self._put_back(task_id, reason + note)
+                return
         if self.monotonic() < ex.next_try_wall_s:
             return
         self._run_steps(task, ex)

@@ -587,3 +587,60 @@ def test_a_robot_that_cannot_afford_a_task_and_a_dock_after_it_does_not_win_it(d
     status(m, keys, "r1", link, soc=0.45, goal="reached")
     round_(m, link, clock)
     assert m.ledger.get(short).robot_id == "r1", m.ledger.get(short).history
+
+
+def test_a_telepresence_approach_over_its_planned_time_is_sent_again_then_fails(day):
+    m, link, clock, keys = day
+    status(m, keys, "r1", link, soc=0.9, goal="reached")
+    status(m, keys, "r2", link, soc=0.9, goal="reached")
+    tid = m.submit(
+        wire.FleetSubmit(
+            request_id=None,
+            task=wire.FleetTaskBody(
+                kind="telepresence",
+                target_m=(0.0, 1.0, 1.0),
+                standoff_m=1.0,
+                duration_s=8.0,
+                robot_id="r1",
+            ),
+        )
+    ).task_id
+    round_(m, link, clock)
+    ex = m._exec[tid]
+    # the approach leg (a few m) + the 8 s it faces the target + 30 s: not 900 s
+    assert ex.phase is Phase.APPROACH and ex.limit_s is not None and 38.0 < ex.limit_s < 90.0
+    limit = ex.limit_s
+    for sends in (2, 3, 3):  # never reached (the robot chased for 262 s, emptied)
+        link.time_s += limit + 0.5
+        status(m, keys, "r1", link, soc=0.9, goal="active", task=tid)
+        round_(m, link, clock, dt=0.0)
+        assert [op for op, t in link.ops("r1") if t == tid].count("goto") == sends
+    t = m.ledger.get(tid)
+    assert t.state == "failed" and "took more than" in t.reason
+
+
+def test_a_robot_whose_battery_falls_to_alarm_mid_task_charges_first(day):
+    m, link, clock, keys = day
+    status(m, keys, "r1", link, soc=0.9, goal="reached")
+    status(m, keys, "r2", link, soc=0.9, goal="reached")
+    tid = m.submit(
+        wire.FleetSubmit(
+            request_id=None,
+            task=wire.FleetTaskBody(kind="hold", duration_s=60.0, robot_id="r2"),
+        )
+    ).task_id
+    round_(m, link, clock)
+    assert m.ledger.get(tid).state == "active"
+    # r2 drains faster than planned: what is left of the hold and the way to dock1 no
+    # longer fit (level alarm): the task goes back, r2 takes no client work, charges
+    for _ in range(2):
+        status(m, keys, "r2", link, soc=0.12, goal="active", task=tid)
+        status(m, keys, "r1", link, soc=0.9, goal="reached")
+        round_(m, link, clock)
+    assert m.caretaker.keep.level("r2") in ("alarm", "stranded"), m.caretaker.keep.levels["r2"]
+    t = m.ledger.get(tid)
+    back = [h for h in t.history if h.state == "queued"][1:]
+    assert back and "robot r2 must charge first (battery" in back[0].reason, t.history
+    assert ("cancel", tid) in link.ops("r2") and m.counters["preempted"] == 1
+    charge = m.ledger.list(("queued", "assigned", "active"), kind="dock")[0]
+    assert [c.body.robot_id for c in charge] == ["r2"]
