@@ -1,25 +1,32 @@
 """Lockstep ticks per second of a fleet as separate processes, against the same fleet in-process.
 
-For each fleet size R (default 1, 5, 10, 20), one run of real processes on
+For each fleet size R (default 1, 5, 10, 20, 50), one run of real processes on
 loopback: a ``cobot router``, ``cobot sim`` (lockstep, no sensor noise) on a
-generated scenario of R robots 1.2 m apart (beyond the safety distance, so
-every safety filter sees R - 1 neighbours but stays inactive), and R
-``cobot agent`` processes with no task (each holds where it starts). This
+generated scenario of R robots 1.2 m apart on a grid (beyond the safety
+distance, so every safety filter sees the up to 8 neighbours within 3 m that its
+sensors report but stays inactive), and R ``cobot agent`` processes with no task
+(each holds where it starts). This
 process subscribes to ``sim/clock`` and times, from the Clock messages'
 arrivals, a fixed number of ticks after a warm-up. CPU seconds per tick of the
-router, the simulator and the agents come from /proc over the same window.
+router, the simulator and the agents come from /proc over the same window. The
+messages per tick through the router: what goes in (a subscriber on
+``<root>/**`` in this process counts every publication; the router forwards
+each once more to it, which costs the router a little) and what the agents are
+handed (their ``received`` counters).
 
 The baseline, in the same run: the same scenario built in-process
 (``sim.server.build_world``, so the same MuJoCo world) and one
 :class:`robot_agent.autopilot.Autopilot` per robot (the agents' settings), in
 one loop per tick: sensors of every robot, every autopilot's update with the
-others' previous-tick states as neighbours (what the agents exchange as
-RobotState), one ``World.step``. No messages, no Zenoh.
+neighbours its sensors report (the simulator's rows as the agent reads them),
+one ``World.step``. No messages, no Zenoh.
 
 It prints ticks per second of both, their ratio, and real-time factors at the
-scenario's control rate (100 Hz: a real-time factor of 1 is 100 ticks/s).
+control rate (``--control-period-s``, default 0.01 s: a real-time factor of 1 is
+100 ticks/s).
 
-    .venv/bin/python benchmarks/fleet_throughput.py [--robots 1,5,10,20] [--ticks 500]
+    .venv/bin/python benchmarks/fleet_throughput.py [--robots 1,5,10,20,50] [--ticks 300]
+        [--control-period-s 0.02]
 """
 
 from __future__ import annotations
@@ -31,7 +38,7 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +47,8 @@ from loop_latency import PY, child_env, start_router, wait_for_line
 from cobot import net, wire
 from launch.procs import Child, Supervisor
 from robot_agent.autopilot import Autopilot, AutopilotParams
-from sim.server import build_world, load_world_file
+from robot_agent.inboxes import sensed_neighbours
+from sim.server import build_world, load_world_file, wire_neighbours
 
 SPACING_M = 1.2
 GRID_X = (-2.4, -1.2, 0.0, 1.2, 2.4)
@@ -52,12 +60,19 @@ CLK_TCK = os.sysconf("SC_CLK_TCK")
 IDLE_WINDOW_S = 2.0
 
 
-def scenario_text(n_robots: int) -> str:
+def scenario_text(n_robots: int, control_period_s: float = 0.01) -> str:
     """A scenario of ``n_robots`` at rest on a grid, no noise, no goals."""
     if not 1 <= n_robots <= MAX_ROBOTS:
         raise ValueError(f"robots: expected 1..{MAX_ROBOTS}, got {n_robots}")
     points = [(x, y, z) for z in GRID_Z for y in GRID_Y for x in GRID_X]
-    lines = [f'name = "hold{n_robots}"', "seed = 1", "", "[world]", 'noise = "none"']
+    lines = [
+        f'name = "hold{n_robots}"',
+        "seed = 1",
+        "",
+        "[world]",
+        'noise = "none"',
+        f"control_period_s = {control_period_s!r}",
+    ]
     for i in range(n_robots):
         x, y, z = points[i]
         lines += ["", "[[robots]]", f'id = "r{i:02d}"', f"position_m = [{x}, {y}, {z}]"]
@@ -95,9 +110,16 @@ def in_process(path: Path, warmup: int, ticks: int) -> Result:
         )
         for r in ids
     ]
-    others = [np.array([j for j in range(len(ids)) if j != i], dtype=int) for i in range(len(ids))]
+    template = wire.Sensors(
+        robot_id="x",
+        tick=0,
+        time_s=0.0,
+        position_m=(0.0, 0.0, 0.0),
+        velocity_m_s=(0.0, 0.0, 0.0),
+        quat_wxyz=(1.0, 0.0, 0.0, 0.0),
+        omega_rad_s=(0.0, 0.0, 0.0),
+    )
     start = world.truth_batch(ids).position_m.copy()
-    prev = None
     stamps = []
     cpu0 = 0.0
     for k in range(warmup + ticks + 1):
@@ -106,14 +128,14 @@ def in_process(path: Path, warmup: int, ticks: int) -> Result:
             if k == warmup:
                 cpu0 = time.process_time()
         s = world.sensors_batch()
+        near = wire_neighbours(world.neighbours_batch())
         cmds = {}
         for i, r in enumerate(s.ids):
-            q = qv = None
-            if prev is not None and len(ids) > 1:
-                q, qv = prev.position_m[others[i]], prev.velocity_m_s[others[i]]
-            cmds[r] = aps[i].update(s.time_s, s.state(i), q, qv).commands
+            nb = sensed_neighbours(replace(template, neighbours=near[i]))
+            cmds[r] = (
+                aps[i].update(s.time_s, s.state(i), nb.positions_m, nb.velocities_m_s).commands
+            )
         world.step(cmds)
-        prev = s
     cpu_ms = 1e3 * (time.process_time() - cpu0) / ticks
     dt = np.diff(stamps)
     drift = np.linalg.norm(world.truth_batch(ids).position_m - start, axis=1).max()
@@ -159,6 +181,18 @@ def _thread_cpu_s(pid: int) -> dict[str, float]:
         kind = "main" if task.name == str(pid) else "python" if name == "python" else "zenoh"
         out[kind] += _stat_cpu_s(task / "stat")
     return out
+
+
+class KeyCount:
+    """Every sample under a key root, counted (Zenoh callback thread)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.n = 0
+
+    def __call__(self, sample: object) -> None:
+        with self._lock:
+            self.n += 1
 
 
 class ClockLog:
@@ -213,6 +247,8 @@ def processes(path: Path, n_robots: int, warmup: int, ticks: int, log_dir: Path)
             sub = session.declare_subscriber(
                 keys.clock(), net.guarded(clock.on_clock, wire.Clock, net.DropCounter())
             )
+            every = KeyCount()
+            sub_all = session.declare_subscriber(f"{keys.root}/**", every)
             sim = sup.start(
                 "sim",
                 [
@@ -241,10 +277,13 @@ def processes(path: Path, n_robots: int, warmup: int, ticks: int, log_dir: Path)
             a = clock.wait_tick(warmup, 600.0, children)
             threads_a = [_thread_cpu_s(c.pid) for c in agents]
             cpu_a = {n: _cpu_s(p) for n, p in pids.items()}
+            n_a = every.n
             b = clock.wait_tick(warmup + ticks, 600.0, children)
+            n_b = every.n
             cpu_b = {n: _cpu_s(p) for n, p in pids.items()}
             threads_b = [_thread_cpu_s(c.pid) for c in agents]
             sub.undeclare()
+            sub_all.undeclare()
         sup.stop(sim, 30.0)
         # What an agent burns with no ticks (status timer, polling, Zenoh's own threads).
         idle_a, t_idle = [_cpu_s(c.pid) for c in agents], time.monotonic()
@@ -289,6 +328,11 @@ def processes(path: Path, n_robots: int, warmup: int, ticks: int, log_dir: Path)
             "update_errors": sum(int(s.get("update_errors", 0)) for s in agent_stats),
             "idle_cpu_per_agent": idle_share,
             "cpu_share": sum(cpu.values()) / (t[-1] - t[0]) / (os.cpu_count() or 1),
+            "published_per_tick": (n_b - n_a) / (b - a),
+            # the whole run's deliveries to the agents, per tick flown
+            "agents_received_per_tick": sum(
+                int(s.get("received", 0)) / max(int(s.get("ticks", 0)), 1) for s in agent_stats
+            ),
         },
     )
 
@@ -300,7 +344,10 @@ def processes(path: Path, n_robots: int, warmup: int, ticks: int, log_dir: Path)
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--robots", default="1,5,10,20", help="comma-separated fleet sizes")
+    ap.add_argument("--robots", default="1,5,10,20,50", help="comma-separated fleet sizes")
+    ap.add_argument(
+        "--control-period-s", type=float, default=0.01, help="control period (default 0.01 s)"
+    )
     ap.add_argument("--ticks", type=int, default=300, help="timed ticks per run")
     ap.add_argument("--warmup", type=int, default=100, help="ticks before timing starts")
     a = ap.parse_args()
@@ -318,7 +365,7 @@ def main() -> None:
         tmp = Path(tmp_s)
         for n in sizes:
             path = tmp / f"hold{n}.toml"
-            path.write_text(scenario_text(n))
+            path.write_text(scenario_text(n, a.control_period_s))
             print(f"{n} robots ...", file=sys.stderr, flush=True)
             # The baseline before and after, the faster kept: load from others only slows.
             before = in_process(path, a.warmup, a.ticks)
@@ -330,9 +377,10 @@ def main() -> None:
             inproc.notes["other_ticks_per_s"] = min(before.ticks_per_s, after.ticks_per_s)
             rows.append((n, proc, inproc))
 
+    hz = 1.0 / a.control_period_s
     print(
         f"lockstep ticks/s over {a.ticks} ticks after {a.warmup} warm-up ticks; robots holding, "
-        f"no noise, 100 Hz control; {os.cpu_count()} cores shared (load: 1-min load average)"
+        f"no noise, {hz:g} Hz control; {os.cpu_count()} cores shared (load: 1-min load average)"
     )
     print(
         f"{'robots':>6} | {'processes':>9} {'RTF':>5} {'tick p50':>8} {'p99 ms':>7} | "
@@ -344,7 +392,7 @@ def main() -> None:
             f"{p.tick_ms['p99']:7.2f} | {q.ticks_per_s:10.1f} {q.real_time_factor:6.2f} | "
             f"{p.ticks_per_s / q.ticks_per_s:20.3f} | {p.notes['load']:5.1f}"
         )
-    print("RTF: real-time factor, simulated s per wall s = ticks/s x 0.01 s.")
+    print(f"RTF: real-time factor, simulated s per wall s = ticks/s x {a.control_period_s:g} s.")
     print("\nCPU ms per tick over the same window (less sensitive to other users than wall time):")
     print(
         f"{'robots':>6} | {'router':>6} {'sim':>6} {'agents':>7} {'/agent':>6} {'total':>7} | "
@@ -373,6 +421,22 @@ def main() -> None:
             f"{n:6d} | {c['agent_main']:19.2f} {c['agent_python']:16.2f} "
             f"{c['agent_zenoh']:13.2f} | {q.cpu_ms_per_tick['total'] / n:17.2f}"
         )
+    print("\nper robot and tick: CPU ms (router / sim / agents) and messages through the router")
+    print(
+        f"{'robots':>6} | {'router':>6} {'sim':>6} {'agents':>6} {'total':>6} | "
+        f"{'published':>9} {'per robot':>9} | {'agents handed':>13} {'per robot':>9}"
+    )
+    for n, p, _ in rows:
+        c, s = p.cpu_ms_per_tick, p.notes
+        pub, got = float(s["published_per_tick"]), float(s["agents_received_per_tick"])
+        print(
+            f"{n:6d} | {c['router'] / n:6.3f} {c['sim'] / n:6.3f} {c['agents'] / n:6.3f} "
+            f"{c['total'] / n:6.3f} | {pub:9.1f} {pub / n:9.2f} | {got:13.1f} {got / n:9.2f}"
+        )
+    print(
+        "published: every sample under the root per tick (seen by a subscriber on <root>/**); "
+        "agents handed: what their subscriptions delivered, per tick flown."
+    )
     print(
         "checks (processes: sim step timeouts, motors-off ticks, late neighbour ticks, "
         "dropped, update errors; in-process: largest drift from the start)"

@@ -19,7 +19,8 @@ A scenario file::
     # couple_distance_m, couple_angle_deg, couple_speed_m_s, couple_omega_rad_s,
     # contact_gap_s, battery_capacity_wh, avionics_w, max_charge_w, motor_efficiency,
     # charge_efficiency, rotor_rated_power_w,
-    # obstacle_range_m (robots sense crew members this close, default 3 m)
+    # obstacle_range_m (robots sense crew members this close, default 3 m),
+    # neighbour_range_m (robots sense other robots this close, default 3 m)
 
     [[robots]]
     id = "cobot1"
@@ -529,6 +530,7 @@ class WorldSpec:
     charge_efficiency: float | None = None
     rotor_rated_power_w: float | None = None
     obstacle_range_m: float | None = None
+    neighbour_range_m: float | None = None
     gravity_m_s2: float | None = None
     bearing_pad_radius_m: float | None = None
     kind: str = "module"  # or "planar": the air-bearing table (sim.planar)
@@ -557,6 +559,7 @@ _WORLD_SIM_BOUNDS: dict[str, tuple[float, bool, float]] = {
     "charge_efficiency": (0.0, True, 1.0),
     "rotor_rated_power_w": (0.0, True, math.inf),
     "obstacle_range_m": (0.0, False, math.inf),
+    "neighbour_range_m": (0.0, False, math.inf),
     "gravity_m_s2": (0.0, True, math.inf),
     "bearing_pad_radius_m": (0.0, True, math.inf),
 }

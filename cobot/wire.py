@@ -117,6 +117,8 @@ MAX_STACK_MEMBERS = 64
 MAX_ROUTE_LEGS = 32
 #: Most obstacles one :class:`Sensors` message carries (the nearest ones).
 MAX_OBSTACLES = 16
+#: Most neighbours (other robots) one :class:`Sensors` message carries (the nearest ones).
+MAX_NEIGHBOURS = 16
 #: Default largest payload of one message type (see ``message(max_bytes=...)``).
 DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024
 #: Allowed deviation of a quaternion's norm from 1.
@@ -1144,6 +1146,23 @@ def encode(msg: Message) -> bytes:
     return _ENC.encode(msg)
 
 
+def encode_trusted(cls: type[Message], fields: dict[str, Any]) -> bytes:
+    """The msgpack bytes of a ``cls`` message with ``fields``, without building (and
+    so without validating) the message: for a producer whose values are valid by
+    construction, in a per-tick hot path (the simulator's ``Sensors``, one per
+    robot and tick). Values are floats, ints, strings, tuples, structs and maps
+    of a struct's fields; a None is left out, as :func:`encode` does. What comes
+    out decodes to ``cls(**fields)`` (tests/test_wire.py); receivers validate it
+    as any message."""
+    if not getattr(cls, "TYPE", ""):
+        raise TypeError(f"encode_trusted expects a registered Message, got {cls.__name__}")
+    out: dict[str, Any] = {"type": cls.TYPE, "schema": cls.SCHEMA}
+    for k, v in fields.items():
+        if v is not None:
+            out[k] = _plain(v) if isinstance(v, Struct) else v
+    return _ENC.encode(out)
+
+
 _JSON_ENC = msgspec.json.Encoder()
 
 
@@ -1502,6 +1521,18 @@ class Obstacle(Struct, kw_only=True):
     radius_m: Positive
 
 
+class Neighbour(Struct, kw_only=True):
+    """Another robot the robot senses near it (a depth camera's stand-in): its
+    body frame's origin in the world, its velocity and the radius of the sphere
+    around that origin that holds its envelope, at the tick of the
+    :class:`Sensors` that carries it (ground truth)."""
+
+    robot_id: Id
+    position_m: Vec3
+    velocity_m_s: Vec3
+    radius_m: Positive
+
+
 @message
 class Sensors(Message, tag="sensors", kw_only=True):
     """``<root>/robot/<id>/sensors``: what the robot measures at ``tick`` (noisy).
@@ -1512,6 +1543,9 @@ class Sensors(Message, tag="sensors", kw_only=True):
     first, at most :data:`MAX_OBSTACLES`; None (left out on the wire) when none is
     in range, so a message from before the field decodes as "none" and a receiver
     from before it still reads the messages of a robot with nobody near.
+    ``neighbours``: the other robots within the neighbour range, nearest first, at
+    most :data:`MAX_NEIGHBOURS`, None when none is in range (the same rules): what
+    the safety filter keeps clear of, so no agent needs another's state.
     """
 
     robot_id: Id
@@ -1526,6 +1560,7 @@ class Sensors(Message, tag="sensors", kw_only=True):
     charge_power_w: NonNeg | None = None
     coupling: Coupling | None = None
     obstacles: Annotated[tuple[Obstacle, ...], Meta(max_length=MAX_OBSTACLES)] | None = None
+    neighbours: Annotated[tuple[Neighbour, ...], Meta(max_length=MAX_NEIGHBOURS)] | None = None
 
     def validate(self) -> None:
         if self.coupling is not None and self.robot_id not in self.coupling.members:
@@ -1535,6 +1570,11 @@ class Sensors(Message, tag="sensors", kw_only=True):
             if ob.body_id == self.robot_id or ob.body_id in seen:
                 raise WireError(f"obstacles: {ob.body_id!r} is the robot itself or repeated")
             seen.add(ob.body_id)
+        seen.clear()
+        for nb in self.neighbours or ():
+            if nb.robot_id == self.robot_id or nb.robot_id in seen:
+                raise WireError(f"neighbours: {nb.robot_id!r} is the robot itself or repeated")
+            seen.add(nb.robot_id)
 
 
 @message
@@ -1600,8 +1640,9 @@ class Status(Message, tag="status", kw_only=True):
 
 @message
 class RobotState(Message, tag="robot_state", kw_only=True):
-    """``<root>/robot/<id>/state``: the robot's own estimate at ``tick``, for its
-    neighbours' safety filters (published every tick, before its motors)."""
+    """``<root>/robot/<id>/state``: the robot's own estimate at ``tick``, for
+    observers (published with the agent's periodic status; the neighbours' safety
+    filters take other robots from :attr:`Sensors.neighbours`)."""
 
     robot_id: Id
     tick: Tick

@@ -310,6 +310,23 @@ def _follow_routes(
         time.sleep(0.02)
 
 
+def robots_touching(scenario: Scenario, events: list[dict[str, object]]) -> list[str]:
+    """The robot pairs that touched (``contact`` events between two robots), as
+    ``"a-b at 1.23 s"``, in a scenario whose goals are all flights (goto): there
+    two robots have no business touching, and the safety filter is meant to keep
+    them apart. Scenarios with coupling goals may touch on the way to a latch."""
+    if any(g.kind != "goto" for r in scenario.robots for g in r.goals):
+        return []
+    ids = {r.id for r in scenario.robots}
+    out = []
+    for e in events:
+        bodies, t = e["bodies"], e["time_s"]
+        if e["kind"] == "contact" and isinstance(bodies, list) and isinstance(t, float):
+            if len(bodies) == 2 and set(bodies) <= ids:
+                out.append(f"{bodies[0]}-{bodies[1]} at {t:.2f} s")
+    return out
+
+
 def _routes_result(
     scenario: Scenario,
     director: Director,
@@ -334,6 +351,9 @@ def _routes_result(
             if not g.reached
         ]
         ok, reason = False, f"{reason}; goals missed: {', '.join(missed)}"
+    touched = robots_touching(scenario, director.events)
+    if touched:
+        ok, reason = False, f"{reason}; robots touched: {', '.join(touched)}"
     return RunResult(
         scenario.name,
         ok,

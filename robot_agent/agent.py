@@ -12,15 +12,15 @@ clock"):
   sim waits for it before tick 0; with ``--await-task`` only once the first
   task is accepted, so that a scripted route starts at tick 0 exactly as an
   in-process run does);
-- per ``Sensors(k)``: wait (bounded by ``--neighbour-wait-ms``) for every live
-  neighbour's ``RobotState(k-1)``, run the autopilot (estimator -> reference ->
-  controller -> safety filter -> allocator; the crew members the sensors report
-  are obstacles the robot alone keeps clear of), publish ``RobotState(k)`` (its
-  estimate) and then ``Motors(k)``. The sim's tick ``k+1`` comes only after
-  every ``Motors(k)``, so the states a neighbour waits for are already out; and
-  the neighbours' previous tick makes every agent's input independent of message
-  timing, so a lockstep run is deterministic and equal, tick for tick, to an
-  in-process run of the same autopilots;
+- per ``Sensors(k)``: run the autopilot (estimator -> reference -> controller ->
+  safety filter -> allocator) on it and publish ``Motors(k)``. ``Sensors(k)``
+  carries the other robots near this one (``neighbours``, ground truth at tick
+  k, nearest first, bounded) and the crew members near it (``obstacles``): the
+  safety filter keeps clear of both, and no agent needs another's messages, so
+  the traffic grows with N, not N squared, and every agent's input is the
+  simulator's alone: a lockstep run is deterministic and equal, tick for tick,
+  to an in-process run of the same autopilots fed the same sensors;
+- ``RobotState`` (its estimate) with every periodic status, for observers;
 - ``Status`` at ``--status-hz`` of wall time and at once when the goal state or
   sequence number changes; no sensors for ``--sensor-timeout-s`` -> mode
   ``no_sensors``, health ``degraded``, the gap in ``sensor_gap_s``; the goals
@@ -36,11 +36,11 @@ clock"):
 Threads
 -------
 Zenoh callbacks only validate and hand over: the newest ``Sensors`` goes to a
-one-slot inbox, ``RobotState`` and liveliness changes to the
-:class:`Neighbours` table. The main thread is the worker that runs the control
-loop. The autopilot is not thread-safe: the task handler and the worker share
-one lock around it (:class:`robot_agent.agent_core.Flight`; an update takes well
-under a millisecond). A timer thread publishes the periodic status; the world
+one-slot inbox, liveliness changes to the :class:`Neighbours` table. The main
+thread is the worker that runs the control loop. The autopilot is not
+thread-safe: the task handler and the worker share one lock around it
+(:class:`robot_agent.agent_core.Flight`; an update takes well under a
+millisecond). A timer thread publishes the periodic status; the world
 link's thread makes the blocking world queries. Malformed input is counted per
 key (:class:`cobot.net.DropCounter`), never raised.
 
@@ -53,10 +53,9 @@ Rooms
 none of them imports this module (what they share is in
 :mod:`robot_agent.agent_core`).
 
-Neighbours that vanish (their liveliness token is gone, e.g. a SIGKILLed agent)
-are still bodies in the module: their last state is kept and extrapolated at
-constant velocity (free flight, motors off) until the simulator says they were
-removed.
+Neighbours whose agent vanished (their liveliness token is gone, e.g. a
+SIGKILLed agent) are still bodies in the module: the simulator keeps sensing
+them (it flies them with motors off) until they are removed.
 """
 
 from __future__ import annotations
@@ -67,6 +66,7 @@ import logging
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
 from typing import Any
@@ -104,6 +104,7 @@ from robot_agent.inboxes import (
     Neighbours,
     SensorInbox,
     StackInbox,
+    sensed_neighbours,
     without,
 )
 from robot_agent.stack import split_commands
@@ -151,7 +152,8 @@ class AgentOptions:
     ----------
     robot_id : the robot this agent flies (its key chunk and body id).
     controller : ``paper`` or ``robust`` (see :class:`AutopilotParams`).
-    neighbour_wait_ms : longest wait per tick for the neighbours' previous states, ms.
+    neighbour_wait_ms : longest wait per tick of a stack member for its leader's
+        allocation, ms (the name is older: neighbours now come with the sensors).
     status_hz : periodic status rate, Hz of wall time.
     sensor_timeout_s : no sensors for this long -> mode ``no_sensors``, health degraded, s.
     describe_timeout_s : longest wait at start for the simulator's describe reply, s.
@@ -279,7 +281,9 @@ class Agent:
         self.drops = net.DropCounter(log)
         self.ticks = 0
         self.restarts = 0
-        self.late_ticks = 0
+        self.late_ticks = 0  # kept for the stats: neighbours come with the sensors now
+        self.received = 0  # samples on the data subscriptions (not liveliness)
+        self._received_lock = threading.Lock()
         self.update_errors = 0
         self.allocation_timeouts = 0
         self._token: Any = None
@@ -325,49 +329,39 @@ class Agent:
         session, keys = self.session, self.keys
         block = zenoh.CongestionControl.BLOCK
         # Lockstep must lose nothing; express: out at once, not batched.
-        self._pub_state = session.declare_publisher(
-            keys.state(self.robot_id), congestion_control=block, express=True
-        )
+        # RobotState is for observers only (no agent subscribes): with the status.
+        self._pub_state = session.declare_publisher(keys.state(self.robot_id))
         self._pub_motors = session.declare_publisher(
             keys.motors(self.robot_id), congestion_control=block, express=True
         )
         self._pub_status = session.declare_publisher(
             keys.status(self.robot_id), congestion_control=block
         )
-        g = net.guarded
-        own_state = keys.state(self.robot_id)
-        on_state = net.guarded_keyed(
-            self._on_state, wire.RobotState, self.drops, keys, "state", "robot_id"
-        )
-
-        self._own_state = b""
-
-        def on_state_of_others(sample: zenoh.Sample) -> None:
-            # Our own RobotState comes back on the wildcard: skip it before decoding
-            # (decoding it would hold the GIL while we publish our motors). Anything
-            # else on our key is decoded, and counted if malformed.
-            if str(sample.key_expr) != own_state or sample.payload.to_bytes() != self._own_state:
-                on_state(sample)
-
+        g, c = net.guarded, self._counted
+        # No subscription to the other robots' RobotState: Sensors carries the
+        # neighbours (N x N messages per tick otherwise).
         self._subs = [
             session.liveliness().declare_subscriber(keys.alive_all(), self._on_token, history=True),
-            session.declare_subscriber(keys.state_all(), on_state_of_others),
-            session.declare_subscriber(keys.events(), g(self._on_event, wire.Event, self.drops)),
+            session.declare_subscriber(keys.events(), c(g(self._on_event, wire.Event, self.drops))),
             session.declare_subscriber(
                 keys.sensors(self.robot_id),
-                net.guarded_keyed(
-                    self._on_sensors, wire.Sensors, self.drops, keys, "sensors", "robot_id"
+                c(
+                    net.guarded_keyed(
+                        self._on_sensors, wire.Sensors, self.drops, keys, "sensors", "robot_id"
+                    )
                 ),
             ),
             session.declare_subscriber(
                 keys.stack_allocation_all(),
-                net.guarded_keyed(
-                    self._on_allocation,
-                    wire.StackAllocation,
-                    self.drops,
-                    keys,
-                    "stack_allocation",
-                    "stack_id",
+                c(
+                    net.guarded_keyed(
+                        self._on_allocation,
+                        wire.StackAllocation,
+                        self.drops,
+                        keys,
+                        "stack_allocation",
+                        "stack_id",
+                    )
                 ),
             ),
         ]
@@ -380,6 +374,17 @@ class Agent:
                 self._on_task, wire.TaskRequest, self.drops, reply_key=keys.task(self.robot_id)
             ),
         )
+
+    def _counted(self, cb: Callable[[zenoh.Sample], None]) -> Callable[[zenoh.Sample], None]:
+        """``cb``, counting the samples it is given (:meth:`stats` ``received``: what
+        the traffic per tick costs this agent)."""
+
+        def counting(sample: zenoh.Sample) -> None:
+            with self._received_lock:
+                self.received += 1
+            cb(sample)
+
+        return counting
 
     def _new_autopilot(self) -> Autopilot:
         return Autopilot(
@@ -446,6 +451,7 @@ class Agent:
             "last_tick": self._last_tick,
             "sensors_replaced": self.inbox.replaced,
             "late_neighbour_ticks": self.late_ticks,
+            "received": self.received,
             "restarts": self.restarts,
             "update_errors": self.update_errors,
             "stack_changes": self.follower.stack_changes,
@@ -460,9 +466,6 @@ class Agent:
 
     def _on_sensors(self, key: str, msg: wire.Sensors) -> None:
         self.inbox.put(msg)  # for this robot: net.guarded_keyed checked the id
-
-    def _on_state(self, key: str, msg: wire.RobotState) -> None:
-        self.neighbours.offer(msg)  # on its own robot's key: net.guarded_keyed
 
     def _on_event(self, key: str, ev: wire.Event) -> None:
         if ev.kind == "removed":
@@ -535,9 +538,7 @@ class Agent:
     ) -> None:
         """A solo robot, or a stack's leader: the autopilot flies (the stack).
         Hot path: one tick of the control loop, kept in one piece."""
-        nb = self.neighbours.gather(msg.tick, msg.time_s, deadline)
-        if nb.late:
-            self.late_ticks += 1
+        nb = sensed_neighbours(msg)
         shares: dict[str, tuple[float, ...]] | None = None
         f, desk = self.flight, self.desk
         try:
@@ -654,20 +655,6 @@ class Agent:
         armed: tuple[str, ...],
         view: StackView | None,
     ) -> None:
-        # The estimate (filtered when the sensors are noisy), before the motors: the
-        # sim's next tick, and so every neighbour's wait for it, comes after those.
-        rs = wire.RobotState(
-            robot_id=self.robot_id,
-            tick=msg.tick,
-            time_s=msg.time_s,
-            position_m=tuple(est.position_m.tolist()),
-            velocity_m_s=tuple(est.velocity_m_s.tolist()),
-            radius_m=self.own_radius_m,
-            stack_id=None if view is None else view.coupling.stack_id,
-        )
-        data = wire.encode(rs)
-        self._own_state = data
-        self._pub_state.put(data)
         motors = wire.Motors(
             robot_id=self.robot_id, tick=msg.tick, commands=commands, armed_ports=armed
         )
@@ -747,7 +734,6 @@ class Agent:
             self.desk.restarted(first - 1)
         self.allocations.restart()
         self.world.post(Refresh(time.monotonic()))
-        self.neighbours.restart(tick)
         self.restarts += 1
         log.warning(
             "tick %d after tick %s: the simulator restarted; %d goals kept",
@@ -797,10 +783,32 @@ class Agent:
         except Exception as exc:  # never take the loop down for telemetry
             log.warning("status not published: %r", exc)
 
+    def _publish_state(self) -> None:
+        """The latest estimate as ``RobotState``, for observers (at the status rate)."""
+        with self.flight.lock:
+            snap = self.flight.snap
+        est = snap.estimate if snap is not None else None
+        if est is None or snap.tick is None:
+            return
+        try:
+            rs = wire.RobotState(
+                robot_id=self.robot_id,
+                tick=snap.tick,
+                time_s=snap.time_s,
+                position_m=tuple(est.position_m.tolist()),
+                velocity_m_s=tuple(est.velocity_m_s.tolist()),
+                radius_m=self.own_radius_m,
+                stack_id=snap.stack_id,
+            )
+            self._pub_state.put(wire.encode(rs))
+        except Exception as exc:  # telemetry, as the status
+            log.warning("state not published: %r", exc)
+
     def _status_loop(self) -> None:
         period = 1.0 / self.options.status_hz
         while not self._closed.wait(period) and not self.stop.is_set():
             self._publish_status()
+            self._publish_state()
 
 
 # ---------------------------------------------------------------------------
@@ -826,8 +834,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=DEFAULT_NEIGHBOUR_WAIT_MS,
         metavar="MS",
-        help="longest wait per tick for the neighbours' previous states "
-        f"(default {DEFAULT_NEIGHBOUR_WAIT_MS:g})",
+        help="longest wait per tick of a stack member for its leader's allocation "
+        f"(default {DEFAULT_NEIGHBOUR_WAIT_MS:g}; neighbours come with the sensors)",
     )
     parser.add_argument(
         "--status-hz",

@@ -24,8 +24,6 @@ from robot_agent.stack import StackModel
 
 Array = NDArray[np.float64]
 
-#: Newest RobotState ticks kept per neighbour (the wait needs k-1; a few spare).
-STATE_HISTORY = 8
 #: Most goals waiting in the queue: a flood of queued gotos cannot grow memory.
 MAX_QUEUED_GOALS = 1024
 #: The worker looks at the stop flag at least this often (signals only set it).

@@ -1,8 +1,9 @@
 """The agent's inboxes: what Zenoh callbacks hand over to the control loop.
 
-Callbacks only validate and hand over: the newest ``Sensors`` goes to the
-one-slot :class:`SensorInbox`, ``RobotState`` and liveliness changes to the
-:class:`Neighbours` table, other leaders' ``StackAllocation`` to the
+Callbacks only validate and hand over: the newest ``Sensors`` (which carries
+the neighbours, :func:`sensed_neighbours`) goes to the one-slot
+:class:`SensorInbox`, liveliness changes to the :class:`Neighbours` table,
+other leaders' ``StackAllocation`` to the
 :class:`StackInbox`, the simulator's events about this robot to the
 :class:`EventInbox`. All are thread-safe.
 """
@@ -18,153 +19,72 @@ from dataclasses import dataclass
 import numpy as np
 
 from cobot import wire
-from robot_agent.agent_core import ALLOCATION_HISTORY, POLL_S, STATE_HISTORY, Array
+from robot_agent.agent_core import ALLOCATION_HISTORY, POLL_S, Array
 
 
 @dataclass(frozen=True)
 class Gathered:
-    """The neighbours one tick uses (rows sorted by robot id).
+    """The neighbours one tick uses (rows nearest first, as the sensors gave them).
 
     ``positions_m``/``velocities_m_s`` are (K, 3), or None when K = 0; ``late``
-    are live neighbours whose state of the previous tick did not come in time.
+    is kept for the status (neighbours now come with the sensors: never late).
     """
 
     ids: tuple[str, ...]
     positions_m: Array | None
     velocities_m_s: Array | None
-    late: tuple[str, ...]
+    late: tuple[str, ...] = ()
+
+
+def sensed_neighbours(msg: wire.Sensors) -> Gathered:
+    """The other robots ``Sensors(k)`` reports (:attr:`cobot.wire.Sensors.neighbours`:
+    ground truth at tick k, nearest first): what the safety filter keeps clear of.
+    Hot path: one list of rows per field."""
+    near = msg.neighbours
+    if not near:
+        return Gathered((), None, None)
+    return Gathered(
+        tuple(n.robot_id for n in near),
+        np.array([n.position_m for n in near], dtype=float),
+        np.array([n.velocity_m_s for n in near], dtype=float),
+    )
 
 
 class Neighbours:
-    """Thread-safe table of the other robots' :class:`RobotState` and liveliness.
+    """Thread-safe table of the other robots' liveliness (their agents' tokens).
 
-    A neighbour is another robot whose state has been heard and whose agent's
-    liveliness token has been seen (a state from an id that never had an agent
-    is kept but not used). Live ones (token present) are waited for; gone ones
-    (token withdrawn) stay as obstacles at their last state, moved on at
-    constant velocity, until :meth:`forget`.
-    A tick uses only states of earlier ticks, so what arrives early (a fast
-    neighbour's state of the same tick) cannot change the result.
+    Where the other robots are comes with the sensors (:func:`sensed_neighbours`);
+    who is alive, and who was ever seen, is what a stack member needs to tell a
+    gone leader from a slow one.
     """
 
-    def __init__(self, own_id: str, history: int = STATE_HISTORY) -> None:
+    def __init__(self, own_id: str) -> None:
         self._own = own_id
-        self._history = history
-        self._cond = threading.Condition()
+        self._lock = threading.Lock()
         self._alive: set[str] = set()
         self._seen: set[str] = set()  # ever alive
-        # robot -> tick -> state, in arrival order (a restarted sim's ticks start again)
-        self._states: dict[str, dict[int, wire.RobotState]] = {}
 
     def set_alive(self, robot_id: str, present: bool) -> None:
-        with self._cond:
+        with self._lock:
             if present:
                 self._alive.add(robot_id)
                 self._seen.add(robot_id)
             else:
                 self._alive.discard(robot_id)
-            self._cond.notify_all()
-
-    def offer(self, state: wire.RobotState) -> None:
-        """A neighbour's state arrived (one's own is ignored)."""
-        rid = state.robot_id
-        if rid == self._own:
-            return
-        with self._cond:
-            hist = self._states.setdefault(rid, {})
-            hist.pop(state.tick, None)  # re-inserted as the latest arrival
-            hist[state.tick] = state
-            if len(hist) > self._history:
-                del hist[next(iter(hist))]  # the oldest arrival
-            self._cond.notify_all()
 
     def forget(self, robot_id: str) -> None:
         """The body is gone from the world (``removed`` event)."""
-        with self._cond:
-            self._states.pop(robot_id, None)
+        with self._lock:
             self._seen.discard(robot_id)
 
-    def restart(self, tick: int) -> None:
-        """The simulator restarted at ``tick``: drop the old run's states (later ticks)."""
-        with self._cond:
-            for rid in list(self._states):
-                hist = {k: s for k, s in self._states[rid].items() if k <= tick}
-                if hist:
-                    self._states[rid] = hist
-                else:
-                    del self._states[rid]
-
-    def known(self) -> tuple[str, ...]:
-        """Robots whose states are used (heard, and their agent seen)."""
-        with self._cond:
-            return tuple(sorted(self._states.keys() & self._seen))
-
     def alive(self) -> frozenset[str]:
-        with self._cond:
+        with self._lock:
             return frozenset(self._alive)
 
     def seen(self) -> frozenset[str]:
         """Robots whose token has been seen at some time (and not removed since)."""
-        with self._cond:
+        with self._lock:
             return frozenset(self._seen)
-
-    def _behind(self, want: int) -> list[str]:
-        """Live neighbours whose ``RobotState(want)`` is still to come: those whose
-        latest state is of tick ``want - 1`` (and, at a run's first tick, live ones
-        not heard yet). Any further behind are stalled: waiting for them would
-        only cost the full wait every tick."""
-        out = []
-        for r in self._alive:
-            hist = self._states.get(r)
-            if hist is None:
-                if want == 0:
-                    out.append(r)
-            elif next(reversed(hist)) == want - 1:
-                out.append(r)
-        return out
-
-    def gather(self, tick: int, time_s: float, deadline_s: float) -> Gathered:
-        """The neighbours for ``tick`` (sim time ``time_s``), waiting until ``deadline_s``
-        (monotonic) for live ones one tick behind to send ``RobotState(tick - 1)``.
-
-        Each neighbour contributes its state of ``tick - 1``, else its latest one
-        of an earlier tick moved on at its velocity (free flight: the simulator
-        flies a robot without commands with its motors off).
-        """
-        want = tick - 1
-        with self._cond:
-            waiting: list[str] = []
-            if want >= 0:
-                while True:
-                    waiting = self._behind(want)
-                    remaining = deadline_s - time.monotonic()
-                    if not waiting or remaining <= 0:
-                        break
-                    self._cond.wait(remaining)
-            rows = []
-            for r in sorted(self._states.keys() & self._seen):
-                hist = self._states[r]
-                s = hist.get(want)
-                if s is None:
-                    earlier = [k for k in hist if k < tick]
-                    if not earlier:
-                        continue
-                    s = hist[max(earlier)]
-                p = np.array(s.position_m, dtype=float)
-                v = np.array(s.velocity_m_s, dtype=float)
-                if s.tick != want and time_s > s.time_s:
-                    # Stale (stalled, or no agent any more): free flight, motors off.
-                    p += v * (time_s - s.time_s)
-                rows.append((r, p, v))
-            late = tuple(sorted(waiting))
-        if not rows:
-            return Gathered((), None, None, late)
-        return Gathered(
-            tuple(r for r, _, _ in rows),
-            np.array([p for _, p, _ in rows]),
-            np.array([v for _, _, v in rows]),
-            late,
-        )
 
 
 class SensorInbox:

@@ -20,6 +20,8 @@ module box is given, as in scenario files, by ``module_min_m`` / ``module_max_m`
      "motor_efficiency": 0.8, "charge_efficiency": 1.0, "rotor_rated_power_w": 24.4,
      # the crew members a robot senses (sim.world.World.obstacles_batch)
      "obstacle_range_m": 3.0, "max_obstacles": 8,
+     # the other robots a robot senses (sim.world.World.neighbours_batch)
+     "neighbour_range_m": 3.0, "max_neighbours": 8,
      # the planar air-bearing table (sim.planar) instead of the 3-D module
      "kind": "planar", "gravity_m_s2": 9.81, "bearing_pad_radius_m": 0.1}
 """
@@ -32,7 +34,7 @@ from dataclasses import dataclass, field, fields
 from typing import Any
 
 from cobot.scenario import WORLD_KINDS, ModuleBox
-from cobot.wire import MAX_OBSTACLES
+from cobot.wire import MAX_NEIGHBOURS, MAX_OBSTACLES
 from sim.battery import BatteryParams
 from sim.coupling import CouplingRule
 
@@ -155,6 +157,10 @@ class WorldConfig:
         this distance of its centre (:meth:`sim.world.World.obstacles_batch`), m.
     max_obstacles : at most this many of them, the nearest (the wire's bound is
         :data:`cobot.wire.MAX_OBSTACLES`).
+    neighbour_range_m : a robot senses the other robots whose envelope sphere comes
+        within this distance of its centre (:meth:`sim.world.World.neighbours_batch`), m.
+    max_neighbours : at most this many of them, the nearest (the wire's bound is
+        :data:`cobot.wire.MAX_NEIGHBOURS`).
     kind : ``"module"`` (the 3-D MuJoCo world, :class:`sim.world.World`) or
         ``"planar"`` (the air-bearing table on pymunk, :class:`sim.planar.PlanarWorld`).
     gravity_m_s2 : planar only: the gravity the table's bearings carry (their load).
@@ -178,6 +184,8 @@ class WorldConfig:
     battery: BatteryParams = field(default_factory=BatteryParams)
     obstacle_range_m: float = 3.0
     max_obstacles: int = 8
+    neighbour_range_m: float = 3.0
+    max_neighbours: int = 8
     kind: str = "module"
     gravity_m_s2: float = 9.81
     bearing_pad_radius_m: float = 0.1
@@ -220,6 +228,12 @@ class WorldConfig:
         n = self.max_obstacles
         if isinstance(n, bool) or not isinstance(n, int) or not 0 <= n <= MAX_OBSTACLES:
             raise ValueError(f"max_obstacles: expected an integer in 0..{MAX_OBSTACLES}, got {n!r}")
+        _finite(self.neighbour_range_m, "neighbour_range_m")
+        n = self.max_neighbours
+        if isinstance(n, bool) or not isinstance(n, int) or not 0 <= n <= MAX_NEIGHBOURS:
+            raise ValueError(
+                f"max_neighbours: expected an integer in 0..{MAX_NEIGHBOURS}, got {n!r}"
+            )
 
     @property
     def coupling_rule(self) -> CouplingRule:
@@ -255,6 +269,8 @@ class WorldConfig:
             *_BATTERY_KEYS,
             "obstacle_range_m",
             "max_obstacles",
+            "neighbour_range_m",
+            "max_neighbours",
             *_PLANAR_KEYS,
         }
         unknown = sorted(set(table) - allowed)
@@ -281,11 +297,12 @@ class WorldConfig:
             )
         if table.get("cabin_drag") is not None:
             kw["cabin_drag"] = _table_of(CabinDrag, table["cabin_drag"], "world.cabin_drag")
-        for key in (*_COUPLING_KEYS, "obstacle_range_m"):
+        for key in (*_COUPLING_KEYS, "obstacle_range_m", "neighbour_range_m"):
             if key in table:
                 kw[key] = _finite(table[key], f"world.{key}")
-        if "max_obstacles" in table:
-            kw["max_obstacles"] = table["max_obstacles"]
+        for key in ("max_obstacles", "max_neighbours"):
+            if key in table:
+                kw[key] = table[key]
         if "kind" in table:
             kw["kind"] = table["kind"]
         for key in ("gravity_m_s2", "bearing_pad_radius_m"):

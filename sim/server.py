@@ -70,7 +70,15 @@ from cobot.service import Service, Shell, serve
 from cobot.vehicle import MassProperties, Vehicle
 from sim.config import SensorNoise, WorldConfig
 from sim.faults import RotorFault
-from sim.world import DOCK_PORT, PAYLOAD_PORT, Link, SensedObstacle, World, WorldEvent
+from sim.world import (
+    DOCK_PORT,
+    PAYLOAD_PORT,
+    Link,
+    NeighbourBatch,
+    SensedObstacle,
+    World,
+    WorldEvent,
+)
 
 HELP = "the simulator server: the shared MuJoCo world over Zenoh"
 
@@ -956,21 +964,28 @@ class SimServer:
             soc, charge = (x.tolist() for x in w.battery_batch(b.ids))
             coupling = self._couplings()
             sensed = w.obstacles_batch(b.ids)
+            near = neighbour_rows(w.neighbours_batch())  # rows as b.ids: both all robots
+            # Hot path: the world's values are valid by construction, so each Sensors
+            # is encoded straight from its fields (the agents validate on decode).
             for i, r in enumerate(b.ids):
-                msg = wire.Sensors(
-                    robot_id=r,
-                    tick=tick,
-                    time_s=t,
-                    position_m=tuple(p[i]),
-                    velocity_m_s=tuple(v[i]),
-                    quat_wxyz=tuple(q[i]),
-                    omega_rad_s=tuple(om[i]),
-                    battery_soc=soc[i],
-                    charge_power_w=charge[i] if charge[i] > 0.0 else None,
-                    coupling=coupling.get(r),
-                    obstacles=_wire_obstacles(sensed.get(r)),
+                data = wire.encode_trusted(
+                    wire.Sensors,
+                    {
+                        "robot_id": r,
+                        "tick": tick,
+                        "time_s": t,
+                        "position_m": p[i],
+                        "velocity_m_s": v[i],
+                        "quat_wxyz": q[i],
+                        "omega_rad_s": om[i],
+                        "battery_soc": soc[i],
+                        "charge_power_w": charge[i] if charge[i] > 0.0 else None,
+                        "coupling": coupling.get(r),
+                        "obstacles": _wire_obstacles(sensed.get(r)),
+                        "neighbours": near[i],
+                    },
                 )
-                self._pub_sensors[r].put(wire.encode(msg))
+                self._pub_sensors[r].put(data)
         if tick % self.options.truth_every == 0:
             self._publish_truth()
         if w.dock_ids:
@@ -1233,6 +1248,27 @@ def _wire_obstacles(sensed: Sequence[SensedObstacle] | None) -> tuple[wire.Obsta
         )
         for o in sensed
     )
+
+
+def neighbour_rows(batch: NeighbourBatch) -> list[list[dict[str, object]] | None]:
+    """Each robot's sensed neighbours as the wire's ``Sensors.neighbours`` maps (rows
+    of ``batch``; None: nobody in range). One map per robot and tick, shared by
+    every robot that senses it. Hot path."""
+    p, v, r = batch.position_m.tolist(), batch.velocity_m_s.tolist(), batch.radius_m.tolist()
+    rows = [
+        {"robot_id": rid, "position_m": p[j], "velocity_m_s": v[j], "radius_m": r[j]}
+        for j, rid in enumerate(batch.ids)
+    ]
+    return [[rows[j] for j in near] if near else None for near in batch.near]
+
+
+def wire_neighbours(batch: NeighbourBatch) -> list[tuple[wire.Neighbour, ...] | None]:
+    """:func:`neighbour_rows` as :class:`cobot.wire.Neighbour` structs (what an agent
+    decodes; for in-process runs)."""
+    return [
+        None if rows is None else tuple(wire.Neighbour(**row) for row in rows)  # type: ignore[arg-type]
+        for rows in neighbour_rows(batch)
+    ]
 
 
 def _geometry_only(v: Vehicle) -> Vehicle:

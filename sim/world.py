@@ -139,6 +139,23 @@ class SensedObstacle:
 
 
 @dataclass(frozen=True)
+class NeighbourBatch:
+    """The other robots each robot senses (:meth:`World.neighbours_batch`): ground truth.
+
+    Rows are robots (``ids``); ``position_m``/``velocity_m_s`` (R, 3) their body
+    frames' origins and velocities, world frame; ``radius_m`` (R,) the spheres
+    around those origins that hold their envelopes; ``near[i]``: the rows robot
+    ``i`` senses, nearest first.
+    """
+
+    ids: tuple[str, ...]
+    position_m: Array
+    velocity_m_s: Array
+    radius_m: Array
+    near: tuple[tuple[int, ...], ...]
+
+
+@dataclass(frozen=True)
 class WorldEvent:
     """Something that happened at ``tick`` (the tick after the step that caused it)."""
 
@@ -1417,6 +1434,33 @@ class World:
                 for j in order
             )
         return out
+
+    def neighbours_batch(self) -> NeighbourBatch:
+        """The other robots every robot senses now (a depth camera's stand-in).
+
+        A robot is sensed when the sphere around its origin that holds its envelope
+        comes within ``neighbour_range_m`` of the sensing robot's centre (distance
+        to the sphere's surface), nearest first (ties by the order robots were
+        added), at most ``max_neighbours`` (both :class:`sim.config.WorldConfig`).
+        Ground truth, no noise, so a lockstep run stays deterministic; one (R, R)
+        distance matrix, so the cost per robot grows only with R's row of it.
+        """
+        ids = tuple(self._robots)
+        cfg = self._config
+        rows = np.array([self._row[self._robot(r).body_id] for r in ids], dtype=np.intp)
+        p, v = self._states(rows)[:2]
+        radius = np.array([math.hypot(b.radius_m, b.height_m / 2.0) for b in map(self._robot, ids)])
+        n = len(ids)
+        if n < 2 or cfg.max_neighbours == 0:
+            return NeighbourBatch(ids, p, v, radius, ((),) * n)
+        rel = p[None, :, :] - p[:, None, :]
+        gap = np.sqrt(np.einsum("ijk,ijk->ij", rel, rel)) - radius[None, :]  # (R, R)
+        np.fill_diagonal(gap, np.inf)
+        k = cfg.max_neighbours
+        order = np.argsort(gap, axis=1, kind="stable")[:, :k]
+        inside = np.take_along_axis(gap, order, axis=1) <= cfg.neighbour_range_m
+        near = tuple(tuple(o[m].tolist()) for o, m in zip(order, inside, strict=True))
+        return NeighbourBatch(ids, p, v, radius, near)
 
     def _states(self, rows: NDArray[np.intp]) -> tuple[Array, Array, Array, Array]:
         """Positions, velocities, attitudes, angular velocities of body rows (copies)."""

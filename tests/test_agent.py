@@ -28,15 +28,16 @@ import pytest
 import zenoh
 from cobot_procs import Proc as _Proc
 from cobot_procs import cobot_argv, wait_until
+from sensed import sensed_in_process
 
 from cobot import net, so3, wire
 from cobot.scenario import ModuleBox
-from cobot.state import RigidBodyState
 from cobot.vehicle import space_cobot
 from launch.cli import main as cli_main
 from robot_agent.agent import MAX_QUEUED_GOALS, Agent, AgentOptions, Neighbours, goal_from_request
 from robot_agent.autopilot import Autopilot, AutopilotParams, Goal, envelope_radius_m
 from robot_agent.estimator import EstimatorParams
+from robot_agent.inboxes import Gathered, sensed_neighbours
 from sim.config import WorldConfig
 from sim.server import build_world, load_world_file
 from sim.world import World
@@ -328,74 +329,43 @@ def test_cli_errors_exit_2_before_any_network(tmp_path, capsys):
     assert "--status-hz" in capsys.readouterr().err
 
 
-def rs(robot_id: str, tick: int, x: float, vx: float = 0.0) -> wire.RobotState:
-    return wire.RobotState(
-        robot_id=robot_id,
-        tick=tick,
-        time_s=tick * PERIOD_S,
-        position_m=(x, 0.0, 1.0),
-        velocity_m_s=(vx, 0.0, 0.0),
-        radius_m=0.25,
+def sensors_with(neighbours: tuple[wire.Neighbour, ...] | None) -> wire.Sensors:
+    return wire.Sensors(
+        robot_id="me",
+        tick=3,
+        time_s=3 * PERIOD_S,
+        position_m=(0.0, 0.0, 1.0),
+        velocity_m_s=(0.0, 0.0, 0.0),
+        quat_wxyz=(1.0, 0.0, 0.0, 0.0),
+        omega_rad_s=(0.0, 0.0, 0.0),
+        neighbours=neighbours,
     )
 
 
-def test_neighbours_wait_for_the_previous_tick_only_from_who_is_one_behind():
-    nb = Neighbours("me")
-    for r in ("a", "b", "c"):
-        nb.set_alive(r, True)
-    nb.offer(rs("a", 4, 1.0))  # a: one behind at tick 6 (sends 5 soon)
-    nb.offer(rs("b", 5, 2.0))
-    nb.offer(rs("b", 6, 2.5))  # b: already at 6: its 5 is used, 6 is not
-    nb.offer(rs("c", 1, 3.0, vx=0.1))  # c: stalled, not waited for
-    nb.offer(rs("me", 5, 9.0))  # one's own: ignored
-    threading.Timer(0.05, lambda: nb.offer(rs("a", 5, 1.5))).start()
-    t0 = time.monotonic()
-    g = nb.gather(6, 6 * PERIOD_S, time.monotonic() + 5.0)
-    waited = time.monotonic() - t0
-    assert 0.04 <= waited < 2.0  # woken by a's state, not by the deadline
-    assert g.ids == ("a", "b", "c") and g.late == ()
-    # c is stale by 5 ticks: moved on at its velocity (free flight)
-    np.testing.assert_allclose(g.positions_m[:, 0], [1.5, 2.0, 3.0 + 0.1 * 5 * PERIOD_S])
-    # a stalled neighbour costs the wait once, then no more
-    t0 = time.monotonic()
-    g = nb.gather(7, 7 * PERIOD_S, time.monotonic() + 0.05)
-    assert g.late == ("a",) and time.monotonic() - t0 >= 0.04  # a is one behind: waited
-    # at tick 8 a (stuck at 5) is no longer waited for; b (at 6) is one behind now
-    assert nb.gather(8, 8 * PERIOD_S, time.monotonic() + 0.05).late == ("b",)
+def test_sensed_neighbours_are_the_sensors_rows_in_their_order():
+    near = tuple(
+        wire.Neighbour(
+            robot_id=r, position_m=(x, 0.0, 1.0), velocity_m_s=(-x, 0.0, 0.0), radius_m=0.3
+        )
+        for r, x in (("b", 0.5), ("a", 0.9))
+    )
+    g = sensed_neighbours(wire.decode(wire.Sensors, wire.encode(sensors_with(near))))
+    assert g.ids == ("b", "a") and g.late == ()
+    np.testing.assert_array_equal(g.positions_m, [[0.5, 0.0, 1.0], [0.9, 0.0, 1.0]])
+    np.testing.assert_array_equal(g.velocities_m_s, [[-0.5, 0.0, 0.0], [-0.9, 0.0, 0.0]])
+    assert sensed_neighbours(sensors_with(None)) == Gathered((), None, None)
+    with pytest.raises(wire.WireError, match="neighbours: 'me' is the robot itself"):
+        sensors_with((dataclasses.replace(near[0], robot_id="me"),))
 
 
-def test_neighbours_without_an_agent_are_obstacles_until_removed():
-    nb = Neighbours("me")
-    nb.offer(rs("x", 3, 1.0))  # never had a token: not used
-    assert nb.gather(4, 0.04, time.monotonic()).ids == ()
-    nb.set_alive("x", True)
-    assert nb.gather(4, 0.04, time.monotonic()).ids == ("x",)
-    nb.offer(rs("x", 4, 1.0, vx=-0.2))
-    nb.set_alive("x", False)  # its agent died: still there, drifting
-    g = nb.gather(50, 0.5, time.monotonic() + 5.0)
-    assert g.late == ()
-    np.testing.assert_allclose(g.positions_m[0], [1.0 - 0.2 * (0.5 - 0.04), 0.0, 1.0])
-    nb.forget("x")
-    assert nb.gather(51, 0.51, time.monotonic()).ids == ()
-
-
-def test_neighbours_at_a_run_start_and_after_a_restart():
+def test_neighbours_table_keeps_liveliness_and_who_was_seen():
     nb = Neighbours("me")
     nb.set_alive("a", True)
-    nb.offer(rs("a", 0, 1.0))  # the same tick as ours: not used at tick 0
-    assert nb.gather(0, 0.0, time.monotonic() + 5.0).ids == ()
-    assert nb.gather(1, 0.01, time.monotonic() + 5.0).ids == ("a",)
-    for k in range(1, 300):
-        nb.offer(rs("a", k, 1.0 + k))
-    nb.offer(rs("a", 0, 5.0))  # a restarted sim's tick 0, heard before ours
-    nb.restart(0)
-    g = nb.gather(1, 0.01, time.monotonic() + 5.0)
-    assert g.ids == ("a",) and g.positions_m[0, 0] == 5.0
-    nb.restart(0)
-    nb.set_alive("b", True)  # live, nothing heard yet: waited for at a run's first tick
-    t0 = time.monotonic()
-    assert nb.gather(1, 0.01, time.monotonic() + 0.05).late == ("b",)
-    assert time.monotonic() - t0 >= 0.04
+    nb.set_alive("b", True)
+    nb.set_alive("b", False)  # its agent died: not alive, still seen
+    assert nb.alive() == {"a"} and nb.seen() == {"a", "b"}
+    nb.forget("b")  # removed from the world
+    assert nb.seen() == {"a"}
 
 
 # ---------------------------------------------------------------------------
@@ -420,6 +390,7 @@ def garbage_for(world: World) -> list[tuple[str, bytes]]:
     )
     f = _fields(good)
     pack = msgpack.packb
+    near = {"robot_id": "r2", "position_m": [0.0] * 3, "velocity_m_s": [0.0] * 3, "radius_m": 0.3}
     sensors = [
         b"",
         b"\xc1",  # a byte msgpack never uses
@@ -434,33 +405,16 @@ def garbage_for(world: World) -> list[tuple[str, bytes]]:
         pack({**f, "schema": 99}),
         pack({**f, "wobble": 1}),
         pack({**f, "robot_id": "r2"}),  # valid, but another robot's on r1's key
+        pack({**f, "neighbours": [{**near, "position_m": [0.0, 0.0]}]}),
+        pack({**f, "neighbours": [{**near, "radius_m": -0.3}]}),
+        pack({**f, "neighbours": [{**near, "robot_id": "r1"}]}),  # itself
+        pack({**f, "neighbours": [near] * (wire.MAX_NEIGHBOURS + 1)}),
         pack([1, 2, 3]),
         wire.encode(wire.Motors(robot_id="r1", tick=1, commands=(0.0,) * 6)),  # wrong type
     ]
-    st = _fields(
-        wire.RobotState(
-            robot_id="r2",
-            tick=0,
-            time_s=0.0,
-            position_m=(0.0, 0.0, 1.2),
-            velocity_m_s=(0.0, 0.0, 0.0),
-            radius_m=0.25,
-        )
-    )
-    states = [
-        b"\x93\x01",
-        pack({**st, "position_m": [math.nan, 0.0, 0.0]}),
-        pack({**st, "radius_m": -1.0}),
-        pack({**st, "velocity_m_s": list(range(100_000))}),
-    ]
     ev = {"type": "event", "schema": 1, "kind": "removed", "tick": 0, "time_s": 0.0}
     events = [b"\xff\xff", pack({**ev, "kind": "exploded"}), pack({**ev, "bodies": "r1"})]
-    return (
-        [(KEYS.sensors("r1"), p) for p in sensors]
-        + [(KEYS.state("r2"), p) for p in states]
-        + [(KEYS.state("r1"), states[0]), (KEYS.state("r2"), pack({**st, "robot_id": "r3"}))]
-        + [(KEYS.events(), p) for p in events]
-    )
+    return [(KEYS.sensors("r1"), p) for p in sensors] + [(KEYS.events(), p) for p in events]
 
 
 def test_commands_over_the_wire_equal_the_in_process_autopilot_despite_garbage(router, session):
@@ -685,6 +639,8 @@ def sim_proc(world_file: Path, router: str, duration_s: float) -> Proc:
             f"{duration_s}",
             "--step-timeout-ms",
             "10000",
+            "--start-timeout-s",  # and a slow agent start must not start tick 0 without it
+            "300",
         ],
         ready="cobot sim: ready",
     )
@@ -705,11 +661,11 @@ TWO_ROBOTS = """
 
 
 def test_two_agents_swap_head_on_keeping_the_safety_distance(router, session, tmp_path):
-    """Two agents cross through each other's start: each hears the other's
-    RobotState and its safety filter keeps them apart; ground truth never closer
-    than the safety distance, both reach their goals, and the run equals an
+    """Two agents cross through each other's start: each senses the other (its
+    Sensors' neighbours) and its safety filter keeps them apart; ground truth never
+    closer than the safety distance, both reach their goals, and the run equals an
     in-process run of two autopilots (paper noise, so with their state estimators)
-    that see each other's previous-tick estimate."""
+    fed the same sensed neighbours."""
     f = write(tmp_path, "two.toml", TWO_ROBOTS)
     truth = TruthLog(session)
     status = {r: StatusLog(session, r) for r in ("a", "b")}
@@ -742,7 +698,6 @@ def test_two_agents_swap_head_on_keeping_the_safety_distance(router, session, tm
     for r, g in goals.items():
         aps[r].goto(g)
     safety_m = aps["a"].safety.safety_distance_m
-    prev: dict[str, RigidBodyState] = {}  # each one's estimate at the previous tick
     reached_at: dict[str, int] = {}
     closest = math.inf
     for k in range(900):
@@ -751,17 +706,14 @@ def test_two_agents_swap_head_on_keeping_the_safety_distance(router, session, tm
         p = np.array(frame.position_m)
         closest = min(closest, float(np.linalg.norm(p[0] - p[1])))
         s = world.sensors_batch()
-        cmds, est = {}, {}
+        near = sensed_in_process(world)
+        cmds = {}
         for i, r in enumerate(s.ids):
-            other = prev.get(s.ids[1 - i])
-            q = None if other is None else other.position_m[None]
-            qv = None if other is None else other.velocity_m_s[None]
-            out = aps[r].update(s.time_s, s.state(i), q, qv)
-            cmds[r], est[r] = out.commands, out.estimate
+            out = aps[r].update(s.time_s, s.state(i), near[i].positions_m, near[i].velocities_m_s)
+            cmds[r] = out.commands
             if out.goal_state == "reached":
                 reached_at.setdefault(r, k)
         world.step(cmds)
-        prev = est
     assert_frame_is(truth.frames[900], world)
     assert safety_m <= closest < 0.7, (closest, safety_m)  # they did come close
     for r, g in goals.items():
@@ -787,8 +739,8 @@ BLOCKED = """
 
 def test_a_killed_neighbour_stays_an_obstacle(router, session, tmp_path):
     """b's agent is SIGKILLed while b holds in a's path: the sim flies b with its
-    motors off and says so; a still knows where b is (its last state, moved on at
-    its velocity), goes round it at the safety distance and reaches its goal."""
+    motors off and says so; a still senses b (the sim's neighbours: b's body is
+    still there), goes round it at the safety distance and reaches its goal."""
     f = write(tmp_path, "blocked.toml", BLOCKED)
     truth = TruthLog(session)
     status = StatusLog(session, "a")

@@ -39,6 +39,7 @@ import numpy as np
 import pytest
 import zenoh
 from conftest import cmdline, descendants, find_child, leftovers
+from sensed import sensed_in_process
 
 from cobot import net, wire
 from cobot.scenario import GoalSpec, ModuleBox, RobotSpec, Scenario, WorldSpec, load_scenario
@@ -142,41 +143,47 @@ class Flight:
 
 
 def fly_in_process(path: Path, n_ticks: int, controller: str = "paper") -> Flight:
-    """World + Autopilot of one robot fed the launcher's route through the same wire
-    encode/decode and the agent's own request -> goal conversion (neighbours: none)."""
+    """World + one Autopilot per robot, fed the launcher's routes through the same
+    wire encode/decode and the agent's own request -> goal conversion, and the
+    neighbours each agent's sensors report (tests/sensed.py)."""
     scenario = load_scenario(path)
-    (robot,) = scenario.robots  # several robots would need the agents' k-1 neighbour states
     setup = load_world_file(path)
     world = build_world(setup)
     module = setup.config.module
     noise = world.config.noise  # what the describe reply tells the agent, for its estimator
-    ap = Autopilot(
-        robot.vehicle,
-        AutopilotParams(controller=controller),  # type: ignore[arg-type]
-        module,
-        control_period_s=world.config.control_period_s,
-        sensor_noise=EstimatorParams.from_noise(
-            noise.position_std_m,
-            noise.velocity_std_m_s,
-            noise.attitude_std_deg,
-            noise.omega_std_deg_s,
-        ),
-    )
-    for req in route_requests(robot):
-        req = wire.decode(wire.TaskRequest, wire.encode(req))  # as the agent receives it
-        ap.goto(goal_from_request(req, module, ap.radius_m), queue=req.queue)
-    reached: list[float | None] = [None] * len(robot.goals)
+    aps, reached = {}, {}
+    for robot in scenario.robots:
+        ap = aps[robot.id] = Autopilot(
+            robot.vehicle,
+            AutopilotParams(controller=controller),  # type: ignore[arg-type]
+            module,
+            control_period_s=world.config.control_period_s,
+            sensor_noise=EstimatorParams.from_noise(
+                noise.position_std_m,
+                noise.velocity_std_m_s,
+                noise.attitude_std_deg,
+                noise.omega_std_deg_s,
+            ),
+        )
+        for req in route_requests(robot):
+            req = wire.decode(wire.TaskRequest, wire.encode(req))  # as the agent receives it
+            ap.goto(goal_from_request(req, module, ap.radius_m), queue=req.queue)
+        reached[robot.id] = [None] * len(robot.goals)
     rows: list[tuple[np.ndarray, ...]] = []
     for _ in range(n_ticks):
         tb = world.truth_batch()
         rows.append((tb.position_m, tb.quat_wxyz, tb.velocity_m_s, tb.omega_rad_s))
         s = world.sensors_batch()
-        out = ap.update(s.time_s, s.state(0))
-        if out.goal_state == "reached" and reached[out.goal_seq - 1] is None:
-            reached[out.goal_seq - 1] = s.time_s
-        world.step({robot.id: out.commands})
+        near = sensed_in_process(world)
+        cmds = {}
+        for i, rid in enumerate(s.ids):
+            out = aps[rid].update(s.time_s, s.state(i), near[i].positions_m, near[i].velocities_m_s)
+            if out.goal_state == "reached" and reached[rid][out.goal_seq - 1] is None:
+                reached[rid][out.goal_seq - 1] = s.time_s
+            cmds[rid] = out.commands
+        world.step(cmds)
     p, q, v, w = (np.array([r[i] for r in rows]) for i in range(4))
-    return Flight(list(range(n_ticks)), p, q, v, w, {robot.id: reached})
+    return Flight(list(range(n_ticks)), p, q, v, w, reached)
 
 
 def assert_same_flight(truth: Sequence[wire.TruthFrame], flight: Flight) -> None:
@@ -386,14 +393,6 @@ def garbage_plan(rid: str) -> tuple[dict[str, list[bytes]], dict[str, list[bytes
         quat_wxyz=(1.0, 0.0, 0.0, 0.0),
         omega_rad_s=(0.0, 0.0, 0.0),
     )
-    state = wire.RobotState(
-        robot_id="ghost",
-        tick=1,
-        time_s=0.01,
-        position_m=(0.0, 0.0, 1.0),
-        velocity_m_s=(0.0, 0.0, 0.0),
-        radius_m=0.2,
-    )
     truth = wire.TruthFrame(
         tick=1,
         time_s=0.01,
@@ -428,8 +427,6 @@ def garbage_plan(rid: str) -> tuple[dict[str, list[bytes]], dict[str, list[bytes
             wire.encode(wire.Motors(robot_id=rid, tick=1, commands=(0.0,) * 5)),
         ],
         KEYS.motors("ghost"): [wire.encode(wire.Motors(robot_id="ghost", tick=1, commands=(0.0,)))],
-        KEYS.state(rid): variants(state, clock),
-        KEYS.state("ghost"): variants(state, clock),
         KEYS.clock(): variants(clock, motors),
         KEYS.truth_frame(): variants(truth, clock),
         KEYS.status(rid): variants(status, clock),
@@ -506,9 +503,7 @@ def test_garbage_on_every_key_is_counted_and_changes_nothing(tmp_path, no_orphan
     assert sim["timed_out_ticks"] == {} and sim["stale_motors"] == 0
     agent = stopped_stats(log_dir / f"agent-{rid}.log", f"cobot agent {rid}: stopped")
     assert agent["dropped_by_key"].pop(bad_alive) == 1
-    assert agent["dropped_by_key"] == expect(
-        KEYS.sensors(rid), KEYS.state(rid), KEYS.state("ghost"), KEYS.events(), KEYS.task(rid)
-    )
+    assert agent["dropped_by_key"] == expect(KEYS.sensors(rid), KEYS.events(), KEYS.task(rid))
     assert agent["update_errors"] == 0 and agent["restarts"] == 0
     assert result.dropped == expect(KEYS.truth_frame(), KEYS.status(rid), KEYS.events())
     assert len(refusals) == n * sum(len(v) for v in queries.values())

@@ -183,8 +183,8 @@ CHECKS = {
 }
 
 
-#: Examples too long for the suite (two hours of sim time): `pytest -m slow`.
-SLOW = ("long_day",)
+#: Examples too long for the suite (two hours of sim time; fifty robots): `pytest -m slow`.
+SLOW = ("long_day", "crowd50")
 
 
 @pytest.mark.parametrize(

@@ -107,6 +107,14 @@ SAMPLES: dict[str, wire.Message] = {
                 radius_m=0.25,
             ),
         ),
+        neighbours=(
+            wire.Neighbour(
+                robot_id="r2",
+                position_m=(0.6, -0.2, 1.3),
+                velocity_m_s=(0.0, 0.05, 0.0),
+                radius_m=0.252,
+            ),
+        ),
     ),
     "motors": wire.Motors(robot_id="r1", tick=42, commands=(0.1, -0.2, 0.3, -0.4, 0.5, -1.0)),
     "robot_state": wire.RobotState(
@@ -1031,3 +1039,23 @@ def test_blocked_status_round_trips_and_is_checked():
         wire.Blocked(kind="robot", body_id="r2", distance_m=-0.1, since_s=0.0)
     with pytest.raises(WireError, match=r"kind: 'stuck' is not one of"):
         wire.Blocked(kind="stuck", distance_m=0.0, since_s=0.0)
+
+
+def test_encode_trusted_decodes_to_the_constructed_message():
+    """The simulator's hot path encodes Sensors from plain fields: the same message."""
+    msg = SAMPLES["sensors"]
+    fields = {name: getattr(msg, name) for name in msg.__struct_fields__ if name not in ("schema",)}
+    fields["neighbours"] = [
+        {
+            "robot_id": n.robot_id,
+            "position_m": list(n.position_m),
+            "velocity_m_s": list(n.velocity_m_s),
+            "radius_m": n.radius_m,
+        }
+        for n in msg.neighbours
+    ]
+    fields["charge_power_w"] = None  # left out, as encode leaves a None out
+    back = wire.decode(wire.Sensors, wire.encode_trusted(wire.Sensors, fields))
+    assert back == msg
+    with pytest.raises(TypeError, match="registered Message"):
+        wire.encode_trusted(wire.Obstacle, {})  # type: ignore[arg-type]
