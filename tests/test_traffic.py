@@ -43,10 +43,10 @@ RARE_MESSAGES = 10
 
 
 def crowd(path: Path, n: int) -> Path:
-    """``n`` robots 0.7 m apart along x, each holding its start (reached at once)."""
+    """``n`` robots 0.7 m apart along x, each holding its start for 0.8 s."""
     lines = [
         f'name = "row{n}"',
-        "duration_s = 1.2",
+        "duration_s = 3.0",
         "seed = 4",
         "[world]",
         'noise = "none"',
@@ -60,7 +60,7 @@ def crowd(path: Path, n: int) -> Path:
             "[[robots.goals]]",
             f"position_m = [{x:.2f}, 0.0, 1.0]",
             "tolerance_m = 0.05",
-            "hold_s = 0.2",
+            "hold_s = 0.8",  # the run ends when every goal is reached: about 80 ticks
         ]
     path.write_text("\n".join(lines) + "\n")
     return path
@@ -123,6 +123,7 @@ def one_run(tmp_path: Path, n: int, no_orphans: object) -> tuple[float, dict[str
 @pytest.mark.timeout(600)
 def test_traffic_per_tick_and_robot_is_flat_in_n(tmp_path, no_orphans):
     figures = {n: one_run(tmp_path, n, no_orphans) for n in (2, 6)}
+    print(figures)  # in the test log: handed per agent and tick, published per robot and tick
     for n, (received, published) in figures.items():
         # one Sensors and one Motors per robot and tick: the subscriber joined a
         # little after tick 0 and left a little before the end (a few ticks' worth)
