@@ -52,7 +52,8 @@ class Child:
         """Wait until ``text`` appears in the log; raise if the child exits or time is up."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            if text in self.log_tail(50):
+            # The whole log: a sim of 50 robots logs 50 "spawned" lines after "ready".
+            if text in self.log_tail(1 << 30):
                 return
             if self.returncode() is not None:
                 raise RuntimeError(
