@@ -48,7 +48,8 @@ from cobot import net, wire
 from launch.procs import Child, Supervisor
 from robot_agent.autopilot import Autopilot, AutopilotParams
 from robot_agent.inboxes import sensed_neighbours
-from sim.server import build_world, load_world_file, wire_neighbours
+from sim.publish import wire_neighbours
+from sim.server import build_world, load_world_file
 
 SPACING_M = 1.2
 GRID_X = (-2.4, -1.2, 0.0, 1.2, 2.4)

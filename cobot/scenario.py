@@ -88,6 +88,8 @@ A scenario file::
     charge_to = 0.9            # and charge them to this
     queueing = false           # bid on busy robots too
     bid_timeout_s = 1.0        # also: request_timeout_s, reconcile_grace_s, status_stale_s
+    lost_after_s = 3.0         # a robot silent this long is gone (also every process's lease)
+    named_wait_s = 60.0        # a task naming a gone robot fails after this long
 
     [[tasks]]
     at_s = 5.0                 # sim time to submit it (default 0)
@@ -150,6 +152,7 @@ from typing import Any
 import numpy as np
 
 from cobot import so3, wire
+from cobot.path import path_state
 from cobot.vehicle import PROPELLER_4IN, MassProperties, Port, Vehicle, space_cobot
 
 ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
@@ -474,33 +477,18 @@ class CrewSpec:
     loop: bool = False
 
     def position_at(self, t_s: float) -> tuple[float, float, float]:
-        """Position (m, world frame) at sim time ``t_s`` (s)."""
-        pts = self.path
-        t0, tn = pts[0][0], pts[-1][0]
-        if self.loop and tn > t0 and t_s > tn:
-            t_s = t0 + (t_s - t0) % (tn - t0)
-        if t_s <= t0:
-            return pts[0][1:]
-        if t_s >= tn:
-            return pts[-1][1:]
-        for a, b in zip(pts, pts[1:], strict=False):
-            if t_s <= b[0]:
-                f = (t_s - a[0]) / (b[0] - a[0])
-                return tuple(a[i] + f * (b[i] - a[i]) for i in (1, 2, 3))
-        return pts[-1][1:]  # pragma: no cover - the loop always returns
+        """Position (m, world frame) at sim time ``t_s`` (s): :func:`cobot.path.path_state`."""
+        return path_state(*self._path(), t_s)[0]
 
     def velocity_at(self, t_s: float) -> tuple[float, float, float]:
-        """Velocity (m/s, world frame) at ``t_s``: the slope of the segment it is on."""
-        pts = self.path
-        t0, tn = pts[0][0], pts[-1][0]
-        if self.loop and tn > t0 and t_s >= tn:
-            t_s = t0 + (t_s - t0) % (tn - t0)
-        if t_s < t0 or t_s >= tn:
-            return (0.0, 0.0, 0.0)
-        for a, b in zip(pts, pts[1:], strict=False):
-            if t_s < b[0]:
-                return tuple((b[i] - a[i]) / (b[0] - a[0]) for i in (1, 2, 3))
-        return (0.0, 0.0, 0.0)  # pragma: no cover
+        """Velocity (m/s, world frame) at ``t_s``: the slope of the segment it is on
+        (:func:`cobot.path.path_state`)."""
+        return path_state(*self._path(), t_s)[1]
+
+    def _path(self) -> tuple[tuple[float, ...], tuple[tuple[float, float, float], ...], bool]:
+        times = tuple(float(p[0]) for p in self.path)
+        points = tuple((float(p[1]), float(p[2]), float(p[3])) for p in self.path)
+        return times, points, self.loop
 
 
 #: ``[world] kind``: the 3-D module (MuJoCo) or the planar air-bearing table (pymunk).
@@ -640,7 +628,13 @@ FLEET_OPTIONS: dict[str, tuple[str, bool]] = {
     "request_timeout_s": ("--request-timeout-s", False),
     "reconcile_grace_s": ("--reconcile-grace-s", False),
     "status_stale_s": ("--status-stale-s", False),
+    "lost_after_s": ("--lost-after-s", False),
+    "named_wait_s": ("--named-wait-s", False),
+    "policy": ("--policy", False),
 }
+#: ``[fleet] policy``: the fleet's own allocation and charging, or the simple baseline
+#: (nearest idle robot, charge below a fixed threshold; benchmarks/long_day.py).
+FLEET_POLICIES = ("fleet", "baseline")
 
 
 #: ``[fleet]`` keys the fleet manager reads from the scenario file itself (not flags).
@@ -653,6 +647,7 @@ class FleetSpec:
 
     ``min_acceleration_m_s2`` (a payload needs two robots when one cannot reach
     it) is read by the manager from the file; the others become its flags.
+    ``lost_after_s`` also sets the Zenoh lease of every process the launcher starts.
     """
 
     charge_below: float | None = None
@@ -662,7 +657,10 @@ class FleetSpec:
     request_timeout_s: float | None = None
     reconcile_grace_s: float | None = None
     status_stale_s: float | None = None
+    lost_after_s: float | None = None
+    named_wait_s: float | None = None
     min_acceleration_m_s2: float | None = None
+    policy: str | None = None
 
     def argv(self) -> list[str]:
         """The ``cobot fleet`` flags of the options given."""
@@ -737,6 +735,8 @@ class TrafficSpec:
 
     def kind(self, name: str) -> TrafficKind | None:
         return next((k for k in self.kinds if k.kind == name), None)
+
+
 #: What a broken rotor does (``[[faults]] mode``; :mod:`sim.faults` applies them).
 FAULT_MODES = ("stuck_zero", "stuck", "scaled")
 
@@ -1209,6 +1209,12 @@ def _fleet(f: Any) -> FleetSpec:
             continue
         if switch:
             kw[key] = _flag(f[key], f"fleet.{key}")
+        elif key == "policy":
+            if f[key] not in FLEET_POLICIES:
+                raise ScenarioError(
+                    f"fleet.policy: {f[key]!r} is not one of {', '.join(FLEET_POLICIES)}"
+                )
+            kw[key] = f[key]
         elif key in ("charge_below", "charge_to"):
             kw[key] = _num(f[key], f"fleet.{key}", 0.0, 1.0)
         else:

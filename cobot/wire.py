@@ -145,6 +145,7 @@ TOPICS: dict[str, str] = {
     "truth": "sim/truth/{id}",
     "events": "sim/events",
     "world": "sim/world",
+    "world_view": "sim/world/describe",
     "sensors": "robot/{id}/sensors",
     "motors": "robot/{id}/motors",
     "status": "robot/{id}/status",
@@ -242,6 +243,10 @@ class Keys:
 
     def world(self) -> str:
         return self.key("world")
+
+    def world_view(self) -> str:
+        """``describe`` only: what a read-only role (an observer) may query."""
+        return self.key("world_view")
 
     # Robots
     def sensors(self, robot_id: str) -> str:
@@ -1428,6 +1433,8 @@ BlockedKind = Literal[BLOCKED_KINDS]
 # Field types of the messages below (arrays hold tuples; limits from the top of the module).
 Commands = rows(Finite, MAX_ROTORS, 1)
 RotorIndices = rows(integer(0, MAX_ROTORS - 1), MAX_ROTORS)
+ActuationRank = integer(0, 6)
+LostWrench = rows(tuple[Finite, Finite, Finite, Finite, Finite, Finite], 6)
 Texts = rows(Text, MAX_MAP_LEN)
 PortIds = ids(8)
 MemberIds = ids(MAX_STACK_MEMBERS)
@@ -1632,8 +1639,18 @@ class Status(Message, tag="status", kw_only=True):
     goal_state: GoalState = "none"
     goal_seq: Tick = 0  # counts goals accepted, so a director can tell them apart
     blocked: Blocked | None = None
+    # rotor faults (issue 17): the rank of its working actuation (6: holonomic; None:
+    # not known), the unit wrench directions [F; M] it can no longer push (body
+    # frame, 6 - rank rows), and whether it asks the fleet for a rescue dock
+    actuation_rank: ActuationRank | None = None
+    lost_wrench: LostWrench = ()
+    rescue: bool = False
 
     def validate(self) -> None:
+        if self.actuation_rank is not None and len(self.lost_wrench) > 6 - self.actuation_rank:
+            raise WireError(
+                f"lost_wrench: {len(self.lost_wrench)} directions for rank {self.actuation_rank}"
+            )
         if (self.stack_role == "none") != (self.stack_id is None):
             raise WireError(f"stack_role {self.stack_role!r} with stack_id {self.stack_id!r}")
 

@@ -56,9 +56,12 @@ dock task (``source = battery``: the nearest free station, reserved through
 ``dock/<id>/reserve``, charge to ``--charge-to``, undock, release); it is not
 bid on meanwhile.
 
-**Presence.** A robot whose liveliness token goes (or whose battery empties)
-has its task put back (queued, the history says why) and re-auctioned; it is
-told to cancel the task if it comes back.
+**Presence** (:mod:`fleet.presence`). A robot whose liveliness token goes, or
+whose status falls ``--lost-after-s`` behind the other robots' (a hung agent),
+or whose battery empties, has its task put back (queued, the history says why)
+and re-auctioned; it is told to cancel the task when it comes back, then
+rejoins. A queued task naming a robot that is gone fails after
+``--named-wait-s``, naming it.
 """
 
 from __future__ import annotations
@@ -79,13 +82,16 @@ from cobot import net, wire
 from cobot.errors import UsageError
 from cobot.service import Service, Shell, counters, serve
 from fleet.auction import Auctioneer, Award, Note, summary
-from fleet.availability import roster_entry, unavailable
+from fleet.availability import idle, roster_entry, rotor_fault, unavailable
+from fleet.charging import ChargeParams
 from fleet.execution import Execution, Executor, Phase, PutBack, StepFailed, robots_of, step_robot
+from fleet.keepalive import Caretaker, KeepAlive, baseline, nearest_first
 from fleet.ledger import Ledger, LedgerError, RequestIdConflict
 from fleet.link import FleetLink, Robots, ZenohLink, declare_inbox, reason_of
 from fleet.options import FleetOptions, RobotInfo, Roster
 from fleet.plan import Picture
-from fleet.tasks import IN_FLIGHT, NEAREST, TERMINAL, TaskError, validate
+from fleet.presence import Presence
+from fleet.tasks import IN_FLIGHT, TERMINAL, TaskError, validate
 from fleet.world_view import (
     MOTION_MAX_DT_S,
     MOTION_MIN_DT_S,
@@ -191,13 +197,25 @@ class FleetManager:
             self.robots_link, self.world, o, self._save, self.counters, monotonic
         )
         self._exec: dict[str, Execution] = {}
+        # battery care, parking, the responsive wait, step limits (issue 11)
+        # (no docks in the scenario: no plan, no parking; the floor still charges)
+        params = ChargeParams(charge_to_soc=o.charge_to_soc)
+        docks = bool(world.picture.docks)
+        if o.policy == "baseline":
+            keep = KeepAlive(world.scenario, params, baseline(o.charge_below_soc), park=False)
+            self.auctioneer.rank = nearest_first(self.world)
+        else:
+            keep = KeepAlive(world.scenario, params, park=docks)
+            self.executor.limits = keep if docks else None
+        self.caretaker = Caretaker(
+            keep, self, monotonic, self.counters, o.charge_below_soc, o.charge_to_soc
+        )
         # (task, robot to tell to cancel it, dock to release, its owner): done by the dispatcher
         self._cleanup: list[tuple[str, str | None, str | None, str | None]] = []
-        self._orphans: dict[str, set[str]] = {}  # robot that vanished -> tasks it had
+        self.presence = Presence(self.roster, o.lost_after_s, o.named_wait_s, monotonic)
         self._notes: dict[str, str] = {}  # task -> why it is still queued
         self._next_auction: dict[str, float] = {}
         self._battery_care_due = 0.0
-        self._charge_backoff: dict[str, float] = {}
         self._started_wall = monotonic()
         for t in ledger.list(IN_FLIGHT)[0]:
             ex = Execution.from_json(ledger.progress(t.task_id))
@@ -252,6 +270,7 @@ class FleetManager:
 
     def robot_token(self, robot_id: str, alive: bool) -> None:
         """A robot's liveliness token came or went."""
+        self.presence.token(robot_id, alive)
         if self.roster.set_present(robot_id, alive):
             self._next_auction.clear()  # a robot came or went: auction the queue again
             self.wake()
@@ -412,6 +431,8 @@ class FleetManager:
         elif state == "queued":
             self.counters["requeued"] += 1
         self._notes.pop(task_id, None)
+        if state != "queued":
+            self.presence.forget(task_id)
         self._publish(ev)
         log.info(
             "task %s %s%s%s",
@@ -421,6 +442,32 @@ class FleetManager:
             f": {reason}" if reason else "",
         )
         return t
+
+    def execution_of(self, task_id: str) -> Execution | None:
+        with self._mu:
+            return self._exec.get(task_id)
+
+    def submit_own(self, body: wire.FleetTaskBody, source: str) -> wire.FleetTask:
+        """Store and publish one of the fleet's own tasks (a charge)."""
+        with self._mu:
+            t, _, ev = self.ledger.submit(
+                body, self.clock(), None, source=source, sim_time_s=self.world.sim_time_s
+            )
+            self._publish(ev)
+        self.wake()
+        return t
+
+    def robot_gone(self, robot_id: str) -> bool:
+        """Gone (token, stale status) or stranded (empty away from a dock): no charge
+        task, no parking move (a hulk is for recovery, not for battery care)."""
+        return self.presence.why_gone(robot_id) is not None or self._stranded(robot_id)
+
+    def robot_idle(self, robot_id: str) -> bool:
+        busy = self._task_of(robot_id) is not None or self.presence.is_orphan(robot_id)
+        return idle(self.roster.get(robot_id), busy, robot_id in self.world.battery_empty)
+
+    def task_of(self, robot_id: str) -> str | None:
+        return self._task_of(robot_id)
 
     def _task_of(self, robot_id: str) -> str | None:
         """The in-flight task of a robot (the leader's or the helper's of a pair)."""
@@ -478,7 +525,7 @@ class FleetManager:
             self._next_auction.pop(task_id, None)
             for i, rid in enumerate(robots):
                 if rid in gone:
-                    self._orphans.setdefault(rid, set()).add(task_id)
+                    self.presence.orphan(rid, task_id)
                 dock = None if ex is None or i else ex.dock_id
                 self._cleanup.append((task_id, None if rid in gone else rid, dock, rid))
 
@@ -501,11 +548,10 @@ class FleetManager:
     def _run_cleanups(self) -> None:
         with self._mu:
             todo, self._cleanup = self._cleanup, []
-            for rid in list(self._orphans):
-                if self.roster.get(rid).present:  # back: it must not fly what it had
-                    todo += [(t, rid, None, None) for t in sorted(self._orphans.pop(rid))]
+            # back: it must not fly what it had
+            todo += [(t, rid, None, None) for rid, t in self.presence.returned()]
         for task_id, robot, dock, owner in todo:
-            if robot is not None and self.roster.get(robot).present:
+            if robot is not None and self.presence.why_gone(robot) is None:
                 rep = self.robots_link.ask(robot, wire.TaskRequest(op="cancel", task_id=task_id))
                 log.info(
                     "robot %s told to drop %s: %s",
@@ -520,20 +566,37 @@ class FleetManager:
 
     def _unavailable(self, robot_id: str, task: wire.FleetTask | None) -> str | None:
         """Why ``robot_id`` cannot be bid on for ``task`` (None: it can)."""
+        hung = self.presence.why_gone(robot_id)
+        if hung is not None and self.roster.get(robot_id).present:
+            return hung
         return unavailable(
             self.roster.get(robot_id),
             task,
             now_s=self.clock(),
             options=self.options,
             busy_with=self._task_of(robot_id),
-            orphan=robot_id in self._orphans,
+            orphan=self.presence.is_orphan(robot_id),
             battery_empty=robot_id in self.world.battery_empty,
             freed_at_s=self.auctioneer.freed_at.get(robot_id, -math.inf),
             picture=self.picture(),
-            charge_task=lambda: self._open_charge_task(robot_id),
+            charge_task=lambda: self.open_charge_task(robot_id),
+            energy=self.caretaker.keep.no_work(robot_id),
         )
 
-    def _open_charge_task(self, robot_id: str) -> str | None:
+    def _stranded(self, robot_id: str) -> bool:
+        """Its battery is empty and it is not on a dock: it cannot fly anywhere."""
+        st = self.roster.get(robot_id).status
+        docked = st is not None and st.mode in ("docked", "charging")
+        return robot_id in self.world.battery_empty and not docked
+
+    def _named_overdue(self, task_id: str, robot_id: str) -> str | None:
+        return self.presence.named_overdue(task_id, robot_id, self._stranded(robot_id))
+
+    def _rotor_fault(self, robot_id: str) -> str | None:
+        st = self.roster.get(robot_id).status
+        return None if st is None else rotor_fault(st)
+
+    def open_charge_task(self, robot_id: str) -> str | None:
         for t in self.ledger.list(("queued", "assigned", "active"), kind="dock")[0]:
             if t.body.robot_id == robot_id:
                 return t.task_id
@@ -542,36 +605,12 @@ class FleetManager:
     # -- charging
 
     def _battery_care(self) -> None:
+        """The keep-alive (:class:`fleet.keepalive.Caretaker`): the operator's floor,
+        battery care from the charging plan, parking, blocked reactions."""
         if self.monotonic() < self._battery_care_due:
             return
         self._battery_care_due = self.monotonic() + 1.0
-        if not any(d.alive for d in self.picture().docks.values()):
-            return  # no station to charge at: low robots just take no work
-        for rid in self.roster.ids():
-            info = self.roster.get(rid)
-            st = info.status
-            if not info.present or st is None or st.battery_soc is None:
-                continue
-            if st.battery_soc >= self.options.charge_below_soc or st.mode in ("docked", "charging"):
-                continue
-            if self._task_of(rid) is not None or self._open_charge_task(rid) is not None:
-                continue
-            if self.monotonic() < self._charge_backoff.get(rid, 0.0):
-                continue
-            self._charge_backoff[rid] = self.monotonic() + 30.0
-            body = wire.FleetTaskBody(
-                kind="dock",
-                dock_id=NEAREST,
-                robot_id=rid,
-                charge_to_soc=self.options.charge_to_soc,
-            )
-            with self._mu:
-                t, _, ev = self.ledger.submit(
-                    body, self.clock(), None, source="battery", sim_time_s=self.world.sim_time_s
-                )
-                self._publish(ev)
-            self.counters["charge_tasks"] += 1
-            log.info("robot %s at soc %.2f: charge task %s", rid, st.battery_soc, t.task_id)
+        self.caretaker.tick()
 
     # -- auctions
 
@@ -606,6 +645,12 @@ class FleetManager:
             ids = self.roster.ids()  # a pair may be needed: the named robot and another
         else:
             ids = (named,) if named is not None else self.roster.ids()
+        if named is not None and (overdue := self._named_overdue(task.task_id, named)):
+            with self._mu:
+                cur = self.ledger.get(task.task_id)
+                if cur is not None and cur.state == "queued":
+                    self._change(task.task_id, "failed", reason=overdue)
+            return
         why: dict[str, str] = {}
         candidates = []
         for rid in ids:
@@ -627,7 +672,7 @@ class FleetManager:
         """What freeing a transport's payload did (None: the task waits, noted)."""
         tid = task.task_id
         prog = self.ledger.progress(tid)
-        present = {r for r in self.roster.ids() if self.roster.get(r).present}
+        present = {r for r in self.roster.ids() if self.presence.why_gone(r) is None}
         busy = {r: t for r in present if (t := self._task_of(r)) is not None and t != tid}
         got = self.auctioneer.free_payload(task, prog, present, busy)
         if isinstance(got, Note):
@@ -673,7 +718,7 @@ class FleetManager:
             self._exec.pop(task_id, None)
             return
         robots = robots_of(task, ex)
-        gone = [r for r in robots if not self.roster.get(r).present]
+        gone = self.presence.gone(robots)
         if ex.resumed:
             if not grace:
                 return
@@ -685,9 +730,15 @@ class FleetManager:
             self.counters["resumed"] += 1
             self.executor.resume(task, ex, self.roster.get(step_robot(task, ex)).status)
         if gone:
-            reason = f"robot {', '.join(gone)} vanished (liveliness token gone)"
+            reason = "; ".join(f"robot {r} vanished ({w})" for r, w in gone.items())
             note = self.world.payload_note(task.kind, task.body.payload_id, gone)
             self._put_back(task_id, reason + note, gone=gone)
+            return
+        crippled = {r: w for r in robots if (w := self._rotor_fault(r)) is not None}
+        if crippled and task.kind != "dock":
+            reason = "; ".join(f"robot {r}: {w}" for r, w in crippled.items())
+            note = self.world.payload_note(task.kind, task.body.payload_id, list(crippled))
+            self._put_back(task_id, reason + note)
             return
         empty = [r for r in robots if r in self.world.battery_empty]
         if empty and task.kind != "dock":
@@ -783,6 +834,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"robots with an older status are not bid on (default {d.status_stale_s:g})",
     )
     parser.add_argument(
+        "--lost-after-s",
+        type=float,
+        default=d.lost_after_s,
+        metavar="S",
+        help="a robot whose status is this much older than the newest robot's is gone "
+        f"(hung): its tasks are put back (default {d.lost_after_s:g}; set the Zenoh "
+        "lease to match)",
+    )
+    parser.add_argument(
+        "--named-wait-s",
+        type=float,
+        default=d.named_wait_s,
+        metavar="S",
+        help="a task naming a robot that is gone fails after this long "
+        f"(default {d.named_wait_s:g})",
+    )
+    parser.add_argument(
+        "--policy",
+        choices=("fleet", "baseline"),
+        default=d.policy,
+        help="allocation and charging: the fleet's own, or the simple baseline (nearest "
+        f"idle robot, charge below --charge-below; default {d.policy})",
+    )
+    parser.add_argument(
         "--queueing",
         action="store_true",
         help="bid on busy robots too (their bids count their queue)",
@@ -798,7 +873,10 @@ def options_from_args(args: argparse.Namespace) -> FleetOptions:
         request_timeout_s=args.request_timeout_s,
         reconcile_grace_s=args.reconcile_grace_s,
         status_stale_s=args.status_stale_s,
+        lost_after_s=args.lost_after_s,
+        named_wait_s=args.named_wait_s,
         queueing=bool(args.queueing),
+        policy=args.policy,
     )
 
 

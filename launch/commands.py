@@ -4,7 +4,10 @@
 fleet manager, agents, observer) from the scenario, the run's options, the router's
 endpoint and the log folder; it starts nothing and reads no file, so a test checks
 the command lines without a process. An option every child gets (how to reach and
-trust the router) goes in :func:`_client_args` / :func:`_router_args`, once.
+trust the router) goes in :func:`_client_args` / :func:`_router_args`, once: with
+``--secure`` (a :class:`launch.secure.SecureSet` the launcher wrote before), each
+child's ``--zenoh-config`` is its role's file (``sim``, ``dock-<id>``, ``fleet``,
+``agent-<id>``, ``observer``; the router's ``router``).
 """
 
 from __future__ import annotations
@@ -17,10 +20,14 @@ from pathlib import Path
 
 from cobot.errors import UsageError
 from cobot.scenario import RobotSpec, Scenario
+from fleet.options import FleetOptions
 from launch.options import RunOptions
+from launch.secure import SecureSet
 
 #: How the launcher starts a ``cobot`` subcommand: this interpreter, this package.
 PY: tuple[str, ...] = (sys.executable, "-m", "launch.cli")
+#: The fleet's bound on a silent robot, and every agent's Zenoh lease (s).
+LOST_AFTER_S = FleetOptions().lost_after_s
 
 
 @dataclass(frozen=True)
@@ -41,14 +48,14 @@ class ChildCommands:
     observer: list[str] | None = None
 
 
-def _router_args(endpoint: str, opts: RunOptions) -> list[str]:
-    """How the router listens (every child connects to it)."""
-    return ["--listen", endpoint]
+def _router_args(endpoint: str, opts: RunOptions, secure: SecureSet | None) -> list[str]:
+    """How the router listens (every child connects to it), and its ACL if secure."""
+    return ["--listen", endpoint, *(secure.args("router") if secure is not None else [])]
 
 
-def _client_args(endpoint: str, opts: RunOptions) -> list[str]:
-    """How every other child reaches the router."""
-    return ["--connect", endpoint]
+def _client_args(endpoint: str, opts: RunOptions, secure: SecureSet | None, role: str) -> list[str]:
+    """How every other child reaches the router: as ``role``'s user if secure."""
+    return ["--connect", endpoint, *(secure.args(role) if secure is not None else [])]
 
 
 def _sim_argv(
@@ -78,7 +85,11 @@ def _sim_argv(
 def _agent_argv(
     py: list[str], net: list[str], scenario: Scenario, robot: RobotSpec, opts: RunOptions
 ) -> list[str]:
-    cmd = [*py, "agent", "--id", robot.id, *net, "--controller", opts.controller]
+    # The agent's lease matches the fleet's bound: a hung agent's token goes then (the
+    # others keep Zenoh's 10 s: a manager stopped for a few seconds keeps its session).
+    lost_after_s = (scenario.fleet.lost_after_s if scenario.fleet else None) or LOST_AFTER_S
+    cmd = [*py, "agent", "--id", robot.id, *net, "--lease-ms", f"{round(1000 * lost_after_s)}"]
+    cmd += ["--controller", opts.controller]
     if not scenario.uses_fleet:
         # tick 0 waits for the routes: deterministic start. Under the fleet the agents'
         # tokens come at once (tasks arrive from the manager, at any tick).
@@ -100,6 +111,7 @@ def child_commands(
     log_dir: str | Path,
     duration_s: float,
     python: Sequence[str] = PY,
+    secure: SecureSet | None = None,
 ) -> ChildCommands:
     """The children's command lines of one run.
 
@@ -112,23 +124,31 @@ def child_commands(
     log_dir : the run's log folder (the fleet's ledger goes there)
     duration_s : simulated seconds (``inf``: until stopped)
     python : the command that runs ``cobot`` (default: this interpreter)
+    secure : every role's Zenoh config (``opts.secure``: the launcher wrote them into
+        the log folder first); ``None``: no credentials
 
     Raises
     ------
-    UsageError for an ``opts.rerun`` that is not ``save:FILE``, ``spawn`` or ``serve``.
+    UsageError for an ``opts.rerun`` that is not ``save:FILE``, ``spawn`` or ``serve``,
+    for ``opts.secure`` without ``secure``, or a role ``secure`` has no file for.
     """
+    if opts.secure and secure is None:
+        raise UsageError("--secure: child_commands needs the roles' configs (launch.secure)")
     py = list(python)
-    net = _client_args(endpoint, opts)
+
+    def net(role: str) -> list[str]:
+        return _client_args(endpoint, opts, secure, role)
+
     world = str(path)
     docks = {
-        d.id: [*py, "dock", "--id", d.id, "--world", world, *net]
+        d.id: [*py, "dock", "--id", d.id, "--world", world, *net(f"dock-{d.id}")]
         for d in scenario.docks
         if d.station
     }
     fleet = fleet_first = None
     if scenario.uses_fleet:
         fleet = [
-            *py, "fleet", "--world", world, "--db", str(Path(log_dir) / "fleet.db"), *net,
+            *py, "fleet", "--world", world, "--db", str(Path(log_dir) / "fleet.db"), *net("fleet"),
             *(scenario.fleet.argv() if scenario.fleet is not None else []),
         ]  # fmt: skip
         fleet_first = list(fleet)
@@ -136,10 +156,12 @@ def child_commands(
             # A fresh ledger has nothing in flight to reconcile: auction from the start
             # (a restarted manager keeps the grace, for the robots to show up).
             fleet_first += ["--reconcile-grace-s", "0"]
-    agents = {r.id: _agent_argv(py, net, scenario, r, opts) for r in scenario.robots}
+    agents = {
+        r.id: _agent_argv(py, net(f"agent-{r.id}"), scenario, r, opts) for r in scenario.robots
+    }
     observer = None
     if opts.rerun:
-        observer = [*py, "observe", *net]
+        observer = [*py, "observe", *net("observer")]
         if opts.rerun.startswith("save:"):
             observer += ["--save", opts.rerun[5:]]
         elif opts.rerun in ("spawn", "serve"):
@@ -149,8 +171,8 @@ def child_commands(
         if scenario.world.kind == "planar":
             observer += ["--table-z", "0"]  # the table's surface (see sim/planar.py)
     return ChildCommands(
-        router=[*py, "router", *_router_args(endpoint, opts)],
-        sim=_sim_argv(py, net, scenario, world, opts, duration_s),
+        router=[*py, "router", *_router_args(endpoint, opts, secure)],
+        sim=_sim_argv(py, net("sim"), scenario, world, opts, duration_s),
         docks=docks,
         fleet_first=fleet_first,
         fleet=fleet,

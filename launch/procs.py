@@ -40,6 +40,8 @@ class Child:
     log_path: Path
     _log: IO[bytes]
     stop_last: bool = False
+    #: how long :meth:`Supervisor.stop_all` waits for it after SIGTERM (None: its default)
+    stop_timeout_s: float | None = None
 
     @property
     def pid(self) -> int:
@@ -89,12 +91,16 @@ class Supervisor:
         argv: Sequence[str],
         env: Mapping[str, str] | None = None,
         stop_last: bool = False,
+        stop_timeout_s: float | None = None,
     ) -> Child:
         """Start ``argv`` with its output in ``<log_dir>/<name>.log``.
 
         ``stop_last``: :meth:`stop_all` stops this child only once the others have
         exited (the router: stopped with everyone else, its clients would see every
         liveliness token vanish, and count or report that, while shutting down).
+        ``stop_timeout_s``: how long :meth:`stop_all` waits for this child after
+        SIGTERM before killing it (default its own ``timeout_s``), for a child that
+        has work to finish (the observer compacting its recording).
         """
         log_path = self.log_dir / f"{name}.log"
         log = open(log_path, "wb")  # noqa: SIM115 - closed in stop_all
@@ -110,7 +116,7 @@ class Supervisor:
             env=full_env,
             preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
         )
-        child = Child(name, list(argv), proc, log_path, log, stop_last)
+        child = Child(name, list(argv), proc, log_path, log, stop_last, stop_timeout_s)
         self.children.append(child)
         return child
 
@@ -127,8 +133,7 @@ class Supervisor:
             try:
                 child.process.wait(timeout_s)
             except subprocess.TimeoutExpired:
-                child.process.kill()
-                child.process.wait(5.0)
+                _kill(child.process)
         child._log.close()
         return child.returncode()
 
@@ -144,13 +149,13 @@ class Supervisor:
                     c.process.send_signal(signal.SIGTERM)
                 except ProcessLookupError:
                     pass
-            deadline = time.monotonic() + timeout_s
+            t0 = time.monotonic()
             for c in alive:
+                wait_s = timeout_s if c.stop_timeout_s is None else c.stop_timeout_s
                 try:
-                    c.process.wait(max(0.0, deadline - time.monotonic()))
+                    c.process.wait(max(0.0, t0 + wait_s - time.monotonic()))
                 except subprocess.TimeoutExpired:
-                    c.process.kill()
-                    c.process.wait(5.0)
+                    _kill(c.process)
         for c in self.children:
             if not c._log.closed:
                 c._log.close()
@@ -160,3 +165,22 @@ class Supervisor:
 
     def __exit__(self, *exc: object) -> None:
         self.stop_all()
+
+
+#: how long a SIGKILLed child may take to be reaped before the launcher gives up on it
+KILL_REAP_S = 30.0
+
+
+def _kill(process: subprocess.Popen[bytes]) -> None:
+    """SIGKILL ``process`` and reap it; on a loaded machine that can take seconds, and
+    a child that is still not reaped after :data:`KILL_REAP_S` is left to init (the
+    run's summary must still be written, not lost to a ``TimeoutExpired``)."""
+    try:
+        process.kill()
+    except ProcessLookupError:
+        pass
+    try:
+        process.wait(KILL_REAP_S)
+    except subprocess.TimeoutExpired:
+        pid, limit = process.pid, KILL_REAP_S
+        sys.stderr.write(f"cobot run: child {pid} not reaped {limit:.0f} s after SIGKILL\n")

@@ -90,7 +90,11 @@ from launch.results import (  # noqa: F401 - GoalResult: launch.run's API
     RobotResult,
     RunResult,
 )
+from launch.secure import for_run as secure_run
 from launch.stopping import Stopped, StopSignals
+
+#: how long the observer may take to close (flush and compact) its recording at the end
+OBSERVER_STOP_S = 120.0
 
 HELP = "run a fleet scenario: router, simulator, agents, observer; print a summary"
 log = logging.getLogger("cobot.run")
@@ -151,7 +155,9 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
     log_dir = opts.log_dir or Path("out") / "runs" / f"{scenario.name}-{stamp}"
     port = opts.port if opts.port is not None else free_tcp_port()
     ep = tcp_endpoint(port)
-    cmds = child_commands(scenario, path, opts, ep, log_dir, duration)
+    # --secure: every role's credentials and the router's ACL in the log folder
+    sec = secure_run(log_dir, path, ep) if opts.secure else None
+    cmds = child_commands(scenario, path, opts, ep, log_dir, duration, secure=sec)
     t0 = time.monotonic()
     keys = wire.Keys()
     wall_timeout = opts.wall_timeout_s or (
@@ -159,7 +165,9 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
     )
     with StopSignals(opts.stop_signals) as stops, Supervisor(log_dir) as sup:
         agents = _start_children(sup, cmds, Path(log_dir))
-        client = NetConfig(mode="client", connect=(ep,))
+        # The launcher's own session (routes, tasks, truth) is the admin's when secure.
+        admin = str(sec.config("admin")) if sec is not None else None
+        client = NetConfig(mode="client", connect=(ep,), config_file=admin)
         if scenario.uses_fleet:
             return _run_fleet(
                 scenario,
@@ -169,7 +177,8 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
                 cmds.fleet or [],
                 client,
                 keys,
-                ep,
+                # what the `fleet running` line tells a dispatcher: the operator's config
+                ep if sec is None else f"{ep} --zenoh-config {sec.config('operator')}",
                 duration,
                 t0 + wall_timeout,
                 log_dir,
@@ -193,10 +202,12 @@ def _start_children(sup: Supervisor, cmds: ChildCommands, log_dir: Path) -> dict
         for f in log_dir.glob("fleet.db*"):
             f.unlink()
         # After the docks, before the agents: it takes tasks from tick 0 on.
-        sup.start("fleet", cmds.fleet_first).wait_for_line("cobot fleet: ready", 30.0)
+        # its imports alone take 10-20 s on a loaded machine
+        sup.start("fleet", cmds.fleet_first).wait_for_line("cobot fleet: ready", 90.0)
     agents = {rid: sup.start(f"agent-{rid}", cmd) for rid, cmd in cmds.agents.items()}
     if cmds.observer is not None:
-        sup.start("observer", cmds.observer)
+        # It compacts a saved recording after SIGTERM (seconds for a long day).
+        sup.start("observer", cmds.observer, stop_timeout_s=OBSERVER_STOP_S)
     return agents
 
 
@@ -600,6 +611,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="the router's loopback TCP port (default: a free one); clients connect to "
         "tcp/127.0.0.1:PORT",
     )
+    p.add_argument(
+        "--secure",
+        action="store_true",
+        help="authentication and per-role access control: `cobot secure init` in the log "
+        "folder, every process with its role's config (see README)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -620,6 +637,7 @@ def run(args: argparse.Namespace) -> int:
                 keep_alive=args.keep_alive,
                 port=args.port,
                 stop_signals=True,
+                secure=args.secure,
             ),
         )
     except ScenarioError as exc:

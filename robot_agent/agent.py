@@ -93,10 +93,12 @@ from robot_agent.agent_status import JobReport, StatusInputs, status_of
 from robot_agent.allocation import PlaneConstraint
 from robot_agent.autopilot import (
     Autopilot,
+    AutopilotOutput,
     AutopilotParams,
     Obstacles,
     envelope_radius_m,
 )
+from robot_agent.blocked import Diagnosis
 from robot_agent.estimator import EstimatorParams
 from robot_agent.inboxes import (
     EventInbox,
@@ -107,6 +109,7 @@ from robot_agent.inboxes import (
     sensed_neighbours,
     without,
 )
+from robot_agent.rotor_watch import RotorWatch
 from robot_agent.stack import split_commands
 from robot_agent.stack_follower import StackFollower, member_share, stack_allocation, with_stack
 from robot_agent.task_desk import TaskDesk, goal_from_request
@@ -221,6 +224,54 @@ def obstacles_from_sensors(msg: wire.Sensors) -> Obstacles | None:
     )
 
 
+def _watch(
+    f: Flight,
+    ap: Autopilot,
+    out: AutopilotOutput,
+    msg: wire.Sensors,
+    nb: Gathered,
+    ignore: set[str],
+) -> Diagnosis | None:
+    """One tick of the blocked diagnosis of the goal flown (issue 11): the distance to
+    it and, when some bind, the safety filter's rows named (the neighbours it was
+    given, the crew it senses, the walls). Hot path: a distance when nothing binds."""
+    goal = out.goal if out.goal_state == "active" else None
+    res = ap.last_safety
+    if (
+        goal is None
+        or res is None
+        or not (res.active_neighbours or res.active_obstacles or res.active_walls)
+    ):
+        return f.watch.step(
+            msg.time_s, out.estimate.position_m, None if goal is None else goal.position_m,
+            out.goal_seq, None,
+        )  # fmt: skip
+    ids = [r for r in nb.ids if r not in ignore]
+    q = (
+        ()
+        if nb.positions_m is None
+        else nb.positions_m[[i for i, r in enumerate(nb.ids) if r not in ignore]]
+    )
+    obs = msg.obstacles or ()
+    reach = ap.radius_m + ap.params.obstacle_clearance_m
+    box = None if ap.module is None else np.array([ap.module.min_m, ap.module.max_m])
+    return f.watch.step(
+        msg.time_s,
+        out.estimate.position_m,
+        goal.position_m,
+        out.goal_seq,
+        res,
+        ids,
+        q,
+        ap.safety.safety_distance_m,
+        [o.body_id for o in obs],
+        [o.position_m for o in obs],
+        [o.radius_m + reach for o in obs],
+        box,
+        ap.safety.wall_margin_m,
+    )
+
+
 # ---------------------------------------------------------------------------
 # The agent
 # ---------------------------------------------------------------------------
@@ -275,6 +326,7 @@ class Agent:
             plane=PlaneConstraint() if options.planar else None,
         )
         self.flight = Flight(self._new_autopilot())
+        self.rotors = RotorWatch(vehicle, self.control_period_s, sensor_noise)
         self._last_reported: tuple[str, int] = ("none", 0)
         self._last_tick: int | None = None
         self._started_s = time.monotonic()
@@ -558,6 +610,7 @@ class Agent:
                     obstacles=obstacles_from_sensors(msg),
                 )
                 work = desk.dock_step(ap, msg, out, events)
+                blocked = _watch(f, ap, out, msg, nb, ignore)
                 seq = out.goal_seq + desk.seq_offset
                 if view is not None:
                     shares = split_commands(view.model, out.commands)
@@ -571,6 +624,7 @@ class Agent:
                     stack_role="none" if view is None else "leader",
                     stack_id=None if view is None else view.coupling.stack_id,
                     estimate=out.estimate,
+                    blocked=blocked,
                 )
                 reported = desk.reported(out.goal_state, seq)
                 armed = desk.armed_now()
@@ -589,7 +643,34 @@ class Agent:
         else:
             commands = tuple(out.commands.tolist())
         self._publish(msg, out.estimate, commands, armed, view)
+        if view is None:
+            self._watch_rotors(msg.time_s, state, out.estimate, commands)
+        else:
+            self.rotors.reset()  # one body with others: no evidence about our rotors
         self._after_publish(reported)
+
+    def _watch_rotors(
+        self,
+        t_s: float,
+        state: RigidBodyState,
+        estimate: RigidBodyState,
+        commands: tuple[float, ...],
+    ) -> None:
+        """After the motors are out: feed the rotor-fault detector; a rotor declared
+        failed leaves the allocation (a stuck one's push is compensated as the
+        detector refits it) and the status says so at once."""
+        try:
+            loss, apply = self.rotors.feed(t_s, state, estimate, commands)
+        except Exception as exc:  # the detector must never take the loop down
+            self.drops.drop(self.keys.sensors(self.robot_id), f"rotor watch: {exc!r}", exc)
+            return
+        if apply is not None:
+            with self.flight.lock:
+                self.flight.autopilot.set_rotor_faults(*apply)
+        if loss is not None:
+            for line in loss.faults():
+                log.warning("%s", line)
+            self._publish_status()
 
     def _step_member(
         self,
@@ -695,7 +776,7 @@ class Agent:
         def gone() -> bool:
             return seen_before and leader not in self.neighbours.alive()
 
-        return self.allocations.wait(view.coupling.stack_id, tick, deadline, gone)
+        return self.allocations.wait(view.coupling.stack_id, tick, deadline, gone, leader)
 
     def _follow_stack(self, msg: wire.Sensors) -> StackView | None:
         """Follow the stack in ``msg.coupling`` (under the lock), tell the desk what
@@ -725,6 +806,7 @@ class Agent:
             goals = ([ap.goal] if ap.goal is not None else []) + list(ap.queued)
             first = ap.goal_seq + (0 if ap.goal is not None else 1) + self.desk.seq_offset
             new = self.flight.autopilot = self._new_autopilot()
+            self.rotors = RotorWatch(self.vehicle, self.control_period_s, self.sensor_noise)
             for i, g in enumerate(goals):
                 new.goto(g, queue=i > 0)
             self._last_reported = ("none", 0)
@@ -774,6 +856,7 @@ class Agent:
                 sensor_gap_s=gap,
                 sensor_timeout_s=self.options.sensor_timeout_s,
                 mode=mode,
+                rotors=self.rotors.loss,
             )
         return status_of(inputs)
 

@@ -13,7 +13,7 @@ import dataclasses
 
 from cobot import wire
 from robot_agent.inboxes import Gathered, sensed_neighbours
-from sim.server import wire_neighbours
+from sim.publish import wire_neighbours
 from sim.world import World
 
 _TEMPLATE = wire.Sensors(

@@ -22,6 +22,7 @@ from pathlib import Path
 import cobot_procs
 import numpy as np
 import pytest
+import rrd_cli
 import zenoh
 from rrd_read import column as _column
 from rrd_read import read_rrd as _read
@@ -180,7 +181,7 @@ class FakeSim:
         self.describes = 0
         self.counter = net.DropCounter()
         self.queryable = session.declare_queryable(
-            keys.world(),
+            keys.world_view(),  # the sim's describe-only key, which observers ask
             net.guarded_queryable(self._answer, wire.WorldRequest, self.counter),
         )
 
@@ -390,6 +391,7 @@ def run(router, tmp_path_factory):
         describes = sim.describes
     temporal, static = _read(rrd)
     return dict(
+        rrd=rrd,
         rc=rc,
         stdout=stdout,
         stderr=proc.stderr,
@@ -405,6 +407,16 @@ def test_exits_cleanly_on_sigterm(run):
     assert run["rc"] == 0, run["stderr"]
     assert "logged/received truth 50/100" in run["stdout"], run["stdout"]
     assert run["stats"]["queue_overflow"] == 0
+
+
+def test_recording_verifies_and_is_compact(run):
+    # The observer's batches stream as many small chunks; the saved file is compacted
+    # at close to within 10x of the lower bound `rerun rrd stats` reports.
+    done = rrd_cli.verify(run["rrd"])
+    assert done.returncode == 0, done.stdout + done.stderr
+    effective, bound = rrd_cli.chunk_figures(run["rrd"])
+    assert 1 <= bound <= effective <= 10 * bound
+    assert not list(run["rrd"].parent.glob(".*.compacting"))  # no temporary file left
 
 
 def test_entities_exist(run):
@@ -519,7 +531,7 @@ def test_no_simulator_is_a_clear_error(router, observer_proc, tmp_path):
         router, "--key-root", "nosim", "--save", str(tmp_path / "y.rrd"), "--describe-timeout", "1"
     )
     assert p2.wait(30) == 1
-    assert any("no describe reply on nosim/sim/world within 1 s" in e for e in p2.stderr)
+    assert any("no describe reply on nosim/sim/world/describe within 1 s" in e for e in p2.stderr)
     # SIGTERM while waiting for the simulator: a clean exit, nothing recorded.
     assert p.stop() == 0
     p.wait_line("nothing recorded", 5.0)
