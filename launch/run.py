@@ -105,6 +105,10 @@ log = logging.getLogger("cobot.run")
 # ---------------------------------------------------------------------------
 
 
+#: Start-up allowed per robot (its agent process) beyond ``RunOptions.start_timeout_s``, s.
+START_S_PER_ROBOT = 6.0
+
+
 def scenario_path(path: str | Path) -> Path:
     """``examples/swap10``, ``examples/swap10.py`` and ``examples/swap10.toml`` all name
     the scenario file ``examples/swap10.toml``."""
@@ -148,6 +152,11 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
     scenario = load_scenario(path)
     if scenario.uses_fleet:
         check_tasks(scenario, path)
+    # One agent process per robot: on 2 loaded cores 50 of them took 190 s to start
+    # (imports, describe), so the start-up wait grows with the fleet.
+    start_s = START_S_PER_ROBOT * len(scenario.robots)
+    if opts.start_timeout_s < start_s:
+        opts = replace(opts, start_timeout_s=start_s)
     duration = opts.duration_s if opts.duration_s is not None else scenario.duration_s
     if opts.keep_alive and opts.duration_s is None and scenario.uses_fleet:
         duration = math.inf  # until Ctrl-C: the fleet serves whoever dispatches to it

@@ -13,6 +13,7 @@ import textwrap
 
 import numpy as np
 import pytest
+from sensed import sensed_in_process
 from test_agent import AgentProc, StatusLog, TruthLog, assert_frame_is, goto, sim_proc
 
 from cobot import so3
@@ -456,7 +457,7 @@ PLANAR_TWO = """
 def test_lockstep_agents_on_the_table_equal_the_in_process_run(router, session, tmp_path):
     """Two agents in planar mode (one on its side, one upright) swap places on the table
     over the wire: every truth frame equals an in-process run of two planar-mode
-    autopilots fed the same sensors and each other's previous estimate."""
+    autopilots fed the same sensors (their neighbours included)."""
     f = tmp_path / "two.toml"
     f.write_text(textwrap.dedent(PLANAR_TWO))
     goals = {
@@ -484,19 +485,15 @@ def test_lockstep_agents_on_the_table_equal_the_in_process_run(router, session, 
     aps = {r: planar_autopilot(world, r) for r in "ab"}
     for r, g in goals.items():
         aps[r].goto(g)
-    prev: dict = {}
     for k in range(800):
         assert_frame_is(truth.frames[k], world)
         s = world.sensors_batch()
-        cmds, est = {}, {}
+        near = sensed_in_process(world)
+        cmds = {}
         for i, r in enumerate(s.ids):
-            other = prev.get(s.ids[1 - i])
-            q = None if other is None else other.position_m[None]
-            qv = None if other is None else other.velocity_m_s[None]
-            out = aps[r].update(s.time_s, s.state(i), q, qv)
-            cmds[r], est[r] = out.commands, out.estimate
+            out = aps[r].update(s.time_s, s.state(i), near[i].positions_m, near[i].velocities_m_s)
+            cmds[r] = out.commands
         world.step(cmds)
-        prev = est
     for r, g in goals.items():
         assert np.linalg.norm(world.truth(r).position_m - g.position_m) < 0.1, r
         assert world.bearing_load(r).ok
