@@ -57,6 +57,23 @@ class BodyInfo:
 
 
 @dataclass(frozen=True)
+class NeighbourBatch:
+    """The other robots each robot senses (:meth:`WorldAPI.neighbours_batch`): ground truth.
+
+    Rows are robots (``ids``); ``position_m``/``velocity_m_s`` (R, 3) their body
+    frames' origins and velocities, world frame; ``radius_m`` (R,) the spheres
+    around those origins that hold their envelopes; ``near[i]``: the rows robot
+    ``i`` senses, nearest first.
+    """
+
+    ids: tuple[str, ...]
+    position_m: Array
+    velocity_m_s: Array
+    radius_m: Array
+    near: tuple[tuple[int, ...], ...]
+
+
+@dataclass(frozen=True)
 class SensedObstacle:
     """A crew member a robot senses (:meth:`World.obstacles_batch`): ground truth."""
 
@@ -416,6 +433,17 @@ class WorldAPI(Protocol):
         ...
 
     def sensors_batch(self, robot_ids: Sequence[str] | None = None) -> StateBatch: ...
+    def neighbours_batch(self) -> NeighbourBatch:
+        """The other robots every robot senses now (a depth camera's stand-in).
+
+        A robot is sensed when the sphere around its origin that holds its envelope
+        comes within ``neighbour_range_m`` of the sensing robot's centre (distance
+        to the sphere's surface), nearest first (ties by the order robots were
+        added), at most ``max_neighbours`` (both :class:`sim.config.WorldConfig`).
+        Ground truth, no noise, so a lockstep run stays deterministic.
+        """
+        ...
+
     def obstacles_batch(
         self, robot_ids: Sequence[str] | None = None
     ) -> dict[str, tuple[SensedObstacle, ...]]:
