@@ -97,13 +97,14 @@ def _robot(rid: str) -> str:
 
 def agent_grants(robot_id: str, robot_ids: Sequence[str]) -> Grants:
     """Agent ``robot_id``: its own state, motors, status, token and stack allocations;
-    it hears the others' states, its sensors, the sim's events and allocations, asks
+    it hears its sensors (which carry the robots near it: no other robot's state),
+    the sim's events and allocations, asks
     ``sim/world`` (describe, uncouple), dock reservations and other robots' ``arm``."""
     me = _robot(robot_id)
     others = tuple(f"{_robot(r)}/task" for r in robot_ids if r != robot_id)
     return Grants(
         pub=(f"{me}/state", f"{me}/motors", f"{me}/status", "stack/*/allocation"),
-        sub=("robot/*/state", f"{me}/sensors", "sim/events", "sim/clock", "stack/*/allocation"),
+        sub=(f"{me}/sensors", "sim/events", "sim/clock", "stack/*/allocation"),
         query=("sim/world", "dock/*/reserve", "dock/*/release", *others),
         serve=(f"{me}/task",),
         token=(f"{me}/alive",),

@@ -169,8 +169,11 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
     cmds = child_commands(scenario, path, opts, ep, log_dir, duration, secure=sec)
     t0 = time.monotonic()
     keys = wire.Keys()
+    # The start-up's own allowance first (it grows with the fleet, or a test's own).
     wall_timeout = opts.wall_timeout_s or (
-        60.0 + (4.0 if not opts.realtime else 1.5) * duration + 2.0 * len(scenario.robots)
+        opts.start_timeout_s
+        + (4.0 if not opts.realtime else 1.5) * duration
+        + 2.0 * len(scenario.robots)
     )
     with StopSignals(opts.stop_signals) as stops, Supervisor(log_dir) as sup:
         agents = _start_children(sup, cmds, Path(log_dir))

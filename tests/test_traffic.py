@@ -40,6 +40,8 @@ from launch.run import RunOptions, run_scenario
 #: Events an agent may get in a short run besides one Sensors per tick (spawns,
 #: the end of the run): a handful, not one per tick.
 RARE_MESSAGES = 10
+#: Longest start-up of the agents, s (not a speed bound: a loaded machine is slow).
+START_TIMEOUT_S = 300.0
 
 
 def crowd(path: Path, n: int) -> Path:
@@ -89,7 +91,15 @@ def one_run(tmp_path: Path, n: int, no_orphans: object) -> tuple[float, dict[str
     port = net.free_tcp_port()
     counter = KeyCounter()
     log_dir = tmp_path / f"logs{n}"
-    opts = RunOptions(log_dir=log_dir, step_timeout_ms=STEP_TIMEOUT_MS, port=port, keep_truth=True)
+    # Start-up is generous: at load 30 niced agent processes got under 1 s of CPU
+    # in their first minute (six of them missed the default 60 s).
+    opts = RunOptions(
+        log_dir=log_dir,
+        step_timeout_ms=STEP_TIMEOUT_MS,
+        port=port,
+        keep_truth=True,
+        start_timeout_s=START_TIMEOUT_S,
+    )
     box: dict[str, object] = {}
 
     def run() -> None:
@@ -100,10 +110,10 @@ def one_run(tmp_path: Path, n: int, no_orphans: object) -> tuple[float, dict[str
     try:
         with open_client(net.tcp_endpoint(port)) as s:
             sub = s.declare_subscriber(f"{KEYS.root}/**", counter)
-            runner.join(300)
+            runner.join(600)
             sub.undeclare()
     finally:
-        runner.join(300)
+        runner.join(600)
     result = box["result"]
     assert result.ok, result.table()  # type: ignore[attr-defined]
     assert leftovers(no_orphans) == []
@@ -120,7 +130,7 @@ def one_run(tmp_path: Path, n: int, no_orphans: object) -> tuple[float, dict[str
     return max(per_agent), published
 
 
-@pytest.mark.timeout(600)
+@pytest.mark.timeout(1200)
 def test_traffic_per_tick_and_robot_is_flat_in_n(tmp_path, no_orphans):
     figures = {n: one_run(tmp_path, n, no_orphans) for n in (2, 6)}
     print(figures)  # in the test log: handed per agent and tick, published per robot and tick
