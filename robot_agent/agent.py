@@ -63,6 +63,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 import threading
 import time
@@ -736,10 +737,21 @@ class Agent:
         armed: tuple[str, ...],
         view: StackView | None,
     ) -> None:
-        motors = wire.Motors(
-            robot_id=self.robot_id, tick=msg.tick, commands=commands, armed_ports=armed
-        )
-        self._pub_motors.put(wire.encode(motors))
+        if 0 < len(commands) <= wire.MAX_ROTORS and all(map(math.isfinite, commands)):
+            # Hot path: the ids are checked ones (ours, the desk's ports) and the commands
+            # finite floats, so the bytes are written straight from the fields (a Motors
+            # built and validated costs more than the rest of the publish).
+            data = wire.encode_trusted(
+                wire.Motors,
+                {"robot_id": self.robot_id, "tick": msg.tick, "commands": commands,
+                 "armed_ports": armed or None},
+            )  # fmt: skip
+        else:  # raises the wire's error, naming the field
+            data = wire.encode(
+                wire.Motors(robot_id=self.robot_id, tick=msg.tick, commands=commands,
+                            armed_ports=armed)
+            )  # fmt: skip
+        self._pub_motors.put(data)
         self.ticks += 1
 
     def _after_publish(self, reported: tuple[str, int]) -> None:

@@ -192,7 +192,7 @@ def diagnose(
     col_f = np.einsum("kij,jn->kin", rotation, a[:3]) * (dt_s / mass_kg)  # (K, 3, N)
     col_m = (inv_j @ a[3:]) * dt_s  # (3, N): body rate change per unit command
     # predicted increments of the healthy model, cumulated over the samples before k
-    gyro = np.cross(omega_rad_s, omega_rad_s @ inertia_kg_m2.T) @ inv_j.T * dt_s
+    gyro = _cross_rows(omega_rad_s, omega_rad_s @ inertia_kg_m2.T) @ inv_j.T * dt_s
     step = np.empty((k, 6))
     step[:, :3] = np.einsum("kin,kn->ki", col_f, applied)
     step[:, 3:] = applied @ col_m.T - gyro
@@ -250,6 +250,18 @@ def diagnose(
     return out, rss0 / dof0, corrections
 
 
+def _cross_rows(a: Array, b: Array) -> Array:
+    """Row-wise cross products of two (K, 3) arrays: ``np.cross``'s formula (the same
+    floats) without its axis handling, which costs more than the products at K = 40."""
+    out = np.empty_like(a)
+    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    np.subtract(a1 * b2, a2 * b1, out=out[:, 0])
+    np.subtract(a2 * b0, a0 * b2, out=out[:, 1])
+    np.subtract(a0 * b1, a1 * b0, out=out[:, 2])
+    return out
+
+
 def judge(hypotheses: tuple[RotorHypothesis, ...], params: RotorFaultParams) -> int | None:
     """The rotor that passes every test of the module docstring, or None (pure)."""
     if not hypotheses:
@@ -293,7 +305,10 @@ class _Ring:
 
     def ordered(self, a: Array) -> Array:
         """A copy of the samples held, oldest first."""
-        return np.roll(a, -self.head, axis=0) if self.count == self.size else a[: self.count].copy()
+        if self.count < self.size:
+            return a[: self.count].copy()
+        h = self.head  # np.roll's result, without its general-axis overhead (hot path)
+        return np.concatenate((a[h:], a[:h]))
 
 
 class RotorFaultDetector:
@@ -381,7 +396,7 @@ class RotorFaultDetector:
         u = np.asarray(commands, float).reshape(-1)
         if u.shape != (self._a.shape[1],):
             raise ValueError(f"commands must be {self._a.shape[1]} numbers, got {u.shape}")
-        u = np.clip(u, -1.0, 1.0)  # the world clips |u| <= 1
+        u = np.minimum(np.maximum(u, -1.0), 1.0)  # the world clips |u| <= 1 (np.clip: slower)
         tau = self._p.motor_time_constant_s
         if tau is not None:
             g = 1.0 - math.exp(-self._dt / tau)

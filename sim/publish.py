@@ -228,17 +228,23 @@ class Publishers:
             self._flow_said[d] = said
 
     def _truth_frame(self, w: WorldAPI) -> None:
+        # Hot path (every tick by default): the world's values are valid by construction,
+        # so the frame is encoded straight from its fields, as the Sensors are (building
+        # and validating a TruthFrame of 50 bodies cost more than the world's step).
         tb = w.truth_batch()
-        frame = wire.TruthFrame(
-            tick=tb.tick,
-            time_s=tb.time_s,
-            body_ids=tb.ids,
-            position_m=_rows(tb.position_m),
-            quat_wxyz=_rows(tb.quat_wxyz),
-            velocity_m_s=_rows(tb.velocity_m_s),
-            omega_rad_s=_rows(tb.omega_rad_s),
+        data = wire.encode_trusted(
+            wire.TruthFrame,
+            {
+                "tick": tb.tick,
+                "time_s": tb.time_s,
+                "body_ids": tb.ids,
+                "position_m": tb.position_m.tolist(),
+                "quat_wxyz": tb.quat_wxyz.tolist(),
+                "velocity_m_s": tb.velocity_m_s.tolist(),
+                "omega_rad_s": tb.omega_rad_s.tolist(),
+            },
         )
-        self._truth.put(wire.encode(frame))
+        self._truth.put(data)
 
 
 def _rows(a: Array) -> tuple[tuple[float, ...], ...]:

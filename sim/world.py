@@ -812,9 +812,7 @@ class World:
         cfg = self._config
         rows = np.array([self._ph.row[self._robot(r).body_id] for r in ids], dtype=np.intp)
         p, v = self._ph.states(rows)[:2]
-        radius = np.array(
-            [math.hypot(b.radius_m, b.height_m / 2.0) for b in map(self._robot, ids)]
-        )
+        radius = np.array([math.hypot(b.radius_m, b.height_m / 2.0) for b in map(self._robot, ids)])
         n = len(ids)
         if n < 2 or cfg.max_neighbours == 0:
             return NeighbourBatch(ids, p, v, radius, ((),) * n)
