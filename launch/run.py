@@ -110,6 +110,10 @@ log = logging.getLogger("cobot.run")
 # ---------------------------------------------------------------------------
 
 
+#: Start-up allowed per robot (its agent process) beyond ``RunOptions.start_timeout_s``, s.
+START_S_PER_ROBOT = 6.0
+
+
 def scenario_path(path: str | Path) -> Path:
     """``examples/swap10``, ``examples/swap10.py`` and ``examples/swap10.toml`` all name
     the scenario file ``examples/swap10.toml``."""
@@ -153,6 +157,11 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
     scenario = load_scenario(path)
     if scenario.uses_fleet:
         check_tasks(scenario, path)
+    # One agent process per robot: on 2 loaded cores 50 of them took 190 s to start
+    # (imports, describe), so the start-up wait grows with the fleet.
+    start_s = START_S_PER_ROBOT * len(scenario.robots)
+    if opts.start_timeout_s < start_s:
+        opts = replace(opts, start_timeout_s=start_s)
     duration = opts.duration_s if opts.duration_s is not None else scenario.duration_s
     if opts.keep_alive and opts.duration_s is None and scenario.uses_fleet:
         duration = math.inf  # until Ctrl-C: the fleet serves whoever dispatches to it
@@ -160,8 +169,11 @@ def run_scenario(path: str | Path, options: RunOptions | None = None) -> RunResu
     log_dir = opts.log_dir or Path("out") / "runs" / f"{scenario.name}-{stamp}"
     t0 = time.monotonic()
     keys = wire.Keys()
+    # The start-up's own allowance first (it grows with the fleet, or a test's own).
     wall_timeout = opts.wall_timeout_s or (
-        60.0 + (4.0 if not opts.realtime else 1.5) * duration + 2.0 * len(scenario.robots)
+        opts.start_timeout_s
+        + (4.0 if not opts.realtime else 1.5) * duration
+        + 2.0 * len(scenario.robots)
     )
     with StopSignals(opts.stop_signals) as stops, Supervisor(log_dir) as sup:
         ep, sec, cmds = _start_router(sup, scenario, path, opts, Path(log_dir), duration)
@@ -355,6 +367,23 @@ def _follow_routes(
         time.sleep(0.02)
 
 
+def robots_touching(scenario: Scenario, events: list[dict[str, object]]) -> list[str]:
+    """The robot pairs that touched (``contact`` events between two robots), as
+    ``"a-b at 1.23 s"``, in a scenario whose goals are all flights (goto): there
+    two robots have no business touching, and the safety filter is meant to keep
+    them apart. Scenarios with coupling goals may touch on the way to a latch."""
+    if any(g.kind != "goto" for r in scenario.robots for g in r.goals):
+        return []
+    ids = {r.id for r in scenario.robots}
+    out = []
+    for e in events:
+        bodies, t = e["bodies"], e["time_s"]
+        if e["kind"] == "contact" and isinstance(bodies, list) and isinstance(t, float):
+            if len(bodies) == 2 and set(bodies) <= ids:
+                out.append(f"{bodies[0]}-{bodies[1]} at {t:.2f} s")
+    return out
+
+
 def _routes_result(
     scenario: Scenario,
     director: Director,
@@ -379,6 +408,9 @@ def _routes_result(
             if not g.reached
         ]
         ok, reason = False, f"{reason}; goals missed: {', '.join(missed)}"
+    touched = robots_touching(scenario, director.events)
+    if touched:
+        ok, reason = False, f"{reason}; robots touched: {', '.join(touched)}"
     return RunResult(
         scenario.name,
         ok,
