@@ -820,6 +820,56 @@ def _mv(j: list[float], x: tuple[float, ...] | list[float]) -> tuple[float, floa
     )
 
 
+def _identification_sample(
+    idn: IdentificationState, v: list[float], w: list[float], dt: float
+) -> tuple[float, ...]:
+    """The step's raw sample (12,): acceleration (3,) m/s^2 and the force applied
+    before (3,) N, then the torque left after ``J dw/dt + w x J w`` (3,) N m and the
+    world force before (3,) N, by differencing the previous values (``idn.previous``)
+    over ``dt`` s."""
+    p = idn.previous
+    jf = idn.inertia_kg_m2.ravel().tolist()
+    w0 = p[3:6]
+    jdw = _mv(jf, [(w[0] - w0[0]) / dt, (w[1] - w0[1]) / dt, (w[2] - w0[2]) / dt])
+    jw0 = _mv(jf, w0)
+    gyro = (
+        w0[1] * jw0[2] - w0[2] * jw0[1],
+        w0[2] * jw0[0] - w0[0] * jw0[2],
+        w0[0] * jw0[1] - w0[1] * jw0[0],
+    )
+    return (
+        (v[0] - p[0]) / dt,
+        (v[1] - p[1]) / dt,
+        (v[2] - p[2]) / dt,
+        *p[6:9],
+        p[12] - jdw[0] - gyro[0],
+        p[13] - jdw[1] - gyro[1],
+        p[14] - jdw[2] - gyro[2],
+        *p[9:12],
+    )
+
+
+def _com_estimate(
+    info: tuple[float, ...], vec: tuple[float, ...], w_0: float, max_offset_m: float
+) -> Array:
+    """The centre of mass (3,) m solving ``(info + w_0 I) c = vec`` (``info``: the
+    upper triangle, row by row), clipped to ``max_offset_m`` from the origin."""
+    # symmetric positive definite: by the adjugate
+    a11, a12, a13 = info[0] + w_0, info[1], info[2]
+    a22, a23, a33 = info[3] + w_0, info[4], info[5] + w_0
+    c11, c12, c13 = a22 * a33 - a23 * a23, a13 * a23 - a12 * a33, a12 * a23 - a13 * a22
+    c22, c23, c33 = a11 * a33 - a13 * a13, a12 * a13 - a11 * a23, a11 * a22 - a12 * a12
+    det = a11 * c11 + a12 * c12 + a13 * c13
+    cx = (c11 * vec[0] + c12 * vec[1] + c13 * vec[2]) / det
+    cy = (c12 * vec[0] + c22 * vec[1] + c23 * vec[2]) / det
+    cz = (c13 * vec[0] + c23 * vec[1] + c33 * vec[2]) / det
+    n = math.sqrt(cx * cx + cy * cy + cz * cz)
+    if n > max_offset_m:
+        k = max_offset_m / n
+        cx, cy, cz = cx * k, cy * k, cz * k
+    return np.array([cx, cy, cz])
+
+
 def _identify(
     zx: Array,
     zr: Array,
@@ -849,26 +899,7 @@ def _identify(
             _attitude_gains(params, j_hat),
         )
         return _state(zx, zr, integral.mass_scale, integral.com_m, idn)
-    p = idn.previous
-    jf = idn.inertia_kg_m2.ravel().tolist()
-    w0 = p[3:6]
-    jdw = _mv(jf, [(w[0] - w0[0]) / dt, (w[1] - w0[1]) / dt, (w[2] - w0[2]) / dt])
-    jw0 = _mv(jf, w0)
-    gyro = (
-        w0[1] * jw0[2] - w0[2] * jw0[1],
-        w0[2] * jw0[0] - w0[0] * jw0[2],
-        w0[0] * jw0[1] - w0[1] * jw0[0],
-    )
-    sample = (
-        (v[0] - p[0]) / dt,
-        (v[1] - p[1]) / dt,
-        (v[2] - p[2]) / dt,
-        *p[6:9],
-        p[12] - jdw[0] - gyro[0],
-        p[13] - jdw[1] - gyro[1],
-        p[14] - jdw[2] - gyro[2],
-        *p[9:12],
-    )
+    sample = _identification_sample(idn, v, w, dt)
     al = dt / (params.identification_time_s + dt)  # backward Euler: stable for any dt
     filt = tuple(f + al * (x - f) for f, x in zip(idn.filtered, sample, strict=True))
     ad = ref.acceleration_m_s2
@@ -911,20 +942,7 @@ def _identify(
     b = (num + w_0 / m_nom) / (den + w_0)  # 1 / m_hat
     lo, hi = params.mass_scale_bounds
     scale = hi if b * m_nom * hi <= 1.0 else max(lo, 1.0 / (b * m_nom))
-    # (info + w_0 I) c = vec: symmetric positive definite, by the adjugate
-    a11, a12, a13 = info[0] + w_0, info[1], info[2]
-    a22, a23, a33 = info[3] + w_0, info[4], info[5] + w_0
-    c11, c12, c13 = a22 * a33 - a23 * a23, a13 * a23 - a12 * a33, a12 * a23 - a13 * a22
-    c22, c23, c33 = a11 * a33 - a13 * a13, a12 * a13 - a11 * a23, a11 * a22 - a12 * a12
-    det = a11 * c11 + a12 * c12 + a13 * c13
-    cx = (c11 * vec[0] + c12 * vec[1] + c13 * vec[2]) / det
-    cy = (c12 * vec[0] + c22 * vec[1] + c23 * vec[2]) / det
-    cz = (c13 * vec[0] + c23 * vec[1] + c33 * vec[2]) / det
-    n = math.sqrt(cx * cx + cy * cy + cz * cz)
-    if n > params.max_com_offset_m:
-        k = params.max_com_offset_m / n
-        cx, cy, cz = cx * k, cy * k, cz * k
-    com = np.array([cx, cy, cz])
+    com = _com_estimate(info, vec, w_0, params.max_com_offset_m)
     j_hat = _inertia(params, scale, com)
     idn = IdentificationState(now, filt, num, den, info, vec, j_hat, _attitude_gains(params, j_hat))
     return _state(zx, zr, scale, com, idn)
