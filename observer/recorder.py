@@ -170,6 +170,28 @@ def compact_rrd(path: str | Path) -> tuple[int, int]:
     return before, p.stat().st_size
 
 
+def _colour(kind: str, colour: Sequence[int] | None, n_robots: int) -> tuple[int, ...]:
+    """A body's RGBA: ``colour`` (RGB or RGBA 0..255) or its kind's (robots cycle the
+    palette by how many robots came before)."""
+    if colour is None:
+        return _PALETTE[n_robots % len(_PALETTE)] if kind == "robot" else _KIND_COLOUR[kind]
+    c = [int(v) for v in colour]
+    if len(c) not in (3, 4) or not all(0 <= v <= 255 for v in c):
+        raise ValueError(f"colour must be 3 or 4 integers in 0..255, got {colour!r}")
+    return tuple(c + [255] * (4 - len(c)))
+
+
+def _rotor_basis(vehicle: Vehicle | None, arrow_m_per_n: float) -> Array:
+    """Each rotor's arrow per unit command (N, 3), m: its axis times ``K1`` times
+    ``arrow_m_per_n`` ((0, 3) without rotors)."""
+    rotors = vehicle.rotors if vehicle is not None else ()
+    if not rotors:
+        return np.zeros((0, 3))
+    axes = np.array([r.axis for r in rotors])
+    k1 = np.array([r.k1_n for r in rotors])
+    return axes * (k1 * arrow_m_per_n)[:, None]
+
+
 # ---------------------------------------------------------------------------
 # The recorder
 # ---------------------------------------------------------------------------
@@ -317,22 +339,11 @@ class FleetRecorder:
                 raise ValueError(f"vehicle must be a cobot.vehicle.Vehicle, got {type(vehicle)}")
             t_ns = to_ns(t_s, "add_body")
             n_robots = sum(b.kind == "robot" for b in self._bodies.values())
-            if colour is None:
-                rgba = _PALETTE[n_robots % len(_PALETTE)] if kind == "robot" else _KIND_COLOUR[kind]
-            else:
-                c = [int(v) for v in colour]
-                if len(c) not in (3, 4) or not all(0 <= v <= 255 for v in c):
-                    raise ValueError(f"colour must be 3 or 4 integers in 0..255, got {colour!r}")
-                rgba = tuple(c + [255] * (4 - len(c)))
+            rgba = _colour(kind, colour, n_robots)
             path = f"world/{BODY_KINDS[kind]}/{body_id}"
 
             rotors = vehicle.rotors if vehicle is not None else ()
-            if rotors:
-                axes = np.array([r.axis for r in rotors])
-                k1 = np.array([r.k1_n for r in rotors])
-                basis = axes * (k1 * self.params.thrust_arrow_m_per_n)[:, None]
-            else:
-                basis = np.zeros((0, 3))
+            basis = _rotor_basis(vehicle, self.params.thrust_arrow_m_per_n)
             do_trail = kind != "dock" if trail is None else bool(trail)
             body = Body(
                 body_id,
