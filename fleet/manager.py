@@ -73,7 +73,6 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import replace
 from typing import Any
 
 import zenoh
@@ -81,17 +80,18 @@ import zenoh
 from cobot import net, wire
 from cobot.errors import UsageError
 from cobot.service import Service, Shell, counters, serve
+from fleet.answers import Answers, refuse
 from fleet.auction import Auctioneer, Award, Note, summary
 from fleet.availability import idle, roster_entry, rotor_fault, unavailable
 from fleet.charging import ChargeParams
 from fleet.execution import Execution, Executor, Phase, PutBack, StepFailed, robots_of, step_robot
 from fleet.keepalive import Caretaker, KeepAlive, baseline, nearest_first
-from fleet.ledger import Ledger, LedgerError, RequestIdConflict
+from fleet.ledger import Ledger, LedgerError
 from fleet.link import FleetLink, Robots, ZenohLink, declare_inbox, reason_of
 from fleet.options import FleetOptions, RobotInfo, Roster
 from fleet.plan import Picture
 from fleet.presence import Presence
-from fleet.tasks import IN_FLIGHT, TERMINAL, TaskError, validate
+from fleet.tasks import IN_FLIGHT, TERMINAL
 from fleet.world_view import (
     MOTION_MAX_DT_S,
     MOTION_MIN_DT_S,
@@ -130,8 +130,9 @@ class FleetManager:
     """The fleet manager on ``session``: declares its queryable, subscriptions and
     token, and runs the dispatcher in :meth:`run` until ``stop`` is set.
 
-    A thin wiring of its rooms: the :class:`~fleet.world_view.WorldView`, the
-    :class:`~fleet.auction.Auctioneer` and the :class:`~fleet.execution.Executor`,
+    A thin wiring of its rooms: the :class:`~fleet.answers.Answers` to queries, the
+    :class:`~fleet.world_view.WorldView`, the :class:`~fleet.auction.Auctioneer` and
+    the :class:`~fleet.execution.Executor`,
     all talking through one :class:`~fleet.link.FleetLink`. It keeps the task
     states (the ledger), the roster, the cleanups and what is available.
 
@@ -214,6 +215,10 @@ class FleetManager:
         self._cleanup: list[tuple[str, str | None, str | None, str | None]] = []
         self.presence = Presence(self.roster, o.lost_after_s, o.named_wait_s, monotonic)
         self._notes: dict[str, str] = {}  # task -> why it is still queued
+        self.answers = Answers(
+            keys, ledger, self.world, self.counters, clock, self._notes, self._submitted,
+            self.cancel, self.robots,
+        )  # fmt: skip
         self._next_auction: dict[str, float] = {}
         self._battery_care_due = 0.0
         self._started_wall = monotonic()
@@ -302,74 +307,22 @@ class FleetManager:
     # ------------------------------------------------------------------ queries
 
     def on_query(self, key: str, msg: wire.Message) -> wire.Message:
-        m = self.keys.parse(key)
-        if m.topic == "fleet_submit":
-            if not isinstance(msg, wire.FleetSubmit):
-                return self._refuse(f"{key} takes a fleet_submit message, got {msg.TYPE}")
-            return self.submit(msg)
-        if not isinstance(msg, wire.FleetQuery):
-            return self._refuse(f"{key} takes a fleet_query message, got {msg.TYPE}")
-        if m.topic == "fleet_list":
-            return self.list_tasks(msg)
-        if m.topic == "fleet_task":
-            return self.get_task(m.id or "")
-        if m.topic == "fleet_cancel":
-            return self.cancel(m.id or "", msg.reason or "cancelled by request")
-        if m.topic == "fleet_robots":
-            return self.robots()
-        return self._refuse(f"{key}: nothing to query here")
-
-    @staticmethod
-    def _refuse(reason: str, errors: tuple[str, ...] = ()) -> wire.FleetReply:
-        return wire.FleetReply(ok=False, reason=reason[: wire.MAX_STR_LEN], errors=errors)
+        return self.answers.on_query(key, msg)
 
     def submit(self, req: wire.FleetSubmit) -> wire.FleetReply:
         """Validate, store (committed), publish, then acknowledge a submission."""
-        facts = self.world.facts()
-        if req.task.kind == "transport":  # which payloads nobody can carry (cached)
-            facts = replace(facts, too_heavy=self.world.too_heavy())
-        try:
-            body = validate(req.task, facts)
-        except TaskError as exc:
-            self.counters["rejected"] += 1
-            return self._refuse("invalid task", tuple(e[: wire.MAX_STR_LEN] for e in exc.errors))
-        try:
-            task, created, ev = self.ledger.submit(
-                body, self.clock(), req.request_id, sim_time_s=self.world.sim_time_s
-            )
-        except RequestIdConflict as exc:
-            self.counters["rejected"] += 1
-            return self._refuse(str(exc), (str(exc),))
-        if created:
-            self.counters["submitted"] += 1
-            self._publish(ev)
-            self.wake()
-        else:
-            self.counters["duplicates"] += 1
-        return wire.FleetReply(ok=True, task_id=task.task_id, created=created, task=task)
+        return self.answers.submit(req)
 
-    def _with_note(self, t: wire.FleetTask) -> wire.FleetTask:
-        note = self._notes.get(t.task_id)
-        return t if note is None or t.state != "queued" else wire.replace(t, reason=note)
-
-    def get_task(self, task_id: str) -> wire.FleetReply:
-        t = self.ledger.get(task_id)
-        if t is None:
-            return self._refuse(f"unknown task {task_id!r}")
-        return wire.FleetReply(ok=True, task_id=task_id, task=self._with_note(t))
-
-    def list_tasks(self, q: wire.FleetQuery) -> wire.FleetList:
-        tasks, total = self.ledger.list(q.states, q.robot_id, q.kind, q.limit)
-        return wire.FleetList(
-            tasks=tuple(wire.replace(self._with_note(t), history=()) for t in tasks), total=total
-        )
+    def _submitted(self, ev: wire.FleetEvent | None) -> None:
+        self._publish(ev)
+        self.wake()
 
     def cancel(self, task_id: str, reason: str) -> wire.FleetReply:
         """Cancel a task (committed before the reply); the robot is told by the dispatcher."""
         with self._mu:
             t = self.ledger.get(task_id)
             if t is None:
-                return self._refuse(f"unknown task {task_id!r}")
+                return refuse(f"unknown task {task_id!r}")
             if t.state in TERMINAL:
                 return wire.FleetReply(
                     ok=False, reason=f"task {task_id} is {t.state} already", task_id=task_id, task=t
