@@ -147,6 +147,65 @@ class Diagnosis:
     null_fit_ratio: float
 
 
+def _healthy_residuals(
+    velocity_m_s: Array,
+    omega_rad_s: Array,
+    applied: Array,
+    col_f: Array,
+    col_m: Array,
+    gyro: Array,
+) -> Array:
+    """The measured velocities and rates (K, 6) less the healthy model's increments
+    cumulated over the samples before each (``col_f`` (K, 3, N), ``col_m`` (3, N)
+    per unit command, ``gyro`` (K, 3) the gyroscopic rate change), with the offsets
+    ``v_0, omega_0`` fitted (mean removed); not weighted."""
+    k = velocity_m_s.shape[0]
+    step = np.empty((k, 6))
+    step[:, :3] = np.einsum("kin,kn->ki", col_f, applied)
+    step[:, 3:] = applied @ col_m.T - gyro
+    pred = np.zeros((k, 6))
+    np.cumsum(step[:-1], axis=0, out=pred[1:])
+    resid = np.hstack([velocity_m_s, omega_rad_s]) - pred
+    resid -= resid.mean(axis=0)  # the offsets v_0, omega_0 fitted
+    return resid
+
+
+def _fault_bases(applied: Array, col_f: Array, col_m: Array, weights: Array) -> tuple[Array, Array]:
+    """Per rotor, the bases (K, 6, N) of ``alpha`` (its command history) and of
+    ``beta`` (a unit command), mean removed and weighted like the residuals."""
+    k, n = applied.shape
+    g = np.zeros((k, 6, n))
+    e = np.zeros((k, 6, n))
+    np.cumsum(col_f[:-1] * applied[:-1, None, :], axis=0, out=g[1:, :3])
+    np.cumsum(col_f[:-1], axis=0, out=e[1:, :3])
+    g[1:, 3:] = np.cumsum(applied[:-1], axis=0)[:, None, :] * col_m
+    e[1:, 3:] = np.arange(1, k)[:, None, None] * col_m
+    g -= g.mean(axis=0)
+    e -= e.mean(axis=0)
+    g *= weights[:, None]
+    e *= weights[:, None]
+    return g, e
+
+
+def _fit_every_rotor(g: Array, e: Array, resid: Array) -> tuple[Array, Array, Array]:
+    """``alpha``, ``beta`` (N,) of every rotor's least-squares fit of ``resid`` (K, 6)
+    on its bases, and each fit's gain ``RSS_0 - RSS_i`` (N,): the 2 x 2 normal
+    equations of every rotor at once, solved in closed form."""
+    gg = np.einsum("kcn,kcn->n", g, g)
+    ee = np.einsum("kcn,kcn->n", e, e)
+    ge = np.einsum("kcn,kcn->n", g, e)
+    gr = np.einsum("kcn,kc->n", g, resid)
+    er = np.einsum("kcn,kc->n", e, resid)
+    det = gg * ee - ge * ge
+    scale = np.maximum(gg * ee, 1e-300)
+    ok = det > 1e-9 * scale  # else the two bases are collinear (a constant command)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        alpha = np.where(ok, (ee * gr - ge * er) / np.where(ok, det, 1.0), 0.0)
+        beta_1 = er / np.maximum(ee, 1e-300)  # beta alone when alpha cannot be told apart
+        beta = np.where(ok, (gg * er - ge * gr) / np.where(ok, det, 1.0), beta_1)
+    return alpha, beta, alpha * gr + beta * er
+
+
 def diagnose(
     dt_s: float,
     velocity_m_s: Array,
@@ -191,28 +250,11 @@ def diagnose(
     # each rotor's force column in the world at every sample, per unit command
     col_f = np.einsum("kij,jn->kin", rotation, a[:3]) * (dt_s / mass_kg)  # (K, 3, N)
     col_m = (inv_j @ a[3:]) * dt_s  # (3, N): body rate change per unit command
-    # predicted increments of the healthy model, cumulated over the samples before k
     gyro = np.cross(omega_rad_s, omega_rad_s @ inertia_kg_m2.T) @ inv_j.T * dt_s
-    step = np.empty((k, 6))
-    step[:, :3] = np.einsum("kin,kn->ki", col_f, applied)
-    step[:, 3:] = applied @ col_m.T - gyro
-    pred = np.zeros((k, 6))
-    np.cumsum(step[:-1], axis=0, out=pred[1:])
-    resid = np.hstack([velocity_m_s, omega_rad_s]) - pred
-    resid -= resid.mean(axis=0)  # the offsets v_0, omega_0 fitted
+    resid = _healthy_residuals(velocity_m_s, omega_rad_s, applied, col_f, col_m, gyro)
     resid *= weights
     dof0 = max(6 * k - 6, 1)
-    # per rotor: the basis of alpha (its command history) and of beta (a unit command)
-    g = np.zeros((k, 6, n))
-    e = np.zeros((k, 6, n))
-    np.cumsum(col_f[:-1] * applied[:-1, None, :], axis=0, out=g[1:, :3])
-    np.cumsum(col_f[:-1], axis=0, out=e[1:, :3])
-    g[1:, 3:] = np.cumsum(applied[:-1], axis=0)[:, None, :] * col_m
-    e[1:, 3:] = np.arange(1, k)[:, None, None] * col_m
-    g -= g.mean(axis=0)
-    e -= e.mean(axis=0)
-    g *= weights[:, None]
-    e *= weights[:, None]
+    g, e = _fault_bases(applied, col_f, col_m, weights)
     corrections: dict[int, float] = {}
     if exclude:  # the known-failed rotors' outputs, refitted jointly first
         b_ex = e[:, :, list(exclude)].reshape(6 * k, len(exclude))
@@ -220,20 +262,7 @@ def diagnose(
         corrections = {i: float(c) for i, c in zip(exclude, c_ex, strict=True)}
         resid = resid - (b_ex @ c_ex).reshape(k, 6)
     rss0 = float(np.sum(resid * resid))
-    # the 2 x 2 normal equations of every rotor at once, solved in closed form
-    gg = np.einsum("kcn,kcn->n", g, g)
-    ee = np.einsum("kcn,kcn->n", e, e)
-    ge = np.einsum("kcn,kcn->n", g, e)
-    gr = np.einsum("kcn,kc->n", g, resid)
-    er = np.einsum("kcn,kc->n", e, resid)
-    det = gg * ee - ge * ge
-    scale = np.maximum(gg * ee, 1e-300)
-    ok = det > 1e-9 * scale  # else the two bases are collinear (a constant command)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        alpha = np.where(ok, (ee * gr - ge * er) / np.where(ok, det, 1.0), 0.0)
-        beta_1 = er / np.maximum(ee, 1e-300)  # beta alone when alpha cannot be told apart
-        beta = np.where(ok, (gg * er - ge * gr) / np.where(ok, det, 1.0), beta_1)
-    gain = alpha * gr + beta * er  # RSS_0 - RSS_i of the least-squares fit
+    alpha, beta, gain = _fit_every_rotor(g, e, resid)
     peak = np.max(np.abs(alpha[None, :] * applied + beta[None, :]), axis=0) if k else np.zeros(n)
     out = tuple(
         RotorHypothesis(
