@@ -4,17 +4,6 @@ subscriptions (the same a user's own code would make).
 Example::
 
     from cobot import net, wire
-from cobot.task_queries import FleetError, TaskNotFound, TaskQueries
-
-__all__ = [
-    "TERMINAL",
-    "EventStream",
-    "FleetClient",
-    "FleetError",
-    "TaskNotFound",
-    "TaskRejected",
-    "body_of",
-]
     from fleet.client import FleetClient
 
     with net.open_session(net.NetConfig()) as session:
