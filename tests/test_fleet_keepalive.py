@@ -113,10 +113,11 @@ class Clock:
         return self.t
 
 
-@pytest.fixture
-def day(tmp_path):
+def _fleet(tmp_path, text: str, docks: tuple[str, ...]):
+    """A manager on the scenario ``text`` with a :class:`MovingLink`; its robots and
+    ``docks`` present. Yields (manager, link, clock, keys)."""
     scn = tmp_path / "scn.toml"
-    scn.write_text(SCENARIO)
+    scn.write_text(text)
     world = picture_from_scenario(scn)
     link = MovingLink({r: b.position_m for r, b in world.picture.bodies.items()})
     ledger = Ledger(tmp_path / "fleet.db")
@@ -132,15 +133,21 @@ def day(tmp_path):
         link=link,
         monotonic=clock,
     )
-    m.robot_token("r1", True)
-    m.robot_token("r2", True)
-    m.dock_token("dock1", True)
+    for r in sorted(link.pos):
+        m.robot_token(r, True)
+    for d in docks:
+        m.dock_token(d, True)
     yield m, link, clock, keys
     m.close()
     ledger.close()
 
 
-def status(m, keys, rid, link, *, soc, mode="idle", goal="none", task=None, seq=None):
+@pytest.fixture
+def day(tmp_path):
+    yield from _fleet(tmp_path, SCENARIO, ("dock1",))
+
+
+def status(m, keys, rid, link, *, soc, mode="idle", goal="none", task=None, seq=None, blocked=None):
     m.on_status(
         keys.status(rid),
         wire.Status(
@@ -151,18 +158,21 @@ def status(m, keys, rid, link, *, soc, mode="idle", goal="none", task=None, seq=
             task_id=task,
             goal_seq=link.seq[rid] if seq is None else seq,
             goal_state=goal,
+            blocked=blocked,
         ),
     )
 
 
-def dock_status(m, link):
+def dock_status(m, link, dock="dock1", port=(-3.0, -2.0, -0.70), occupants=()):
+    held = link.holders.get(dock)
     m.on_dock_status(
-        m.keys.dock_status("dock1"),
+        m.keys.dock_status(dock),
         wire.DockStatus(
-            dock_id="dock1",
-            state="free" if link.holder is None else "reserved",
-            reserved_by=link.holder,
-            port_position_m=(-3.0, -2.0, -0.70),
+            dock_id=dock,
+            state="occupied" if occupants else ("free" if held is None else "reserved"),
+            reserved_by=held,
+            occupants=tuple(occupants),
+            port_position_m=port,
             port_axis=(0.0, 0.0, 1.0),
             time_s=link.time_s,
             power_on=True,
@@ -322,99 +332,38 @@ def test_a_leg_blocked_by_an_idle_robot_has_the_blocker_moved_once_per_diagnosis
 
 
 # two docks; r2 holds a client task (busy: not moved aside) right above dock1's port
-TWO_DOCKS = """
-name = "keepalive-two-docks"
-[world]
-module_min_m = [-4.0, -3.5, -1.0]
-module_max_m = [4.0, 3.5, 2.5]
-battery_capacity_wh = 2.0
-[[docks]]
-id = "dock1"
-port_position_m = [-3.0, -2.0, -0.70]
-port_axis = [0.0, 0.0, 1.0]
-rated_power_w = 200.0
-[[docks]]
+TWO_DOCKS = SCENARIO.replace(
+    '[[robots]]\nid = "r1"\nposition_m = [2.0, 1.0, 1.0]',
+    """[[docks]]
 id = "dock2"
 port_position_m = [3.0, 2.0, -0.70]
 port_axis = [0.0, 0.0, 1.0]
 rated_power_w = 200.0
 [[robots]]
 id = "r1"
-position_m = [-2.0, -0.5, 1.0]
-[[robots]]
-id = "r2"
-position_m = [-3.0, -2.0, 0.2]
-"""
+position_m = [-2.0, -0.5, 1.0]""",
+)
+assert TWO_DOCKS.count("[[docks]]") == 2
 
 
 @pytest.fixture
 def two(tmp_path):
-    scn = tmp_path / "two.toml"
-    scn.write_text(TWO_DOCKS)
-    world = picture_from_scenario(scn)
-    link = MovingLink({r: b.position_m for r, b in world.picture.bodies.items()})
-    ledger = Ledger(tmp_path / "fleet.db")
-    clock = Clock()
-    keys = wire.Keys("keepalive2")
-    m = FleetManager(
-        None,
-        keys,
-        ledger,
-        world,
-        FleetOptions(reconcile_grace_s=0.0, describe_every_s=0.1, charge_below_soc=0.1),
-        clock=clock,
-        link=link,
-        monotonic=clock,
-    )
-    for r in ("r1", "r2"):
-        m.robot_token(r, True)
-    for d in ("dock1", "dock2"):
-        m.dock_token(d, True)
-    yield m, link, clock, keys
-    m.close()
-    ledger.close()
+    yield from _fleet(tmp_path, TWO_DOCKS, ("dock1", "dock2"))
 
 
 def docks_round(m, link, clock, dt=1.1, occupants=None):
     clock.t += dt
     link.time_s += dt
     for d, port in (("dock1", (-3.0, -2.0, -0.70)), ("dock2", (3.0, 2.0, -0.70))):
-        held = link.holders.get(d)
-        occ = tuple((occupants or {}).get(d, ()))
-        m.on_dock_status(
-            m.keys.dock_status(d),
-            wire.DockStatus(
-                dock_id=d,
-                state="occupied" if occ else ("free" if held is None else "reserved"),
-                reserved_by=held,
-                occupants=occ,
-                port_position_m=port,
-                port_axis=(0.0, 0.0, 1.0),
-                time_s=link.time_s,
-                power_on=True,
-                rated_power_w=200.0,
-                link_efficiency=0.95,
-            ),
-        )
+        dock_status(m, link, d, port, (occupants or {}).get(d, ()))
     m.tick()
 
 
 def blocked_status(m, keys, link, rid, tid, body, since_s, *, mode="goto", soc=0.9):
-    m.on_status(
-        keys.status(rid),
-        wire.Status(
-            robot_id=rid,
-            time_s=link.time_s,
-            mode=mode,
-            battery_soc=soc,
-            task_id=tid,
-            goal_seq=link.seq[rid],
-            goal_state="active",
-            blocked=wire.Blocked(
-                kind="robot", body_id=body, distance_m=0.61, constraint="pair", since_s=since_s
-            ),
-        ),
+    blocked = wire.Blocked(
+        kind="robot", body_id=body, distance_m=0.61, constraint="pair", since_s=since_s
     )
+    status(m, keys, rid, link, soc=soc, mode=mode, goal="active", task=tid, blocked=blocked)
 
 
 def hold_r2(m, keys, link, clock):
@@ -448,19 +397,10 @@ def test_a_charge_whose_dock_approach_a_robot_that_does_not_move_blocks_goes_to_
     assert (ex.step.op, ex.dock_id, link.holders["dock1"]) == ("dock", "dock1", "r1")
     # no progress for 30 s with nothing named (the docking's own align or confirm): the
     # agent's attempts and the leg's limit decide, the fleet does not send it elsewhere
-    m.on_status(
-        keys.status("r1"),
-        wire.Status(
-            robot_id="r1",
-            time_s=link.time_s + 30.0,
-            mode="docking",
-            battery_soc=0.22,
-            task_id=charge.task_id,
-            goal_seq=link.seq["r1"],
-            goal_state="active",
-            blocked=wire.Blocked(kind="unknown", distance_m=0.0, since_s=link.time_s),
-        ),
-    )
+    stalled = wire.Blocked(kind="unknown", distance_m=0.0, since_s=link.time_s)
+    link.time_s += 30.0
+    status(m, keys, "r1", link, soc=0.22, mode="docking", goal="active", task=charge.task_id,
+           blocked=stalled)  # fmt: skip
     status(m, keys, "r2", link, soc=0.9, goal="active", task=hold)
     docks_round(m, link, clock)
     assert m._exec[charge.task_id].dock_id == "dock1" and m.counters["redirected"] == 0
