@@ -106,7 +106,9 @@ log = logging.getLogger("cobot.run")
 
 
 #: Start-up allowed per robot (its agent process) beyond ``RunOptions.start_timeout_s``, s.
-START_S_PER_ROBOT = 6.0
+#: Generous: the wait ends as soon as every agent answers (or one exits), and on 2
+#: cores at load 30-40 ten niced agents were not up after 95 s (swap10), 50 took 190 s.
+START_S_PER_ROBOT = 15.0
 
 
 def scenario_path(path: str | Path) -> Path:
