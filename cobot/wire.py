@@ -1385,7 +1385,15 @@ HEALTH = ("ok", "degraded", "fault")
 #: What a body is; docks are held fixed in the module.
 MEMBER_KINDS = ("robot", "payload", "dock")
 STACK_ROLES = ("none", "leader", "member")
-WORLD_OPS = ("spawn_robot", "spawn_payload", "spawn_dock", "remove", "describe", "uncouple")
+WORLD_OPS = (
+    "spawn_robot",
+    "spawn_payload",
+    "spawn_dock",
+    "remove",
+    "describe",
+    "uncouple",
+    "arm",
+)
 BODY_KINDS = ("robot", "payload", "dock", "crew")
 TASK_OPS = ("goto", "hold", "cancel", "bid", "assign", "dock", "undock", "arm")
 #: Dock station states (see :class:`DockStatus`).
@@ -1719,6 +1727,9 @@ class BodyInfo(Struct, kw_only=True):
     battery_soc: Fraction | None = None
     mass_declared: bool = True
     armed_ports: PortIds = ()
+    # the body's twist (world frame; omega in the body frame), None from an older sim
+    velocity_m_s: Vec3 | None = None
+    omega_rad_s: Vec3 | None = None
 
 
 @message
@@ -1730,7 +1741,9 @@ class WorldRequest(Message, tag="world_request", kw_only=True):
     ``body_id``, ``vehicle`` and a pose; ``remove`` needs ``body_id``;
     ``describe`` lists every body (or only ``body_id``); ``uncouple`` separates
     ``body_id`` from ``other_id`` (from every body coupled to it when None),
-    pushing the two apart at ``separation_m_s`` along the port axis.
+    pushing the two apart at ``separation_m_s`` along the port axis; ``arm``
+    arms (``armed``) or disarms the free ``ports`` of ``body_id``, a robot without
+    an agent (a hulk's passive latches, for its recovery; a live robot arms its own).
     """
 
     op: WorldOp
@@ -1744,9 +1757,11 @@ class WorldRequest(Message, tag="world_request", kw_only=True):
     separation_m_s: Fraction = 0.0  # uncouple: relative speed apart
     mass_declared: bool = True  # spawn_payload: controllers may know its mass
     requester: Id | None = None  # who asks (logged, named in events)
+    ports: PortIds = ()  # arm: the ports (none: every free port)
+    armed: bool = True  # arm: arm them (False: disarm)
 
     def validate(self) -> None:
-        if self.op.startswith("spawn_") or self.op in ("remove", "uncouple"):
+        if self.op.startswith("spawn_") or self.op in ("remove", "uncouple", "arm"):
             if self.body_id is None:
                 raise WireError(f"op {self.op} needs body_id")
         if self.op.startswith("spawn_"):
@@ -1849,6 +1864,8 @@ class TaskRequest(Message, tag="task_request", kw_only=True):
     approach_speed_m_s: Positive | None = None  # dock: last leg
     retries: Retries | None = None  # dock: attempts after the first
     separation_m_s: Fraction | None = None  # undock: push apart
+    # dock, for a stack's leader: the member whose ``port`` docks (default: itself)
+    port_of: Id | None = None
 
     def validate(self) -> None:
         if self.op == "goto" and (self.position_m is None or self.quat_wxyz is None):
@@ -2022,7 +2039,7 @@ class DockReply(Message, tag="dock_reply", kw_only=True):
 
 #: What a fleet task can be. The wire carries any lower-case word as the kind so
 #: that :func:`fleet.tasks.validate` can name an unknown one with the others.
-FLEET_TASK_KINDS = ("telepresence", "transport", "goto", "dock", "undock", "hold")
+FLEET_TASK_KINDS = ("telepresence", "transport", "goto", "dock", "undock", "hold", "recover")
 #: A fleet task's life: queued -> assigned -> active -> done | failed | cancelled
 #: (assigned or active go back to queued when their robot vanishes).
 FLEET_TASK_STATES = ("queued", "assigned", "active", "done", "failed", "cancelled")

@@ -72,9 +72,10 @@ def unavailable(
     freed = freed_at_s >= info.status_wall_s
     if st.stack_role == "member" and not freed:
         return f"stacked in {st.stack_id} (member)"
-    if kind == "transport":
-        # its ports must be free to grasp (or to stack): the coupling graph when
-        # a simulator described it (fresh after the payload was freed), else Status
+    if kind in ("transport", "recover"):
+        # its ports must be free to grasp, to stack or to dock to a hulk: the coupling
+        # graph when a simulator described it (fresh after the payload was freed), else
+        # Status
         held = picture.coupled_to(robot_id) if picture.links_known else ()
         if held or (not picture.links_known and st.stack_role != "none" and not freed):
             return f"coupled to {', '.join(held) or st.stack_id}"

@@ -404,7 +404,9 @@ class Executor:
             return self.limits.leg_limit_s(t.rid, here, to, extra_s=DOCKING_EXTRA_S)
         return None
 
-    def _goal_reply(self, rid: str, req: wire.TaskRequest, what: str) -> wire.TaskReply:
+    def goal_reply(self, rid: str, req: wire.TaskRequest, what: str) -> wire.TaskReply:
+        """Ask ``rid`` for a goal; its accepting reply. Raises StepFailed (refused) or
+        Retry (no answer)."""
         rep = self.robots.ask(rid, req)
         if isinstance(rep, wire.TaskReply):
             if rep.ok:
@@ -450,10 +452,10 @@ class Executor:
             max_speed_m_s=t.step.max_speed_m_s,
             hold_s=hold_s,
         )
-        return self._goal_reply(t.rid, req, t.ex.label())
+        return self.goal_reply(t.rid, req, t.ex.label())
 
     def _send_hold(self, t: _Turn) -> None:
-        rep = self._goal_reply(t.rid, wire.TaskRequest(op="hold", task_id=t.tid), t.ex.label())
+        rep = self.goal_reply(t.rid, wire.TaskRequest(op="hold", task_id=t.tid), t.ex.label())
         t.sent(rep, Phase.TIME)
         if not t.step.duration_s:
             t.next_step()
@@ -480,7 +482,7 @@ class Executor:
     def _send_dock(self, t: _Turn) -> None:
         step, rid, ex = t.step, t.rid, t.ex
         target = step.target_id or ""
-        if self.world.already_docked(rid, target, t.st):
+        if self.world.already_docked(step.port_of or rid, target, t.st):
             # e.g. re-sent after a restart: the robot docked while we were away
             self.counters["dock_already"] += 1
             log.info("task %s: %s: %s is coupled to %s already", t.tid, ex.label(), rid, target)
@@ -493,9 +495,10 @@ class Executor:
             target_id=step.target_id,
             target_port=step.target_port,
             port=step.port,
+            port_of=step.port_of,
         )
         try:
-            rep = self._goal_reply(rid, req, ex.label())
+            rep = self.goal_reply(rid, req, ex.label())
         except StepFailed as exc:
             if "already coupled" in str(exc):  # the robot says it is: it docked
                 self.counters["dock_already"] += 1

@@ -168,6 +168,8 @@ class KeepAlive:
     levels: dict[str, EnergyState] = field(default_factory=dict)
     claims: dict[str, str] = field(default_factory=dict)  # robot -> spot id
     stranded: set[str] = field(default_factory=set)
+    #: hulks' centres (robot id -> m, world): no parking spot next to one (fleet.recovery)
+    obstacles_m: dict[str, tuple[float, float, float]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         scn = self.scenario
@@ -305,7 +307,7 @@ class KeepAlive:
             orders.append(GotoOrder(m.robot_id, m.spot, f"in {m.dock_id}'s approach", m.dock_id))
         if work_waiting:
             return tuple(orders)
-        others = {v.robot_id: v.position_m for v in views if v.present}
+        others = {v.robot_id: v.position_m for v in views if v.present} | self.obstacles_m
         for v in idle:
             if v.robot_id in moved or self._parked_or_going(v, self.claims.get(v.robot_id)):
                 continue
@@ -355,7 +357,7 @@ class KeepAlive:
         """A free spot for blocker ``v`` at least two envelopes from where it is (it
         must move; claimed for it), or None."""
         claimed = {s: r for r, s in self.claims.items() if r != v.robot_id}
-        others = {o.robot_id: o.position_m for o in views if o.present}
+        others = {o.robot_id: o.position_m for o in views if o.present} | self.obstacles_m
         away = 2.0 * self.envelope_m
         spots = [s for s in self.spots if math.dist(s.position_m, v.position_m) >= away]
         pick = choose_spot(

@@ -91,6 +91,7 @@ from fleet.link import FleetLink, Robots, ZenohLink, declare_inbox, reason_of
 from fleet.options import FleetOptions, RobotInfo, Roster
 from fleet.plan import Picture
 from fleet.presence import Presence
+from fleet.recovery import Recovery
 from fleet.tasks import IN_FLIGHT, TERMINAL, TaskError, validate
 from fleet.world_view import (
     MOTION_MAX_DT_S,
@@ -210,6 +211,10 @@ class FleetManager:
         self.caretaker = Caretaker(
             keep, self, monotonic, self.counters, o.charge_below_soc, o.charge_to_soc
         )
+        # hulks (issue 17): the fleet's own recover tasks and their primitives
+        self.recovery = Recovery(self, monotonic, self.counters)
+        keep.on_stranded = self.recovery.note
+        self.executor.SEND.update(self.recovery.handlers(self.executor))
         # (task, robot to tell to cancel it, dock to release, its owner): done by the dispatcher
         self._cleanup: list[tuple[str, str | None, str | None, str | None]] = []
         self.presence = Presence(self.roster, o.lost_after_s, o.named_wait_s, monotonic)
@@ -539,6 +544,7 @@ class FleetManager:
         for tid in list(self._exec):
             self._follow(tid, grace)
         if grace:
+            self.recovery.tick()
             self._battery_care()
             # a task put back just now: its robots hear "drop it" before it is re-auctioned
             # (they may win it again, under the same task id)
@@ -582,6 +588,10 @@ class FleetManager:
             charge_task=lambda: self.open_charge_task(robot_id),
             energy=self.caretaker.keep.no_work(robot_id),
         )
+
+    def stranded(self, robot_id: str) -> bool:
+        """Its battery is empty and it is not on a dock (a hulk: :mod:`fleet.recovery`)."""
+        return self._stranded(robot_id)
 
     def _stranded(self, robot_id: str) -> bool:
         """Its battery is empty and it is not on a dock: it cannot fly anywhere."""
@@ -643,6 +653,8 @@ class FleetManager:
                 return
             freed = got
             ids = self.roster.ids()  # a pair may be needed: the named robot and another
+        elif task.kind == "recover":
+            ids = self.recovery.candidates(task, self.roster.ids())
         else:
             ids = (named,) if named is not None else self.roster.ids()
         if named is not None and (overdue := self._named_overdue(task.task_id, named)):

@@ -136,6 +136,10 @@ class Picture:
     docks: Mapping[str, DockState] = field(default_factory=dict)
     links: tuple[wire.CouplingLink, ...] = ()
     links_known: bool = False
+    #: robots that are hulks (no agent, or an empty battery away from a dock) and the
+    #: docks whose approach one of them reaches into (no robot is sent there)
+    hulks: frozenset[str] = frozenset()
+    blocked_docks: frozenset[str] = frozenset()
 
     def robot(self, robot_id: str) -> BodyState:
         """The robot (a default-sized one at the module's centre if never seen)."""
@@ -516,7 +520,11 @@ def dock_usable(dock: DockState, robot_id: str) -> bool:
 def nearest_dock(picture: Picture, robot_id: str, from_m: ArrayLike) -> DockState | None:
     """The nearest usable dock from ``from_m`` (ties by id), or None."""
     p = np.asarray(from_m, dtype=float)
-    usable = [d for d in picture.docks.values() if dock_usable(d, robot_id)]
+    usable = [
+        d
+        for d in picture.docks.values()
+        if dock_usable(d, robot_id) and d.dock_id not in picture.blocked_docks
+    ]
     if not usable:
         return None
     return min(
@@ -557,6 +565,7 @@ class Step:
     max_speed_m_s: float | None = None
     robot_id: str | None = None
     port: str | None = None
+    port_of: str | None = None  # dock: the stack member whose ``port`` docks (a towed hulk)
 
     def to_json(self) -> dict[str, object]:
         return {
@@ -616,6 +625,19 @@ def steps_for(body: wire.FleetTaskBody, dock_id: str | None = None) -> list[Step
         return steps
     if k == "undock":
         return [Step("undock"), Step("release")]
+    if k == "recover":
+        # fleet.recovery's primitives: arm the hulk's latches, reserve the dock nearest
+        # it, dock to it, tow it onto the dock by its free port, let go, free the dock
+        h = body.target_id
+        d = dock_id or body.dock_id or "nearest"
+        return [
+            Step("hulk_arm", target_id=h),
+            Step("hulk_reserve", target_id=d),
+            Step("dock", target_id=h),
+            Step("tow", target_id=h),
+            Step("undock", target_id=h),
+            Step("release"),
+        ]
     raise ValueError(f"kind: {k!r} has no steps")
 
 
@@ -873,6 +895,8 @@ def route_for(
             )
     elif k == "undock":
         dwell = UNDOCK_S
+    elif k == "recover":
+        _recover_route(r, picture, robot, body, port)
     n = len(r.points)
     return wire.TaskSpec(
         task_id=task_id,
@@ -891,6 +915,38 @@ def route_for(
         leg_hold_s=tuple(r.hold) if n else None,
         docks_m=dock_approach_points(picture, robot) or None,
         target_id=body.target_id,
+    )
+
+
+def _recover_route(
+    r: _Route, picture: Picture, robot: BodyState, body: wire.FleetTaskBody, port: Port
+) -> None:
+    """A recovery's route as a bid counts it: to the hulk's nearest port (standoff,
+    last leg), then the tow with the hulk as load to the dock nearest the hulk (its
+    standoff, last leg, letting go)."""
+    hulk = picture.bodies.get(body.target_id or "")
+    if hulk is None:
+        return
+    here = np.asarray(robot.position_m, dtype=float)
+    hp = np.asarray(hulk.position_m, dtype=float)
+    away = here - hp
+    n = away / (np.linalg.norm(away) or 1.0)
+    reach = hulk.height_m / 2 + robot.height_m / 2
+    r.add(tuple(map(float, hp + n * (reach + DOCK_STANDOFF_M))), hold=DOCK_ALIGN_S)  # type: ignore[arg-type]
+    r.add(tuple(map(float, hp + n * reach)), speed=DOCK_APPROACH_SPEED_M_S, hold=DOCK_CONFIRM_S)  # type: ignore[arg-type]
+    d = picture.docks.get(body.dock_id or "") or nearest_dock(picture, robot.body_id, hp)
+    if d is None:
+        return
+    # the hulk's rotors do nothing: a point load of its mass (its inertia and the
+    # shifted centre of mass are the agent's, flying the stack)
+    load = hulk.mass_kg if hulk.mass_kg is not None else vehicle_of(hulk).mass.mass_kg
+    gap = DOCK_STANDOFF_M + hulk.height_m
+    r.add(mate_pose(d.port_position_m, d.port_axis, port, gap)[0], load=load, hold=DOCK_ALIGN_S)
+    r.add(
+        mate_pose(d.port_position_m, d.port_axis, port, hulk.height_m)[0],
+        speed=DOCK_APPROACH_SPEED_M_S,
+        load=load,
+        hold=DOCK_CONFIRM_S + UNDOCK_S,
     )
 
 

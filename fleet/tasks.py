@@ -20,6 +20,8 @@ Kinds (:data:`KINDS`) and the fields each uses:
                   optional ``charge_to_soc`` (stay docked until charged, then undock)
 ``undock``        ``robot_id`` (required: the robot to undock)
 ``hold``          optional ``duration_s`` (hold where it is this long; 0: just stop)
+``recover``       ``target_id`` (a robot's hulk), optional ``dock_id``: the fleet's own
+                  (:mod:`fleet.recovery`): a live robot tows the hulk onto a dock
 ================  ====================================================================
 
 Every kind may name its robot (``robot_id``), a speed cap (``max_speed_m_s``)
@@ -72,6 +74,7 @@ USES: dict[str, frozenset[str]] = {
     "dock": frozenset(("dock_id", "charge_to_soc")),
     "undock": frozenset(),
     "hold": frozenset(("duration_s",)),
+    "recover": frozenset(("target_id", "dock_id")),
 }
 
 
@@ -214,6 +217,15 @@ def validate(body: wire.FleetTaskBody, world: WorldFacts) -> wire.FleetTaskBody:
             errors.append("robot_id: an undock task names its robot")
     elif kind == "hold":
         _check_nonneg(errors, "duration_s", body.duration_s, False)
+    elif kind == "recover":
+        h = body.target_id
+        if h is None or h not in world.robots:
+            errors.append(f"target_id: a recovery names the robot to recover, not {h!r}")
+        elif h == body.robot_id:
+            errors.append(f"target_id: the robot {h!r} cannot recover itself")
+        d = body.dock_id
+        if d is not None and d != NEAREST and d not in world.docks:
+            errors.append(f"dock_id: unknown dock {d!r}")
     if errors:
         raise TaskError(errors)
     return body

@@ -194,6 +194,14 @@ class WorldView:
         with self._lock:
             return self._facts
 
+    def set_hulks(self, hulks: frozenset[str], blocked_docks: frozenset[str]) -> None:
+        """The hulks and the docks whose approach they block (:mod:`fleet.recovery`),
+        kept in the picture (a describe keeps them)."""
+        with self._lock:
+            p = self._picture
+            if p.hulks != hulks or p.blocked_docks != blocked_docks:
+                self._picture = replace(p, hulks=hulks, blocked_docks=blocked_docks)
+
     def too_heavy(self) -> frozenset[str]:
         return plan.too_heavy(self.picture(), self.rule)
 

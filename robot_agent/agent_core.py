@@ -97,6 +97,7 @@ class Job:
     target_port: str | None = None
     target_kind: str = "robot"
     own_port: str | None = None
+    port_of: str | None = None  # the stack member whose port docks (None: this robot)
     params: DockingParams | None = None
     # undock
     other_id: str | None = None
@@ -205,11 +206,14 @@ WorkItem = Refresh | PrepareDock | Uncouple | ArmRemote
 
 @dataclass(frozen=True)
 class PrepResult:
-    """A :class:`PrepareDock`'s answer: the target pose, or why there is none."""
+    """A :class:`PrepareDock`'s answer: the target pose, or why there is none; a
+    moving target's velocity (world, m/s) and the sim time of the pose."""
 
     ident: int
     target: PortPose | None
     fault: str | None
+    velocity_m_s: tuple[float, float, float] | None = None
+    time_s: float | None = None
 
 
 @dataclass(frozen=True)

@@ -68,10 +68,13 @@ from robot_agent.control import (
 from robot_agent.estimator import EstimatorParams, StateEstimator
 from robot_agent.safety import SafetyParams, SafetyResult, safe_acceleration_floats, wall_limits
 from robot_agent.trajectory import (
+    MovingTrajectory,
     Trajectory,
+    TrajectoryLimits,
     limits_from_vehicle,
     plan,
     plan_hold,
+    plan_moving,
     reference_from_state,
 )
 
@@ -83,7 +86,13 @@ ControllerKind = Literal["paper", "robust"]
 
 @dataclass(frozen=True)
 class Goal:
-    """A pose to reach and hold (world frame)."""
+    """A pose to reach and hold (world frame).
+
+    A goal with ``velocity_m_s`` moves: it is at ``position_m`` at sim time
+    ``epoch_s`` and at ``position_m + v (t - epoch_s)`` at ``t`` (a docking standoff
+    on a drifting target); the autopilot plans it relative to a frame moving at
+    ``v`` and, once there, flies along at ``v`` (the target's velocity matched).
+    """
 
     position_m: tuple[float, float, float]
     quat_wxyz: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
@@ -93,8 +102,26 @@ class Goal:
     hold_s: float = 0.5
     not_before_s: float = 0.0
     task_id: str | None = None
+    velocity_m_s: tuple[float, float, float] | None = None
+    epoch_s: float = 0.0
+
+    def position_at(self, t_s: float) -> tuple[float, float, float]:
+        """Where the goal is at sim time ``t_s`` (a fixed goal: ``position_m``), m."""
+        u = self.velocity_m_s
+        if u is None:
+            return self.position_m
+        d = t_s - self.epoch_s
+        p = self.position_m
+        return (p[0] + u[0] * d, p[1] + u[1] * d, p[2] + u[2] * d)
 
     def __post_init__(self) -> None:
+        if self.velocity_m_s is not None:
+            u = tuple(map(float, self.velocity_m_s))
+            if len(u) != 3 or not all(map(math.isfinite, u)) or not math.isfinite(self.epoch_s):
+                raise ValueError(
+                    f"goal velocity_m_s must be 3 finite numbers and epoch_s finite, got "
+                    f"{self.velocity_m_s!r} at {self.epoch_s!r}"
+                )
         p = np.asarray(self.position_m, dtype=float)
         q = np.asarray(self.quat_wxyz, dtype=float)
         if p.shape != (3,) or not np.all(np.isfinite(p)):
@@ -297,7 +324,7 @@ class Autopilot:
             radius_m = envelope_radius_m(vehicle)
         self.radius_m = float(radius_m)
         self._tracker = _GoalTracker()
-        self._trajectory: Trajectory | None = None
+        self._trajectory: Trajectory | MovingTrajectory | None = None
         self._hold_goal: Goal | None = None
         self._settle_until_s: float | None = None  # see AutopilotParams.initial_hold_settle_s
         self._integral = IntegralState.zero()
@@ -590,7 +617,7 @@ class Autopilot:
             # that body moves as the adapted model (m_hat, c_hat) predicts.
             self._last_achieved = nominal_equivalent_wrench(achieved, self._integral, self.robust)
         if self._tracker.goal is not None:
-            pe, ae = self._errors(est.position_m.tolist(), rot, self._tracker.goal)
+            pe, ae = self._errors(est.position_m.tolist(), rot, self._tracker.goal, t_s)
         else:  # the hold is of the centre of mass
             pe, ae = self._errors(pos, rot, self._hold_goal)
         self._update_reached(t_s, pe, ae)
@@ -665,8 +692,7 @@ class Autopilot:
             self._plan_hold(start, t_s)
             g = tr.goal
             if g is not None:
-                limits = self.limits.with_max_speed(g.max_speed_m_s)
-                self._trajectory = plan(start, self._goal_point(g), g.quat_wxyz, limits, t_s)
+                self._trajectory = self._plan_goal(start, g, t_s)
                 self._hold_goal = None
         ready = tr.goal is None or tr.reached
         if ready and tr.queue and t_s >= tr.queue[0].not_before_s:
@@ -678,12 +704,26 @@ class Autopilot:
                 if self._trajectory is not None
                 else reference_from_state(state)
             )
-            limits = self.limits.with_max_speed(goal.max_speed_m_s)
-            self._trajectory = plan(start, self._goal_point(goal), goal.quat_wxyz, limits, t_s)
+            self._trajectory = self._plan_goal(start, goal, t_s)
             seq = tr.seq if tr.retarget else tr.seq + 1
             tr.goal, tr.seq, tr.reached, tr.inside_since_s = goal, seq, False, None
             tr.retarget = False
             self._hold_goal = None
+
+    def _plan_goal(self, start: Reference, goal: Goal, t_s: float) -> Trajectory | MovingTrajectory:
+        """The plan from ``start`` to ``goal`` (a moving goal: in its moving frame)."""
+        limits: TrajectoryLimits = self.limits.with_max_speed(goal.max_speed_m_s)
+        if goal.velocity_m_s is None:
+            return plan(start, self._goal_point(goal), goal.quat_wxyz, limits, t_s)
+        return plan_moving(
+            start,
+            self._goal_point(goal),
+            goal.quat_wxyz,
+            goal.velocity_m_s,
+            goal.epoch_s,
+            limits,
+            t_s,
+        )
 
     def _table_state(self, state: RigidBodyState) -> RigidBodyState:
         """Planar mode: the estimate as the table constrains it: at the body's height
@@ -790,11 +830,14 @@ class Autopilot:
         )
         return out, active, res.min_distance_m
 
-    def _errors(self, pos: V3 | list[float], r: M3, goal: Goal | None) -> tuple[float, float]:
-        """Distance (m) and rotation angle (rad) from the goal, in floats."""
+    def _errors(
+        self, pos: V3 | list[float], r: M3, goal: Goal | None, t_s: float = 0.0
+    ) -> tuple[float, float]:
+        """Distance (m) and rotation angle (rad) from the goal (where it is at ``t_s``),
+        in floats."""
         if goal is None:
             return 0.0, 0.0
-        g = goal.position_m
+        g = goal.position_at(t_s)
         d0, d1, d2 = pos[0] - g[0], pos[1] - g[1], pos[2] - g[2]
         if self.params.plane is not None:
             d2 = 0.0  # on the table: the height is the bearing's, not the controller's

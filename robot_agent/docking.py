@@ -39,6 +39,15 @@ Phases (:class:`Docking`, one :meth:`Docking.step` per control tick):
     target): done; or the attempts ran out (``1 + retries``): the goal failed and
     :attr:`DockingStep.fault` says why; the robot retreats to the standoff pose.
 
+A moving target (a hulk drifting with its motors off, a payload a dead robot let
+go at speed): given the target's velocity (constant: nothing pushes it) and the
+time of its pose, every goal moves with it (:class:`robot_agent.autopilot.Goal`'s
+``velocity_m_s``): the approach is planned in the target's frame, so the robot
+matches the target's velocity at the standoff, and the last leg closes at the
+approach speed *relative* to it. The target's rotation is not followed (a hulk
+whose port turns by more than the coupling cone during the last leg is missed and
+retried from a fresh pose).
+
 Nothing here talks to the network: the agent feeds it the estimate, the
 autopilot's goal state and what the simulator said, and flies the goals it
 returns.
@@ -327,6 +336,8 @@ class Docking:
     t_s : simulation time the task starts, s.
     params : DockingParams
     task_id : carried by every goal (the Status names it).
+    target_velocity_m_s : (3,) the target's velocity (world, m/s), None: at rest.
+    target_time_s : the sim time of ``target``'s pose (default ``t_s``), s.
     """
 
     def __init__(
@@ -339,12 +350,17 @@ class Docking:
         t_s: float,
         params: DockingParams | None = None,
         task_id: str | None = None,
+        target_velocity_m_s: ArrayLike | None = None,
+        target_time_s: float | None = None,
     ) -> None:
         self.params = params or DockingParams()
         self.target_id = target_id
         self.target_port = target_port
         self.own_port = own_port
         self.task_id = task_id
+        self.velocity_m_s: tuple[float, float, float] | None = None
+        self.epoch_s = float(t_s if target_time_s is None else target_time_s)
+        self._set_velocity(target_velocity_m_s)
         self._set_target(target, current_quat_wxyz)
         self.phase = "approach"
         self.attempt = 1
@@ -355,6 +371,22 @@ class Docking:
         self._issued: Goal = self._standoff  # the agent starts with first_goal
         self._near = False  # the robot is (or was, when it failed) close to the target
 
+    def _set_velocity(self, velocity_m_s: ArrayLike | None) -> None:
+        if velocity_m_s is None:
+            self.velocity_m_s = None
+            return
+        u = np.asarray(velocity_m_s, dtype=float).reshape(-1)
+        if u.shape != (3,) or not np.all(np.isfinite(u)):
+            raise ValueError(f"target_velocity_m_s must be 3 finite numbers, got {velocity_m_s!r}")
+        self.velocity_m_s = tuple(map(float, u))  # type: ignore[assignment]
+
+    def standoff_at(self, t_s: float) -> Array:
+        """Where the standoff pose's position is at sim time ``t_s`` (it moves with a
+        moving target), m."""
+        if self.velocity_m_s is None:
+            return self.standoff_position_m
+        return self.standoff_position_m + np.asarray(self.velocity_m_s) * (t_s - self.epoch_s)
+
     def _set_target(self, target: PortPose, current_quat_wxyz: ArrayLike) -> None:
         p = self.params
         self.target = target
@@ -362,7 +394,9 @@ class Docking:
         sp, sq = mating_pose(target, self.own_port, self.rotation, p.standoff_m)
         cp, cq = mating_pose(target, self.own_port, self.rotation, 0.0)
         self.standoff_position_m, self.contact_position_m = sp, cp
-        pose = {"task_id": self.task_id, "hold_s": 0.0}
+        pose: dict[str, object] = {"task_id": self.task_id, "hold_s": 0.0}
+        if self.velocity_m_s is not None:
+            pose.update(velocity_m_s=self.velocity_m_s, epoch_s=self.epoch_s)
         near = {"tolerance_m": p.approach_tolerance_m, "tolerance_rad": p.approach_tolerance_rad}
         spos = tuple(map(float, sp))
         squat = tuple(map(float, sq))
@@ -378,13 +412,22 @@ class Docking:
             **pose,
         )
 
-    def update_target(self, target: PortPose) -> bool:
+    def update_target(
+        self,
+        target: PortPose,
+        velocity_m_s: ArrayLike | None = None,
+        time_s: float | None = None,
+    ) -> bool:
         """A fresher pose of the target port (it may have drifted or turned since the
-        task began): taken while approaching or aligning, when the last leg is still
-        to come (the mating attitude stays the closest to the one chosen); the next
-        :meth:`step` hands the new standoff goal over. Returns whether it was taken."""
+        task began), with its velocity and the time of the pose when it moves: taken
+        while approaching or aligning, when the last leg is still to come (the mating
+        attitude stays the closest to the one chosen); the next :meth:`step` hands the
+        new standoff goal over. Returns whether it was taken."""
         if self.phase not in ("approach", "align", "retry"):
             return False
+        self._set_velocity(velocity_m_s)
+        if time_s is not None:
+            self.epoch_s = float(time_s)
         self._set_target(target, so3.rot_to_quat(self.rotation))
         self._goal = self._standoff
         self._aligned_since_s = None
@@ -433,7 +476,7 @@ class Docking:
 
     def _aligned(self, t_s: float, position_m: Array, rotation: Array) -> bool:
         p = self.params
-        pe = float(np.linalg.norm(position_m - self.standoff_position_m))
+        pe = float(np.linalg.norm(position_m - self.standoff_at(t_s)))
         ae = so3.rotation_angle(self.rotation.T @ rotation)
         if pe <= p.align_tolerance_m and ae <= p.align_tolerance_rad:
             if self._aligned_since_s is None:

@@ -24,7 +24,7 @@ import numpy as np
 from cobot import so3, wire
 from cobot.motion import leg_time_limit_s
 from cobot.scenario import ModuleBox
-from cobot.vehicle import Vehicle
+from cobot.vehicle import Port, Vehicle
 from robot_agent.agent_core import (
     DEFAULT_SEPARATION_M_S,
     MAX_QUEUED_GOALS,
@@ -61,7 +61,7 @@ from robot_agent.docking import (
     default_target_port,
     port_pose,
 )
-from robot_agent.stack import StackModel
+from robot_agent.stack import StackModel, relative_pose
 
 log = logging.getLogger("cobot.agent")
 
@@ -487,13 +487,14 @@ class TaskDesk:
                 return self._refuse(req, "dock: the robot's own pose is not known yet, try again")
             try:
                 tport, target, oport = self._dock_ports(req, body, own_p, own_q, busy_t, c)
+                port = self._docking_port(req, oport, c, world)
             except ValueError as exc:
                 return self._refuse(req, str(exc))
             docking = Docking(
                 tid,
                 tport,
                 target,
-                self.vehicle.port(oport),
+                port,
                 own_q,
                 f.snap.time_s,
                 params,
@@ -513,6 +514,7 @@ class TaskDesk:
                 target_port=tport,
                 target_kind=body.kind,
                 own_port=oport,
+                port_of=req.port_of if req.port_of != self.robot_id else None,
                 params=params,
             )
             self.job = job
@@ -543,6 +545,10 @@ class TaskDesk:
             target = port_pose(body.position_m, body.quat_wxyz, tv.port(tport))
         except KeyError as exc:
             raise ValueError(f"target_port: {exc.args[0]}") from None
+        if req.port_of not in (None, self.robot_id):
+            if req.port is None:
+                raise ValueError("port: name the port of the member (port_of) that docks")
+            return tport, target, req.port
         busy_own = own_ports_in(c, self.robot_id)
         oport = req.port or choose_own_port(self.vehicle, target, own_q, body.kind, busy_own)
         if oport in busy_own:
@@ -552,6 +558,31 @@ class TaskDesk:
         except KeyError as exc:
             raise ValueError(f"port: {exc.args[0]}") from None
         return tport, target, oport
+
+    def _docking_port(
+        self, req: wire.TaskRequest, oport: str, c: wire.Coupling | None, world: Any
+    ) -> Port:
+        """The port that docks, in this robot's body frame: its own, or (``port_of``)
+        that of a member of its stack (a hulk it tows onto a dock), through the
+        members' welded relative pose. Raises ValueError naming the field."""
+        member = req.port_of
+        if member in (None, self.robot_id):
+            return self.vehicle.port(oport)
+        if c is None or member not in c.members:
+            raise ValueError(f"port_of: {member!r} is not in this robot's stack")
+        mb = world.bodies.get(member)
+        if mb is None or mb.vehicle is None:
+            raise ValueError(f"port_of: the ports of {member!r} are not described")
+        if oport in world.busy_ports(member):
+            raise ValueError(f"port: {member}/{oport} is coupled already")
+        try:
+            mp = mb.vehicle.port(oport)
+        except KeyError as exc:
+            raise ValueError(f"port: {exc.args[0]}") from None
+        t, r = relative_pose(c, self.robot_id, member)
+        pos = t + r @ np.asarray(mp.position_m, dtype=float)
+        axis = r @ np.asarray(mp.axis, dtype=float)
+        return Port(mp.name, tuple(map(float, pos)), tuple(map(float, axis)))  # type: ignore[arg-type]
 
     # ----------------------------------------------------------- jobs (under the lock)
 
@@ -573,7 +604,9 @@ class TaskDesk:
             if job is None or job.ident != r.ident or job.docking is None:
                 continue
             if job.ready:  # a fresher pose before a last leg
-                if r.target is not None and job.docking.update_target(r.target):
+                if r.target is not None and job.docking.update_target(
+                    r.target, r.velocity_m_s, r.time_s
+                ):
                     log.info("dock %s/%s: target pose refreshed", job.target_id, job.target_port)
                 continue
             if r.target is None:
@@ -591,6 +624,8 @@ class TaskDesk:
                 self.flight.snap.time_s,
                 d.params,  # with the approach limit planned at the start
                 job.task_id,
+                target_velocity_m_s=r.velocity_m_s,
+                target_time_s=r.time_s,
             )
             job.ready = True
             ap.retarget(job.docking.first_goal)
@@ -673,7 +708,8 @@ class TaskDesk:
         ports = set(self.armed) | set(own_ports_in(self.flight.coupling, self.robot_id))
         if job is not None and job.kind == "dock" and job.docking is not None:
             if job.docking.phase in ("final", "confirm", "docked") and job.own_port:
-                ports.add(job.own_port)
+                if job.port_of is None:  # a member's port (a hulk's) is armed by the world
+                    ports.add(job.own_port)
         return tuple(sorted(ports))[:8]
 
     def reported(self, goal_state: str, seq: int) -> tuple[str, int]:

@@ -651,6 +651,113 @@ class Trajectory:
         return x, v, a, r, w, wd
 
 
+@dataclass(frozen=True)
+class MovingTrajectory:
+    """A :class:`Trajectory` planned in a frame that moves at a constant velocity
+    (a goal that drifts with its target, e.g. a docking standoff on a hulk): the
+    reference is the inner one plus the frame's origin ``v (t - epoch_s)``, its
+    velocity plus ``v``. Past its end it holds the moving point at velocity ``v``:
+    the target's velocity is matched.
+
+    ``inner`` : the plan relative to the frame; ``velocity_m_s`` (3,) world, m/s;
+    ``epoch_s`` : the sim time at which the frame's origin is the world's, s.
+    """
+
+    inner: Trajectory
+    velocity_m_s: V3
+    epoch_s: float
+
+    @property
+    def start_time_s(self) -> float:
+        return self.inner.start_time_s
+
+    @property
+    def limits(self) -> TrajectoryLimits:
+        return self.inner.limits
+
+    @property
+    def goal_quat_wxyz(self) -> Array:
+        return self.inner.goal_quat_wxyz
+
+    @property
+    def duration_s(self) -> float:
+        return self.inner.duration_s
+
+    @property
+    def end_time_s(self) -> float:
+        return self.inner.end_time_s
+
+    @property
+    def goal_position_m(self) -> Array:
+        """Where the goal is at the plan's end (it moves on at the frame's velocity)."""
+        return self.inner.goal_position_m + np.asarray(self.velocity_m_s) * (
+            self.end_time_s - self.epoch_s
+        )
+
+    def done(self, t_s: float) -> bool:
+        return self.inner.done(t_s)
+
+    def at(self, t_s: float) -> Reference:
+        if not math.isfinite(t_s):
+            raise ValueError(f"time must be finite, got {t_s!r}")
+        x, v, a, r, w, wd = self.at_floats(t_s)
+        return _trusted_reference(
+            np.array(x), np.array(v), np.array(a), np.array(r), np.array(w), np.array(wd)
+        )
+
+    def at_floats(self, t_s: float) -> tuple[V3, V3, V3, M3, V3, V3]:
+        x, v, a, r, w, wd = self.inner.at_floats(t_s)
+        u0, u1, u2 = self.velocity_m_s
+        d = t_s - self.epoch_s
+        return (
+            (x[0] + u0 * d, x[1] + u1 * d, x[2] + u2 * d),
+            (v[0] + u0, v[1] + u1, v[2] + u2),
+            a,
+            r,
+            w,
+            wd,
+        )
+
+
+def plan_moving(
+    start: Reference,
+    goal_position_m: ArrayLike,
+    goal_quat_wxyz: ArrayLike | None,
+    velocity_m_s: ArrayLike,
+    epoch_s: float,
+    limits: TrajectoryLimits,
+    start_time_s: float = 0.0,
+) -> MovingTrajectory:
+    """Plan to a goal that moves at a constant velocity: rest-to-rest *relative to a
+    frame moving with it*, so the reference arrives with the goal's velocity.
+
+    Parameters
+    ----------
+    start : the current reference (world frame).
+    goal_position_m : (3,) where the goal is at ``epoch_s``, m.
+    goal_quat_wxyz : (4,) the goal attitude (None: keep the start's).
+    velocity_m_s : (3,) the goal's constant velocity, world frame, m/s.
+    epoch_s : the sim time of ``goal_position_m``, s.
+    limits : the limits of the motion relative to the frame (an inertial frame: the
+        same accelerations; the speed cap is the speed relative to the goal).
+    start_time_s : the sim time the plan starts, s.
+    """
+    u = _vec3(velocity_m_s, "velocity_m_s")
+    if not math.isfinite(epoch_s):
+        raise ValueError(f"epoch_s must be finite, got {epoch_s!r}")
+    origin = u * (float(start_time_s) - float(epoch_s))
+    rel = Reference(
+        start.position_m - origin,
+        start.velocity_m_s - u,
+        start.acceleration_m_s2,
+        start.rotation,
+        start.omega_rad_s,
+        start.omega_dot_rad_s2,
+    )
+    inner = plan(rel, goal_position_m, goal_quat_wxyz, limits, start_time_s)
+    return MovingTrajectory(inner, tuple(map(float, u)), float(epoch_s))  # type: ignore[arg-type]
+
+
 def reference_from_state(state: RigidBodyState) -> Reference:
     """A reference equal to a measured state (zero acceleration): where to plan from
     when a robot first takes a goal."""

@@ -42,6 +42,9 @@ from robot_agent.estimator import EstimatorParams
 log = logging.getLogger("cobot.agent")
 
 _NONE: tuple[list[PrepResult], list[UncoupleResult]] = ([], [])  # never appended to
+#: Below this speed (m/s) a dock target counts as at rest (describe's truth: a held
+#: robot's jitter, rounding).
+MOVING_M_S = 0.005
 
 
 @dataclass(frozen=True)
@@ -219,6 +222,8 @@ class WorldLink:
         target_id, target_port = item.target_id, item.target_port
         target: PortPose | None = None
         fault: str | None = None
+        velocity: tuple[float, float, float] | None = None
+        time_s: float | None = None
         try:
             req = wire.WorldRequest(op="describe", body_id=target_id, requester=self._robot_id)
             reply = net.request(self._session, self._keys.world(), req, wire.WorldReply, 2.0)
@@ -226,19 +231,39 @@ class WorldLink:
             if not reply.ok or body is None or body.vehicle is None:
                 raise ValueError(reply.reason or f"{target_id!r} is not described")
             target = port_pose(body.position_m, body.quat_wxyz, body.vehicle.port(target_port))
+            u = body.velocity_m_s
+            if u is not None and body.kind != "dock" and math.hypot(*u) > MOVING_M_S:
+                velocity, time_s = u, reply.time_s  # a drifting target: match it
             if item.target_kind == "robot":  # (again before each last leg: idempotent)
-                arm = wire.TaskRequest(
-                    op="arm", port=target_port, armed=True, target_id=self._robot_id
-                )
-                key = self._keys.task(target_id)
-                r = net.request(self._session, key, arm, wire.TaskReply, 2.0)
-                if not r.ok:
-                    raise ValueError(f"{target_id} refused to arm {target_port}: {r.reason}")
+                self._arm_target(body, target_port)
         except (net.NoReplyError, net.RemoteError, wire.WireError, KeyError, ValueError) as exc:
             target = None
             fault = f"dock {target_id}/{target_port}: {exc}"
         with self._lock:
-            self._prep.append(PrepResult(item.ident, target, fault))
+            self._prep.append(PrepResult(item.ident, target, fault, velocity, time_s))
+
+    def _arm_target(self, body: wire.BodyInfo, port: str) -> None:
+        """A robot target arms its port for us (and leaves us out of its safety
+        filter); a hulk (no agent answers) has its latch armed by the world, for its
+        recovery. Raises ValueError if neither is so."""
+        target_id = body.body_id
+        arm = wire.TaskRequest(op="arm", port=port, armed=True, target_id=self._robot_id)
+        try:
+            r = net.request(self._session, self._keys.task(target_id), arm, wire.TaskReply, 1.0)
+        except net.NoReplyError:
+            if port in body.armed_ports:
+                return  # a hulk whose recovery armed its port already
+            req = wire.WorldRequest(
+                op="arm", body_id=target_id, ports=(port,), requester=self._robot_id
+            )
+            w = net.request(self._session, self._keys.world(), req, wire.WorldReply, 2.0)
+            if not w.ok:
+                raise ValueError(
+                    f"{target_id} has no agent and the world did not arm it: {w.reason}"
+                ) from None
+            return
+        if not r.ok:
+            raise ValueError(f"{target_id} refused to arm {port}: {r.reason}")
 
     def _uncouple(self, item: Uncouple) -> None:
         req = wire.WorldRequest(

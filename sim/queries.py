@@ -1,4 +1,4 @@
-"""The simulator's ``sim/world`` queries: spawn, remove, uncouple, describe.
+"""The simulator's ``sim/world`` queries: spawn, remove, uncouple, arm, describe.
 
 :class:`WorldQueries` applies a decoded ``WorldRequest`` to the world it is
 handed and builds the ``WorldReply``; the server decides when (describes at
@@ -33,6 +33,8 @@ class WorldQueries:
     on_change : called after every spawn or remove (also a failed one), so the
         server's bookkeeping follows whatever the world holds.
     stats_json : the server's counters, the ``describe`` reply's reason.
+    has_agent : whether a robot's agent is there (its token): ``arm`` is for robots
+        without one only (a hulk's latches; a live robot arms its own ports).
     """
 
     def __init__(
@@ -42,8 +44,10 @@ class WorldQueries:
         publishers: Publishers,
         on_change: Callable[[], None],
         stats_json: Callable[[], str],
+        has_agent: Callable[[str], bool] = lambda _robot_id: False,
     ) -> None:
         self.world = world
+        self._has_agent = has_agent
         self._noise_std = noise_std
         self._pub = publishers
         self._on_change = on_change
@@ -91,6 +95,8 @@ class WorldQueries:
                 return self.reply(False, f"uncouple: {exc}", body_id=body_id)
             self._pub.world_events(events)
             return self.reply(True, body_id=body_id, links=self.links())
+        if req.op == "arm":
+            return self._arm(req, body_id)
         try:
             if req.op == "spawn_robot":
                 assert req.vehicle is not None
@@ -137,6 +143,28 @@ class WorldQueries:
         self._pub.event(w, "spawned", (body_id,), {"kind": w.kind(body_id)})
         return self.reply(True, body_id=body_id, bodies=self.infos((body_id,)))
 
+    def _arm(self, req: wire.WorldRequest, body_id: str) -> wire.WorldReply:
+        """Arm (or disarm) free ports of a robot without an agent: a hulk's latches,
+        so that a live robot can dock to it and a dock can take it (its recovery)."""
+        w = self.world
+        if body_id not in w.body_ids or w.kind(body_id) != "robot":
+            return self.reply(False, f"arm: {body_id!r} is not a robot of the world")
+        if self._has_agent(body_id):
+            return self.reply(False, f"arm: {body_id} has an agent: ask it (its task key, op arm)")
+        busy = {x.port_a for x in w.links() if x.body_a == body_id}
+        busy |= {x.port_b for x in w.links() if x.body_b == body_id}
+        names = [p.name for p in w.ports(body_id)]
+        unknown = [p for p in req.ports if p not in names]
+        if unknown:
+            return self.reply(False, f"arm: {body_id} has no port {unknown[0]!r} (ports {names})")
+        chosen = set(req.ports or [p for p in names if p not in busy])
+        now = set(w.armed_ports(body_id))
+        try:
+            w.set_armed(body_id, (now | chosen) if req.armed else (now - chosen))
+        except ValueError as exc:
+            return self.reply(False, f"arm: {exc}", body_id=body_id)
+        return self.reply(True, body_id=body_id, bodies=self.infos((body_id,)))
+
     def infos(self, ids: tuple[str, ...]) -> tuple[wire.BodyInfo, ...]:
         """``BodyInfo`` of the bodies (crew members with their sphere; they move on
         their scenario path). A payload whose mass is not declared gets a geometry-only vehicle
@@ -148,6 +176,7 @@ class WorldQueries:
         kinds = {b.body_id: b for b in w.bodies()}
         batch = w.truth_batch(ids)
         p, q = batch.position_m.tolist(), batch.quat_wxyz.tolist()
+        v, om = batch.velocity_m_s.tolist(), batch.omega_rad_s.tolist()
         out = []
         for i, b in enumerate(ids):
             info = kinds[b]
@@ -166,6 +195,8 @@ class WorldQueries:
                     battery_soc=w.battery_soc(b) if info.kind == "robot" else None,
                     mass_declared=info.mass_declared,
                     armed_ports=w.armed_ports(b),
+                    velocity_m_s=tuple(v[i]),
+                    omega_rad_s=tuple(om[i]),
                 )
             )
         return tuple(out)

@@ -315,7 +315,12 @@ class SimServer:
         self._ticks_since_progress = 0
         self.pub = Publishers(session, keys, options.realtime, options.truth_every)
         self.queries = WorldQueries(
-            world, _noise_std(world.config.noise), self.pub, self._sync_robots, self.stats_json
+            world,
+            _noise_std(world.config.noise),
+            self.pub,
+            self._sync_robots,
+            self.stats_json,
+            has_agent=lambda r: r in self.gate.alive(),
         )
         self._sync_robots()
         self._subs = [
@@ -638,7 +643,8 @@ class SimServer:
             had_command &= set(self.world.robot_ids)
             off = {r: "command_timeout" for r in old if r in had_command}
             self._account(commands, off)
-            self._apply_armed(self.gate.held_armed())
+            alive = self.gate.alive()  # a hulk's ports stay as its recovery armed them
+            self._apply_armed({r: a for r, a in self.gate.held_armed().items() if r in alive})
             self._apply_dock_inputs()
             self.pub.world_events(self.world.step(commands))
             self._progress()

@@ -315,6 +315,7 @@ def test_every_primitive_has_a_send_handler_and_every_phase_but_send_a_follow_on
     m = fleet[0]
     ex: Executor = m.executor
     ops = {"goto", "carry", "track", "hold", "reserve", "dock", "charge", "undock", "release"}
+    ops |= {"hulk_arm", "hulk_reserve", "tow"}  # the recovery's own (fleet.recovery)
     assert set(ex.SEND) == ops
     assert set(ex.FOLLOW) == set(Phase) - {Phase.SEND}
 

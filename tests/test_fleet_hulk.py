@@ -1,0 +1,178 @@
+"""A killed robot's hulk, recovered (issue 17), with real processes (``cobot run``:
+router, lockstep sim, a dock station, three agents, the fleet manager, over real
+Zenoh).
+
+r1 flies a slow goto (8 cm/s) and its agent is SIGKILLed while it coasts: its
+body drifts on with its motors off. The fleet puts the goto back (another robot
+flies it) and recovers the hulk with a task of its own: a live robot matches the
+hulk's drift, docks to it, tows it onto the dock by its free port and lets go;
+the hulk charges there (its battery rises, on the world's truth). An agent
+started again for r1 comes up on the dock (charging), and later tasks are done.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+
+import pytest
+from cobot_procs import wait_until
+from conftest import cmdline, descendants, find_child, leftovers
+from test_e2e_runtime import cobot_run, open_client
+from test_fleet_e2e import write
+
+from cobot import net, wire
+from fleet.client import FleetClient
+
+pytestmark = pytest.mark.timeout(600)
+KEYS = wire.Keys()
+DRIFT_M_S = 0.08
+
+SCENARIO = f"""
+name = "fleet-hulk"
+duration_s = 900.0
+seed = 5
+[world]
+control_period_s = 0.02
+battery_capacity_wh = 2.0
+max_charge_w = 150.0
+[[docks]]
+id = "dock1"
+port_position_m = [1.0, -2.0, -0.70]
+port_axis = [0.0, 0.0, 1.0]
+rated_power_w = 200.0
+[[robots]]
+id = "r1"
+position_m = [-2.6, -1.0, 0.3]
+initial_soc = 0.5
+[[robots]]
+id = "r2"
+position_m = [-1.0, 1.8, 1.5]
+[[robots]]
+id = "r3"
+position_m = [2.5, 1.2, 1.5]
+[[tasks]]
+at_s = 0.5
+request_id = "slow-goto"
+kind = "goto"
+position_m = [-0.4, -1.0, 0.3]
+max_speed_m_s = {DRIFT_M_S}
+"""
+
+
+def describe(s, body_id: str | None = None) -> wire.WorldReply:
+    req = wire.WorldRequest(op="describe", body_id=body_id)
+    return net.request(s, KEYS.world(), req, wire.WorldReply, 5.0)
+
+
+def body(reply: wire.WorldReply, body_id: str) -> wire.BodyInfo:
+    return next(b for b in reply.bodies if b.body_id == body_id)
+
+
+def linked(reply: wire.WorldReply, a: str, b: str) -> bool:
+    return any({x.body_a, x.body_b} == {a, b} for x in reply.links)
+
+
+def test_a_killed_robots_hulk_is_towed_to_a_dock_charges_and_later_tasks_are_done(
+    tmp_path, no_orphans
+):
+    path = write(tmp_path, SCENARIO)
+    port = net.free_tcp_port()
+    endpoint = net.tcp_endpoint(port)
+    agent_out = open(tmp_path / "agent-r1-again.log", "wb")  # noqa: SIM115 - closed below
+    again: subprocess.Popen[bytes] | None = None
+    args = ("--port", str(port), "--keep-alive", "--json", str(tmp_path / "r.json"))
+    with cobot_run(tmp_path, path, *args) as p:
+        s = open_client(endpoint)
+        try:
+            fc = FleetClient(s, KEYS)
+            assert fc.wait_ready(90.0)
+
+            def running() -> None:
+                assert p.poll() is None, (tmp_path / "run.out").read_text()
+
+            # r1 (the nearest) flies the slow goto; killed while it coasts along +x
+            def coasting() -> bool:
+                running()
+                r1 = body(describe(s, "r1"), "r1")
+                v = r1.velocity_m_s or (0.0, 0.0, 0.0)
+                return r1.position_m[0] > -2.0 and v[0] > 0.9 * DRIFT_M_S
+
+            assert wait_until(coasting, 240.0)
+            (goto,) = fc.list(kind="goto")
+            assert goto.robot_id == "r1" and goto.state == "active", goto
+            pid = find_child(p.pid, "agent", "r1")
+            assert pid is not None, [cmdline(x) for x in descendants(p.pid)]
+            argv = cmdline(pid)
+            os.kill(pid, signal.SIGKILL)
+            t_kill = describe(s)
+            hulk0 = body(t_kill, "r1")
+            print(f"r1 killed at {t_kill.time_s:.2f} s sim, drifting {hulk0.velocity_m_s} m/s")
+
+            # the fleet recovers the hulk with a task of its own
+            def recovery() -> list[wire.FleetTask]:
+                running()
+                return fc.list(kind="recover")
+
+            assert wait_until(lambda: bool(recovery()), 60.0)
+            (rec,) = recovery()
+            assert rec.source == "recovery" and rec.body.target_id == "r1", rec
+            rec = fc.wait(rec.task_id, timeout_s=420.0)
+            assert rec.state == "done", (rec, fc.get(rec.task_id).history)
+            tower = rec.robot_id
+            assert tower in ("r2", "r3")
+            w = describe(s)
+            print(f"recovered by {tower} at {w.time_s:.2f} s sim: {rec.reason}")
+            # on the world's truth: the hulk on the dock, the tower free of both
+            assert linked(w, "r1", "dock1"), w.links
+            assert not linked(w, tower, "r1") and not linked(w, tower, "dock1"), w.links
+            # its drift was matched: it had moved on by then, not stopped where it died
+            assert math.dist(hulk0.position_m[:2], (-2.0, -1.0)) < 0.5
+            # it charges: the world's battery of r1 rises
+            soc0, t0 = body(w, "r1").battery_soc, w.time_s
+            assert wait_until(lambda: describe(s).time_s > t0 + 3.0, 60.0)
+            w1 = describe(s)
+            soc1 = body(w1, "r1").battery_soc
+            print(f"r1 on dock1: soc {soc0:.4f} -> {soc1:.4f} over {w1.time_s - t0:.1f} s sim")
+            assert soc1 > soc0 + 0.01, (soc0, soc1)
+
+            # the goto r1 had was put back and done by another robot
+            g = fc.wait(goto.task_id, timeout_s=240.0)
+            assert g.state == "done" and g.robot_id != "r1" and g.attempts == 2, g
+
+            # r1's agent again: it comes up coupled to the dock, charging
+            statuses: list[wire.Status] = []
+            sub = s.declare_subscriber(
+                KEYS.status("r1"),
+                net.guarded(lambda k, m: statuses.append(m), wire.Status, net.DropCounter()),
+            )
+            again = subprocess.Popen(argv, stdout=agent_out, stderr=subprocess.STDOUT)
+            assert wait_until(lambda: any(st.mode == "charging" for st in statuses[-5:]), 120.0), [
+                (st.mode, st.stack_role) for st in statuses[-5:]
+            ]
+            sub.undeclare()
+            last = statuses[-1]
+            assert last.stack_id is not None and last.battery_soc is not None
+            assert last.battery_soc > soc0
+
+            # later tasks are done
+            later = [
+                fc.submit(wire.FleetTaskBody(kind="goto", position_m=(-2.0, 1.5, 1.5))),
+                fc.submit(wire.FleetTaskBody(kind="goto", position_m=(2.0, 1.0, 1.0))),
+            ]
+            for tid in later:
+                t = fc.wait(tid, timeout_s=180.0)
+                assert t.state == "done", (t, fc.get(tid).history)
+            p.send_signal(signal.SIGTERM)
+            p.wait(90)
+        finally:
+            if again is not None and again.poll() is None:
+                again.terminate()
+                again.wait(30)
+            agent_out.close()
+            s.close()
+    text = (tmp_path / "logs" / "fleet.log").read_text()
+    assert "robot r1 is a hulk (liveliness token gone)" in text
+    assert leftovers(no_orphans) == []
