@@ -48,6 +48,9 @@ class WorldQueries:
     ) -> None:
         self.world = world
         self._has_agent = has_agent
+        #: robots whose ports an ``arm`` set (hulks): real time keeps them from their
+        #: last motors until their agent is back
+        self.hulk_armed: set[str] = set()
         self._noise_std = noise_std
         self._pub = publishers
         self._on_change = on_change
@@ -163,6 +166,7 @@ class WorldQueries:
             w.set_armed(body_id, (now | chosen) if req.armed else (now - chosen))
         except ValueError as exc:
             return self.reply(False, f"arm: {exc}", body_id=body_id)
+        self.hulk_armed.add(body_id)
         return self.reply(True, body_id=body_id, bodies=self.infos((body_id,)))
 
     def infos(self, ids: tuple[str, ...]) -> tuple[wire.BodyInfo, ...]:

@@ -643,8 +643,11 @@ class SimServer:
             had_command &= set(self.world.robot_ids)
             off = {r: "command_timeout" for r in old if r in had_command}
             self._account(commands, off)
-            alive = self.gate.alive()  # a hulk's ports stay as its recovery armed them
-            self._apply_armed({r: a for r, a in self.gate.held_armed().items() if r in alive})
+            # a hulk's ports stay as its recovery armed them until its agent is back
+            alive, hulks = self.gate.alive(), self.queries.hulk_armed
+            hulks -= alive
+            held = self.gate.held_armed()
+            self._apply_armed({r: a for r, a in held.items() if r not in hulks})
             self._apply_dock_inputs()
             self.pub.world_events(self.world.step(commands))
             self._progress()

@@ -131,3 +131,31 @@ def test_docking_rejects_a_bad_target_velocity():
             0.0,
             target_velocity_m_s=(math.nan, 0, 0),
         )
+
+
+def test_the_world_arms_a_hulks_free_ports_and_describes_every_bodys_twist():
+    """``sim/world`` op ``arm``: a robot without an agent has its free ports armed (all,
+    or those named), a robot whose agent is there is refused (it arms its own), an
+    unknown port is named; ``describe`` carries each body's true velocity."""
+    from cobot import wire
+    from sim.queries import WorldQueries
+
+    world, _target = drifting_payload_world()
+    world.add_robot("r2", space_cobot("r2"), [1.5, 1.5, 1.0])
+    q = WorldQueries(world, (0.0, 0.0, 0.0, 0.0), None, lambda: None, lambda: "{}",
+                     has_agent=lambda r: r == "r2")  # fmt: skip
+    rep = q.apply(wire.WorldRequest(op="arm", body_id="r1", requester="fleet"))
+    assert rep.ok and world.armed_ports("r1") == ("bottom", "top")
+    assert q.hulk_armed == {"r1"}
+    rep = q.apply(wire.WorldRequest(op="arm", body_id="r1", ports=("top",), armed=False))
+    assert rep.ok and world.armed_ports("r1") == ("bottom",)
+    rep = q.apply(wire.WorldRequest(op="arm", body_id="r2"))
+    assert not rep.ok and "has an agent" in rep.reason and world.armed_ports("r2") == ()
+    rep = q.apply(wire.WorldRequest(op="arm", body_id="r1", ports=("side",)))
+    assert not rep.ok and "'side'" in rep.reason
+    rep = q.apply(wire.WorldRequest(op="arm", body_id="p1"))
+    assert not rep.ok and "not a robot" in rep.reason
+    d = q.apply(wire.WorldRequest(op="describe"))
+    vel = {b.body_id: b.velocity_m_s for b in d.bodies}
+    np.testing.assert_allclose(vel["p1"], DRIFT, atol=1e-9)
+    np.testing.assert_allclose(vel["r1"], 0.0, atol=1e-9)

@@ -36,7 +36,7 @@ duration_s = 900.0
 seed = 5
 [world]
 control_period_s = 0.02
-battery_capacity_wh = 2.0
+battery_capacity_wh = 4.0
 max_charge_w = 150.0
 [[docks]]
 id = "dock1"
@@ -90,6 +90,12 @@ def test_a_killed_robots_hulk_is_towed_to_a_dock_charges_and_later_tasks_are_don
             fc = FleetClient(s, KEYS)
             assert fc.wait_ready(90.0)
 
+            events: list[wire.Event] = []
+            ev_sub = s.declare_subscriber(
+                KEYS.events(),
+                net.guarded(lambda k, m: events.append(m), wire.Event, net.DropCounter()),
+            )
+
             def running() -> None:
                 assert p.poll() is None, (tmp_path / "run.out").read_text()
 
@@ -128,8 +134,20 @@ def test_a_killed_robots_hulk_is_towed_to_a_dock_charges_and_later_tasks_are_don
             # on the world's truth: the hulk on the dock, the tower free of both
             assert linked(w, "r1", "dock1"), w.links
             assert not linked(w, tower, "r1") and not linked(w, tower, "dock1"), w.links
-            # its drift was matched: it had moved on by then, not stopped where it died
-            assert math.dist(hulk0.position_m[:2], (-2.0, -1.0)) < 0.5
+            # the hulk drifted at 8 cm/s; the tower met it at its 5 cm/s approach speed
+            # *relative* to it (unmatched: sqrt(0.05^2 + 0.08^2) = 0.094 m/s)
+            ev_sub.undeclare()
+            coupled = {frozenset(e.bodies): e for e in events if e.kind == "coupled"}
+            grab, onto = coupled[frozenset(("r1", tower))], coupled[frozenset(("r1", "dock1"))]
+            drift = math.hypot(*(hulk0.velocity_m_s or (0.0, 0.0, 0.0)))
+            speed = float(grab.detail["relative_speed_m_s"])
+            print(
+                f"hulk drift {drift:.3f} m/s; {tower} coupled to it at {grab.time_s:.1f} s sim, "
+                f"{speed:.3f} m/s relative; r1 onto dock1 at {onto.time_s:.1f} s sim, "
+                f"{float(onto.detail['relative_speed_m_s']):.3f} m/s"
+            )
+            assert drift > 0.9 * DRIFT_M_S and speed < 0.06
+            assert onto.detail["anchored"] and grab.time_s < onto.time_s
             # it charges: the world's battery of r1 rises
             soc0, t0 = body(w, "r1").battery_soc, w.time_s
             assert wait_until(lambda: describe(s).time_s > t0 + 3.0, 60.0)
@@ -138,26 +156,25 @@ def test_a_killed_robots_hulk_is_towed_to_a_dock_charges_and_later_tasks_are_don
             print(f"r1 on dock1: soc {soc0:.4f} -> {soc1:.4f} over {w1.time_s - t0:.1f} s sim")
             assert soc1 > soc0 + 0.01, (soc0, soc1)
 
-            # the goto r1 had was put back and done by another robot
-            g = fc.wait(goto.task_id, timeout_s=240.0)
-            assert g.state == "done" and g.robot_id != "r1" and g.attempts == 2, g
-
-            # r1's agent again: it comes up coupled to the dock, charging
+            # r1's agent again (as the launcher started it): it comes up on the dock
             statuses: list[wire.Status] = []
             sub = s.declare_subscriber(
                 KEYS.status("r1"),
                 net.guarded(lambda k, m: statuses.append(m), wire.Status, net.DropCounter()),
             )
             again = subprocess.Popen(argv, stdout=agent_out, stderr=subprocess.STDOUT)
-            assert wait_until(lambda: any(st.mode == "charging" for st in statuses[-5:]), 120.0), [
-                (st.mode, st.stack_role) for st in statuses[-5:]
-            ]
+            assert wait_until(
+                lambda: any(st.mode in ("charging", "docked") for st in statuses[-5:]), 120.0
+            ), [(st.mode, st.stack_role) for st in statuses[-5:]]
             sub.undeclare()
             last = statuses[-1]
-            assert last.stack_id is not None and last.battery_soc is not None
+            print(
+                f"r1's agent again: mode {last.mode}, stack {last.stack_id}, soc {last.battery_soc}"
+            )
+            assert last.stack_id == "stack-dock1" and last.battery_soc is not None
             assert last.battery_soc > soc0
 
-            # later tasks are done
+            # later tasks are done; and the goto r1 had, put back, by another robot
             later = [
                 fc.submit(wire.FleetTaskBody(kind="goto", position_m=(-2.0, 1.5, 1.5))),
                 fc.submit(wire.FleetTaskBody(kind="goto", position_m=(2.0, 1.0, 1.0))),
@@ -165,9 +182,17 @@ def test_a_killed_robots_hulk_is_towed_to_a_dock_charges_and_later_tasks_are_don
             for tid in later:
                 t = fc.wait(tid, timeout_s=180.0)
                 assert t.state == "done", (t, fc.get(tid).history)
+            g = fc.wait(goto.task_id, timeout_s=240.0)
+            assert g.state == "done" and g.robot_id != "r1" and g.attempts == 2, g
+            tasks = fc.list()
+            print("tasks:", [(t.task_id, t.kind, t.state, t.robot_id) for t in tasks])
+            assert all(t.state == "done" for t in tasks), tasks
             p.send_signal(signal.SIGTERM)
             p.wait(90)
         finally:
+            if p.poll() is None:  # (a failure: stopped as Ctrl-C would, children with it)
+                p.send_signal(signal.SIGTERM)
+                p.wait(90)
             if again is not None and again.poll() is None:
                 again.terminate()
                 again.wait(30)
