@@ -58,10 +58,12 @@ def summary(why: Mapping[str, str]) -> str:
 
 def choose_dock(body: wire.FleetTaskBody, robot_id: str, pic: Picture) -> str | None:
     """The station a dock task of ``robot_id`` goes to: the named one if usable, else
-    the nearest free one with a live station (None: none)."""
+    the nearest free one with a live station (None: none); never one whose approach a
+    hulk blocks (:mod:`fleet.recovery`)."""
     if body.dock_id not in (None, NEAREST):
         d = pic.docks.get(body.dock_id or "")
-        return body.dock_id if d is not None and plan.dock_usable(d, robot_id) else None
+        ok = d is not None and plan.dock_usable(d, robot_id) and d.dock_id not in pic.blocked_docks
+        return body.dock_id if ok else None
     d = plan.nearest_dock(pic, robot_id, pic.robot(robot_id).position_m)
     return None if d is None else d.dock_id
 

@@ -396,12 +396,16 @@ class Executor:
             pay = pic.bodies.get(step.target_id or "") if step.op == "carry" else None
             load = (pay.mass_kg or 0.0) if pay is not None else 0.0
             return self.limits.leg_limit_s(t.rid, here, step.position_m, step.max_speed_m_s, load)
-        if step.op in ("dock", "undock"):
-            d = pic.docks.get(step.target_id or "")
-            b = pic.bodies.get(step.target_id or "")
+        if step.op in ("dock", "undock", "tow"):
+            # a tow (fleet.recovery) docks the stack with its hulk: the hulk's mass is load
+            target = (t.ex.dock_id if step.op == "tow" else step.target_id) or ""
+            d = pic.docks.get(target)
+            b = pic.bodies.get(target)
             to = d.port_position_m if d is not None else (b.position_m if b else here)
-            to = to if step.op == "dock" else here
-            return self.limits.leg_limit_s(t.rid, here, to, extra_s=DOCKING_EXTRA_S)
+            to = to if step.op != "undock" else here
+            hulk = pic.bodies.get(step.target_id or "") if step.op == "tow" else None
+            load = (hulk.mass_kg or 0.0) if hulk is not None else 0.0
+            return self.limits.leg_limit_s(t.rid, here, to, load_kg=load, extra_s=DOCKING_EXTRA_S)
         return None
 
     def goal_reply(self, rid: str, req: wire.TaskRequest, what: str) -> wire.TaskReply:

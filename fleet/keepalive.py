@@ -30,7 +30,7 @@ import logging
 import math
 import threading
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 from cobot import wire
@@ -544,7 +544,12 @@ class Caretaker:
             self.floor()  # else no station to charge at: low robots take no work
         views = self.views()
         if alive and self.keep.docks:
-            snap = self.keep.snapshot(h.world.sim_time_s or 0.0, views, pic.docks)
+            # a dock whose approach a hulk blocks takes no charge until it is towed
+            docks = {
+                k: replace(d, alive=False) if k in pic.blocked_docks else d
+                for k, d in pic.docks.items()
+            }
+            snap = self.keep.snapshot(h.world.sim_time_s or 0.0, views, docks)
             for o in self.keep.care(snap, views):
                 if h.stop.is_set():
                     return

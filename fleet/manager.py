@@ -62,6 +62,10 @@ or whose battery empties, has its task put back (queued, the history says why)
 and re-auctioned; it is told to cancel the task when it comes back, then
 rejoins. A queued task naming a robot that is gone fails after
 ``--named-wait-s``, naming it.
+
+**Hulks** (:mod:`fleet.recovery`). A robot gone with its token, or with an empty
+battery away from a dock, is a hulk: the fleet's own ``recover`` task sends a live
+robot to dock to it (its drift matched), tow it onto a free dock and let go.
 """
 
 from __future__ import annotations

@@ -41,9 +41,11 @@ ones of its own in :meth:`Recovery.handlers` (the executor's ``SEND`` table):
     the robot's reservation ends (the dock is occupied by the hulk).
 
 An agent started again for the hulk's robot comes up coupled to the dock
-(anchored: motors off, mode ``charging``) and rejoins when it is charged and
-undocked. A failed recovery is tried again after :data:`RETRY_AFTER_S`; a queued
-one whose hulk is back (its agent answers, or it is on a dock) is cancelled.
+(anchored: motors off, mode ``charging``); once its battery reaches the fleet's
+``charge_to_soc`` the recovery gives it an ``undock`` task of its own (``source
+= recovery``), and it rejoins the fleet. A failed recovery is tried again after
+:data:`RETRY_AFTER_S`; a queued one whose hulk is back (its agent answers, or it
+is on a dock) is cancelled.
 """
 
 from __future__ import annotations
@@ -129,6 +131,9 @@ class RecoveryHost(Protocol):
     world: Any  # fleet.world_view.WorldView
     ledger: Any
     caretaker: Any
+    options: Any  # fleet.options.FleetOptions
+
+    def task_of(self, robot_id: str) -> str | None: ...
 
     def submit_own(self, body: wire.FleetTaskBody, source: str) -> wire.FleetTask: ...
 
@@ -163,6 +168,7 @@ class Recovery:
         self._refresh_due = 0.0
         self._retry_at: dict[str, float] = {}  # hulk -> no new recovery before (monotonic)
         self._known: dict[str, Hulk] = {}
+        self._undocked: set[str] = set()  # recovered robots given their undock task
 
     # -- which robots are hulks
 
@@ -220,6 +226,30 @@ class Recovery:
         h.world.set_hulks(frozenset(hulks), blocked_docks(pic, hulks))
         h.caretaker.keep.obstacles_m = {r: k.position_m for r, k in hulks.items()}
         self._tasks(hulks, now)
+        self._rejoin()
+
+    def _rejoin(self) -> None:
+        """A recovered robot whose agent is back, docked and charged to the fleet's
+        ``charge_to_soc``, with nothing else to do: its undock task (once)."""
+        h = self.host
+        done = {t.body.target_id for t in h.ledger.list(("done",), kind="recover")[0]}
+        for rid in sorted(r for r in done - self._undocked if r is not None):
+            info = h.roster.get(rid)
+            st = info.status
+            if not info.present or st is None or st.mode not in ("docked", "charging"):
+                continue
+            if st.battery_soc is None or st.battery_soc < h.options.charge_to_soc:
+                continue
+            if h.task_of(rid) is not None or h.presence.is_orphan(rid):
+                continue
+            self._undocked.add(rid)
+            t = h.submit_own(wire.FleetTaskBody(kind="undock", robot_id=rid), SOURCE)
+            log.info(
+                "robot %s recovered and charged (%.2f): undock task %s",
+                rid,
+                st.battery_soc,
+                t.task_id,
+            )
 
     def _tasks(self, hulks: Mapping[str, Hulk], now: float) -> None:
         h = self.host

@@ -344,6 +344,10 @@ class Agent:
         self.inbox = SensorInbox()
         self.neighbours = Neighbours(self.robot_id)
         self.events = EventInbox()
+        # robots whose battery the sim reported empty (their rotors push nothing: a
+        # stack counts them as mass only, and they do not lead it); replaced whole
+        self.empty: frozenset[str] = frozenset()
+        self._reseeded: object = None  # the world cache gone neighbours were re-seeded from
         self.allocations = StackInbox(self.robot_id)
         self.world = WorldLink(
             session,
@@ -517,6 +521,10 @@ class Agent:
         self.neighbours.offer(msg)  # on its own robot's key: net.guarded_keyed
 
     def _on_event(self, key: str, ev: wire.Event) -> None:
+        if ev.kind == "battery_empty":
+            self.empty = self.empty | set(ev.bodies)
+        elif ev.kind in ("charging_started", "battery_full", "removed"):
+            self.empty = self.empty - set(ev.bodies)
         if ev.kind == "removed":
             for b in ev.bodies:
                 self.neighbours.forget(b)
@@ -554,6 +562,7 @@ class Agent:
         self._last_tick = msg.tick
         state = state_from_sensors(msg)
         events = self.events.take()
+        self._reseed_gone()
         try:
             with self.flight.lock:
                 prep, uncoupled = self.world.take_results()
@@ -576,6 +585,13 @@ class Agent:
             self.drops.drop(self.keys.sensors(self.robot_id), f"stack step failed: {exc!r}", exc)
             return
         self._step_flying(msg, state, view, events, deadline)
+
+    def _reseed_gone(self) -> None:
+        """After a new full describe: gone neighbours (hulks) where the world has them."""
+        cache = self.world.cache()
+        if cache is not self._reseeded:
+            self._reseeded = cache
+            self.neighbours.reseed_from(cache)
 
     def _step_flying(
         self,
@@ -801,8 +817,8 @@ class Agent:
         if c is None:  # solo: no liveliness needed (hot path: no locks taken)
             out = self.follower.follow(f, None, frozenset(), frozenset())
         else:
-            alive = self.neighbours.alive() | {self.robot_id}
-            out = self.follower.follow(f, c, alive, self.neighbours.seen())
+            alive = (self.neighbours.alive() | {self.robot_id}) - self.empty
+            out = self.follower.follow(f, c, alive, self.neighbours.seen() | self.empty)
         if out.uncoupled:
             desk.uncoupled()
         elif out.new_stack:

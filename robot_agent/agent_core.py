@@ -153,6 +153,8 @@ class WorldCache:
     bodies: dict[str, wire.BodyInfo] = field(default_factory=dict)
     links: tuple[wire.CouplingLink, ...] = ()
     loaded: bool = False
+    tick: int | None = None  # of the describe
+    time_s: float | None = None
 
     def busy_ports(self, body_id: str) -> tuple[str, ...]:
         """Ports of ``body_id`` that are in a coupling link."""

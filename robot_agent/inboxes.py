@@ -18,7 +18,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from cobot import wire
-from robot_agent.agent_core import ALLOCATION_HISTORY, POLL_S, STATE_HISTORY, Array
+from robot_agent.agent_core import (
+    ALLOCATION_HISTORY,
+    POLL_S,
+    STATE_HISTORY,
+    Array,
+    WorldCache,
+)
+from robot_agent.autopilot import envelope_radius_m
 from robot_agent.stack import leaders_allocation
 
 
@@ -43,7 +50,8 @@ class Neighbours:
     liveliness token has been seen (a state from an id that never had an agent
     is kept but not used). Live ones (token present) are waited for; gone ones
     (token withdrawn) stay as obstacles at their last state, moved on at
-    constant velocity, until :meth:`forget`.
+    constant velocity (re-seeded from the world's describes: :meth:`reseed`),
+    until :meth:`forget`.
     A tick uses only states of earlier ticks, so what arrives early (a fast
     neighbour's state of the same tick) cannot change the result.
     """
@@ -78,6 +86,44 @@ class Neighbours:
             if len(hist) > self._history:
                 del hist[next(iter(hist))]  # the oldest arrival
             self._cond.notify_all()
+
+    def reseed(self, state: wire.RobotState) -> bool:
+        """Where a *gone* neighbour (a hulk) really is, from the world's describe: its
+        moved-on last state is replaced (it may have hit a wall, or been towed). Taken
+        only for a robot seen and gone, newer than its latest state. Returns whether."""
+        rid = state.robot_id
+        with self._cond:
+            hist = self._states.get(rid)
+            if rid not in self._seen or rid in self._alive or not hist:
+                return False
+            if state.tick <= next(reversed(hist)):
+                return False
+        self.offer(state)
+        return True
+
+    def reseed_from(self, cache: WorldCache) -> int:
+        """:meth:`reseed` every gone neighbour the describe in ``cache`` holds (a hulk
+        drifts, bounces off a wall or is towed; its last state only moves on).
+        Returns how many were taken."""
+        if cache.tick is None or cache.time_s is None:
+            return 0
+        with self._cond:
+            gone = self._seen - self._alive
+        n = 0
+        for rid in sorted(gone):
+            b = cache.bodies.get(rid)
+            if b is None or b.velocity_m_s is None or b.vehicle is None:
+                continue
+            st = wire.RobotState(
+                robot_id=rid,
+                tick=cache.tick,
+                time_s=cache.time_s,
+                position_m=b.position_m,
+                velocity_m_s=b.velocity_m_s,
+                radius_m=envelope_radius_m(b.vehicle),
+            )
+            n += self.reseed(st)
+        return n
 
     def forget(self, robot_id: str) -> None:
         """The body is gone from the world (``removed`` event)."""

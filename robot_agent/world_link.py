@@ -42,8 +42,7 @@ from robot_agent.estimator import EstimatorParams
 log = logging.getLogger("cobot.agent")
 
 _NONE: tuple[list[PrepResult], list[UncoupleResult]] = ([], [])  # never appended to
-#: Below this speed (m/s) a dock target counts as at rest (describe's truth: a held
-#: robot's jitter, rounding).
+#: Below this speed (m/s) a drifting dock target (a payload, a hulk) counts as at rest.
 MOVING_M_S = 0.005
 
 
@@ -213,7 +212,8 @@ class WorldLink:
             return
         if not reply.ok:
             return
-        cache = WorldCache({b.body_id: b for b in reply.bodies}, reply.links, True)
+        bodies = {b.body_id: b for b in reply.bodies}
+        cache = WorldCache(bodies, reply.links, True, reply.tick, reply.time_s)
         with self._lock:
             self._cache = cache
 
@@ -231,28 +231,30 @@ class WorldLink:
             if not reply.ok or body is None or body.vehicle is None:
                 raise ValueError(reply.reason or f"{target_id!r} is not described")
             target = port_pose(body.position_m, body.quat_wxyz, body.vehicle.port(target_port))
-            u = body.velocity_m_s
-            if u is not None and body.kind != "dock" and math.hypot(*u) > MOVING_M_S:
-                velocity, time_s = u, reply.time_s  # a drifting target: match it
+            drifts = body.kind == "payload"  # nothing holds a payload: it drifts
             if item.target_kind == "robot":  # (again before each last leg: idempotent)
-                self._arm_target(body, target_port)
+                drifts = not self._arm_target(body, target_port)  # a hulk drifts too
+            u = body.velocity_m_s
+            # (a live robot holds its station: its velocity is noise, not a drift)
+            if drifts and u is not None and math.hypot(*u) > MOVING_M_S:
+                velocity, time_s = u, reply.time_s  # a drifting target: match it
         except (net.NoReplyError, net.RemoteError, wire.WireError, KeyError, ValueError) as exc:
             target = None
             fault = f"dock {target_id}/{target_port}: {exc}"
         with self._lock:
             self._prep.append(PrepResult(item.ident, target, fault, velocity, time_s))
 
-    def _arm_target(self, body: wire.BodyInfo, port: str) -> None:
+    def _arm_target(self, body: wire.BodyInfo, port: str) -> bool:
         """A robot target arms its port for us (and leaves us out of its safety
-        filter); a hulk (no agent answers) has its latch armed by the world, for its
-        recovery. Raises ValueError if neither is so."""
+        filter): True; a hulk (no agent answers) has its latch armed by the world,
+        for its recovery: False. Raises ValueError if neither is so."""
         target_id = body.body_id
         arm = wire.TaskRequest(op="arm", port=port, armed=True, target_id=self._robot_id)
         try:
             r = net.request(self._session, self._keys.task(target_id), arm, wire.TaskReply, 1.0)
         except net.NoReplyError:
             if port in body.armed_ports:
-                return  # a hulk whose recovery armed its port already
+                return False  # a hulk whose recovery armed its port already
             req = wire.WorldRequest(
                 op="arm", body_id=target_id, ports=(port,), requester=self._robot_id
             )
@@ -261,9 +263,10 @@ class WorldLink:
                 raise ValueError(
                     f"{target_id} has no agent and the world did not arm it: {w.reason}"
                 ) from None
-            return
+            return False
         if not r.ok:
             raise ValueError(f"{target_id} refused to arm {port}: {r.reason}")
+        return True
 
     def _uncouple(self, item: Uncouple) -> None:
         req = wire.WorldRequest(

@@ -159,3 +159,42 @@ def test_the_world_arms_a_hulks_free_ports_and_describes_every_bodys_twist():
     vel = {b.body_id: b.velocity_m_s for b in d.bodies}
     np.testing.assert_allclose(vel["p1"], DRIFT, atol=1e-9)
     np.testing.assert_allclose(vel["r1"], 0.0, atol=1e-9)
+
+
+def test_a_gone_neighbour_is_reseeded_where_the_world_has_it():
+    """A hulk's last state only moves on at its velocity; a describe (here: a state
+    at a later tick) puts it where it really is (towed, stopped): taken for a robot
+    seen and gone, refused for a live one or an older tick."""
+    import time
+
+    from cobot import wire
+    from robot_agent.inboxes import Neighbours
+
+    def st(tick: int, x: float, vx: float) -> wire.RobotState:
+        return wire.RobotState(
+            robot_id="r1", tick=tick, time_s=tick * 0.02, position_m=(x, 0.0, 1.0),
+            velocity_m_s=(vx, 0.0, 0.0), radius_m=0.25,
+        )  # fmt: skip
+
+    n = Neighbours("r2")
+    n.set_alive("r1", True)
+    n.offer(st(10, 0.0, 0.08))
+    assert not n.reseed(st(20, 1.0, 0.0))  # alive: its own states count
+    n.set_alive("r1", False)
+    assert not n.reseed(st(5, 1.0, 0.0))  # older than its last
+    g = n.gather(100, 2.0, time.monotonic())
+    np.testing.assert_allclose(g.positions_m[0], (0.08 * (2.0 - 0.2), 0.0, 1.0), atol=1e-9)
+    assert n.reseed(st(50, 1.0, 0.0))  # on a dock now, at rest
+    g = n.gather(100, 2.0, time.monotonic())
+    np.testing.assert_allclose(g.positions_m[0], (1.0, 0.0, 1.0), atol=1e-9)
+    # from a full describe (the world link's cache): the hulk and nothing else
+    from robot_agent.agent_core import WorldCache
+
+    info = wire.BodyInfo(
+        body_id="r1", kind="robot", position_m=(2.0, 0.0, 1.0), quat_wxyz=(1, 0, 0, 0),
+        vehicle=space_cobot("r1"), velocity_m_s=(0.0, 0.01, 0.0),
+    )  # fmt: skip
+    cache = WorldCache({"r1": info}, (), True, 60, 1.2)
+    assert n.reseed_from(cache) == 1 and n.reseed_from(cache) == 0  # (not newer now)
+    g = n.gather(100, 2.0, time.monotonic())
+    np.testing.assert_allclose(g.positions_m[0], (2.0, 0.008, 1.0), atol=1e-9)

@@ -7,7 +7,8 @@ body drifts on with its motors off. The fleet puts the goto back (another robot
 flies it) and recovers the hulk with a task of its own: a live robot matches the
 hulk's drift, docks to it, tows it onto the dock by its free port and lets go;
 the hulk charges there (its battery rises, on the world's truth). An agent
-started again for r1 comes up on the dock (charging), and later tasks are done.
+started again for r1 comes up on the dock (charging); charged, the fleet undocks
+it, and later tasks are done.
 """
 
 from __future__ import annotations
@@ -38,6 +39,8 @@ seed = 5
 control_period_s = 0.02
 battery_capacity_wh = 4.0
 max_charge_w = 150.0
+[fleet]
+charge_to = 0.6
 [[docks]]
 id = "dock1"
 port_position_m = [1.0, -2.0, -0.70]
@@ -173,6 +176,18 @@ def test_a_killed_robots_hulk_is_towed_to_a_dock_charges_and_later_tasks_are_don
             )
             assert last.stack_id == "stack-dock1" and last.battery_soc is not None
             assert last.battery_soc > soc0
+
+            # charged to the fleet's charge_to, the recovery undocks it: it rejoins
+            def undocked() -> list[wire.FleetTask]:
+                running()
+                return [t for t in fc.list(kind="undock") if t.state == "done"]
+
+            assert wait_until(undocked, 180.0), fc.list(kind="undock")
+            (u,) = undocked()
+            assert u.robot_id == "r1" and u.source == "recovery", u
+            w2 = describe(s)
+            assert not linked(w2, "r1", "dock1"), w2.links
+            print(f"r1 undocked at {w2.time_s:.1f} s sim, soc {body(w2, 'r1').battery_soc:.3f}")
 
             # later tasks are done; and the goto r1 had, put back, by another robot
             later = [
