@@ -68,7 +68,6 @@ from robot_agent.control import (
 from robot_agent.estimator import EstimatorParams, StateEstimator
 from robot_agent.safety import SafetyParams, SafetyResult, safe_acceleration_floats, wall_limits
 from robot_agent.trajectory import (
-    MovingTrajectory,
     Trajectory,
     TrajectoryLimits,
     limits_from_vehicle,
@@ -324,7 +323,7 @@ class Autopilot:
             radius_m = envelope_radius_m(vehicle)
         self.radius_m = float(radius_m)
         self._tracker = _GoalTracker()
-        self._trajectory: Trajectory | MovingTrajectory | None = None
+        self._trajectory: Trajectory | None = None
         self._hold_goal: Goal | None = None
         self._settle_until_s: float | None = None  # see AutopilotParams.initial_hold_settle_s
         self._integral = IntegralState.zero()
@@ -710,7 +709,7 @@ class Autopilot:
             tr.retarget = False
             self._hold_goal = None
 
-    def _plan_goal(self, start: Reference, goal: Goal, t_s: float) -> Trajectory | MovingTrajectory:
+    def _plan_goal(self, start: Reference, goal: Goal, t_s: float) -> Trajectory:
         """The plan from ``start`` to ``goal`` (a moving goal: in its moving frame)."""
         limits: TrajectoryLimits = self.limits.with_max_speed(goal.max_speed_m_s)
         if goal.velocity_m_s is None:

@@ -652,61 +652,28 @@ class Trajectory:
 
 
 @dataclass(frozen=True)
-class MovingTrajectory:
+class MovingTrajectory(Trajectory):
     """A :class:`Trajectory` planned in a frame that moves at a constant velocity
     (a goal that drifts with its target, e.g. a docking standoff on a hulk): the
-    reference is the inner one plus the frame's origin ``v (t - epoch_s)``, its
+    reference is the plan's plus the frame's origin ``v (t - epoch_s)``, its
     velocity plus ``v``. Past its end it holds the moving point at velocity ``v``:
     the target's velocity is matched.
 
-    ``inner`` : the plan relative to the frame; ``velocity_m_s`` (3,) world, m/s;
-    ``epoch_s`` : the sim time at which the frame's origin is the world's, s.
+    ``velocity_m_s`` (3,) world, m/s; ``epoch_s`` : the sim time at which the
+    frame's origin is the world's, s.
     """
 
-    inner: Trajectory
-    velocity_m_s: V3
-    epoch_s: float
-
-    @property
-    def start_time_s(self) -> float:
-        return self.inner.start_time_s
-
-    @property
-    def limits(self) -> TrajectoryLimits:
-        return self.inner.limits
-
-    @property
-    def goal_quat_wxyz(self) -> Array:
-        return self.inner.goal_quat_wxyz
-
-    @property
-    def duration_s(self) -> float:
-        return self.inner.duration_s
-
-    @property
-    def end_time_s(self) -> float:
-        return self.inner.end_time_s
+    velocity_m_s: V3 = (0.0, 0.0, 0.0)
+    epoch_s: float = 0.0
 
     @property
     def goal_position_m(self) -> Array:
         """Where the goal is at the plan's end (it moves on at the frame's velocity)."""
-        return self.inner.goal_position_m + np.asarray(self.velocity_m_s) * (
-            self.end_time_s - self.epoch_s
-        )
-
-    def done(self, t_s: float) -> bool:
-        return self.inner.done(t_s)
-
-    def at(self, t_s: float) -> Reference:
-        if not math.isfinite(t_s):
-            raise ValueError(f"time must be finite, got {t_s!r}")
-        x, v, a, r, w, wd = self.at_floats(t_s)
-        return _trusted_reference(
-            np.array(x), np.array(v), np.array(a), np.array(r), np.array(w), np.array(wd)
-        )
+        u = np.asarray(self.velocity_m_s)
+        return self.translation.goal + u * (self.end_time_s - self.epoch_s)
 
     def at_floats(self, t_s: float) -> tuple[V3, V3, V3, M3, V3, V3]:
-        x, v, a, r, w, wd = self.inner.at_floats(t_s)
+        x, v, a, r, w, wd = super().at_floats(t_s)
         u0, u1, u2 = self.velocity_m_s
         d = t_s - self.epoch_s
         return (
@@ -754,8 +721,16 @@ def plan_moving(
         start.omega_rad_s,
         start.omega_dot_rad_s2,
     )
-    inner = plan(rel, goal_position_m, goal_quat_wxyz, limits, start_time_s)
-    return MovingTrajectory(inner, tuple(map(float, u)), float(epoch_s))  # type: ignore[arg-type]
+    t = plan(rel, goal_position_m, goal_quat_wxyz, limits, start_time_s)
+    return MovingTrajectory(
+        t.start_time_s,
+        t.translation,
+        t.attitude,
+        t.limits,
+        t.goal_quat_wxyz,
+        tuple(map(float, u)),  # type: ignore[arg-type]
+        float(epoch_s),
+    )
 
 
 def reference_from_state(state: RigidBodyState) -> Reference:
