@@ -18,10 +18,12 @@ parking (no spot next to a hulk). The agents' safety filters keep clear of it
 already: a neighbour whose token went stays an obstacle at its last state, moved
 on at constant velocity.
 
-For each hulk without an open one it submits a ``recover`` task (``source =
-recovery``, priority :data:`RECOVER_PRIORITY`), auctioned to the live robots with
-free ports. Its primitives (:func:`fleet.plan.steps_for`), the handlers of the
-ones of its own in :meth:`Recovery.handlers` (the executor's ``SEND`` table):
+For each hulk without an open one, once it has been a hulk for
+:data:`CONFIRM_S` and while a dock station is alive, it submits a ``recover``
+task (``source = recovery``, priority :data:`RECOVER_PRIORITY`: client work and
+charges first), auctioned to the live robots with free ports. Its primitives
+(:func:`fleet.plan.steps_for`), the handlers of the ones of its own in
+:meth:`Recovery.handlers` (the executor's ``SEND`` table):
 
 ``hulk_arm``
     the world arms the hulk's free ports (``WorldRequest(op="arm")``: its passive
@@ -67,8 +69,12 @@ log = logging.getLogger("cobot.fleet")
 
 #: The task source of the fleet's recoveries (a charge's is ``battery``).
 SOURCE = "recovery"
-#: A hulk obstructs routes and docks: recovered before charges (500), after alarms (1000).
-RECOVER_PRIORITY = 800
+#: Auctioned after client tasks of the same priority submitted before it (the task a
+#: lost robot had, put back, goes first) and after charges (500, alarms 1000).
+RECOVER_PRIORITY = 0
+#: A robot must stay a hulk this long (wall s) before its recovery is submitted: a
+#: hung agent that answers again within it is no hulk to tow.
+CONFIRM_S = 5.0
 #: After a recovery ended failed or cancelled, wall s before the next one of that hulk.
 RETRY_AFTER_S = 20.0
 OPEN = ("queued", "assigned", "active")
@@ -169,6 +175,7 @@ class Recovery:
         self._retry_at: dict[str, float] = {}  # hulk -> no new recovery before (monotonic)
         self._known: dict[str, Hulk] = {}
         self._undocked: set[str] = set()  # recovered robots given their undock task
+        self._since: dict[str, float] = {}  # hulk -> since when (monotonic)
 
     # -- which robots are hulks
 
@@ -261,9 +268,13 @@ class Recovery:
             if rid not in hulks and t.state == "queued":
                 h.cancel(t.task_id, f"robot {rid} is no hulk any more (back, or on a dock)")
                 self._retry_at[rid] = now
+        self._since = {r: self._since.get(r, now) for r in hulks}
+        docks = any(d.alive for d in h.world.picture().docks.values())
         for rid in sorted(hulks):
             if rid in open_by or now < self._retry_at.get(rid, -math.inf):
                 continue
+            if not docks or now - self._since[rid] < CONFIRM_S:
+                continue  # nowhere to tow it (yet), or not a hulk for long enough
             self._retry_at[rid] = now + RETRY_AFTER_S
             body = wire.FleetTaskBody(
                 kind="recover", target_id=rid, dock_id=NEAREST, priority=RECOVER_PRIORITY
