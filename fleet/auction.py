@@ -66,17 +66,23 @@ def choose_dock(
     sits in a usable dock's chain already (its agent restarted there) is done in
     place, whatever dock it named. ``avoid``: docks whose approach was found blocked
     by something that does not move; the nearest other usable dock is taken instead
-    (an avoided one only when no other is usable)."""
+    (an avoided one only when no other is usable). Never one whose approach a hulk
+    blocks (:mod:`fleet.recovery`)."""
     if body.charge_to_soc is not None:
         here = [d for d in pic.docks.values() if robot_id in d.occupants]
         if here and plan.dock_usable(here[0], robot_id):
             return here[0].dock_id
     if body.dock_id not in (None, NEAREST) and body.dock_id not in avoid:
         d = pic.docks.get(body.dock_id or "")
-        return body.dock_id if d is not None and plan.dock_usable(d, robot_id) else None
+        ok = d is not None and plan.dock_usable(d, robot_id) and d.dock_id not in pic.blocked_docks
+        return body.dock_id if ok else None
     at = np.asarray(pic.robot(robot_id).position_m)
     usable = sorted(
-        (d for d in pic.docks.values() if plan.dock_usable(d, robot_id)),
+        (
+            d
+            for d in pic.docks.values()
+            if plan.dock_usable(d, robot_id) and d.dock_id not in pic.blocked_docks
+        ),
         key=lambda d: (
             d.dock_id in avoid,
             float(np.linalg.norm(np.asarray(d.port_position_m) - at)),

@@ -427,15 +427,21 @@ class Executor:
             to, _ = plan.telepresence_pose(pic, robot, t.ex.last_target_m, step.standoff_m or 1.0)
             extra = float(step.duration_s or 0.0) + TRACK_EXTRA_S
             return self.limits.leg_limit_s(t.rid, here, to, step.max_speed_m_s, extra_s=extra)
-        if step.op in ("dock", "undock"):
-            d = pic.docks.get(step.target_id or "")
-            b = pic.bodies.get(step.target_id or "")
+        if step.op in ("dock", "undock", "tow"):
+            # a tow (fleet.recovery) docks the stack with its hulk: the hulk's mass is load
+            target = (t.ex.dock_id if step.op == "tow" else step.target_id) or ""
+            d = pic.docks.get(target)
+            b = pic.bodies.get(target)
             to = d.port_position_m if d is not None else (b.position_m if b else here)
-            to = to if step.op == "dock" else here
-            return self.limits.leg_limit_s(t.rid, here, to, extra_s=DOCKING_EXTRA_S)
+            to = to if step.op != "undock" else here
+            hulk = pic.bodies.get(step.target_id or "") if step.op == "tow" else None
+            load = (hulk.mass_kg or 0.0) if hulk is not None else 0.0
+            return self.limits.leg_limit_s(t.rid, here, to, load_kg=load, extra_s=DOCKING_EXTRA_S)
         return None
 
-    def _goal_reply(self, rid: str, req: wire.TaskRequest, what: str) -> wire.TaskReply:
+    def goal_reply(self, rid: str, req: wire.TaskRequest, what: str) -> wire.TaskReply:
+        """Ask ``rid`` for a goal; its accepting reply. Raises StepFailed (refused) or
+        Retry (no answer)."""
         rep = self.robots.ask(rid, req)
         if isinstance(rep, wire.TaskReply):
             if rep.ok:
@@ -481,10 +487,10 @@ class Executor:
             max_speed_m_s=t.step.max_speed_m_s,
             hold_s=hold_s,
         )
-        return self._goal_reply(t.rid, req, t.ex.label())
+        return self.goal_reply(t.rid, req, t.ex.label())
 
     def _send_hold(self, t: _Turn) -> None:
-        rep = self._goal_reply(t.rid, wire.TaskRequest(op="hold", task_id=t.tid), t.ex.label())
+        rep = self.goal_reply(t.rid, wire.TaskRequest(op="hold", task_id=t.tid), t.ex.label())
         t.sent(rep, Phase.TIME)
         if not t.step.duration_s:
             t.next_step()
@@ -511,7 +517,7 @@ class Executor:
     def _send_dock(self, t: _Turn) -> None:
         step, rid, ex = t.step, t.rid, t.ex
         target = step.target_id or ""
-        if self.world.already_docked(rid, target, t.st):
+        if self.world.already_docked(step.port_of or rid, target, t.st):
             # e.g. re-sent after a restart: the robot docked while we were away
             self.counters["dock_already"] += 1
             log.info("task %s: %s: %s is coupled to %s already", t.tid, ex.label(), rid, target)
@@ -524,9 +530,10 @@ class Executor:
             target_id=step.target_id,
             target_port=step.target_port,
             port=step.port,
+            port_of=step.port_of,
         )
         try:
-            rep = self._goal_reply(rid, req, ex.label())
+            rep = self.goal_reply(rid, req, ex.label())
         except StepFailed as exc:
             if "already coupled" in str(exc):  # the robot says it is: it docked
                 self.counters["dock_already"] += 1

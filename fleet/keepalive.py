@@ -30,7 +30,7 @@ import logging
 import math
 import threading
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 from cobot import wire
@@ -182,6 +182,8 @@ class KeepAlive:
     claims: dict[str, str] = field(default_factory=dict)  # robot -> spot id
     stranded: set[str] = field(default_factory=set)
     last_snapshot: FleetSnapshot | None = None  # battery care's, for the auction's check
+    #: hulks' centres (robot id -> m, world): no parking spot next to one (fleet.recovery)
+    obstacles_m: dict[str, tuple[float, float, float]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         scn = self.scenario
@@ -335,7 +337,7 @@ class KeepAlive:
             orders.append(GotoOrder(m.robot_id, m.spot, f"in {m.dock_id}'s approach", m.dock_id))
         if work_waiting:
             return tuple(orders)
-        others = {v.robot_id: v.position_m for v in views if v.present}
+        others = {v.robot_id: v.position_m for v in views if v.present} | self.obstacles_m
         for v in idle:
             if v.robot_id in moved or self._parked_or_going(v, self.claims.get(v.robot_id)):
                 continue
@@ -385,7 +387,7 @@ class KeepAlive:
         """A free spot for blocker ``v`` at least two envelopes from where it is (it
         must move; claimed for it), or None."""
         claimed = {s: r for r, s in self.claims.items() if r != v.robot_id}
-        others = {o.robot_id: o.position_m for o in views if o.present}
+        others = {o.robot_id: o.position_m for o in views if o.present} | self.obstacles_m
         away = 2.0 * self.envelope_m
         spots = [s for s in self.spots if math.dist(s.position_m, v.position_m) >= away]
         pick = choose_spot(
@@ -618,7 +620,12 @@ class Caretaker:
                 self.docked_idle()
         views = self.views()
         if alive and self.keep.docks:
-            snap = self.keep.snapshot(h.world.sim_time_s or 0.0, views, pic.docks)
+            # a dock whose approach a hulk blocks takes no charge until it is towed
+            docks = {
+                k: replace(d, alive=False) if k in pic.blocked_docks else d
+                for k, d in pic.docks.items()
+            }
+            snap = self.keep.snapshot(h.world.sim_time_s or 0.0, views, docks)
             for o in self.keep.care(snap, views):
                 if h.stop.is_set():
                     return

@@ -62,6 +62,10 @@ or whose battery empties, has its task put back (queued, the history says why)
 and re-auctioned; it is told to cancel the task when it comes back, then
 rejoins. A queued task naming a robot that is gone fails after
 ``--named-wait-s``, naming it.
+
+**Hulks** (:mod:`fleet.recovery`). A robot gone with its token, or with an empty
+battery away from a dock, is a hulk: the fleet's own ``recover`` task sends a live
+robot to dock to it (its drift matched), tow it onto a free dock and let go.
 """
 
 from __future__ import annotations
@@ -91,6 +95,7 @@ from fleet.link import FleetLink, Robots, ZenohLink, declare_inbox, reason_of
 from fleet.options import FleetOptions, RobotInfo, Roster
 from fleet.plan import Picture
 from fleet.presence import Presence
+from fleet.recovery import Recovery
 from fleet.tasks import IN_FLIGHT, TERMINAL
 from fleet.world_view import (
     MOTION_MAX_DT_S,
@@ -218,6 +223,10 @@ class FleetManager:
         self.caretaker = Caretaker(
             keep, self, monotonic, self.counters, o.charge_below_soc, o.charge_to_soc
         )
+        # hulks (issue 17): the fleet's own recover tasks and their primitives
+        self.recovery = Recovery(self, monotonic, self.counters)
+        keep.on_stranded = self.recovery.note
+        self.executor.SEND.update(self.recovery.handlers(self.executor))
         # (task, robot to tell to cancel it, dock to release, its owner): done by the dispatcher
         self._cleanup: list[tuple[str, str | None, str | None, str | None]] = []
         self.presence = Presence(self.roster, o.lost_after_s, o.named_wait_s, monotonic)
@@ -537,6 +546,7 @@ class FleetManager:
         for tid in list(self._exec):
             self._follow(tid, grace)
         if grace:
+            self.recovery.tick()
             self._battery_care()
             # a task put back just now: its robots hear "drop it" before it is re-auctioned
             # (they may win it again, under the same task id)
@@ -580,6 +590,10 @@ class FleetManager:
             charge_task=lambda: self.open_charge_task(robot_id),
             energy=self.caretaker.keep.no_work(robot_id),
         )
+
+    def stranded(self, robot_id: str) -> bool:
+        """Its battery is empty and it is not on a dock (a hulk: :mod:`fleet.recovery`)."""
+        return self._stranded(robot_id)
 
     def _stranded(self, robot_id: str) -> bool:
         """Its battery is empty and it is not on a dock: it cannot fly anywhere."""
@@ -641,6 +655,8 @@ class FleetManager:
                 return
             freed = got
             ids = self.roster.ids()  # a pair may be needed: the named robot and another
+        elif task.kind == "recover":
+            ids = self.recovery.candidates(task, self.roster.ids())
         else:
             ids = (named,) if named is not None else self.roster.ids()
         if named is not None and (overdue := self._named_overdue(task.task_id, named)):

@@ -351,6 +351,9 @@ class Agent:
         self.inbox = SensorInbox()
         self.neighbours = Neighbours(self.robot_id)
         self.events = EventInbox()
+        # robots whose battery the sim reported empty (their rotors push nothing: a
+        # stack counts them as mass only, and they do not lead it); replaced whole
+        self.empty: frozenset[str] = frozenset()
         self.allocations = StackInbox(self.robot_id)
         self.world = WorldLink(
             session,
@@ -523,6 +526,10 @@ class Agent:
         self.inbox.put(msg)  # for this robot: net.guarded_keyed checked the id
 
     def _on_event(self, key: str, ev: wire.Event) -> None:
+        if ev.kind == "battery_empty":
+            self.empty = self.empty | set(ev.bodies)
+        elif ev.kind in ("charging_started", "battery_full", "removed"):
+            self.empty = self.empty - set(ev.bodies)
         if ev.kind == "removed":
             for b in ev.bodies:
                 self.neighbours.forget(b)
@@ -802,8 +809,8 @@ class Agent:
         if c is None:  # solo: no liveliness needed (hot path: no locks taken)
             out = self.follower.follow(f, None, frozenset(), frozenset())
         else:
-            alive = self.neighbours.alive() | {self.robot_id}
-            out = self.follower.follow(f, c, alive, self.neighbours.seen())
+            alive = (self.neighbours.alive() | {self.robot_id}) - self.empty
+            out = self.follower.follow(f, c, alive, self.neighbours.seen() | self.empty)
         if out.uncoupled:
             desk.uncoupled()
         elif out.new_stack:

@@ -95,6 +95,7 @@ class Job:
     target_port: str | None = None
     target_kind: str = "robot"
     own_port: str | None = None
+    port_of: str | None = None  # the stack member whose port docks (None: this robot)
     params: DockingParams | None = None
     # undock
     other_id: str | None = None
@@ -150,6 +151,8 @@ class WorldCache:
     bodies: dict[str, wire.BodyInfo] = field(default_factory=dict)
     links: tuple[wire.CouplingLink, ...] = ()
     loaded: bool = False
+    tick: int | None = None  # of the describe
+    time_s: float | None = None
 
     def busy_ports(self, body_id: str) -> tuple[str, ...]:
         """Ports of ``body_id`` that are in a coupling link."""
@@ -203,11 +206,14 @@ WorkItem = Refresh | PrepareDock | Uncouple | ArmRemote
 
 @dataclass(frozen=True)
 class PrepResult:
-    """A :class:`PrepareDock`'s answer: the target pose, or why there is none."""
+    """A :class:`PrepareDock`'s answer: the target pose, or why there is none; a
+    moving target's velocity (world, m/s) and the sim time of the pose."""
 
     ident: int
     target: PortPose | None
     fault: str | None
+    velocity_m_s: tuple[float, float, float] | None = None
+    time_s: float | None = None
 
 
 @dataclass(frozen=True)
