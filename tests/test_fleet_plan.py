@@ -328,7 +328,7 @@ def test_pair_routes_helper_onto_the_leader_then_the_stack_onto_the_grip():
     bh = bid(cap, EnergyModel(), help_, r2.position_m, 0.9)
     assert bl.ok and bh.ok and bh.eta_s > bl.eta_s
     with pytest.raises(ValueError, match="payload_id"):
-        pair_routes(replace(body, payload_id="ghost"), "t-9", pic, "r1", "r2")
+        pair_routes(wire.replace(body, payload_id="ghost"), "t-9", pic, "r1", "r2")
 
 
 def test_heavy_steps_leader_is_the_lower_id():
