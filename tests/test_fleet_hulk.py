@@ -105,7 +105,10 @@ def test_a_killed_robots_hulk_is_towed_to_a_dock_charges_and_later_tasks_are_don
             # r1 (the nearest) flies the slow goto; killed while it coasts along +x
             def coasting() -> bool:
                 running()
-                r1 = body(describe(s, "r1"), "r1")
+                try:  # the sim may still be starting (the fleet is ready without it)
+                    r1 = body(describe(s, "r1"), "r1")
+                except net.NoReplyError:
+                    return False
                 v = r1.velocity_m_s or (0.0, 0.0, 0.0)
                 return r1.position_m[0] > -2.0 and v[0] > 0.9 * DRIFT_M_S
 
