@@ -487,7 +487,7 @@ def _agent_side(
     ``describe`` and waits for its token. Returns (entities to undeclare, token seen)."""
     drops = net.DropCounter()
     queryable = session.declare_queryable(
-        keys.world(), net.guarded_queryable(lambda k, r: describe, wire.WorldRequest, drops)
+        keys.world_view(), net.guarded_queryable(lambda k, r: describe, wire.WorldRequest, drops)
     )
     token_seen = threading.Event()
 

@@ -254,7 +254,7 @@ def main() -> None:
             cfg = net.NetConfig(mode="client", connect=(endpoint,))
             with net.open_session(cfg) as session:
                 queryable = session.declare_queryable(
-                    keys.world(),
+                    keys.world_view(),  # the observer describes on sim/world/describe
                     net.guarded_queryable(lambda k, r: reply, wire.WorldRequest, counter),
                 )
                 observer = _start(

@@ -202,6 +202,17 @@ class NetConfig:
             put("transport/link/tx/keep_alive", self.keep_alive)
         return cfg
 
+    def user(self) -> str | None:
+        """The user name the config authenticates as (``transport/auth/usrpwd/user``), or
+        None without one (an unsecured fleet)."""
+        if self.config_file is None:
+            return None
+        try:
+            user = json.loads(self._base()[0].get_json("transport/auth/usrpwd/user"))
+        except Exception:  # no such entry
+            return None
+        return str(user) if user else None
+
     def describe(self) -> str:
         """One line for logs: mode and endpoints as Zenoh will use them."""
         cfg = self.to_zenoh()

@@ -25,9 +25,18 @@ declarations going out are allowed for every authenticated role: the router send
 them only to whoever declared a matching queryable or interest, which the
 ingress rules already decided.
 
-What a key cannot say (which robot leads a stack, which ``sim/world`` request
-is a describe, which ``robot/<id>/task`` op is an ``arm``) the receiver checks or
-the report lists as open.
+What a key cannot say the receiver checks: a stack member flies only the
+allocation put on its elected leader's own ``robot/<leader>/allocation`` key (the
+election from the sim's coupling in ``Sensors``); ``sim/world/describe`` answers
+describes only and ``sim/world/uncouple/<id>`` only the uncouple of body ``<id>``;
+``robot/<id>/arm`` only ``arm``. Spawn and remove (``sim/world``) and every other
+task op (``robot/<id>/task``) are for admin (the launcher) and the fleet.
+
+The lists are fixed when the files are made (the router loads them at start): a
+robot or dock not in the scenario has no role. ``extra_robots`` / ``extra_docks``
+of :func:`roles` reserve ids for ones that join later; otherwise regenerate and
+restart the router (an agent started with another robot's file stops with a
+clear error, :func:`check_user`).
 """
 
 from __future__ import annotations
@@ -96,16 +105,24 @@ def _robot(rid: str) -> str:
 
 
 def agent_grants(robot_id: str, robot_ids: Sequence[str]) -> Grants:
-    """Agent ``robot_id``: its own state, motors, status, token and stack allocations;
-    it hears the others' states, its sensors, the sim's events and allocations, asks
-    ``sim/world`` (describe, uncouple), dock reservations and other robots' ``arm``."""
+    """Agent ``robot_id``: its own state, motors, status, token and stack allocations
+    (on its own ``allocation`` key, so the key says who leads); it hears the others'
+    states and allocations, its sensors, the sim's events; it asks the world's
+    describe and its own robot's uncouple, dock reservations and other robots'
+    ``arm`` (their ``task`` key, which carries goto and cancel, is the fleet's)."""
     me = _robot(robot_id)
-    others = tuple(f"{_robot(r)}/task" for r in robot_ids if r != robot_id)
+    others = tuple(f"{_robot(r)}/arm" for r in robot_ids if r != robot_id)
     return Grants(
-        pub=(f"{me}/state", f"{me}/motors", f"{me}/status", "stack/*/allocation"),
-        sub=("robot/*/state", f"{me}/sensors", "sim/events", "sim/clock", "stack/*/allocation"),
-        query=("sim/world", "dock/*/reserve", "dock/*/release", *others),
-        serve=(f"{me}/task",),
+        pub=(f"{me}/state", f"{me}/motors", f"{me}/status", f"{me}/allocation"),
+        sub=("robot/*/state", f"{me}/sensors", "sim/events", "sim/clock", "robot/*/allocation"),
+        query=(
+            "sim/world/describe",
+            f"sim/world/uncouple/{robot_id}",
+            "dock/*/reserve",
+            "dock/*/release",
+            *others,
+        ),
+        serve=(f"{me}/task", f"{me}/arm"),
         token=(f"{me}/alive",),
         watch=("robot/*/alive",),
     )
@@ -124,7 +141,7 @@ def sim_grants(robot_ids: Sequence[str], dock_ids: Sequence[str]) -> Grants:
             *(f"dock/{d}/flow" for d in dock_ids),
         ),
         sub=("robot/*/motors", "dock/*/status"),
-        serve=("sim/world", "sim/world/describe"),
+        serve=("sim/world", "sim/world/describe", "sim/world/uncouple/*"),
         token=("sim/world",),
         watch=("robot/*/alive", "dock/*/alive"),
     )
@@ -145,12 +162,20 @@ def dock_grants(dock_id: str) -> Grants:
 FLEET = Grants(
     pub=("fleet/events",),
     sub=("robot/*/status", "dock/*/status", "sim/events", "sim/clock"),
-    query=("robot/*/task", "dock/*/reserve", "dock/*/release", "dock/*/power", "sim/world"),
+    query=(
+        "robot/*/task",
+        "dock/*/reserve",
+        "dock/*/release",
+        "dock/*/power",
+        "sim/world/describe",
+        "sim/world/uncouple/*",
+    ),
     serve=("fleet/**",),
     token=("fleet/alive",),
     watch=("robot/*/alive", "dock/*/alive"),
 )
-"""The fleet manager: robots' task keys and docks queried, its own task API served."""
+"""The fleet manager: robots' task keys (only it and admin), docks, the world's describe
+and any body's uncouple (freeing a payload) queried, its own task API served."""
 
 OBSERVER = Grants(
     sub=(
@@ -178,6 +203,30 @@ OPERATOR = Grants(
 """An operator: the fleet's task API (submit, list, get, cancel, watch) and roster."""
 
 ADMIN = Grants(everything=True)
+
+
+def check_user(user: str | None, kind: str, ident: str) -> None:
+    """Stop a process that would run as ``kind`` ``ident`` under another role's user.
+
+    ``user``: the config's user name (None: unsecured, anything goes; ``admin`` may be
+    anyone). The router would deny every key of ``ident`` to another user, silently:
+    a robot or dock that was not in the scenario when the files were made has no role.
+
+    Raises
+    ------
+    UsageError
+        ``user`` is not ``<kind>-<ident>`` (nor admin), saying how to make the role.
+    """
+    want = f"{kind}-{ident}"
+    if user is None or user in (want, "admin"):
+        return
+    flag = "--extra-robot" if kind == "agent" else "--extra-dock"
+    raise UsageError(
+        f"--zenoh-config authenticates as {user!r}, not {want!r}: the router's access "
+        f"control would deny {kind} {ident!r} every key. A robot or dock added after "
+        f"`cobot secure init` has no role: make the files again with it in the scenario "
+        f"(or `{flag} {ident}`) and restart the router with the new router.json5"
+    )
 
 
 def roles(robot_ids: Sequence[str], dock_ids: Sequence[str]) -> tuple[Role, ...]:
@@ -330,7 +379,14 @@ def _common(mode: str, lease_ms: int | None) -> dict[str, Any]:
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
     }
     if lease_ms is not None:
-        cfg["transport"] = {"link": {"tx": {"lease": lease_ms, "keep_alive": 4}}}
+        # A link that takes nothing for a lease is as good as gone: close it then, not
+        # after Zenoh's 5 s. A partitioned host's link blocks the router's routing of
+        # every BLOCK put (lockstep sensors, states) to it, and with that the others'
+        # keep-alives: with 5 s, the healthy agents' leases ran out too (seen in
+        # tests/test_multihost.py), and new sessions could not declare.
+        block = {"block": {"wait_before_close": lease_ms * 1000}}  # microseconds
+        tx = {"lease": lease_ms, "keep_alive": 4, "queue": {"congestion_control": block}}
+        cfg["transport"] = {"link": {"tx": tx}}
     return cfg
 
 
@@ -408,21 +464,34 @@ def dumps(cfg: Mapping[str, Any]) -> str:
 
 
 def allowed_keys_table(all_roles: Sequence[Role], root: str = DEFAULT_KEY_ROOT) -> str:
-    """A Markdown table of every role's grants (for docs and ``cobot secure init``)."""
-    lines = ["| role | put | subscribe | query | serve | token | watch |", "|" + " --- |" * 7]
+    """A Markdown table of every role's grants (one row per role kind), keys below
+    ``root``: what docs/ARCHITECTURE.md lists (:func:`docs_table`)."""
+    head = "| role | put | subscribe | query | serve | token | watch | denied |"
+    lines = [head, "|" + " --- |" * 8]
     seen: set[str] = set()
     for r in all_roles:
-        name = r.kind if r.kind in ("agent", "dock") else r.user
+        name = f"`{r.kind}-<id>`" if r.kind in ("agent", "dock") else f"`{r.user}`"
         if name in seen:
             continue
         seen.add(name)
         g = r.grants
         if g.everything:
-            lines.append(f"| {name} | " + " | ".join(["`**`"] * 6) + " |")
+            lines.append(f"| {name} | " + " | ".join(["`**`"] * 6) + " | - |")
             continue
         cells = [
             ", ".join(f"`{k}`" for k in ks) or "-"
-            for ks in (g.pub, g.sub, g.query, g.serve, g.token, g.watch)
+            for ks in (g.pub, g.sub, g.query, g.serve, g.token, g.watch, g.no_query)
         ]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + f"\n\n(keys below `{root}/`)\n"
+
+
+#: the placeholder ids of :func:`docs_table`
+DOC_ID, DOC_OTHER = "<id>", "<other>"
+
+
+def docs_table() -> str:
+    """The allow-lists as docs/ARCHITECTURE.md shows them: a fleet of robots ``<id>``
+    and ``<other>`` (standing for every other robot) and a dock ``<id>``;
+    tests/test_security.py fails when the document's copy differs."""
+    return allowed_keys_table(roles([DOC_ID, DOC_OTHER], [DOC_ID]))

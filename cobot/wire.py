@@ -144,13 +144,15 @@ TOPICS: dict[str, str] = {
     "events": "sim/events",
     "world": "sim/world",
     "world_view": "sim/world/describe",
+    "world_uncouple": "sim/world/uncouple/{id}",
     "sensors": "robot/{id}/sensors",
     "motors": "robot/{id}/motors",
     "status": "robot/{id}/status",
     "task": "robot/{id}/task",
+    "arm": "robot/{id}/arm",
     "alive": "robot/{id}/alive",
     "state": "robot/{id}/state",
-    "stack_allocation": "stack/{id}/allocation",
+    "allocation": "robot/{id}/allocation",
     "dock_status": "dock/{id}/status",
     "dock_reserve": "dock/{id}/reserve",
     "dock_release": "dock/{id}/release",
@@ -243,8 +245,14 @@ class Keys:
         return self.key("world")
 
     def world_view(self) -> str:
-        """``describe`` only: what a read-only role (an observer) may query."""
+        """``describe`` only: what a read-only role (an observer, an agent, the fleet)
+        may query."""
         return self.key("world_view")
+
+    def world_uncouple(self, body_id: str) -> str:
+        """``uncouple`` of ``body_id`` only (the sim refuses another body or op): agent
+        ``X`` may query ``.../uncouple/X``, the fleet any."""
+        return self.key("world_uncouple", body_id)
 
     # Robots
     def sensors(self, robot_id: str) -> str:
@@ -271,6 +279,11 @@ class Keys:
     def task_all(self) -> str:
         return self.key("task", "*")
 
+    def arm(self, robot_id: str) -> str:
+        """``arm`` requests only (another robot docking to this one arms its port here):
+        the one task op agents may send each other; the rest of ``task`` is the fleet's."""
+        return self.key("arm", robot_id)
+
     def state(self, robot_id: str) -> str:
         return self.key("state", robot_id)
 
@@ -284,11 +297,13 @@ class Keys:
         return self.key("alive", "*")
 
     # Stacks
-    def stack_allocation(self, stack_id: str) -> str:
-        return self.key("stack_allocation", stack_id)
+    def allocation(self, leader_id: str) -> str:
+        """A stack's :class:`StackAllocation`, on its leader's key: the key says who put
+        it (the router lets only agent ``X`` put on ``robot/X/allocation``)."""
+        return self.key("allocation", leader_id)
 
-    def stack_allocation_all(self) -> str:
-        return self.key("stack_allocation", "*")
+    def allocation_all(self) -> str:
+        return self.key("allocation", "*")
 
     # Docks
     def dock_status(self, dock_id: str) -> str:
@@ -1895,8 +1910,9 @@ class StackGoal(Struct, kw_only=True):
 
 @message
 class StackAllocation(Message, tag="stack_allocation", kw_only=True):
-    """``<root>/stack/<stack>/allocation``: the leader's share of rotor commands
-    for every member at ``tick``."""
+    """``<root>/robot/<leader>/allocation``: the leader's share of rotor commands
+    for every member of stack ``stack_id`` at ``tick`` (``leader`` must be the key's
+    robot: receivers drop it otherwise)."""
 
     stack_id: Id
     tick: Tick

@@ -40,7 +40,7 @@ from typing import Any
 
 import zenoh
 
-from cobot import net, wire
+from cobot import net, security, wire
 from cobot.errors import UsageError, check_number_flag
 from cobot.scenario import DockSpec, ScenarioError, load_scenario
 from cobot.service import Service, Shell, counters, serve
@@ -550,6 +550,7 @@ def run(args: argparse.Namespace) -> int:
     spec = dock_spec_from_args(args)
     netcfg = net.net_config_from_args(args)
     keys = net.keys_from_args(args)
+    security.check_user(netcfg.user(), "dock", spec.id)  # a clear stop, not silent denials
 
     def build(shell: Shell) -> Service:
         assert shell.session is not None

@@ -111,7 +111,15 @@ class ZenohLink:
             return exc
 
     def world(self, req: wire.WorldRequest, timeout_s: float) -> wire.WorldReply:
-        return net.request(self.session, self.keys.world(), req, wire.WorldReply, timeout_s)
+        # describe and uncouple each on its own key (the fleet's role has no sim/world,
+        # which also spawns and removes)
+        if req.op == "uncouple" and req.body_id is not None:
+            key = self.keys.world_uncouple(req.body_id)
+        elif req.op == "describe":
+            key = self.keys.world_view()
+        else:
+            key = self.keys.world()
+        return net.request(self.session, key, req, wire.WorldReply, timeout_s)
 
     def publish(self, ev: wire.FleetEvent) -> None:
         self._pub_events.put(wire.encode(ev))

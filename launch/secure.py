@@ -16,6 +16,11 @@ Writes into DIR (created, mode 0700), every file mode 0600:
 
 Every process takes its file through ``--zenoh-config`` as before. Passwords are
 printed nowhere: the command lists the files only.
+
+The rules are fixed when the router starts: a robot or dock that joins later needs
+its id at ``init`` (``--extra-robot ID``, ``--extra-dock ID``) or new files and a
+router restart; an agent or dock started with another role's file stops at once
+with a clear error and exit 2 (:func:`cobot.security.check_user`).
 """
 
 from __future__ import annotations
@@ -26,10 +31,12 @@ import os
 import secrets
 import shutil
 import subprocess
+import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from cobot import security
+from cobot import security, wire
 from cobot.conventions import DEFAULT_KEY_ROOT
 from cobot.errors import UsageError
 from cobot.net import DEFAULT_ROUTER_ENDPOINT, check_endpoint
@@ -131,11 +138,15 @@ def init_dir(
     tls: bool = False,
     key_root: str = DEFAULT_KEY_ROOT,
     lease_ms: int | None = None,
+    extra_robots: Sequence[str] = (),
+    extra_docks: Sequence[str] = (),
 ) -> SecureSet:
     """Write every role's files for ``scenario_path`` into ``dir_`` (see the module).
 
     ``connect``: the endpoints clients use (default the router's default endpoint);
-    ``listen``: the router's (default the connect endpoints).
+    ``listen``: the router's (default the connect endpoints). ``extra_robots`` and
+    ``extra_docks``: ids not in the scenario that may join later (spawned by admin):
+    the router's rules are fixed at its start, so a robot without a role cannot fly.
 
     Raises
     ------
@@ -153,8 +164,14 @@ def init_dir(
     d = Path(dir_)
     d.mkdir(parents=True, exist_ok=True)
     os.chmod(d, 0o700)
+    for x in (*extra_robots, *extra_docks):
+        try:
+            wire.check_id(x, "--extra-robot/--extra-dock")
+        except wire.WireError as exc:
+            raise UsageError(str(exc)) from None
     all_roles = security.roles(
-        [r.id for r in scenario.robots], [k.id for k in scenario.docks if k.station]
+        [*(r.id for r in scenario.robots), *extra_robots],
+        [*(k.id for k in scenario.docks if k.station), *extra_docks],
     )
     passwords = {r.user: secrets.token_urlsafe(24) for r in all_roles}
     router_pw = secrets.token_urlsafe(24)
@@ -180,6 +197,8 @@ def init_dir(
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="secure_command", metavar="ACTION")
+    keys = sub.add_parser("keys", help="print every role's allowed keys (Markdown)")
+    keys.add_argument("--world", metavar="SCENARIO", help="with its ids (default placeholders)")
     init = sub.add_parser("init", help="write credentials, role configs and the router's ACL")
     init.add_argument("dir", help="folder for the files (created; keep it private)")
     init.add_argument("--world", required=True, metavar="SCENARIO", help="scenario TOML file")
@@ -199,13 +218,48 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     init.add_argument("--tls", action="store_true", help="TLS endpoints, mutual, made by openssl")
     init.add_argument("--key-root", default=DEFAULT_KEY_ROOT, metavar="ROOT")
     init.add_argument("--lease-ms", type=int, metavar="MS", help="transport lease of every role")
+    init.add_argument(
+        "--extra-robot",
+        action="append",
+        default=[],
+        metavar="ID",
+        help="a robot id not in the scenario that may join later (repeatable): the ACL is "
+        "fixed when the router starts",
+    )
+    init.add_argument(
+        "--extra-dock", action="append", default=[], metavar="ID", help="the same for a dock"
+    )
+
+
+def _keys(world: str | None) -> str:
+    if world is None:
+        return security.docs_table()
+    try:
+        scenario = load_scenario(world)
+    except (ScenarioError, OSError) as exc:
+        raise UsageError(f"--world: {exc}") from None
+    robots = [r.id for r in scenario.robots]
+    return security.allowed_keys_table(
+        security.roles(robots, [k.id for k in scenario.docks if k.station])
+    )
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.secure_command == "keys":
+        sys.stdout.write(_keys(args.world))
+        return 0
     if args.secure_command != "init":
-        raise UsageError("expected `cobot secure init DIR --world SCENARIO`")
+        raise UsageError("expected `cobot secure init DIR --world SCENARIO` or `cobot secure keys`")
     s = init_dir(
-        args.dir, args.world, args.connect, args.listen, args.tls, args.key_root, args.lease_ms
+        args.dir,
+        args.world,
+        args.connect,
+        args.listen,
+        args.tls,
+        args.key_root,
+        args.lease_ms,
+        args.extra_robot,
+        args.extra_dock,
     )
     print(f"cobot secure: wrote {len(s.files)} configurations to {s.dir} (files 0600):")
     for user, path in s.files.items():

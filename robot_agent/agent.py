@@ -74,7 +74,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from cobot import net, wire
+from cobot import net, security, wire
 from cobot.errors import UsageError, check_number_flag
 from cobot.scenario import ModuleBox, ScenarioError, load_vehicle
 from cobot.service import Service, Shell, counters, serve
@@ -364,7 +364,7 @@ class Agent:
             self.sensor_gap_s,
         )
         self.follower = StackFollower(self.robot_id, vehicle, vehicles, self.allocations.latest)
-        self._pub_alloc: dict[str, Any] = {}
+        self._pub_alloc: Any = None  # on robot/<us>/allocation, declared when we lead
         self._declare()
         self._status_thread = threading.Thread(
             target=self._status_loop, name=f"status-{self.robot_id}", daemon=True
@@ -411,15 +411,17 @@ class Agent:
                     self._on_sensors, wire.Sensors, self.drops, keys, "sensors", "robot_id"
                 ),
             ),
+            # On the leader's own key: an allocation whose leader is not the key's
+            # robot is dropped (and the router lets only that agent put there).
             session.declare_subscriber(
-                keys.stack_allocation_all(),
+                keys.allocation_all(),
                 net.guarded_keyed(
                     self._on_allocation,
                     wire.StackAllocation,
                     self.drops,
                     keys,
-                    "stack_allocation",
-                    "stack_id",
+                    "allocation",
+                    "leader",
                 ),
             ),
         ]
@@ -430,6 +432,14 @@ class Agent:
             keys.task(self.robot_id),
             net.guarded_queryable(
                 self._on_task, wire.TaskRequest, self.drops, reply_key=keys.task(self.robot_id)
+            ),
+        )
+        # Other agents' arm requests come on a key of their own: the router lets only
+        # the fleet and admin query robot/<id>/task (goto, cancel, dock, ...).
+        self._arm_queryable = session.declare_queryable(
+            keys.arm(self.robot_id),
+            net.guarded_queryable(
+                self._on_arm, wire.TaskRequest, self.drops, reply_key=keys.arm(self.robot_id)
             ),
         )
 
@@ -483,11 +493,12 @@ class Agent:
             self._pub_status.put(wire.encode(self.status(mode="off")))
         except Exception as exc:
             log.debug("last status failed: %r", exc)
-        for d in [self._token, self._queryable, *self._subs]:
+        for d in [self._token, self._queryable, self._arm_queryable, *self._subs]:
             if d is not None:
                 net.undeclare(d)
-        for p in (self._pub_state, self._pub_motors, self._pub_status, *self._pub_alloc.values()):
-            net.undeclare(p)
+        for p in (self._pub_state, self._pub_motors, self._pub_status, self._pub_alloc):
+            if p is not None:
+                net.undeclare(p)
         self._token, self._subs = None, []
 
     def stats(self) -> dict[str, object]:
@@ -532,7 +543,12 @@ class Agent:
             self.allocations.wake()  # a member waiting for its leader looks again
 
     def _on_allocation(self, key: str, msg: wire.StackAllocation) -> None:
-        self.allocations.offer(msg)  # on its own stack's key: net.guarded_keyed
+        self.allocations.offer(msg)  # on its leader's key: net.guarded_keyed
+
+    def _on_arm(self, key: str, req: wire.TaskRequest) -> wire.TaskReply:
+        if req.op != "arm":
+            return self.desk.refuse(req, f"{key} answers arm only, not {req.op!r}")
+        return self._on_task(key, req)
 
     def _on_task(self, key: str, req: wire.TaskRequest) -> wire.TaskReply:
         decision = self.desk.on_task(req)
@@ -768,14 +784,14 @@ class Agent:
         self._progress()
 
     def _publish_allocation(self, stack_id: str, alloc: wire.StackAllocation) -> None:
-        pub = self._pub_alloc.get(stack_id)
-        if pub is None:
+        pub = self._pub_alloc
+        if pub is None:  # one key whatever the stack: ours (the message names the stack)
             pub = self.session.declare_publisher(
-                self.keys.stack_allocation(stack_id),
+                self.keys.allocation(self.robot_id),
                 congestion_control=zenoh.CongestionControl.BLOCK,
                 express=True,
             )
-            self._pub_alloc[stack_id] = pub
+            self._pub_alloc = pub
         pub.put(wire.encode(alloc))
 
     def _wait_allocation(
@@ -979,6 +995,7 @@ def run(args: argparse.Namespace) -> int:
     netcfg = net.net_config_from_args(args)
     keys = net.keys_from_args(args)
     rid = options.robot_id
+    security.check_user(netcfg.user(), "agent", rid)  # a clear stop, not silent denials
 
     def build(shell: Shell) -> Service | int:
         assert shell.session is not None

@@ -237,6 +237,10 @@ class TaskDesk:
             detail=detail or {},
         )
 
+    def refuse(self, req: wire.TaskRequest, reason: str) -> wire.TaskReply:
+        """A refusal of ``req`` saying why (nothing changes)."""
+        return self._reply(req, False, reason)
+
     def _refuse(self, req: wire.TaskRequest, reason: str) -> Decision:
         return Decision(self._reply(req, False, reason))
 

@@ -77,7 +77,7 @@ def describe_world(
     last = "no simulator answered"
     while stop is None or not stop.is_set():
         try:
-            reply = net.request(session, keys.world(), req, wire.WorldReply, timeout_s=1.0)
+            reply = net.request(session, keys.world_view(), req, wire.WorldReply, timeout_s=1.0)
         except (net.NoReplyError, net.RemoteError, wire.WireError) as exc:
             last = f"no usable describe reply ({exc})"
         else:
@@ -97,7 +97,7 @@ def describe_world(
                 return WorldInfo(module, reply.control_period_s or 0.01, vehicle, noise)
             last = f"the world holds no robot {robot_id!r} ({reply.reason[:200]})"
         if time.monotonic() >= deadline:
-            raise net.NoReplyError(f"describe on {keys.world()} for {timeout_s:g} s: {last}")
+            raise net.NoReplyError(f"describe on {keys.world_view()} for {timeout_s:g} s: {last}")
         time.sleep(0.2)
     return None
 
@@ -204,7 +204,7 @@ class WorldLink:
         """A full describe into the cache (blocks up to 2 s; kept as is on failure)."""
         req = wire.WorldRequest(op="describe", requester=self._robot_id)
         try:
-            reply = net.request(self._session, self._keys.world(), req, wire.WorldReply, 2.0)
+            reply = net.request(self._session, self._keys.world_view(), req, wire.WorldReply, 2.0)
         except (net.NoReplyError, net.RemoteError, wire.WireError) as exc:
             log.debug("describe failed: %r", exc)
             return
@@ -221,7 +221,8 @@ class WorldLink:
         fault: str | None = None
         try:
             req = wire.WorldRequest(op="describe", body_id=target_id, requester=self._robot_id)
-            reply = net.request(self._session, self._keys.world(), req, wire.WorldReply, 2.0)
+            key = self._keys.world_view()
+            reply = net.request(self._session, key, req, wire.WorldReply, 2.0)
             body = next((b for b in reply.bodies if b.body_id == target_id), None)
             if not reply.ok or body is None or body.vehicle is None:
                 raise ValueError(reply.reason or f"{target_id!r} is not described")
@@ -230,7 +231,7 @@ class WorldLink:
                 arm = wire.TaskRequest(
                     op="arm", port=target_port, armed=True, target_id=self._robot_id
                 )
-                key = self._keys.task(target_id)
+                key = self._keys.arm(target_id)
                 r = net.request(self._session, key, arm, wire.TaskReply, 2.0)
                 if not r.ok:
                     raise ValueError(f"{target_id} refused to arm {target_port}: {r.reason}")
@@ -249,8 +250,9 @@ class WorldLink:
             requester=self._robot_id,
         )
         fault: str | None = None
+        key = self._keys.world_uncouple(self._robot_id)  # our own robot's only
         try:
-            reply = net.request(self._session, self._keys.world(), req, wire.WorldReply, 2.0)
+            reply = net.request(self._session, key, req, wire.WorldReply, 2.0)
             if not reply.ok:
                 fault = f"undock: {reply.reason}"
         except (net.NoReplyError, net.RemoteError, wire.WireError) as exc:
@@ -261,6 +263,6 @@ class WorldLink:
     def _arm_remote(self, item: ArmRemote) -> None:
         req = wire.TaskRequest(op="arm", port=item.port, armed=item.armed, target_id=self._robot_id)
         try:
-            net.request(self._session, self._keys.task(item.target_id), req, wire.TaskReply, 2.0)
+            net.request(self._session, self._keys.arm(item.target_id), req, wire.TaskReply, 2.0)
         except (net.NoReplyError, net.RemoteError, wire.WireError) as exc:
             log.info("arm %s of %s (%s) not sent: %r", item.port, item.target_id, item.armed, exc)

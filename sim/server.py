@@ -345,7 +345,12 @@ class SimServer:
         # The same describe for read-only roles: access control allows an observer this
         # key only, so it cannot spawn, remove or uncouple (see cobot.security).
         self._view = session.declare_queryable(
-            keys.world_view(), lambda q: self._on_query(q, describe_only=True)
+            keys.world_view(), lambda q: self._on_query(q, only="describe")
+        )
+        # An uncouple of robot X only, on .../uncouple/X: agent X may query its own
+        # (the fleet any); spawn and remove stay on sim/world (admin: the launcher).
+        self._uncouple = session.declare_queryable(
+            keys.world_uncouple("*"), lambda q: self._on_query(q, only="uncouple")
         )
         # Presence, declared last: declarations reach the router in order, so whoever
         # sees this token can query sim/world at once (and sees a restart as DELETE, PUT).
@@ -356,7 +361,7 @@ class SimServer:
         for q in self._deferred + self.gate.pop_queries():
             self._reply_refused(q, "the simulator is stopping")
         self._deferred = []
-        for d in [self._token, *self._subs, self._queryable, self._view]:
+        for d in [self._token, *self._subs, self._queryable, self._view, self._uncouple]:
             net.undeclare(d)
         self.pub.close()
         self._subs = []
@@ -390,13 +395,21 @@ class SimServer:
         if dock_id is not None:
             self.gate.dock_token(dock_id, sample.kind == zenoh.SampleKind.PUT)
 
-    def _on_query(self, query: zenoh.Query, describe_only: bool = False) -> None:
+    def _on_query(self, query: zenoh.Query, only: str | None = None) -> None:
+        """Queue a ``sim/world`` request; ``only``: the one op this key answers (and
+        for ``uncouple`` the body must be the key's robot)."""
         key = "?"
         try:
             key = str(query.key_expr)
             request = net.decode_query(query, wire.WorldRequest)  # msgpack or JSON
-            if describe_only and request.op != "describe":
-                raise wire.WireError(f"op: {key} answers describe only, not {request.op!r}")
+            if only is not None and request.op != only:
+                raise wire.WireError(f"op: {key} answers {only} only, not {request.op!r}")
+            if only == "uncouple":
+                own = self.keys.id_of(key, "world_uncouple")
+                if request.body_id != own:
+                    raise wire.WireError(
+                        f"body_id: {key} uncouples {own!r} only, not {request.body_id!r}"
+                    )
         except Exception as exc:  # malformed: refused here, so the querier learns why
             reason = str(exc) if isinstance(exc, wire.WireError) else f"bad query: {exc!r}"
             self.drops.drop(key, reason)

@@ -72,9 +72,10 @@ class FakeWorld:
         self.q = self.pub = None
         if serve:
             self.pub = session.declare_publisher(keys.events())
+            # sim/world and its describe and uncouple keys (as the sim serves them)
             self.q = session.declare_queryable(
-                keys.world(),
-                net.guarded_queryable(self.on_world, wire.WorldRequest, self.drops, keys.world()),
+                f"{keys.world()}/**",
+                net.guarded_queryable(self.on_world, wire.WorldRequest, self.drops),
             )
 
     # -- bodies

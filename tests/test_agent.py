@@ -95,7 +95,8 @@ class FakeSim:
         self.sub = session.declare_subscriber(
             KEYS.motors_all(), net.guarded(self._on_motors, wire.Motors, self.drops)
         )
-        self.queryable = session.declare_queryable(KEYS.world(), self._on_query)
+        # sim/world and its describe and uncouple keys (as the sim serves them)
+        self.queryable = session.declare_queryable(f"{KEYS.world()}/**", self._on_query)
 
     def _on_motors(self, key: str, m: wire.Motors) -> None:
         with self.cond:
@@ -124,7 +125,7 @@ class FakeSim:
                 control_period_s=w.config.control_period_s,
                 sensor_noise_std=noise_std(w),
             )
-            query.reply(KEYS.world(), wire.encode(reply))
+            query.reply(query.key_expr, wire.encode(reply))
         finally:
             query.drop()
 
@@ -631,7 +632,7 @@ def test_without_its_robot_in_the_world_it_gives_up_or_stops_cleanly(router, ses
             orig(q)
 
         fake.queryable.undeclare()
-        fake.queryable = session.declare_queryable(KEYS.world(), on_query)
+        fake.queryable = session.declare_queryable(f"{KEYS.world()}/**", on_query)
         assert seen.wait(30), "the agent never asked the simulator"
         assert b.stop() == 0  # SIGTERM while waiting for its robot
         assert not any("ready" in ln for ln in b.seen)

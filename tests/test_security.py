@@ -82,10 +82,28 @@ def test_rules_are_default_deny_and_per_role():
     a = _rules("agent-a", all_roles)
     assert a["agent-a:put"]["key_exprs"] == [
         "cobot/robot/a/state", "cobot/robot/a/motors", "cobot/robot/a/status",
-        "cobot/stack/*/allocation",
+        "cobot/robot/a/allocation",
     ]  # fmt: skip
     assert a["agent-a:put"]["flows"] == ["ingress"]
-    assert "cobot/robot/b/task" in a["agent-a:ask"]["key_exprs"]  # arm requests
+    asks = a["agent-a:ask"]["key_exprs"]
+    assert "cobot/robot/b/arm" in asks and "cobot/robot/a/arm" not in asks  # arm requests
+    assert not any(k.endswith("/task") for k in asks)  # goto, cancel, ...: the fleet's
+    assert "cobot/sim/world" not in asks  # spawn, remove: admin's
+    assert {"cobot/sim/world/describe", "cobot/sim/world/uncouple/a"} <= set(asks)
+    assert not any("uncouple/b" in k or "uncouple/*" in k for k in asks)
+    fl = _rules("fleet", all_roles)
+    assert "cobot/robot/*/task" in fl["fleet:ask"]["key_exprs"]
+    assert "cobot/sim/world" not in fl["fleet:ask"]["key_exprs"]
+    task_askers = {
+        p["subjects"][0]
+        for p in acl["policies"]
+        for r in acl["rules"]
+        if r["id"] in p["rules"] and "query" in r["messages"] and r["flows"] == ["ingress"]
+        and r["permission"] == "allow"
+        and any(k.endswith("/task") or k.endswith("/**") for k in r["key_exprs"])
+        and not all(k.startswith("cobot/fleet/") for k in r["key_exprs"])
+    }  # fmt: skip
+    assert task_askers == {"fleet", "admin"}, task_askers
     obs = _rules("observer", all_roles)
     assert "observer:put" not in obs and "observer:serve" not in obs
     assert "cobot/sim/world" not in obs["observer:ask"]["key_exprs"]
@@ -98,6 +116,19 @@ def test_rules_are_default_deny_and_per_role():
     assert "cobot/dock/d1/flow" in sim["sim:put"]["key_exprs"]
     with pytest.raises(Exception, match="robot ids repeat"):
         security.roles(["a", "a"], [])
+
+
+def test_the_docs_list_every_roles_allowed_keys():
+    """docs/ARCHITECTURE.md's table is the one cobot/security.py makes (stale: fails)."""
+    doc = (REPO / "docs" / "ARCHITECTURE.md").read_text()
+    m = re.search(r"<!-- allowed-keys:[^\n]*-->\n(.*?)<!-- /allowed-keys -->", doc, re.S)
+    assert m, "docs/ARCHITECTURE.md has no allowed-keys table"
+    assert m.group(1) == security.docs_table(), (
+        "docs/ARCHITECTURE.md's allowed keys are stale: paste `cobot secure keys` between "
+        "the allowed-keys markers"
+    )
+    rows = {ln.split(" | ")[0].strip("| `") for ln in m.group(1).splitlines()[2:] if ln}
+    assert rows >= {"sim", "agent-<id>", "dock-<id>", "fleet", "observer", "operator", "admin"}
 
 
 def test_init_writes_private_files_and_never_prints_passwords(tmp_path, capsys):
@@ -196,6 +227,8 @@ def fleet(tmp_path_factory) -> Iterator[Fleet]:
         f.running_line = line.group(0)
         with f.open("admin") as admin:  # the sim answers (a loaded machine starts slowly)
             assert wait_until(lambda: _described(f, admin), 60.0), f.run_out.read_text()[-3000:]
+            # and both agents are up (their tokens): at load they came 60 s after the sim
+            assert wait_until(lambda: _alive(admin) >= {"a", "b"}, 240.0), _alive(admin)
         yield f
         assert proc.poll() is None, f.run_out.read_text(errors="replace")[-3000:]
 
@@ -227,6 +260,11 @@ def _described(fleet: Fleet, admin: object) -> bool:
         return {"a", "b"} <= {b.body_id for b in fleet.describe(admin).bodies}
     except net.NoReplyError:
         return False
+
+
+def _alive(admin: object) -> set[str]:
+    replies = admin.liveliness().get(KEYS.alive_all(), timeout=2.0)  # type: ignore[attr-defined]
+    return {KEYS.id_of(r.ok.key_expr, "alive") for r in replies if r.ok is not None}
 
 
 def _stale(fleet: Fleet, admin: object) -> int:
@@ -307,6 +345,108 @@ def test_operator_submits_and_cancels_but_cannot_command_a_robot(fleet):
             s.put(KEYS.motors("a"), wire.encode(m))
         time.sleep(1.0)
         assert _stale(fleet, admin) - stale0 < 3
+
+
+def test_only_the_fleet_and_admin_command_a_robot(fleet):
+    """robot/<id>/task (goto, cancel, dock, ...) answers the fleet and admin only; an
+    agent reaches another robot's arm key alone, and that key answers arm only."""
+    cancel = wire.TaskRequest(op="cancel", task_id="nothing-running")
+    disarm = wire.TaskRequest(op="arm", port="bottom", armed=False, target_id="a")
+    with fleet.open("agent-a") as a, fleet.open("admin") as admin, fleet.open("fleet") as f:
+        for s in (admin, f):  # the same request is answered for these two (can fail)
+            r = net.request(s, KEYS.task("b"), cancel, wire.TaskReply, timeout_s=10.0)
+            assert r.robot_id == "b" and r.ok, r
+        with pytest.raises(net.NoReplyError):
+            net.request(a, KEYS.task("b"), cancel, wire.TaskReply, timeout_s=1.0)
+        r = net.request(a, KEYS.arm("b"), disarm, wire.TaskReply, timeout_s=10.0)
+        assert r.ok and r.robot_id == "b", r
+        goto = wire.TaskRequest(op="goto", position_m=(0.0, 0.0, 1.0), quat_wxyz=(1.0, 0, 0, 0))
+        for req in (cancel, goto):  # refused, and nothing changes
+            r = net.request(a, KEYS.arm("b"), req, wire.TaskReply, timeout_s=10.0)
+            assert not r.ok and "answers arm only" in r.reason, r
+
+
+def test_the_world_changes_only_for_admin_and_an_agent_uncouples_only_itself(fleet):
+    """sim/world (spawn, remove) is admin's; agents and the fleet describe on
+    sim/world/describe; agent a uncouples a only (its own key, the sim checks the body)."""
+    remove = wire.WorldRequest(op="remove", body_id="b")
+    with fleet.open("agent-a") as a, fleet.open("fleet") as f, fleet.open("admin") as admin:
+        for s in (a, f):
+            with pytest.raises(net.NoReplyError):
+                net.request(s, KEYS.world(), remove, wire.WorldReply, timeout_s=1.0)
+            assert {"a", "b"} <= {b.body_id for b in fleet.describe(s, KEYS.world_view()).bodies}
+        # a refused remove of a body the world does not hold: admin reaches it (can fail)
+        ghost = wire.WorldRequest(op="remove", body_id="ghost")
+        r = net.request(admin, KEYS.world(), ghost, wire.WorldReply, timeout_s=10.0)
+        assert not r.ok and "ghost" in r.reason, r
+        free_b = wire.WorldRequest(op="uncouple", body_id="b", requester="a")
+        with pytest.raises(net.NoReplyError):  # b's key: denied to a
+            net.request(a, KEYS.world_uncouple("b"), free_b, wire.WorldReply, timeout_s=1.0)
+        with pytest.raises(net.RemoteError, match="uncouples 'a' only"):  # a's key, b's body
+            net.request(a, KEYS.world_uncouple("a"), free_b, wire.WorldReply, timeout_s=10.0)
+        free_a = wire.WorldRequest(op="uncouple", body_id="a", requester="a")
+        r = net.request(a, KEYS.world_uncouple("a"), free_a, wire.WorldReply, timeout_s=10.0)
+        assert not r.ok and "coupled" in r.reason, r  # reached the world: a is not coupled
+        # the fleet frees any body (a payload), on that body's key
+        r = net.request(f, KEYS.world_uncouple("b"), free_b, wire.WorldReply, timeout_s=10.0)
+        assert not r.ok and "coupled" in r.reason, r
+        assert {"a", "b"} <= {x.body_id for x in fleet.describe(admin).bodies}
+
+
+def test_an_allocation_comes_only_from_its_leaders_own_key(fleet):
+    """Agent a's allocation claiming b leads: on b's key the router lets it reach no one;
+    on a's own key a receiver drops it (the key's robot must be the leader), while a's
+    allocation as leader on its own key arrives."""
+    kept: list[wire.StackAllocation] = []
+    drops = net.DropCounter()
+
+    def alloc(leader: str) -> bytes:
+        members = (wire.MemberCommands(robot_id=leader, commands=(1.0,) * 6),)
+        m = wire.StackAllocation(stack_id="stack-x", tick=1, leader=leader, members=members)
+        return wire.encode(m)
+
+    with fleet.open("admin") as admin, fleet.open("agent-a") as a:
+        cb = net.guarded_keyed(
+            lambda k, m: kept.append(m), wire.StackAllocation, drops, KEYS, "allocation", "leader"
+        )
+        sub = admin.declare_subscriber(KEYS.allocation_all(), cb)
+        try:
+            time.sleep(0.5)
+            for _ in range(5):
+                a.put(KEYS.allocation("b"), alloc("b"))  # denied by the router
+                a.put(KEYS.allocation("a"), alloc("b"))  # arrives, dropped: not a's claim
+                a.put(KEYS.allocation("a"), alloc("a"))  # arrives, kept
+            assert wait_until(lambda: len(kept) >= 5 and drops.total >= 5, 10.0), (kept, drops)
+            time.sleep(0.5)
+        finally:
+            sub.undeclare()
+    assert {m.leader for m in kept} == {"a"}, kept
+    assert drops.count(KEYS.allocation("a")) == 5 and drops.count(KEYS.allocation("b")) == 0
+
+
+def test_a_robot_without_a_role_stops_with_a_clear_error(fleet, tmp_path):
+    """An agent for a robot not in the scenario, given another agent's file: exit 2 at
+    once, saying how to make its role (the ACL is fixed at the router's start)."""
+    p = subprocess.run(
+        cobot_argv("agent", "--id", "z", "--zenoh-config", str(fleet.config("agent-a"))),
+        cwd=REPO,
+        env=child_env(),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert p.returncode == 2, (p.returncode, p.stderr[-2000:])
+    assert "authenticates as 'agent-a', not 'agent-z'" in p.stderr, p.stderr[-2000:]
+    assert "--extra-robot z" in p.stderr
+    scn = tmp_path / "s.toml"
+    scn.write_text(textwrap.dedent(SCENARIO))
+    s = init_dir(tmp_path / "sec", scn, extra_robots=["z"], extra_docks=["d9"])
+    assert {"agent-z", "dock-d9"} <= set(s.files)
+    router = json.loads(s.config("router").read_text())
+    sim = next(r for r in router["access_control"]["rules"] if r["id"] == "sim:put")
+    assert "cobot/robot/z/sensors" in sim["key_exprs"] and "cobot/dock/d9/flow" in sim["key_exprs"]
+    with pytest.raises(UsageError, match="is not an id"):
+        init_dir(tmp_path / "sec2", scn, extra_robots=["bad id"])
 
 
 def _bad(fleet: Fleet, user: str) -> Path:

@@ -383,9 +383,15 @@ class Allocations:
     def __init__(self, session: zenoh.Session, stack_id: str) -> None:
         self.items: list[wire.StackAllocation] = []
         self.drops = net.DropCounter()
+
+        def keep(key: str, m: wire.StackAllocation) -> None:
+            if m.stack_id == stack_id:
+                self.items.append(m)
+
+        # on the leader's key (robot/<leader>/allocation), which the message must name
         self.sub = session.declare_subscriber(
-            KEYS.stack_allocation(stack_id),
-            net.guarded(lambda k, m: self.items.append(m), wire.StackAllocation, self.drops),
+            KEYS.allocation_all(),
+            net.guarded_keyed(keep, wire.StackAllocation, self.drops, KEYS, "allocation", "leader"),
         )
 
     def close(self) -> None:

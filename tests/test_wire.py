@@ -843,7 +843,9 @@ EXPECTED_KEYS = {
     "task": ("task", "r1", "cobot/robot/r1/task"),
     "alive": ("alive", "r1", "cobot/robot/r1/alive"),
     "state": ("state", "r1", "cobot/robot/r1/state"),
-    "stack_allocation": ("stack_allocation", "s1", "cobot/stack/s1/allocation"),
+    "allocation": ("allocation", "r1", "cobot/robot/r1/allocation"),
+    "arm": ("arm", "r1", "cobot/robot/r1/arm"),
+    "world_uncouple": ("world_uncouple", "r1", "cobot/sim/world/uncouple/r1"),
     "dock_status": ("dock_status", "d1", "cobot/dock/d1/status"),
     "dock_reserve": ("dock_reserve", "d1", "cobot/dock/d1/reserve"),
     "dock_release": ("dock_release", "d1", "cobot/dock/d1/release"),
@@ -889,7 +891,7 @@ def test_wildcards():
     fleet_all = zenoh.KeyExpr(keys.fleet_all())
     for k in (keys.fleet_submit(), keys.fleet_list(), keys.fleet_cancel("t1"), keys.fleet_robots()):
         assert fleet_all.intersects(zenoh.KeyExpr(k))
-    for m in ("motors_all", "status_all", "task_all", "stack_allocation_all", "dock_status_all"):
+    for m in ("motors_all", "status_all", "task_all", "allocation_all", "dock_status_all"):
         zenoh.KeyExpr(getattr(keys, m)())  # valid key expressions
 
 
