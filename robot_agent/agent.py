@@ -364,7 +364,6 @@ class Agent:
             self.sensor_gap_s,
         )
         self.follower = StackFollower(self.robot_id, vehicle, vehicles, self.allocations.latest)
-        self._pub_alloc: Any = None  # on robot/<us>/allocation, declared when we lead
         self._declare()
         self._status_thread = threading.Thread(
             target=self._status_loop, name=f"status-{self.robot_id}", daemon=True
@@ -385,6 +384,10 @@ class Agent:
         )
         self._pub_status = session.declare_publisher(
             keys.status(self.robot_id), congestion_control=block
+        )
+        # A stack's allocation when we lead it, whatever the stack (the message names it)
+        self._pub_alloc = session.declare_publisher(
+            keys.allocation(self.robot_id), congestion_control=block, express=True
         )
         g = net.guarded
         own_state = keys.state(self.robot_id)
@@ -428,20 +431,17 @@ class Agent:
         # The world once before tasks can come (a dock task needs its target), here
         # in the constructing thread; the world thread keeps it fresh from then on.
         self.world.refresh()
-        self._queryable = session.declare_queryable(
-            keys.task(self.robot_id),
-            net.guarded_queryable(
-                self._on_task, wire.TaskRequest, self.drops, reply_key=keys.task(self.robot_id)
-            ),
-        )
         # Other agents' arm requests come on a key of their own: the router lets only
         # the fleet and admin query robot/<id>/task (goto, cancel, dock, ...).
-        self._arm_queryable = session.declare_queryable(
-            keys.arm(self.robot_id),
-            net.guarded_queryable(
-                self._on_arm, wire.TaskRequest, self.drops, reply_key=keys.arm(self.robot_id)
-            ),
-        )
+        self._queryables = [
+            session.declare_queryable(
+                k, net.guarded_queryable(on, wire.TaskRequest, self.drops, reply_key=k)
+            )
+            for k, on in (
+                (keys.task(self.robot_id), self._on_task),
+                (keys.arm(self.robot_id), self._on_arm),
+            )
+        ]
 
     def _new_autopilot(self) -> Autopilot:
         return Autopilot(
@@ -493,12 +493,11 @@ class Agent:
             self._pub_status.put(wire.encode(self.status(mode="off")))
         except Exception as exc:
             log.debug("last status failed: %r", exc)
-        for d in [self._token, self._queryable, self._arm_queryable, *self._subs]:
+        for d in [self._token, *self._queryables, *self._subs]:
             if d is not None:
                 net.undeclare(d)
         for p in (self._pub_state, self._pub_motors, self._pub_status, self._pub_alloc):
-            if p is not None:
-                net.undeclare(p)
+            net.undeclare(p)
         self._token, self._subs = None, []
 
     def stats(self) -> dict[str, object]:
@@ -546,9 +545,9 @@ class Agent:
         self.allocations.offer(msg)  # on its leader's key: net.guarded_keyed
 
     def _on_arm(self, key: str, req: wire.TaskRequest) -> wire.TaskReply:
-        if req.op != "arm":
-            return self.desk.refuse(req, f"{key} answers arm only, not {req.op!r}")
-        return self._on_task(key, req)
+        if req.op == "arm":
+            return self._on_task(key, req)
+        return self.desk.refuse(req, f"{key} answers arm only, not {req.op!r}")
 
     def _on_task(self, key: str, req: wire.TaskRequest) -> wire.TaskReply:
         decision = self.desk.on_task(req)
@@ -651,7 +650,7 @@ class Agent:
             self.world.post(*work)
         if view is not None:
             # Before our own motors: the members wait for it to send theirs.
-            self._publish_allocation(view.coupling.stack_id, alloc)
+            self._pub_alloc.put(wire.encode(alloc))
             commands = shares.get(self.robot_id, ()) if shares is not None else ()
             if len(commands) != self.vehicle.n_rotors:
                 commands = (0.0,) * self.vehicle.n_rotors
@@ -782,17 +781,6 @@ class Agent:
         if work:
             self.world.post(*work)
         self._progress()
-
-    def _publish_allocation(self, stack_id: str, alloc: wire.StackAllocation) -> None:
-        pub = self._pub_alloc
-        if pub is None:  # one key whatever the stack: ours (the message names the stack)
-            pub = self.session.declare_publisher(
-                self.keys.allocation(self.robot_id),
-                congestion_control=zenoh.CongestionControl.BLOCK,
-                express=True,
-            )
-            self._pub_alloc = pub
-        pub.put(wire.encode(alloc))
 
     def _wait_allocation(
         self, tick: int, view: StackView, deadline: float
