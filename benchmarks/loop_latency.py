@@ -571,7 +571,7 @@ def measure(a: argparse.Namespace) -> tuple[dict[str, Pinger], dict[str, object]
         pingers = {v: Pinger(v, where[v][0], keys[v], *shape[v.split("_")[0]]) for v in variants}
         try:
             for v, child in agents.items():
-                wait_for_line(child, f"cobot agent {ROBOT}: ready", 90.0)
+                wait_for_line(child, f"cobot agent {ROBOT}: ready", 300.0)  # at load 30: > 90 s
                 if not seen[v].wait(30.0):
                     raise RuntimeError(f"{v}: the agent's liveliness token never appeared")
             for v, child in echoes.items():
