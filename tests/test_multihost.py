@@ -58,6 +58,7 @@ PORT = 7447  # a fresh namespace: nothing else listens there
 LEASE_MS = 2000
 PARTITION_S = 5.0
 TARGET = (3.0, -2.0, 1.0)
+AWAY = (-1.0, -2.0, 1.0)  # where r2 goes once back: off r1's way to the target
 
 SCENARIO = """
     name = "multihost"
@@ -290,15 +291,19 @@ def test_secure_fleet_across_hosts_survives_a_partition(fleet_net):
             break
         time.sleep(0.5)
     assert f"robot r2 told to drop {t1}: ok" in n.log("fleet"), n.log("fleet")[-3000:]
+    # r2 flew on with its motors off while cut off (it coasted past the target in one
+    # run: 0.25 m from it, r1 held off by the safety filter): the operator sends it away
+    t2 = n.submit("mh-2", kind="goto", robot_id="r2", position_m=list(AWAY), max_speed_m_s=0.3)
     done = _wait_sim(n, t1, during["history"][-1].get("sim_time_s") or 0.0)
     # r1 normally; at heavy load a healthy link may flap too and the fleet re-auction
     # again (correctly): whoever finished it must be on the target, and only once
     doer = done.get("robot_id")
     assert done["state"] == "done" and doer in ("r1", "r2"), done
     # every task done once
+    _wait_task(n, t2, lambda t: t["state"] in ("done", "failed", "cancelled"), "r2 away", 600)
     tasks = n.ask("list")
-    assert sorted(t["task_id"] for t in tasks) == sorted([t0, t1])  # type: ignore[union-attr]
-    for tid in (t0, t1):
+    assert sorted(t["task_id"] for t in tasks) == sorted([t0, t1, t2])  # type: ignore[union-attr]
+    for tid in (t0, t1, t2):
         full = n.get(tid)
         assert [h["state"] for h in full["history"]].count("done") == 1, full
     world = n.describe()
