@@ -46,10 +46,11 @@ from launch.secure import SecureSet, init_dir
 _WHY = why_not()
 pytestmark = [
     pytest.mark.skipif(_WHY is not None, reason=f"multi-host test: {_WHY}"),
-    pytest.mark.timeout(600),
-    # out of the 10-minute suite (`pytest -m slow tests/test_multihost.py`): four hosts and a
-    # partition take 130 s of one worker, and in three clean-clone runs at load it failed on
-    # wall-clock bounds (a reply, the fleet's token within 10 s) each time at another place
+    pytest.mark.timeout(1200),  # the whole test; each wait inside has its own bound
+    # Out of the 10-minute suite (`pytest -m slow tests/test_multihost.py`): four hosts and a
+    # partition take 140-190 s of one worker at load 30-78 (it passes there now, waiting on
+    # values, not on wall-clock bounds), a third of the suite's budget on 2 cores for one
+    # test; run it before changing the wire, the roles or the fleet's presence handling.
     pytest.mark.slow,
 ]
 
