@@ -75,7 +75,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from cobot import net, wire
+from cobot import net, security, wire
 from cobot.errors import UsageError, check_number_flag
 from cobot.scenario import ModuleBox, ScenarioError, load_vehicle
 from cobot.service import Service, Shell, counters, serve
@@ -374,7 +374,6 @@ class Agent:
             self.sensor_gap_s,
         )
         self.follower = StackFollower(self.robot_id, vehicle, vehicles, self.allocations.latest)
-        self._pub_alloc: dict[str, Any] = {}
         self._declare()
         self._status_thread = threading.Thread(
             target=self._status_loop, name=f"status-{self.robot_id}", daemon=True
@@ -395,6 +394,10 @@ class Agent:
         self._pub_status = session.declare_publisher(
             keys.status(self.robot_id), congestion_control=block
         )
+        # A stack's allocation when we lead it, whatever the stack (the message names it)
+        self._pub_alloc = session.declare_publisher(
+            keys.allocation(self.robot_id), congestion_control=block, express=True
+        )
         g, c = net.guarded, self._counted
         # No subscription to the other robots' RobotState: Sensors carries the
         # neighbours (N x N messages per tick otherwise).
@@ -409,16 +412,18 @@ class Agent:
                     )
                 ),
             ),
+            # On the leader's own key: an allocation whose leader is not the key's
+            # robot is dropped (and the router lets only that agent put there).
             session.declare_subscriber(
-                keys.stack_allocation_all(),
+                keys.allocation_all(),
                 c(
                     net.guarded_keyed(
                         self._on_allocation,
                         wire.StackAllocation,
                         self.drops,
                         keys,
-                        "stack_allocation",
-                        "stack_id",
+                        "allocation",
+                        "leader",
                     )
                 ),
             ),
@@ -426,12 +431,17 @@ class Agent:
         # The world once before tasks can come (a dock task needs its target), here
         # in the constructing thread; the world thread keeps it fresh from then on.
         self.world.refresh()
-        self._queryable = session.declare_queryable(
-            keys.task(self.robot_id),
-            net.guarded_queryable(
-                self._on_task, wire.TaskRequest, self.drops, reply_key=keys.task(self.robot_id)
-            ),
-        )
+        # Other agents' arm requests come on a key of their own: the router lets only
+        # the fleet and admin query robot/<id>/task (goto, cancel, dock, ...).
+        self._queryables = [
+            session.declare_queryable(
+                k, net.guarded_queryable(on, wire.TaskRequest, self.drops, reply_key=k)
+            )
+            for k, on in (
+                (keys.task(self.robot_id), self._on_task),
+                (keys.arm(self.robot_id), self._on_arm),
+            )
+        ]
 
     def _counted(self, cb: Callable[[zenoh.Sample], None]) -> Callable[[zenoh.Sample], None]:
         """``cb``, counting the samples it is given (:meth:`stats` ``received``: what
@@ -494,10 +504,10 @@ class Agent:
             self._pub_status.put(wire.encode(self.status(mode="off")))
         except Exception as exc:
             log.debug("last status failed: %r", exc)
-        for d in [self._token, self._queryable, *self._subs]:
+        for d in [self._token, *self._queryables, *self._subs]:
             if d is not None:
                 net.undeclare(d)
-        for p in (self._pub_state, self._pub_motors, self._pub_status, *self._pub_alloc.values()):
+        for p in (self._pub_state, self._pub_motors, self._pub_status, self._pub_alloc):
             net.undeclare(p)
         self._token, self._subs = None, []
 
@@ -545,7 +555,12 @@ class Agent:
             self.allocations.wake()  # a member waiting for its leader looks again
 
     def _on_allocation(self, key: str, msg: wire.StackAllocation) -> None:
-        self.allocations.offer(msg)  # on its own stack's key: net.guarded_keyed
+        self.allocations.offer(msg)  # on its leader's key: net.guarded_keyed
+
+    def _on_arm(self, key: str, req: wire.TaskRequest) -> wire.TaskReply:
+        if req.op == "arm":
+            return self._on_task(key, req)
+        return self.desk.refuse(req, f"{key} answers arm only, not {req.op!r}")
 
     def _on_task(self, key: str, req: wire.TaskRequest) -> wire.TaskReply:
         decision = self.desk.on_task(req)
@@ -646,7 +661,7 @@ class Agent:
             self.world.post(*work)
         if view is not None:
             # Before our own motors: the members wait for it to send theirs.
-            self._publish_allocation(view.coupling.stack_id, alloc)
+            self._pub_alloc.put(wire.encode(alloc))
             commands = shares.get(self.robot_id, ()) if shares is not None else ()
             if len(commands) != self.vehicle.n_rotors:
                 commands = (0.0,) * self.vehicle.n_rotors
@@ -774,17 +789,6 @@ class Agent:
         if work:
             self.world.post(*work)
         self._progress()
-
-    def _publish_allocation(self, stack_id: str, alloc: wire.StackAllocation) -> None:
-        pub = self._pub_alloc.get(stack_id)
-        if pub is None:
-            pub = self.session.declare_publisher(
-                self.keys.stack_allocation(stack_id),
-                congestion_control=zenoh.CongestionControl.BLOCK,
-                express=True,
-            )
-            self._pub_alloc[stack_id] = pub
-        pub.put(wire.encode(alloc))
 
     def _wait_allocation(
         self, tick: int, view: StackView, deadline: float
@@ -1008,6 +1012,7 @@ def run(args: argparse.Namespace) -> int:
     netcfg = net.net_config_from_args(args)
     keys = net.keys_from_args(args)
     rid = options.robot_id
+    security.check_user(netcfg.user(), "agent", rid)  # a clear stop, not silent denials
 
     def build(shell: Shell) -> Service | int:
         assert shell.session is not None

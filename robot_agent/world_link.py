@@ -79,7 +79,7 @@ def describe_world(
     last = "no simulator answered"
     while stop is None or not stop.is_set():
         try:
-            reply = net.request(session, keys.world(), req, wire.WorldReply, timeout_s=1.0)
+            reply = net.request(session, keys.world_view(), req, wire.WorldReply, timeout_s=1.0)
         except (net.NoReplyError, net.RemoteError, wire.WireError) as exc:
             last = f"no usable describe reply ({exc})"
         else:
@@ -99,7 +99,7 @@ def describe_world(
                 return WorldInfo(module, reply.control_period_s or 0.01, vehicle, noise)
             last = f"the world holds no robot {robot_id!r} ({reply.reason[:200]})"
         if time.monotonic() >= deadline:
-            raise net.NoReplyError(f"describe on {keys.world()} for {timeout_s:g} s: {last}")
+            raise net.NoReplyError(f"describe on {keys.world_view()} for {timeout_s:g} s: {last}")
         time.sleep(0.2)
     return None
 
@@ -206,7 +206,7 @@ class WorldLink:
         """A full describe into the cache (blocks up to 2 s; kept as is on failure)."""
         req = wire.WorldRequest(op="describe", requester=self._robot_id)
         try:
-            reply = net.request(self._session, self._keys.world(), req, wire.WorldReply, 2.0)
+            reply = net.request(self._session, self._keys.world_view(), req, wire.WorldReply, 2.0)
         except (net.NoReplyError, net.RemoteError, wire.WireError) as exc:
             log.debug("describe failed: %r", exc)
             return
@@ -226,7 +226,8 @@ class WorldLink:
         time_s: float | None = None
         try:
             req = wire.WorldRequest(op="describe", body_id=target_id, requester=self._robot_id)
-            reply = net.request(self._session, self._keys.world(), req, wire.WorldReply, 2.0)
+            key = self._keys.world_view()
+            reply = net.request(self._session, key, req, wire.WorldReply, 2.0)
             body = next((b for b in reply.bodies if b.body_id == target_id), None)
             if not reply.ok or body is None or body.vehicle is None:
                 raise ValueError(reply.reason or f"{target_id!r} is not described")
@@ -251,14 +252,15 @@ class WorldLink:
         target_id = body.body_id
         arm = wire.TaskRequest(op="arm", port=port, armed=True, target_id=self._robot_id)
         try:
-            r = net.request(self._session, self._keys.task(target_id), arm, wire.TaskReply, 1.0)
+            r = net.request(self._session, self._keys.arm(target_id), arm, wire.TaskReply, 1.0)
         except net.NoReplyError:
             if port in body.armed_ports:
                 return False  # a hulk whose recovery armed its port already
             req = wire.WorldRequest(
                 op="arm", body_id=target_id, ports=(port,), requester=self._robot_id
             )
-            w = net.request(self._session, self._keys.world(), req, wire.WorldReply, 2.0)
+            key = self._keys.world_arm(target_id)
+            w = net.request(self._session, key, req, wire.WorldReply, 2.0)
             if not w.ok:
                 raise ValueError(
                     f"{target_id} has no agent and the world did not arm it: {w.reason}"
@@ -277,8 +279,9 @@ class WorldLink:
             requester=self._robot_id,
         )
         fault: str | None = None
+        key = self._keys.world_uncouple(self._robot_id)  # our own robot's only
         try:
-            reply = net.request(self._session, self._keys.world(), req, wire.WorldReply, 2.0)
+            reply = net.request(self._session, key, req, wire.WorldReply, 2.0)
             if not reply.ok:
                 fault = f"undock: {reply.reason}"
         except (net.NoReplyError, net.RemoteError, wire.WireError) as exc:
@@ -289,6 +292,6 @@ class WorldLink:
     def _arm_remote(self, item: ArmRemote) -> None:
         req = wire.TaskRequest(op="arm", port=item.port, armed=item.armed, target_id=self._robot_id)
         try:
-            net.request(self._session, self._keys.task(item.target_id), req, wire.TaskReply, 2.0)
+            net.request(self._session, self._keys.arm(item.target_id), req, wire.TaskReply, 2.0)
         except (net.NoReplyError, net.RemoteError, wire.WireError) as exc:
             log.info("arm %s of %s (%s) not sent: %r", item.port, item.target_id, item.armed, exc)
