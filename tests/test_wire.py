@@ -854,6 +854,7 @@ EXPECTED_KEYS = {
     "allocation": ("allocation", "r1", "cobot/robot/r1/allocation"),
     "arm": ("arm", "r1", "cobot/robot/r1/arm"),
     "world_uncouple": ("world_uncouple", "r1", "cobot/sim/world/uncouple/r1"),
+    "world_arm": ("world_arm", "r1", "cobot/sim/world/arm/r1"),
     "dock_status": ("dock_status", "d1", "cobot/dock/d1/status"),
     "dock_reserve": ("dock_reserve", "d1", "cobot/dock/d1/reserve"),
     "dock_release": ("dock_release", "d1", "cobot/dock/d1/release"),
