@@ -11,12 +11,13 @@ the table :data:`TOPICS` is the single source of both.
 
 Messages
 --------
-A message is a frozen dataclass registered under a type name with a schema
-version (:func:`message`). On the wire it is one msgpack map::
+A message is a frozen :class:`msgspec.Struct` (a :class:`Message`) registered
+under its tag, the type name, with a schema version (:func:`message`). On the
+wire it is one msgpack map::
 
     {"type": "sensors", "schema": 1, "robot_id": "r1", "tick": 12, ...}
 
-whose other keys are the dataclass's field names (units in the names). A field
+whose other keys are the struct's field names (units in the names). A field
 that holds ``None`` is left out; a field with a default may be left out by the
 sender. Unknown fields are rejected (a misspelt optional field would otherwise be
 ignored silently), and so is any schema version this code does not know.
@@ -48,23 +49,23 @@ Rotor commands only need to be finite: the
 simulator clips them to ``|u| <= 1`` as real motor drivers do, so an allocator's
 rounding (``1.0000001``) does not cost a whole command.
 
-Adding a type is one dataclass::
+Adding a type is one struct::
 
-    @message("dock_status")
-    @dataclass(frozen=True, kw_only=True)
-    class DockStatus(Message):
-        dock_id: str = ident()
-        power_on: bool = flag()
-        reserved_by: str | None = ident(default=None)
+    @message
+    class DockStatus(Message, tag="dock_status"):
+        dock_id: Id
+        power_on: bool
+        reserved_by: Id | None = None
 
-Fields are declared with the helpers :func:`ident`, :func:`number`,
-:func:`vector`, :func:`quaternion`, :func:`matrix`, :func:`nested`, ...; a
+Fields are typed with msgspec constraints (:data:`Finite`, :data:`Id`,
+:data:`Vec3`, :data:`Quat`, :func:`rows`, :func:`number`, ...), checked by
+msgspec's decoder, and marks for the checks it cannot express; a
 :class:`Struct` is a nested map; :meth:`Struct.validate` checks across fields.
+A changed copy is :func:`replace` (validated like any construction).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import math
 import re
@@ -571,21 +572,7 @@ def _layout(cls: type) -> _Layout:
         tuple(units), tuple(unit_rows), tuple(unique), tuple(vehicles), check, plain, defaults
     )
     _CHECKS[cls] = check
-    _dataclass_shim(cls)
     return lay
-
-
-def _dataclass_shim(cls: type) -> None:
-    # ``dataclasses.replace(msg, field=...)`` is used across the code on messages
-    # (they were dataclasses): give it the field table it reads. The replaced copy
-    # goes through __init__, so it is validated like any construction.
-    table = {}
-    for name in cls.__struct_fields__:  # type: ignore[attr-defined]
-        f = dataclasses.field()
-        f.name = name
-        f._field_type = dataclasses._FIELD  # type: ignore[attr-defined]
-        table[name] = f
-    cls.__dataclass_fields__ = table  # type: ignore[attr-defined]
 
 
 def _field_error(name: str, reason: str) -> WireError:
@@ -777,6 +764,23 @@ def _construct(cls: type[S], fields: dict[str, Any]) -> S:
         return _struct_decoder(cls).decode(data)
     except msgspec.ValidationError as exc:
         raise _wire_error(cls, exc, data, msgspec.msgpack.decode) from None
+
+
+def replace(struct: S, /, **changes: Any) -> S:
+    """A copy of a message or struct with ``changes``, validated like a construction.
+
+    Not :func:`msgspec.structs.replace`, which skips the decoder's checks (ranges,
+    lengths, patterns) and the canonicalisation of numpy values and lists: a copy
+    that exists is valid, like every other struct.
+
+    Raises
+    ------
+    WireError naming the field, as for a construction.
+    """
+    cls = type(struct)
+    fields = {f: getattr(struct, f) for f in cls.__struct_fields__}  # type: ignore[attr-defined]
+    fields.update(changes)
+    return cls(**fields)
 
 
 # ---------------------------------------------------------------------------
@@ -1404,7 +1408,15 @@ HEALTH = ("ok", "degraded", "fault")
 #: What a body is; docks are held fixed in the module.
 MEMBER_KINDS = ("robot", "payload", "dock")
 STACK_ROLES = ("none", "leader", "member")
-WORLD_OPS = ("spawn_robot", "spawn_payload", "spawn_dock", "remove", "describe", "uncouple")
+WORLD_OPS = (
+    "spawn_robot",
+    "spawn_payload",
+    "spawn_dock",
+    "remove",
+    "describe",
+    "uncouple",
+    "arm",
+)
 BODY_KINDS = ("robot", "payload", "dock", "crew")
 TASK_OPS = ("goto", "hold", "cancel", "bid", "assign", "dock", "undock", "arm")
 #: Dock station states (see :class:`DockStatus`).
@@ -1760,6 +1772,9 @@ class BodyInfo(Struct, kw_only=True):
     battery_soc: Fraction | None = None
     mass_declared: bool = True
     armed_ports: PortIds = ()
+    # the body's twist (world frame; omega in the body frame), None from an older sim
+    velocity_m_s: Vec3 | None = None
+    omega_rad_s: Vec3 | None = None
 
 
 @message
@@ -1771,7 +1786,9 @@ class WorldRequest(Message, tag="world_request", kw_only=True):
     ``body_id``, ``vehicle`` and a pose; ``remove`` needs ``body_id``;
     ``describe`` lists every body (or only ``body_id``); ``uncouple`` separates
     ``body_id`` from ``other_id`` (from every body coupled to it when None),
-    pushing the two apart at ``separation_m_s`` along the port axis.
+    pushing the two apart at ``separation_m_s`` along the port axis; ``arm``
+    arms (``armed``) or disarms the free ``ports`` of ``body_id``, a robot without
+    an agent (a hulk's passive latches, for its recovery; a live robot arms its own).
     """
 
     op: WorldOp
@@ -1785,9 +1802,11 @@ class WorldRequest(Message, tag="world_request", kw_only=True):
     separation_m_s: Fraction = 0.0  # uncouple: relative speed apart
     mass_declared: bool = True  # spawn_payload: controllers may know its mass
     requester: Id | None = None  # who asks (logged, named in events)
+    ports: PortIds = ()  # arm: the ports (none: every free port)
+    armed: bool = True  # arm: arm them (False: disarm)
 
     def validate(self) -> None:
-        if self.op.startswith("spawn_") or self.op in ("remove", "uncouple"):
+        if self.op.startswith("spawn_") or self.op in ("remove", "uncouple", "arm"):
             if self.body_id is None:
                 raise WireError(f"op {self.op} needs body_id")
         if self.op.startswith("spawn_"):
@@ -1890,6 +1909,8 @@ class TaskRequest(Message, tag="task_request", kw_only=True):
     approach_speed_m_s: Positive | None = None  # dock: last leg
     retries: Retries | None = None  # dock: attempts after the first
     separation_m_s: Fraction | None = None  # undock: push apart
+    # dock, for a stack's leader: the member whose ``port`` docks (default: itself)
+    port_of: Id | None = None
 
     def validate(self) -> None:
         if self.op == "goto" and (self.position_m is None or self.quat_wxyz is None):
@@ -2063,7 +2084,7 @@ class DockReply(Message, tag="dock_reply", kw_only=True):
 
 #: What a fleet task can be. The wire carries any lower-case word as the kind so
 #: that :func:`fleet.tasks.validate` can name an unknown one with the others.
-FLEET_TASK_KINDS = ("telepresence", "transport", "goto", "dock", "undock", "hold")
+FLEET_TASK_KINDS = ("telepresence", "transport", "goto", "dock", "undock", "hold", "recover")
 #: A fleet task's life: queued -> assigned -> active -> done | failed | cancelled
 #: (assigned or active go back to queued when their robot vanishes).
 FLEET_TASK_STATES = ("queued", "assigned", "active", "done", "failed", "cancelled")

@@ -152,8 +152,18 @@ class LegLimits(Protocol):
 #: A goal over its time limit is sent again this many times, then the task fails (a
 #: charge goes back to the queue: re-planned, maybe at the other dock).
 MAX_OVERRUNS = 2
-#: What a dock or undock primitive takes besides its leg: align, last leg, confirm (s).
-DOCKING_EXTRA_S = 40.0
+#: What one docking attempt takes besides the leg to the standoff (s): align (the
+#: agent's ``align_timeout_s`` 20 s at most), the last leg (0.5 m at 0.05 m/s: 10 s),
+#: confirm (3 s), the back-off after a failed contact (10 s) and slack.
+DOCK_ATTEMPT_S = 45.0
+#: Attempts an agent makes before it fails a dock goal itself (``1 + retries``, the
+#: agents' default 2): the fleet does not cut its retries short by sending it again.
+DOCK_ATTEMPTS = 3
+#: What a telepresence takes besides its approach leg and its duration: the
+#: settle at the standoff and the re-aims at a moving target (s).
+TRACK_EXTRA_S = 30.0
+#: What a dock or undock primitive takes besides its leg (s).
+DOCKING_EXTRA_S = DOCK_ATTEMPT_S * DOCK_ATTEMPTS
 
 
 def robots_of(task: wire.FleetTask, ex: Execution | None) -> list[str]:
@@ -309,6 +319,21 @@ class Executor:
                 "task %s resumed on %s at %s, phase %s", task_id, rid, ex.label(), ex.phase.value
             )
 
+    def detour(
+        self, task_id: str, ex: Execution, via_m: tuple[float, float, float], reason: str
+    ) -> None:
+        """Re-plan the current leg (goto or carry) round a blocker: the same primitive
+        to ``via_m`` (same payload, speed cap and robot) goes in before it and is sent
+        now; the leg follows it (sent again)."""
+        step = ex.step
+        if step is None or step.op not in ("goto", "carry"):
+            return
+        via = replace(step, position_m=via_m, quat_wxyz=None)
+        ex.steps.insert(ex.index, via)
+        ex.phase, ex.goal_seq, ex.limit_s = Phase.SEND, None, None
+        self.save(task_id, ex, False)
+        log.info("task %s: %s: %s", task_id, ex.label(), reason)
+
     # -- one primitive
 
     def step(self, task: wire.FleetTask, ex: Execution, st: wire.Status | None) -> None:
@@ -396,15 +421,27 @@ class Executor:
             pay = pic.bodies.get(step.target_id or "") if step.op == "carry" else None
             load = (pay.mass_kg or 0.0) if pay is not None else 0.0
             return self.limits.leg_limit_s(t.rid, here, step.position_m, step.max_speed_m_s, load)
-        if step.op in ("dock", "undock"):
-            d = pic.docks.get(step.target_id or "")
-            b = pic.bodies.get(step.target_id or "")
+        if step.op == "track" and t.ex.last_target_m is not None:
+            # the approach to the standoff the track was aimed at, then its duration
+            robot = pic.robot(t.rid)
+            to, _ = plan.telepresence_pose(pic, robot, t.ex.last_target_m, step.standoff_m or 1.0)
+            extra = float(step.duration_s or 0.0) + TRACK_EXTRA_S
+            return self.limits.leg_limit_s(t.rid, here, to, step.max_speed_m_s, extra_s=extra)
+        if step.op in ("dock", "undock", "tow"):
+            # a tow (fleet.recovery) docks the stack with its hulk: the hulk's mass is load
+            target = (t.ex.dock_id if step.op == "tow" else step.target_id) or ""
+            d = pic.docks.get(target)
+            b = pic.bodies.get(target)
             to = d.port_position_m if d is not None else (b.position_m if b else here)
-            to = to if step.op == "dock" else here
-            return self.limits.leg_limit_s(t.rid, here, to, extra_s=DOCKING_EXTRA_S)
+            to = to if step.op != "undock" else here
+            hulk = pic.bodies.get(step.target_id or "") if step.op == "tow" else None
+            load = (hulk.mass_kg or 0.0) if hulk is not None else 0.0
+            return self.limits.leg_limit_s(t.rid, here, to, load_kg=load, extra_s=DOCKING_EXTRA_S)
         return None
 
-    def _goal_reply(self, rid: str, req: wire.TaskRequest, what: str) -> wire.TaskReply:
+    def goal_reply(self, rid: str, req: wire.TaskRequest, what: str) -> wire.TaskReply:
+        """Ask ``rid`` for a goal; its accepting reply. Raises StepFailed (refused) or
+        Retry (no answer)."""
         rep = self.robots.ask(rid, req)
         if isinstance(rep, wire.TaskReply):
             if rep.ok:
@@ -450,10 +487,10 @@ class Executor:
             max_speed_m_s=t.step.max_speed_m_s,
             hold_s=hold_s,
         )
-        return self._goal_reply(t.rid, req, t.ex.label())
+        return self.goal_reply(t.rid, req, t.ex.label())
 
     def _send_hold(self, t: _Turn) -> None:
-        rep = self._goal_reply(t.rid, wire.TaskRequest(op="hold", task_id=t.tid), t.ex.label())
+        rep = self.goal_reply(t.rid, wire.TaskRequest(op="hold", task_id=t.tid), t.ex.label())
         t.sent(rep, Phase.TIME)
         if not t.step.duration_s:
             t.next_step()
@@ -480,7 +517,7 @@ class Executor:
     def _send_dock(self, t: _Turn) -> None:
         step, rid, ex = t.step, t.rid, t.ex
         target = step.target_id or ""
-        if self.world.already_docked(rid, target, t.st):
+        if self.world.already_docked(step.port_of or rid, target, t.st):
             # e.g. re-sent after a restart: the robot docked while we were away
             self.counters["dock_already"] += 1
             log.info("task %s: %s: %s is coupled to %s already", t.tid, ex.label(), rid, target)
@@ -493,9 +530,10 @@ class Executor:
             target_id=step.target_id,
             target_port=step.target_port,
             port=step.port,
+            port_of=step.port_of,
         )
         try:
-            rep = self._goal_reply(rid, req, ex.label())
+            rep = self.goal_reply(rid, req, ex.label())
         except StepFailed as exc:
             if "already coupled" in str(exc):  # the robot says it is: it docked
                 self.counters["dock_already"] += 1

@@ -62,6 +62,10 @@ or whose battery empties, has its task put back (queued, the history says why)
 and re-auctioned; it is told to cancel the task when it comes back, then
 rejoins. A queued task naming a robot that is gone fails after
 ``--named-wait-s``, naming it.
+
+**Hulks** (:mod:`fleet.recovery`). A robot gone with its token, or with an empty
+battery away from a dock, is a hulk: the fleet's own ``recover`` task sends a live
+robot to dock to it (its drift matched), tow it onto a free dock and let go.
 """
 
 from __future__ import annotations
@@ -73,7 +77,6 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import replace
 from typing import Any
 
 import zenoh
@@ -81,17 +84,19 @@ import zenoh
 from cobot import net, wire
 from cobot.errors import UsageError
 from cobot.service import Service, Shell, counters, serve
+from fleet.answers import Answers, refuse
 from fleet.auction import Auctioneer, Award, Note, summary
 from fleet.availability import idle, roster_entry, rotor_fault, unavailable
 from fleet.charging import ChargeParams
 from fleet.execution import Execution, Executor, Phase, PutBack, StepFailed, robots_of, step_robot
 from fleet.keepalive import Caretaker, KeepAlive, baseline, nearest_first
-from fleet.ledger import Ledger, LedgerError, RequestIdConflict
+from fleet.ledger import Ledger, LedgerError
 from fleet.link import FleetLink, Robots, ZenohLink, declare_inbox, reason_of
 from fleet.options import FleetOptions, RobotInfo, Roster
 from fleet.plan import Picture
 from fleet.presence import Presence
-from fleet.tasks import IN_FLIGHT, TERMINAL, TaskError, validate
+from fleet.recovery import Recovery
+from fleet.tasks import IN_FLIGHT, TERMINAL
 from fleet.world_view import (
     MOTION_MAX_DT_S,
     MOTION_MIN_DT_S,
@@ -103,6 +108,11 @@ from fleet.world_view import (
 
 HELP = "the fleet manager: task queries, auction, execution, battery care, SQLite ledger"
 log = logging.getLogger("cobot.fleet")
+
+#: Battery levels at which a robot's task in flight (any but a charge) goes back to the
+#: queue so that it charges first (:func:`fleet.charging.energy_state`: the rest of the
+#: task and the way to a dock no longer fit its battery).
+PREEMPT = frozenset(("alarm", "stranded"))
 
 #: How often the dispatcher looks at everything even when nothing woke it.
 _POLL_S = 0.1
@@ -130,8 +140,9 @@ class FleetManager:
     """The fleet manager on ``session``: declares its queryable, subscriptions and
     token, and runs the dispatcher in :meth:`run` until ``stop`` is set.
 
-    A thin wiring of its rooms: the :class:`~fleet.world_view.WorldView`, the
-    :class:`~fleet.auction.Auctioneer` and the :class:`~fleet.execution.Executor`,
+    A thin wiring of its rooms: the :class:`~fleet.answers.Answers` to queries, the
+    :class:`~fleet.world_view.WorldView`, the :class:`~fleet.auction.Auctioneer` and
+    the :class:`~fleet.execution.Executor`,
     all talking through one :class:`~fleet.link.FleetLink`. It keeps the task
     states (the ledger), the roster, the cleanups and what is available.
 
@@ -183,7 +194,7 @@ class FleetManager:
             (
                 "submitted", "duplicates", "rejected", "events", "auctions", "bids",
                 "assigned", "requeued", "done", "failed", "cancelled", "charge_tasks",
-                "resumed", "pairs", "uncoupled", "dock_already",
+                "resumed", "pairs", "uncoupled", "dock_already", "redirected", "detours",
             ),
             0,
         )  # fmt: skip
@@ -207,13 +218,23 @@ class FleetManager:
         else:
             keep = KeepAlive(world.scenario, params, park=docks)
             self.executor.limits = keep if docks else None
+            if docks:  # a bidder must afford the task and a dock after it
+                self.auctioneer.afford = keep.afford
         self.caretaker = Caretaker(
             keep, self, monotonic, self.counters, o.charge_below_soc, o.charge_to_soc
         )
+        # hulks (issue 17): the fleet's own recover tasks and their primitives
+        self.recovery = Recovery(self, monotonic, self.counters)
+        keep.on_stranded = self.recovery.note
+        self.executor.SEND.update(self.recovery.handlers(self.executor))
         # (task, robot to tell to cancel it, dock to release, its owner): done by the dispatcher
         self._cleanup: list[tuple[str, str | None, str | None, str | None]] = []
         self.presence = Presence(self.roster, o.lost_after_s, o.named_wait_s, monotonic)
         self._notes: dict[str, str] = {}  # task -> why it is still queued
+        self.answers = Answers(
+            keys, ledger, self.world, self.counters, clock, self._notes, self._submitted,
+            self.cancel, self.robots,
+        )  # fmt: skip
         self._next_auction: dict[str, float] = {}
         self._battery_care_due = 0.0
         self._started_wall = monotonic()
@@ -302,74 +323,22 @@ class FleetManager:
     # ------------------------------------------------------------------ queries
 
     def on_query(self, key: str, msg: wire.Message) -> wire.Message:
-        m = self.keys.parse(key)
-        if m.topic == "fleet_submit":
-            if not isinstance(msg, wire.FleetSubmit):
-                return self._refuse(f"{key} takes a fleet_submit message, got {msg.TYPE}")
-            return self.submit(msg)
-        if not isinstance(msg, wire.FleetQuery):
-            return self._refuse(f"{key} takes a fleet_query message, got {msg.TYPE}")
-        if m.topic == "fleet_list":
-            return self.list_tasks(msg)
-        if m.topic == "fleet_task":
-            return self.get_task(m.id or "")
-        if m.topic == "fleet_cancel":
-            return self.cancel(m.id or "", msg.reason or "cancelled by request")
-        if m.topic == "fleet_robots":
-            return self.robots()
-        return self._refuse(f"{key}: nothing to query here")
-
-    @staticmethod
-    def _refuse(reason: str, errors: tuple[str, ...] = ()) -> wire.FleetReply:
-        return wire.FleetReply(ok=False, reason=reason[: wire.MAX_STR_LEN], errors=errors)
+        return self.answers.on_query(key, msg)
 
     def submit(self, req: wire.FleetSubmit) -> wire.FleetReply:
         """Validate, store (committed), publish, then acknowledge a submission."""
-        facts = self.world.facts()
-        if req.task.kind == "transport":  # which payloads nobody can carry (cached)
-            facts = replace(facts, too_heavy=self.world.too_heavy())
-        try:
-            body = validate(req.task, facts)
-        except TaskError as exc:
-            self.counters["rejected"] += 1
-            return self._refuse("invalid task", tuple(e[: wire.MAX_STR_LEN] for e in exc.errors))
-        try:
-            task, created, ev = self.ledger.submit(
-                body, self.clock(), req.request_id, sim_time_s=self.world.sim_time_s
-            )
-        except RequestIdConflict as exc:
-            self.counters["rejected"] += 1
-            return self._refuse(str(exc), (str(exc),))
-        if created:
-            self.counters["submitted"] += 1
-            self._publish(ev)
-            self.wake()
-        else:
-            self.counters["duplicates"] += 1
-        return wire.FleetReply(ok=True, task_id=task.task_id, created=created, task=task)
+        return self.answers.submit(req)
 
-    def _with_note(self, t: wire.FleetTask) -> wire.FleetTask:
-        note = self._notes.get(t.task_id)
-        return t if note is None or t.state != "queued" else replace(t, reason=note)
-
-    def get_task(self, task_id: str) -> wire.FleetReply:
-        t = self.ledger.get(task_id)
-        if t is None:
-            return self._refuse(f"unknown task {task_id!r}")
-        return wire.FleetReply(ok=True, task_id=task_id, task=self._with_note(t))
-
-    def list_tasks(self, q: wire.FleetQuery) -> wire.FleetList:
-        tasks, total = self.ledger.list(q.states, q.robot_id, q.kind, q.limit)
-        return wire.FleetList(
-            tasks=tuple(replace(self._with_note(t), history=()) for t in tasks), total=total
-        )
+    def _submitted(self, ev: wire.FleetEvent | None) -> None:
+        self._publish(ev)
+        self.wake()
 
     def cancel(self, task_id: str, reason: str) -> wire.FleetReply:
         """Cancel a task (committed before the reply); the robot is told by the dispatcher."""
         with self._mu:
             t = self.ledger.get(task_id)
             if t is None:
-                return self._refuse(f"unknown task {task_id!r}")
+                return refuse(f"unknown task {task_id!r}")
             if t.state in TERMINAL:
                 return wire.FleetReply(
                     ok=False, reason=f"task {task_id} is {t.state} already", task_id=task_id, task=t
@@ -462,6 +431,10 @@ class FleetManager:
         task, no parking move (a hulk is for recovery, not for battery care)."""
         return self.presence.why_gone(robot_id) is not None or self._stranded(robot_id)
 
+    def is_orphan(self, robot_id: str) -> bool:
+        """Back after vanishing, still to be told to drop its old tasks."""
+        return self.presence.is_orphan(robot_id)
+
     def robot_idle(self, robot_id: str) -> bool:
         busy = self._task_of(robot_id) is not None or self.presence.is_orphan(robot_id)
         return idle(self.roster.get(robot_id), busy, robot_id in self.world.battery_empty)
@@ -508,11 +481,43 @@ class FleetManager:
                 dock = None if ex is None or i else ex.dock_id
                 self._cleanup.append((task_id, rid, dock, rid))
 
-    def _put_back(self, task_id: str, reason: str, gone: Iterable[str] = ()) -> None:
+    def redirect_charge(self, task_id: str, avoid_dock: str, reason: str) -> None:
+        """A charge whose dock approach is blocked by something that does not move goes
+        back to the queue with that dock avoided (:func:`fleet.auction.choose_dock`):
+        its robot drops the dock goal, the reservation is released, and it is
+        auctioned again at once (to the nearest other usable dock)."""
+        t = self.ledger.get(task_id)
+        if t is None or t.kind != "dock":
+            return
+        self.counters["redirected"] = self.counters.get("redirected", 0) + 1
+        self._put_back(
+            task_id, f"{avoid_dock} blocked ({reason}): another dock", keep={"avoid": [avoid_dock]}
+        )
+        self.wake()
+
+    def detour(self, task_id: str, via_m: tuple[float, float, float], reason: str) -> None:
+        """Re-plan the current leg of a task in flight round a blocker: a goto to
+        ``via_m`` first, then the leg again (:meth:`fleet.execution.Executor.detour`)."""
+        with self._mu:
+            ex = self._exec.get(task_id)
+            if ex is None or not self._still(task_id):
+                return
+            self.executor.detour(task_id, ex, via_m, reason)
+        self.counters["detours"] = self.counters.get("detours", 0) + 1
+        self.wake()
+
+    def _put_back(
+        self,
+        task_id: str,
+        reason: str,
+        gone: Iterable[str] = (),
+        keep: dict[str, Any] | None = None,
+    ) -> None:
         """Back to the queue (re-auctioned). Robots that are ``gone`` are told to drop
         the task when they come back, the others now; its dock reservation is
         released. A transport keeps its robots (``previous_robots``) for the next
-        attempt's look at what they left coupled."""
+        attempt's look at what they left coupled; ``keep``: more to keep in its
+        progress for the next auction (a charge's ``avoid``: docks found blocked)."""
         gone = set(gone)
         with self._mu:
             t = self.ledger.get(task_id)
@@ -520,8 +525,10 @@ class FleetManager:
             if t is None or t.state not in IN_FLIGHT:
                 return
             robots = robots_of(t, ex)
-            keep = {"previous_robots": robots} if t.kind == "transport" else None
-            self._change(task_id, "queued", reason=reason, progress=keep)
+            kept = dict(keep or {})
+            if t.kind == "transport":
+                kept["previous_robots"] = robots
+            self._change(task_id, "queued", reason=reason, progress=kept or None)
             self._next_auction.pop(task_id, None)
             for i, rid in enumerate(robots):
                 if rid in gone:
@@ -539,6 +546,7 @@ class FleetManager:
         for tid in list(self._exec):
             self._follow(tid, grace)
         if grace:
+            self.recovery.tick()
             self._battery_care()
             # a task put back just now: its robots hear "drop it" before it is re-auctioned
             # (they may win it again, under the same task id)
@@ -582,6 +590,10 @@ class FleetManager:
             charge_task=lambda: self.open_charge_task(robot_id),
             energy=self.caretaker.keep.no_work(robot_id),
         )
+
+    def stranded(self, robot_id: str) -> bool:
+        """Its battery is empty and it is not on a dock (a hulk: :mod:`fleet.recovery`)."""
+        return self._stranded(robot_id)
 
     def _stranded(self, robot_id: str) -> bool:
         """Its battery is empty and it is not on a dock: it cannot fly anywhere."""
@@ -643,6 +655,8 @@ class FleetManager:
                 return
             freed = got
             ids = self.roster.ids()  # a pair may be needed: the named robot and another
+        elif task.kind == "recover":
+            ids = self.recovery.candidates(task, self.roster.ids())
         else:
             ids = (named,) if named is not None else self.roster.ids()
         if named is not None and (overdue := self._named_overdue(task.task_id, named)):
@@ -662,7 +676,10 @@ class FleetManager:
         if not candidates:
             self._note(task.task_id, "no robot available: " + summary(why))
             return
-        decision = self.auctioneer.auction(task, candidates, why, freed)
+        avoid = ()
+        if task.kind == "dock":
+            avoid = tuple(str(d) for d in self.ledger.progress(task.task_id).get("avoid", ()))
+        decision = self.auctioneer.auction(task, candidates, why, freed, avoid)
         if isinstance(decision, Note):
             self._note(task.task_id, decision.text)
         else:
@@ -746,6 +763,17 @@ class FleetManager:
             note = self.world.payload_note(task.kind, task.body.payload_id, empty)
             self._put_back(task_id, reason + note)
             return
+        if task.kind != "dock":
+            low = {r: lv for r in robots if (lv := self.caretaker.keep.level(r)) in PREEMPT}
+            if low and self.options.policy == "fleet":
+                # it would not reach a dock after the rest of this task: charge first
+                reason = "; ".join(
+                    f"robot {r} must charge first (battery {v})" for r, v in low.items()
+                )
+                note = self.world.payload_note(task.kind, task.body.payload_id, list(low))
+                self.counters["preempted"] = self.counters.get("preempted", 0) + 1
+                self._put_back(task_id, reason + note)
+                return
         if self.monotonic() < ex.next_try_wall_s:
             return
         self._run_steps(task, ex)

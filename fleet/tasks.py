@@ -20,6 +20,8 @@ Kinds (:data:`KINDS`) and the fields each uses:
                   optional ``charge_to_soc`` (stay docked until charged, then undock)
 ``undock``        ``robot_id`` (required: the robot to undock)
 ``hold``          optional ``duration_s`` (hold where it is this long; 0: just stop)
+``recover``       ``target_id`` (a robot's hulk), optional ``dock_id``: the fleet's own
+                  (:mod:`fleet.recovery`): a live robot tows the hulk onto a dock
 ================  ====================================================================
 
 Every kind may name its robot (``robot_id``), a speed cap (``max_speed_m_s``)
@@ -39,7 +41,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 from cobot import wire
 from cobot.scenario import ModuleBox
@@ -72,6 +74,7 @@ USES: dict[str, frozenset[str]] = {
     "dock": frozenset(("dock_id", "charge_to_soc")),
     "undock": frozenset(),
     "hold": frozenset(("duration_s",)),
+    "recover": frozenset(("target_id", "dock_id")),
 }
 
 
@@ -158,7 +161,7 @@ def validate(body: wire.FleetTaskBody, world: WorldFacts) -> wire.FleetTaskBody:
         raise TaskError(errors)
     given = {
         name
-        for name in type(body).__dataclass_fields__
+        for name in type(body).__struct_fields__
         if name not in _COMMON and getattr(body, name) is not None
     }
     for name in sorted(given - USES[kind]):
@@ -214,6 +217,15 @@ def validate(body: wire.FleetTaskBody, world: WorldFacts) -> wire.FleetTaskBody:
             errors.append("robot_id: an undock task names its robot")
     elif kind == "hold":
         _check_nonneg(errors, "duration_s", body.duration_s, False)
+    elif kind == "recover":
+        h = body.target_id
+        if h is None or h not in world.robots:
+            errors.append(f"target_id: a recovery names the robot to recover, not {h!r}")
+        elif h == body.robot_id:
+            errors.append(f"target_id: the robot {h!r} cannot recover itself")
+        d = body.dock_id
+        if d is not None and d != NEAREST and d not in world.docks:
+            errors.append(f"dock_id: unknown dock {d!r}")
     if errors:
         raise TaskError(errors)
     return body
@@ -306,7 +318,7 @@ def advance(
         kw["started_s"] = now_s
     elif state in TERMINAL:
         kw["ended_s"] = now_s
-    return replace(
+    return wire.replace(
         task,
         state=state,
         robot_id=robot,

@@ -666,10 +666,10 @@ def test_world_queries_and_a_robot_joining(tmp_path, router, session):
 
         assert "already exists" in refused(spawn)
         assert "outside the module" in refused(
-            dataclasses.replace(spawn, body_id="r2", position_m=(9.0, 0.0, 1.0))
+            wire.replace(spawn, body_id="r2", position_m=(9.0, 0.0, 1.0))
         )
         assert "overlaps body 'r1'" in refused(
-            dataclasses.replace(spawn, body_id="r3", position_m=(0.1, 0.0, 1.0))
+            wire.replace(spawn, body_id="r3", position_m=(0.1, 0.0, 1.0))
         )
         parcel = dataclasses.replace(space_cobot("p1", mass_kg=2.0, radius_m=0.1), rotors=())
         p = query(
@@ -687,7 +687,7 @@ def test_world_queries_and_a_robot_joining(tmp_path, router, session):
         dock = wire.WorldRequest(
             op="spawn_dock", body_id="d1", vehicle=parcel, position_m=(1.0, 1.0, 0.28)
         )
-        assert "d1" in refused(dataclasses.replace(dock, position_m=(1.0, 1.0, 0.2)))
+        assert "d1" in refused(wire.replace(dock, position_m=(1.0, 1.0, 0.2)))
         r = query(session, dock)
         assert r.ok and r.bodies[0].kind == "dock"
         assert r.bodies[0].position_m == (1.0, 1.0, 0.28)
@@ -721,7 +721,7 @@ def test_world_queries_and_a_robot_joining(tmp_path, router, session):
         assert stats_of(query(session, wire.WorldRequest(op="describe")))["step_timeouts"] >= 1
 
         # Removing the payload first: sim.world's remove of the last robot while a
-        # payload remains fails in World._recompile (reported, not ours to fix).
+        # payload remains fails in WorldTables.recompile (reported, not ours to fix).
         for body, left in (("d1", ["r1", "p1"]), ("p1", ["r1"]), ("r1", [])):
             r = query(session, wire.WorldRequest(op="remove", body_id=body))
             assert r.ok and r.body_id == body
