@@ -7,13 +7,14 @@ conventions: the module docstring of :mod:`sim.world`.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
 from sim import forces
-from sim.api import FREE_KINDS, SensedObstacle
+from sim.api import FREE_KINDS, NeighbourBatch, SensedObstacle
 from sim.bodies import sense_crew
 from sim.sensors import StateBatch, apply_noise
 from sim.tables import WorldTables
@@ -57,6 +58,27 @@ def sensors_batch(t: WorldTables, robot_ids: Sequence[str] | None = None) -> Sta
         z = t.draws.draw(t.config.seed, keys, t.tick)
         p, v, q, w = apply_noise(p, v, q, w, z, noise)
     return StateBatch(ids, t.tick, t.time_s, p, v, q, w)
+
+
+def neighbours_batch(t: WorldTables) -> NeighbourBatch:
+    """The other robots every robot senses now: one (R, R) distance matrix.
+
+    The contract: :meth:`sim.api.WorldAPI.neighbours_batch`.
+    """
+    ids, rows = t.rows(None)
+    cfg = t.config
+    p, v = t.ph.states(rows)[:2]
+    radius = np.array([math.hypot(b.radius_m, b.height_m / 2.0) for b in map(t.robot, ids)])
+    n = len(ids)
+    if n < 2 or cfg.max_neighbours == 0:
+        return NeighbourBatch(ids, p, v, radius, ((),) * n)
+    rel = p[None, :, :] - p[:, None, :]
+    gap = np.sqrt(np.einsum("ijk,ijk->ij", rel, rel)) - radius[None, :]  # (R, R)
+    np.fill_diagonal(gap, np.inf)
+    order = np.argsort(gap, axis=1, kind="stable")[:, : cfg.max_neighbours]
+    inside = np.take_along_axis(gap, order, axis=1) <= cfg.neighbour_range_m
+    near = tuple(tuple(o[m].tolist()) for o, m in zip(order, inside, strict=True))
+    return NeighbourBatch(ids, p, v, radius, near)
 
 
 def obstacles_batch(

@@ -59,7 +59,6 @@ origin) the two coincide and the state is the free joint's ``qpos`` / ``qvel``.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable, Mapping, Sequence
 
 import mujoco
@@ -612,21 +611,7 @@ class World:
 
         The contract: :meth:`sim.api.WorldAPI.neighbours_batch`.
         """
-        ids = tuple(self._robots)
-        cfg = self._config
-        rows = np.array([self._ph.row[self._robot(r).body_id] for r in ids], dtype=np.intp)
-        p, v = self._ph.states(rows)[:2]
-        radius = np.array([math.hypot(b.radius_m, b.height_m / 2.0) for b in map(self._robot, ids)])
-        n = len(ids)
-        if n < 2 or cfg.max_neighbours == 0:
-            return NeighbourBatch(ids, p, v, radius, ((),) * n)
-        rel = p[None, :, :] - p[:, None, :]
-        gap = np.sqrt(np.einsum("ijk,ijk->ij", rel, rel)) - radius[None, :]  # (R, R)
-        np.fill_diagonal(gap, np.inf)
-        order = np.argsort(gap, axis=1, kind="stable")[:, : cfg.max_neighbours]
-        inside = np.take_along_axis(gap, order, axis=1) <= cfg.neighbour_range_m
-        near = tuple(tuple(o[m].tolist()) for o, m in zip(order, inside, strict=True))
-        return NeighbourBatch(ids, p, v, radius, near)
+        return readout.neighbours_batch(self.tables)
 
     def obstacles_batch(
         self, robot_ids: Sequence[str] | None = None
