@@ -38,7 +38,7 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -132,7 +132,7 @@ def in_process(path: Path, warmup: int, ticks: int) -> Result:
         near = wire_neighbours(world.neighbours_batch())
         cmds = {}
         for i, r in enumerate(s.ids):
-            nb = sensed_neighbours(replace(template, neighbours=near[i]))
+            nb = sensed_neighbours(wire.replace(template, neighbours=near[i]))
             cmds[r] = (
                 aps[i].update(s.time_s, s.state(i), nb.positions_m, nb.velocities_m_s).commands
             )

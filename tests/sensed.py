@@ -9,8 +9,6 @@ simulator's :func:`sim.server.wire_neighbours` through the agent's
 
 from __future__ import annotations
 
-import dataclasses
-
 from cobot import wire
 from robot_agent.inboxes import Gathered, sensed_neighbours
 from sim.publish import wire_neighbours
@@ -30,6 +28,6 @@ _TEMPLATE = wire.Sensors(
 def sensed_in_process(world: World) -> list[Gathered]:
     """Every robot's neighbours now, rows as ``world.robot_ids``."""
     return [
-        sensed_neighbours(dataclasses.replace(_TEMPLATE, neighbours=n))
+        sensed_neighbours(wire.replace(_TEMPLATE, neighbours=n))
         for n in wire_neighbours(world.neighbours_batch())
     ]
