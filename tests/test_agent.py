@@ -355,7 +355,7 @@ def test_sensed_neighbours_are_the_sensors_rows_in_their_order():
     np.testing.assert_array_equal(g.velocities_m_s, [[-0.5, 0.0, 0.0], [-0.9, 0.0, 0.0]])
     assert sensed_neighbours(sensors_with(None)) == Gathered((), None, None)
     with pytest.raises(wire.WireError, match="neighbours: 'me' is the robot itself"):
-        sensors_with((dataclasses.replace(near[0], robot_id="me"),))
+        sensors_with((wire.replace(near[0], robot_id="me"),))
 
 
 def test_neighbours_table_keeps_liveliness_and_who_was_seen():
