@@ -130,25 +130,3 @@ def attached_to(t: WorldTables, body_id: str) -> tuple[str, ...]:
     """Ids of the bodies welded to ``body_id`` (sorted), by attach or coupling."""
     t.body(body_id)
     return tuple(sorted(next(iter(k - {body_id})) for k in t.ph.welds if body_id in k))
-
-
-def neighbours_batch(t: WorldTables) -> NeighbourBatch:
-    """The other robots every robot senses now: one (R, R) distance matrix.
-
-    The contract: :meth:`sim.api.WorldAPI.neighbours_batch`.
-    """
-    ids = tuple(t.robots)
-    cfg = t.config
-    rows = np.array([t.ph.row[t.robot(r).body_id] for r in ids], dtype=np.intp)
-    p, v = t.ph.states(rows)[:2]
-    radius = np.array([math.hypot(b.radius_m, b.height_m / 2.0) for b in map(t.robot, ids)])
-    n = len(ids)
-    if n < 2 or cfg.max_neighbours == 0:
-        return NeighbourBatch(ids, p, v, radius, ((),) * n)
-    rel = p[None, :, :] - p[:, None, :]
-    gap = np.sqrt(np.einsum("ijk,ijk->ij", rel, rel)) - radius[None, :]  # (R, R)
-    np.fill_diagonal(gap, np.inf)
-    order = np.argsort(gap, axis=1, kind="stable")[:, : cfg.max_neighbours]
-    inside = np.take_along_axis(gap, order, axis=1) <= cfg.neighbour_range_m
-    near = tuple(tuple(o[m].tolist()) for o, m in zip(order, inside, strict=True))
-    return NeighbourBatch(ids, p, v, radius, near)

@@ -382,7 +382,9 @@ def test_the_world_changes_only_for_admin_and_an_agent_uncouples_only_itself(fle
         free_b = wire.WorldRequest(op="uncouple", body_id="b", requester="a")
         with pytest.raises(net.NoReplyError):  # b's key: denied to a
             net.request(a, KEYS.world_uncouple("b"), free_b, wire.WorldReply, timeout_s=1.0)
-        with pytest.raises(net.RemoteError, match="answers uncouple of 'a' only"):  # a's key, b's body
+        with pytest.raises(
+            net.RemoteError, match="answers uncouple of 'a' only"
+        ):  # a's key, b's body
             net.request(a, KEYS.world_uncouple("a"), free_b, wire.WorldReply, timeout_s=10.0)
         free_a = wire.WorldRequest(op="uncouple", body_id="a", requester="a")
         r = net.request(a, KEYS.world_uncouple("a"), free_a, wire.WorldReply, timeout_s=10.0)
