@@ -55,9 +55,10 @@ import math
 import sys
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import asdict, replace
+from dataclasses import replace
 from pathlib import Path
 
+import msgspec
 import zenoh
 
 from cobot import wire
@@ -608,7 +609,7 @@ def _dock_summary(st: wire.DockStatus) -> dict[str, object]:
         "time_s": st.time_s,
         "power_w": st.power_w,
         "loss_w": st.loss_w,
-        "shares": [asdict(s) for s in st.shares],
+        "shares": [msgspec.structs.asdict(s) for s in st.shares],
         "energy_supplied_j": st.energy_supplied_j,
         "energy_stored_j": st.energy_stored_j,
         "energy_lost_j": st.energy_lost_j,
