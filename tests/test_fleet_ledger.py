@@ -113,20 +113,24 @@ def test_sigkill_mid_run_loses_nothing_acknowledged(tmp_path):
     db = tmp_path / "fleet.db"
     acked: dict[str, str] = {}  # task id -> last acknowledged state
     requests: dict[str, str] = {}
+
+    def take(line: str) -> None:
+        assert line.startswith("ack "), (line, p.stderr)
+        parts = line.split()
+        if parts[1] == "submit":
+            acked[parts[2]] = "queued"
+            requests[parts[3]] = parts[2]
+        else:
+            acked[parts[2]] = parts[1]
+
     for _run in range(2):  # killed twice: the second run carries on from the first
         p = Proc([sys.executable, "tests/fleet_ledger_writer.py", str(db)], "ready")
-        n = 0
-        while n < 150:
-            line = p.next_line(20.0)
-            assert line.startswith("ack "), (line, p.stderr)
-            parts = line.split()
-            if parts[1] == "submit":
-                acked[parts[2]] = "queued"
-                requests[parts[3]] = parts[2]
-            else:
-                acked[parts[2]] = parts[1]
-            n += 1
+        for _ in range(150):
+            take(p.next_line(20.0))
         assert p.stop(signal.SIGKILL) == -signal.SIGKILL
+        # what it acknowledged while the kill was on its way (still in the pipe)
+        while line := p.next_line(0.0):
+            take(line)
     with Ledger(db) as led:
         for task_id, state in acked.items():
             t = led.get(task_id)

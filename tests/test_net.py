@@ -564,8 +564,12 @@ def test_liveliness_through_router(router):
         )
         token = robot.liveliness().declare_token(keys.alive("r1"))
         assert wait_until(lambda: (keys.alive("r1"), zenoh.SampleKind.PUT) in events)
-        alive = [str(r.ok.key_expr) for r in watcher.liveliness().get(keys.alive_all()) if r.ok]
-        assert alive == [keys.alive("r1")]
+
+        def alive() -> list[str]:
+            return [str(r.ok.key_expr) for r in watcher.liveliness().get(keys.alive_all()) if r.ok]
+
+        # asked again if a get under load ends before the router's answer (seen in CI)
+        assert wait_until(lambda: alive() == [keys.alive("r1")], 30.0), alive()
         token.undeclare()
         assert wait_until(lambda: (keys.alive("r1"), zenoh.SampleKind.DELETE) in events)
         # A session that closes takes its token with it.
