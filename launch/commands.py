@@ -30,6 +30,10 @@ PY: tuple[str, ...] = (sys.executable, "-m", "launch.cli")
 LOST_AFTER_S = FleetOptions().lost_after_s
 
 
+#: the observer's least wait for the simulator's first describe, s
+OBSERVER_DESCRIBE_S = 30.0
+
+
 @dataclass(frozen=True)
 class ChildCommands:
     """Every child's argv, in start order (the router first, the observer last).
@@ -161,7 +165,9 @@ def child_commands(
     }
     observer = None
     if opts.rerun:
-        observer = [*py, "observe", *net("observer")]
+        # Its describe waits as long as the sim waits for the agents (a loaded start-up)
+        describe_s = max(OBSERVER_DESCRIBE_S, opts.start_timeout_s)
+        observer = [*py, "observe", *net("observer"), "--describe-timeout", f"{describe_s}"]
         if opts.rerun.startswith("save:"):
             observer += ["--save", opts.rerun[5:]]
         elif opts.rerun in ("spawn", "serve"):

@@ -62,7 +62,9 @@ def test_a_fleet_scenario_adds_its_docks_and_the_manager_with_a_fresh_ledger():
     i = c.sim.index("--truth-every")
     assert c.sim[i + 1] == "1"
     assert commands("busy_day").sim[i + 1] == "2"  # round(0.05 / 0.02)
-    assert c.observer == [*PY, "observe", "--connect", EP, "--save", "/tmp/x.rrd"]
+    assert c.observer == [
+        *PY, "observe", "--connect", EP, "--describe-timeout", "60.0", "--save", "/tmp/x.rrd"
+    ]  # fmt: skip
 
 
 def test_realtime_and_an_endless_run_drop_the_lockstep_flags_and_the_duration():
