@@ -334,7 +334,7 @@ def test_operator_submits_and_cancels_but_cannot_command_a_robot(fleet):
         fc = FleetClient(s, KEYS)
         assert fc.wait_ready(30.0)
         tid = fc.submit({"kind": "hold", "duration_s": 120.0}, request_id="sec-op")
-        assert wait_until(lambda: fc.get(tid).state in ("assigned", "running"), 30.0)
+        assert wait_until(lambda: fc.get(tid).state in ("assigned", "active"), 30.0)
         assert fc.cancel(tid, "operator").state == "cancelled"
         cancel = wire.TaskRequest(op="cancel")
         with pytest.raises(net.NoReplyError):
