@@ -27,7 +27,8 @@ from test_fleet_e2e import write
 from cobot import net, wire
 from fleet.client import FleetClient
 
-pytestmark = pytest.mark.timeout(600)
+# slow: the goto it kills r1 in may end first when the machine is loaded (seen in CI); issue 17 open
+pytestmark = [pytest.mark.timeout(600), pytest.mark.slow]
 KEYS = wire.Keys()
 DRIFT_M_S = 0.08
 
