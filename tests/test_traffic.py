@@ -137,7 +137,8 @@ def test_traffic_per_tick_and_robot_is_flat_in_n(tmp_path, no_orphans):
     for n, (received, published) in figures.items():
         # one Sensors and one Motors per robot and tick: the subscriber joined a
         # little after tick 0 and left a little before the end (a few ticks' worth)
-        assert 0.9 <= published["sensors"] <= 1.10, (n, published)  # start-up repeats; N^2 is 2x at N=2
+        # start-up repeats give a little over 1; N^2 traffic would be 2x at N=2
+        assert 0.9 <= published["sensors"] <= 1.10, (n, published)
         assert 0.9 <= published["motors"] <= 1.05, (n, published)
         assert received <= 1.0 + RARE_MESSAGES / 50, (n, received)
     # flat in N: 6 robots cost each agent what 2 do (N squared would be 3x)
